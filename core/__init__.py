@@ -1,0 +1,58 @@
+"""crowdpath core: minimally invasive robot navigation through crowd flow fields.
+
+A plain library (numpy, scipy, shapely): build a :class:`CrowdField`, make a
+:class:`Planner` over it, and ask for plans, batches, cost matrices and trees.
+
+>>> from core import Planner, RoadmapParams, uniform_field
+>>> field = uniform_field((0, 0, 10, 10), density=1.0, velocity=(1.0, 0.0), variance=0.25)
+>>> result = Planner(field).plan((1, 1), (9, 9), roadmap=RoadmapParams(samples=500))
+>>> round(result.totals.length, 1) >= 11.3
+True
+"""
+
+from core.cache import ByteLRUCache, CacheStats
+from core.cost import (
+    CostModel,
+    SegmentCosts,
+    integrate_segments,
+    invasiveness_rate,
+    optimal_speed,
+)
+from core.errors import (
+    BlockedPointError,
+    InvalidFieldError,
+    InvalidObstacleError,
+    InvalidParameterError,
+    LimitExceededError,
+    NoConnectionError,
+    NoPathError,
+    OutOfBoundsError,
+    PlanningError,
+)
+from core.field import Bounds, CrowdField, FlowComponent, FlowSample, uniform_field
+from core.obstacles import FreeSpace
+from core.planner import CostMatrix, Planner, PlannerCache, PlanResult
+from core.roadmap import (
+    ArcCosts,
+    Connection,
+    Roadmap,
+    RoadmapParams,
+    build_roadmap,
+    integrate_arcs,
+    prm_neighbours,
+    prm_radius,
+)
+from core.sampling import Sampler
+from core.search import Objective, PointLink, ShortestPathTree, TreeDirection
+from core.trajectory import Profile, Totals, evaluate_path
+
+__all__ = [
+    "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Connection",
+    "CostMatrix", "CostModel", "CrowdField", "FlowComponent", "FlowSample", "FreeSpace",
+    "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError",
+    "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
+    "PlanResult", "Planner", "PlannerCache", "PlanningError", "PointLink", "Profile",
+    "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
+    "TreeDirection", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
+    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "uniform_field",
+]

@@ -1,0 +1,124 @@
+"""A thread-safe, single-flight, least-recently-used cache bounded in bytes.
+
+Values report their size through an ``nbytes`` attribute. Concurrent requests for a key that
+is being computed wait for that one computation instead of starting their own; a failed
+computation is not cached and its error reaches every waiter.
+"""
+
+from __future__ import annotations
+
+import threading
+from collections import OrderedDict
+from concurrent.futures import Future
+from dataclasses import dataclass
+from typing import Callable, Generic, Hashable, TypeVar
+
+V = TypeVar("V")
+
+
+@dataclass(frozen=True)
+class CacheStats:
+    """Counters of a cache: hits, misses (computations started), evictions, bytes, entries."""
+
+    hits: int
+    misses: int
+    evictions: int
+    bytes: int
+    entries: int
+    max_bytes: int
+
+
+class ByteLRUCache(Generic[V]):
+    """LRU cache of values with ``nbytes``, holding at most ``max_bytes`` in total."""
+
+    def __init__(self, max_bytes: int) -> None:
+        if max_bytes < 0:
+            raise ValueError("max_bytes must be >= 0")
+        self.max_bytes = int(max_bytes)
+        self._lock = threading.Lock()
+        self._entries: OrderedDict[Hashable, tuple[V, int]] = OrderedDict()
+        self._pending: dict[Hashable, Future[V]] = {}
+        self._bytes = 0
+        self._hits = self._misses = self._evictions = 0
+
+    def get(self, key: Hashable) -> V | None:
+        """The cached value for ``key`` (marking it recently used), or None."""
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is None:
+                return None
+            self._entries.move_to_end(key)
+            self._hits += 1
+            return entry[0]
+
+    def get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
+        """The cached value for ``key``, computing it once however many threads ask at once."""
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None:
+                self._entries.move_to_end(key)
+                self._hits += 1
+                return entry[0]
+            pending = self._pending.get(key)
+            if pending is None:
+                self._misses += 1
+                future: Future[V] = Future()
+                self._pending[key] = future
+                owner = True
+            else:
+                self._hits += 1
+                future = pending
+                owner = False
+        if not owner:
+            return future.result()
+        try:
+            value = compute()
+        except BaseException as exc:
+            with self._lock:
+                del self._pending[key]
+            future.set_exception(exc)
+            raise
+        with self._lock:
+            del self._pending[key]
+            self._store(key, value)
+        future.set_result(value)
+        return value
+
+    def put(self, key: Hashable, value: V) -> None:
+        """Store a value computed elsewhere."""
+        with self._lock:
+            self._store(key, value)
+
+    def discard(self, key: Hashable) -> None:
+        """Forget ``key`` if cached."""
+        with self._lock:
+            entry = self._entries.pop(key, None)
+            if entry is not None:
+                self._bytes -= entry[1]
+
+    def discard_where(self, predicate: Callable[[Hashable], bool]) -> int:
+        """Forget every key for which ``predicate`` is true; returns how many were dropped."""
+        with self._lock:
+            doomed = [k for k in self._entries if predicate(k)]
+            for k in doomed:
+                self._bytes -= self._entries.pop(k)[1]
+            return len(doomed)
+
+    def stats(self) -> CacheStats:
+        with self._lock:
+            return CacheStats(self._hits, self._misses, self._evictions, self._bytes,
+                              len(self._entries), self.max_bytes)
+
+    def _store(self, key: Hashable, value: V) -> None:
+        size = int(getattr(value, "nbytes", 0))
+        old = self._entries.pop(key, None)
+        if old is not None:
+            self._bytes -= old[1]
+        if size > self.max_bytes:
+            return  # too large to keep: served to its callers, never cached
+        self._entries[key] = (value, size)
+        self._bytes += size
+        while self._bytes > self.max_bytes:
+            _, (_, dropped) = self._entries.popitem(last=False)
+            self._bytes -= dropped
+            self._evictions += 1

@@ -1,0 +1,104 @@
+"""Free space: the field's bounds minus its obstacles inflated by the robot's clearance.
+
+Point membership and segment validity are vectorised. Segment checks first use a cheap exact
+filter (the two discs of obstacle-free radius around the endpoints cover the segment when
+their radii add up to more than its length) and fall back to shapely's predicates on a
+prepared geometry only for the few segments near an obstacle.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import shapely
+
+from core.errors import BlockedPointError, InvalidParameterError, OutOfBoundsError
+from core.field import Bounds, CrowdField
+
+
+class FreeSpace:
+    """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
+
+    def __init__(self, field: CrowdField, clearance: float = 0.0) -> None:
+        if not np.isfinite(clearance) or clearance < 0:
+            raise InvalidParameterError(
+                f"clearance must be a finite radius >= 0 m, got {clearance}", parameter="clearance"
+            )
+        self.bounds: Bounds = field.bounds
+        self.clearance = float(clearance)
+        box = shapely.box(*field.bounds)
+        if field.obstacles:
+            grown = [p.buffer(clearance) if clearance > 0 else p for p in field.obstacles]
+            blocked = shapely.union_all(grown).intersection(box)
+        else:
+            blocked = shapely.Polygon()
+        self.blocked = blocked
+        self.has_obstacles = not blocked.is_empty
+        if self.has_obstacles:
+            shapely.prepare(self.blocked)
+        self.area = float(box.area - blocked.area)
+
+    def contains(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether each point (N, 2) in metres is free (bounds inclusive)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        x, y = points[:, 0], points[:, 1]
+        b = self.bounds
+        inside = (x >= b.xmin) & (x <= b.xmax) & (y >= b.ymin) & (y <= b.ymax)
+        if self.has_obstacles and inside.any():
+            inside[inside] = ~shapely.intersects_xy(self.blocked, x[inside], y[inside])
+        return inside
+
+    def distance_to_obstacles(self, points: np.ndarray) -> np.ndarray:
+        """(N,) distance in metres from each point to the nearest inflated obstacle (inf if none)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        if not self.has_obstacles:
+            return np.full(len(points), np.inf)
+        return shapely.distance(self.blocked, shapely.points(points))
+
+    def segments_free(
+        self,
+        a: np.ndarray,
+        b: np.ndarray,
+        clear_a: np.ndarray | None = None,
+        clear_b: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """(E,) bool: whether each segment a[k] -> b[k] (E, 2) avoids every inflated obstacle.
+
+        Endpoints are assumed to lie in the (convex) bounds. ``clear_a`` / ``clear_b`` are the
+        endpoints' distances to the obstacles if already known (saves recomputing them).
+        """
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        free = np.ones(len(a), dtype=bool)
+        if not self.has_obstacles or len(a) == 0:
+            return free
+        if clear_a is None:
+            clear_a = self.distance_to_obstacles(a)
+        if clear_b is None:
+            clear_b = self.distance_to_obstacles(b)
+        length = np.hypot(*(b - a).T)
+        unsure = clear_a + clear_b <= length
+        if unsure.any():
+            lines = shapely.linestrings(np.stack([a[unsure], b[unsure]], axis=1))
+            free[unsure] = ~shapely.intersects(self.blocked, lines)
+        return free
+
+    def check_point(self, point: np.ndarray, parameter: str) -> np.ndarray:
+        """Return the point as a (2,) array, or raise OutOfBounds/BlockedPoint naming it."""
+        p = np.asarray(point, dtype=np.float64).reshape(-1)
+        if p.shape != (2,) or not np.all(np.isfinite(p)):
+            raise InvalidParameterError(f"{parameter} must be a finite point [x, y] in metres",
+                                        parameter=parameter)
+        b = self.bounds
+        if not (b.xmin <= p[0] <= b.xmax and b.ymin <= p[1] <= b.ymax):
+            raise OutOfBoundsError(
+                f"{parameter} ({p[0]:g}, {p[1]:g}) is outside the field's bounds "
+                f"[{b.xmin:g}, {b.ymin:g}, {b.xmax:g}, {b.ymax:g}]; move it inside",
+                parameter=parameter, point=p.tolist(), bounds=list(b),
+            )
+        if not self.contains(p)[0]:
+            raise BlockedPointError(
+                f"{parameter} ({p[0]:g}, {p[1]:g}) lies inside an obstacle (inflated by the "
+                f"clearance {self.clearance:g} m); move it into free space",
+                parameter=parameter, point=p.tolist(), clearance=self.clearance,
+            )
+        return p

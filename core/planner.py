@@ -1,0 +1,376 @@
+"""The planning facade: roadmaps, trees, plans, batches and cost matrices over one field.
+
+A :class:`Planner` wraps a :class:`CrowdField` and a shared :class:`PlannerCache`. Roadmaps
+are keyed by (field digest, roadmap parameters), arc costs by (roadmap, cost model), trees
+by (arc costs, objective, direction, root point). A plan from any start to a goal whose tree
+is cached needs no Dijkstra; a starts x goals matrix needs one per distinct goal (or start,
+whichever side is smaller).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from core.cache import ByteLRUCache
+from core.cost import CostModel, integrate_segments
+from core.errors import NoPathError, PlanningError
+from core.field import CrowdField
+from core.refine import length_cost, refine_path, social_cost
+from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
+from core.search import (
+    Objective,
+    PointLink,
+    ShortestPathTree,
+    TreeDirection,
+    grow_tree,
+    link_point,
+)
+from core.trajectory import Profile, Totals, evaluate_path
+
+#: Default cache budget (bytes) when a Planner makes its own cache.
+DEFAULT_CACHE_BYTES = 1 << 30
+
+
+class PlannerCache:
+    """Byte-bounded LRU caches of roadmaps, arc costs and trees, shared between planners."""
+
+    def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES) -> None:
+        self.roadmaps: ByteLRUCache[Roadmap] = ByteLRUCache(int(max_bytes * 0.45))
+        self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.35))
+        self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.20))
+
+    def forget_field(self, digest: str) -> None:
+        """Drop everything derived from the field with this digest (e.g. after a delete)."""
+        for cache in (self.roadmaps, self.arcs, self.trees):
+            cache.discard_where(lambda key: key[0] == digest)
+
+
+@dataclass(frozen=True, eq=False)
+class PlanResult:
+    """A plan and the naive baseline on the same roadmap, both scored under the same model.
+
+    ``path`` (K, 2) m from start to goal; ``profile`` and ``totals`` of following it;
+    ``baseline_path`` / ``baseline`` the shortest-length path's; ``roadmap_objective`` the
+    objective of the roadmap path before refinement.
+    """
+
+    objective: Objective
+    path: np.ndarray
+    profile: Profile
+    totals: Totals
+    baseline_path: np.ndarray
+    baseline: Totals
+    roadmap: Roadmap
+    refined: bool
+    roadmap_objective: float
+
+
+@dataclass(frozen=True, eq=False)
+class CostMatrix:
+    """Starts x goals figures of the best roadmap paths, (S, G) arrays, NaN where no path:
+    objective, invasiveness, duration (s) and length (m)."""
+
+    objective: np.ndarray
+    invasiveness: np.ndarray
+    duration: np.ndarray
+    length: np.ndarray
+    trees_grown: int
+
+
+class Planner:
+    """Plans over one crowd field; cheap to create, shares its caches."""
+
+    def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
+                 workers: int = 2) -> None:
+        self.field = field
+        self.cache = cache if cache is not None else PlannerCache()
+        self.workers = workers
+
+    # -- building blocks ----------------------------------------------------------------
+    def roadmap(self, params: RoadmapParams = RoadmapParams(),
+                progress: Progress | None = None) -> Roadmap:
+        """The PRM* roadmap for these parameters, built once and cached."""
+        key = (self.field.digest, params.token())
+        return self.cache.roadmaps.get_or_compute(
+            key, lambda: build_roadmap(self.field, params, progress))
+
+    def cached_roadmap(self, params: RoadmapParams = RoadmapParams()) -> Roadmap | None:
+        """The roadmap if it is cached, without building it."""
+        return self.cache.roadmaps.get((self.field.digest, params.token()))
+
+    def arc_costs(self, params: RoadmapParams, model: CostModel) -> ArcCosts:
+        """Directed arc costs of the roadmap under ``model``, integrated once and cached."""
+        roadmap = self.roadmap(params)
+        key = (self.field.digest, roadmap.key, model.token())
+        return self.cache.arcs.get_or_compute(
+            key, lambda: integrate_arcs(roadmap, self.field, model, self.workers))
+
+    def link(self, point: Sequence[float], params: RoadmapParams, model: CostModel,
+             parameter: str = "point") -> PointLink:
+        """Join a point to the roadmap (validates it: bounds, obstacles, visibility)."""
+        return link_point(self.roadmap(params), self.field, model, np.asarray(point, float),
+                          parameter)
+
+    def tree(self, root: Sequence[float], direction: TreeDirection,
+             params: RoadmapParams = RoadmapParams(), model: CostModel = CostModel(),
+             objective: Objective = Objective.SOCIAL, parameter: str = "root",
+             link: PointLink | None = None) -> ShortestPathTree:
+        """The shortest-path tree from (or to) a point, grown once and cached.
+
+        ``link`` is the root's link to the roadmap if the caller already has it.
+        """
+        point = np.asarray(root, dtype=np.float64)
+        key = self._tree_key(params, model, objective, direction, point)
+        cached = self.cache.trees.get(key)
+        if cached is not None:
+            return cached
+        arcs = self.arc_costs(params, model)
+        if link is None:
+            link = self.link(point, params, model, parameter)
+        return self.cache.trees.get_or_compute(
+            key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction))
+
+    def _tree_key(self, params, model, objective, direction, point) -> tuple:
+        p = np.asarray(point, dtype=np.float64).reshape(-1)
+        return (self.field.digest, params.token(), model.token(), objective.value,
+                direction.value, float(p[0]), float(p[1]))
+
+    # -- queries ---------------------------------------------------------------------------
+    def plan(
+        self,
+        start: Sequence[float],
+        goal: Sequence[float],
+        *,
+        roadmap: RoadmapParams = RoadmapParams(),
+        model: CostModel = CostModel(),
+        objective: Objective = Objective.SOCIAL,
+        refine: bool = False,
+        prefer: TreeDirection = TreeDirection.TO_ROOT,
+    ) -> PlanResult:
+        """Best path from start to goal on the roadmap, optionally refined, with its baseline.
+
+        The baseline is the naive (shortest-length) path on the same roadmap, scored under the
+        same cost model, so the answer can say how much less invasive the plan is. The social
+        plan is never worse than the baseline under its own objective: if the baseline path
+        scores better, it is taken. ``prefer`` chooses which tree to grow when none is cached.
+        """
+        objective = Objective(objective)
+        rm = self.roadmap(roadmap)
+        start_p = rm.free.check_point(start, "start")
+        goal_p = rm.free.check_point(goal, "goal")
+        links = _QueryLinks(self, roadmap, model, start_p, goal_p)
+        social_raw = self._route(links, Objective.SOCIAL, prefer)
+        naive_raw = self._route(links, Objective.NAIVE, prefer)
+        max_segment = 0.5 * rm.radius
+        naive_path = naive_raw
+        if refine:
+            naive_path = refine_path(self.field, rm.free, naive_raw, length_cost, max_segment)
+        naive_profile, naive_totals = evaluate_path(self.field, naive_path, model)
+        if objective is Objective.NAIVE:
+            path, profile, totals = naive_path, naive_profile, naive_totals
+            roadmap_objective = (evaluate_path(self.field, naive_raw, model)[1].objective
+                                 if refine else totals.objective)
+        else:
+            path = social_raw
+            if refine:
+                path = refine_path(self.field, rm.free, social_raw,
+                                   social_cost(self.field, model), max_segment)
+            profile, totals = evaluate_path(self.field, path, model)
+            roadmap_objective = (evaluate_path(self.field, social_raw, model)[1].objective
+                                 if refine else totals.objective)
+            if naive_totals.objective < totals.objective:
+                path, profile, totals = naive_path, naive_profile, naive_totals
+        return PlanResult(objective, path, profile, totals, naive_path, naive_totals, rm, refine,
+                          roadmap_objective)
+
+    def plan_many(
+        self,
+        pairs: Sequence[tuple[Sequence[float], Sequence[float]]],
+        **options,
+    ) -> list[PlanResult | PlanningError]:
+        """Plan each (start, goal) pair; a pair that fails yields its error, not an exception.
+
+        Trees are rooted on whichever side has fewer distinct points, so a batch costs one
+        Dijkstra per distinct goal (or start) and objective.
+        """
+        starts = {tuple(map(float, s)) for s, _ in pairs}
+        goals = {tuple(map(float, g)) for _, g in pairs}
+        prefer = TreeDirection.TO_ROOT if len(goals) <= len(starts) else TreeDirection.FROM_ROOT
+        results: list[PlanResult | PlanningError] = []
+        for start, goal in pairs:
+            try:
+                results.append(self.plan(start, goal, prefer=prefer, **options))
+            except PlanningError as exc:
+                results.append(exc)
+        return results
+
+    def _route(self, links: "_QueryLinks", objective: Objective,
+               prefer: TreeDirection) -> np.ndarray:
+        """Waypoints (K, 2) of the best roadmap path (or the direct segment) start -> goal."""
+        start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
+        if np.array_equal(start, goal):
+            return np.vstack([start, goal])
+        to_goal = self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal)
+        from_start = self._tree_key(params, model, objective, TreeDirection.FROM_ROOT, start)
+        tree = self.cache.trees.get(to_goal) or self.cache.trees.get(from_start)
+        if tree is None:
+            if prefer is TreeDirection.TO_ROOT:
+                tree = self.tree(goal, prefer, params, model, objective, "goal", links.goal())
+            else:
+                tree = self.tree(start, prefer, params, model, objective, "start", links.start())
+        rm = tree.roadmap
+        if tree.direction is TreeDirection.TO_ROOT:
+            other = links.start()
+            totals = other.weights(objective, leaving=True) + tree.cost[other.vertices]
+        else:
+            other = links.goal()
+            totals = tree.cost[other.vertices] + other.weights(objective, leaving=False)
+        best = int(np.argmin(totals))
+        best_cost = float(totals[best])
+        direct = self._direct_cost(rm, start, goal, model, objective)
+        if direct is not None and direct <= best_cost:
+            return np.vstack([start, goal])
+        if not np.isfinite(best_cost):
+            raise NoPathError(
+                f"no path from start ({start[0]:g}, {start[1]:g}) to goal ({goal[0]:g}, "
+                f"{goal[1]:g}): they lie in parts of free space the roadmap does not connect "
+                "(walled off from each other, or joined only by a passage too narrow for the "
+                "samples; try more samples or a smaller clearance)",
+                parameter="goal", start=start.tolist(), goal=goal.tolist())
+        chain = rm.vertices[tree.chain(int(other.vertices[best]))]
+        if tree.direction is TreeDirection.FROM_ROOT:
+            chain = chain[::-1]
+        return np.vstack([start, chain, goal])
+
+    def _direct_cost(self, rm: Roadmap, start: np.ndarray, goal: np.ndarray, model: CostModel,
+                     objective: Objective) -> float | None:
+        if not rm.free.segments_free(start[None], goal[None])[0]:
+            return None
+        if objective is Objective.NAIVE:
+            return float(np.hypot(*(goal - start)))
+        return float(integrate_segments(self.field, start[None], goal[None],
+                                        model).objective_forward[0])
+
+    def matrix(
+        self,
+        starts: Sequence[Sequence[float]],
+        goals: Sequence[Sequence[float]],
+        *,
+        roadmap: RoadmapParams = RoadmapParams(),
+        model: CostModel = CostModel(),
+        objective: Objective = Objective.SOCIAL,
+    ) -> CostMatrix:
+        """Figures of the best roadmap path for every start x goal, NaN where none exists.
+
+        Grows one tree per distinct goal (or per distinct start, if there are fewer) and
+        reads every pair off it: a vectorised minimum over each point's links.
+        """
+        objective = Objective(objective)
+        rm = self.roadmap(roadmap)
+        start_pts = np.array([rm.free.check_point(p, f"starts[{i}]") for i, p in
+                              enumerate(starts)]).reshape(-1, 2)
+        goal_pts = np.array([rm.free.check_point(p, f"goals[{i}]") for i, p in
+                             enumerate(goals)]).reshape(-1, 2)
+        unique_starts = np.unique(start_pts, axis=0)
+        unique_goals = np.unique(goal_pts, axis=0)
+        by_goal = len(unique_goals) <= len(unique_starts)
+        roots, others = (goal_pts, start_pts) if by_goal else (start_pts, goal_pts)
+        root_name, other_name = ("goals", "starts") if by_goal else ("starts", "goals")
+        direction = TreeDirection.TO_ROOT if by_goal else TreeDirection.FROM_ROOT
+        shape = (len(roots), len(others))
+        out = np.full((4,) + shape, np.nan)
+        links = [self._try_link(p, roadmap, model, f"{other_name}[{i}]")
+                 for i, p in enumerate(others)]
+        grown = 0
+        trees: dict[tuple[float, float], ShortestPathTree | None] = {}
+        for r, root in enumerate(roots):
+            key = (float(root[0]), float(root[1]))
+            if key not in trees:
+                cached = self.cache.trees.get(self._tree_key(roadmap, model, objective,
+                                                              direction, root))
+                grown += cached is None
+                trees[key] = self._try_tree(root, direction, roadmap, model, objective,
+                                            f"{root_name}[{r}]")
+            tree = trees[key]
+            if tree is None:
+                continue
+            for o, link in enumerate(links):
+                if link is not None:
+                    out[:, r, o] = _read_pair(tree, link, objective, model.time_weight)
+        # The direct segment between a pair competes with the roadmap path.
+        rr, oo = np.nonzero(np.ones(shape, dtype=bool))
+        a = others[oo] if by_goal else roots[rr]
+        b = roots[rr] if by_goal else others[oo]
+        free = rm.free.segments_free(a, b) & np.any(a != b, axis=1)
+        if free.any():
+            seg = integrate_segments(self.field, a[free], b[free], model)
+            weight = seg.length if objective is Objective.NAIVE else seg.objective_forward
+            ri, oi = rr[free], oo[free]
+            better = ~(out[0, ri, oi] < weight)
+            ri, oi = ri[better], oi[better]
+            out[0, ri, oi] = weight[better]
+            out[1, ri, oi] = seg.invasiveness_forward[better]
+            out[2, ri, oi] = seg.duration[better]
+            out[3, ri, oi] = seg.length[better]
+        same = np.all(roots[rr] == others[oo], axis=1)
+        out[:, rr[same], oo[same]] = 0.0
+        if by_goal:
+            out = out.transpose(0, 2, 1)
+        return CostMatrix(out[0], out[1], out[2], out[3], grown)
+
+    def _try_link(self, point, params, model, parameter) -> PointLink | None:
+        try:
+            return self.link(point, params, model, parameter)
+        except PlanningError as exc:
+            if exc.code == "no_connection":
+                return None
+            raise
+
+    def _try_tree(self, root, direction, params, model, objective, parameter):
+        try:
+            return self.tree(root, direction, params, model, objective, parameter)
+        except PlanningError as exc:
+            if exc.code == "no_connection":
+                return None
+            raise
+
+
+class _QueryLinks:
+    """A query's start and goal links, made at most once each and shared by both objectives."""
+
+    def __init__(self, planner: Planner, params: RoadmapParams, model: CostModel,
+                 start: np.ndarray, goal: np.ndarray) -> None:
+        self.planner, self.params, self.model = planner, params, model
+        self.start_point, self.goal_point = start, goal
+        self._made: dict[str, PointLink] = {}
+
+    def start(self) -> PointLink:
+        return self._get("start", self.start_point)
+
+    def goal(self) -> PointLink:
+        return self._get("goal", self.goal_point)
+
+    def _get(self, name: str, point: np.ndarray) -> PointLink:
+        if name not in self._made:
+            self._made[name] = self.planner.link(point, self.params, self.model, name)
+        return self._made[name]
+
+
+def _read_pair(tree: ShortestPathTree, link: PointLink, objective: Objective,
+               time_weight: float) -> np.ndarray:
+    """(objective, invasiveness, duration, length) of the best path via one of link's arcs."""
+    leaving = tree.direction is TreeDirection.TO_ROOT
+    totals = link.weights(objective, leaving) + tree.cost[link.vertices]
+    best = int(np.argmin(totals))
+    if not np.isfinite(totals[best]):
+        return np.full(4, np.nan)
+    c = link.costs
+    vertex = link.vertices[best]
+    inv = (c.invasiveness_forward if leaving else c.invasiveness_backward)[best]
+    invasiveness = inv + tree.invasiveness[vertex]
+    duration = c.duration[best] + tree.duration[vertex]
+    length = c.length[best] + tree.length[vertex]
+    return np.array([invasiveness + time_weight * duration, invasiveness, duration, length])

@@ -1,0 +1,310 @@
+"""PRM* roadmaps over free space, and their directed arc costs as sparse graphs.
+
+A :class:`Roadmap` is the geometry (vertices, collision-free edges) for one field and one
+set of :class:`RoadmapParams`; it does not depend on the robot's cost model. Its arcs (both
+directions of every edge) are laid out once in CSR order, so that the arc costs of any cost
+model (:class:`ArcCosts`) are plain arrays aligned with one shared sparsity structure.
+
+Connection rule (Karaman & Frazzoli, "Sampling-based algorithms for optimal motion
+planning", IJRR 2011, d = 2): r_n = gamma (log n / n)^(1/2) with gamma > gamma* =
+2 (1 + 1/d)^(1/d) (area_free / pi)^(1/2), or k_n = ceil(e (1 + 1/d) log n) nearest neighbours.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from enum import Enum
+from typing import Callable
+
+import numpy as np
+from scipy.sparse import csr_array
+from scipy.spatial import cKDTree
+
+from core.cost import CostModel, integrate_segments
+from core.errors import InvalidParameterError
+from core.field import CrowdField
+from core.obstacles import FreeSpace
+from core.sampling import Sampler, sample_free
+
+DIMENSION = 2
+
+#: Default gamma / gamma*: PRM* is asymptotically optimal for any ratio above 1.
+DEFAULT_RADIUS_FACTOR = 1.1
+
+#: Edges per chunk when checking and integrating, to bound peak memory.
+EDGE_CHUNK = 1 << 19
+
+#: Edges per unit of parallel cost integration.
+WORK_CHUNK = 1 << 16
+
+Progress = Callable[[str, float], None]
+
+
+class Connection(str, Enum):
+    """PRM* neighbour rule: all vertices within ``radius`` r_n, or the ``k_nearest`` k_n."""
+
+    RADIUS = "radius"
+    K_NEAREST = "k_nearest"
+
+
+@dataclass(frozen=True)
+class RoadmapParams:
+    """What determines a roadmap: sample count, seed, sampler, connection rule, gamma/gamma*,
+    and the robot's clearance radius (m) by which obstacles are inflated."""
+
+    samples: int = 5000
+    seed: int = 0
+    sampler: Sampler = Sampler.HALTON
+    connection: Connection = Connection.RADIUS
+    radius_factor: float = DEFAULT_RADIUS_FACTOR
+    clearance: float = 0.0
+
+    def __post_init__(self) -> None:
+        if isinstance(self.samples, bool) or not isinstance(self.samples, int) or self.samples < 2:
+            raise InvalidParameterError(
+                f"samples must be an integer >= 2, got {self.samples!r}", parameter="samples")
+        if isinstance(self.seed, bool) or not isinstance(self.seed, int) or self.seed < 0:
+            raise InvalidParameterError(
+                f"seed must be an integer >= 0, got {self.seed!r}", parameter="seed")
+        if not (math.isfinite(self.radius_factor) and self.radius_factor > 1.0):
+            raise InvalidParameterError(
+                "radius_factor (gamma / gamma*) must be > 1 for PRM* to be asymptotically "
+                f"optimal, got {self.radius_factor}", parameter="radius_factor")
+        if not (math.isfinite(self.clearance) and self.clearance >= 0):
+            raise InvalidParameterError(
+                f"clearance must be a finite radius >= 0 m, got {self.clearance}",
+                parameter="clearance")
+        object.__setattr__(self, "sampler", Sampler(self.sampler))
+        object.__setattr__(self, "connection", Connection(self.connection))
+
+    def token(self) -> str:
+        """Canonical text of the parameters, for cache keys and digests."""
+        return (f"n={self.samples};seed={self.seed};sampler={self.sampler.value};"
+                f"conn={self.connection.value};gamma={self.radius_factor!r};"
+                f"clearance={self.clearance!r}")
+
+
+def prm_radius(count: int, free_area: float, factor: float = DEFAULT_RADIUS_FACTOR) -> float:
+    """PRM* connection radius r_n (m) for ``count`` vertices in ``free_area`` m^2."""
+    gamma_star = 2.0 * (1.0 + 1.0 / DIMENSION) ** (1.0 / DIMENSION) * math.sqrt(free_area / math.pi)
+    return factor * gamma_star * math.sqrt(math.log(count) / count)
+
+
+def prm_neighbours(count: int) -> int:
+    """PRM* neighbour count k_n = ceil(e (1 + 1/d) log n)."""
+    return int(math.ceil(math.e * (1.0 + 1.0 / DIMENSION) * math.log(count)))
+
+
+@dataclass(frozen=True, eq=False)
+class Roadmap:
+    """Vertices (n, 2) m and collision-free edges (E, 2) of a PRM* roadmap, plus its arcs.
+
+    Arc arrays (``arc_target``, ``arc_length``, ``arc_edge``, ``arc_reversed``,
+    ``arc_reverse``, ``arc_key``) have 2E entries in CSR order (``indptr``) of a graph with
+    n + 1 vertices; the extra vertex n is reserved for a query point (start or goal) joined
+    to the roadmap per query. ``arc_reverse[a]`` is the position of the opposite arc, so the
+    transposed graph has the same structure with data permuted by it.
+    """
+
+    key: str
+    field_digest: str
+    params: RoadmapParams
+    free: FreeSpace
+    vertices: np.ndarray
+    vertex_clearance: np.ndarray
+    edges: np.ndarray
+    radius: float
+    neighbours: int
+    indptr: np.ndarray
+    arc_target: np.ndarray
+    arc_edge: np.ndarray
+    arc_reversed: np.ndarray
+    arc_reverse: np.ndarray
+    arc_key: np.ndarray
+    arc_length: np.ndarray
+    build_seconds: float
+    kdtree: cKDTree = field(repr=False)
+
+    @property
+    def vertex_count(self) -> int:
+        return len(self.vertices)
+
+    @property
+    def edge_count(self) -> int:
+        return len(self.edges)
+
+    @property
+    def query_vertex(self) -> int:
+        """Index of the reserved vertex that stands for a start or goal point."""
+        return len(self.vertices)
+
+    @property
+    def nbytes(self) -> int:
+        arrays = (self.vertices, self.vertex_clearance, self.edges, self.indptr, self.arc_target,
+                  self.arc_edge, self.arc_reversed, self.arc_reverse, self.arc_key,
+                  self.arc_length)
+        # cKDTree keeps a copy of the data plus an index and nodes: about 3x the points.
+        return int(sum(a.nbytes for a in arrays) + 3 * self.vertices.nbytes)
+
+    def arc_positions(self, source: np.ndarray, target: np.ndarray) -> np.ndarray:
+        """CSR positions of the arcs source[k] -> target[k], which must exist."""
+        size = self.vertex_count + 1
+        wanted = np.asarray(source, dtype=np.int64) * size + np.asarray(target, dtype=np.int64)
+        return np.searchsorted(self.arc_key, wanted)
+
+
+def build_roadmap(
+    field_: CrowdField, params: RoadmapParams = RoadmapParams(), progress: Progress | None = None
+) -> Roadmap:
+    """Sample free space, connect PRM* neighbours by collision-free edges, lay out the arcs.
+
+    Deterministic: the same field and parameters give bit-identical arrays. ``progress`` is
+    called with (stage, fraction done) for long builds.
+    """
+    began = time.perf_counter()
+    report = progress or (lambda stage, done: None)
+    report("sampling", 0.0)
+    free = FreeSpace(field_, params.clearance)
+    rng = np.random.default_rng(params.seed)
+    vertices = sample_free(free, params.samples, params.sampler, rng)
+    count = len(vertices)
+    radius = prm_radius(max(count, 2), free.area, params.radius_factor)
+    k = min(prm_neighbours(max(count, 2)), count - 1)
+    report("neighbours", 0.1)
+    tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
+    if params.connection is Connection.RADIUS:
+        pairs = tree.query_pairs(radius, output_type="ndarray")
+    else:
+        _, nearest = tree.query(vertices, k=k + 1)
+        rows = np.repeat(np.arange(count), k)
+        cols = nearest[:, 1:].ravel()
+        pairs = np.unique(np.sort(np.column_stack([rows, cols]), axis=1), axis=0)
+        pairs = pairs[pairs[:, 0] != pairs[:, 1]]
+        radius = float(np.max(np.hypot(*(vertices[pairs[:, 0]] - vertices[pairs[:, 1]]).T),
+                              initial=0.0))
+    pairs = pairs.astype(np.int32, copy=False)
+    report("collision checks", 0.3)
+    clearance = free.distance_to_obstacles(vertices)
+    keep = np.ones(len(pairs), dtype=bool)
+    for lo in range(0, len(pairs), EDGE_CHUNK):
+        chunk = pairs[lo:lo + EDGE_CHUNK]
+        i, j = chunk[:, 0], chunk[:, 1]
+        keep[lo:lo + EDGE_CHUNK] = free.segments_free(
+            np.take(vertices, i, axis=0), np.take(vertices, j, axis=0),
+            np.take(clearance, i), np.take(clearance, j))
+    edges = pairs[keep]
+    report("graph", 0.5)
+    indptr, arc_key, target, edge_of_arc, reversed_, reverse = _layout_arcs(edges, count + 1)
+    delta = np.take(vertices, edges[:, 1], axis=0) - np.take(vertices, edges[:, 0], axis=0)
+    length = np.take(np.hypot(delta[:, 0], delta[:, 1]), edge_of_arc)
+    key = hashlib.sha256(f"{field_.digest};{params.token()}".encode()).hexdigest()[:24]
+    for array in (vertices, clearance, edges, indptr, arc_key, target, edge_of_arc, reversed_,
+                  reverse, length):
+        array.setflags(write=False)
+    report("done", 1.0)
+    return Roadmap(
+        key=key, field_digest=field_.digest, params=params, free=free, vertices=vertices,
+        vertex_clearance=clearance, edges=edges, radius=float(radius), neighbours=int(k),
+        indptr=indptr, arc_target=target, arc_edge=edge_of_arc, arc_reversed=reversed_,
+        arc_reverse=reverse, arc_key=arc_key, arc_length=length,
+        build_seconds=time.perf_counter() - began, kdtree=tree,
+    )
+
+
+def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
+    """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row.
+
+    Returns indptr, the sorted arc keys (source * size + target), targets, each arc's edge,
+    whether it runs j -> i, and the position of each arc's reverse.
+    """
+    count = len(edges)
+    source = np.concatenate([edges[:, 0], edges[:, 1]])
+    target = np.concatenate([edges[:, 1], edges[:, 0]])
+    # Let scipy's C++ conversion do the (counting) sort: carry arc ids as the data. Ids start
+    # at 1 so that no entry is an explicit zero; there are no duplicate pairs to be summed.
+    ids = np.arange(1, 2 * count + 1, dtype=np.float64)
+    graph = csr_array((ids, (source, target)), shape=(size, size))
+    graph.sort_indices()
+    order = graph.data.astype(np.int64) - 1
+    indptr = graph.indptr.astype(np.int64)
+    targets = graph.indices.astype(np.int32, copy=False)
+    rows = np.repeat(np.arange(size, dtype=np.int64), np.diff(indptr))
+    key = rows * size + targets
+    reversed_ = order >= count
+    order[reversed_] -= count
+    position = np.empty((2, count), dtype=np.int64)
+    position[reversed_.astype(np.intp), order] = np.arange(2 * count)
+    reverse = np.where(reversed_, np.take(position[0], order), np.take(position[1], order))
+    return indptr, key, targets, order, reversed_, reverse
+
+
+@dataclass(frozen=True, eq=False)
+class ArcCosts:
+    """Per-arc integrals of one cost model on one roadmap, aligned with the roadmap's arcs.
+
+    objective (invasiveness + lambda * duration), invasiveness and duration (s), each (2E,);
+    ``objective_transposed`` is the objective laid on the transposed graph (arc a carries the
+    cost of its reverse), ready for cost-to-go trees.
+    """
+
+    roadmap: Roadmap
+    model: CostModel
+    objective: np.ndarray
+    objective_transposed: np.ndarray
+    invasiveness: np.ndarray
+    duration: np.ndarray
+    seconds: float
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.objective.nbytes * 4)
+
+
+def integrate_arcs(
+    roadmap: Roadmap, field_: CrowdField, model: CostModel, workers: int = 2
+) -> ArcCosts:
+    """Integrate every edge once (both directions from one pass) and lay the costs on arcs.
+
+    Chunks of edges are integrated on ``workers`` threads (numpy releases the GIL in the
+    heavy array operations); each edge's integral is independent of its chunk, so the result
+    does not depend on the number of workers.
+    """
+    began = time.perf_counter()
+    edges = roadmap.edges
+    vertices = roadmap.vertices
+    count = len(edges)
+    # Per edge: forward/backward objective, forward/backward invasiveness, duration.
+    per_edge = np.empty((5, count))
+
+    def run(lo: int) -> None:
+        chunk = edges[lo:lo + WORK_CHUNK]
+        costs = integrate_segments(field_, np.take(vertices, chunk[:, 0], axis=0),
+                                   np.take(vertices, chunk[:, 1], axis=0), model)
+        hi = lo + len(chunk)
+        per_edge[0, lo:hi] = costs.objective_forward
+        per_edge[1, lo:hi] = costs.objective_backward
+        per_edge[2, lo:hi] = costs.invasiveness_forward
+        per_edge[3, lo:hi] = costs.invasiveness_backward
+        per_edge[4, lo:hi] = costs.duration
+
+    starts = range(0, count, WORK_CHUNK)
+    if workers > 1 and count > WORK_CHUNK:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(run, starts))
+    else:
+        for lo in starts:
+            run(lo)
+    edge = roadmap.arc_edge
+    back = roadmap.arc_reversed
+    objective = np.where(back, np.take(per_edge[1], edge), np.take(per_edge[0], edge))
+    invasiveness = np.where(back, np.take(per_edge[3], edge), np.take(per_edge[2], edge))
+    transposed = np.where(back, np.take(per_edge[0], edge), np.take(per_edge[1], edge))
+    duration = np.take(per_edge[4], edge)
+    for array in (objective, transposed, invasiveness, duration):
+        array.setflags(write=False)
+    return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
+                    time.perf_counter() - began)

@@ -1,0 +1,237 @@
+"""Shortest-path trees over a roadmap, rooted at a query point, and path extraction.
+
+A start or goal is joined to the roadmap through the reserved query vertex n: it links to
+every roadmap vertex within the PRM* radius that it can see (or to the nearest visible ones).
+A tree *from* a start is Dijkstra over the directed arc graph from that vertex (cost-to-come);
+a tree *to* a goal is Dijkstra over the transposed graph (cost-to-go). With a cached tree, a
+query from any other point costs one link and a vectorised minimum, not a new Dijkstra.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import Enum
+
+import numpy as np
+from scipy.sparse import csr_array
+from scipy.sparse.csgraph import dijkstra
+
+from core.cost import CostModel, SegmentCosts, integrate_segments
+from core.errors import NoConnectionError, NoPathError
+from core.field import CrowdField
+from core.roadmap import ArcCosts, Roadmap
+
+#: Most vertices tried when no vertex within the radius is visible from a query point.
+FALLBACK_NEIGHBOURS = 256
+
+
+class Objective(str, Enum):
+    """What a plan minimises: ``social`` (invasiveness + time weight) or ``naive`` (length)."""
+
+    SOCIAL = "social"
+    NAIVE = "naive"
+
+
+class TreeDirection(str, Enum):
+    """``from_root``: cost-to-come from a start; ``to_root``: cost-to-go to a goal."""
+
+    FROM_ROOT = "from_root"
+    TO_ROOT = "to_root"
+
+
+@dataclass(frozen=True, eq=False)
+class PointLink:
+    """A query point joined to roadmap vertices by collision-free segments.
+
+    ``vertices`` is sorted; ``costs`` holds the integrals of point -> vertex segments
+    (forward) and vertex -> point (backward), each (k,), for the link's cost model.
+    """
+
+    point: np.ndarray
+    vertices: np.ndarray
+    costs: SegmentCosts
+
+    def weights(self, objective: Objective, leaving: bool) -> np.ndarray:
+        """Arc weights of the link: point -> vertices if ``leaving`` else vertices -> point."""
+        if objective is Objective.NAIVE:
+            return self.costs.length
+        return self.costs.objective_forward if leaving else self.costs.objective_backward
+
+
+def link_point(
+    roadmap: Roadmap, field: CrowdField, model: CostModel, point: np.ndarray, parameter: str
+) -> PointLink:
+    """Join a free point to the roadmap vertices it sees within r_n (else the nearest visible).
+
+    Raises OutOfBoundsError / BlockedPointError naming ``parameter`` for a bad point, and
+    NoConnectionError when no vertex is visible.
+    """
+    p = roadmap.free.check_point(point, parameter)
+    free = roadmap.free
+    clear_p = free.distance_to_obstacles(p[None])
+    candidates = np.asarray(roadmap.kdtree.query_ball_point(p, roadmap.radius), dtype=np.int64)
+    visible = _visible(roadmap, p, clear_p, np.sort(candidates))
+    wanted = max(roadmap.neighbours, 8)
+    while len(visible) == 0 and wanted <= min(FALLBACK_NEIGHBOURS, roadmap.vertex_count) * 2:
+        k = min(wanted, roadmap.vertex_count)
+        _, nearest = roadmap.kdtree.query(p, k=k)
+        visible = _visible(roadmap, p, clear_p, np.sort(np.atleast_1d(nearest)))
+        if k == roadmap.vertex_count:
+            break
+        wanted *= 4
+    if len(visible) == 0:
+        raise NoConnectionError(
+            f"{parameter} ({p[0]:g}, {p[1]:g}) cannot see any roadmap vertex: it is walled in, "
+            "or the roadmap is too sparse there; move it or use more samples",
+            parameter=parameter, point=p.tolist())
+    ends = np.take(roadmap.vertices, visible, axis=0)
+    costs = integrate_segments(field, np.broadcast_to(p, ends.shape), ends, model)
+    return PointLink(p, visible, costs)
+
+
+def _visible(roadmap: Roadmap, p: np.ndarray, clear_p: np.ndarray, candidates: np.ndarray):
+    if len(candidates) == 0:
+        return candidates
+    ends = np.take(roadmap.vertices, candidates, axis=0)
+    ok = roadmap.free.segments_free(np.broadcast_to(p, ends.shape), ends,
+                                    np.broadcast_to(clear_p, len(ends)),
+                                    np.take(roadmap.vertex_clearance, candidates))
+    return candidates[ok]
+
+
+@dataclass(frozen=True, eq=False)
+class ShortestPathTree:
+    """Dijkstra tree rooted at a query point over a roadmap's arcs.
+
+    ``cost`` (n + 1,): cost-to-come from the root (``from_root``) or cost-to-go to it
+    (``to_root``), inf where unreachable; index n is the root itself (0). ``parent`` (n + 1,):
+    next vertex toward the root (n for vertices linked to the root directly, -1 for the root
+    and unreachable ones). ``arc`` (n + 1,): the CSR position of the arc between a vertex and
+    its parent, or -1 - link index where the parent is the root. ``totals`` gives the
+    invasiveness, duration (s) and length (m) accumulated along the tree to the root.
+    """
+
+    roadmap: Roadmap
+    objective: Objective
+    direction: TreeDirection
+    root: PointLink
+    cost: np.ndarray
+    parent: np.ndarray
+    arc: np.ndarray
+    invasiveness: np.ndarray
+    duration: np.ndarray
+    length: np.ndarray
+
+    @property
+    def nbytes(self) -> int:
+        return int(sum(a.nbytes for a in (self.cost, self.parent, self.arc, self.invasiveness,
+                                          self.duration, self.length)))
+
+    def chain(self, vertex: int) -> list[int]:
+        """Roadmap vertices from ``vertex`` along the tree to (not including) the root."""
+        root = self.roadmap.query_vertex
+        out = []
+        parent = self.parent
+        while vertex != root:
+            out.append(int(vertex))
+            vertex = int(parent[vertex])
+            if vertex < 0:
+                raise NoPathError("vertex is not connected to the tree's root")
+        return out
+
+
+def grow_tree(
+    roadmap: Roadmap,
+    arcs: ArcCosts | None,
+    root: PointLink,
+    objective: Objective,
+    direction: TreeDirection,
+) -> ShortestPathTree:
+    """One Dijkstra from a query point: cost-to-come (``from_root``) or cost-to-go (``to_root``).
+
+    ``arcs`` supplies the social weights (it may be None for ``naive``, which uses lengths).
+    Directed always: costs differ between the two directions of an edge in a moving crowd.
+    """
+    n = roadmap.vertex_count
+    leaving = direction is TreeDirection.FROM_ROOT
+    # The transposed graph has the same structure, arc a carrying its reverse's weight;
+    # lengths are the same both ways.
+    if objective is Objective.NAIVE:
+        data = roadmap.arc_length
+    else:
+        assert arcs is not None
+        data = arcs.objective if leaving else arcs.objective_transposed
+    # The query vertex n is the last row: its arcs (the root's links) go at the end.
+    graph = csr_array(
+        (np.concatenate([data, root.weights(objective, leaving)]),
+         np.concatenate([roadmap.arc_target, root.vertices.astype(np.int32)]),
+         np.concatenate([roadmap.indptr[:-1], [roadmap.indptr[-1] + len(root.vertices)]])),
+        shape=(n + 1, n + 1))
+    cost, parent = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+    parent = parent.astype(np.int64)
+    parent[parent < 0] = -1
+    arc = np.full(n + 1, -1, dtype=np.int64)
+    inner = (parent >= 0) & (parent < n)
+    child = np.flatnonzero(inner)
+    if leaving:
+        arc[child] = roadmap.arc_positions(parent[child], child)
+    else:
+        arc[child] = roadmap.arc_positions(child, parent[child])
+    linked = np.flatnonzero(parent == n)
+    arc[linked] = -1 - np.searchsorted(root.vertices, linked)
+    totals = _accumulate(roadmap, arcs, root, leaving, parent, arc, np.isfinite(cost))
+    for array in (cost, parent, arc, *totals):
+        array.setflags(write=False)
+    return ShortestPathTree(roadmap, objective, direction, root, cost, parent, arc, *totals)
+
+
+def _accumulate(
+    roadmap: Roadmap,
+    arcs: ArcCosts | None,
+    root: PointLink,
+    leaving: bool,
+    parent: np.ndarray,
+    arc: np.ndarray,
+    reached: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Invasiveness, duration and length from each vertex along the tree to the root."""
+    n1 = len(parent)
+    inner = arc >= 0
+    linked = (arc < 0) & (parent >= 0)
+    link_index = -1 - arc[linked]
+    columns = []
+    c = root.costs
+    link_inv = c.invasiveness_forward if leaving else c.invasiveness_backward
+    for arc_values, link_values in (
+        (None if arcs is None else arcs.invasiveness, link_inv),
+        (None if arcs is None else arcs.duration, c.duration),
+        (roadmap.arc_length, c.length),
+    ):
+        value = np.zeros(n1)
+        if arc_values is None:
+            value[:] = np.nan
+        else:
+            value[inner] = np.take(arc_values, arc[inner])
+            value[linked] = link_values[link_index]
+        columns.append(value)
+    summed = _sum_to_root(parent, np.stack(columns))
+    summed[:, ~reached] = np.inf
+    return summed[0], summed[1], summed[2]
+
+
+def _sum_to_root(parent: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """Sum per-vertex values along parent pointers to the root, by pointer doubling.
+
+    values is (m, n + 1) with each vertex's value being that of the arc to its parent; the
+    root and unreached vertices point to themselves and carry 0. O(n log depth), no loop
+    over vertices.
+    """
+    up = np.where(parent >= 0, parent, np.arange(len(parent)))
+    total = values.copy()
+    total[:, parent < 0] = 0.0
+    while True:
+        ancestor = up[up]
+        if np.array_equal(ancestor, up):
+            return total
+        total += total[:, up]
+        up = ancestor

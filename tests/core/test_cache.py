@@ -1,0 +1,75 @@
+"""ByteLRUCache: byte-bounded LRU eviction, single flight, errors not cached."""
+
+from __future__ import annotations
+
+import threading
+import time
+from dataclasses import dataclass
+
+import pytest
+
+from core import ByteLRUCache
+
+
+@dataclass
+class Blob:
+    nbytes: int
+
+
+def test_evicts_least_recently_used_by_bytes():
+    cache = ByteLRUCache(100)
+    cache.put("a", Blob(40))
+    cache.put("b", Blob(40))
+    assert cache.get("a") is not None  # a is now the most recent
+    cache.put("c", Blob(40))
+    assert cache.get("b") is None and cache.get("a") is not None and cache.get("c") is not None
+    stats = cache.stats()
+    assert stats.bytes == 80 and stats.entries == 2 and stats.evictions == 1
+
+
+def test_values_larger_than_the_budget_are_served_not_kept():
+    cache = ByteLRUCache(10)
+    assert cache.get_or_compute("x", lambda: Blob(50)).nbytes == 50
+    assert cache.get("x") is None and cache.stats().bytes == 0
+
+
+def test_concurrent_requests_compute_once():
+    cache = ByteLRUCache(1000)
+    calls = []
+    gate = threading.Event()
+
+    def slow():
+        calls.append(1)
+        gate.wait(5)
+        return Blob(1)
+
+    results = []
+    threads = [threading.Thread(target=lambda: results.append(cache.get_or_compute("k", slow)))
+               for _ in range(8)]
+    for t in threads:
+        t.start()
+    time.sleep(0.1)
+    gate.set()
+    for t in threads:
+        t.join()
+    assert len(calls) == 1
+    assert len(results) == 8 and all(r is results[0] for r in results)
+
+
+def test_failures_reach_every_waiter_and_are_not_cached():
+    cache = ByteLRUCache(1000)
+
+    def boom():
+        raise RuntimeError("no")
+
+    with pytest.raises(RuntimeError):
+        cache.get_or_compute("k", boom)
+    assert cache.get_or_compute("k", lambda: Blob(3)).nbytes == 3
+
+
+def test_discard_where():
+    cache = ByteLRUCache(1000)
+    cache.put(("f1", 1), Blob(1))
+    cache.put(("f2", 1), Blob(1))
+    assert cache.discard_where(lambda k: k[0] == "f1") == 1
+    assert cache.get(("f1", 1)) is None and cache.get(("f2", 1)) is not None

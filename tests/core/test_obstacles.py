@@ -1,0 +1,69 @@
+"""FreeSpace: membership, clearance inflation, vectorised segment checks."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core import BlockedPointError, FreeSpace, InvalidParameterError, OutOfBoundsError
+from core.field import uniform_field
+
+OBSTACLES = [shapely.box(2, 2, 4, 3), shapely.Point(7, 7).buffer(1.0),
+             shapely.Polygon([(6, 1), (9, 1), (9, 4), (8.5, 4), (8.5, 1.5), (6, 1.5)])]
+
+
+def make_free(clearance=0.0):
+    return FreeSpace(uniform_field((0, 0, 10, 10), 1.0, obstacles=OBSTACLES), clearance)
+
+
+def test_contains_matches_shapely_and_bounds():
+    free = make_free()
+    rng = np.random.default_rng(0)
+    p = rng.uniform(-1, 11, size=(3000, 2))
+    blocked = shapely.union_all(OBSTACLES)
+    expected = ((p >= 0) & (p <= 10)).all(axis=1) & ~shapely.intersects_xy(blocked, *p.T)
+    np.testing.assert_array_equal(free.contains(p), expected)
+
+
+def test_clearance_inflates_obstacles_and_shrinks_area():
+    bare, padded = make_free(), make_free(0.3)
+    assert padded.area < bare.area
+    assert bare.contains(np.array([[3.0, 3.2]]))[0]
+    assert not padded.contains(np.array([[3.0, 3.2]]))[0]
+    assert padded.distance_to_obstacles(np.array([[3.0, 3.5]]))[0] == pytest.approx(0.2)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.25]))
+def test_segment_checks_agree_with_a_plain_shapely_check(seed, clearance):
+    free = make_free(clearance)
+    rng = np.random.default_rng(seed)
+    a = rng.uniform(0, 10, size=(400, 2))
+    b = np.clip(a + rng.normal(scale=1.5, size=a.shape), 0, 10)
+    lines = shapely.linestrings(np.stack([a, b], axis=1))
+    expected = ~shapely.intersects(free.blocked, lines)
+    np.testing.assert_array_equal(free.segments_free(a, b), expected)
+
+
+def test_no_obstacles_everything_is_free():
+    free = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
+    assert free.segments_free(np.zeros((3, 2)), np.ones((3, 2))).all()
+    assert np.isinf(free.distance_to_obstacles(np.zeros((2, 2)))).all()
+    assert free.area == pytest.approx(1.0)
+
+
+def test_check_point_errors_name_the_parameter():
+    free = make_free()
+    with pytest.raises(OutOfBoundsError) as out:
+        free.check_point([11, 5], "start")
+    assert out.value.parameter == "start" and "outside" in out.value.message
+    with pytest.raises(BlockedPointError) as blocked:
+        free.check_point([3, 2.5], "goal")
+    assert blocked.value.parameter == "goal"
+    with pytest.raises(InvalidParameterError):
+        free.check_point([np.nan, 1], "goal")
+    with pytest.raises(InvalidParameterError):
+        FreeSpace(uniform_field((0, 0, 1, 1), 1.0), clearance=-1)

@@ -1,0 +1,228 @@
+"""The planning facade: closed forms, convergence, baselines, matrices, caching, errors."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from core import (
+    BlockedPointError,
+    CostModel,
+    NoPathError,
+    Objective,
+    OutOfBoundsError,
+    Planner,
+    PlanningError,
+    RoadmapParams,
+    Sampler,
+    TreeDirection,
+)
+from core.field import uniform_field
+from core.refine import refine_path, social_cost
+
+from tests.core.conftest import blob_field, vortex_field
+
+WALL = shapely.box(4.8, 0.0, 5.2, 7.5)
+
+
+def roadmap_cost(planner, start, goal, params, model=CostModel()):
+    """Best cost through the roadmap alone (no direct segment), read off a goal tree."""
+    tree = planner.tree(goal, TreeDirection.TO_ROOT, params, model)
+    link = planner.link(start, params, model, "start")
+    return float(np.min(link.weights(Objective.SOCIAL, True) + tree.cost[link.vertices]))
+
+
+def crosses(path, obstacles):
+    line = shapely.LineString(path)
+    return any(line.intersects(o) for o in obstacles)
+
+
+def test_uniform_field_plan_is_the_straight_line_with_the_closed_form_cost():
+    rho, mu, s2 = 1.0, np.array([0.5, 0.0]), 0.5
+    f = uniform_field((0, 0, 10, 10), rho, tuple(mu), s2)
+    result = Planner(f).plan((1, 2), (9, 8), roadmap=RoadmapParams(samples=300))
+    u = np.array([0.8, 0.6])
+    v = math.sqrt(0.25 + 0.5)
+    assert result.path.tolist() == [[1, 2], [9, 8]]
+    assert result.totals.invasiveness == pytest.approx(10 * 2 * rho * (v - mu @ u), rel=1e-9)
+
+
+def test_uniform_field_roadmap_cost_converges_to_the_closed_form():
+    f = uniform_field((0, 0, 10, 10), 1.0, (0.0, 0.0), 1.0)
+    exact = 2.0 * math.hypot(8, 6)
+    planner = Planner(f)
+    excess = []
+    for n in (250, 1000, 4000):
+        costs = [roadmap_cost(planner, (1, 2), (9, 8), RoadmapParams(samples=n, seed=s))
+                 for s in range(3)]
+        excess.append(np.mean(costs) / exact - 1)
+    assert excess[0] > excess[1] > excess[2] > 0
+    assert excess[2] < 0.03
+
+
+@pytest.fixture(scope="module")
+def blob_reference():
+    """Near-optimal cost on the blob: a dense lattice roadmap, then refinement."""
+    f = blob_field()
+    planner = Planner(f)
+    params = RoadmapParams(samples=10000, sampler=Sampler.LATTICE, radius_factor=2.5)
+    lattice = planner.plan((1, 5), (9, 5), roadmap=params, refine=True)
+    return f, lattice.totals.objective
+
+
+def test_prm_star_cost_decreases_toward_a_dense_lattice_reference(blob_reference):
+    f, reference = blob_reference
+    planner = Planner(f)
+    means = []
+    for n in (300, 1200, 4800):
+        means.append(np.mean([roadmap_cost(planner, (1, 5), (9, 5),
+                                           RoadmapParams(samples=n, seed=s)) for s in range(3)]))
+    assert means[0] > means[1] > means[2] >= reference * 0.999
+    assert means[2] < reference * 1.03
+    refined = planner.plan((1, 5), (9, 5), roadmap=RoadmapParams(samples=4800), refine=True)
+    assert refined.totals.objective < means[2]
+    assert refined.totals.objective == pytest.approx(reference, rel=5e-3)
+
+
+@settings(max_examples=12, deadline=None)
+@given(seed=st.integers(0, 10_000), refine=st.booleans())
+def test_social_plan_never_worse_than_naive_and_never_crosses_obstacles(seed, refine):
+    obstacles = [WALL, shapely.Point(2.5, 7.0).buffer(0.7)]
+    f = vortex_field(obstacles=obstacles)
+    planner = Planner(f, cache=SHARED_CACHE)
+    rng = np.random.default_rng(seed)
+    free = planner.roadmap(PARAMS).free
+    pts = rng.uniform(0.2, 9.8, size=(20, 2))
+    start, goal = pts[free.contains(pts)][:2]
+    result = planner.plan(start, goal, roadmap=PARAMS, refine=refine)
+    for path in (result.path, result.baseline_path):
+        assert not crosses(path, obstacles)
+        assert np.array_equal(path[0], start) and np.array_equal(path[-1], goal)
+    assert result.totals.invasiveness <= result.baseline.invasiveness + 1e-12
+    assert result.baseline.length <= result.totals.length + 1e-9
+
+
+SHARED_CACHE = None
+PARAMS = RoadmapParams(samples=1500, seed=2)
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _shared_cache():
+    global SHARED_CACHE
+    from core import PlannerCache
+    SHARED_CACHE = PlannerCache()
+    yield
+
+
+def test_moving_crowd_makes_plans_asymmetric_and_follow_the_flow():
+    planner = Planner(vortex_field())
+    there = planner.plan((2, 5), (5, 8), roadmap=PARAMS)
+    back = planner.plan((5, 8), (2, 5), roadmap=PARAMS)
+    assert there.totals.invasiveness != pytest.approx(back.totals.invasiveness, rel=0.05)
+    # Going either way, the social plan travels with the crowd: positive mean mu . u.
+    for result in (there, back):
+        p = result.path
+        mid = 0.5 * (p[1:] + p[:-1])
+        heading = np.diff(p, axis=0)
+        flow = planner.field.sample(mid).velocity
+        assert np.sum(np.einsum("ij,ij->i", flow, heading)) > 0
+
+
+def test_same_inputs_give_bit_identical_plans():
+    a = Planner(vortex_field()).plan((1, 1), (9, 7), roadmap=PARAMS, refine=True)
+    b = Planner(vortex_field()).plan((1, 1), (9, 7), roadmap=PARAMS, refine=True)
+    assert np.array_equal(a.path, b.path)
+    assert a.totals == b.totals
+
+
+def test_warm_queries_reuse_the_cached_tree():
+    planner = Planner(vortex_field(obstacles=[WALL]))
+    planner.plan((1, 1), (9, 9), roadmap=PARAMS)
+    grown = planner.cache.trees.stats().misses
+    for start in [(2, 3), (3, 8), (1, 6)]:
+        planner.plan(start, (9, 9), roadmap=PARAMS)
+    assert planner.cache.trees.stats().misses == grown
+
+
+def test_matrix_grows_one_tree_per_distinct_goal_and_matches_plans():
+    planner = Planner(vortex_field(obstacles=[WALL]))
+    starts = [(1, 1), (2, 8), (3, 3), (1, 9), (4, 6)]
+    goals = [(9, 9), (8, 2), (9, 9)]
+    m = planner.matrix(starts, goals, roadmap=PARAMS)
+    assert m.trees_grown == 2
+    assert m.objective.shape == (5, 3)
+    np.testing.assert_array_equal(m.objective[:, 0], m.objective[:, 2])
+    for i, s in enumerate(starts):
+        for j, g in enumerate(goals):
+            plan = planner.plan(s, g, roadmap=PARAMS)
+            # Matrix figures come from arc integrals, plans from their dense profile.
+            assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=2e-3)
+            assert m.length[i, j] == pytest.approx(plan.totals.length, rel=1e-9)
+            assert m.duration[i, j] == pytest.approx(plan.totals.duration, rel=2e-3)
+    # More goals than starts: trees grow from the starts instead.
+    wide = planner.matrix(starts[:1], goals + [(7, 7), (6, 9)], roadmap=PARAMS)
+    assert wide.trees_grown == 1
+    np.testing.assert_allclose(wide.objective[0, :3], m.objective[0], rtol=1e-9)
+
+
+def test_matrix_marks_unreachable_pairs_with_nan():
+    # A wall across the whole field: the right side cannot be reached from the left.
+    f = blob_field(obstacles=[shapely.box(4.8, 0.0, 5.2, 10.0)])
+    m = Planner(f).matrix([(1, 1), (8, 8)], [(2, 9), (9, 2)], roadmap=PARAMS)
+    assert np.isfinite(m.objective[0, 0]) and np.isfinite(m.objective[1, 1])
+    assert np.isnan(m.objective[0, 1]) and np.isnan(m.objective[1, 0])
+    with pytest.raises(NoPathError, match="no path"):
+        Planner(f).plan((1, 1), (9, 2), roadmap=PARAMS)
+
+
+def test_plan_many_equals_repeated_plans_and_reports_each_failure():
+    planner = Planner(vortex_field(obstacles=[WALL]))
+    pairs = [((1, 1), (9, 9)), ((2, 2), (5.0, 3.0)), ((3, 8), (9, 9)), ((20, 1), (9, 9))]
+    results = planner.plan_many(pairs, roadmap=PARAMS)
+    assert isinstance(results[1], BlockedPointError) and results[1].parameter == "goal"
+    assert isinstance(results[3], OutOfBoundsError) and results[3].parameter == "start"
+    for (s, g), r in zip(pairs, results):
+        if not isinstance(r, PlanningError):
+            alone = Planner(vortex_field(obstacles=[WALL])).plan(s, g, roadmap=PARAMS)
+            assert np.array_equal(alone.path, r.path)
+
+
+def test_time_weight_trades_invasiveness_for_speed():
+    planner = Planner(blob_field())
+    slow = planner.plan((1, 5), (9, 5), roadmap=PARAMS, model=CostModel(max_speed=3.0))
+    fast = planner.plan((1, 5), (9, 5), roadmap=PARAMS,
+                        model=CostModel(max_speed=3.0, time_weight=2.0))
+    assert fast.totals.duration < slow.totals.duration
+    assert fast.totals.invasiveness >= slow.totals.invasiveness
+    assert fast.totals.objective == pytest.approx(
+        fast.totals.invasiveness + 2.0 * fast.totals.duration)
+
+
+def test_naive_objective_returns_the_baseline():
+    planner = Planner(blob_field())
+    r = planner.plan((1, 5), (9, 5), roadmap=PARAMS, objective=Objective.NAIVE)
+    assert np.array_equal(r.path, r.baseline_path) and r.totals == r.baseline
+    social = planner.plan((1, 5), (9, 5), roadmap=PARAMS)
+    assert social.totals.invasiveness < 0.9 * r.totals.invasiveness  # it avoids the blob
+
+
+def test_refined_plans_match_a_lattice_reference_vortex():
+    f = vortex_field()
+    start, goal = (2, 2), (8, 8)
+    cost = social_cost(f, CostModel())
+    lattice = Planner(f).plan(start, goal, refine=True, roadmap=RoadmapParams(
+        samples=10000, sampler=Sampler.LATTICE, radius_factor=2.5))
+    # A finer second refinement of the lattice path finds little more: a near-optimum.
+    reference_path = refine_path(f, lattice.roadmap.free, lattice.path, cost, 0.1)
+    reference = cost(reference_path[:-1], reference_path[1:]).sum()
+    assert reference > 0.995 * cost(lattice.path[:-1], lattice.path[1:]).sum()
+    unrefined = Planner(f).plan(start, goal, roadmap=RoadmapParams(samples=3000))
+    refined = Planner(f).plan(start, goal, roadmap=RoadmapParams(samples=3000), refine=True)
+    assert reference <= refined.totals.objective * (1 + 1e-3)
+    assert refined.totals.objective < unrefined.totals.objective
+    assert refined.totals.objective == pytest.approx(reference, rel=1e-2)

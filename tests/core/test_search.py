@@ -1,0 +1,122 @@
+"""Shortest-path trees: the Bellman equations hold, totals add up, links behave."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from scipy.sparse import csr_array
+from scipy.sparse.csgraph import bellman_ford
+
+from core import (
+    CostModel,
+    NoConnectionError,
+    Objective,
+    RoadmapParams,
+    TreeDirection,
+    build_roadmap,
+    integrate_arcs,
+)
+from core.search import grow_tree, link_point
+
+from tests.core.conftest import vortex_field
+
+MODEL = CostModel()
+
+
+@pytest.fixture(scope="module")
+def setting():
+    field = vortex_field(obstacles=[shapely.box(4, 2, 4.4, 8)])
+    rm = build_roadmap(field, RoadmapParams(samples=700, seed=1))
+    return field, rm, integrate_arcs(rm, field, MODEL)
+
+
+def arc_endpoints(rm):
+    n1 = rm.vertex_count + 1
+    return rm.arc_key // n1, rm.arc_key % n1
+
+
+@pytest.mark.parametrize("direction", list(TreeDirection))
+def test_tree_costs_match_an_independent_bellman_ford(setting, direction):
+    field, rm, arcs = setting
+    root = link_point(rm, field, MODEL, np.array([1.0, 1.0]), "root")
+    tree = grow_tree(rm, arcs, root, Objective.SOCIAL, direction)
+    n = rm.vertex_count
+    src, dst = arc_endpoints(rm)
+    leaving = direction is TreeDirection.FROM_ROOT
+    w = np.concatenate([arcs.objective, root.weights(Objective.SOCIAL, leaving)])
+    rows = np.concatenate([src, np.full(len(root.vertices), n)])
+    cols = np.concatenate([dst, root.vertices])
+    if not leaving:
+        # cost-to-go: arcs v -> root point, shortest distances to n in the original graph
+        w = np.concatenate([arcs.objective, root.costs.objective_backward])
+        rows = np.concatenate([src, root.vertices])
+        cols = np.concatenate([dst, np.full(len(root.vertices), n)])
+        graph = csr_array((w, (cols, rows)), shape=(n + 1, n + 1))  # transpose by hand
+    else:
+        graph = csr_array((w, (rows, cols)), shape=(n + 1, n + 1))
+    expected = bellman_ford(graph, directed=True, indices=n)
+    np.testing.assert_allclose(tree.cost, expected, rtol=1e-9)
+
+
+@pytest.mark.parametrize("direction", list(TreeDirection))
+def test_every_tree_arc_satisfies_the_bellman_equation_and_totals_add_up(setting, direction):
+    field, rm, arcs = setting
+    root = link_point(rm, field, MODEL, np.array([8.0, 5.0]), "root")
+    tree = grow_tree(rm, arcs, root, Objective.SOCIAL, direction)
+    n = rm.vertex_count
+    v = np.flatnonzero(tree.parent >= 0)
+    p = tree.parent[v]
+    inner = p < n
+    w = np.empty(len(v))
+    w[inner] = arcs.objective[tree.arc[v[inner]]]
+    link_index = -1 - tree.arc[v[~inner]]
+    leaving = direction is TreeDirection.FROM_ROOT
+    w[~inner] = root.weights(Objective.SOCIAL, leaving)[link_index]
+    np.testing.assert_allclose(tree.cost[v], tree.cost[p] + w, rtol=1e-9, atol=1e-12)
+    # Accumulated invasiveness equals the cost when there is no time weight.
+    np.testing.assert_allclose(tree.invasiveness[v], tree.cost[v], rtol=1e-9, atol=1e-12)
+    # Length along the chain of one vertex, recomputed by walking it.
+    far = int(v[np.argmax(tree.cost[v])])
+    chain = tree.chain(far)
+    pts = np.vstack([rm.vertices[chain], root.point])
+    assert tree.length[far] == pytest.approx(np.hypot(*np.diff(pts, axis=0).T).sum())
+
+
+def test_arc_direction_is_respected_in_each_tree(setting):
+    field, rm, arcs = setting
+    root = link_point(rm, field, MODEL, np.array([2.0, 5.0]), "root")
+    out = grow_tree(rm, arcs, root, Objective.SOCIAL, TreeDirection.FROM_ROOT)
+    back = grow_tree(rm, arcs, root, Objective.SOCIAL, TreeDirection.TO_ROOT)
+    reached = np.isfinite(out.cost[:-1])
+    assert np.mean(np.abs(out.cost[:-1][reached] - back.cost[:-1][reached]) > 1e-6) > 0.5
+
+
+def test_naive_trees_measure_length(setting):
+    field, rm, arcs = setting
+    root = link_point(rm, field, MODEL, np.array([2.0, 5.0]), "root")
+    tree = grow_tree(rm, arcs, root, Objective.NAIVE, TreeDirection.TO_ROOT)
+    ok = np.isfinite(tree.cost)
+    np.testing.assert_allclose(tree.cost[ok], tree.length[ok], rtol=1e-9, atol=1e-12)
+
+
+def test_links_see_only_visible_vertices_within_the_radius(setting):
+    field, rm, _ = setting
+    p = np.array([3.8, 5.0])  # just left of the wall
+    link = link_point(rm, field, MODEL, p, "start")
+    ends = rm.vertices[link.vertices]
+    assert np.all(np.hypot(*(ends - p).T) <= rm.radius + 1e-12)
+    assert np.all(ends[:, 0] < 4.0)  # nothing behind the wall
+    assert np.all(np.diff(link.vertices) > 0)
+
+
+def test_walled_in_point_cannot_connect():
+    # A walled courtyard of 10 cm x 10 cm: free, but no roadmap vertex lands in it.
+    hole = [(1.95, 1.95), (2.05, 1.95), (2.05, 2.05), (1.95, 2.05)]
+    box = shapely.Polygon([(1, 1), (3, 1), (3, 3), (1, 3)], [hole])
+    field = vortex_field(obstacles=[box])
+    rm = build_roadmap(field, RoadmapParams(samples=300))
+    assert rm.free.contains(np.array([[2.0, 2.0]]))[0]
+    assert not (np.abs(rm.vertices - 2).max(axis=1) < 0.05).any()
+    with pytest.raises(NoConnectionError, match="cannot see"):
+        link_point(rm, field, MODEL, np.array([2.0, 2.0]), "start")

@@ -1,0 +1,53 @@
+"""Path profiles: totals are the integrals of the profile; closed forms on uniform fields."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from core import CostModel, evaluate_path, integrate_segments
+from core.field import uniform_field
+
+from tests.core.conftest import vortex_field
+
+
+def test_uniform_straight_line_matches_the_closed_form():
+    rho, mu, s2 = 0.8, np.array([1.0, 0.0]), 0.25
+    f = uniform_field((0, 0, 10, 10), rho, tuple(mu), s2)
+    path = np.array([[1.0, 1.0], [7.0, 9.0]])
+    profile, totals = evaluate_path(f, path, CostModel())
+    u = np.array([0.6, 0.8])
+    v = math.sqrt(1.25)
+    assert totals.length == pytest.approx(10.0)
+    assert totals.duration == pytest.approx(10.0 / v)
+    assert totals.invasiveness == pytest.approx(10.0 * 2 * rho * (v - mu @ u))
+    assert np.allclose(profile.speed, v)
+
+
+def test_totals_are_the_integrals_of_the_profile():
+    f = vortex_field()
+    path = np.array([[1.0, 1.0], [4.0, 2.0], [6.0, 7.0], [9.0, 9.0]])
+    model = CostModel(max_speed=1.5, time_weight=0.3)
+    p, totals = evaluate_path(f, path, model)
+    assert totals.invasiveness == pytest.approx(np.trapezoid(p.invasiveness_rate, p.t), rel=1e-12)
+    assert totals.invasiveness == p.invasiveness[-1]
+    assert totals.duration == p.t[-1]
+    assert totals.objective == pytest.approx(totals.invasiveness + 0.3 * totals.duration)
+    assert totals.length == pytest.approx(np.hypot(*np.diff(path, axis=0).T).sum())
+    np.testing.assert_allclose(np.trapezoid(1 / p.speed, p.s), p.t[-1], rtol=1e-12)
+    assert np.all(np.diff(p.s) >= 0) and np.all(np.diff(p.t) >= 0)
+    assert np.all(np.diff(p.invasiveness) >= 0)
+    # Ends exactly at the start and goal.
+    assert (p.x[0], p.y[0]) == (1.0, 1.0) and (p.x[-1], p.y[-1]) == (9.0, 9.0)
+    # ... and agrees with the midpoint integration used for roadmap arcs.
+    seg = integrate_segments(f, path[:-1], path[1:], model)
+    assert totals.objective == pytest.approx(seg.objective_forward.sum(), rel=1e-3)
+
+
+def test_a_point_path_is_all_zero():
+    f = vortex_field()
+    p, totals = evaluate_path(f, np.array([[2.0, 2.0], [2.0, 2.0]]), CostModel())
+    assert totals.length == totals.duration == totals.invasiveness == 0.0
+    assert len(p.s) == 1

@@ -31,16 +31,19 @@ from core.errors import (
 )
 from core.field import Bounds, CrowdField, FlowComponent, FlowSample, uniform_field
 from core.obstacles import FreeSpace
-from core.planner import CostMatrix, Planner, PlannerCache, PlanResult
+from core.planner import CostMatrix, Planner, PlannerCache, PlanResult, RoadmapSource
 from core.roadmap import (
     ArcCosts,
     Connection,
+    Progress,
     Roadmap,
     RoadmapParams,
     build_roadmap,
     integrate_arcs,
     prm_neighbours,
     prm_radius,
+    restore_roadmap,
+    roadmap_key,
 )
 from core.sampling import Sampler
 from core.search import Objective, PointLink, ShortestPathTree, TreeDirection
@@ -51,8 +54,8 @@ __all__ = [
     "CostMatrix", "CostModel", "CrowdField", "FlowComponent", "FlowSample", "FreeSpace",
     "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError",
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
-    "PlanResult", "Planner", "PlannerCache", "PlanningError", "PointLink", "Profile",
+    "PlanResult", "Planner", "PlannerCache", "Progress", "RoadmapSource", "PlanningError", "PointLink", "Profile",
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
     "TreeDirection", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
-    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "uniform_field",
+    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field",
 ]

@@ -10,7 +10,7 @@ whichever side is smaller).
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Callable, Optional, Sequence
 
 import numpy as np
 
@@ -29,6 +29,10 @@ from core.search import (
     link_point,
 )
 from core.trajectory import Profile, Totals, evaluate_path
+
+#: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
+#: service passes one that loads persisted roadmaps first.
+RoadmapSource = Callable[[CrowdField, RoadmapParams, Optional[Progress]], Roadmap]
 
 #: Default cache budget (bytes) when a Planner makes its own cache.
 DEFAULT_CACHE_BYTES = 1 << 30
@@ -84,10 +88,11 @@ class Planner:
     """Plans over one crowd field; cheap to create, shares its caches."""
 
     def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
-                 workers: int = 2) -> None:
+                 workers: int = 2, source: RoadmapSource | None = None) -> None:
         self.field = field
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
+        self.source = source or build_roadmap
 
     # -- building blocks ----------------------------------------------------------------
     def roadmap(self, params: RoadmapParams = RoadmapParams(),
@@ -95,7 +100,7 @@ class Planner:
         """The PRM* roadmap for these parameters, built once and cached."""
         key = (self.field.digest, params.token())
         return self.cache.roadmaps.get_or_compute(
-            key, lambda: build_roadmap(self.field, params, progress))
+            key, lambda: self.source(self.field, params, progress))
 
     def cached_roadmap(self, params: RoadmapParams = RoadmapParams()) -> Roadmap | None:
         """The roadmap if it is cached, without building it."""

@@ -157,6 +157,11 @@ class Roadmap:
         return np.searchsorted(self.arc_key, wanted)
 
 
+def roadmap_key(field_digest: str, params: RoadmapParams) -> str:
+    """The id of the roadmap of a field (by digest) and parameters, known before building."""
+    return hashlib.sha256(f"{field_digest};{params.token()}".encode()).hexdigest()[:24]
+
+
 def build_roadmap(
     field_: CrowdField, params: RoadmapParams = RoadmapParams(), progress: Progress | None = None
 ) -> Roadmap:
@@ -184,8 +189,6 @@ def build_roadmap(
         cols = nearest[:, 1:].ravel()
         pairs = np.unique(np.sort(np.column_stack([rows, cols]), axis=1), axis=0)
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
-        radius = float(np.max(np.hypot(*(vertices[pairs[:, 0]] - vertices[pairs[:, 1]]).T),
-                              initial=0.0))
     pairs = pairs.astype(np.int32, copy=False)
     report("collision checks", 0.3)
     clearance = free.distance_to_obstacles(vertices)
@@ -196,22 +199,45 @@ def build_roadmap(
         keep[lo:lo + EDGE_CHUNK] = free.segments_free(
             np.take(vertices, i, axis=0), np.take(vertices, j, axis=0),
             np.take(clearance, i), np.take(clearance, j))
-    edges = pairs[keep]
     report("graph", 0.5)
+    roadmap = _assemble(field_, params, free, vertices, clearance, pairs[keep], tree, began)
+    report("done", 1.0)
+    return roadmap
+
+
+def restore_roadmap(
+    field_: CrowdField, params: RoadmapParams, vertices: np.ndarray, edges: np.ndarray
+) -> Roadmap:
+    """Rebuild a roadmap from its stored vertices (n, 2) and edges (E, 2), skipping sampling,
+    neighbour search and collision checks; equal to the built one, array for array."""
+    began = time.perf_counter()
+    free = FreeSpace(field_, params.clearance)
+    vertices = np.ascontiguousarray(vertices, dtype=np.float64)
+    edges = np.ascontiguousarray(edges, dtype=np.int32)
+    tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
+    clearance = free.distance_to_obstacles(vertices)
+    return _assemble(field_, params, free, vertices, clearance, edges, tree, began)
+
+
+def _assemble(field_, params, free, vertices, clearance, edges, tree, began) -> Roadmap:
+    count = len(vertices)
+    radius = prm_radius(max(count, 2), free.area, params.radius_factor)
+    k = min(prm_neighbours(max(count, 2)), count - 1)
     indptr, arc_key, target, edge_of_arc, reversed_, reverse = _layout_arcs(edges, count + 1)
     delta = np.take(vertices, edges[:, 1], axis=0) - np.take(vertices, edges[:, 0], axis=0)
-    length = np.take(np.hypot(delta[:, 0], delta[:, 1]), edge_of_arc)
-    key = hashlib.sha256(f"{field_.digest};{params.token()}".encode()).hexdigest()[:24]
+    edge_length = np.hypot(delta[:, 0], delta[:, 1])
+    if params.connection is Connection.K_NEAREST:
+        radius = float(np.max(edge_length, initial=0.0))
+    length = np.take(edge_length, edge_of_arc)
     for array in (vertices, clearance, edges, indptr, arc_key, target, edge_of_arc, reversed_,
                   reverse, length):
         array.setflags(write=False)
-    report("done", 1.0)
     return Roadmap(
-        key=key, field_digest=field_.digest, params=params, free=free, vertices=vertices,
-        vertex_clearance=clearance, edges=edges, radius=float(radius), neighbours=int(k),
-        indptr=indptr, arc_target=target, arc_edge=edge_of_arc, arc_reversed=reversed_,
-        arc_reverse=reverse, arc_key=arc_key, arc_length=length,
-        build_seconds=time.perf_counter() - began, kdtree=tree,
+        key=roadmap_key(field_.digest, params), field_digest=field_.digest, params=params,
+        free=free, vertices=vertices, vertex_clearance=clearance, edges=edges,
+        radius=float(radius), neighbours=int(k), indptr=indptr, arc_target=target,
+        arc_edge=edge_of_arc, arc_reversed=reversed_, arc_reverse=reverse, arc_key=arc_key,
+        arc_length=length, build_seconds=time.perf_counter() - began, kdtree=tree,
     )
 
 

@@ -1,0 +1,1 @@
+"""crowdpath service: a thin HTTP layer over the core planning library."""

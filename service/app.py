@@ -1,0 +1,123 @@
+"""The FastAPI application: ``create_app(settings)`` wires store, runtime, routes, errors."""
+
+from __future__ import annotations
+
+import time
+from contextlib import asynccontextmanager
+from typing import Any
+
+from fastapi import FastAPI
+from starlette.types import ASGIApp, Message, Receive, Scope, Send
+
+from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
+from service.routes import fields, ops, planning
+from service.runtime import Runtime
+from service.schemas import FieldUpload
+from service.settings import Settings
+from service.store import SqliteStore
+
+API_VERSION = "1.0.0"
+DESCRIPTION = """Plans for robots that cross pedestrian crowds while disturbing people as
+little as possible. Upload a crowd flow field (density, mean velocity, velocity variance on a
+grid, obstacles as GeoJSON), then ask for minimally invasive plans, batches, starts x goals
+matrices and trees. Units: metres, seconds. Errors are RFC 9457 problem details."""
+
+
+class BodyLimit:
+    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed."""
+
+    def __init__(self, app: ASGIApp, limit: int) -> None:
+        self.app, self.limit = app, limit
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        declared = dict(scope.get("headers", [])).get(b"content-length")
+        if declared is not None and declared.isdigit() and int(declared) > self.limit:
+            return await self._refuse(scope, receive, send, int(declared))
+        seen = 0
+        started = False
+
+        async def limited() -> Message:
+            nonlocal seen
+            message = await receive()
+            if message["type"] == "http.request":
+                seen += len(message.get("body", b""))
+                if seen > self.limit:
+                    raise _TooLarge(seen)
+            return message
+
+        async def tracking_send(message: Message) -> None:
+            nonlocal started
+            if message["type"] == "http.response.start":
+                started = True
+            await send(message)
+
+        try:
+            await self.app(scope, limited, tracking_send)
+        except _TooLarge as exc:
+            if not started:
+                await self._refuse(scope, receive, send, exc.size)
+
+    async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
+        err = limit_exceeded("request body bytes", self.limit, size)
+        body = problem_body(413, err.code, err.title, err.detail, None, scope.get("path"),
+                            **err.extra)
+        await problem_response(413, body)(scope, receive, send)
+
+
+class _TooLarge(Exception):
+    def __init__(self, size: int) -> None:
+        self.size = size
+
+
+def create_app(settings: Settings | None = None) -> FastAPI:
+    """A new application with its own store, caches and metrics."""
+    settings = settings or Settings()
+    runtime = Runtime(settings, SqliteStore(settings.data_dir))
+
+    @asynccontextmanager
+    async def lifespan(app: FastAPI):
+        yield
+        runtime.close()
+
+    app = FastAPI(title="crowdpath", version=API_VERSION, description=DESCRIPTION,
+                  lifespan=lifespan, generate_unique_id_function=lambda route: route.name)
+    app.state.runtime = runtime
+    app.state.settings = settings
+    install_handlers(app)
+    app.include_router(fields.router)
+    app.include_router(planning.router)
+    app.include_router(ops.router)
+
+    @app.middleware("http")
+    async def measure(request, call_next):
+        began = time.perf_counter()
+        response = await call_next(request)
+        route = request.scope.get("route")
+        template = getattr(route, "path", "unmatched")
+        runtime.metrics.requests.labels(request.method, template,
+                                        str(response.status_code)).observe(
+            time.perf_counter() - began)
+        return response
+
+    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    _document_upload_schema(app)
+    return app
+
+
+def _document_upload_schema(app: FastAPI) -> None:
+    """The upload route reads its body itself (JSON or .npz); add its schema to the spec."""
+    generate = app.openapi
+
+    def openapi() -> dict[str, Any]:
+        if app.openapi_schema is None:
+            schema = generate()
+            upload = FieldUpload.model_json_schema(ref_template="#/components/schemas/{model}")
+            components = schema.setdefault("components", {}).setdefault("schemas", {})
+            components.update(upload.pop("$defs", {}))
+            components["FieldUpload"] = upload
+            app.openapi_schema = schema
+        return app.openapi_schema
+
+    app.openapi = openapi  # type: ignore[method-assign]

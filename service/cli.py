@@ -1,0 +1,154 @@
+"""The ``crowdpath`` command: serve the API, plan from a field file, write the OpenAPI spec."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Sequence
+
+import orjson
+
+SPEC_PATH = Path(__file__).resolve().parents[1] / "openapi" / "openapi.json"
+
+
+def spec_text() -> str:
+    """The OpenAPI document of the app, as committed under openapi/ (stable formatting)."""
+    import tempfile
+
+    from service.app import create_app
+    from service.settings import Settings
+
+    with tempfile.TemporaryDirectory() as scratch:
+        app = create_app(Settings(data_dir=Path(scratch)))
+        spec = app.openapi()
+        app.state.runtime.close()
+    return json.dumps(spec, indent=2, sort_keys=True) + "\n"
+
+
+def _point(text: str) -> list[float]:
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected X,Y in metres, got {text!r}") from None
+    return [x, y]
+
+
+def _progress_bar(stage: str, done: float) -> None:
+    width = 30
+    filled = int(round(done * width))
+    sys.stderr.write(f"\r[{'#' * filled}{'.' * (width - filled)}] {done * 100:5.1f}% {stage:<18}")
+    if done >= 1.0:
+        sys.stderr.write("\n")
+    sys.stderr.flush()
+
+
+def cmd_serve(args: argparse.Namespace) -> int:
+    import os
+
+    import uvicorn
+
+    if args.data_dir:
+        os.environ["CROWDPATH_DATA_DIR"] = str(args.data_dir)
+    from service.settings import Settings
+
+    settings = Settings()
+    workers = args.workers or 1
+    print(f"crowdpath: serving on http://{args.host}:{args.port} (store {settings.data_dir}, "
+          f"{workers} worker(s)); docs at /docs", file=sys.stderr)
+    uvicorn.run("service.main:app", host=args.host, port=args.port, workers=workers,
+                log_level=args.log_level or settings.log_level, access_log=False)
+    return 0
+
+
+def cmd_plan(args: argparse.Namespace) -> int:
+    from core import PlanningError
+    from service.convert import parse_json_field, plan_arguments, plan_json
+    from service.schemas import PlanRequest
+    from service.settings import Settings
+    from core import Planner
+
+    settings = Settings()
+    try:
+        field, _ = parse_json_field(Path(args.field).read_bytes(), settings)
+        request = PlanRequest(start=args.start, goal=args.goal,
+                              planner=args.planner, refine=args.refine,
+                              roadmap={"samples": args.samples, "seed": args.seed})
+        options = plan_arguments(request, settings)
+        planner = Planner(field)
+        began = time.perf_counter()
+        planner.roadmap(options["roadmap"], progress=_progress_bar if sys.stderr.isatty() or
+                        args.progress else None)
+        result = planner.plan(args.start, args.goal, **options)
+    except PlanningError as exc:
+        print(f"crowdpath: {exc.message}", file=sys.stderr)
+        return 2
+    except Exception as exc:  # service-level problems (bad JSON, limits) carry a detail
+        detail = getattr(exc, "detail", None)
+        if detail is None:
+            raise
+        print(f"crowdpath: {detail}", file=sys.stderr)
+        return 2
+    body = plan_json(result, include_profile=args.profile)
+    body["seconds"] = time.perf_counter() - began
+    sys.stdout.write(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY |
+                                  orjson.OPT_INDENT_2, default=lambda a: a.tolist()).decode())
+    sys.stdout.write("\n")
+    return 0
+
+
+def cmd_openapi(args: argparse.Namespace) -> int:
+    text = spec_text()
+    target = Path(args.out)
+    if args.check:
+        if not target.exists() or target.read_text() != text:
+            print(f"crowdpath: {target} is out of date; run `crowdpath openapi`", file=sys.stderr)
+            return 1
+        print(f"{target} is up to date")
+        return 0
+    target.parent.mkdir(parents=True, exist_ok=True)
+    target.write_text(text)
+    print(f"wrote {target}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="crowdpath", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    serve = sub.add_parser("serve", help="run the HTTP API (uvicorn)")
+    serve.add_argument("--host", default="127.0.0.1")
+    serve.add_argument("--port", type=int, default=8000)
+    serve.add_argument("--workers", type=int, default=None, help="uvicorn worker processes")
+    serve.add_argument("--data-dir", type=Path, default=None, help="store directory")
+    serve.add_argument("--log-level", default=None)
+    serve.set_defaults(run=cmd_serve)
+
+    plan = sub.add_parser("plan", help="plan on a field file (JSON as uploaded to the API)")
+    plan.add_argument("field", help="FIELD.json")
+    plan.add_argument("--start", type=_point, required=True, help="X,Y in metres")
+    plan.add_argument("--goal", type=_point, required=True, help="X,Y in metres")
+    plan.add_argument("--samples", type=int, default=5000)
+    plan.add_argument("--seed", type=int, default=0)
+    plan.add_argument("--planner", choices=["social", "naive"], default="social")
+    plan.add_argument("--refine", action="store_true", help="refine the path locally")
+    plan.add_argument("--profile", action="store_true", help="include the dense profile")
+    plan.add_argument("--progress", action="store_true", help="progress bar even if not a tty")
+    plan.set_defaults(run=cmd_plan)
+
+    spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")
+    spec.add_argument("--out", default=str(SPEC_PATH))
+    spec.add_argument("--check", action="store_true")
+    spec.set_defaults(run=cmd_openapi)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = build_parser().parse_args(argv)
+    return int(args.run(args) or 0)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,223 @@
+"""Translations between wire formats (JSON bodies, .npz uploads) and core values."""
+
+from __future__ import annotations
+
+import io
+import json
+import zipfile
+from typing import Any
+
+import numpy as np
+import orjson
+import shapely
+import shapely.geometry
+from pydantic import ValidationError
+
+from core import (
+    CostModel,
+    CrowdField,
+    FlowComponent,
+    InvalidFieldError,
+    Objective,
+    PlanResult,
+    Roadmap,
+    RoadmapParams,
+)
+from core.field import GRID_NAMES
+from service.problems import ServiceError, limit_exceeded, validation_problem
+from service.schemas import FieldUpload, PlanOptions, RoadmapSpec, RobotSpec
+from service.settings import Settings
+from service.store import FieldRecord, now
+
+
+def geometries_to_polygons(obstacles: Any) -> list:
+    """GeoJSON geometry, list of them, or None -> shapely geometries (validated by core)."""
+    if obstacles is None:
+        return []
+    items = obstacles if isinstance(obstacles, list) else [obstacles]
+    out = []
+    for index, item in enumerate(items):
+        data = item if isinstance(item, dict) else item.model_dump()
+        try:
+            out.append(shapely.geometry.shape(data))
+        except (ValueError, TypeError, AttributeError, shapely.errors.GEOSException) as exc:
+            pointer = f"/obstacles/{index}" if isinstance(obstacles, list) else "/obstacles"
+            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                               f"{pointer} is not a usable polygon: {exc}", pointer) from None
+    return out
+
+
+def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list) -> None:
+    cells = int(np.prod(shape)) if shape else 0
+    if cells > settings.max_grid_cells:
+        raise limit_exceeded("grid cells (nx * ny)", settings.max_grid_cells, cells, "/density")
+    vertices = sum(int(shapely.get_num_coordinates(g)) for g in obstacles)
+    if vertices > settings.max_obstacle_vertices:
+        raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, vertices,
+                             "/obstacles")
+
+
+def field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
+    """Build (and so validate) the core field of a JSON upload."""
+    obstacles = geometries_to_polygons(upload.obstacles)
+    grids = [getattr(upload, name) for name in GRID_NAMES]
+    if upload.components is not None:
+        if any(g is not None for g in grids):
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               "give either the four grids or components, not both",
+                               "/components")
+        first = upload.components[0].density
+        check_size(settings, (len(first), max(len(r) for r in first)), obstacles)
+        components = [FlowComponent(c.density, c.velocity_x, c.velocity_y, c.variance)
+                      for c in upload.components]
+        return CrowdField.superpose(upload.bounds, components, obstacles)
+    missing = [n for n, g in zip(GRID_NAMES, grids) if g is None]
+    if missing:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           f"missing grid(s) {', '.join(missing)}: give density, velocity_x, "
+                           "velocity_y and variance (or components)", f"/{missing[0]}")
+    check_size(settings, (len(grids[0]), max(len(r) for r in grids[0])), obstacles)
+    return CrowdField.from_grids(upload.bounds, *grids, obstacles=obstacles)
+
+
+def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
+    """A field from a JSON upload body (see :class:`FieldUpload`)."""
+    try:
+        data = orjson.loads(body)
+    except orjson.JSONDecodeError as exc:
+        raise ServiceError(400, "malformed_json", "Malformed JSON",
+                           f"the body is not valid JSON: {exc}", "/") from None
+    try:
+        upload = FieldUpload.model_validate(data)
+    except ValidationError as exc:
+        problem = validation_problem(list(exc.errors()))
+        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
+                           problem["pointer"], errors=problem["errors"]) from None
+    return field_from_upload(upload, settings), upload.name
+
+
+def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
+    """A field as a .npz archive: arrays ``bounds`` (4,), ``density``, ``velocity_x``,
+    ``velocity_y``, ``variance`` (ny, nx), optional 0-d string arrays ``name`` and
+    ``obstacles`` (GeoJSON geometry or list, as JSON text)."""
+    try:
+        archive = zipfile.ZipFile(io.BytesIO(body))
+        infos = archive.infolist()
+    except (zipfile.BadZipFile, ValueError, OSError) as exc:
+        raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
+                           f"the body is not a readable .npz (zip) archive: {exc}") from None
+    # Declared sizes guard against decompression bombs before anything is inflated.
+    declared = sum(i.file_size for i in infos)
+    limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 8 * settings.max_obstacle_vertices
+    if declared > limit:
+        raise limit_exceeded("uncompressed .npz bytes", limit, declared)
+    try:
+        with np.load(io.BytesIO(body), allow_pickle=False) as data:
+            arrays = {name: data[name] for name in data.files}
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+        raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
+                           f"an array in the archive cannot be read: {exc}") from None
+    missing = [n for n in ("bounds", *GRID_NAMES) if n not in arrays]
+    if missing:
+        raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                           f"the archive lacks array(s) {', '.join(missing)}", f"/{missing[0]}")
+    for name in ("bounds", *GRID_NAMES):
+        if arrays[name].dtype.kind not in "fiu":
+            raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                               f"array {name} must be numeric, got dtype {arrays[name].dtype}",
+                               f"/{name}")
+    obstacles = []
+    if "obstacles" in arrays:
+        try:
+            obstacles = geometries_to_polygons(json.loads(str(arrays["obstacles"][()])))
+        except json.JSONDecodeError as exc:
+            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                               f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
+    check_size(settings, arrays["density"].shape, obstacles)
+    name = str(arrays["name"][()]) if "name" in arrays else None
+    field = CrowdField.from_grids(arrays["bounds"].reshape(-1).tolist(),
+                                  *(arrays[n] for n in GRID_NAMES), obstacles=obstacles)
+    return field, name
+
+
+def field_record(field: CrowdField, name: str | None) -> FieldRecord:
+    grids = {n: np.asarray(getattr(field, n)) for n in GRID_NAMES}
+    obstacles = [shapely.geometry.mapping(p) for p in field.obstacles]
+    return FieldRecord(field.digest, name, now(), tuple(field.bounds), grids,
+                       json.loads(json.dumps(obstacles)))
+
+
+def field_from_record(record: FieldRecord) -> CrowdField:
+    field = CrowdField.from_grids(record.bounds, *(record.grids[n] for n in GRID_NAMES),
+                                  obstacles=geometries_to_polygons(record.obstacles))
+    if field.digest != record.id:
+        raise InvalidFieldError(f"stored field {record.id} does not match its digest")
+    return field
+
+
+def roadmap_params(spec: RoadmapSpec, settings: Settings) -> RoadmapParams:
+    samples = settings.default_samples if spec.samples is None else spec.samples
+    if samples > settings.max_samples:
+        raise limit_exceeded("roadmap samples", settings.max_samples, samples,
+                             "/roadmap/samples")
+    return RoadmapParams(samples=samples, seed=spec.seed, sampler=spec.sampler.value,
+                         connection=spec.connection.value, radius_factor=spec.radius_factor,
+                         clearance=spec.clearance)
+
+
+def cost_model(robot: RobotSpec, time_weight: float) -> CostModel:
+    return CostModel(min_speed=robot.min_speed, max_speed=robot.max_speed,
+                     time_weight=time_weight)
+
+
+def plan_arguments(options: PlanOptions, settings: Settings) -> dict[str, Any]:
+    return {"roadmap": roadmap_params(options.roadmap, settings),
+            "model": cost_model(options.robot, options.time_weight),
+            "objective": Objective(options.planner.value), "refine": options.refine}
+
+
+def roadmap_info(rm: Roadmap) -> dict[str, Any]:
+    p = rm.params
+    return {"id": rm.key, "samples": p.samples, "seed": p.seed, "sampler": p.sampler.value,
+            "connection": p.connection.value, "radius_factor": p.radius_factor,
+            "clearance": p.clearance, "vertices": rm.vertex_count, "edges": rm.edge_count,
+            "radius": rm.radius}
+
+
+def params_json(params: RoadmapParams) -> dict[str, Any]:
+    return {"samples": params.samples, "seed": params.seed, "sampler": params.sampler.value,
+            "connection": params.connection.value, "radius_factor": params.radius_factor,
+            "clearance": params.clearance}
+
+
+def totals_json(t) -> dict[str, float]:
+    return {"invasiveness": t.invasiveness, "objective": t.objective, "length": t.length,
+            "duration": t.duration}
+
+
+def plan_json(result: PlanResult, include_profile: bool = True) -> dict[str, Any]:
+    t, b = result.totals, result.baseline
+    p = result.profile
+    body: dict[str, Any] = {
+        "planner": result.objective.value,
+        "path": result.path,
+        "invasiveness": t.invasiveness, "objective": t.objective, "length": t.length,
+        "duration": t.duration,
+        "naive": totals_json(b),
+        "improvement": (1.0 - t.invasiveness / b.invasiveness) if b.invasiveness > 0 else None,
+        "refined": result.refined,
+        "roadmap": roadmap_info(result.roadmap),
+    }
+    if include_profile:
+        body["profile"] = {"s": p.s, "t": p.t, "x": p.x, "y": p.y, "speed": p.speed,
+                           "invasiveness_rate": p.invasiveness_rate,
+                           "invasiveness": p.invasiveness}
+    return body
+
+
+def plan_geojson(result: PlanResult) -> dict[str, Any]:
+    body = plan_json(result)
+    path = body.pop("path")
+    return {"type": "Feature",
+            "geometry": {"type": "LineString", "coordinates": path},
+            "properties": body}

@@ -1,0 +1,128 @@
+"""Fields: upload (JSON or .npz), list, read, delete."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+from fastapi import APIRouter, Depends, Header, Query, Request
+from starlette.concurrency import run_in_threadpool
+from starlette.responses import Response
+
+from service.convert import field_record, parse_json_field, parse_npz_field
+from service.problems import ServiceError, not_found
+from service.routes.common import JSONResponse, iso, job_json, runtime
+from service.runtime import Runtime
+from service.schemas import FieldOut, FieldPage, FieldSummaryOut, ProblemOut
+from service.store import FieldSummary
+
+router = APIRouter(prefix="/v1/fields", tags=["fields"])
+
+PROBLEMS = {
+    400: {"model": ProblemOut, "description": "Malformed body"},
+    404: {"model": ProblemOut, "description": "Unknown field"},
+    413: {"model": ProblemOut, "description": "Body or grid over a limit"},
+    415: {"model": ProblemOut, "description": "Unsupported content type"},
+    422: {"model": ProblemOut, "description": "Invalid field"},
+}
+NPZ_TYPES = ("application/octet-stream", "application/x-npz", "application/zip")
+
+
+def summary_json(s: FieldSummary) -> dict[str, Any]:
+    ny, nx = s.shape
+    xmin, ymin, xmax, ymax = s.bounds
+    return {"id": s.id, "name": s.name, "bounds": list(s.bounds), "shape": [ny, nx],
+            "spacing": [(xmax - xmin) / (nx - 1), (ymax - ymin) / (ny - 1)],
+            "obstacle_count": s.obstacle_count, "created": iso(s.created),
+            "href": f"/v1/fields/{s.id}"}
+
+
+def etag(field_id: str) -> str:
+    return f'"{field_id}"'
+
+
+@router.post(
+    "", status_code=201, response_model=FieldSummaryOut,
+    responses={200: {"model": FieldSummaryOut, "description": "Already stored (same id)"},
+               **PROBLEMS},
+    openapi_extra={"requestBody": {"required": True, "content": {
+        "application/json": {"schema": {"$ref": "#/components/schemas/FieldUpload"}},
+        "application/octet-stream": {"schema": {"type": "string", "format": "binary"},
+                              "description": "np.savez_compressed archive with arrays bounds, "
+                              "density, velocity_x, velocity_y, variance and optional name, "
+                              "obstacles (GeoJSON text)"}}}},
+    summary="Upload a crowd flow field",
+)
+async def upload_field(request: Request, rt: Runtime = Depends(runtime)) -> Response:
+    """Store a field; its id is a digest of its content, so uploading it again is idempotent
+    (201 the first time, 200 after). JSON or a compressed .npz archive."""
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    body = await request.body()
+    if kind == "application/json" or kind.endswith("+json"):
+        parse = parse_json_field
+    elif kind in NPZ_TYPES:
+        parse = parse_npz_field
+    else:
+        raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
+                           f"send the field as application/json or application/x-npz, not "
+                           f"{kind!r}")
+    field, name = await run_in_threadpool(parse, body, rt.settings)
+    record = field_record(field, name)
+    created = await run_in_threadpool(rt.store.put_field, record)
+    summary = rt.store.get_summary(field.digest)
+    assert summary is not None
+    headers = {"ETag": etag(field.digest), "Location": f"/v1/fields/{field.digest}"}
+    return JSONResponse(summary_json(summary), status_code=201 if created else 200,
+                        headers=headers)
+
+
+@router.get("", response_model=FieldPage, summary="List fields",
+            responses={422: {"model": ProblemOut}})
+def list_fields(
+    rt: Runtime = Depends(runtime),
+    limit: Annotated[int, Query(ge=1, le=1000, description="Page size")] = 50,
+    after: Annotated[str | None, Query(max_length=64, description="Id of the last field "
+                                       "of the previous page")] = None,
+) -> Response:
+    """Fields in upload order, a page at a time."""
+    limit = min(limit, rt.settings.max_page)
+    items = rt.store.list_fields(limit + 1, after)
+    more = len(items) > limit
+    items = items[:limit]
+    return JSONResponse({"items": [summary_json(s) for s in items],
+                         "next": items[-1].id if more else None})
+
+
+@router.get("/{field_id}", response_model=FieldOut, summary="Read a field",
+            responses={304: {"description": "Not modified"}, **PROBLEMS})
+def get_field(
+    field_id: str,
+    rt: Runtime = Depends(runtime),
+    include: Annotated[Literal["grids"] | None, Query(description="grids: include the grids "
+                                                      "and obstacle geometries")] = None,
+    if_none_match: Annotated[str | None, Header()] = None,
+) -> Response:
+    """A field's metadata and roadmaps; with ``include=grids`` also its data."""
+    summary = rt.store.get_summary(field_id)
+    if summary is None:
+        raise not_found("field", field_id)
+    if if_none_match is not None and etag(field_id) in [t.strip() for t in
+                                                        if_none_match.split(",")]:
+        return Response(status_code=304, headers={"ETag": etag(field_id)})
+    body = summary_json(summary)
+    body["roadmaps"] = [job_json(j) for j in rt.statuses(field_id)]
+    if include == "grids":
+        record = rt.store.get_field(field_id)
+        if record is None:
+            raise not_found("field", field_id)
+        body.update({name: grid for name, grid in record.grids.items()})
+        body["obstacles"] = record.obstacles
+    return JSONResponse(body, headers={"ETag": etag(field_id)})
+
+
+@router.delete("/{field_id}", status_code=204, responses=PROBLEMS, summary="Delete a field")
+def delete_field(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
+    """Delete a field with its roadmaps."""
+    if not rt.store.delete_field(field_id):
+        raise not_found("field", field_id)
+    rt.forget(field_id)
+    return Response(status_code=204)

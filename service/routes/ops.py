@@ -1,0 +1,37 @@
+"""Operations: liveness, readiness, Prometheus metrics."""
+
+from __future__ import annotations
+
+from fastapi import APIRouter, Depends
+from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
+from starlette.concurrency import run_in_threadpool
+from starlette.responses import Response
+
+from service.problems import problem_body, problem_response
+from service.routes.common import JSONResponse, runtime
+from service.runtime import Runtime
+
+router = APIRouter(tags=["operations"])
+
+
+@router.get("/healthz", summary="Liveness")
+async def healthz() -> dict[str, str]:
+    """200 while the process answers (runs on the event loop, touches nothing else)."""
+    return {"status": "ok"}
+
+
+@router.get("/readyz", summary="Readiness", responses={503: {"description": "Store down"}})
+async def readyz(rt: Runtime = Depends(runtime)) -> Response:
+    """200 when the store answers, 503 otherwise."""
+    try:
+        await run_in_threadpool(rt.store.ping)
+    except Exception as exc:  # any store failure means not ready
+        return problem_response(503, problem_body(503, "not_ready", "Not ready",
+                                                  f"the store does not answer: {exc}"))
+    return JSONResponse({"status": "ready"})
+
+
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
+def metrics(rt: Runtime = Depends(runtime)) -> Response:
+    """Request latency histograms, cache counters, roadmap build times and sizes."""
+    return Response(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)

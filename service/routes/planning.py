@@ -1,0 +1,189 @@
+"""Planning resources of a field: plans, batches, matrices, trees, point queries, roadmaps."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query
+from starlette.responses import Response
+
+from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
+from service.convert import (
+    cost_model,
+    plan_arguments,
+    plan_geojson,
+    plan_json,
+    roadmap_info,
+    roadmap_params,
+)
+from service.problems import core_problem, limit_exceeded, not_found
+from service.routes.common import JSONResponse, job_json, runtime
+from service.runtime import Runtime
+from service.schemas import (
+    BatchOut,
+    BatchRequest,
+    MatrixOut,
+    MatrixRequest,
+    PlanOut,
+    PlanRequest,
+    PointQuery,
+    PointQueryOut,
+    ProblemOut,
+    RoadmapSpec,
+    RoadmapStatusOut,
+    TreeOut,
+    TreeRequest,
+)
+
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"])
+
+PROBLEMS = {
+    404: {"model": ProblemOut, "description": "Unknown field or roadmap"},
+    413: {"model": ProblemOut, "description": "Over a configured limit"},
+    422: {"model": ProblemOut, "description": "Invalid request, or no path"},
+}
+
+
+@router.post("/plan", response_model=PlanOut, responses={
+    200: {"content": {"application/geo+json": {}},
+          "description": "The plan (a GeoJSON Feature with format=geojson)"}, **PROBLEMS},
+    summary="Plan a minimally invasive path")
+def plan(
+    field_id: str,
+    request: PlanRequest,
+    rt: Runtime = Depends(runtime),
+    format: Annotated[Literal["json", "geojson"], Query(
+        description="geojson: a Feature with the path as a LineString")] = "json",
+) -> Response:
+    """Plan from start to goal: waypoints, speed profile, totals, and the naive plan's totals
+    on the same roadmap. Builds the roadmap on first use (then cached and persisted)."""
+    planner = rt.planner(field_id)
+    result = planner.plan(request.start, request.goal, **plan_arguments(request, rt.settings))
+    if format == "geojson":
+        return JSONResponse(plan_geojson(result), media_type="application/geo+json")
+    return JSONResponse(plan_json(result))
+
+
+@router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
+             summary="Plan many start/goal pairs")
+def plan_batch(field_id: str, request: BatchRequest, rt: Runtime = Depends(runtime)) -> Response:
+    """Each pair gets its own status: a plan, or the problem detail of why not (one bad
+    pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
+    if len(request.pairs) > rt.settings.max_batch:
+        raise limit_exceeded("pairs per batch", rt.settings.max_batch, len(request.pairs),
+                             "/pairs")
+    planner = rt.planner(field_id)
+    args = plan_arguments(request, rt.settings)
+    planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
+    results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+    items = []
+    for index, result in enumerate(results):
+        if isinstance(result, PlanningError):
+            status, problem = core_problem(result, f"/pairs/{index}")
+            items.append({"status": status, "problem": problem})
+        else:
+            items.append({"status": 200, "plan": plan_json(result, request.include_profile)})
+    return JSONResponse({"results": items})
+
+
+@router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
+             summary="Invasiveness and duration matrices, starts x goals")
+def matrix(field_id: str, request: MatrixRequest, rt: Runtime = Depends(runtime)) -> Response:
+    """Figures of the best path for every [start][goal], null where none exists, at the cost
+    of one Dijkstra per distinct goal (or start, if fewer)."""
+    cells = len(request.starts) * len(request.goals)
+    if cells > rt.settings.max_matrix_cells:
+        raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
+                             cells, "/starts")
+    planner = rt.planner(field_id)
+    args = plan_arguments(request, rt.settings)
+    m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
+                       model=args["model"], objective=args["objective"])
+    return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
+                         "duration": m.duration, "length": m.length,
+                         "trees_grown": m.trees_grown,
+                         "roadmap": roadmap_info(planner.roadmap(args["roadmap"]))})
+
+
+@router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
+             summary="The minimally invasive tree from (or to) a point")
+def tree(field_id: str, request: TreeRequest, rt: Runtime = Depends(runtime)) -> Response:
+    """Every roadmap vertex with its parent toward the root, its cost from the root
+    (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
+    cost per metre of the arc to its parent, for drawing."""
+    planner = rt.planner(field_id)
+    args = plan_arguments(request, rt.settings)
+    direction = TreeDirection(request.direction.value)
+    t = planner.tree(request.root, direction, args["roadmap"], args["model"],
+                     args["objective"], "root")
+    rm = t.roadmap
+    points = np.vstack([rm.vertices, t.root.point[None]])
+    parent = t.parent
+    has_parent = parent >= 0
+    per_metre = np.full(len(parent), np.nan)
+    child = np.flatnonzero(has_parent)
+    arc_cost = t.cost[child] - t.cost[parent[child]]
+    length = np.hypot(*(points[child] - points[parent[child]]).T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per_metre[child] = np.where(length > 0, arc_cost / length, 0.0)
+    return JSONResponse({"root": t.root.point, "direction": direction.value, "points": points,
+                         "parent": parent, "cost": t.cost, "cost_per_metre": per_metre,
+                         "roadmap": roadmap_info(rm)})
+
+
+@router.post("/invasiveness", response_model=PointQueryOut, responses=PROBLEMS,
+             summary="Field values, optimal speed and invasiveness at points")
+def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtime)) -> Response:
+    """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
+    robot moving at the given velocities (standing still if none are given)."""
+    if len(request.points) > rt.settings.max_points:
+        raise limit_exceeded("points", rt.settings.max_points, len(request.points), "/points")
+    field_ = rt.field(field_id)
+    points = np.asarray(request.points, dtype=float)
+    velocity = np.zeros_like(points)
+    if request.velocities is not None:
+        if len(request.velocities) != len(points):
+            from service.problems import ServiceError
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               f"give one velocity per point: {len(points)} points but "
+                               f"{len(request.velocities)} velocities", "/velocities")
+        velocity = np.asarray(request.velocities, dtype=float)
+    model = cost_model(request.robot, request.time_weight)
+    s = field_.sample(points)
+    speed = optimal_speed(s.density, np.sum(s.velocity**2, axis=1) + s.variance, model)
+    return JSONResponse({"density": s.density, "velocity": s.velocity, "variance": s.variance,
+                         "optimal_speed": speed,
+                         "invasiveness_rate": invasiveness_rate(s.density, s.velocity,
+                                                                s.variance, velocity)})
+
+
+@router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
+             responses={200: {"model": RoadmapStatusOut, "description": "Already built"},
+                        **PROBLEMS}, summary="Build a roadmap in the background")
+def build(field_id: str, spec: RoadmapSpec, rt: Runtime = Depends(runtime)) -> Response:
+    """Start building the roadmap for these parameters (202 and a status to poll), or say
+    that it is ready (200). Requests for the same roadmap share one build."""
+    job = rt.request_build(field_id, roadmap_params(spec, rt.settings))
+    body = job_json(job)
+    return JSONResponse(body, status_code=200 if job.status == "ready" else 202,
+                        headers={"Location": body["href"]})
+
+
+@router.get("/roadmaps", response_model=list[RoadmapStatusOut], responses=PROBLEMS,
+            summary="Roadmaps of a field")
+def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
+    """Stored roadmaps and builds in progress."""
+    rt.field(field_id)
+    return JSONResponse([job_json(j) for j in rt.statuses(field_id)])
+
+
+@router.get("/roadmaps/{roadmap_id}", response_model=RoadmapStatusOut, responses=PROBLEMS,
+            summary="Status of a roadmap build")
+def roadmap_status(field_id: str, roadmap_id: str, rt: Runtime = Depends(runtime)) -> Response:
+    """queued, building (with progress), ready or failed (with the problem)."""
+    rt.field(field_id)
+    job = rt.status(field_id, roadmap_id)
+    if job is None:
+        raise not_found("roadmap", roadmap_id)
+    return JSONResponse(job_json(job))

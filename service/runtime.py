@@ -1,0 +1,193 @@
+"""The service's state: store, caches, roadmap builds. Routes call into this, it calls core.
+
+It decodes stored fields (cached), gives each request a :class:`core.Planner` whose roadmap
+source loads persisted roadmaps before building (and persists what it builds), and runs
+explicit roadmap builds on a small thread pool, tracking their status and progress.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any
+
+from core import (
+    ByteLRUCache,
+    CostModel,
+    CrowdField,
+    Planner,
+    PlannerCache,
+    PlanningError,
+    Progress,
+    Roadmap,
+    RoadmapParams,
+    build_roadmap,
+    restore_roadmap,
+    roadmap_key,
+)
+from service.convert import field_from_record, params_json
+from service.metrics import Metrics
+from service.problems import core_problem, not_found
+from service.settings import Settings
+from service.store import FieldStore, RoadmapRecord, now
+
+log = logging.getLogger("crowdpath")
+
+
+@dataclass(eq=False)
+class BuildJob:
+    """Status of one roadmap build (mutable; read by status requests)."""
+
+    key: str
+    field_id: str
+    params: RoadmapParams
+    status: str = "queued"
+    progress: float = 0.0
+    stage: str | None = None
+    vertices: int | None = None
+    edges: int | None = None
+    seconds: float | None = None
+    error: dict[str, Any] | None = None
+    started: float = field(default_factory=time.time)
+
+    def ready(self, rm: Roadmap) -> None:
+        self.status, self.progress, self.stage = "ready", 1.0, "done"
+        self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, rm.build_seconds
+
+
+class Runtime:
+    """Everything a request needs besides its body."""
+
+    def __init__(self, settings: Settings, store: FieldStore) -> None:
+        self.settings = settings
+        self.store = store
+        self.cache = PlannerCache(settings.cache_bytes)
+        self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
+        self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
+                                "arcs": self.cache.arcs, "trees": self.cache.trees})
+        self.builder = ThreadPoolExecutor(settings.workers, thread_name_prefix="roadmap")
+        self._jobs: dict[str, BuildJob] = {}
+        self._lock = threading.Lock()
+
+    def close(self) -> None:
+        self.builder.shutdown(wait=False, cancel_futures=True)
+        self.store.close()
+
+    # -- fields ------------------------------------------------------------------------------
+    def field(self, field_id: str) -> CrowdField:
+        """The decoded field, or a 404 problem."""
+        def load() -> CrowdField:
+            record = self.store.get_field(field_id)
+            if record is None:
+                raise not_found("field", field_id)
+            return field_from_record(record)
+        return self.fields.get_or_compute(field_id, load)
+
+    def forget(self, field_id: str) -> None:
+        """Drop a deleted field from every cache and from the build registry."""
+        self.fields.discard(field_id)
+        self.cache.forget_field(field_id)
+        with self._lock:
+            for key in [k for k, j in self._jobs.items() if j.field_id == field_id]:
+                del self._jobs[key]
+
+    def planner(self, field_id: str) -> Planner:
+        field_ = self.field(field_id)
+        return Planner(field_, self.cache, self.settings.integration_threads,
+                       source=self._source(field_id))
+
+    # -- roadmaps ----------------------------------------------------------------------------
+    def _source(self, field_id: str):
+        def source(field_: CrowdField, params: RoadmapParams,
+                   progress: Progress | None) -> Roadmap:
+            key = roadmap_key(field_.digest, params)
+            stored = self.store.get_roadmap(key)
+            if stored is not None:
+                rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
+                self._job(field_id, key, params).ready(rm)
+                return rm
+            job = self._job(field_id, key, params)
+            job.status = "building"
+
+            def report(stage: str, done: float) -> None:
+                job.stage, job.progress = stage, 0.8 * done
+                if progress is not None:
+                    progress(stage, done)
+
+            try:
+                rm = build_roadmap(field_, params, report)
+            except PlanningError as exc:
+                job.status = "failed"
+                job.error = core_problem(exc, "/roadmap")[1]
+                raise
+            except BaseException:
+                job.status = "failed"
+                job.error = {"type": "about:blank", "title": "Build failed", "status": 500,
+                             "detail": "the roadmap build failed; the error was logged",
+                             "code": "internal_error"}
+                raise
+            self.store.put_roadmap(RoadmapRecord(
+                key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
+                rm.build_seconds, rm.vertices, rm.edges))
+            self.metrics.builds.observe(rm.build_seconds)
+            self.metrics.vertices.observe(rm.vertex_count)
+            self.metrics.edges.observe(rm.edge_count)
+            job.ready(rm)
+            return rm
+        return source
+
+    def _job(self, field_id: str, key: str, params: RoadmapParams) -> BuildJob:
+        with self._lock:
+            job = self._jobs.get(key)
+            if job is None or job.status == "failed":
+                job = self._jobs[key] = BuildJob(key, field_id, params)
+            return job
+
+    def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
+        """Start building a roadmap in the background unless it exists or is being built."""
+        field_ = self.field(field_id)
+        key = roadmap_key(field_.digest, params)
+        status = self.status(field_id, key)
+        if status is not None and status.status in ("ready", "building", "queued"):
+            return status
+        job = self._job(field_id, key, params)
+        self.builder.submit(self._build, field_id, params)
+        return job
+
+    def _build(self, field_id: str, params: RoadmapParams) -> None:
+        try:
+            planner = self.planner(field_id)
+            planner.roadmap(params)
+            planner.arc_costs(params, CostModel())  # ready means plans are fast
+        except Exception:  # recorded on the job; logged for operators
+            log.exception("roadmap build failed for field %s", field_id)
+
+    def status(self, field_id: str, key: str) -> BuildJob | None:
+        """The build status of a roadmap: in progress here, or stored, or None."""
+        with self._lock:
+            job = self._jobs.get(key)
+        if job is not None and job.field_id == field_id:
+            return job
+        stored = self.store.get_roadmap(key)
+        if stored is None or stored.field_id != field_id:
+            return None
+        job = BuildJob(key, field_id, RoadmapParams(**stored.params), status="ready",
+                       progress=1.0, stage="done", vertices=stored.vertex_count,
+                       edges=stored.edge_count, seconds=stored.build_seconds)
+        return job
+
+    def statuses(self, field_id: str) -> list[BuildJob]:
+        """Every roadmap of a field: stored ones and those being built."""
+        seen: dict[str, BuildJob] = {}
+        for rec in self.store.list_roadmaps(field_id):
+            seen[rec.key] = BuildJob(rec.key, field_id, RoadmapParams(**rec.params), "ready",
+                                     1.0, "done", rec.vertex_count, rec.edge_count,
+                                     rec.build_seconds)
+        with self._lock:
+            for key, job in self._jobs.items():
+                if job.field_id == field_id and (key not in seen or job.status != "ready"):
+                    seen[key] = job
+        return list(seen.values())

@@ -1,0 +1,334 @@
+"""Request and response models: the API contract (units in every description).
+
+Request and response models are separate classes so generated clients get clean types.
+Large responses (profiles, trees) are serialised directly from arrays; these models still
+describe them exactly in the OpenAPI document.
+"""
+
+from __future__ import annotations
+
+from enum import Enum
+from typing import Annotated, Literal, Union
+
+from pydantic import BaseModel, ConfigDict, Field
+
+FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,
+                                           description="[x, y] in metres",
+                                           examples=[[1.0, 2.0]])]
+Grid = Annotated[list[list[FiniteFloat]], Field(min_length=2)]
+Position = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3)]
+Ring = Annotated[list[Position], Field(min_length=4)]
+
+
+class Strict(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+
+
+class PolygonGeometry(Strict):
+    """GeoJSON Polygon: an exterior ring then holes, each closed, coordinates in metres."""
+
+    type: Literal["Polygon"]
+    coordinates: Annotated[list[Ring], Field(min_length=1)]
+
+
+class MultiPolygonGeometry(Strict):
+    """GeoJSON MultiPolygon, coordinates in metres."""
+
+    type: Literal["MultiPolygon"]
+    coordinates: Annotated[list[Annotated[list[Ring], Field(min_length=1)]], Field(min_length=1)]
+
+
+Geometry = Annotated[Union[PolygonGeometry, MultiPolygonGeometry], Field(discriminator="type")]
+
+
+class FlowComponentIn(Strict):
+    """One component flow of a superposition, grids laid out as in a field upload."""
+
+    density: Grid = Field(description="people/m^2 at each grid node, ny rows of nx values")
+    velocity_x: Grid = Field(description="mean velocity, x component (m/s)")
+    velocity_y: Grid = Field(description="mean velocity, y component (m/s)")
+    variance: Grid = Field(description="scalar velocity variance E||V - mu||^2 (m^2/s^2)")
+
+
+class FieldUpload(Strict):
+    """A crowd flow field: grids on nodes spanning the bounds inclusively, row 0 at ymin and
+    column 0 at xmin (node (i, j) at x = xmin + j (xmax - xmin) / (nx - 1), y = ymin + i
+    (ymax - ymin) / (ny - 1)). Give the four grids, or ``components`` to superpose."""
+
+    name: str | None = Field(None, max_length=200, description="Label for people; not part of "
+                             "the id", examples=["atrium, Monday rush"])
+    bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] = Field(
+        description="[xmin, ymin, xmax, ymax] in metres", examples=[[0, 0, 10, 10]])
+    density: Grid | None = Field(None, description="people/m^2, ny rows of nx values",
+                                 examples=[[[1, 1], [1, 1]]])
+    velocity_x: Grid | None = Field(None, description="mean velocity x (m/s)",
+                                    examples=[[[0, 0], [0, 0]]])
+    velocity_y: Grid | None = Field(None, description="mean velocity y (m/s)",
+                                    examples=[[[0, 0], [0, 0]]])
+    variance: Grid | None = Field(None, description="velocity variance (m^2/s^2)",
+                                  examples=[[[0.25, 0.25], [0.25, 0.25]]])
+    components: list[FlowComponentIn] | None = Field(
+        None, min_length=1, description="Component flows to superpose instead of the grids")
+    obstacles: Geometry | list[Geometry] | None = Field(
+        None, description="Obstacle polygons (GeoJSON geometry or a list of them)")
+
+
+class FieldSummaryOut(BaseModel):
+    """A stored field's metadata."""
+
+    id: str = Field(description="Content digest; the same field always gets the same id")
+    name: str | None
+    bounds: list[float] = Field(description="[xmin, ymin, xmax, ymax] in metres")
+    shape: list[int] = Field(description="[ny, nx] grid nodes")
+    spacing: list[float] = Field(description="[dx, dy] node spacing in metres")
+    obstacle_count: int
+    created: str = Field(description="Upload time, ISO 8601 UTC")
+    href: str
+
+
+class FieldOut(FieldSummaryOut):
+    """A field's metadata and, with ``include=grids``, its grids and obstacles."""
+
+    density: list[list[float]] | None = None
+    velocity_x: list[list[float]] | None = None
+    velocity_y: list[list[float]] | None = None
+    variance: list[list[float]] | None = None
+    obstacles: list[dict] | None = Field(None, description="GeoJSON geometries")
+    roadmaps: list["RoadmapStatusOut"] = Field(default_factory=list)
+
+
+class FieldPage(BaseModel):
+    """One page of fields in upload order; pass ``next`` as ``after`` for the next page."""
+
+    items: list[FieldSummaryOut]
+    next: str | None
+
+
+class SamplerName(str, Enum):
+    uniform = "uniform"
+    halton = "halton"
+    lattice = "lattice"
+
+
+class ConnectionName(str, Enum):
+    radius = "radius"
+    k_nearest = "k_nearest"
+
+
+class RoadmapSpec(Strict):
+    """PRM* roadmap parameters (defaults in parentheses)."""
+
+    samples: int | None = Field(None, ge=2, description="Vertices (service default)",
+                                examples=[5000])
+    seed: int = Field(0, ge=0, le=2**63 - 1, description="Random seed (0)")
+    sampler: SamplerName = Field(SamplerName.halton, description="Vertex placement (halton)")
+    connection: ConnectionName = Field(ConnectionName.radius,
+                                       description="PRM* neighbour rule (radius)")
+    radius_factor: float = Field(1.1, gt=1.0, le=10.0,
+                                 description="gamma / gamma* of the PRM* radius (1.1)")
+    clearance: float = Field(0.0, ge=0.0, le=1e3,
+                             description="Robot radius inflating obstacles, metres (0)")
+
+
+class RobotSpec(Strict):
+    """Speed limits of the robot."""
+
+    min_speed: float = Field(0.05, gt=0.0, le=100.0, description="m/s (0.05)")
+    max_speed: float | None = Field(None, gt=0.0, le=100.0,
+                                    description="m/s, null for unbounded (null)")
+
+
+class PlannerName(str, Enum):
+    social = "social"
+    naive = "naive"
+
+
+class PlanOptions(Strict):
+    """Options shared by plans, batches, matrices and trees."""
+
+    planner: PlannerName = Field(PlannerName.social, description="social (minimally invasive) "
+                                 "or naive (shortest length)")
+    robot: RobotSpec = Field(default_factory=RobotSpec)
+    time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda: objective adds "
+                               "lambda per second of travel (needs robot.max_speed if > 0)")
+    roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec)
+    refine: bool = Field(False, description="Refine the roadmap path locally under the exact "
+                         "cost (slower, lower cost)")
+
+
+class PlanRequest(PlanOptions):
+    """Plan from start to goal."""
+
+    start: Point
+    goal: Point
+
+
+class ProfileOut(BaseModel):
+    """Samples along the path (equal-length arrays); a waypoint appears twice (heading
+    changes there)."""
+
+    s: list[float] = Field(description="arc length, m")
+    t: list[float] = Field(description="time, s")
+    x: list[float] = Field(description="m")
+    y: list[float] = Field(description="m")
+    speed: list[float] = Field(description="m/s")
+    invasiveness_rate: list[float] = Field(description="I = rho (||mu - v||^2 + s2), per s")
+    invasiveness: list[float] = Field(description="cumulative integral of I dt")
+
+
+class TotalsOut(BaseModel):
+    """Whole-path figures."""
+
+    invasiveness: float = Field(description="integral of I dt")
+    objective: float = Field(description="invasiveness + time_weight * duration")
+    length: float = Field(description="m")
+    duration: float = Field(description="s")
+
+
+class RoadmapInfoOut(BaseModel):
+    """The roadmap a plan ran on."""
+
+    id: str
+    samples: int
+    seed: int
+    sampler: str
+    connection: str
+    radius_factor: float
+    clearance: float
+    vertices: int
+    edges: int
+    radius: float = Field(description="connection radius r_n, m")
+
+
+class PlanOut(BaseModel):
+    """A plan, its profile and totals, and the naive plan's totals for comparison."""
+
+    planner: PlannerName
+    path: list[list[float]] = Field(description="waypoints [[x, y], ...] in metres")
+    profile: ProfileOut
+    invasiveness: float
+    objective: float
+    length: float = Field(description="m")
+    duration: float = Field(description="s")
+    naive: TotalsOut
+    improvement: float | None = Field(description="1 - invasiveness / naive invasiveness")
+    refined: bool
+    roadmap: RoadmapInfoOut
+
+
+class PairIn(Strict):
+    start: Point
+    goal: Point
+
+
+class BatchRequest(PlanOptions):
+    """Several start/goal pairs on one roadmap."""
+
+    pairs: list[PairIn] = Field(min_length=1)
+    include_profile: bool = Field(False, description="Include each plan's profile")
+
+
+class ProblemOut(BaseModel):
+    """RFC 9457 problem detail."""
+
+    type: str
+    title: str
+    status: int
+    detail: str
+    code: str
+    pointer: str | None = None
+    instance: str | None = None
+
+
+class BatchItemOut(BaseModel):
+    """One pair's outcome: a plan (status 200) or a problem detail."""
+
+    status: int
+    plan: PlanOut | None = None
+    problem: ProblemOut | None = None
+
+
+class BatchOut(BaseModel):
+    results: list[BatchItemOut]
+
+
+class MatrixRequest(PlanOptions):
+    """Starts x goals."""
+
+    starts: list[Point] = Field(min_length=1)
+    goals: list[Point] = Field(min_length=1)
+
+
+class MatrixOut(BaseModel):
+    """Figures of the best roadmap path per [start][goal]; null where no path exists."""
+
+    invasiveness: list[list[float | None]]
+    objective: list[list[float | None]]
+    duration: list[list[float | None]] = Field(description="s")
+    length: list[list[float | None]] = Field(description="m")
+    trees_grown: int = Field(description="Dijkstra runs this request needed")
+    roadmap: RoadmapInfoOut
+
+
+class TreeDirectionName(str, Enum):
+    from_root = "from_root"
+    to_root = "to_root"
+
+
+class TreeRequest(PlanOptions):
+    """The shortest-path tree from a root (cost-to-come) or to it (cost-to-go)."""
+
+    root: Point
+    direction: TreeDirectionName = Field(TreeDirectionName.from_root)
+
+
+class TreeOut(BaseModel):
+    """Tree over the roadmap: vertex i at points[i] (the root last), its parent index (-1
+    for the root and unreached vertices), cost to or from the root, and the cost per metre
+    of the arc to its parent (null where there is none)."""
+
+    root: list[float]
+    direction: TreeDirectionName
+    points: list[list[float]]
+    parent: list[int]
+    cost: list[float | None]
+    cost_per_metre: list[float | None]
+    roadmap: RoadmapInfoOut
+
+
+class PointQuery(Strict):
+    """Field values and invasiveness at points."""
+
+    points: list[Point] = Field(min_length=1)
+    velocities: list[Point] | None = Field(None, description="Robot velocity (m/s) at each "
+                                           "point; standing still if omitted")
+    robot: RobotSpec = Field(default_factory=RobotSpec)
+    time_weight: float = Field(0.0, ge=0.0, le=1e6)
+
+
+class PointQueryOut(BaseModel):
+    density: list[float] = Field(description="people/m^2")
+    velocity: list[list[float]] = Field(description="mean crowd velocity, m/s")
+    variance: list[float] = Field(description="m^2/s^2")
+    optimal_speed: list[float] = Field(description="m/s")
+    invasiveness_rate: list[float] = Field(description="I at the given velocities, per s")
+
+
+class RoadmapStatusOut(BaseModel):
+    """A roadmap build: queued, building, ready or failed."""
+
+    id: str
+    field_id: str
+    status: Literal["queued", "building", "ready", "failed"]
+    progress: float = Field(description="0..1")
+    stage: str | None = None
+    params: dict
+    vertices: int | None = None
+    edges: int | None = None
+    build_seconds: float | None = None
+    error: ProblemOut | None = None
+    href: str
+
+
+FieldOut.model_rebuild()

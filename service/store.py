@@ -1,0 +1,229 @@
+"""Durable storage of uploaded fields and built roadmaps behind a small interface.
+
+:class:`FieldStore` is what the service needs; :class:`SqliteStore` implements it on an
+embedded SQLite database (WAL journal, synchronous=FULL, one transaction per write), so an
+upload that was acknowledged survives a restart or a crash, and a write that was cut off
+leaves nothing half-written behind. Arrays are stored as compressed ``.npz`` blobs.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import sqlite3
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Protocol
+
+import numpy as np
+
+GRIDS = ("density", "velocity_x", "velocity_y", "variance")
+
+
+@dataclass(frozen=True)
+class FieldRecord:
+    """Stored field: id (content digest), metadata, grids (ny, nx) and obstacle GeoJSON."""
+
+    id: str
+    name: str | None
+    created: float
+    bounds: tuple[float, float, float, float]
+    grids: dict[str, np.ndarray]
+    obstacles: list[dict[str, Any]]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.grids["density"].shape  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class FieldSummary:
+    """A field's metadata without its grids, for listings."""
+
+    id: str
+    name: str | None
+    created: float
+    bounds: tuple[float, float, float, float]
+    shape: tuple[int, int]
+    obstacle_count: int
+
+
+@dataclass(frozen=True)
+class RoadmapRecord:
+    """A stored roadmap: its key, field, parameters (JSON object), vertices and edges."""
+
+    key: str
+    field_id: str
+    params: dict[str, Any]
+    created: float
+    vertex_count: int
+    edge_count: int
+    build_seconds: float
+    vertices: np.ndarray | None = None
+    edges: np.ndarray | None = None
+
+
+class FieldStore(Protocol):
+    """What the service needs from storage; another backend can implement the same."""
+
+    def put_field(self, record: FieldRecord) -> bool: ...
+    def get_field(self, field_id: str) -> FieldRecord | None: ...
+    def get_summary(self, field_id: str) -> FieldSummary | None: ...
+    def list_fields(self, limit: int, after: str | None) -> list[FieldSummary]: ...
+    def delete_field(self, field_id: str) -> bool: ...
+    def put_roadmap(self, record: RoadmapRecord) -> None: ...
+    def get_roadmap(self, key: str) -> RoadmapRecord | None: ...
+    def list_roadmaps(self, field_id: str) -> list[RoadmapRecord]: ...
+    def ping(self) -> None: ...
+    def close(self) -> None: ...
+
+
+def _pack(arrays: dict[str, np.ndarray]) -> bytes:
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **arrays)
+    return buffer.getvalue()
+
+
+def _unpack(blob: bytes) -> dict[str, np.ndarray]:
+    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
+        return {name: data[name] for name in data.files}
+
+
+SCHEMA = """
+CREATE TABLE IF NOT EXISTS fields (
+    id TEXT PRIMARY KEY,
+    name TEXT,
+    created REAL NOT NULL,
+    meta TEXT NOT NULL,
+    grids BLOB NOT NULL
+);
+CREATE INDEX IF NOT EXISTS fields_by_created ON fields (created, id);
+CREATE TABLE IF NOT EXISTS roadmaps (
+    key TEXT PRIMARY KEY,
+    field_id TEXT NOT NULL REFERENCES fields (id) ON DELETE CASCADE,
+    params TEXT NOT NULL,
+    created REAL NOT NULL,
+    vertex_count INTEGER NOT NULL,
+    edge_count INTEGER NOT NULL,
+    build_seconds REAL NOT NULL,
+    arrays BLOB NOT NULL
+);
+CREATE INDEX IF NOT EXISTS roadmaps_by_field ON roadmaps (field_id);
+"""
+
+
+class SqliteStore:
+    """:class:`FieldStore` on a SQLite file ``crowdpath.sqlite3`` in ``data_dir``."""
+
+    def __init__(self, data_dir: Path) -> None:
+        data_dir = Path(data_dir)
+        data_dir.mkdir(parents=True, exist_ok=True)
+        self.path = data_dir / "crowdpath.sqlite3"
+        self._lock = threading.Lock()
+        self._db = sqlite3.connect(self.path, check_same_thread=False, isolation_level=None,
+                                   timeout=30.0)
+        self._db.execute("PRAGMA journal_mode=WAL")
+        self._db.execute("PRAGMA synchronous=FULL")
+        self._db.execute("PRAGMA foreign_keys=ON")
+        self._db.executescript(SCHEMA)
+
+    def _write(self, statements: list[tuple[str, tuple]]) -> list[int]:
+        with self._lock:
+            self._db.execute("BEGIN IMMEDIATE")
+            try:
+                counts = [self._db.execute(sql, args).rowcount for sql, args in statements]
+                self._db.execute("COMMIT")
+            except BaseException:
+                self._db.execute("ROLLBACK")
+                raise
+            return counts
+
+    def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
+        with self._lock:
+            return self._db.execute(sql, args).fetchall()
+
+    def put_field(self, record: FieldRecord) -> bool:
+        """Store a field unless one with its id exists; True if it was new."""
+        meta = json.dumps({"bounds": list(record.bounds), "shape": list(record.shape),
+                           "obstacles": record.obstacles})
+        (count,) = self._write([(
+            "INSERT OR IGNORE INTO fields (id, name, created, meta, grids) VALUES (?, ?, ?, ?, ?)",
+            (record.id, record.name, record.created, meta, _pack(record.grids)))])
+        return count == 1
+
+    def get_field(self, field_id: str) -> FieldRecord | None:
+        rows = self._read("SELECT id, name, created, meta, grids FROM fields WHERE id = ?",
+                          (field_id,))
+        if not rows:
+            return None
+        ident, name, created, meta, blob = rows[0]
+        meta = json.loads(meta)
+        return FieldRecord(ident, name, created, tuple(meta["bounds"]), _unpack(blob),
+                           meta["obstacles"])
+
+    def get_summary(self, field_id: str) -> FieldSummary | None:
+        rows = self._read("SELECT id, name, created, meta FROM fields WHERE id = ?", (field_id,))
+        return self._summary(rows[0]) if rows else None
+
+    @staticmethod
+    def _summary(row: tuple) -> FieldSummary:
+        ident, name, created, meta = row
+        meta = json.loads(meta)
+        return FieldSummary(ident, name, created, tuple(meta["bounds"]), tuple(meta["shape"]),
+                            len(meta["obstacles"]))
+
+    def list_fields(self, limit: int, after: str | None) -> list[FieldSummary]:
+        """Fields in upload order, ``limit`` at most, after the field with id ``after``."""
+        if after is None:
+            rows = self._read("SELECT id, name, created, meta FROM fields "
+                              "ORDER BY created, id LIMIT ?", (limit,))
+        else:
+            rows = self._read(
+                "SELECT f.id, f.name, f.created, f.meta FROM fields f, fields a WHERE a.id = ? "
+                "AND (f.created > a.created OR (f.created = a.created AND f.id > a.id)) "
+                "ORDER BY f.created, f.id LIMIT ?", (after, limit))
+        return [self._summary(r) for r in rows]
+
+    def delete_field(self, field_id: str) -> bool:
+        (count,) = self._write([("DELETE FROM fields WHERE id = ?", (field_id,))])
+        return count == 1
+
+    def put_roadmap(self, record: RoadmapRecord) -> None:
+        assert record.vertices is not None and record.edges is not None
+        blob = _pack({"vertices": record.vertices, "edges": record.edges})
+        self._write([(
+            "INSERT OR REPLACE INTO roadmaps (key, field_id, params, created, vertex_count, "
+            "edge_count, build_seconds, arrays) SELECT ?, ?, ?, ?, ?, ?, ?, ? "
+            "WHERE EXISTS (SELECT 1 FROM fields WHERE id = ?)",
+            (record.key, record.field_id, json.dumps(record.params), record.created,
+             record.vertex_count, record.edge_count, record.build_seconds, blob,
+             record.field_id))])
+
+    def get_roadmap(self, key: str) -> RoadmapRecord | None:
+        rows = self._read("SELECT key, field_id, params, created, vertex_count, edge_count, "
+                          "build_seconds, arrays FROM roadmaps WHERE key = ?", (key,))
+        if not rows:
+            return None
+        k, field_id, params, created, nv, ne, seconds, blob = rows[0]
+        arrays = _unpack(blob)
+        return RoadmapRecord(k, field_id, json.loads(params), created, nv, ne, seconds,
+                             arrays["vertices"], arrays["edges"])
+
+    def list_roadmaps(self, field_id: str) -> list[RoadmapRecord]:
+        rows = self._read("SELECT key, field_id, params, created, vertex_count, edge_count, "
+                          "build_seconds FROM roadmaps WHERE field_id = ? ORDER BY created",
+                          (field_id,))
+        return [RoadmapRecord(k, f, json.loads(p), c, nv, ne, s) for k, f, p, c, nv, ne, s in rows]
+
+    def ping(self) -> None:
+        self._read("SELECT 1")
+
+    def close(self) -> None:
+        with self._lock:
+            self._db.close()
+
+
+def now() -> float:
+    return time.time()

@@ -15,7 +15,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from core.cache import ByteLRUCache
-from core.cost import CostModel, integrate_segments
+from core.cost import CostModel, SegmentCosts, integrate_segments
 from core.errors import NoPathError, PlanningError
 from core.field import CrowdField
 from core.refine import length_cost, refine_path, social_cost
@@ -235,7 +235,7 @@ class Planner:
             totals = tree.cost[other.vertices] + other.weights(objective, leaving=False)
         best = int(np.argmin(totals))
         best_cost = float(totals[best])
-        direct = self._direct_cost(rm, start, goal, model, objective)
+        direct = links.direct(objective)
         if direct is not None and direct <= best_cost:
             return np.vstack([start, goal])
         if not np.isfinite(best_cost):
@@ -249,15 +249,6 @@ class Planner:
         if tree.direction is TreeDirection.FROM_ROOT:
             chain = chain[::-1]
         return np.vstack([start, chain, goal])
-
-    def _direct_cost(self, rm: Roadmap, start: np.ndarray, goal: np.ndarray, model: CostModel,
-                     objective: Objective) -> float | None:
-        if not rm.free.segments_free(start[None], goal[None])[0]:
-            return None
-        if objective is Objective.NAIVE:
-            return float(np.hypot(*(goal - start)))
-        return float(integrate_segments(self.field, start[None], goal[None],
-                                        model).objective_forward[0])
 
     def matrix(
         self,
@@ -351,12 +342,26 @@ class _QueryLinks:
         self.planner, self.params, self.model = planner, params, model
         self.start_point, self.goal_point = start, goal
         self._made: dict[str, PointLink] = {}
+        self._direct: SegmentCosts | None | bool = False  # False: not looked at yet
 
     def start(self) -> PointLink:
         return self._get("start", self.start_point)
 
     def goal(self) -> PointLink:
         return self._get("goal", self.goal_point)
+
+    def direct(self, objective: Objective) -> float | None:
+        """Cost of the straight segment start -> goal, or None if it is blocked."""
+        if self._direct is False:
+            rm = self.planner.roadmap(self.params)
+            a, b = self.start_point[None], self.goal_point[None]
+            self._direct = (integrate_segments(self.planner.field, a, b, self.model)
+                            if rm.free.segments_free(a, b)[0] else None)
+        if self._direct is None:
+            return None
+        costs = self._direct
+        return float(costs.length[0] if objective is Objective.NAIVE
+                     else costs.objective_forward[0])
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
         if name not in self._made:

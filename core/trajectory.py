@@ -11,7 +11,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.cost import CostModel, default_step, invasiveness_rate, optimal_speed
+from core.cost import CostModel, default_step, optimal_speed
 from core.field import CrowdField
 
 
@@ -64,19 +64,23 @@ def evaluate_path(
     segment = np.repeat(np.arange(len(a)), nodes)
     first = np.cumsum(nodes) - nodes
     fraction = (np.arange(int(nodes.sum())) - first[segment]) / pieces[segment]
-    points = a[segment] + fraction[:, None] * delta[segment]
-    s = (np.concatenate([[0.0], np.cumsum(length)[:-1]]))[segment] + fraction * length[segment]
-    sample = field.sample(points)
-    speed = optimal_speed(sample.density, np.sum(sample.velocity**2, axis=1) + sample.variance,
-                          model)
-    heading = (delta / length[:, None])[segment]
-    rate = invasiveness_rate(sample.density, sample.velocity, sample.variance,
-                             heading * speed[:, None])
+    x = a[segment, 0] + fraction * delta[segment, 0]
+    y = a[segment, 1] + fraction * delta[segment, 1]
+    s = np.concatenate([[0.0], np.cumsum(length)[:-1]])[segment] + fraction * length[segment]
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    rho, mu_x, mu_y, s2 = field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy)
+    speed = optimal_speed(rho, mu_x * mu_x + mu_y * mu_y + s2, model)
+    # I = rho (||mu - v u||^2 + s2) with the robot at the optimal speed along the segment.
+    rel_x = mu_x - speed * (delta[:, 0] / length)[segment]
+    rel_y = mu_y - speed * (delta[:, 1] / length)[segment]
+    rate = rho * (rel_x * rel_x + rel_y * rel_y + s2)
+    pace = 1.0 / speed
     ds = np.diff(s)
-    t = np.concatenate([[0.0], np.cumsum(ds * 0.5 * (1.0 / speed[:-1] + 1.0 / speed[1:]))])
+    t = np.concatenate([[0.0], np.cumsum(ds * 0.5 * (pace[:-1] + pace[1:]))])
     dt = np.diff(t)
     cumulative = np.concatenate([[0.0], np.cumsum(dt * 0.5 * (rate[:-1] + rate[1:]))])
-    profile = Profile(s, t, points[:, 0], points[:, 1], speed, rate, cumulative)
+    profile = Profile(s, t, x, y, speed, rate, cumulative)
     duration = float(t[-1])
     invasiveness = float(cumulative[-1])
     totals = Totals(invasiveness, invasiveness + model.time_weight * duration, float(s[-1]),

@@ -117,3 +117,15 @@ def test_clearance_keeps_edges_away_from_walls(field):
                                           rm.vertices[rm.edges[:, 1]]], axis=1))
     walls = shapely.union_all(list(field.obstacles))
     assert np.all(shapely.distance(walls, lines) >= 0.3 - 1e-9)
+
+
+def test_restored_roadmap_equals_the_built_one(field):
+    from core import restore_roadmap, roadmap_key
+    params = RoadmapParams(samples=700, seed=4, clearance=0.1)
+    built = build_roadmap(field, params)
+    again = restore_roadmap(field, params, built.vertices.copy(), built.edges.copy())
+    assert again.key == built.key == roadmap_key(field.digest, params)
+    for name in ("vertices", "edges", "indptr", "arc_key", "arc_target", "arc_reverse",
+                 "arc_length", "vertex_clearance"):
+        assert np.array_equal(getattr(again, name), getattr(built, name)), name
+    assert again.radius == built.radius

@@ -28,15 +28,18 @@ class Strict(BaseModel):
 class PolygonGeometry(Strict):
     """GeoJSON Polygon: an exterior ring then holes, each closed, coordinates in metres."""
 
-    type: Literal["Polygon"]
-    coordinates: Annotated[list[Ring], Field(min_length=1)]
+    type: Literal["Polygon"] = Field(description="Polygon")
+    coordinates: Annotated[list[Ring], Field(min_length=1)] = Field(
+        description="Rings of [x, y] positions in metres, first = last",
+        examples=[[[[4, 8], [6, 8], [6, 9], [4, 9], [4, 8]]]])
 
 
 class MultiPolygonGeometry(Strict):
     """GeoJSON MultiPolygon, coordinates in metres."""
 
-    type: Literal["MultiPolygon"]
-    coordinates: Annotated[list[Annotated[list[Ring], Field(min_length=1)]], Field(min_length=1)]
+    type: Literal["MultiPolygon"] = Field(description="MultiPolygon")
+    coordinates: Annotated[list[Annotated[list[Ring], Field(min_length=1)]], Field(
+        min_length=1)] = Field(description="Polygons, each a list of rings in metres")
 
 
 Geometry = Annotated[Union[PolygonGeometry, MultiPolygonGeometry], Field(discriminator="type")]
@@ -149,10 +152,10 @@ class PlanOptions(Strict):
 
     planner: PlannerName = Field(PlannerName.social, description="social (minimally invasive) "
                                  "or naive (shortest length)")
-    robot: RobotSpec = Field(default_factory=RobotSpec)
+    robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits")
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda: objective adds "
                                "lambda per second of travel (needs robot.max_speed if > 0)")
-    roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec)
+    roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec, description="PRM* parameters")
     refine: bool = Field(False, description="Refine the roadmap path locally under the exact "
                          "cost (slower, lower cost)")
 
@@ -160,8 +163,14 @@ class PlanOptions(Strict):
 class PlanRequest(PlanOptions):
     """Plan from start to goal."""
 
-    start: Point
-    goal: Point
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"start": [1, 5], "goal": [9, 5]},
+        {"start": [1, 5], "goal": [9, 5], "planner": "social", "refine": True,
+         "robot": {"min_speed": 0.1, "max_speed": 1.5}, "time_weight": 0.2,
+         "roadmap": {"samples": 20000, "seed": 1}}]})
+
+    start: Point = Field(description="Start [x, y] in metres")
+    goal: Point = Field(description="Goal [x, y] in metres")
 
 
 class ProfileOut(BaseModel):
@@ -218,14 +227,19 @@ class PlanOut(BaseModel):
 
 
 class PairIn(Strict):
-    start: Point
-    goal: Point
+    """One start/goal pair of a batch."""
+
+    start: Point = Field(description="Start [x, y] in metres")
+    goal: Point = Field(description="Goal [x, y] in metres")
 
 
 class BatchRequest(PlanOptions):
     """Several start/goal pairs on one roadmap."""
 
-    pairs: list[PairIn] = Field(min_length=1)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"pairs": [{"start": [1, 5], "goal": [9, 5]}, {"start": [1, 1], "goal": [9, 5]}]}]})
+
+    pairs: list[PairIn] = Field(min_length=1, description="Start/goal pairs")
     include_profile: bool = Field(False, description="Include each plan's profile")
 
 
@@ -256,8 +270,11 @@ class BatchOut(BaseModel):
 class MatrixRequest(PlanOptions):
     """Starts x goals."""
 
-    starts: list[Point] = Field(min_length=1)
-    goals: list[Point] = Field(min_length=1)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"starts": [[1, 5], [1, 1]], "goals": [[9, 5], [9, 9]]}]})
+
+    starts: list[Point] = Field(min_length=1, description="Start points [x, y] in metres")
+    goals: list[Point] = Field(min_length=1, description="Goal points [x, y] in metres")
 
 
 class MatrixOut(BaseModel):
@@ -279,8 +296,12 @@ class TreeDirectionName(str, Enum):
 class TreeRequest(PlanOptions):
     """The shortest-path tree from a root (cost-to-come) or to it (cost-to-go)."""
 
-    root: Point
-    direction: TreeDirectionName = Field(TreeDirectionName.from_root)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"root": [1, 5], "direction": "from_root"}]})
+
+    root: Point = Field(description="Root [x, y] in metres")
+    direction: TreeDirectionName = Field(TreeDirectionName.from_root, description="from_root: "
+                                         "cost-to-come from the root; to_root: cost-to-go")
 
 
 class TreeOut(BaseModel):
@@ -300,11 +321,15 @@ class TreeOut(BaseModel):
 class PointQuery(Strict):
     """Field values and invasiveness at points."""
 
-    points: list[Point] = Field(min_length=1)
-    velocities: list[Point] | None = Field(None, description="Robot velocity (m/s) at each "
-                                           "point; standing still if omitted")
-    robot: RobotSpec = Field(default_factory=RobotSpec)
-    time_weight: float = Field(0.0, ge=0.0, le=1e6)
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"points": [[5, 5], [1, 1]], "velocities": [[0.5, 0], [0, 0]]}]})
+
+    points: list[Point] = Field(min_length=1, description="Points [x, y] in metres")
+    velocities: list[Point] | None = Field(None, description="Robot velocity [vx, vy] (m/s) "
+                                           "at each point; standing still if omitted")
+    robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits for the "
+                             "optimal speed")
+    time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda for the optimal speed")
 
 
 class PointQueryOut(BaseModel):

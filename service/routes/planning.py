@@ -45,10 +45,8 @@ PROBLEMS = {
 }
 
 
-@router.post("/plan", response_model=PlanOut, responses={
-    200: {"content": {"application/geo+json": {}},
-          "description": "The plan (a GeoJSON Feature with format=geojson)"}, **PROBLEMS},
-    summary="Plan a minimally invasive path")
+@router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
+             summary="Plan a minimally invasive path")
 def plan(
     field_id: str,
     request: PlanRequest,
@@ -57,7 +55,9 @@ def plan(
         description="geojson: a Feature with the path as a LineString")] = "json",
 ) -> Response:
     """Plan from start to goal: waypoints, speed profile, totals, and the naive plan's totals
-    on the same roadmap. Builds the roadmap on first use (then cached and persisted)."""
+    on the same roadmap. Builds the roadmap on first use (then cached and persisted). With
+    ``format=geojson`` the answer is an ``application/geo+json`` Feature whose geometry is
+    the path (LineString) and whose properties are the rest of the plan."""
     planner = rt.planner(field_id)
     result = planner.plan(request.start, request.goal, **plan_arguments(request, rt.settings))
     if format == "geojson":

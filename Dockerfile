@@ -7,8 +7,9 @@
 # works (.ci/image-check builds on a debootstrap minbase image, since image
 # registries are not reachable there).
 # Runtime settings (environment): CROWDPATH_DATA_DIR (default /data, a volume),
-# CROWDPATH_WORKERS (default 1), CROWDPATH_LOG_LEVEL (default info),
-# CROWDPATH_HOST / CROWDPATH_PORT (default 0.0.0.0 / 8000; read by CMD and HEALTHCHECK).
+# CROWDPATH_WORKERS (uvicorn worker processes, default 1), CROWDPATH_LOG_LEVEL
+# (default info), CROWDPATH_HOST / CROWDPATH_PORT (default 0.0.0.0 / 8000; read only
+# by CMD and HEALTHCHECK).
 ARG BASE=debian:bookworm-slim
 
 # ---------------------------------------------------------------------------
@@ -18,7 +19,6 @@ FROM ${BASE} AS builder
 
 ARG DEBIAN_FRONTEND=noninteractive
 ENV LANG=C.UTF-8 \
-    PYTHONDONTWRITEBYTECODE=1 \
     PIP_NO_CACHE_DIR=1 \
     PIP_DISABLE_PIP_VERSION_CHECK=1 \
     PIP_DEFAULT_TIMEOUT=120
@@ -39,9 +39,11 @@ COPY service ./service
 # pass a path and bind-mount the bundle there). Declared here so that it exists only
 # for this step and never ends up in the runtime image.
 ARG PIP_CERT=
+# pip byte-compiles what it installs; the .pyc files are kept (the runtime venv is
+# read-only to the service user, so without them every start recompiles).
+# `python -I` so that the import check sees the venv, not /src.
 RUN /opt/crowdpath/bin/pip install --no-cache-dir . \
-    && /opt/crowdpath/bin/python -I -c "import core, service" \
-    && find /opt/crowdpath -name '__pycache__' -type d -prune -exec rm -rf {} +
+    && /opt/crowdpath/bin/python -I -c "import core, service"
 
 # ---------------------------------------------------------------------------
 # runtime: python3 plus the venv, run as an unprivileged user.
@@ -67,7 +69,6 @@ ENV PATH=/opt/crowdpath/bin:$PATH \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
     CROWDPATH_DATA_DIR=/data \
-    CROWDPATH_WORKERS=1 \
     CROWDPATH_LOG_LEVEL=info \
     CROWDPATH_HOST=0.0.0.0 \
     CROWDPATH_PORT=8000

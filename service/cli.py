@@ -55,7 +55,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
     from service.settings import Settings
 
     settings = Settings()
-    workers = args.workers or 1
+    workers = args.workers or settings.workers
     print(f"crowdpath: serving on http://{args.host}:{args.port} (store {settings.data_dir}, "
           f"{workers} worker(s)); docs at /docs", file=sys.stderr)
     uvicorn.run("service.main:app", host=args.host, port=args.port, workers=workers,
@@ -121,7 +121,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve = sub.add_parser("serve", help="run the HTTP API (uvicorn)")
     serve.add_argument("--host", default="127.0.0.1")
     serve.add_argument("--port", type=int, default=8000)
-    serve.add_argument("--workers", type=int, default=None, help="uvicorn worker processes")
+    serve.add_argument("--workers", type=int, default=None,
+                       help="uvicorn worker processes (default CROWDPATH_WORKERS or 1)")
     serve.add_argument("--data-dir", type=Path, default=None, help="store directory")
     serve.add_argument("--log-level", default=None)
     serve.set_defaults(run=cmd_serve)

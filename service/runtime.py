@@ -68,7 +68,7 @@ class Runtime:
         self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
                                 "arcs": self.cache.arcs, "trees": self.cache.trees})
-        self.builder = ThreadPoolExecutor(settings.workers, thread_name_prefix="roadmap")
+        self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
         self._jobs: dict[str, BuildJob] = {}
         self._lock = threading.Lock()
 

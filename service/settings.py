@@ -16,7 +16,10 @@ class Settings(BaseSettings):
     data_dir: Path = Field(Path("data"), description="Directory of the SQLite store.")
     cache_bytes: int = Field(1 << 30, ge=0, description="Memory for roadmaps, arc costs, trees.")
     field_cache_bytes: int = Field(256 << 20, ge=0, description="Memory for decoded fields.")
-    workers: int = Field(2, ge=1, le=64, description="Threads building roadmaps explicitly.")
+    workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes (each has "
+                         "its own caches).")
+    build_threads: int = Field(2, ge=1, le=64, description="Threads for background roadmap "
+                               "builds.")
     integration_threads: int = Field(2, ge=1, le=64, description="Threads per cost integration.")
     log_level: str = Field("info", description="uvicorn log level.")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="Largest request body.")

@@ -8,6 +8,8 @@ prepared geometry only for the few segments near an obstacle.
 
 from __future__ import annotations
 
+import threading
+
 import numpy as np
 import shapely
 
@@ -31,11 +33,27 @@ class FreeSpace:
             blocked = shapely.union_all(grown).intersection(box)
         else:
             blocked = shapely.Polygon()
-        self.blocked = blocked
+        self._shape = blocked
+        self._wkb = shapely.to_wkb(blocked)
+        self._local = threading.local()
         self.has_obstacles = not blocked.is_empty
-        if self.has_obstacles:
-            shapely.prepare(self.blocked)
         self.area = float(box.area - blocked.area)
+
+    @property
+    def blocked(self) -> shapely.Geometry:
+        """The inflated obstacles (clipped to the bounds) as a prepared geometry.
+
+        GEOS prepared geometries are not thread-safe and shapely releases the GIL in its
+        predicates, so each thread gets its own exact copy: a roadmap shared by concurrent
+        requests must never have two threads inside one prepared geometry.
+        """
+        geometry = getattr(self._local, "geometry", None)
+        if geometry is None:
+            geometry = shapely.from_wkb(self._wkb)
+            if not geometry.is_empty:
+                shapely.prepare(geometry)
+            self._local.geometry = geometry
+        return geometry
 
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each point (N, 2) in metres is free (bounds inclusive)."""

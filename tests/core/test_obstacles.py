@@ -67,3 +67,18 @@ def test_check_point_errors_name_the_parameter():
         free.check_point([np.nan, 1], "goal")
     with pytest.raises(InvalidParameterError):
         FreeSpace(uniform_field((0, 0, 1, 1), 1.0), clearance=-1)
+
+
+def test_concurrent_segment_checks_from_many_threads_agree():
+    """One FreeSpace shared by threads (as a cached roadmap is): no crash, same answers."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    free = make_free(0.1)
+    rng = np.random.default_rng(9)
+    a = rng.uniform(0, 10, size=(20000, 2))
+    b = np.clip(a + rng.normal(scale=1.0, size=a.shape), 0, 10)
+    expected = free.segments_free(a, b)
+    with ThreadPoolExecutor(max_workers=8) as pool:
+        results = list(pool.map(lambda _: free.segments_free(a, b), range(32)))
+    assert all(np.array_equal(r, expected) for r in results)
+    assert free.blocked is free.blocked  # per thread, one copy reused

@@ -1,8 +1,11 @@
 """A path's dense profile (where the robot is, how fast, how invasive) and its totals.
 
 The robot follows a polyline at the optimal speed of the cost model at every point. Each
-segment is sampled at both ends and at least every half grid cell; integrals are trapezoid
-sums over these samples, so the totals are exactly the integrals of the reported profile.
+segment is cut into pieces of at most half a grid cell, exactly as roadmap arcs are, and the
+profile is reported at the piece ends. Time and cumulative invasiveness at each sample are
+the integrals up to it by the same midpoint rule that costs arcs, so a plan's totals agree
+with the matrix and tree figures of the same path, and the totals are the profile's last
+cumulative values.
 """
 
 from __future__ import annotations
@@ -32,7 +35,8 @@ class Profile:
     (m), speed (m/s), invasiveness rate I (per s) and cumulative invasiveness.
 
     At a waypoint the heading changes, so it is sampled twice (same s and t): once at the end
-    of the segment before it, once at the start of the next; ``s`` is non-decreasing.
+    of the segment before it, once at the start of the next; ``s`` is non-decreasing. ``t``
+    and ``invasiveness`` are the integrals of pace and of I dt up to each sample.
     """
 
     s: np.ndarray
@@ -64,25 +68,42 @@ def evaluate_path(
     segment = np.repeat(np.arange(len(a)), nodes)
     first = np.cumsum(nodes) - nodes
     fraction = (np.arange(int(nodes.sum())) - first[segment]) / pieces[segment]
-    x = a[segment, 0] + fraction * delta[segment, 0]
-    y = a[segment, 1] + fraction * delta[segment, 1]
+    # Piece midpoints: half a piece after every node except each segment's last one.
+    inner = np.ones(len(segment), dtype=bool)
+    inner[first + pieces] = False
+    midpoint = fraction[inner] + 0.5 / pieces[segment[inner]]
+    heading = delta / length[:, None]
+    x, y, speed, rate = _rates(field, model, a, delta, heading, segment, fraction)
+    _, _, mid_speed, mid_rate = _rates(field, model, a, delta, heading, segment[inner],
+                                       midpoint)
     s = np.concatenate([[0.0], np.cumsum(length)[:-1]])[segment] + fraction * length[segment]
-    xmin, ymin, _, _ = field.bounds
-    dx, dy = field.spacing
-    rho, mu_x, mu_y, s2 = field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy)
-    speed = optimal_speed(rho, mu_x * mu_x + mu_y * mu_y + s2, model)
-    # I = rho (||mu - v u||^2 + s2) with the robot at the optimal speed along the segment.
-    rel_x = mu_x - speed * (delta[:, 0] / length)[segment]
-    rel_y = mu_y - speed * (delta[:, 1] / length)[segment]
-    rate = rho * (rel_x * rel_x + rel_y * rel_y + s2)
-    pace = 1.0 / speed
-    ds = np.diff(s)
-    t = np.concatenate([[0.0], np.cumsum(ds * 0.5 * (pace[:-1] + pace[1:]))])
-    dt = np.diff(t)
-    cumulative = np.concatenate([[0.0], np.cumsum(dt * 0.5 * (rate[:-1] + rate[1:]))])
+    ds = (length / pieces)[segment[inner]]
+    # Per piece (midpoint rule), then laid on the samples: nothing accrues at a waypoint.
+    step_time = np.zeros(len(segment))
+    step_inv = np.zeros(len(segment))
+    after = np.flatnonzero(inner) + 1
+    step_time[after] = ds / mid_speed
+    step_inv[after] = ds / mid_speed * mid_rate
+    t = np.cumsum(step_time)
+    cumulative = np.cumsum(step_inv)
     profile = Profile(s, t, x, y, speed, rate, cumulative)
     duration = float(t[-1])
     invasiveness = float(cumulative[-1])
     totals = Totals(invasiveness, invasiveness + model.time_weight * duration, float(s[-1]),
                     duration)
     return profile, totals
+
+
+def _rates(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray,
+           heading: np.ndarray, segment: np.ndarray, fraction: np.ndarray):
+    """Position, optimal speed and invasiveness rate at fractions along segments."""
+    x = a[segment, 0] + fraction * delta[segment, 0]
+    y = a[segment, 1] + fraction * delta[segment, 1]
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    rho, mu_x, mu_y, s2 = field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy)
+    speed = optimal_speed(rho, mu_x * mu_x + mu_y * mu_y + s2, model)
+    # I = rho (||mu - v u||^2 + s2) with the robot at the optimal speed along the segment.
+    rel_x = mu_x - speed * heading[segment, 0]
+    rel_y = mu_y - speed * heading[segment, 1]
+    return x, y, speed, rho * (rel_x * rel_x + rel_y * rel_y + s2)

@@ -66,6 +66,33 @@ class BodyLimit:
         await problem_response(413, body)(scope, receive, send)
 
 
+class RequestTimer:
+    """Observe each request's latency by method, route template and status (pure ASGI: the
+    decorator-style middleware cost more than a warm plan's own work)."""
+
+    def __init__(self, app: ASGIApp, histogram) -> None:
+        self.app, self.histogram = app, histogram
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        if scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        began = time.perf_counter()
+        status = 500
+
+        async def recording_send(message: Message) -> None:
+            nonlocal status
+            if message["type"] == "http.response.start":
+                status = message["status"]
+            await send(message)
+
+        try:
+            await self.app(scope, receive, recording_send)
+        finally:
+            route = scope.get("route")
+            self.histogram.labels(scope["method"], getattr(route, "path", "unmatched"),
+                                  str(status)).observe(time.perf_counter() - began)
+
+
 class _TooLarge(Exception):
     def __init__(self, size: int) -> None:
         self.size = size
@@ -90,17 +117,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(planning.router)
     app.include_router(ops.router)
 
-    @app.middleware("http")
-    async def measure(request, call_next):
-        began = time.perf_counter()
-        response = await call_next(request)
-        route = request.scope.get("route")
-        template = getattr(route, "path", "unmatched")
-        runtime.metrics.requests.labels(request.method, template,
-                                        str(response.status_code)).observe(
-            time.perf_counter() - began)
-        return response
-
+    app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     _document_upload_schema(app)
     return app

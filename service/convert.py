@@ -5,19 +5,20 @@ from __future__ import annotations
 import io
 import json
 import zipfile
-from typing import Any
+from typing import Any, Optional, Union
 
 import numpy as np
 import orjson
 import shapely
 import shapely.geometry
-from pydantic import ValidationError
+from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from core import (
     CostModel,
     CrowdField,
     FlowComponent,
     InvalidFieldError,
+    InvalidObstacleError,
     Objective,
     PlanResult,
     Roadmap,
@@ -25,32 +26,62 @@ from core import (
 )
 from core.field import GRID_NAMES
 from service.problems import ServiceError, limit_exceeded, validation_problem
-from service.schemas import FieldUpload, PlanOptions, RoadmapSpec, RobotSpec
+from service.schemas import FieldUpload, Geometry, PlanOptions, RoadmapSpec, RobotSpec
 from service.settings import Settings
 from service.store import FieldRecord, now
 
 
+OBSTACLES = TypeAdapter(Optional[Union[Geometry, list[Geometry]]])
+
+
 def geometries_to_polygons(obstacles: Any) -> list:
-    """GeoJSON geometry, list of them, or None -> shapely geometries (validated by core)."""
+    """GeoJSON geometry, list of them, or None -> shapely geometries (validated by core).
+
+    Raw JSON (from a .npz or the store) is validated against the GeoJSON models first.
+    """
     if obstacles is None:
         return []
-    items = obstacles if isinstance(obstacles, list) else [obstacles]
-    out = []
-    for index, item in enumerate(items):
-        data = item if isinstance(item, dict) else item.model_dump()
+    if not isinstance(obstacles, BaseModel) and not (
+            isinstance(obstacles, list) and all(isinstance(o, BaseModel) for o in obstacles)):
         try:
-            out.append(shapely.geometry.shape(data))
+            obstacles = OBSTACLES.validate_python(obstacles)
+        except ValidationError as exc:
+            problem = validation_problem(
+                [{**e, "loc": ("obstacles", *e["loc"])} for e in exc.errors()])
+            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle", problem["detail"],
+                               problem["pointer"], errors=problem["errors"]) from None
+        if obstacles is None:
+            return []
+    single = not isinstance(obstacles, list)
+    out = []
+    for index, item in enumerate([obstacles] if single else obstacles):
+        pointer = "/obstacles" if single else f"/obstacles/{index}"
+        for r, ring in enumerate(_rings(item)):
+            if list(ring[0]) != list(ring[-1]):
+                raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                                   f"{pointer}: ring {r} is not closed (GeoJSON rings end at "
+                                   "their first position); repeat the first position last",
+                                   pointer)
+        try:
+            out.append(shapely.geometry.shape(item.model_dump()))
         except (ValueError, TypeError, AttributeError, shapely.errors.GEOSException) as exc:
-            pointer = f"/obstacles/{index}" if isinstance(obstacles, list) else "/obstacles"
             raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
                                f"{pointer} is not a usable polygon: {exc}", pointer) from None
     return out
 
 
-def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list) -> None:
+def _rings(geometry: Any) -> list:
+    if geometry.type == "Polygon":
+        return list(geometry.coordinates)
+    return [ring for polygon in geometry.coordinates for ring in polygon]
+
+
+def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list,
+               grid_pointer: str = "/density") -> None:
     cells = int(np.prod(shape)) if shape else 0
     if cells > settings.max_grid_cells:
-        raise limit_exceeded("grid cells (nx * ny)", settings.max_grid_cells, cells, "/density")
+        raise limit_exceeded("grid cells (nx * ny)", settings.max_grid_cells, cells,
+                             grid_pointer)
     vertices = sum(int(shapely.get_num_coordinates(g)) for g in obstacles)
     if vertices > settings.max_obstacle_vertices:
         raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, vertices,
@@ -59,6 +90,15 @@ def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list) -> N
 
 def field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
     """Build (and so validate) the core field of a JSON upload."""
+    try:
+        return _field_from_upload(upload, settings)
+    except InvalidObstacleError as exc:
+        if upload.obstacles is not None and not isinstance(upload.obstacles, list):
+            exc.parameter = "obstacles"  # one geometry, not a list: no index in the pointer
+        raise
+
+
+def _field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
     obstacles = geometries_to_polygons(upload.obstacles)
     grids = [getattr(upload, name) for name in GRID_NAMES]
     if upload.components is not None:
@@ -67,7 +107,8 @@ def field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
                                "give either the four grids or components, not both",
                                "/components")
         first = upload.components[0].density
-        check_size(settings, (len(first), max(len(r) for r in first)), obstacles)
+        check_size(settings, (len(first), max(len(r) for r in first)), obstacles,
+                   "/components/0/density")
         components = [FlowComponent(c.density, c.velocity_x, c.velocity_y, c.variance)
                       for c in upload.components]
         return CrowdField.superpose(upload.bounds, components, obstacles)
@@ -85,8 +126,13 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
     try:
         data = orjson.loads(body)
     except orjson.JSONDecodeError as exc:
-        raise ServiceError(400, "malformed_json", "Malformed JSON",
-                           f"the body is not valid JSON: {exc}", "/") from None
+        # orjson refuses NaN, Infinity and numbers beyond float range; the standard parser
+        # reads them (as nan or inf) so that validation can point at the offending value.
+        try:
+            data = json.loads(body)
+        except (ValueError, RecursionError):
+            raise ServiceError(400, "malformed_json", "Malformed JSON",
+                               f"the body is not valid JSON: {exc}", "/") from None
     try:
         upload = FieldUpload.model_validate(data)
     except ValidationError as exc:
@@ -155,11 +201,14 @@ def field_from_record(record: FieldRecord) -> CrowdField:
     return field
 
 
-def roadmap_params(spec: RoadmapSpec, settings: Settings) -> RoadmapParams:
+def roadmap_params(spec: RoadmapSpec, settings: Settings,
+                   pointer_prefix: str = "/roadmap") -> RoadmapParams:
+    """Core roadmap parameters from a request's spec (``pointer_prefix``: where the spec
+    sits in the body)."""
     samples = settings.default_samples if spec.samples is None else spec.samples
     if samples > settings.max_samples:
         raise limit_exceeded("roadmap samples", settings.max_samples, samples,
-                             "/roadmap/samples")
+                             f"{pointer_prefix}/samples")
     return RoadmapParams(samples=samples, seed=spec.seed, sampler=spec.sampler.value,
                          connection=spec.connection.value, radius_factor=spec.radius_factor,
                          clearance=spec.clearance)

@@ -57,6 +57,14 @@ class ServiceError(Exception):
         self.pointer, self.headers, self.extra = pointer, headers or {}, extra
 
 
+def problem_responses(**described: str) -> dict[int | str, dict[str, Any]]:
+    """OpenAPI entries for error answers, e.g. problem_responses(404="Unknown field")."""
+    return {int(code.lstrip("_")): {
+        "description": text,
+        "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/ProblemOut"}}}}
+        for code, text in described.items()}
+
+
 def not_found(kind: str, ident: str) -> ServiceError:
     return ServiceError(404, "not_found", f"{kind.capitalize()} not found",
                         f"there is no {kind} with id {ident!r}", id=ident)
@@ -109,13 +117,47 @@ def _jsonable(value: Any) -> bool:
     return isinstance(value, (str, int, float, bool, list, tuple, type(None)))
 
 
+#: Location parts pydantic adds for union members and discriminator tags (not in the body).
+UNION_TAGS = {"Polygon", "MultiPolygon"}
+
+
 def validation_pointer(loc: tuple[Any, ...]) -> str:
-    parts = [str(p) for p in loc if p not in ("body", "query", "path")]
-    # pydantic adds the union member's tag (e.g. "Polygon") to locations: keep it readable.
+    """A pydantic error location as a JSON pointer into the request body."""
+    parts = [str(p) for p in loc if p not in ("body", "query", "path")
+             and not (isinstance(p, str) and ("[" in p or p in UNION_TAGS))]
     return "/" + "/".join(parts)
 
 
+#: pydantic error types that only say "this member does not take this kind of input".
+TYPE_MISMATCH = {"list_type", "model_type", "dict_type", "model_attributes_type",
+                 "is_instance_of"}
+
+
+def _branch(loc: tuple[Any, ...]) -> str | None:
+    return next((p for p in loc if isinstance(p, str) and "[" in p), None)
+
+
+def _matching_branch(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """For a union (e.g. one geometry or a list), keep the errors of the member that got
+    furthest into the input: the one the client meant."""
+    branches = {_branch(tuple(e.get("loc", ()))) for e in errors}
+    if len(branches) <= 1 or None in branches:
+        return errors
+    def score(branch: str) -> tuple[int, int]:
+        mine = [e for e in errors if _branch(tuple(e.get("loc", ()))) == branch]
+        # Deeper errors, and errors about content rather than the input's type, mean the
+        # client's input took this member.
+        depth = max(len(e.get("loc", ())) for e in mine)
+        content = sum(e.get("type") not in TYPE_MISMATCH for e in mine)
+        return depth, content
+
+    best = max(sorted(branches), key=score)
+    return [e for e in errors if _branch(tuple(e.get("loc", ()))) == best]
+
+
 def validation_problem(errors: list[dict[str, Any]], instance: str | None = None) -> dict:
+    """One 422 problem listing every validation error with its pointer."""
+    errors = _matching_branch(errors)
     items = [{"pointer": validation_pointer(tuple(e.get("loc", ()))), "detail": e.get("msg", "")}
              for e in errors[:50]]
     first = items[0] if items else {"pointer": "/", "detail": "invalid request"}
@@ -145,8 +187,13 @@ def install_handlers(app: FastAPI) -> None:
     async def _validation(request: Request, exc: RequestValidationError) -> Response:
         errors = list(exc.errors())
         if errors and errors[0].get("type") == "json_invalid":
+            error = errors[0]
+            reason = (error.get("ctx") or {}).get("error", error.get("msg"))
+            where = error.get("loc", ())
+            position = f" at position {where[-1]}" if where and isinstance(where[-1],
+                                                                            int) else ""
             body = problem_body(400, "malformed_json", "Malformed JSON",
-                                f"the body is not valid JSON: {errors[0].get('msg')}", "/",
+                                f"the body is not valid JSON{position}: {reason}", "/",
                                 request.url.path)
             return problem_response(400, body)
         return problem_response(422, validation_problem(errors, request.url.path))

@@ -121,7 +121,9 @@ class Runtime:
                 rm = build_roadmap(field_, params, report)
             except PlanningError as exc:
                 job.status = "failed"
-                job.error = core_problem(exc, "/roadmap")[1]
+                job.error = core_problem(exc)[1]  # pointers relative to the roadmap spec
+                if job.error.get("pointer", "").startswith("/roadmap/"):
+                    job.error["pointer"] = job.error["pointer"][len("/roadmap"):]
                 raise
             except BaseException:
                 job.status = "failed"

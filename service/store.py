@@ -71,7 +71,8 @@ class FieldStore(Protocol):
     def put_field(self, record: FieldRecord) -> bool: ...
     def get_field(self, field_id: str) -> FieldRecord | None: ...
     def get_summary(self, field_id: str) -> FieldSummary | None: ...
-    def list_fields(self, limit: int, after: str | None) -> list[FieldSummary]: ...
+    def list_fields(self, limit: int,
+                    after: tuple[float, str] | None) -> list[FieldSummary]: ...
     def delete_field(self, field_id: str) -> bool: ...
     def put_roadmap(self, record: RoadmapRecord) -> None: ...
     def get_roadmap(self, key: str) -> RoadmapRecord | None: ...
@@ -174,16 +175,17 @@ class SqliteStore:
         return FieldSummary(ident, name, created, tuple(meta["bounds"]), tuple(meta["shape"]),
                             len(meta["obstacles"]))
 
-    def list_fields(self, limit: int, after: str | None) -> list[FieldSummary]:
-        """Fields in upload order, ``limit`` at most, after the field with id ``after``."""
+    def list_fields(self, limit: int,
+                    after: tuple[float, str] | None) -> list[FieldSummary]:
+        """Fields in upload order, ``limit`` at most, after position (created, id)."""
         if after is None:
             rows = self._read("SELECT id, name, created, meta FROM fields "
                               "ORDER BY created, id LIMIT ?", (limit,))
         else:
             rows = self._read(
-                "SELECT f.id, f.name, f.created, f.meta FROM fields f, fields a WHERE a.id = ? "
-                "AND (f.created > a.created OR (f.created = a.created AND f.id > a.id)) "
-                "ORDER BY f.created, f.id LIMIT ?", (after, limit))
+                "SELECT id, name, created, meta FROM fields WHERE created > ? OR "
+                "(created = ? AND id > ?) ORDER BY created, id LIMIT ?",
+                (after[0], after[0], after[1], limit))
         return [self._summary(r) for r in rows]
 
     def delete_field(self, field_id: str) -> bool:

@@ -2,6 +2,10 @@
 
 from __future__ import annotations
 
+import base64
+import binascii
+import json
+
 from typing import Annotated, Any, Literal
 
 from fastapi import APIRouter, Depends, Header, Query, Request
@@ -9,21 +13,18 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.convert import field_record, parse_json_field, parse_npz_field
-from service.problems import ServiceError, not_found
+from service.problems import ServiceError, not_found, problem_responses
 from service.routes.common import JSONResponse, iso, job_json, runtime
 from service.runtime import Runtime
-from service.schemas import FieldOut, FieldPage, FieldSummaryOut, ProblemOut
+from service.schemas import FieldOut, FieldPage, FieldSummaryOut
 from service.store import FieldSummary
 
 router = APIRouter(prefix="/v1/fields", tags=["fields"])
 
-PROBLEMS = {
-    400: {"model": ProblemOut, "description": "Malformed body"},
-    404: {"model": ProblemOut, "description": "Unknown field"},
-    413: {"model": ProblemOut, "description": "Body or grid over a limit"},
-    415: {"model": ProblemOut, "description": "Unsupported content type"},
-    422: {"model": ProblemOut, "description": "Invalid field"},
-}
+UPLOAD_PROBLEMS = problem_responses(
+    _400="Malformed body", _413="Body or grid over a limit", _415="Unsupported content type",
+    _422="Invalid field")
+READ_PROBLEMS = problem_responses(_404="Unknown field", _422="Invalid parameters")
 NPZ_TYPES = ("application/octet-stream", "application/x-npz", "application/zip")
 
 
@@ -43,13 +44,17 @@ def etag(field_id: str) -> str:
 @router.post(
     "", status_code=201, response_model=FieldSummaryOut,
     responses={200: {"model": FieldSummaryOut, "description": "Already stored (same id)"},
-               **PROBLEMS},
-    openapi_extra={"requestBody": {"required": True, "content": {
-        "application/json": {"schema": {"$ref": "#/components/schemas/FieldUpload"}},
-        "application/octet-stream": {"schema": {"type": "string", "format": "binary"},
-                              "description": "np.savez_compressed archive with arrays bounds, "
-                              "density, velocity_x, velocity_y, variance and optional name, "
-                              "obstacles (GeoJSON text)"}}}},
+               **UPLOAD_PROBLEMS},
+    # Not marked required: openapi-python-client 0.29 generates an unimportable module for a
+    # required body with two media types (its issue 1451). The route requires one anyway.
+    openapi_extra={"requestBody": {
+        "description": "The field as JSON (FieldUpload), or as an np.savez_compressed archive "
+                       "(application/octet-stream) with arrays bounds, density, velocity_x, "
+                       "velocity_y, variance and optional 0-d string arrays name and obstacles "
+                       "(GeoJSON text)",
+        "content": {
+            "application/json": {"schema": {"$ref": "#/components/schemas/FieldUpload"}},
+            "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Upload a crowd flow field",
 )
 async def upload_field(request: Request, rt: Runtime = Depends(runtime)) -> Response:
@@ -76,24 +81,41 @@ async def upload_field(request: Request, rt: Runtime = Depends(runtime)) -> Resp
 
 
 @router.get("", response_model=FieldPage, summary="List fields",
-            responses={422: {"model": ProblemOut}})
+            responses=problem_responses(_422="Invalid page parameters"))
 def list_fields(
     rt: Runtime = Depends(runtime),
     limit: Annotated[int, Query(ge=1, le=1000, description="Page size")] = 50,
-    after: Annotated[str | None, Query(max_length=64, description="Id of the last field "
-                                       "of the previous page")] = None,
+    after: Annotated[str | None, Query(max_length=200, description="The `next` cursor of the "
+                                       "previous page")] = None,
 ) -> Response:
-    """Fields in upload order, a page at a time."""
+    """Fields in upload order, a page at a time; the cursor stays valid even if the field it
+    was taken from is deleted."""
     limit = min(limit, rt.settings.max_page)
-    items = rt.store.list_fields(limit + 1, after)
+    position = decode_cursor(after) if after is not None else None
+    items = rt.store.list_fields(limit + 1, position)
     more = len(items) > limit
     items = items[:limit]
     return JSONResponse({"items": [summary_json(s) for s in items],
-                         "next": items[-1].id if more else None})
+                         "next": encode_cursor(items[-1]) if more else None})
+
+
+def encode_cursor(summary: FieldSummary) -> str:
+    raw = json.dumps([summary.created, summary.id]).encode()
+    return base64.urlsafe_b64encode(raw).decode().rstrip("=")
+
+
+def decode_cursor(cursor: str) -> tuple[float, str]:
+    try:
+        created, ident = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+        return float(created), str(ident)
+    except (ValueError, TypeError, binascii.Error):
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "after must be the `next` value of a previous page", "/after",
+                           ) from None
 
 
 @router.get("/{field_id}", response_model=FieldOut, summary="Read a field",
-            responses={304: {"description": "Not modified"}, **PROBLEMS})
+            responses={304: {"description": "Not modified"}, **READ_PROBLEMS})
 def get_field(
     field_id: str,
     rt: Runtime = Depends(runtime),
@@ -105,8 +127,7 @@ def get_field(
     summary = rt.store.get_summary(field_id)
     if summary is None:
         raise not_found("field", field_id)
-    if if_none_match is not None and etag(field_id) in [t.strip() for t in
-                                                        if_none_match.split(",")]:
+    if if_none_match is not None and _matches(if_none_match, etag(field_id)):
         return Response(status_code=304, headers={"ETag": etag(field_id)})
     body = summary_json(summary)
     body["roadmaps"] = [job_json(j) for j in rt.statuses(field_id)]
@@ -119,7 +140,14 @@ def get_field(
     return JSONResponse(body, headers={"ETag": etag(field_id)})
 
 
-@router.delete("/{field_id}", status_code=204, responses=PROBLEMS, summary="Delete a field")
+def _matches(header: str, tag: str) -> bool:
+    """If-None-Match by weak comparison (RFC 9110 13.1.2): ``*``, ``"x"`` or ``W/"x"``."""
+    candidates = [t.strip() for t in header.split(",")]
+    return "*" in candidates or tag in [c[2:] if c.startswith("W/") else c for c in candidates]
+
+
+@router.delete("/{field_id}", status_code=204, responses=READ_PROBLEMS,
+               summary="Delete a field")
 def delete_field(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """Delete a field with its roadmaps."""
     if not rt.store.delete_field(field_id):

@@ -7,7 +7,9 @@ from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from service.problems import problem_body, problem_response
+from pydantic import BaseModel, Field
+
+from service.problems import problem_body, problem_response, problem_responses
 from service.routes.common import JSONResponse, runtime
 from service.runtime import Runtime
 
@@ -20,7 +22,12 @@ async def healthz() -> dict[str, str]:
     return {"status": "ok"}
 
 
-@router.get("/readyz", summary="Readiness", responses={503: {"description": "Store down"}})
+class ReadyOut(BaseModel):
+    status: str = Field(description="ready")
+
+
+@router.get("/readyz", summary="Readiness", response_model=ReadyOut,
+            responses=problem_responses(_503="The store does not answer"))
 async def readyz(rt: Runtime = Depends(runtime)) -> Response:
     """200 when the store answers, 503 otherwise."""
     try:

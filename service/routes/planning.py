@@ -5,7 +5,7 @@ from __future__ import annotations
 from typing import Annotated, Literal
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query
+from fastapi import APIRouter, Depends, Query, Request
 from starlette.responses import Response
 
 from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
@@ -17,7 +17,13 @@ from service.convert import (
     roadmap_info,
     roadmap_params,
 )
-from service.problems import core_problem, limit_exceeded, not_found
+from service.problems import (
+    ServiceError,
+    core_problem,
+    limit_exceeded,
+    not_found,
+    problem_responses,
+)
 from service.routes.common import JSONResponse, job_json, runtime
 from service.runtime import Runtime
 from service.schemas import (
@@ -29,20 +35,28 @@ from service.schemas import (
     PlanRequest,
     PointQuery,
     PointQueryOut,
-    ProblemOut,
     RoadmapSpec,
     RoadmapStatusOut,
     TreeOut,
     TreeRequest,
 )
 
-router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"])
+def require_json(request: Request) -> None:
+    """Bodies of these routes are JSON: say so instead of failing validation obscurely."""
+    if request.method != "POST":
+        return
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    if kind != "application/json" and not kind.endswith("+json"):
+        raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
+                           f"send the body as application/json, not {kind!r}")
 
-PROBLEMS = {
-    404: {"model": ProblemOut, "description": "Unknown field or roadmap"},
-    413: {"model": ProblemOut, "description": "Over a configured limit"},
-    422: {"model": ProblemOut, "description": "Invalid request, or no path"},
-}
+
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"],
+                   dependencies=[Depends(require_json)])
+
+PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadmap",
+                             _413="Over a configured limit", _415="Body is not JSON",
+                             _422="Invalid request, or no path")
 
 
 @router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
@@ -141,10 +155,19 @@ def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtim
         raise limit_exceeded("points", rt.settings.max_points, len(request.points), "/points")
     field_ = rt.field(field_id)
     points = np.asarray(request.points, dtype=float)
+    b = field_.bounds
+    outside = np.flatnonzero((points[:, 0] < b.xmin) | (points[:, 0] > b.xmax)
+                             | (points[:, 1] < b.ymin) | (points[:, 1] > b.ymax))
+    if len(outside):
+        i = int(outside[0])
+        raise ServiceError(422, "out_of_bounds", "Point outside the field",
+                           f"points[{i}] ({points[i, 0]:g}, {points[i, 1]:g}) is outside the "
+                           f"field's bounds [{b.xmin:g}, {b.ymin:g}, {b.xmax:g}, {b.ymax:g}] "
+                           f"({len(outside)} point(s) outside); move them inside",
+                           f"/points/{i}")
     velocity = np.zeros_like(points)
     if request.velocities is not None:
         if len(request.velocities) != len(points):
-            from service.problems import ServiceError
             raise ServiceError(422, "validation_error", "Invalid request",
                                f"give one velocity per point: {len(points)} points but "
                                f"{len(request.velocities)} velocities", "/velocities")
@@ -164,7 +187,7 @@ def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtim
 def build(field_id: str, spec: RoadmapSpec, rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
     that it is ready (200). Requests for the same roadmap share one build."""
-    job = rt.request_build(field_id, roadmap_params(spec, rt.settings))
+    job = rt.request_build(field_id, roadmap_params(spec, rt.settings, pointer_prefix=""))
     body = job_json(job)
     return JSONResponse(body, status_code=200 if job.status == "ready" else 202,
                         headers={"Location": body["href"]})

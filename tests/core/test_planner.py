@@ -160,10 +160,10 @@ def test_matrix_grows_one_tree_per_distinct_goal_and_matches_plans():
     for i, s in enumerate(starts):
         for j, g in enumerate(goals):
             plan = planner.plan(s, g, roadmap=PARAMS)
-            # Matrix figures come from arc integrals, plans from their dense profile.
-            assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=2e-3)
+            # Matrix figures (tree sums of arc integrals) equal the plan's profile totals.
+            assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=1e-9)
             assert m.length[i, j] == pytest.approx(plan.totals.length, rel=1e-9)
-            assert m.duration[i, j] == pytest.approx(plan.totals.duration, rel=2e-3)
+            assert m.duration[i, j] == pytest.approx(plan.totals.duration, rel=1e-9)
     # More goals than starts: trees grow from the starts instead.
     wide = planner.matrix(starts[:1], goals + [(7, 7), (6, 9)], roadmap=PARAMS)
     assert wide.trees_grown == 1

@@ -31,19 +31,30 @@ def test_totals_are_the_integrals_of_the_profile():
     path = np.array([[1.0, 1.0], [4.0, 2.0], [6.0, 7.0], [9.0, 9.0]])
     model = CostModel(max_speed=1.5, time_weight=0.3)
     p, totals = evaluate_path(f, path, model)
-    assert totals.invasiveness == pytest.approx(np.trapezoid(p.invasiveness_rate, p.t), rel=1e-12)
     assert totals.invasiveness == p.invasiveness[-1]
+    # The cumulative arrays integrate the reported rates (up to the quadrature error).
+    assert totals.invasiveness == pytest.approx(np.trapezoid(p.invasiveness_rate, p.t), rel=1e-3)
     assert totals.duration == p.t[-1]
     assert totals.objective == pytest.approx(totals.invasiveness + 0.3 * totals.duration)
     assert totals.length == pytest.approx(np.hypot(*np.diff(path, axis=0).T).sum())
-    np.testing.assert_allclose(np.trapezoid(1 / p.speed, p.s), p.t[-1], rtol=1e-12)
+    np.testing.assert_allclose(np.trapezoid(1 / p.speed, p.s), p.t[-1], rtol=1e-3)
     assert np.all(np.diff(p.s) >= 0) and np.all(np.diff(p.t) >= 0)
     assert np.all(np.diff(p.invasiveness) >= 0)
     # Ends exactly at the start and goal.
     assert (p.x[0], p.y[0]) == (1.0, 1.0) and (p.x[-1], p.y[-1]) == (9.0, 9.0)
-    # ... and agrees with the midpoint integration used for roadmap arcs.
+    # ... and is exactly the midpoint integration used for roadmap arcs.
     seg = integrate_segments(f, path[:-1], path[1:], model)
-    assert totals.objective == pytest.approx(seg.objective_forward.sum(), rel=1e-3)
+    assert totals.objective == pytest.approx(seg.objective_forward.sum(), rel=1e-12)
+    assert totals.duration == pytest.approx(seg.duration.sum(), rel=1e-12)
+
+
+def test_coarse_flowing_field_plan_totals_match_arc_integrals():
+    """On a 1 m grid in a vortex the profile still agrees with the arc costs exactly."""
+    f = vortex_field(shape=(11, 11))
+    path = np.array([[1.0, 1.0], [3.0, 6.5], [8.0, 8.5], [9.0, 2.0]])
+    _, totals = evaluate_path(f, path, CostModel())
+    seg = integrate_segments(f, path[:-1], path[1:], CostModel())
+    assert totals.invasiveness == pytest.approx(seg.invasiveness_forward.sum(), rel=1e-12)
 
 
 def test_a_point_path_is_all_zero():

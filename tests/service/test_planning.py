@@ -1,0 +1,622 @@
+"""Planning resources: plans, batches, matrices, trees, point queries, roadmaps, operations.
+
+Assertions are laws of the answers (endpoints exact, totals consistent with profiles, the
+social plan never more invasive than the naive one, matrices agreeing with plans, trees being
+trees), not recorded numbers.
+"""
+
+from __future__ import annotations
+
+import itertools
+import math
+import threading
+import time
+
+import numpy as np
+import pytest
+
+from tests.service.conftest import (
+    SAMPLES,
+    assert_problem,
+    field_body,
+    grids,
+    metric,
+    plan_body,
+    upload,
+)
+
+PROFILE_KEYS = ("s", "t", "x", "y", "speed", "invasiveness_rate", "invasiveness")
+LEFT_A, LEFT_B = [1.0, 1.0], [2.0, 9.0]      # left of the wall at x = 5
+RIGHT_A, RIGHT_B = [8.0, 1.0], [9.0, 9.0]    # right of it
+
+
+def plan(client, field_id, **kw):
+    r = client.post(f"/v1/fields/{field_id}/plan", json=plan_body(**kw))
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def path_length(path) -> float:
+    p = np.asarray(path, dtype=float)
+    return float(np.sum(np.hypot(*np.diff(p, axis=0).T)))
+
+
+def close(a: float, b: float, rel: float = 5e-3) -> bool:
+    return abs(a - b) <= rel * max(abs(a), abs(b)) + 1e-9
+
+
+# -- plan -----------------------------------------------------------------------------------
+@pytest.mark.parametrize("kind", ["blob", "vortex"])
+def test_plan_answers_a_consistent_plan(client, kind):
+    fid = upload(client, field_body(kind))
+    start, goal = [1.0, 2.0], [9.0, 8.5]
+    out = plan(client, fid, start=start, goal=goal)
+    for key in ("planner", "path", "profile", "invasiveness", "objective", "length", "duration",
+                "naive", "improvement", "refined", "roadmap"):
+        assert key in out, key
+    assert out["planner"] == "social" and out["refined"] is False
+
+    path = out["path"]
+    assert path[0] == start and path[-1] == goal  # exactly, not approximately
+    assert all(len(p) == 2 for p in path)
+
+    profile = out["profile"]
+    lengths = {len(profile[k]) for k in PROFILE_KEYS}
+    assert len(lengths) == 1 and lengths.pop() >= 2
+    assert [profile["x"][0], profile["y"][0]] == pytest.approx(start)
+    assert [profile["x"][-1], profile["y"][-1]] == pytest.approx(goal)
+    assert np.all(np.diff(profile["s"]) >= 0) and np.all(np.diff(profile["t"]) >= 0)
+    assert np.all(np.diff(profile["invasiveness"]) >= -1e-12)  # cumulative
+    assert np.all(np.asarray(profile["invasiveness_rate"]) >= 0)
+
+    assert out["invasiveness"] == pytest.approx(profile["invasiveness"][-1], rel=1e-9)
+    assert out["length"] == pytest.approx(profile["s"][-1], rel=1e-9)
+    assert out["duration"] == pytest.approx(profile["t"][-1], rel=1e-9)
+    assert out["length"] == pytest.approx(path_length(path), rel=1e-9)
+    assert out["length"] >= math.dist(start, goal) - 1e-9
+    assert out["objective"] == pytest.approx(out["invasiveness"])  # time_weight 0
+
+    naive = out["naive"]
+    assert out["invasiveness"] <= naive["invasiveness"] * (1 + 1e-9)
+    assert naive["length"] <= out["length"] * (1 + 1e-9)  # naive = shortest on the roadmap
+    assert out["improvement"] == pytest.approx(1 - out["invasiveness"] / naive["invasiveness"])
+
+    rm = out["roadmap"]
+    assert rm["samples"] == SAMPLES and rm["vertices"] == SAMPLES and rm["edges"] > 0
+    assert rm["radius"] > 0
+
+
+def test_the_social_plan_avoids_the_crowd(client, blob_id):
+    """Across a dense blob the social plan detours (longer) and is strictly less invasive."""
+    out = plan(client, blob_id, start=[1.0, 5.0], goal=[9.0, 5.0])
+    assert out["invasiveness"] < out["naive"]["invasiveness"]
+    assert out["length"] > out["naive"]["length"]
+    assert out["improvement"] > 0
+
+
+def test_plans_are_deterministic(client, vortex_id):
+    first = plan(client, vortex_id)
+    second = plan(client, vortex_id)
+    assert first["path"] == second["path"]
+    assert first["invasiveness"] == second["invasiveness"]
+
+
+def test_plan_in_a_uniform_crowd_is_straight(client):
+    fid = upload(client, field_body("uniform"))
+    out = plan(client, fid, start=[1, 3], goal=[9, 7])
+    assert out["path"] == [[1, 3], [9, 7]]
+    assert out["length"] == pytest.approx(math.dist([1, 3], [9, 7]))
+
+
+def test_start_equal_to_goal_is_a_standstill(client, blob_id):
+    out = plan(client, blob_id, start=[3, 3], goal=[3, 3])
+    assert out["path"][0] == out["path"][-1] == [3, 3]
+    assert out["length"] == 0 and out["invasiveness"] == 0 and out["duration"] == 0
+
+
+def test_plan_around_an_obstacle_stays_in_free_space(client, block_id):
+    import shapely.geometry
+    out = plan(client, block_id, start=[1, 5], goal=[9, 5])
+    line = shapely.geometry.LineString(out["path"])
+    block = shapely.geometry.box(4, 4, 6, 6)
+    assert not line.crosses(block) and not line.within(block)
+    assert line.intersection(block.buffer(-1e-9)).is_empty
+
+
+def test_geojson_format_is_a_feature_with_a_linestring(client, vortex_id):
+    body = plan_body()
+    r = client.post(f"/v1/fields/{vortex_id}/plan", params={"format": "geojson"}, json=body)
+    assert r.status_code == 200, r.text
+    assert r.headers["content-type"].split(";")[0] == "application/geo+json"
+    feature = r.json()
+    assert feature["type"] == "Feature"
+    assert feature["geometry"]["type"] == "LineString"
+    plain = plan(client, vortex_id)
+    assert feature["geometry"]["coordinates"] == plain["path"]
+    props = feature["properties"]
+    assert "path" not in props
+    for key in ("invasiveness", "length", "duration", "naive", "roadmap"):
+        assert props[key] == plain[key]
+
+
+def test_naive_planner_gives_the_shortest_path(client, blob_id):
+    out = plan(client, blob_id, start=[1, 5], goal=[9, 5], planner="naive")
+    assert out["planner"] == "naive"
+    assert out["path"][0] == [1, 5] and out["path"][-1] == [9, 5]
+    assert out["length"] == pytest.approx(out["naive"]["length"])
+    assert out["invasiveness"] == pytest.approx(out["naive"]["invasiveness"])
+    social = plan(client, blob_id, start=[1, 5], goal=[9, 5])
+    assert social["invasiveness"] <= out["invasiveness"] * (1 + 1e-9)
+    assert out["length"] <= social["length"] * (1 + 1e-9)
+    assert social["roadmap"]["id"] == out["roadmap"]["id"]
+
+
+@pytest.mark.parametrize("kind,start,goal", [("blob", [1, 5], [9, 5]),
+                                             ("vortex", [1, 2], [9, 8])])
+def test_refining_never_makes_a_plan_more_invasive(client, kind, start, goal):
+    fid = upload(client, field_body(kind))
+    raw = plan(client, fid, start=start, goal=goal)
+    refined = plan(client, fid, start=start, goal=goal, refine=True)
+    assert refined["refined"] is True
+    assert refined["roadmap"]["id"] == raw["roadmap"]["id"]
+    assert refined["path"][0] == start and refined["path"][-1] == goal
+    assert refined["invasiveness"] <= raw["invasiveness"] * (1 + 1e-9)
+    assert refined["invasiveness"] <= refined["naive"]["invasiveness"] * (1 + 1e-9)
+    assert refined["invasiveness"] == pytest.approx(refined["profile"]["invasiveness"][-1])
+
+
+def test_time_weight_trades_invasiveness_for_time(client, blob_id):
+    robot = {"min_speed": 0.1, "max_speed": 1.5}
+    lam = 2.0
+    slow = plan(client, blob_id, start=[1, 5], goal=[9, 5], robot=robot)
+    fast = plan(client, blob_id, start=[1, 5], goal=[9, 5], robot=robot, time_weight=lam)
+    assert fast["objective"] == pytest.approx(fast["invasiveness"] + lam * fast["duration"])
+    assert fast["duration"] <= slow["duration"] * (1 + 1e-9)
+    speed = np.asarray(fast["profile"]["speed"])
+    assert np.all(speed <= robot["max_speed"] + 1e-9)
+    assert np.all(speed >= robot["min_speed"] - 1e-9)
+
+
+def test_plan_respects_speed_limits(client, vortex_id):
+    robot = {"min_speed": 0.3, "max_speed": 0.6}
+    out = plan(client, vortex_id, robot=robot)
+    speed = np.asarray(out["profile"]["speed"])
+    assert np.all((speed >= 0.3 - 1e-9) & (speed <= 0.6 + 1e-9))
+
+
+# -- batch ----------------------------------------------------------------------------------
+def test_batch_gives_each_pair_its_own_status(client, walled_id):
+    pairs = [{"start": LEFT_A, "goal": LEFT_B},      # fine
+             {"start": LEFT_A, "goal": RIGHT_B},     # across the wall
+             {"start": [-1, 1], "goal": LEFT_B},     # out of bounds
+             {"start": RIGHT_A, "goal": RIGHT_B},    # fine
+             {"start": LEFT_B, "goal": [5.0, 5.0]}]  # inside the wall
+    r = client.post(f"/v1/fields/{walled_id}/plans",
+                    json={"pairs": pairs, "roadmap": {"samples": SAMPLES}})
+    assert r.status_code == 200, r.text
+    results = r.json()["results"]
+    assert [item["status"] for item in results] == [200, 422, 422, 200, 422]
+    for item, pair in zip(results, pairs):
+        if item["status"] == 200:
+            assert item["plan"]["path"][0] == pair["start"]
+            assert item["plan"]["path"][-1] == pair["goal"]
+            assert "profile" not in item["plan"]  # include_profile defaults to false
+            assert item.get("problem") is None
+        else:
+            problem = item["problem"]
+            assert problem["status"] == item["status"]
+            for key in ("type", "title", "detail", "code"):
+                assert problem[key]
+    assert results[1]["problem"]["code"] == "no_path"
+    assert results[1]["problem"]["pointer"] in ("/pairs/1/start", "/pairs/1/goal")
+    assert results[2]["problem"]["code"] == "out_of_bounds"
+    assert results[2]["problem"]["pointer"] == "/pairs/2/start"
+    assert results[4]["problem"]["code"] == "blocked_point"
+    assert results[4]["problem"]["pointer"] == "/pairs/4/goal"
+
+
+def test_batch_plans_equal_single_plans(client, vortex_id):
+    pairs = [([1, 1], [9, 9]), ([2, 8], [9, 9]), ([8, 2], [1, 5])]
+    r = client.post(f"/v1/fields/{vortex_id}/plans", json={
+        "pairs": [{"start": s, "goal": g} for s, g in pairs], "include_profile": True,
+        "roadmap": {"samples": SAMPLES}})
+    assert r.status_code == 200, r.text
+    for item, (s, g) in zip(r.json()["results"], pairs):
+        assert item["status"] == 200
+        single = plan(client, vortex_id, start=s, goal=g)
+        got = item["plan"]
+        assert set(got["profile"]) == set(PROFILE_KEYS)
+        assert got["roadmap"]["id"] == single["roadmap"]["id"]
+        for key in ("invasiveness", "length", "duration"):
+            assert close(got[key], single[key]), (key, got[key], single[key])
+
+
+def test_a_bad_batch_roadmap_fails_the_whole_request(client, block_id):
+    body = {"pairs": [{"start": [1, 1], "goal": [9, 9]}], "roadmap": {"samples": SAMPLES,
+                                                                      "clearance": 100}}
+    assert_problem(client.post(f"/v1/fields/{block_id}/plans", json=body), 422,
+                   "invalid_parameter", "/roadmap/clearance")
+
+
+# -- matrix ---------------------------------------------------------------------------------
+def matrix(client, field_id, starts, goals, **kw):
+    body = {"starts": starts, "goals": goals, "roadmap": {"samples": SAMPLES}} | kw
+    r = client.post(f"/v1/fields/{field_id}/matrix", json=body)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def test_matrix_is_starts_by_goals_with_null_across_a_wall(client, walled_id):
+    starts = [LEFT_A, RIGHT_A, [3.0, 5.0]]
+    goals = [LEFT_B, RIGHT_B]
+    m = matrix(client, walled_id, starts, goals)
+    for key in ("invasiveness", "objective", "duration", "length"):
+        assert len(m[key]) == len(starts)
+        assert all(len(row) == len(goals) for row in m[key])
+    left = {0, 2}
+    for i in range(len(starts)):
+        for j in range(len(goals)):
+            reachable = (i in left) == (j == 0)
+            for key in ("invasiveness", "objective", "duration", "length"):
+                value = m[key][i][j]
+                assert (value is not None) == reachable, (key, i, j, value)
+            if reachable:
+                assert m["length"][i][j] >= math.dist(starts[i], goals[j]) - 1e-9
+                assert m["invasiveness"][i][j] > 0
+
+
+def assert_matrix_equals_plans(client, field_id, starts, goals, **options):
+    m = matrix(client, field_id, starts, goals, **options)
+    for i, s in enumerate(starts):
+        for j, g in enumerate(goals):
+            single = plan(client, field_id, start=s, goal=g, **options)
+            for key in ("invasiveness", "objective", "duration", "length"):
+                assert close(m[key][i][j], single[key]), (key, i, j, m[key][i][j], single[key])
+
+
+@pytest.fixture
+def fine_blob_id(client) -> str:
+    """The blob on a 21 x 21 grid (0.5 m spacing)."""
+    return upload(client, field_body("blob", (21, 21)))
+
+
+def test_matrix_equals_per_pair_plans(client, fine_blob_id):
+    assert_matrix_equals_plans(client, fine_blob_id, [[1, 1], [2, 8], [8, 2]],
+                               [[9, 9], [5, 1]])
+
+
+def test_matrix_equals_per_pair_plans_with_a_time_weight(client, fine_blob_id):
+    assert_matrix_equals_plans(client, fine_blob_id, [[1, 1], [8, 2]], [[9, 9], [2, 8]],
+                               robot={"max_speed": 1.2}, time_weight=0.5)
+
+
+def test_matrix_equals_per_pair_plans_in_a_flowing_crowd(client, vortex_id):
+    assert_matrix_equals_plans(client, vortex_id, [[1, 1], [2, 8], [8, 2]], [[9, 9], [5, 1]])
+
+
+def test_matrix_grows_one_tree_per_distinct_goal(client, vortex_id):
+    starts = [[1, 1], [2, 8], [8, 2], [3, 3]]
+    goals = [[9, 9], [5, 1], [9, 9]]  # two distinct goals, fewer than the starts
+    first = matrix(client, vortex_id, starts, goals)
+    assert first["trees_grown"] == 2
+    assert first["invasiveness"][0][0] == first["invasiveness"][0][2]  # same goal twice
+    again = matrix(client, vortex_id, starts, goals)
+    assert again["trees_grown"] == 0  # every tree is cached now
+    assert again["invasiveness"] == first["invasiveness"]
+
+
+def test_matrix_grows_one_tree_per_distinct_start_when_fewer(client, vortex_id):
+    m = matrix(client, vortex_id, [[1, 1]], [[9, 9], [5, 1], [2, 8]])
+    assert m["trees_grown"] == 1
+
+
+def test_matrix_diagonal_of_identical_points_is_zero(client, blob_id):
+    pts = [[1, 1], [8, 3]]
+    m = matrix(client, blob_id, pts, pts)
+    for i in range(2):
+        assert m["invasiveness"][i][i] == 0 and m["length"][i][i] == 0
+    assert m["invasiveness"][0][1] > 0
+
+
+# -- tree -----------------------------------------------------------------------------------
+def tree(client, field_id, root, direction="from_root", **kw):
+    body = {"root": root, "direction": direction, "roadmap": {"samples": SAMPLES}} | kw
+    r = client.post(f"/v1/fields/{field_id}/tree", json=body)
+    assert r.status_code == 200, r.text
+    return r.json()
+
+
+def chain_to_root(parent: list[int], vertex: int) -> list[int]:
+    """Vertices from ``vertex`` to the root by parents; fails on a cycle."""
+    chain = [vertex]
+    while parent[chain[-1]] != -1:
+        chain.append(parent[chain[-1]])
+        assert len(chain) <= len(parent), "parents form a cycle"
+    return chain
+
+
+@pytest.mark.parametrize("direction", ["from_root", "to_root"])
+def test_tree_is_a_tree_rooted_at_the_last_point(client, vortex_id, direction):
+    root = [2.0, 3.0]
+    t = tree(client, vortex_id, root, direction)
+    n = t["roadmap"]["vertices"] + 1
+    assert t["direction"] == direction and t["root"] == root
+    for key in ("points", "parent", "cost", "cost_per_metre"):
+        assert len(t[key]) == n, key
+    assert t["points"][-1] == root
+    assert t["parent"][-1] == -1 and t["cost"][-1] == 0 and t["cost_per_metre"][-1] is None
+    parent, cost = t["parent"], t["cost"]
+    for v in range(n - 1):
+        assert cost[v] is not None, "an open field is connected"
+        chain = chain_to_root(parent, v)
+        assert chain[-1] == n - 1  # every vertex reaches the root
+        costs = [cost[u] for u in chain]
+        assert all(a >= b - 1e-12 for a, b in itertools.pairwise(costs))  # costs fall to 0
+        p = parent[v]
+        arc = math.dist(t["points"][v], t["points"][p])
+        if arc > 0:
+            assert t["cost_per_metre"][v] == pytest.approx((cost[v] - cost[p]) / arc)
+
+
+def test_tree_across_a_wall_leaves_the_far_side_unreached(client, walled_id):
+    t = tree(client, walled_id, LEFT_A)
+    root = len(t["points"]) - 1
+    reached = unreached = 0
+    for v, (x, _) in enumerate(t["points"][:-1]):
+        if x > 5.2:
+            assert t["cost"][v] is None and t["parent"][v] == -1
+            unreached += 1
+        elif t["cost"][v] is not None:
+            assert chain_to_root(t["parent"], v)[-1] == root
+            reached += 1
+    assert reached > 0 and unreached > 0
+
+
+def test_to_root_tree_costs_are_costs_to_go(client, fine_blob_id):
+    goal = [9.0, 9.0]
+    t = tree(client, fine_blob_id, goal, "to_root")
+    for v in (0, 17, 123):
+        start = t["points"][v]
+        single = plan(client, fine_blob_id, start=start, goal=goal)
+        # The plan may also take the direct segment, so it is never worse than the tree.
+        assert single["objective"] <= t["cost"][v] * (1 + 5e-3) + 1e-9
+
+
+# -- point query ----------------------------------------------------------------------------
+def test_point_query_at_nodes_returns_the_uploaded_values(client, vortex_id):
+    g = grids("vortex")
+    nodes = [(3, 4), (7, 2), (5, 5), (0, 0), (10, 10), (2, 9)]  # (row i, column j)
+    points = [[float(j), float(i)] for i, j in nodes]  # node (i, j) at x = j, y = i
+    r = client.post(f"/v1/fields/{vortex_id}/invasiveness", json={"points": points})
+    assert r.status_code == 200, r.text
+    out = r.json()
+    for k, (i, j) in enumerate(nodes):
+        assert out["density"][k] == pytest.approx(g["density"][i, j], rel=1e-12, abs=1e-15)
+        assert out["velocity"][k] == pytest.approx([g["velocity_x"][i, j], g["velocity_y"][i, j]],
+                                                   rel=1e-12, abs=1e-15)
+        assert out["variance"][k] == pytest.approx(g["variance"][i, j], rel=1e-12, abs=1e-15)
+
+
+def test_point_query_interpolates_bilinearly(client, blob_id):
+    g = grids("blob")["density"]
+    out = client.post(f"/v1/fields/{blob_id}/invasiveness",
+                      json={"points": [[3.5, 4.0], [3.0, 4.5], [3.5, 4.5]]}).json()
+    assert out["density"][0] == pytest.approx((g[4, 3] + g[4, 4]) / 2)
+    assert out["density"][1] == pytest.approx((g[4, 3] + g[5, 3]) / 2)
+    assert out["density"][2] == pytest.approx((g[4, 3] + g[4, 4] + g[5, 3] + g[5, 4]) / 4)
+
+
+def test_invasiveness_rate_is_rho_times_relative_speed_squared_plus_variance(client, vortex_id):
+    points = [[1.0, 1.0], [2.5, 7.25], [6.1, 4.9], [9.0, 3.0]]
+    velocities = [[0.5, 0.0], [0.0, -1.0], [0.3, 0.4], [0.0, 0.0]]
+    out = client.post(f"/v1/fields/{vortex_id}/invasiveness",
+                      json={"points": points, "velocities": velocities}).json()
+    for k, v in enumerate(velocities):
+        rho, mu, s2 = out["density"][k], np.array(out["velocity"][k]), out["variance"][k]
+        expected = rho * (np.sum((mu - np.array(v)) ** 2) + s2)
+        assert out["invasiveness_rate"][k] == pytest.approx(expected, rel=1e-12)
+    still = client.post(f"/v1/fields/{vortex_id}/invasiveness", json={"points": points}).json()
+    for k in range(len(points)):
+        rho, mu, s2 = still["density"][k], np.array(still["velocity"][k]), still["variance"][k]
+        assert still["invasiveness_rate"][k] == pytest.approx(rho * (mu @ mu + s2), rel=1e-12)
+
+
+@pytest.mark.parametrize("robot,lam", [({}, 0.0), ({"min_speed": 0.6}, 0.0),
+                                       ({"max_speed": 0.55}, 0.0),
+                                       ({"max_speed": 3.0}, 1.5)])
+def test_optimal_speed_law(client, vortex_id, robot, lam):
+    points = [[1.0, 1.0], [5.0, 5.0], [6.1, 4.9], [9.0, 3.0]]
+    out = client.post(f"/v1/fields/{vortex_id}/invasiveness",
+                      json={"points": points, "robot": robot, "time_weight": lam}).json()
+    vmin = robot.get("min_speed", 0.05)
+    vmax = robot.get("max_speed", math.inf)
+    for k in range(len(points)):
+        rho, mu, s2 = out["density"][k], np.array(out["velocity"][k]), out["variance"][k]
+        free = math.sqrt(mu @ mu + s2 + lam / rho)
+        assert out["optimal_speed"][k] == pytest.approx(min(max(free, vmin), vmax), rel=1e-12)
+
+
+# -- roadmaps -------------------------------------------------------------------------------
+def poll(client, href: str, until=("ready", "failed"), timeout: float = 60.0) -> list[dict]:
+    """Statuses seen while polling ``href`` until one is in ``until`` (bounded)."""
+    seen = []
+    deadline = time.monotonic() + timeout
+    while True:
+        r = client.get(href)
+        assert r.status_code == 200, r.text
+        seen.append(r.json())
+        if seen[-1]["status"] in until:
+            return seen
+        assert time.monotonic() < deadline, f"roadmap not done after {timeout} s: {seen[-1]}"
+        time.sleep(0.02)
+
+
+def test_explicit_roadmap_build(client, blob_id):
+    spec = {"samples": 1500, "seed": 7}
+    r = client.post(f"/v1/fields/{blob_id}/roadmaps", json=spec)
+    assert r.status_code == 202, r.text
+    job = r.json()
+    href = job["href"]
+    assert r.headers["location"] == href == f"/v1/fields/{blob_id}/roadmaps/{job['id']}"
+    assert job["field_id"] == blob_id
+    assert job["status"] in ("queued", "building", "ready")
+    assert job["params"]["samples"] == 1500 and job["params"]["seed"] == 7
+
+    seen = poll(client, href)
+    assert {s["status"] for s in seen} <= {"queued", "building", "ready"}
+    progress = [job["progress"]] + [s["progress"] for s in seen]
+    assert all(0 <= p <= 1 for p in progress)
+    assert progress == sorted(progress), "progress went backwards"
+    ready = seen[-1]
+    assert ready["status"] == "ready" and ready["progress"] == 1
+    assert ready["id"] == job["id"] and ready["error"] is None
+    assert ready["vertices"] == 1500 and ready["edges"] > 0 and ready["build_seconds"] >= 0
+
+    again = client.post(f"/v1/fields/{blob_id}/roadmaps", json=spec)
+    assert again.status_code == 200, again.text
+    assert again.json()["status"] == "ready" and again.json()["id"] == job["id"]
+    assert again.headers["location"] == href
+
+    meta = client.get(f"/v1/fields/{blob_id}").json()
+    assert job["id"] in [rm["id"] for rm in meta["roadmaps"]]
+    listed = client.get(f"/v1/fields/{blob_id}/roadmaps").json()
+    assert next(rm for rm in listed if rm["id"] == job["id"])["status"] == "ready"
+
+    # Plans with the same parameters run on it without building again.
+    builds = metric(client.get("/metrics").text, "crowdpath_roadmap_build_seconds_count")
+    out = plan(client, blob_id, samples=1500, roadmap={"seed": 7})
+    assert out["roadmap"]["id"] == job["id"]
+    after = metric(client.get("/metrics").text, "crowdpath_roadmap_build_seconds_count")
+    assert after == builds == 1
+
+
+def test_roadmap_ids_depend_on_the_parameters_only(client, blob_id, vortex_id):
+    a = client.post(f"/v1/fields/{blob_id}/roadmaps", json={"samples": 600}).json()["id"]
+    b = client.post(f"/v1/fields/{blob_id}/roadmaps", json={"samples": 600}).json()["id"]
+    c = client.post(f"/v1/fields/{blob_id}/roadmaps", json={"samples": 600, "seed": 1}).json()
+    d = client.post(f"/v1/fields/{vortex_id}/roadmaps", json={"samples": 600}).json()
+    assert a == b
+    assert len({a, c["id"], d["id"]}) == 3
+    for href in (f"/v1/fields/{blob_id}/roadmaps/{a}", c["href"], d["href"]):
+        assert poll(client, href)[-1]["status"] == "ready"
+
+
+def test_roadmap_of_another_field_is_not_found_there(client, blob_id, vortex_id):
+    job = client.post(f"/v1/fields/{blob_id}/roadmaps", json={"samples": 600}).json()
+    poll(client, job["href"])
+    assert_problem(client.get(f"/v1/fields/{vortex_id}/roadmaps/{job['id']}"), 404, "not_found")
+
+
+def test_a_failed_build_reports_its_problem(client, block_id):
+    r = client.post(f"/v1/fields/{block_id}/roadmaps", json={"samples": 600, "clearance": 100})
+    assert r.status_code == 202, r.text
+    final = poll(client, r.json()["href"])[-1]
+    assert final["status"] == "failed"
+    error = final["error"]
+    assert error["code"] == "invalid_parameter" and error["status"] == 422
+    assert "clearance" in error["detail"]
+
+
+def test_a_failed_build_points_at_the_parameter(client, block_id):
+    r = client.post(f"/v1/fields/{block_id}/roadmaps", json={"samples": 600, "clearance": 100})
+    final = poll(client, r.json()["href"])[-1]
+    assert final["error"]["pointer"] == "/clearance"
+
+
+def test_concurrent_plans_share_one_roadmap_build(client, vortex_id):
+    cache = client.app.state.runtime.cache.roadmaps
+    misses = cache.stats().misses
+    threads = 4
+    barrier = threading.Barrier(threads)
+    results: list = [None] * threads
+
+    def work(k: int) -> None:
+        barrier.wait()
+        results[k] = client.post(f"/v1/fields/{vortex_id}/plan",
+                                 json=plan_body(samples=1500, start=[1, 1 + k], goal=[9, 9]))
+
+    workers = [threading.Thread(target=work, args=(k,)) for k in range(threads)]
+    for w in workers:
+        w.start()
+    for w in workers:
+        w.join(120)
+    assert all(r is not None and r.status_code == 200 for r in results), results
+    assert len({r.json()["roadmap"]["id"] for r in results}) == 1
+    assert cache.stats().misses == misses + 1
+    text = client.get("/metrics").text
+    assert metric(text, "crowdpath_roadmap_build_seconds_count") == 1
+    assert metric(text, "crowdpath_cache_misses", cache="roadmaps") == misses + 1
+
+
+def test_deleting_a_field_forgets_its_roadmaps(client, blob_id):
+    plan(client, blob_id)
+    runtime = client.app.state.runtime
+    assert runtime.cache.roadmaps.stats().entries == 1
+    assert client.delete(f"/v1/fields/{blob_id}").status_code == 204
+    assert runtime.cache.roadmaps.stats().entries == 0
+
+
+# -- operations -----------------------------------------------------------------------------
+def test_healthz_and_readyz(client):
+    r = client.get("/healthz")
+    assert r.status_code == 200 and r.json() == {"status": "ok"}
+    r = client.get("/readyz")
+    assert r.status_code == 200 and r.json() == {"status": "ready"}
+
+
+def test_readyz_is_503_when_the_store_is_down(client):
+    client.app.state.runtime.store.close()
+    assert_problem(client.get("/readyz"), 503, "not_ready")
+    assert client.get("/healthz").status_code == 200  # alive, just not ready
+
+
+def test_metrics_count_requests_by_route_template(client, blob_id):
+    plan(client, blob_id)
+    plan(client, blob_id)
+    client.get("/v1/fields/nope")
+    r = client.get("/metrics")
+    assert r.status_code == 200
+    assert r.headers["content-type"].startswith("text/plain")
+    text = r.text
+    assert "crowdpath_request_seconds" in text and "crowdpath_cache_hits" in text
+    route = "/v1/fields/{field_id}/plan"
+    assert metric(text, "crowdpath_request_seconds_count", route=route, status="200",
+                  method="POST") == 2
+    assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}",
+                  status="404") == 1
+    assert blob_id not in text  # ids never become label values
+    assert metric(text, "crowdpath_cache_misses", cache="roadmaps") == 1
+    assert metric(text, "crowdpath_cache_hits", cache="roadmaps") >= 1
+    assert metric(text, "crowdpath_roadmap_vertices_count") == 1
+    assert metric(text, "crowdpath_roadmap_vertices_sum") == SAMPLES
+
+
+def test_each_app_has_its_own_metrics(make_client):
+    one, two = make_client(), make_client()
+    fid = upload(one, field_body("blob"))
+    plan(one, fid)
+    text = two.get("/metrics").text
+    assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}/plan") == 0
+
+
+def test_an_unexpected_error_is_a_500_problem_that_reveals_nothing(client, blob_id, allow_5xx,
+                                                                  monkeypatch):
+    def broken(field_id):
+        raise RuntimeError("secret internals: /var/lib/crowdpath/db password=hunter2")
+
+    monkeypatch.setattr(client.app.state.runtime.store, "get_summary", broken)
+    p = assert_problem(client.get(f"/v1/fields/{blob_id}"), 500, "internal_error")
+    assert "secret" not in p["detail"] and "hunter2" not in str(p)
+
+
+def test_5xx_answers_are_counted_in_the_request_metrics(client, blob_id, monkeypatch,
+                                                        allow_5xx):
+    def broken(field_id):
+        raise RuntimeError("store failure")
+
+    monkeypatch.setattr(client.app.state.runtime.store, "get_summary", broken)
+    assert client.get(f"/v1/fields/{blob_id}").status_code == 500
+    monkeypatch.undo()
+    text = client.get("/metrics").text
+    assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}",
+                  status="500") == 1

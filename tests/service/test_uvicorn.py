@@ -1,0 +1,262 @@
+"""End to end through a real server: uvicorn in a subprocess on 127.0.0.1, a restart on the
+same store, and a Python client generated from the committed OpenAPI document."""
+
+from __future__ import annotations
+
+import importlib
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import httpx
+import pytest
+
+from tests.service.conftest import BLOCK, field_body, metric, plan_body
+
+ROOT = Path(__file__).resolve().parents[2]
+SPEC = ROOT / "openapi" / "openapi.json"
+VENV_BIN = Path(sys.executable).parent
+STARTUP_SECONDS = 60.0
+SAMPLES = 600
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class Server:
+    """``python -m uvicorn service.main:app`` on a free local port with its own store."""
+
+    def __init__(self, data_dir: Path, log_path: Path) -> None:
+        self.data_dir = data_dir
+        self.log_path = log_path
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def start(self) -> Server:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CROWDPATH_")}
+        env.update(CROWDPATH_DATA_DIR=str(self.data_dir), CROWDPATH_DEFAULT_SAMPLES=str(SAMPLES),
+                   CROWDPATH_MAX_SAMPLES="5000", CROWDPATH_INTEGRATION_THREADS="1",
+                   CROWDPATH_CACHE_BYTES=str(256 << 20), PYTHONUNBUFFERED="1")
+        for attempt in range(3):  # the free port can be taken between probe and bind
+            self.port = free_port()
+            with self.log_path.open("ab") as log:
+                self.proc = subprocess.Popen(
+                    [sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1",
+                     "--port", str(self.port), "--log-level", "warning"],
+                    cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            if self._wait_healthy():
+                return self
+            self.stop()
+        raise AssertionError(f"uvicorn did not come up on 127.0.0.1:\n{self.log()}")
+
+    def _wait_healthy(self) -> bool:
+        deadline = time.monotonic() + STARTUP_SECONDS
+        while time.monotonic() < deadline:
+            if self.proc.poll() is not None:
+                return False
+            try:
+                if httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200:
+                    return True
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.1)
+        return False
+
+    def stop(self) -> int | None:
+        """SIGTERM, then wait (kill if it will not go); the exit status."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=30)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=30)
+        return proc.returncode
+
+
+@pytest.fixture
+def make_server(tmp_path):
+    """Servers for this test, stopped (killed if need be) at teardown."""
+    started: list[Server] = []
+
+    def make(data_dir: Path | None = None, name: str = "server") -> Server:
+        server = Server(data_dir or tmp_path / "store", tmp_path / f"{name}.log")
+        started.append(server)
+        return server.start()
+
+    yield make
+    for server in started:
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    """One server shared by the tests of this module that do not restart it."""
+    base = tmp_path_factory.mktemp("uvicorn")
+    s = Server(base / "store", base / "server.log")
+    try:
+        yield s.start()
+    finally:
+        s.stop()
+
+
+# -- a real server ----------------------------------------------------------------------------
+def test_upload_and_plan_through_uvicorn(server):
+    with httpx.Client(base_url=server.url, timeout=60.0) as http:
+        r = http.post("/v1/fields", json=field_body("vortex", obstacles=[BLOCK]))
+        assert r.status_code in (200, 201), r.text
+        fid = r.json()["id"]
+        assert r.headers["location"] == f"/v1/fields/{fid}"
+        r = http.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=SAMPLES))
+        assert r.status_code == 200, r.text
+        out = r.json()
+        assert out["path"][0] == [1.0, 1.0] and out["path"][-1] == [9.0, 9.0]
+        assert out["invasiveness"] <= out["naive"]["invasiveness"] * (1 + 1e-9)
+        assert http.get("/readyz").json() == {"status": "ready"}
+        bad = http.post(f"/v1/fields/{fid}/plan", json=plan_body(goal=[20, 9]))
+        assert bad.status_code == 422
+        assert bad.headers["content-type"].startswith("application/problem+json")
+        assert bad.json()["pointer"] == "/goal"
+
+
+def test_restart_restores_fields_and_roadmaps(make_server, tmp_path):
+    store = tmp_path / "store"
+    first = make_server(store, "first")
+    body = plan_body(start=[1.0, 5.0], goal=[9.0, 5.0], samples=SAMPLES)
+    with httpx.Client(base_url=first.url, timeout=60.0) as http:
+        fid = http.post("/v1/fields", json=field_body("blob", obstacles=[BLOCK])).json()["id"]
+        before = http.post(f"/v1/fields/{fid}/plan", json=body)
+        assert before.status_code == 200, before.text
+        roadmap_id = before.json()["roadmap"]["id"]
+        assert metric(http.get("/metrics").text, "crowdpath_roadmap_build_seconds_count") == 1
+    # uvicorn shuts down gracefully on SIGTERM, then re-raises the signal (exit -15); -9 would
+    # mean it had to be killed.
+    status = first.stop()
+    assert status in (0, -signal.SIGTERM), f"uvicorn did not stop on SIGTERM ({status}):\n" \
+        f"{first.log()}"
+
+    second = make_server(store, "second")
+    with httpx.Client(base_url=second.url, timeout=60.0) as http:
+        listed = http.get("/v1/fields").json()["items"]
+        assert [item["id"] for item in listed] == [fid]
+        roadmaps = http.get(f"/v1/fields/{fid}/roadmaps").json()
+        assert [(rm["id"], rm["status"]) for rm in roadmaps] == [(roadmap_id, "ready")]
+        assert http.get(f"/v1/fields/{fid}").json()["roadmaps"][0]["id"] == roadmap_id
+
+        after = http.post(f"/v1/fields/{fid}/plan", json=body)
+        assert after.status_code == 200, after.text
+        assert after.json()["path"] == before.json()["path"]
+        assert after.json()["invasiveness"] == before.json()["invasiveness"]
+        assert after.json()["roadmap"] == before.json()["roadmap"]
+        text = http.get("/metrics").text
+        assert metric(text, "crowdpath_roadmap_build_seconds_count") == 0, "rebuilt, not restored"
+        assert metric(text, "crowdpath_cache_misses", cache="roadmaps") == 1
+
+
+# -- a generated client -----------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def generated(tmp_path_factory):
+    """The package openapi-python-client generates from the committed spec, imported."""
+    tool = shutil.which("openapi-python-client", path=f"{VENV_BIN}{os.pathsep}"
+                        f"{os.environ.get('PATH', '')}")
+    if tool is None:
+        pytest.skip("openapi-python-client is not installed (pip install -e '.[test]')")
+    base = tmp_path_factory.mktemp("client")
+    package = "crowdpath_client"
+    env = dict(os.environ, PATH=f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    done = subprocess.run(
+        [tool, "generate", "--path", str(SPEC), "--meta", "none", "--fail-on-warning",
+         "--output-path", str(base / package)],
+        check=False, cwd=base, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"generation failed:\n{done.stdout}\n{done.stderr}"
+    sys.path.insert(0, str(base))
+    try:
+        yield importlib.import_module(package)
+    finally:
+        sys.path.remove(str(base))
+        for name in [n for n in sys.modules if n == package or n.startswith(package + ".")]:
+            del sys.modules[name]
+
+
+
+
+def test_generated_client_has_every_operation(generated):
+    for module in ("api.fields.list_fields", "api.fields.get_field", "api.fields.delete_field",
+                   "api.planning.plan", "api.planning.plan_batch", "api.planning.matrix",
+                   "api.planning.tree", "api.planning.point_query", "api.planning.build",
+                   "api.planning.roadmap_status", "api.operations.healthz"):
+        importlib.import_module(f"{generated.__name__}.{module}")
+
+
+def test_generated_client_upload_module_imports(generated):
+    importlib.import_module(f"{generated.__name__}.api.fields.upload_field")
+
+
+def test_generated_client_plans(generated, server):
+    """Upload with plain httpx, then plan with the generated client: a typed PlanOut."""
+    plan = importlib.import_module(f"{generated.__name__}.api.planning.plan")
+    models = importlib.import_module(f"{generated.__name__}.models")
+    fid = httpx.post(server.url + "/v1/fields", json=field_body("blob", obstacles=[BLOCK]),
+                     timeout=60.0).json()["id"]
+    start, goal = [1.0, 2.0], [9.0, 8.0]
+    with generated.Client(base_url=server.url, timeout=httpx.Timeout(60.0)) as client:
+        request = models.PlanRequest.from_dict(plan_body(start=start, goal=goal,
+                                                         samples=SAMPLES))
+        result = plan.sync(fid, client=client, body=request)
+        assert isinstance(result, models.PlanOut), result
+        assert result.path[0] == start and result.path[-1] == goal
+        assert result.invasiveness <= result.naive.invasiveness * (1 + 1e-9)
+        assert len(result.profile.s) == len(result.profile.invasiveness)
+
+        outside = models.PlanRequest.from_dict(plan_body(start=start, goal=[20.0, 8.0]))
+        problem = plan.sync(fid, client=client, body=outside)
+        assert isinstance(problem, models.ProblemOut), problem
+        assert problem.status == 422 and problem.code == "out_of_bounds"
+        assert problem.pointer == "/goal"
+
+
+def test_generated_client_uploads_and_plans(generated, server):
+    upload_field = importlib.import_module(f"{generated.__name__}.api.fields.upload_field")
+    plan = importlib.import_module(f"{generated.__name__}.api.planning.plan")
+    models = importlib.import_module(f"{generated.__name__}.models")
+
+    start, goal = [1.0, 2.0], [9.0, 8.0]
+    with generated.Client(base_url=server.url, timeout=httpx.Timeout(60.0)) as client:
+        upload = models.FieldUpload.from_dict(field_body("blob", obstacles=[BLOCK], name="gen"))
+        answer = upload_field.sync_detailed(client=client, body=upload)
+        assert answer.status_code in (200, 201), answer.content
+        summary = answer.parsed
+        assert isinstance(summary, models.FieldSummaryOut)
+        assert summary.shape == [11, 11] and summary.obstacle_count == 1
+
+        request = models.PlanRequest.from_dict(plan_body(start=start, goal=goal,
+                                                         samples=SAMPLES))
+        result = plan.sync(summary.id, client=client, body=request)
+        assert isinstance(result, models.PlanOut), result
+        assert result.path[0] == start and result.path[-1] == goal
+        assert result.invasiveness <= result.naive.invasiveness * (1 + 1e-9)
+        assert len(result.profile.s) == len(result.profile.invasiveness)
+
+        outside = models.PlanRequest.from_dict(plan_body(start=start, goal=[20.0, 8.0]))
+        problem = plan.sync(summary.id, client=client, body=outside)
+        assert isinstance(problem, models.ProblemOut), problem
+        assert problem.status == 422 and problem.code == "out_of_bounds"
+        assert problem.pointer == "/goal"

@@ -51,6 +51,11 @@ class ByteLRUCache(Generic[V]):
             self._hits += 1
             return entry[0]
 
+    def __contains__(self, key: Hashable) -> bool:
+        """Whether ``key`` is cached (does not count as a use)."""
+        with self._lock:
+            return key in self._entries
+
     def get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
         """The cached value for ``key``, computing it once however many threads ask at once."""
         with self._lock:

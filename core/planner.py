@@ -138,6 +138,29 @@ class Planner:
         return self.cache.trees.get_or_compute(
             key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction))
 
+    def is_warm(self, start: Sequence[float], goal: Sequence[float],
+                params: RoadmapParams = RoadmapParams(),
+                model: CostModel = CostModel()) -> bool:
+        """Whether :meth:`plan` (unrefined) can answer from caches alone: roadmap, arc costs
+        and, for both objectives, a tree to the goal or from the start. Such a plan takes
+        about a millisecond; anything else may take a Dijkstra or a roadmap build."""
+        roadmaps, arcs, trees = self.cache.roadmaps, self.cache.arcs, self.cache.trees
+        rm_key = (self.field.digest, params.token())
+        if rm_key not in roadmaps:
+            return False
+        rm = roadmaps.get(rm_key)
+        if rm is None or (self.field.digest, rm.key, model.token()) not in arcs:
+            return False
+        start_p = np.asarray(start, dtype=np.float64)
+        goal_p = np.asarray(goal, dtype=np.float64)
+        if start_p.shape != (2,) or goal_p.shape != (2,):
+            return False
+        return all(
+            self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal_p) in trees
+            or self._tree_key(params, model, objective, TreeDirection.FROM_ROOT, start_p)
+            in trees
+            for objective in Objective)
+
     def _tree_key(self, params, model, objective, direction, point) -> tuple:
         p = np.asarray(point, dtype=np.float64).reshape(-1)
         return (self.field.digest, params.token(), model.token(), objective.value,

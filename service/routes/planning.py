@@ -6,6 +6,7 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
@@ -61,7 +62,7 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
 
 @router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
              summary="Plan a minimally invasive path")
-def plan(
+async def plan(
     field_id: str,
     request: PlanRequest,
     rt: Runtime = Depends(runtime),
@@ -72,8 +73,18 @@ def plan(
     on the same roadmap. Builds the roadmap on first use (then cached and persisted). With
     ``format=geojson`` the answer is an ``application/geo+json`` Feature whose geometry is
     the path (LineString) and whose properties are the rest of the plan."""
-    planner = rt.planner(field_id)
-    result = planner.plan(request.start, request.goal, **plan_arguments(request, rt.settings))
+    args = plan_arguments(request, rt.settings)
+
+    def answer():
+        return rt.planner(field_id).plan(request.start, request.goal, **args)
+
+    # A plan whose trees are cached takes about a millisecond: answering it on the event loop
+    # spares a thread hop and GIL contention. Anything that may search or build goes to the
+    # thread pool, so the loop (and health checks) never wait on it.
+    warm = (field_id in rt.fields and not args["refine"]
+            and rt.planner(field_id).is_warm(request.start, request.goal, args["roadmap"],
+                                             args["model"]))
+    result = answer() if warm else await run_in_threadpool(answer)
     if format == "geojson":
         return JSONResponse(plan_geojson(result), media_type="application/geo+json")
     return JSONResponse(plan_json(result))

@@ -226,3 +226,14 @@ def test_refined_plans_match_a_lattice_reference_vortex():
     assert reference <= refined.totals.objective * (1 + 1e-3)
     assert refined.totals.objective < unrefined.totals.objective
     assert refined.totals.objective == pytest.approx(reference, rel=1e-2)
+
+
+def test_is_warm_says_when_a_plan_needs_no_search():
+    planner = Planner(vortex_field())
+    assert not planner.is_warm((1, 1), (9, 9), PARAMS)
+    planner.plan((1, 1), (9, 9), roadmap=PARAMS)
+    assert planner.is_warm((3, 2), (9, 9), PARAMS)      # tree to the goal
+    assert not planner.is_warm((3, 2), (4, 8), PARAMS)  # neither
+    planner.plan((1, 1), (2, 9), roadmap=PARAMS, prefer=TreeDirection.FROM_ROOT)
+    assert planner.is_warm((1, 1), (4, 8), PARAMS)      # tree from the start
+    assert not planner.is_warm((3, 2), (9, 9), PARAMS, CostModel(min_speed=0.2))

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test bench openapi clean
+.PHONY: install run test bench experiments figures openapi clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -16,13 +16,19 @@ $(STAMP): pyproject.toml
 install: $(STAMP)
 
 run: install
-	$(BIN)/crowdpath serve --host $(HOST) --port $(PORT)
+	$(BIN)/crowdpath serve --demo --host $(HOST) --port $(PORT)
 
 test: install
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
 
 bench: install
 	$(BIN)/python bench/core_bench.py
+
+experiments: install
+	$(BIN)/crowdpath experiments
+
+figures: install
+	$(BIN)/crowdpath figures --out docs
 
 openapi: install
 	$(BIN)/crowdpath openapi

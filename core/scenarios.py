@@ -2,9 +2,9 @@
 
 The paper gives the macroscopic properties of each scene (its Table I) but no sizes, grids or
 start and goal points. The choices made here, each documented on its builder, keep the
-paper's ranges of density, speed and variance and put start and goal where the paper's
-figures show them qualitatively. All scenes are 15 m x 15 m (the hall 20 m x 14 m) on grids
-of 0.1 m cells, so a 20k-vertex roadmap is finer than the field.
+paper's ranges of density, speed and variance, put start and goal where the paper's figures
+show them qualitatively, and size the scenes so that the naive plans cost about what the
+paper's do. Grids have 0.1 m cells.
 """
 
 from __future__ import annotations
@@ -42,25 +42,28 @@ def _grid(width: float, height: float) -> tuple[np.ndarray, np.ndarray]:
 def density_scenario() -> Scenario:
     """A stationary crowd gathered around a point of interest.
 
-    rho = 0.5 + exp(-r^2 / (2 * 3^2)) people/m^2 around the centre (7.5, 7.5), so 0.5 to 1.5
-    as in Table I; mu = 0; s2 = 1 m^2/s^2. Start and goal 1 m from the left and right walls on
-    the centre line: the naive plan crosses the densest part.
+    A round crowd of radius 3.5 m with a soft edge (logistic, 0.4 m) around the centre
+    (7.5, 7.5) of a 15 m x 15 m square: rho = 0.5 + 1 / (1 + exp((r - 3.5) / 0.4)), so 0.5
+    to 1.5 people/m^2 as in Table I; mu = 0; s2 = 1 m^2/s^2. Start and goal 0.5 m from the
+    left and right walls on the centre line, 14 m apart: the naive plan crosses the crowd.
     """
     x, y = _grid(15.0, 15.0)
-    rho = 0.5 + np.exp(-((x - 7.5) ** 2 + (y - 7.5) ** 2) / (2 * 3.0**2))
+    r = np.hypot(x - 7.5, y - 7.5)
+    rho = 0.5 + 1.0 / (1.0 + np.exp((r - 3.5) / 0.4))
     zero = np.zeros_like(x)
     field = CrowdField.from_grids((0, 0, 15, 15), rho, zero, zero, np.ones_like(x))
     return Scenario("density", "Density: a crowd around a point of interest",
-                    density_scenario.__doc__ or "", field, (1.0, 7.5), (14.0, 7.5))
+                    density_scenario.__doc__ or "", field, (0.5, 7.5), (14.5, 7.5))
 
 
 def velocity_scenario() -> Scenario:
     """A crowd orbiting a point: a counter-clockwise vortex of unit speed.
 
-    rho = 1 people/m^2; mu of norm 1 m/s tangent to circles around (7.5, 7.5), its speed
-    ramping up as tanh(r / 0.5) within the core to avoid the singularity; s2 = 0.25. Start
-    (3, 3) and goal (12, 5) are not downstream of each other, so the plan swings with the
-    flow around the centre.
+    rho = 1 people/m^2; mu of norm 1 m/s tangent to circles around (7.5, 7.5) of a
+    15 m x 15 m square, its speed ramping up as tanh(r / 0.5) within the core to avoid the
+    singularity; s2 = 0.25. Start (2.5, 7.5) and goal (12.5, 7.5) face each other across
+    the centre, so the straight line crosses the flow everywhere: the plan swings round
+    with it.
     """
     x, y = _grid(15.0, 15.0)
     dx, dy = x - 7.5, y - 7.5
@@ -72,28 +75,28 @@ def velocity_scenario() -> Scenario:
     ones = np.ones_like(x)
     field = CrowdField.from_grids((0, 0, 15, 15), ones, speed * ux, speed * uy, 0.25 * ones)
     return Scenario("velocity", "Velocity: a crowd orbiting a point",
-                    velocity_scenario.__doc__ or "", field, (3.0, 3.0), (12.0, 5.0))
+                    velocity_scenario.__doc__ or "", field, (2.5, 7.5), (12.5, 7.5))
 
 
 def variance_scenario() -> Scenario:
     """Two opposite vertical flows plus a standing crowd, as a superposition.
 
-    Up- and down-flows of 1 m/s, each of density x / 30 people/m^2 (more people on the
-    right, none on the left), each with variance 0.25; a standing flow of density 1 - x / 15
-    keeps the total density 1. The mixture has mu = 0 and s2 = 0.25 + x / 15, from 0.25 on
-    the left to 1.25 on the right as in Table I. Start (10, 1) and goal (10, 14) lie on the
-    right: the plan bows left into calmer crowd.
+    On a 10 m x 14 m floor, up- and down-flows of 1 m/s, each of density x / 20 people/m^2
+    (more people on the right, none on the left) and variance 0.25; a standing flow of
+    density 1 - x / 10 keeps the total density at 1. The mixture has mu = 0 and
+    s2 = 0.25 + x / 10, from 0.25 on the left to 1.25 on the right as in Table I. Start
+    (8, 1) and goal (8, 13) lie on the right: the plan bows left into calmer crowd.
     """
-    x, _ = _grid(15.0, 15.0)
-    lane = x / 30.0
+    x, _ = _grid(10.0, 14.0)
+    lane = x / 20.0
     zero = np.zeros_like(x)
     quarter = np.full_like(x, 0.25)
     up = FlowComponent(lane, zero, np.ones_like(x), quarter)
     down = FlowComponent(lane, zero, -np.ones_like(x), quarter)
-    standing = FlowComponent(1.0 - x / 15.0, zero, zero, quarter)
-    field = CrowdField.superpose((0, 0, 15, 15), [up, down, standing])
+    standing = FlowComponent(1.0 - x / 10.0, zero, zero, quarter)
+    field = CrowdField.superpose((0, 0, 10, 14), [up, down, standing])
     return Scenario("variance", "Variance: opposite flows over a standing crowd",
-                    variance_scenario.__doc__ or "", field, (10.0, 1.0), (10.0, 14.0))
+                    variance_scenario.__doc__ or "", field, (8.0, 1.0), (8.0, 13.0))
 
 
 def concert_hall_scenario() -> Scenario:

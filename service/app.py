@@ -7,10 +7,11 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
-from service.routes import fields, ops, planning
+from service.routes import fields, ops, planning, render
 from service.runtime import Runtime
 from service.schemas import FieldUpload
 from service.settings import Settings
@@ -105,6 +106,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        if settings.demo:
+            await run_in_threadpool(runtime.load_demo)
         yield
         runtime.close()
 
@@ -115,6 +118,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     install_handlers(app)
     app.include_router(fields.router)
     app.include_router(planning.router)
+    app.include_router(render.router)
     app.include_router(ops.router)
 
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)

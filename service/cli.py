@@ -52,6 +52,8 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
     if args.data_dir:
         os.environ["CROWDPATH_DATA_DIR"] = str(args.data_dir)
+    if args.demo:
+        os.environ["CROWDPATH_DEMO"] = "true"
     from service.settings import Settings
 
     settings = Settings()
@@ -99,6 +101,53 @@ def cmd_plan(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_experiments(args: argparse.Namespace) -> int:
+    from core.experiments import markdown_table, run_experiments
+
+    def report(name: str, seed: int) -> None:
+        print(f"  {name}: seed {seed + 1}/{args.seeds}", file=sys.stderr)
+
+    began = time.perf_counter()
+    results = run_experiments(args.scenario or None, seeds=args.seeds, samples=args.samples,
+                              refine=not args.no_refine, progress=report)
+    table = markdown_table(results)
+    header = (f"Social vs naive invasiveness (Kiss et al., ACRA 2019, Table I), "
+              f"{args.samples} samples, refine={not args.no_refine}, "
+              f"{time.perf_counter() - began:.0f} s.\n\n")
+    sys.stdout.write(header + table)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(header + table)
+    out.with_suffix(".json").write_text(json.dumps(
+        [r.__dict__ for r in results], indent=2) + "\n")
+    print(f"wrote {out} and {out.with_suffix('.json')}", file=sys.stderr)
+    return 0
+
+
+def cmd_figures(args: argparse.Namespace) -> int:
+    from core import Planner, RoadmapParams, TreeDirection
+    from core.figures import plan_figure, png_bytes, tree_figure
+    from core.scenarios import SCENARIOS
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for name in args.scenario or list(SCENARIOS):
+        scene = SCENARIOS[name]()
+        planner = Planner(scene.field)
+        params = RoadmapParams(samples=args.samples)
+        result = planner.plan(scene.start, scene.goal, roadmap=params, refine=True)
+        title = (f"{scene.title}\nsocial {result.totals.invasiveness:.1f}, naive "
+                 f"{result.baseline.invasiveness:.1f}")
+        (out / f"{name}_plan.png").write_bytes(png_bytes(plan_figure(
+            scene.field, result.path, result.baseline_path, scene.start, scene.goal,
+            title=title)))
+        tree = planner.tree(scene.start, TreeDirection.FROM_ROOT, params)
+        (out / f"{name}_tree.png").write_bytes(png_bytes(tree_figure(
+            scene.field, tree, title=f"{scene.title}\nminimally invasive tree from the start")))
+        print(f"wrote {out / (name + '_plan.png')} and {out / (name + '_tree.png')}")
+    return 0
+
+
 def cmd_openapi(args: argparse.Namespace) -> int:
     text = spec_text()
     target = Path(args.out)
@@ -125,6 +174,8 @@ def build_parser() -> argparse.ArgumentParser:
                        help="uvicorn worker processes (default CROWDPATH_WORKERS or 1)")
     serve.add_argument("--data-dir", type=Path, default=None, help="store directory")
     serve.add_argument("--log-level", default=None)
+    serve.add_argument("--demo", action="store_true",
+                       help="preload the paper's four scenarios as fields")
     serve.set_defaults(run=cmd_serve)
 
     plan = sub.add_parser("plan", help="plan on a field file (JSON as uploaded to the API)")
@@ -138,6 +189,22 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--profile", action="store_true", help="include the dense profile")
     plan.add_argument("--progress", action="store_true", help="progress bar even if not a tty")
     plan.set_defaults(run=cmd_plan)
+
+    from core.scenarios import SCENARIOS
+
+    experiments = sub.add_parser("experiments", help="reproduce the paper's Table I")
+    experiments.add_argument("--seeds", type=int, default=5)
+    experiments.add_argument("--samples", type=int, default=20000)
+    experiments.add_argument("--no-refine", action="store_true")
+    experiments.add_argument("--scenario", action="append", choices=list(SCENARIOS))
+    experiments.add_argument("--out", default="docs/experiments.md")
+    experiments.set_defaults(run=cmd_experiments)
+
+    figures = sub.add_parser("figures", help="draw each scenario's plans and tree as PNGs")
+    figures.add_argument("--samples", type=int, default=20000)
+    figures.add_argument("--scenario", action="append", choices=list(SCENARIOS))
+    figures.add_argument("--out", default="docs")
+    figures.set_defaults(run=cmd_figures)
 
     spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")
     spec.add_argument("--out", default=str(SPEC_PATH))

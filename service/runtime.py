@@ -71,6 +71,19 @@ class Runtime:
         self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
         self._jobs: dict[str, BuildJob] = {}
         self._lock = threading.Lock()
+        self.render_lock = threading.Lock()
+
+    def load_demo(self) -> list[str]:
+        """Store the paper's four scenarios as fields (idempotent); their ids."""
+        from core.scenarios import SCENARIOS
+        from service.convert import field_record
+
+        ids = []
+        for make in SCENARIOS.values():
+            scene = make()
+            self.store.put_field(field_record(scene.field, scene.name))
+            ids.append(scene.field.digest)
+        return ids
 
     def close(self) -> None:
         self.builder.shutdown(wait=False, cancel_futures=True)

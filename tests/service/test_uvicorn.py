@@ -184,7 +184,8 @@ def generated(tmp_path_factory):
     env = dict(os.environ, PATH=f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}")
     done = subprocess.run(
         [tool, "generate", "--path", str(SPEC), "--meta", "none", "--fail-on-warning",
-         "--output-path", str(base / package)],
+         "--config", str(SPEC.parent / "client-config.yaml"), "--output-path",
+         str(base / package)],
         check=False, cwd=base, env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, f"generation failed:\n{done.stdout}\n{done.stderr}"
     sys.path.insert(0, str(base))

@@ -1,0 +1,160 @@
+"""Pictures of fields, plans and trees (matplotlib, Agg: no display, no global state).
+
+Like the paper's figures: (a) the field as a heat map of density or variance with the mean
+velocity as arrows, the naive plan dotted, the social plan solid, the start as a circle and
+the goal as a cross; (b) the minimally invasive tree, edges coloured by invasiveness per
+metre, with a colour bar. Figures are built on ``matplotlib.figure.Figure`` directly, so
+they can be drawn from several threads at once.
+"""
+
+from __future__ import annotations
+
+import io
+from typing import Literal, Sequence
+
+import numpy as np
+from matplotlib.backends.backend_agg import FigureCanvasAgg
+from matplotlib.collections import LineCollection
+from matplotlib.figure import Figure
+from matplotlib.patches import PathPatch
+from matplotlib.path import Path as MplPath
+
+from core.field import CrowdField
+from core.search import ShortestPathTree
+
+Layer = Literal["density", "variance", "speed"]
+
+#: Arrows per axis of the velocity field.
+ARROWS = 18
+
+
+def auto_layer(field: CrowdField) -> Layer:
+    """Density, unless it is uniform and the variance is not (then variance)."""
+    if np.ptp(field.density) < 1e-9 and np.ptp(field.variance) > 1e-9:
+        return "variance"
+    return "density"
+
+
+def new_figure(field: CrowdField, width_px: int = 800, dpi: int = 100) -> tuple[Figure, object]:
+    """A figure ``width_px`` wide whose axes keep the field's aspect ratio."""
+    b = field.bounds
+    aspect = b.height / b.width
+    width = width_px / dpi
+    fig = Figure(figsize=(width, max(width * aspect * 0.92, 2.0)), dpi=dpi)
+    FigureCanvasAgg(fig)
+    ax = fig.add_subplot()
+    ax.set_xlim(b.xmin, b.xmax)
+    ax.set_ylim(b.ymin, b.ymax)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m)")
+    ax.set_ylabel("y (m)")
+    return fig, ax
+
+
+def draw_field(fig: Figure, ax, field: CrowdField, layer: Layer | None = None,
+               arrows: bool = True) -> None:
+    """Heat map of ``layer`` with a colour bar, velocity arrows and obstacles."""
+    layer = layer or auto_layer(field)
+    b = field.bounds
+    if layer == "density":
+        values, label, cmap = field.density, "density (people/m$^2$)", "Reds"
+    elif layer == "variance":
+        values, label, cmap = field.variance, "velocity variance (m$^2$/s$^2$)", "Purples"
+    else:
+        values = np.hypot(field.velocity_x, field.velocity_y)
+        label, cmap = "mean speed (m/s)", "Blues"
+    image = ax.imshow(values, origin="lower", extent=(b.xmin, b.xmax, b.ymin, b.ymax),
+                      cmap=cmap, interpolation="bilinear", aspect="equal")
+    fig.colorbar(image, ax=ax, label=label, shrink=0.85)
+    if arrows and np.any(np.hypot(field.velocity_x, field.velocity_y) > 1e-6):
+        xs = np.linspace(b.xmin, b.xmax, ARROWS + 2)[1:-1]
+        ys = np.linspace(b.ymin, b.ymax, max(int(ARROWS * b.height / b.width), 2) + 2)[1:-1]
+        gx, gy = np.meshgrid(xs, ys)
+        sample = field.sample(np.column_stack([gx.ravel(), gy.ravel()]))
+        ax.quiver(gx.ravel(), gy.ravel(), sample.velocity[:, 0], sample.velocity[:, 1],
+                  color="#1f3b73", alpha=0.7, width=0.003)
+    draw_obstacles(ax, field)
+
+
+def draw_obstacles(ax, field: CrowdField) -> None:
+    for polygon in field.obstacles:
+        rings = [np.asarray(polygon.exterior.coords)] + [np.asarray(r.coords)
+                                                         for r in polygon.interiors]
+        codes = np.concatenate([[MplPath.MOVETO] + [MplPath.LINETO] * (len(r) - 2)
+                                + [MplPath.CLOSEPOLY] for r in rings])
+        ax.add_patch(PathPatch(MplPath(np.concatenate(rings), codes), facecolor="#555555",
+                               edgecolor="black", linewidth=0.5, zorder=3))
+
+
+def draw_plans(ax, social: np.ndarray | None, naive: np.ndarray | None,
+               start: Sequence[float] | None, goal: Sequence[float] | None) -> None:
+    """Naive plan dotted, social plan solid, start as a circle, goal as a cross."""
+    if naive is not None:
+        ax.plot(naive[:, 0], naive[:, 1], ":", color="black", linewidth=2.2, label="naive",
+                zorder=4)
+    if social is not None:
+        ax.plot(social[:, 0], social[:, 1], "-", color="#0a7d2c", linewidth=2.4,
+                label="social", zorder=5)
+    if start is not None:
+        ax.plot(*start, "o", markersize=10, markerfacecolor="white", markeredgecolor="black",
+                markeredgewidth=2, zorder=6)
+    if goal is not None:
+        ax.plot(*goal, "x", markersize=12, color="black", markeredgewidth=3, zorder=6)
+    if social is not None or naive is not None:
+        ax.legend(loc="upper right", framealpha=0.85)
+
+
+def draw_tree(fig: Figure, ax, tree: ShortestPathTree, max_edges: int = 60_000) -> None:
+    """Tree edges coloured by the invasiveness (objective) per metre of each arc."""
+    rm = tree.roadmap
+    points = np.vstack([rm.vertices, tree.root.point[None]])
+    child = np.flatnonzero(tree.parent >= 0)
+    if len(child) > max_edges:  # thin evenly for very large trees
+        child = child[np.linspace(0, len(child) - 1, max_edges).astype(int)]
+    parent = tree.parent[child]
+    length = np.hypot(*(points[child] - points[parent]).T)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        per_metre = np.where(length > 0, np.abs(tree.cost[child] - tree.cost[parent]) / length,
+                             0.0)
+    segments = np.stack([points[parent], points[child]], axis=1)
+    high = float(np.percentile(per_metre, 99)) if len(per_metre) else 1.0
+    lines = LineCollection(segments, array=per_metre, cmap="viridis", linewidths=0.6,
+                           zorder=2)
+    lines.set_clim(0.0, max(high, 1e-9))
+    ax.add_collection(lines)
+    fig.colorbar(lines, ax=ax, label="invasiveness per metre", shrink=0.85)
+    ax.plot(*tree.root.point, "o", markersize=10, markerfacecolor="white",
+            markeredgecolor="black", markeredgewidth=2, zorder=6)
+
+
+def plan_figure(field: CrowdField, social: np.ndarray | None = None,
+                naive: np.ndarray | None = None, start: Sequence[float] | None = None,
+                goal: Sequence[float] | None = None, layer: Layer | None = None,
+                title: str | None = None, width_px: int = 800) -> Figure:
+    """Figure (a): the field with both plans."""
+    fig, ax = new_figure(field, width_px)
+    draw_field(fig, ax, field, layer)
+    draw_plans(ax, social, naive, start, goal)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def tree_figure(field: CrowdField, tree: ShortestPathTree, title: str | None = None,
+                width_px: int = 800) -> Figure:
+    """Figure (b): the minimally invasive tree from its root."""
+    fig, ax = new_figure(field, width_px)
+    draw_obstacles(ax, field)
+    draw_tree(fig, ax, tree)
+    if title:
+        ax.set_title(title)
+    fig.tight_layout()
+    return fig
+
+
+def png_bytes(fig: Figure) -> bytes:
+    """The figure as PNG bytes."""
+    buffer = io.BytesIO()
+    fig.savefig(buffer, format="png")
+    return buffer.getvalue()

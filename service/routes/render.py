@@ -1,0 +1,82 @@
+"""Pictures of a field, its plans and its minimally invasive tree, as PNG."""
+
+from __future__ import annotations
+
+from typing import Annotated, Literal
+
+from fastapi import APIRouter, Depends, Query
+from starlette.responses import Response
+
+from core import CostModel, Planner, RoadmapParams, TreeDirection
+from core.figures import draw_field, draw_plans, draw_tree, new_figure, png_bytes
+from service.convert import roadmap_params
+from service.problems import ServiceError, problem_responses
+from service.routes.common import runtime
+from service.runtime import Runtime
+from service.schemas import RoadmapSpec
+
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["render"])
+
+
+def parse_point(text: str | None, name: str) -> list[float] | None:
+    if text is None:
+        return None
+    try:
+        x, y = (float(v) for v in text.split(","))
+    except ValueError:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           f"{name} must be x,y in metres (e.g. {name}=1.5,2), got {text!r}",
+                           f"/{name}") from None
+    return [x, y]
+
+
+@router.get("/render.png", summary="Draw the field, plans and tree",
+            response_class=Response,
+            responses={200: {"content": {"image/png": {}}, "description": "A PNG picture"},
+                       **problem_responses(_404="Unknown field",
+                                           _422="Invalid parameters, or no path")})
+def render(
+    field_id: str,
+    rt: Runtime = Depends(runtime),
+    start: Annotated[str | None, Query(description="x,y in metres: draw plans from here")] = None,
+    goal: Annotated[str | None, Query(description="x,y in metres: draw plans to here")] = None,
+    overlay: Annotated[Literal["none", "tree"], Query(
+        description="tree: the minimally invasive tree from start")] = "none",
+    layer: Annotated[Literal["density", "variance", "speed"] | None, Query(
+        description="Heat map (default: density, or variance if density is uniform)")] = None,
+    samples: Annotated[int | None, Query(ge=2, description="Roadmap samples")] = None,
+    seed: Annotated[int, Query(ge=0, description="Roadmap seed")] = 0,
+    refine: Annotated[bool, Query(description="Refine the plans")] = False,
+    width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px")] = 800,
+) -> Response:
+    """The field as a heat map with velocity arrows; with ``start`` and ``goal`` the social
+    (solid) and naive (dotted) plans; with ``overlay=tree`` the minimally invasive tree from
+    ``start``, coloured by invasiveness per metre."""
+    start_p, goal_p = parse_point(start, "start"), parse_point(goal, "goal")
+    if (start_p is None) != (goal_p is None) and overlay != "tree":
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "give both start and goal to draw plans", "/goal" if goal_p is None
+                           else "/start")
+    if overlay == "tree" and start_p is None:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "overlay=tree needs start (the tree's root)", "/start")
+    planner: Planner = rt.planner(field_id)
+    params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings)
+    model = CostModel()
+    result = tree = None
+    if start_p is not None and goal_p is not None:
+        result = planner.plan(start_p, goal_p, roadmap=params, model=model, refine=refine)
+    if overlay == "tree":
+        tree = planner.tree(start_p, TreeDirection.FROM_ROOT, params, model, parameter="start")
+    with rt.render_lock:  # matplotlib's shared caches are not made for concurrent drawing
+        fig, ax = new_figure(planner.field, width)
+        draw_field(fig, ax, planner.field, layer, arrows=tree is None)
+        if tree is not None:
+            draw_tree(fig, ax, tree)
+        if result is not None:
+            draw_plans(ax, result.path, result.baseline_path, start_p, goal_p)
+            ax.set_title(f"social {result.totals.invasiveness:.2f}, naive "
+                         f"{result.baseline.invasiveness:.2f}")
+        fig.tight_layout()
+        image = png_bytes(fig)
+    return Response(image, media_type="image/png")

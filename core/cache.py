@@ -2,7 +2,8 @@
 
 Values report their size through an ``nbytes`` attribute. Concurrent requests for a key that
 is being computed wait for that one computation instead of starting their own; a failed
-computation is not cached and its error reaches every waiter.
+computation is not cached and its error reaches every waiter. A value larger than the whole
+budget evicts everything else and is kept alone.
 """
 
 from __future__ import annotations
@@ -120,10 +121,14 @@ class ByteLRUCache(Generic[V]):
         if old is not None:
             self._bytes -= old[1]
         if size > self.max_bytes:
-            return  # too large to keep: served to its callers, never cached
+            # Larger than the whole budget: keep it alone rather than not at all, or every
+            # use would rebuild it. Memory stays bounded by max(budget, largest value).
+            self._evictions += len(self._entries)
+            self._entries.clear()
+            self._bytes = 0
         self._entries[key] = (value, size)
         self._bytes += size
-        while self._bytes > self.max_bytes:
+        while self._bytes > self.max_bytes and len(self._entries) > 1:
             _, (_, dropped) = self._entries.popitem(last=False)
             self._bytes -= dropped
             self._evictions += 1

@@ -9,6 +9,7 @@ whichever side is smaller).
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -106,18 +107,19 @@ class Planner:
         """The roadmap if it is cached, without building it."""
         return self.cache.roadmaps.get((self.field.digest, params.token()))
 
-    def arc_costs(self, params: RoadmapParams, model: CostModel) -> ArcCosts:
+    def arc_costs(self, params: RoadmapParams, model: CostModel,
+                  roadmap: Roadmap | None = None) -> ArcCosts:
         """Directed arc costs of the roadmap under ``model``, integrated once and cached."""
-        roadmap = self.roadmap(params)
+        roadmap = roadmap or self.roadmap(params)
         key = (self.field.digest, roadmap.key, model.token())
         return self.cache.arcs.get_or_compute(
             key, lambda: integrate_arcs(roadmap, self.field, model, self.workers))
 
     def link(self, point: Sequence[float], params: RoadmapParams, model: CostModel,
-             parameter: str = "point") -> PointLink:
+             parameter: str = "point", roadmap: Roadmap | None = None) -> PointLink:
         """Join a point to the roadmap (validates it: bounds, obstacles, visibility)."""
-        return link_point(self.roadmap(params), self.field, model, np.asarray(point, float),
-                          parameter)
+        return link_point(roadmap or self.roadmap(params), self.field, model,
+                          np.asarray(point, float), parameter)
 
     def tree(self, root: Sequence[float], direction: TreeDirection,
              params: RoadmapParams = RoadmapParams(), model: CostModel = CostModel(),
@@ -132,9 +134,10 @@ class Planner:
         cached = self.cache.trees.get(key)
         if cached is not None:
             return cached
-        arcs = self.arc_costs(params, model)
+        roadmap = self.roadmap(params)
+        arcs = self.arc_costs(params, model, roadmap)
         if link is None:
-            link = self.link(point, params, model, parameter)
+            link = self.link(point, params, model, parameter, roadmap)
         return self.cache.trees.get_or_compute(
             key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction))
 
@@ -189,7 +192,7 @@ class Planner:
         rm = self.roadmap(roadmap)
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
-        links = _QueryLinks(self, roadmap, model, start_p, goal_p)
+        links = _QueryLinks(self, roadmap, model, start_p, goal_p, rm)
         social_raw = self._route(links, Objective.SOCIAL, prefer)
         naive_raw = self._route(links, Objective.NAIVE, prefer)
         max_segment = 0.5 * rm.radius
@@ -303,17 +306,22 @@ class Planner:
         out = np.full((4,) + shape, np.nan)
         links = [self._try_link(p, roadmap, model, f"{other_name}[{i}]")
                  for i, p in enumerate(others)]
-        grown = 0
-        trees: dict[tuple[float, float], ShortestPathTree | None] = {}
+        # Grow the missing trees concurrently: scipy's Dijkstra releases the GIL.
+        distinct: dict[tuple[float, float], int] = {}
         for r, root in enumerate(roots):
-            key = (float(root[0]), float(root[1]))
-            if key not in trees:
-                cached = self.cache.trees.get(self._tree_key(roadmap, model, objective,
-                                                              direction, root))
-                grown += cached is None
-                trees[key] = self._try_tree(root, direction, roadmap, model, objective,
-                                            f"{root_name}[{r}]")
-            tree = trees[key]
+            distinct.setdefault((float(root[0]), float(root[1])), r)
+        grown = sum(self._tree_key(roadmap, model, objective, direction, roots[r])
+                    not in self.cache.trees for r in distinct.values())
+        self.arc_costs(roadmap, model, rm)  # once, before the threads need it
+
+        def grow(r: int) -> ShortestPathTree | None:
+            return self._try_tree(roots[r], direction, roadmap, model, objective,
+                                  f"{root_name}[{r}]")
+
+        with ThreadPoolExecutor(max_workers=max(self.workers, 1)) as pool:
+            trees = dict(zip(distinct, pool.map(grow, distinct.values())))
+        for r, root in enumerate(roots):
+            tree = trees[(float(root[0]), float(root[1]))]
             if tree is None:
                 continue
             for o, link in enumerate(links):
@@ -361,8 +369,9 @@ class _QueryLinks:
     """A query's start and goal links, made at most once each and shared by both objectives."""
 
     def __init__(self, planner: Planner, params: RoadmapParams, model: CostModel,
-                 start: np.ndarray, goal: np.ndarray) -> None:
+                 start: np.ndarray, goal: np.ndarray, roadmap: Roadmap) -> None:
         self.planner, self.params, self.model = planner, params, model
+        self.roadmap = roadmap  # one roadmap object per query, even if evicted meanwhile
         self.start_point, self.goal_point = start, goal
         self._made: dict[str, PointLink] = {}
         self._direct: SegmentCosts | None | bool = False  # False: not looked at yet
@@ -376,10 +385,9 @@ class _QueryLinks:
     def direct(self, objective: Objective) -> float | None:
         """Cost of the straight segment start -> goal, or None if it is blocked."""
         if self._direct is False:
-            rm = self.planner.roadmap(self.params)
             a, b = self.start_point[None], self.goal_point[None]
             self._direct = (integrate_segments(self.planner.field, a, b, self.model)
-                            if rm.free.segments_free(a, b)[0] else None)
+                            if self.roadmap.free.segments_free(a, b)[0] else None)
         if self._direct is None:
             return None
         costs = self._direct
@@ -388,7 +396,8 @@ class _QueryLinks:
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
         if name not in self._made:
-            self._made[name] = self.planner.link(point, self.params, self.model, name)
+            self._made[name] = self.planner.link(point, self.params, self.model, name,
+                                                 self.roadmap)
         return self._made[name]
 
 

@@ -255,17 +255,16 @@ def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
     ids = np.arange(1, 2 * count + 1, dtype=np.float64)
     graph = csr_array((ids, (source, target)), shape=(size, size))
     graph.sort_indices()
-    order = graph.data.astype(np.int64) - 1
+    order = graph.data.astype(np.int64) - 1  # arc id (forward < E <= backward) per position
     indptr = graph.indptr.astype(np.int64)
     targets = graph.indices.astype(np.int32, copy=False)
     rows = np.repeat(np.arange(size, dtype=np.int64), np.diff(indptr))
     key = rows * size + targets
+    position = np.empty(2 * count, dtype=np.int64)
+    position[order] = np.arange(2 * count)
+    reverse = position[(order + count) % max(2 * count, 1)]
     reversed_ = order >= count
-    order[reversed_] -= count
-    position = np.empty((2, count), dtype=np.int64)
-    position[reversed_.astype(np.intp), order] = np.arange(2 * count)
-    reverse = np.where(reversed_, np.take(position[0], order), np.take(position[1], order))
-    return indptr, key, targets, order, reversed_, reverse
+    return indptr, key, targets, order % max(count, 1), reversed_, reverse
 
 
 @dataclass(frozen=True, eq=False)
@@ -303,19 +302,21 @@ def integrate_arcs(
     edges = roadmap.edges
     vertices = roadmap.vertices
     count = len(edges)
-    # Per edge: forward/backward objective, forward/backward invasiveness, duration.
-    per_edge = np.empty((5, count))
+    # Per edge, (forward, backward) pairs side by side so that one gather lays them on arcs.
+    objective_pair = np.empty((count, 2))
+    invasiveness_pair = np.empty((count, 2))
+    duration = np.empty(count)
 
     def run(lo: int) -> None:
         chunk = edges[lo:lo + WORK_CHUNK]
         costs = integrate_segments(field_, np.take(vertices, chunk[:, 0], axis=0),
                                    np.take(vertices, chunk[:, 1], axis=0), model)
         hi = lo + len(chunk)
-        per_edge[0, lo:hi] = costs.objective_forward
-        per_edge[1, lo:hi] = costs.objective_backward
-        per_edge[2, lo:hi] = costs.invasiveness_forward
-        per_edge[3, lo:hi] = costs.invasiveness_backward
-        per_edge[4, lo:hi] = costs.duration
+        objective_pair[lo:hi, 0] = costs.objective_forward
+        objective_pair[lo:hi, 1] = costs.objective_backward
+        invasiveness_pair[lo:hi, 0] = costs.invasiveness_forward
+        invasiveness_pair[lo:hi, 1] = costs.invasiveness_backward
+        duration[lo:hi] = costs.duration
 
     starts = range(0, count, WORK_CHUNK)
     if workers > 1 and count > WORK_CHUNK:
@@ -324,12 +325,11 @@ def integrate_arcs(
     else:
         for lo in starts:
             run(lo)
-    edge = roadmap.arc_edge
-    back = roadmap.arc_reversed
-    objective = np.where(back, np.take(per_edge[1], edge), np.take(per_edge[0], edge))
-    invasiveness = np.where(back, np.take(per_edge[3], edge), np.take(per_edge[2], edge))
-    transposed = np.where(back, np.take(per_edge[0], edge), np.take(per_edge[1], edge))
-    duration = np.take(per_edge[4], edge)
+    own = 2 * roadmap.arc_edge + roadmap.arc_reversed
+    objective = np.take(objective_pair.reshape(-1), own)
+    transposed = np.take(objective_pair.reshape(-1), own ^ 1)
+    invasiveness = np.take(invasiveness_pair.reshape(-1), own)
+    duration = np.take(duration, roadmap.arc_edge)
     for array in (objective, transposed, invasiveness, duration):
         array.setflags(write=False)
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,

@@ -11,9 +11,9 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
-from service.routes import fields, ops, planning, render
+from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
-from service.schemas import FieldUpload
+from service.schemas import EstimateRequest, FieldUpload
 from service.settings import Settings
 from service.store import SqliteStore
 
@@ -116,6 +116,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
+    app.include_router(estimates.router)
     app.include_router(fields.router)
     app.include_router(planning.router)
     app.include_router(render.router)
@@ -134,10 +135,11 @@ def _document_upload_schema(app: FastAPI) -> None:
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate()
-            upload = FieldUpload.model_json_schema(ref_template="#/components/schemas/{model}")
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            components.update(upload.pop("$defs", {}))
-            components["FieldUpload"] = upload
+            for model in (FieldUpload, EstimateRequest):
+                body = model.model_json_schema(ref_template="#/components/schemas/{model}")
+                components.update(body.pop("$defs", {}))
+                components[model.__name__] = body
             app.openapi_schema = schema
         return app.openapi_schema
 

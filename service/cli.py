@@ -148,6 +148,41 @@ def cmd_figures(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_estimate(args: argparse.Namespace) -> int:
+    from core import PlanningError
+    from core.estimate import estimate_field, read_csv, read_frames, tracks_from_records
+
+    path = Path(args.tracks)
+    layout = args.format or {".csv": "csv", ".json": "json"}.get(path.suffix.lower(), "frames")
+    try:
+        text = path.read_text()
+        if layout == "frames":
+            if args.frame_interval is None:
+                print("crowdpath: an ETH/UCY file needs --frame-interval (e.g. 0.4)",
+                      file=sys.stderr)
+                return 2
+            tracks = read_frames(text, args.frame_interval)
+        elif layout == "csv":
+            tracks = read_csv(text, header=not args.no_header)
+        else:
+            data = json.loads(text)
+            tracks = tracks_from_records(data["tracks"] if isinstance(data, dict) else data)
+        est = estimate_field(tracks, cell_size=args.cell_size, bandwidth=args.bandwidth,
+                             window=(args.window_from, args.window_to))
+    except (PlanningError, OSError, ValueError, KeyError) as exc:
+        print(f"crowdpath: {getattr(exc, 'message', exc)}", file=sys.stderr)
+        return 2
+    f = est.field
+    body = {"name": args.name or path.stem, "bounds": list(f.bounds),
+            "density": f.density, "velocity_x": f.velocity_x, "velocity_y": f.velocity_y,
+            "variance": f.variance}
+    Path(args.out).write_bytes(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY))
+    print(f"wrote {args.out}: {f.shape[1]} x {f.shape[0]} nodes, bandwidth "
+          f"{est.bandwidth:.2f} m, {est.tracks} tracks, {est.velocity_samples} velocities, "
+          f"max density {f.density.max():.3f} people/m^2", file=sys.stderr)
+    return 0
+
+
 def cmd_openapi(args: argparse.Namespace) -> int:
     text = spec_text()
     target = Path(args.out)
@@ -205,6 +240,21 @@ def build_parser() -> argparse.ArgumentParser:
     figures.add_argument("--scenario", action="append", choices=list(SCENARIOS))
     figures.add_argument("--out", default="docs")
     figures.set_defaults(run=cmd_figures)
+
+    est = sub.add_parser("estimate", help="estimate a field from pedestrian tracks")
+    est.add_argument("tracks", help="ETH/UCY frames file, CSV, or JSON ({tracks: [...]})")
+    est.add_argument("--out", required=True, help="FIELD.json (the upload format)")
+    est.add_argument("--format", choices=["frames", "csv", "json"], default=None,
+                     help="default: by file extension (.csv, .json; else frames)")
+    est.add_argument("--frame-interval", type=float, default=None,
+                     help="frames files: seconds between annotated frames")
+    est.add_argument("--no-header", action="store_true", help="CSV without header: t,id,x,y")
+    est.add_argument("--cell-size", type=float, default=0.5, help="grid spacing, m")
+    est.add_argument("--bandwidth", type=float, default=None, help="kernel bandwidth, m")
+    est.add_argument("--from", dest="window_from", type=float, default=None, help="start, s")
+    est.add_argument("--to", dest="window_to", type=float, default=None, help="end, s")
+    est.add_argument("--name", default=None)
+    est.set_defaults(run=cmd_estimate)
 
     spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")
     spec.add_argument("--out", default=str(SPEC_PATH))

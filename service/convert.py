@@ -121,18 +121,22 @@ def _field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
     return CrowdField.from_grids(upload.bounds, *grids, obstacles=obstacles)
 
 
-def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
-    """A field from a JSON upload body (see :class:`FieldUpload`)."""
+def load_json(body: bytes) -> Any:
+    """Parse a JSON body; NaN, Infinity and out-of-range numbers parse (as nan or inf) so
+    that validation can point at the offending value instead of calling the body malformed."""
     try:
-        data = orjson.loads(body)
+        return orjson.loads(body)
     except orjson.JSONDecodeError as exc:
-        # orjson refuses NaN, Infinity and numbers beyond float range; the standard parser
-        # reads them (as nan or inf) so that validation can point at the offending value.
         try:
-            data = json.loads(body)
+            return json.loads(body)
         except (ValueError, RecursionError):
             raise ServiceError(400, "malformed_json", "Malformed JSON",
                                f"the body is not valid JSON: {exc}", "/") from None
+
+
+def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
+    """A field from a JSON upload body (see :class:`FieldUpload`)."""
+    data = load_json(body)
     try:
         upload = FieldUpload.model_validate(data)
     except ValidationError as exc:

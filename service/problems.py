@@ -34,6 +34,7 @@ CORE_ERRORS: dict[str, tuple[int, str]] = {
     "no_connection": (422, "Point cannot reach the roadmap"),
     "no_path": (422, "No path between start and goal"),
     "limit_exceeded": (413, "Request exceeds a limit"),
+    "invalid_tracks": (422, "Invalid pedestrian tracks"),
     "planning_error": (422, "Planning failed"),
 }
 

@@ -52,6 +52,7 @@ class BuildJob:
     seconds: float | None = None
     error: dict[str, Any] | None = None
     started: float = field(default_factory=time.time)
+    explicit: bool = False  # an explicit build is ready only once its arc costs are too
 
     def ready(self, rm: Roadmap) -> None:
         self.status, self.progress, self.stage = "ready", 1.0, "done"
@@ -120,7 +121,9 @@ class Runtime:
             stored = self.store.get_roadmap(key)
             if stored is not None:
                 rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
-                self._job(field_id, key, params).ready(rm)
+                restored = self._job(field_id, key, params)
+                if not restored.explicit:
+                    restored.ready(rm)
                 return rm
             job = self._job(field_id, key, params)
             job.status = "building"
@@ -150,7 +153,10 @@ class Runtime:
             self.metrics.builds.observe(rm.build_seconds)
             self.metrics.vertices.observe(rm.vertex_count)
             self.metrics.edges.observe(rm.edge_count)
-            job.ready(rm)
+            if job.explicit:
+                job.stage, job.progress = "arc costs", 0.8
+            else:
+                job.ready(rm)
             return rm
         return source
 
@@ -169,16 +175,23 @@ class Runtime:
         if status is not None and status.status in ("ready", "building", "queued"):
             return status
         job = self._job(field_id, key, params)
-        self.builder.submit(self._build, field_id, params)
+        job.explicit = True
+        self.builder.submit(self._build, field_id, params, job)
         return job
 
-    def _build(self, field_id: str, params: RoadmapParams) -> None:
+    def _build(self, field_id: str, params: RoadmapParams, job: BuildJob) -> None:
         try:
             planner = self.planner(field_id)
-            planner.roadmap(params)
-            planner.arc_costs(params, CostModel())  # ready means plans are fast
+            rm = planner.roadmap(params)
+            planner.arc_costs(params, CostModel(), rm)  # ready means plans are fast
+            job.ready(rm)
         except Exception:  # recorded on the job; logged for operators
             log.exception("roadmap build failed for field %s", field_id)
+            if job.status != "failed":
+                job.status = "failed"
+                job.error = {"type": "about:blank", "title": "Build failed", "status": 500,
+                             "detail": "the roadmap build failed; the error was logged",
+                             "code": "internal_error"}
 
     def status(self, field_id: str, key: str) -> BuildJob | None:
         """The build status of a roadmap: in progress here, or stored, or None."""

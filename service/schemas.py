@@ -356,4 +356,49 @@ class RoadmapStatusOut(BaseModel):
     href: str
 
 
+class TrackIn(Strict):
+    """One pedestrian's samples, in time order."""
+
+    id: Annotated[Union[str, int], Field(description="Track id (unique in the request)")]
+    t: list[FiniteFloat] = Field(description="Times, s (increasing)")
+    x: list[FiniteFloat] = Field(description="x, m")
+    y: list[FiniteFloat] = Field(description="y, m")
+
+
+class EstimateRequest(Strict):
+    """Tracks to estimate a crowd flow field from, and the grid to estimate it on."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"tracks": [{"id": 1, "t": [0, 0.4, 0.8], "x": [1, 1.5, 2], "y": [2, 2, 2]}],
+         "cell_size": 0.5, "name": "lobby, morning"}]})
+
+    tracks: list[TrackIn] = Field(min_length=1, description="Pedestrian tracks")
+    cell_size: float | None = Field(None, gt=0, le=100, description="Grid spacing, m (0.5)")
+    bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] | None = Field(
+        None, description="[xmin, ymin, xmax, ymax] m; default: the data's extent + 1 m")
+    bandwidth: float | None = Field(None, gt=0, le=100, description="Kernel bandwidth, m; "
+                                    "chosen by cross-validation if omitted")
+    window: Annotated[list[FiniteFloat | None], Field(min_length=2, max_length=2)] | None = \
+        Field(None, description="[from, to] s: use only samples with from <= t < to")
+    name: str | None = Field(None, max_length=200, description="Label of the stored field")
+
+
+class EstimateSummaryOut(BaseModel):
+    """How a field was estimated."""
+
+    bandwidth: float = Field(description="Kernel bandwidth, m")
+    tracks: int
+    samples: int
+    velocity_samples: int = Field(description="Finite differences used")
+    duration: float = Field(description="Observation window, s")
+    prior_variance: float = Field(description="Pooled variance sparse nodes shrink to, m^2/s^2")
+    cell_size: list[float] = Field(description="[dx, dy] m")
+
+
+class EstimatedFieldOut(FieldSummaryOut):
+    """The stored field, with how it was estimated."""
+
+    estimate: EstimateSummaryOut
+
+
 FieldOut.model_rebuild()

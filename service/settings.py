@@ -30,5 +30,6 @@ class Settings(BaseSettings):
     max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")
     max_points: int = Field(100_000, ge=1, description="Most points in one point query.")
+    max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")

@@ -27,10 +27,17 @@ def test_evicts_least_recently_used_by_bytes():
     assert stats.bytes == 80 and stats.entries == 2 and stats.evictions == 1
 
 
-def test_values_larger_than_the_budget_are_served_not_kept():
+def test_a_value_larger_than_the_budget_is_kept_alone():
     cache = ByteLRUCache(10)
-    assert cache.get_or_compute("x", lambda: Blob(50)).nbytes == 50
-    assert cache.get("x") is None and cache.stats().bytes == 0
+    cache.put("small", Blob(5))
+    calls = []
+    big = lambda: calls.append(1) or Blob(50)  # noqa: E731
+    assert cache.get_or_compute("x", big).nbytes == 50
+    assert cache.get_or_compute("x", big).nbytes == 50  # not rebuilt on every use
+    assert calls == [1] and cache.get("small") is None
+    assert cache.stats().entries == 1
+    cache.put("small", Blob(5))  # the next value pushes it out again
+    assert cache.get("x") is None and cache.stats().bytes == 5
 
 
 def test_concurrent_requests_compute_once():

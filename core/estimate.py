@@ -1,0 +1,414 @@
+"""Crowd flow fields estimated from observed pedestrian tracks.
+
+Input: samples (track id, time, x, y) from a perception system or a recorded data set.
+Consecutive samples of a track (closer in time than ``max_gap`` nominal steps) give a
+velocity at their midpoint, and the time between them is the time that pedestrian spent
+there. On a grid of the caller's choice, by Gaussian kernel smoothing of binned samples:
+
+- density = expected people per m^2, averaged over the observation window;
+- mean velocity and scalar variance E||V - mu||^2 by Nadaraya-Watson regression;
+- where there is little data, mean velocity shrinks toward 0 and variance toward a prior
+  (the pooled variance), with weight ``prior_samples``; ``support`` says, per node, how many
+  kernel-weighted velocity samples backed it.
+
+The bandwidth, unless given, is chosen by track-wise cross-validation of the held-out
+Gaussian log-likelihood of the observed velocities.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import math
+from dataclasses import dataclass
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+from scipy.ndimage import gaussian_filter
+
+from core.errors import InvalidParameterError, PlanningError
+from core.field import CrowdField
+
+#: Gaps longer than this many nominal time steps are not bridged by a velocity.
+MAX_GAP_STEPS = 2.5
+
+#: Prior strength (kernel-weighted samples) pulling sparse nodes toward the prior.
+PRIOR_SAMPLES = 3.0
+
+#: Candidate bandwidths for cross-validation, in grid cells.
+BANDWIDTH_CELLS = (0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+
+#: Kernel mass below which a node has no velocity estimate of its own.
+TINY = 1e-12
+
+
+class TrackError(PlanningError):
+    """Tracks that cannot be used: malformed rows, NaN, duplicates, unsorted times..."""
+
+    code = "invalid_tracks"
+
+
+@dataclass(frozen=True, eq=False)
+class Tracks:
+    """Pedestrian samples sorted by (track, time): ``track`` (N,) int index into ``ids``,
+    ``t`` (N,) s, ``x``, ``y`` (N,) m."""
+
+    ids: tuple[Any, ...]
+    track: np.ndarray
+    t: np.ndarray
+    x: np.ndarray
+    y: np.ndarray
+
+    @property
+    def count(self) -> int:
+        return len(self.t)
+
+    def window(self, start: float | None, stop: float | None) -> "Tracks":
+        """The samples with start <= t < stop (either bound optional)."""
+        keep = np.ones(self.count, dtype=bool)
+        if start is not None:
+            keep &= self.t >= start
+        if stop is not None:
+            keep &= self.t < stop
+        return Tracks(self.ids, self.track[keep], self.t[keep], self.x[keep], self.y[keep])
+
+
+def make_tracks(ids: Sequence[Any], t: Sequence[float], x: Sequence[float],
+                y: Sequence[float], where: str = "tracks") -> Tracks:
+    """Validate and sort samples given as parallel arrays (one id per sample).
+
+    Raises TrackError naming the problem: non-finite values, a track with the same time
+    twice, or times that go backwards within a track (in input order).
+    """
+    t_arr, x_arr, y_arr = (np.asarray(a, dtype=np.float64) for a in (t, x, y))
+    if not (len(ids) == len(t_arr) == len(x_arr) == len(y_arr)):
+        raise TrackError(f"{where}: t, x and y must have one value per sample",
+                         parameter=where)
+    if len(t_arr) == 0:
+        raise TrackError(f"{where}: there are no samples", parameter=where)
+    for name, arr in (("t", t_arr), ("x", x_arr), ("y", y_arr)):
+        bad = np.flatnonzero(~np.isfinite(arr))
+        if len(bad):
+            raise TrackError(f"{where}: {name} of sample {bad[0]} (track {ids[bad[0]]!r}) is "
+                             "not a finite number", parameter=where, sample=int(bad[0]))
+    unique, track = np.unique(np.asarray([str(i) for i in ids]), return_inverse=True)
+    first_id = {}
+    for i, key in zip(ids, [str(i) for i in ids]):
+        first_id.setdefault(key, i)
+    # Times must increase strictly within each track, in the order given.
+    order = np.lexsort((np.arange(len(t_arr)), track))
+    same = np.diff(track[order]) == 0
+    step = np.diff(t_arr[order])
+    if np.any(same & (step == 0)):
+        k = int(np.flatnonzero(same & (step == 0))[0])
+        raise TrackError(f"{where}: track {first_id[unique[track[order[k]]]]!r} has two samples "
+                         f"at t = {t_arr[order[k]]:g} s; remove the duplicate",
+                         parameter=where)
+    if np.any(same & (step < 0)):
+        k = int(np.flatnonzero(same & (step < 0))[0])
+        raise TrackError(f"{where}: the times of track {first_id[unique[track[order[k]]]]!r} "
+                         f"go backwards ({t_arr[order[k]]:g} s then {t_arr[order[k + 1]]:g} s); "
+                         "give each track's samples in time order", parameter=where)
+    return Tracks(tuple(first_id[u] for u in unique), track[order].astype(np.int64),
+                  t_arr[order], x_arr[order], y_arr[order])
+
+
+def read_frames(text: str, frame_interval: float) -> Tracks:
+    """ETH/UCY text: rows ``frame ped_id x y`` (whitespace separated), positions in metres.
+
+    ``frame_interval`` is the time (s) between consecutive annotated frames (0.4 s for
+    UCY and ETH Hotel, 0.667 s for the resampled ETH file); frame ids may step by any
+    constant (ETH/UCY files step by 10), which is detected.
+    """
+    if not (math.isfinite(frame_interval) and frame_interval > 0):
+        raise InvalidParameterError("frame_interval must be a time > 0 s",
+                                    parameter="frame_interval")
+    rows = []
+    for number, line in enumerate(text.splitlines(), start=1):
+        parts = line.split()
+        if not parts or parts[0].startswith("#"):
+            continue
+        if len(parts) != 4:
+            raise TrackError(f"line {number}: expected 4 columns (frame ped_id x y), got "
+                             f"{len(parts)}", parameter="tracks", line=number)
+        try:
+            rows.append([float(p) for p in parts])
+        except ValueError:
+            raise TrackError(f"line {number}: columns must be numbers: {line.strip()!r}",
+                             parameter="tracks", line=number) from None
+    if not rows:
+        raise TrackError("the file holds no samples", parameter="tracks")
+    data = np.asarray(rows)
+    frames = np.unique(data[:, 0])
+    steps = np.diff(frames)
+    step = float(np.min(steps)) if len(steps) else 1.0
+    t = (data[:, 0] - frames[0]) / step * frame_interval
+    ids = [int(p) if float(p).is_integer() else p for p in data[:, 1]]
+    return make_tracks(ids, t, data[:, 2], data[:, 3])
+
+
+COLUMN_NAMES = {"id": ("id", "track", "track_id", "ped", "ped_id", "person", "person_id"),
+                "t": ("t", "time", "time_s", "timestamp"),
+                "x": ("x", "x_m"), "y": ("y", "y_m")}
+
+
+def read_csv(text: str, header: bool = True) -> Tracks:
+    """CSV with a header naming (case-insensitively) id, t, x, y columns (aliases like
+    ``track``, ``time_s``, ``x_m`` are understood; other columns are ignored). Without a
+    header the first four columns are t, id, x, y (the ATC layout)."""
+    reader = csv.reader(io.StringIO(text))
+    rows = [r for r in reader if r and not r[0].startswith("#")]
+    if not rows:
+        raise TrackError("the CSV holds no rows", parameter="tracks")
+    if header:
+        names = [c.strip().lower() for c in rows[0]]
+        index = {}
+        for key, aliases in COLUMN_NAMES.items():
+            found = [names.index(a) for a in aliases if a in names]
+            if not found:
+                raise TrackError(
+                    f"the CSV header {rows[0]} has no {key} column; name one of "
+                    f"{', '.join(aliases)} (or send header=false for t,id,x,y columns)",
+                    parameter="tracks")
+            index[key] = found[0]
+        rows = rows[1:]
+    else:
+        index = {"t": 0, "id": 1, "x": 2, "y": 3}
+    try:
+        t = [float(r[index["t"]]) for r in rows]
+        x = [float(r[index["x"]]) for r in rows]
+        y = [float(r[index["y"]]) for r in rows]
+        ids = [r[index["id"]].strip() for r in rows]
+    except (ValueError, IndexError) as exc:
+        raise TrackError(f"a CSV row is not numeric or too short: {exc}",
+                         parameter="tracks") from None
+    return make_tracks(ids, t, x, y)
+
+
+def tracks_from_records(records: Iterable[dict[str, Any]]) -> Tracks:
+    """Tracks given as ``[{"id": ..., "t": [...], "x": [...], "y": [...]}, ...]``."""
+    ids: list[Any] = []
+    t: list[float] = []
+    x: list[float] = []
+    y: list[float] = []
+    seen = set()
+    for k, record in enumerate(records):
+        where = f"tracks[{k}]"
+        if str(record["id"]) in seen:
+            raise TrackError(f"{where}: track id {record['id']!r} is used twice",
+                             parameter=where)
+        seen.add(str(record["id"]))
+        n = len(record["t"])
+        if not (len(record["x"]) == len(record["y"]) == n):
+            raise TrackError(f"{where}: t, x and y must have the same length", parameter=where)
+        if n < 2:
+            raise TrackError(f"{where}: track {record['id']!r} has {n} sample(s); a track needs "
+                             "at least 2 to give a velocity", parameter=where)
+        steps = np.diff(np.asarray(record["t"], dtype=np.float64))
+        if np.any(steps == 0):
+            raise TrackError(f"{where}: track {record['id']!r} has two samples at the same time",
+                             parameter=where)
+        if np.any(steps < 0):
+            raise TrackError(f"{where}: the times of track {record['id']!r} are not increasing",
+                             parameter=where)
+        ids += [record["id"]] * n
+        t += list(record["t"])
+        x += list(record["x"])
+        y += list(record["y"])
+    if not ids:
+        raise TrackError("there are no tracks", parameter="tracks")
+    return make_tracks(ids, t, x, y)
+
+
+@dataclass(frozen=True, eq=False)
+class Motion:
+    """What the tracks say: velocity samples at segment midpoints (p, v, dt) and isolated
+    presence samples (positions with a nominal dwell time)."""
+
+    position: np.ndarray
+    velocity: np.ndarray
+    dwell: np.ndarray
+    track: np.ndarray
+    lone_position: np.ndarray
+    lone_dwell: float
+    duration: float
+
+
+def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
+    """Finite differences along each track, not across gaps of more than ``max_gap_steps``
+    nominal steps (the median step of all tracks)."""
+    same = np.diff(tracks.track) == 0
+    dt = np.diff(tracks.t)
+    nominal = float(np.median(dt[same])) if same.any() else 1.0
+    pair = same & (dt <= max_gap_steps * nominal)
+    i = np.flatnonzero(pair)
+    p0 = np.column_stack([tracks.x[i], tracks.y[i]])
+    p1 = np.column_stack([tracks.x[i + 1], tracks.y[i + 1]])
+    used = np.zeros(tracks.count, dtype=bool)
+    used[i] = used[i + 1] = True
+    lone = ~used
+    span = float(tracks.t.max() - tracks.t.min()) + nominal
+    return Motion(0.5 * (p0 + p1), (p1 - p0) / dt[i, None], dt[i], tracks.track[i],
+                  np.column_stack([tracks.x[lone], tracks.y[lone]]), nominal, span)
+
+
+@dataclass(frozen=True, eq=False)
+class Estimate:
+    """An estimated field and how it was made: ``support`` (ny, nx) kernel-weighted velocity
+    samples per node, the bandwidth (m), the cross-validation scores (bandwidth ->
+    mean held-out log-likelihood), and counts."""
+
+    field: CrowdField
+    support: np.ndarray
+    bandwidth: float
+    cv_scores: dict[float, float]
+    tracks: int
+    samples: int
+    velocity_samples: int
+    duration: float
+    prior_variance: float
+
+
+def fit_bounds(tracks: Tracks, margin: float = 1.0) -> tuple[float, float, float, float]:
+    """The data's extent grown by ``margin`` metres."""
+    return (float(tracks.x.min() - margin), float(tracks.y.min() - margin),
+            float(tracks.x.max() + margin), float(tracks.y.max() + margin))
+
+
+class _Grid:
+    def __init__(self, bounds: Sequence[float], cell: float) -> None:
+        xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+        if not (xmax > xmin and ymax > ymin):
+            raise InvalidParameterError("bounds must have xmin < xmax and ymin < ymax",
+                                        parameter="bounds")
+        if not (math.isfinite(cell) and cell > 0):
+            raise InvalidParameterError("cell_size must be > 0 m", parameter="cell_size")
+        self.nx = max(int(round((xmax - xmin) / cell)) + 1, 2)
+        self.ny = max(int(round((ymax - ymin) / cell)) + 1, 2)
+        if self.nx * self.ny > 4_000_000:
+            raise InvalidParameterError(f"a {cell} m grid over these bounds has "
+                                        f"{self.nx * self.ny} nodes; use a larger cell_size",
+                                        parameter="cell_size")
+        self.bounds = (xmin, ymin, xmax, ymax)
+        self.dx = (xmax - xmin) / (self.nx - 1)
+        self.dy = (ymax - ymin) / (self.ny - 1)
+
+    def bin(self, points: np.ndarray, weights: np.ndarray) -> np.ndarray:
+        """Linear (cloud-in-cell) binning of weighted points onto the nodes."""
+        out = np.zeros(self.ny * self.nx)
+        if len(points) == 0:
+            return out.reshape(self.ny, self.nx)
+        gx = np.clip((points[:, 0] - self.bounds[0]) / self.dx, 0, self.nx - 1)
+        gy = np.clip((points[:, 1] - self.bounds[1]) / self.dy, 0, self.ny - 1)
+        col = np.minimum(gx.astype(np.intp), self.nx - 2)
+        row = np.minimum(gy.astype(np.intp), self.ny - 2)
+        tx, ty = gx - col, gy - row
+        base = row * self.nx + col
+        for offset, w in ((0, (1 - tx) * (1 - ty)), (1, tx * (1 - ty)),
+                          (self.nx, (1 - tx) * ty), (self.nx + 1, tx * ty)):
+            out += np.bincount(base + offset, weights=weights * w, minlength=out.size)
+        return out.reshape(self.ny, self.nx)
+
+    def smooth(self, binned: np.ndarray, bandwidth: float) -> np.ndarray:
+        """Convolve with a Gaussian of ``bandwidth`` m (zero outside the grid)."""
+        return gaussian_filter(binned, sigma=(bandwidth / self.dy, bandwidth / self.dx),
+                               mode="constant", truncate=4.0)
+
+    def sample(self, grid: np.ndarray, points: np.ndarray) -> np.ndarray:
+        gx = np.clip((points[:, 0] - self.bounds[0]) / self.dx, 0, self.nx - 1)
+        gy = np.clip((points[:, 1] - self.bounds[1]) / self.dy, 0, self.ny - 1)
+        col = np.minimum(gx.astype(np.intp), self.nx - 2)
+        row = np.minimum(gy.astype(np.intp), self.ny - 2)
+        tx, ty = gx - col, gy - row
+        return ((grid[row, col] * (1 - tx) + grid[row, col + 1] * tx) * (1 - ty)
+                + (grid[row + 1, col] * (1 - tx) + grid[row + 1, col + 1] * tx) * ty)
+
+
+def _moments(grid: _Grid, m: Motion, bandwidth: float, prior_variance: float,
+             prior_samples: float) -> tuple[np.ndarray, ...]:
+    """Smoothed (support, mu_x, mu_y, s2) on the grid from velocity samples."""
+    ones = np.ones(len(m.position))
+    area = grid.dx * grid.dy
+    # Kernel mass per node in "samples": binned counts smoothed, per unit cell area.
+    mass = grid.smooth(grid.bin(m.position, ones), bandwidth)
+    sums = [grid.smooth(grid.bin(m.position, values), bandwidth) for values in
+            (m.velocity[:, 0], m.velocity[:, 1], np.sum(m.velocity**2, axis=1))]
+    # Shrink toward mu = 0 and s2 = prior with the weight of prior_samples samples.
+    weight = mass + prior_samples * area / (2 * math.pi * bandwidth**2)
+    mu_x, mu_y = sums[0] / weight, sums[1] / weight
+    second = (sums[2] + (weight - mass) * prior_variance) / weight
+    s2 = np.maximum(second - mu_x**2 - mu_y**2, 0.0)
+    support = mass / (area / (2 * math.pi * bandwidth**2))
+    return support, mu_x, mu_y, s2
+
+
+def log_likelihood(mu: np.ndarray, s2: np.ndarray, velocity: np.ndarray) -> np.ndarray:
+    """Log density of velocities (N, 2) under isotropic Gaussians N(mu, s2 / 2 I)."""
+    s2 = np.maximum(s2, 1e-6)
+    return -np.log(math.pi * s2) - np.sum((velocity - mu) ** 2, axis=1) / s2
+
+
+def estimate_field(
+    tracks: Tracks,
+    cell_size: float = 0.5,
+    bounds: Sequence[float] | None = None,
+    bandwidth: float | None = None,
+    window: tuple[float | None, float | None] = (None, None),
+    prior_samples: float = PRIOR_SAMPLES,
+    folds: int = 5,
+) -> Estimate:
+    """Estimate density, mean velocity and variance on a grid from pedestrian tracks.
+
+    ``cell_size`` (m) and ``bounds`` (m, default: the data's extent plus 1 m) fix the grid;
+    ``bandwidth`` (m) the Gaussian kernel, chosen by ``folds``-fold track-wise
+    cross-validation when None; ``window`` (s) restricts the samples to start <= t < stop.
+    """
+    tracks = tracks.window(*window)
+    if tracks.count == 0:
+        raise TrackError("no samples fall in the time window", parameter="window")
+    m = motion(tracks)
+    if len(m.velocity) == 0:
+        raise TrackError("no track has two samples close enough in time to give a velocity",
+                         parameter="tracks")
+    grid = _Grid(bounds if bounds is not None else fit_bounds(tracks), cell_size)
+    speed2 = np.sum(m.velocity**2, axis=1)
+    pooled_mean = np.average(m.velocity, axis=0, weights=m.dwell)
+    prior_variance = float(np.average(speed2, weights=m.dwell) - pooled_mean @ pooled_mean)
+    scores: dict[float, float] = {}
+    if bandwidth is None:
+        bandwidth, scores = _cross_validate(grid, m, prior_variance, prior_samples, folds)
+    elif not (math.isfinite(bandwidth) and bandwidth > 0):
+        raise InvalidParameterError("bandwidth must be > 0 m", parameter="bandwidth")
+    support, mu_x, mu_y, s2 = _moments(grid, m, bandwidth, prior_variance, prior_samples)
+    # Density: time each pedestrian spent near each node, per second of observation.
+    presence = grid.bin(m.position, m.dwell) + grid.bin(
+        m.lone_position, np.full(len(m.lone_position), m.lone_dwell))
+    density = grid.smooth(presence, bandwidth) / (grid.dx * grid.dy) / m.duration
+    field = CrowdField.from_grids(grid.bounds, np.maximum(density, 0.0), mu_x, mu_y, s2)
+    support.setflags(write=False)
+    return Estimate(field, support, float(bandwidth), scores, len(tracks.ids), tracks.count,
+                    len(m.velocity), m.duration, prior_variance)
+
+
+def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples: float,
+                    folds: int) -> tuple[float, dict[float, float]]:
+    """Bandwidth maximising the held-out log-likelihood, folds split by track."""
+    fold = (m.track * 2654435761 % 2**32) % max(folds, 2)  # deterministic track hash
+    scores = {}
+    for cells in BANDWIDTH_CELLS:
+        h = cells * max(grid.dx, grid.dy)
+        total, count = 0.0, 0
+        for k in range(max(folds, 2)):
+            test = fold == k
+            if not test.any() or test.all():
+                continue
+            train = Motion(m.position[~test], m.velocity[~test], m.dwell[~test],
+                           m.track[~test], m.lone_position, m.lone_dwell, m.duration)
+            _, mu_x, mu_y, s2 = _moments(grid, train, h, prior_variance, prior_samples)
+            p = m.position[test]
+            mu = np.column_stack([grid.sample(mu_x, p), grid.sample(mu_y, p)])
+            total += float(log_likelihood(mu, grid.sample(s2, p), m.velocity[test]).sum())
+            count += int(test.sum())
+        scores[round(h, 6)] = total / max(count, 1)
+    best = max(scores, key=lambda h: scores[h])
+    return best, scores

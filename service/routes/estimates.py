@@ -1,0 +1,127 @@
+"""Fields estimated from observed pedestrian tracks."""
+
+from __future__ import annotations
+
+from typing import Annotated, Any, Literal
+
+import numpy as np
+from fastapi import APIRouter, Depends, Query, Request
+from pydantic import ValidationError
+from starlette.concurrency import run_in_threadpool
+from starlette.responses import Response
+
+from core.estimate import (
+    Estimate,
+    estimate_field,
+    read_csv,
+    read_frames,
+    tracks_from_records,
+)
+from service.convert import field_record, load_json
+from service.problems import ServiceError, limit_exceeded, problem_responses, validation_problem
+from service.routes.common import JSONResponse, runtime
+from service.routes.fields import etag, summary_json
+from service.runtime import Runtime
+from service.schemas import EstimatedFieldOut, EstimateRequest
+
+router = APIRouter(prefix="/v1", tags=["fields"])
+
+TEXT_TYPES = ("text/plain", "text/csv")
+
+
+def summary(est: Estimate) -> dict[str, Any]:
+    return {"bandwidth": est.bandwidth, "tracks": est.tracks, "samples": est.samples,
+            "velocity_samples": est.velocity_samples, "duration": est.duration,
+            "prior_variance": est.prior_variance, "cell_size": list(est.field.spacing)}
+
+
+@router.post(
+    "/fields:estimate", status_code=201, response_model=EstimatedFieldOut,
+    responses={200: {"model": EstimatedFieldOut, "description": "Already stored (same id)"},
+               **problem_responses(_400="Malformed body", _413="Over a limit",
+                                   _415="Unsupported content type",
+                                   _422="Invalid tracks or parameters")},
+    openapi_extra={"requestBody": {
+        "description": "Tracks as JSON (EstimateRequest), or a file: text/plain in the "
+                       "ETH/UCY layout `frame ped_id x y` (give frame_interval), or text/csv "
+                       "with a header naming id, t, x, y columns. For files, the grid options "
+                       "are query parameters.",
+        "content": {"application/json": {"schema": {
+            "$ref": "#/components/schemas/EstimateRequest"}},
+            "text/plain": {"schema": {"type": "string"}},
+            "text/csv": {"schema": {"type": "string"}}}}},
+    summary="Estimate a field from pedestrian tracks")
+async def estimate(
+    request: Request,
+    rt: Runtime = Depends(runtime),
+    frame_interval: Annotated[float | None, Query(gt=0, description="text/plain files: "
+                                                  "seconds between annotated frames")] = None,
+    header: Annotated[bool, Query(description="text/csv: the first row names the columns "
+                                  "(else t,id,x,y)")] = True,
+    cell_size: Annotated[float | None, Query(gt=0, le=100, description="files: grid "
+                                             "spacing, m")] = None,
+    bandwidth: Annotated[float | None, Query(gt=0, le=100, description="files: kernel "
+                                             "bandwidth, m")] = None,
+    window_from: Annotated[float | None, Query(description="files: first time, s")] = None,
+    window_to: Annotated[float | None, Query(description="files: end time, s")] = None,
+    name: Annotated[str | None, Query(max_length=200, description="files: label")] = None,
+    format: Annotated[Literal["frames", "csv"] | None, Query(
+        description="files: override the layout implied by the content type")] = None,
+) -> Response:
+    """Estimate density, mean velocity and variance on a grid (kernel smoothing, bandwidth
+    by cross-validation unless given) and store the field like an upload (201, or 200 if
+    the same field exists). The answer says how it was estimated."""
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    body = await request.body()
+    if kind == "application/json" or kind.endswith("+json"):
+        options = await run_in_threadpool(_parse_json, body, rt)
+    elif kind in TEXT_TYPES:
+        text = body.decode("utf-8", errors="replace")
+        layout = format or ("csv" if kind == "text/csv" else "frames")
+        if layout == "frames" and frame_interval is None:
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               "an ETH/UCY file needs frame_interval (s between frames, e.g. "
+                               "0.4)", "/frame_interval")
+        read = ((lambda: read_frames(text, frame_interval)) if layout == "frames"
+                else (lambda: read_csv(text, header)))
+        options = {"read": read, "cell_size": cell_size, "bounds": None,
+                   "bandwidth": bandwidth, "window": (window_from, window_to), "name": name}
+    else:
+        raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
+                           "send tracks as application/json, text/plain (ETH/UCY frames) or "
+                           f"text/csv, not {kind!r}")
+    est = await run_in_threadpool(_estimate, options, rt)
+    record = field_record(est.field, options["name"])
+    record.grids["support"] = np.asarray(est.support)
+    created = await run_in_threadpool(rt.store.put_field, record)
+    stored = rt.store.get_summary(est.field.digest)
+    assert stored is not None
+    body_out = summary_json(stored) | {"estimate": summary(est)}
+    return JSONResponse(body_out, status_code=201 if created else 200,
+                        headers={"ETag": etag(stored.id), "Location": body_out["href"]})
+
+
+def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
+    data = load_json(body)
+    try:
+        req = EstimateRequest.model_validate(data)
+    except ValidationError as exc:
+        problem = validation_problem(list(exc.errors()))
+        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
+                           problem["pointer"], errors=problem["errors"]) from None
+    if len(req.tracks) > rt.settings.max_tracks:
+        raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(req.tracks),
+                             "/tracks")
+    records = [t.model_dump() for t in req.tracks]
+    return {"read": lambda: tracks_from_records(records), "cell_size": req.cell_size,
+            "bounds": req.bounds, "bandwidth": req.bandwidth,
+            "window": tuple(req.window) if req.window else (None, None), "name": req.name}
+
+
+def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:
+    tracks = options["read"]()
+    if len(tracks.ids) > rt.settings.max_tracks:
+        raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
+    return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
+                          bounds=options["bounds"], bandwidth=options["bandwidth"],
+                          window=options["window"])

@@ -1,0 +1,153 @@
+"""Flow fields from tracks: known fields are recovered; bad tracks are named; real data."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from core.estimate import (
+    TrackError,
+    estimate_field,
+    log_likelihood,
+    make_tracks,
+    motion,
+    read_csv,
+    read_frames,
+    tracks_from_records,
+)
+
+DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "pedestrians"
+
+
+def simulate(lanes, present=6, seconds=400.0, dt=0.4, noise=0.3, seed=0, box=(0, 0, 12, 10)):
+    """Pedestrians crossing a box, ``present`` at a time per lane: lane = (y0, y1, vx).
+
+    Each walks straight at its own velocity (lane velocity + N(0, noise^2) per axis); the
+    lane wraps around (leaving on one side, re-entering on the other as a new track), so the
+    density stays uniform at present / lane area.
+    """
+    rng = np.random.default_rng(seed)
+    xmin, ymin, xmax, ymax = box
+    width = xmax - xmin
+    ids, t, x, y = [], [], [], []
+    steps = int(seconds / dt)
+    next_id = 0
+    for y0, y1, vx in lanes:
+        for _ in range(present):
+            pos = np.array([rng.uniform(xmin, xmax), rng.uniform(y0, y1)])
+            vel = np.array([vx, 0.0]) + rng.normal(0, noise, 2)
+            ident = next_id
+            next_id += 1
+            for k in range(steps):
+                moved = pos + vel * dt
+                pos = np.array([xmin + (moved[0] - xmin) % width, y0 + (moved[1] - y0) % (y1 - y0)])
+                if not np.allclose(pos, moved):
+                    ident = next_id
+                    next_id += 1
+                ids.append(ident)
+                t.append(k * dt)
+                x.append(pos[0])
+                y.append(pos[1])
+    return make_tracks(ids, t, x, y)
+
+
+def test_uniform_flow_is_recovered():
+    noise = 0.3
+    tracks = simulate([(0.0, 10.0, 1.0)], present=20, noise=noise)
+    est = estimate_field(tracks, cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    interior = est.field.sample(np.array([[x, y] for x in (3, 6, 9) for y in (3, 5, 7)]))
+    assert np.allclose(interior.density, 20 / 120, rtol=0.15)
+    np.testing.assert_allclose(interior.velocity[:, 0], 1.0, atol=0.1)
+    np.testing.assert_allclose(interior.velocity[:, 1], 0.0, atol=0.1)
+    np.testing.assert_allclose(interior.variance, 2 * noise**2, rtol=0.3)
+
+
+def test_two_opposite_lanes_are_recovered():
+    tracks = simulate([(1.0, 4.0, 1.0), (6.0, 9.0, -1.0)], present=10, noise=0.1)
+    est = estimate_field(tracks, cell_size=0.5, bounds=(0, 0, 12, 10))
+    s = est.field.sample(np.array([[6.0, 2.5], [6.0, 7.5], [6.0, 5.0]]))
+    assert s.velocity[0, 0] == pytest.approx(1.0, abs=0.15)
+    assert s.velocity[1, 0] == pytest.approx(-1.0, abs=0.15)
+    assert s.density[2] < 0.3 * s.density[0]  # the gap between the lanes is nearly empty
+    assert est.bandwidth in est.cv_scores
+    assert est.support[est.support.shape[0] // 4, est.support.shape[1] // 2] > 1.0
+
+
+def test_sparse_places_shrink_toward_zero_density_and_the_prior_variance():
+    tracks = simulate([(1.0, 3.0, 1.0)], present=5, noise=0.2)
+    est = estimate_field(tracks, cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=0.5)
+    far = est.field.sample(np.array([[6.0, 9.5]]))
+    assert far.density[0] < 1e-6
+    assert far.velocity[0] == pytest.approx([0, 0], abs=1e-3)
+    assert far.variance[0] == pytest.approx(est.prior_variance, rel=0.05)
+    assert est.support[-1, est.support.shape[1] // 2] < 1e-3
+
+
+def test_window_selects_a_period():
+    tracks = simulate([(0.0, 10.0, 1.0)], present=5, seconds=100)
+    est = estimate_field(tracks, bounds=(0, 0, 12, 10), bandwidth=1.0, window=(10.0, 50.0))
+    assert est.duration == pytest.approx(40.0, abs=0.5)
+    with pytest.raises(TrackError, match="time window"):
+        estimate_field(tracks, window=(500.0, 600.0))
+
+
+@pytest.mark.parametrize("records, words", [
+    ([{"id": 1, "t": [0.0], "x": [1.0], "y": [1.0]}], "at least 2"),
+    ([{"id": 1, "t": [0.0, 0.0], "x": [1, 2], "y": [1, 1]}], "same time"),
+    ([{"id": 1, "t": [1.0, 0.0], "x": [1, 2], "y": [1, 1]}], "not increasing"),
+    ([{"id": 1, "t": [0.0, 1.0], "x": [1, float("nan")], "y": [1, 1]}], "not a finite"),
+    ([{"id": 1, "t": [0, 1], "x": [1, 2], "y": [1, 1]},
+      {"id": 1, "t": [0, 1], "x": [1, 2], "y": [1, 1]}], "used twice"),
+])
+def test_bad_tracks_are_named(records, words):
+    with pytest.raises(TrackError, match=words):
+        tracks_from_records(records)
+
+
+def test_file_readers_and_their_errors():
+    text = "0 1 1.0 2.0\n10 1 1.4 2.0\n20 1 1.8 2.0\n0 2 5.0 5.0\n"
+    tracks = read_frames(text, frame_interval=0.4)
+    assert tracks.count == 4 and len(tracks.ids) == 2
+    m = motion(tracks)
+    np.testing.assert_allclose(m.velocity, [[1.0, 0.0], [1.0, 0.0]])
+    assert len(m.lone_position) == 1  # pedestrian 2 was seen once: presence, no velocity
+    with pytest.raises(TrackError, match="4 columns"):
+        read_frames("0 1 2\n", 0.4)
+    with pytest.raises(TrackError, match="numbers"):
+        read_frames("0 1 a b\n", 0.4)
+    csv_tracks = read_csv("time_s,person,x_m,y_m,extra\n0,a,0,0,9\n1,a,1,0,9\n")
+    assert csv_tracks.count == 2
+    with pytest.raises(TrackError, match="no id column"):
+        read_csv("time,x,y\n0,1,2\n")
+    headerless = read_csv("0.0,7,1.0,2.0\n1.0,7,2.0,2.0\n", header=False)
+    assert headerless.ids == ("7",)
+
+
+def test_log_likelihood_is_the_isotropic_gaussian():
+    v = np.array([[1.0, 0.0]])
+    got = log_likelihood(np.zeros((1, 2)), np.array([2.0]), v)[0]
+    # N(0, sigma^2 I) with sigma^2 = s2 / 2 = 1 in 2-D at distance 1: -log(2 pi) - 1/2
+    assert got == pytest.approx(-np.log(2 * np.pi) - 0.5)
+
+
+@pytest.mark.skipif(not DATA.exists(), reason=f"pedestrian data not found at {DATA}")
+@pytest.mark.parametrize("name, interval", [("zara2/crowds_zara02.txt", 0.4),
+                                            ("hotel/biwi_hotel.txt", 0.4)])
+def test_real_scene_estimate_beats_both_baselines_on_held_out_data(name, interval):
+    tracks = read_frames((DATA / name).read_text(), interval)
+    split = tracks.t.min() + 0.7 * (tracks.t.max() - tracks.t.min())
+    est = estimate_field(tracks, cell_size=0.5, window=(None, split),
+                         bounds=(tracks.x.min() - 1, tracks.y.min() - 1,
+                                 tracks.x.max() + 1, tracks.y.max() + 1))
+    train, test = motion(tracks.window(None, split)), motion(tracks.window(split, None))
+    s = est.field.sample(test.position)
+    ours = log_likelihood(s.velocity, s.variance, test.velocity).mean()
+    mean = train.velocity.mean(axis=0)
+    spread = np.mean(np.sum((train.velocity - mean) ** 2, axis=1))
+    n = len(test.velocity)
+    global_ll = log_likelihood(np.tile(mean, (n, 1)), np.full(n, spread), test.velocity).mean()
+    still = np.mean(np.sum(train.velocity**2, axis=1))
+    zero_ll = log_likelihood(np.zeros((n, 2)), np.full(n, still), test.velocity).mean()
+    assert ours > global_ll and ours > zero_ll

@@ -5,7 +5,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
-from typing import Any, Optional, Union
+from typing import Any, Optional, TypeVar, Union
 
 import numpy as np
 import orjson
@@ -134,15 +134,23 @@ def load_json(body: bytes) -> Any:
                                f"the body is not valid JSON: {exc}", "/") from None
 
 
-def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
-    """A field from a JSON upload body (see :class:`FieldUpload`)."""
-    data = load_json(body)
+M = TypeVar("M", bound=BaseModel)
+
+
+def parse_body(body: bytes, model: type[M]) -> M:
+    """A JSON body validated as ``model``, or the 400 / 422 problem saying what is wrong
+    (for routes that read their body themselves, e.g. to also accept files)."""
     try:
-        upload = FieldUpload.model_validate(data)
+        return model.model_validate(load_json(body))
     except ValidationError as exc:
         problem = validation_problem(list(exc.errors()))
         raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
                            problem["pointer"], errors=problem["errors"]) from None
+
+
+def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
+    """A field from a JSON upload body (see :class:`FieldUpload`)."""
+    upload = parse_body(body, FieldUpload)
     return field_from_upload(upload, settings), upload.name
 
 

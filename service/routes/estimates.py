@@ -6,7 +6,6 @@ from typing import Annotated, Any, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
-from pydantic import ValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
@@ -17,8 +16,8 @@ from core.estimate import (
     read_frames,
     tracks_from_records,
 )
-from service.convert import field_record, load_json
-from service.problems import ServiceError, limit_exceeded, problem_responses, validation_problem
+from service.convert import field_record, parse_body
+from service.problems import ServiceError, limit_exceeded, problem_responses
 from service.routes.common import JSONResponse, runtime
 from service.routes.fields import etag, summary_json
 from service.runtime import Runtime
@@ -102,13 +101,7 @@ async def estimate(
 
 
 def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
-    data = load_json(body)
-    try:
-        req = EstimateRequest.model_validate(data)
-    except ValidationError as exc:
-        problem = validation_problem(list(exc.errors()))
-        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
-                           problem["pointer"], errors=problem["errors"]) from None
+    req = parse_body(body, EstimateRequest)
     if len(req.tracks) > rt.settings.max_tracks:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(req.tracks),
                              "/tracks")

@@ -36,7 +36,7 @@ MAX_GAP_STEPS = 2.5
 PRIOR_SAMPLES = 3.0
 
 #: Candidate bandwidths for cross-validation, in grid cells.
-BANDWIDTH_CELLS = (0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
+BANDWIDTH_CELLS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 
 #: Kernel mass below which a node has no velocity estimate of its own.
 TINY = 1e-12
@@ -141,7 +141,16 @@ def read_frames(text: str, frame_interval: float) -> Tracks:
     data = np.asarray(rows)
     frames = np.unique(data[:, 0])
     steps = np.diff(frames)
-    step = float(np.min(steps)) if len(steps) else 1.0
+    if len(steps):
+        values, counts = np.unique(steps, return_counts=True)
+        step = float(values[np.argmax(counts)])  # the usual step, not a stray one
+        multiples = steps / step
+        if np.any(np.abs(multiples - np.round(multiples)) > 1e-6):
+            odd = float(frames[1:][np.abs(multiples - np.round(multiples)) > 1e-6][0])
+            raise TrackError(f"frame ids step by {step:g}, but frame {odd:g} is off that "
+                             "grid; check the file (or resample it)", parameter="tracks")
+    else:
+        step = 1.0
     t = (data[:, 0] - frames[0]) / step * frame_interval
     ids = [int(p) if float(p).is_integer() else p for p in data[:, 1]]
     return make_tracks(ids, t, data[:, 2], data[:, 3])
@@ -222,15 +231,18 @@ def tracks_from_records(records: Iterable[dict[str, Any]]) -> Tracks:
 
 @dataclass(frozen=True, eq=False)
 class Motion:
-    """What the tracks say: velocity samples at segment midpoints (p, v, dt) and isolated
-    presence samples (positions with a nominal dwell time)."""
+    """What the tracks say: velocity samples at segment midpoints (``position``,
+    ``velocity``, ``dwell`` = the time between the two samples, ``track``), and extra
+    presence at sample positions (``presence_position``, ``presence_dwell`` s): a nominal
+    step for samples with no neighbour in time, half a step at both ends of each run of
+    samples, so that a track of N samples accounts for N steps of presence."""
 
     position: np.ndarray
     velocity: np.ndarray
     dwell: np.ndarray
     track: np.ndarray
-    lone_position: np.ndarray
-    lone_dwell: float
+    presence_position: np.ndarray
+    presence_dwell: np.ndarray
     duration: float
 
 
@@ -244,12 +256,15 @@ def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
     i = np.flatnonzero(pair)
     p0 = np.column_stack([tracks.x[i], tracks.y[i]])
     p1 = np.column_stack([tracks.x[i + 1], tracks.y[i + 1]])
-    used = np.zeros(tracks.count, dtype=bool)
-    used[i] = used[i + 1] = True
-    lone = ~used
+    has_next = np.zeros(tracks.count, dtype=bool)
+    has_prev = np.zeros(tracks.count, dtype=bool)
+    has_next[i] = True
+    has_prev[i + 1] = True
+    extra = (0.5 * (~has_prev).astype(float) + 0.5 * (~has_next).astype(float)) * nominal
+    keep = extra > 0
     span = float(tracks.t.max() - tracks.t.min()) + nominal
     return Motion(0.5 * (p0 + p1), (p1 - p0) / dt[i, None], dt[i], tracks.track[i],
-                  np.column_stack([tracks.x[lone], tracks.y[lone]]), nominal, span)
+                  np.column_stack([tracks.x[keep], tracks.y[keep]]), extra[keep], span)
 
 
 @dataclass(frozen=True, eq=False)
@@ -298,8 +313,11 @@ class _Grid:
         out = np.zeros(self.ny * self.nx)
         if len(points) == 0:
             return out.reshape(self.ny, self.nx)
-        gx = np.clip((points[:, 0] - self.bounds[0]) / self.dx, 0, self.nx - 1)
-        gy = np.clip((points[:, 1] - self.bounds[1]) / self.dy, 0, self.ny - 1)
+        gx = (points[:, 0] - self.bounds[0]) / self.dx
+        gy = (points[:, 1] - self.bounds[1]) / self.dy
+        # Samples outside the bounds count for nothing (not piled onto the border).
+        inside = (gx >= 0) & (gx <= self.nx - 1) & (gy >= 0) & (gy <= self.ny - 1)
+        gx, gy, weights = gx[inside], gy[inside], weights[inside]
         col = np.minimum(gx.astype(np.intp), self.nx - 2)
         row = np.minimum(gy.astype(np.intp), self.ny - 2)
         tx, ty = gx - col, gy - row
@@ -367,6 +385,10 @@ def estimate_field(
     if tracks.count == 0:
         raise TrackError("no samples fall in the time window", parameter="window")
     m = motion(tracks)
+    if window[0] is not None and window[1] is not None:
+        # Observed for the whole window, even if it starts or ends with nobody in view.
+        m = Motion(m.position, m.velocity, m.dwell, m.track, m.presence_position,
+                   m.presence_dwell, float(window[1] - window[0]))
     if len(m.velocity) == 0:
         raise TrackError("no track has two samples close enough in time to give a velocity",
                          parameter="tracks")
@@ -381,13 +403,13 @@ def estimate_field(
         raise InvalidParameterError("bandwidth must be > 0 m", parameter="bandwidth")
     support, mu_x, mu_y, s2 = _moments(grid, m, bandwidth, prior_variance, prior_samples)
     # Density: time each pedestrian spent near each node, per second of observation.
-    presence = grid.bin(m.position, m.dwell) + grid.bin(
-        m.lone_position, np.full(len(m.lone_position), m.lone_dwell))
+    presence = grid.bin(m.position, m.dwell) + grid.bin(m.presence_position,
+                                                        m.presence_dwell)
     density = grid.smooth(presence, bandwidth) / (grid.dx * grid.dy) / m.duration
     field = CrowdField.from_grids(grid.bounds, np.maximum(density, 0.0), mu_x, mu_y, s2)
     support.setflags(write=False)
-    return Estimate(field, support, float(bandwidth), scores, len(tracks.ids), tracks.count,
-                    len(m.velocity), m.duration, prior_variance)
+    return Estimate(field, support, float(bandwidth), scores, len(np.unique(tracks.track)),
+                    tracks.count, len(m.velocity), m.duration, prior_variance)
 
 
 def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples: float,
@@ -403,7 +425,7 @@ def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples
             if not test.any() or test.all():
                 continue
             train = Motion(m.position[~test], m.velocity[~test], m.dwell[~test],
-                           m.track[~test], m.lone_position, m.lone_dwell, m.duration)
+                           m.track[~test], m.presence_position, m.presence_dwell, m.duration)
             _, mu_x, mu_y, s2 = _moments(grid, train, h, prior_variance, prior_samples)
             p = m.position[test]
             mu = np.column_stack([grid.sample(mu_x, p), grid.sample(mu_y, p)])

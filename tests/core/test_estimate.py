@@ -112,7 +112,11 @@ def test_file_readers_and_their_errors():
     assert tracks.count == 4 and len(tracks.ids) == 2
     m = motion(tracks)
     np.testing.assert_allclose(m.velocity, [[1.0, 0.0], [1.0, 0.0]])
-    assert len(m.lone_position) == 1  # pedestrian 2 was seen once: presence, no velocity
+    # Presence adds up to one nominal step (0.4 s) per sample: 3 for pedestrian 1 (two
+    # segments plus two half steps), 1 for pedestrian 2 (seen once: presence, no velocity).
+    assert m.dwell.sum() + m.presence_dwell.sum() == pytest.approx(4 * 0.4)
+    with pytest.raises(TrackError, match="off that grid"):
+        read_frames("0 1 1 1\n10 1 2 1\n20 1 3 1\n30 1 4 1\n40 1 5 1\n45 2 1 1\n", 0.4)
     with pytest.raises(TrackError, match="4 columns"):
         read_frames("0 1 2\n", 0.4)
     with pytest.raises(TrackError, match="numbers"):

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
 import numpy as np
+import shapely
 from scipy.ndimage import gaussian_filter
 
 from core.errors import InvalidParameterError, PlanningError
@@ -374,12 +375,16 @@ def estimate_field(
     window: tuple[float | None, float | None] = (None, None),
     prior_samples: float = PRIOR_SAMPLES,
     folds: int = 5,
+    block_below: float | None = None,
 ) -> Estimate:
     """Estimate density, mean velocity and variance on a grid from pedestrian tracks.
 
     ``cell_size`` (m) and ``bounds`` (m, default: the data's extent plus 1 m) fix the grid;
     ``bandwidth`` (m) the Gaussian kernel, chosen by ``folds``-fold track-wise
     cross-validation when None; ``window`` (s) restricts the samples to start <= t < stop.
+    Places nobody was seen in have zero density, so a planner sees them as free and empty;
+    ``block_below`` (kernel-weighted samples) turns the cells whose support is below it
+    into obstacles instead, for scenes where unobserved means walls or out of view.
     """
     tracks = tracks.window(*window)
     if tracks.count == 0:
@@ -406,10 +411,31 @@ def estimate_field(
     presence = grid.bin(m.position, m.dwell) + grid.bin(m.presence_position,
                                                         m.presence_dwell)
     density = grid.smooth(presence, bandwidth) / (grid.dx * grid.dy) / m.duration
-    field = CrowdField.from_grids(grid.bounds, np.maximum(density, 0.0), mu_x, mu_y, s2)
+    obstacles = [] if block_below is None else _unsupported_cells(grid, support, block_below)
+    field = CrowdField.from_grids(grid.bounds, np.maximum(density, 0.0), mu_x, mu_y, s2,
+                                  obstacles)
     support.setflags(write=False)
     return Estimate(field, support, float(bandwidth), scores, len(np.unique(tracks.track)),
                     tracks.count, len(m.velocity), m.duration, prior_variance)
+
+
+def _unsupported_cells(grid: _Grid, support: np.ndarray, threshold: float) -> list:
+    """The grid cells all four of whose nodes have support below ``threshold``, merged
+    into polygons."""
+    if not (math.isfinite(threshold) and threshold >= 0):
+        raise InvalidParameterError("block_below must be a support >= 0",
+                                    parameter="block_below")
+    low = support < threshold
+    cells = low[:-1, :-1] & low[1:, :-1] & low[:-1, 1:] & low[1:, 1:]
+    rows, cols = np.nonzero(cells)
+    if len(rows) == 0:
+        return []
+    x0 = grid.bounds[0] + cols * grid.dx
+    y0 = grid.bounds[1] + rows * grid.dy
+    boxes = shapely.box(x0, y0, x0 + grid.dx, y0 + grid.dy)
+    merged = shapely.union_all(boxes)
+    parts = merged.geoms if isinstance(merged, shapely.MultiPolygon) else [merged]
+    return [p for p in parts if p.area > 0]
 
 
 def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples: float,

@@ -149,6 +149,8 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
+    import shapely.geometry
+
     from core import PlanningError
     from core.estimate import estimate_field, read_csv, read_frames, tracks_from_records
 
@@ -168,14 +170,16 @@ def cmd_estimate(args: argparse.Namespace) -> int:
             data = json.loads(text)
             tracks = tracks_from_records(data["tracks"] if isinstance(data, dict) else data)
         est = estimate_field(tracks, cell_size=args.cell_size, bandwidth=args.bandwidth,
-                             window=(args.window_from, args.window_to))
+                             window=(args.window_from, args.window_to),
+                             block_below=args.block_below)
     except (PlanningError, OSError, ValueError, KeyError) as exc:
         print(f"crowdpath: {getattr(exc, 'message', exc)}", file=sys.stderr)
         return 2
     f = est.field
     body = {"name": args.name or path.stem, "bounds": list(f.bounds),
             "density": f.density, "velocity_x": f.velocity_x, "velocity_y": f.velocity_y,
-            "variance": f.variance}
+            "variance": f.variance,
+            "obstacles": [shapely.geometry.mapping(p) for p in f.obstacles]}
     Path(args.out).write_bytes(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY))
     print(f"wrote {args.out}: {f.shape[1]} x {f.shape[0]} nodes, bandwidth "
           f"{est.bandwidth:.2f} m, {est.tracks} tracks, {est.velocity_samples} velocities, "
@@ -254,6 +258,8 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--from", dest="window_from", type=float, default=None, help="start, s")
     est.add_argument("--to", dest="window_to", type=float, default=None, help="end, s")
     est.add_argument("--name", default=None)
+    est.add_argument("--block-below", type=float, default=None,
+                     help="make cells with less support (samples) into obstacles")
     est.set_defaults(run=cmd_estimate)
 
     spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")

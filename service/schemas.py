@@ -381,6 +381,10 @@ class EstimateRequest(Strict):
     window: Annotated[list[FiniteFloat | None], Field(min_length=2, max_length=2)] | None = \
         Field(None, description="[from, to] s: use only samples with from <= t < to")
     name: str | None = Field(None, max_length=200, description="Label of the stored field")
+    block_below: float | None = Field(None, ge=0, le=1e6, description="Turn cells whose "
+                                      "support (kernel-weighted samples) is below this into "
+                                      "obstacles, where unobserved means walls or out of "
+                                      "view; by default they stay free with zero density")
 
 
 class EstimateSummaryOut(BaseModel):

@@ -64,6 +64,8 @@ async def estimate(
     window_from: Annotated[float | None, Query(description="files: first time, s")] = None,
     window_to: Annotated[float | None, Query(description="files: end time, s")] = None,
     name: Annotated[str | None, Query(max_length=200, description="files: label")] = None,
+    block_below: Annotated[float | None, Query(ge=0, le=1e6, description="files: turn cells "
+                                               "with less support into obstacles")] = None,
     format: Annotated[Literal["frames", "csv"] | None, Query(
         description="files: override the layout implied by the content type")] = None,
 ) -> Response:
@@ -84,7 +86,8 @@ async def estimate(
         read = ((lambda: read_frames(text, frame_interval)) if layout == "frames"
                 else (lambda: read_csv(text, header)))
         options = {"read": read, "cell_size": cell_size, "bounds": None,
-                   "bandwidth": bandwidth, "window": (window_from, window_to), "name": name}
+                   "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
+                   "block_below": block_below}
     else:
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
@@ -108,7 +111,8 @@ def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
     records = [t.model_dump() for t in req.tracks]
     return {"read": lambda: tracks_from_records(records), "cell_size": req.cell_size,
             "bounds": req.bounds, "bandwidth": req.bandwidth,
-            "window": tuple(req.window) if req.window else (None, None), "name": req.name}
+            "window": tuple(req.window) if req.window else (None, None), "name": req.name,
+            "block_below": req.block_below}
 
 
 def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:
@@ -117,4 +121,4 @@ def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
     return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
                           bounds=options["bounds"], bandwidth=options["bandwidth"],
-                          window=options["window"])
+                          window=options["window"], block_below=options["block_below"])

@@ -85,6 +85,17 @@ def test_sparse_places_shrink_toward_zero_density_and_the_prior_variance():
     assert est.support[-1, est.support.shape[1] // 2] < 1e-3
 
 
+def test_unsupported_cells_can_be_blocked():
+    tracks = simulate([(1.0, 3.0, 1.0)], present=5, noise=0.2)
+    free = estimate_field(tracks, cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=0.5)
+    blocked = estimate_field(tracks, cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=0.5,
+                             block_below=1.0)
+    assert free.field.obstacles == ()
+    import shapely
+    walls = shapely.union_all(list(blocked.field.obstacles))
+    assert walls.contains(shapely.Point(6, 8)) and not walls.intersects(shapely.Point(6, 2))
+
+
 def test_window_selects_a_period():
     tracks = simulate([(0.0, 10.0, 1.0)], present=5, seconds=100)
     est = estimate_field(tracks, bounds=(0, 0, 12, 10), bandwidth=1.0, window=(10.0, 50.0))

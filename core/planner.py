@@ -47,10 +47,12 @@ class PlannerCache:
         self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.35))
         self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.20))
 
-    def forget_field(self, digest: str) -> None:
-        """Drop everything derived from the field with this digest (e.g. after a delete)."""
+    def forget_field(self, digest: str, namespace: str | None = None) -> None:
+        """Drop everything derived from the field with this digest (in one namespace, or
+        in all), e.g. after a delete."""
         for cache in (self.roadmaps, self.arcs, self.trees):
-            cache.discard_where(lambda key: key[0] == digest)
+            cache.discard_where(lambda key: key[0] == digest
+                                and (namespace is None or key[1] == namespace))
 
 
 @dataclass(frozen=True, eq=False)
@@ -89,8 +91,12 @@ class Planner:
     """Plans over one crowd field; cheap to create, shares its caches."""
 
     def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
-                 workers: int = 2, source: RoadmapSource | None = None) -> None:
+                 workers: int = 2, source: RoadmapSource | None = None,
+                 namespace: str = "") -> None:
+        """``namespace`` separates the cache entries of planners that share a cache (e.g.
+        one per tenant, so that no one can time whether another computed the same)."""
         self.field = field
+        self._scope = (field.digest, namespace)
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
         self.source = source or build_roadmap
@@ -99,19 +105,19 @@ class Planner:
     def roadmap(self, params: RoadmapParams = RoadmapParams(),
                 progress: Progress | None = None) -> Roadmap:
         """The PRM* roadmap for these parameters, built once and cached."""
-        key = (self.field.digest, params.token())
+        key = (*self._scope, params.token())
         return self.cache.roadmaps.get_or_compute(
             key, lambda: self.source(self.field, params, progress))
 
     def cached_roadmap(self, params: RoadmapParams = RoadmapParams()) -> Roadmap | None:
         """The roadmap if it is cached, without building it."""
-        return self.cache.roadmaps.get((self.field.digest, params.token()))
+        return self.cache.roadmaps.get((*self._scope, params.token()))
 
     def arc_costs(self, params: RoadmapParams, model: CostModel,
                   roadmap: Roadmap | None = None) -> ArcCosts:
         """Directed arc costs of the roadmap under ``model``, integrated once and cached."""
         roadmap = roadmap or self.roadmap(params)
-        key = (self.field.digest, roadmap.key, model.token())
+        key = (*self._scope, roadmap.key, model.token())
         return self.cache.arcs.get_or_compute(
             key, lambda: integrate_arcs(roadmap, self.field, model, self.workers))
 
@@ -148,11 +154,11 @@ class Planner:
         and, for both objectives, a tree to the goal or from the start. Such a plan takes
         about a millisecond; anything else may take a Dijkstra or a roadmap build."""
         roadmaps, arcs, trees = self.cache.roadmaps, self.cache.arcs, self.cache.trees
-        rm_key = (self.field.digest, params.token())
+        rm_key = (*self._scope, params.token())
         if rm_key not in roadmaps:
             return False
         rm = roadmaps.get(rm_key)
-        if rm is None or (self.field.digest, rm.key, model.token()) not in arcs:
+        if rm is None or (*self._scope, rm.key, model.token()) not in arcs:
             return False
         start_p = np.asarray(start, dtype=np.float64)
         goal_p = np.asarray(goal, dtype=np.float64)
@@ -166,7 +172,7 @@ class Planner:
 
     def _tree_key(self, params, model, objective, direction, point) -> tuple:
         p = np.asarray(point, dtype=np.float64).reshape(-1)
-        return (self.field.digest, params.token(), model.token(), objective.value,
+        return (*self._scope, params.token(), model.token(), objective.value,
                 direction.value, float(p[0]), float(p[1]))
 
     # -- queries ---------------------------------------------------------------------------

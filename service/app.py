@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import logging
 import time
 from contextlib import asynccontextmanager
 from typing import Any
@@ -10,6 +11,7 @@ from fastapi import FastAPI
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from service.auth import OPEN_TENANT
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
@@ -18,6 +20,8 @@ from service.settings import Settings
 from service.store import SqliteStore
 
 API_VERSION = "1.0.0"
+
+log = logging.getLogger("crowdpath")
 DESCRIPTION = """Plans for robots that cross pedestrian crowds while disturbing people as
 little as possible. Upload a crowd flow field (density, mean velocity, velocity variance on a
 grid, obstacles as GeoJSON), then ask for minimally invasive plans, batches, starts x goals
@@ -106,6 +110,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):
+        if settings.api_keys:
+            log.info("crowdpath: %d API key(s) for %d tenant(s)", len(settings.api_keys),
+                     len(runtime.tenants()))
+        else:
+            log.warning("crowdpath: no API keys configured: the service is OPEN (every "
+                        "request acts for tenant %r with read-write rights); set "
+                        "CROWDPATH_API_KEYS for anything but local use", OPEN_TENANT)
         if settings.demo:
             await run_in_threadpool(runtime.load_demo)
         yield

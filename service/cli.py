@@ -56,7 +56,11 @@ def cmd_serve(args: argparse.Namespace) -> int:
         os.environ["CROWDPATH_DEMO"] = "true"
     from service.settings import Settings
 
-    settings = Settings()
+    try:
+        settings = Settings()
+    except ValueError as exc:  # e.g. CROWDPATH_REQUIRE_AUTH without keys: refuse to start
+        print(f"crowdpath: invalid configuration: {exc}", file=sys.stderr)
+        return 2
     workers = args.workers or settings.workers
     print(f"crowdpath: serving on http://{args.host}:{args.port} (store {settings.data_dir}, "
           f"{workers} worker(s)); docs at /docs", file=sys.stderr)
@@ -187,6 +191,14 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     return 0
 
 
+def cmd_hash_key(args: argparse.Namespace) -> int:
+    from service.auth import key_digest
+
+    digest = key_digest(args.key)
+    print(json.dumps({digest: {"tenant": args.tenant, "role": args.role}}))
+    return 0
+
+
 def cmd_openapi(args: argparse.Namespace) -> int:
     text = spec_text()
     target = Path(args.out)
@@ -261,6 +273,12 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--block-below", type=float, default=None,
                      help="make cells with less support (samples) into obstacles")
     est.set_defaults(run=cmd_estimate)
+
+    hashing = sub.add_parser("hash-key", help="print the CROWDPATH_API_KEYS entry for a key")
+    hashing.add_argument("key")
+    hashing.add_argument("--tenant", required=True)
+    hashing.add_argument("--role", choices=["read", "read-write"], default="read-write")
+    hashing.set_defaults(run=cmd_hash_key)
 
     spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")
     spec.add_argument("--out", default=str(SPEC_PATH))

@@ -7,6 +7,8 @@ explicit roadmap builds on a small thread pool, tracking their status and progre
 
 from __future__ import annotations
 
+import asyncio
+import copy
 import logging
 import threading
 import time
@@ -32,7 +34,9 @@ from service.convert import field_from_record, params_json
 from service.metrics import Metrics
 from service.problems import core_problem, not_found
 from service.settings import Settings
-from service.store import FieldStore, RoadmapRecord, now
+from service.auth import OPEN_TENANT
+from service.problems import ServiceError
+from service.store import FieldStore, RoadmapRecord, TenantStore, now
 
 log = logging.getLogger("crowdpath")
 
@@ -59,36 +63,98 @@ class BuildJob:
         self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, rm.build_seconds
 
 
+class HeavyPool:
+    """A bounded pool for CPU-heavy requests: ``threads`` run, ``queue`` more may wait;
+    beyond that a request is refused with 503 and Retry-After, and one that takes longer
+    than ``timeout`` seconds is answered 504 (its work, if not started, is dropped)."""
+
+    def __init__(self, threads: int, queue: int, timeout: float) -> None:
+        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="heavy")
+        self._capacity = threads + queue
+        self._timeout = timeout
+        self._admitted = 0
+        self._lock = threading.Lock()
+
+    async def run(self, work, *args):
+        with self._lock:
+            if self._admitted >= self._capacity:
+                raise ServiceError(503, "overloaded", "Service overloaded",
+                                   "all planning threads are busy and the queue is full; "
+                                   "retry after the time in Retry-After",
+                                   headers={"Retry-After": "1"})
+            self._admitted += 1
+        future = self._executor.submit(work, *args)
+        future.add_done_callback(self._release)
+        try:
+            return await asyncio.wait_for(asyncio.wrap_future(future), self._timeout)
+        except asyncio.TimeoutError:
+            future.cancel()
+            raise ServiceError(504, "timeout", "Request took too long",
+                               f"the request did not finish within {self._timeout:g} s; "
+                               "ask for a smaller roadmap or batch, or build the roadmap "
+                               "first with POST /v1/fields/{id}/roadmaps") from None
+
+    def _release(self, _future) -> None:
+        with self._lock:
+            self._admitted -= 1
+
+    def close(self) -> None:
+        self._executor.shutdown(wait=False, cancel_futures=True)
+
+
 class Runtime:
-    """Everything a request needs besides its body."""
+    """Everything a request needs besides its body.
+
+    The application holds one; each request works through :meth:`view`, a copy bound to
+    its tenant that shares the caches, pools and build registry but sees only the tenant's
+    fields (its store, cache keys and build keys all carry the tenant).
+    """
 
     def __init__(self, settings: Settings, store: FieldStore) -> None:
         self.settings = settings
-        self.store = store
+        self.raw_store = store
+        self.tenant = OPEN_TENANT
+        self.store: Any = TenantStore(store, self.tenant)
         self.cache = PlannerCache(settings.cache_bytes)
         self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
                                 "arcs": self.cache.arcs, "trees": self.cache.trees})
         self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
-        self._jobs: dict[str, BuildJob] = {}
+        self._jobs: dict[tuple[str, str], BuildJob] = {}
         self._lock = threading.Lock()
         self.render_lock = threading.Lock()
+        self.heavy = HeavyPool(settings.heavy_threads, settings.heavy_queue,
+                               settings.request_timeout)
+
+    def view(self, tenant: str) -> "Runtime":
+        """This runtime as seen by ``tenant``."""
+        bound = copy.copy(self)
+        bound.tenant = tenant
+        bound.store = TenantStore(self.raw_store, tenant)
+        return bound
+
+    def tenants(self) -> list[str]:
+        """The configured tenants (the open one when no keys are configured)."""
+        grants = self.settings.api_keys
+        return sorted({g.tenant for g in grants.values()}) if grants else [OPEN_TENANT]
 
     def load_demo(self) -> list[str]:
-        """Store the paper's four scenarios as fields (idempotent); their ids."""
+        """Store the paper's four scenarios as fields of every tenant (idempotent)."""
         from core.scenarios import SCENARIOS
         from service.convert import field_record
 
         ids = []
         for make in SCENARIOS.values():
             scene = make()
-            self.store.put_field(field_record(scene.field, scene.name))
+            for tenant in self.tenants():
+                self.raw_store.put_field(tenant, field_record(scene.field, scene.name))
             ids.append(scene.field.digest)
         return ids
 
     def close(self) -> None:
         self.builder.shutdown(wait=False, cancel_futures=True)
-        self.store.close()
+        self.heavy.close()
+        self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
     def field(self, field_id: str) -> CrowdField:
@@ -98,20 +164,24 @@ class Runtime:
             if record is None:
                 raise not_found("field", field_id)
             return field_from_record(record)
-        return self.fields.get_or_compute(field_id, load)
+        return self.fields.get_or_compute((self.tenant, field_id), load)
+
+    def has_cached_field(self, field_id: str) -> bool:
+        return (self.tenant, field_id) in self.fields
 
     def forget(self, field_id: str) -> None:
         """Drop a deleted field from every cache and from the build registry."""
-        self.fields.discard(field_id)
-        self.cache.forget_field(field_id)
+        self.fields.discard((self.tenant, field_id))
+        self.cache.forget_field(field_id, self.tenant)
         with self._lock:
-            for key in [k for k, j in self._jobs.items() if j.field_id == field_id]:
+            for key in [k for k, j in self._jobs.items()
+                        if k[0] == self.tenant and j.field_id == field_id]:
                 del self._jobs[key]
 
     def planner(self, field_id: str) -> Planner:
         field_ = self.field(field_id)
         return Planner(field_, self.cache, self.settings.integration_threads,
-                       source=self._source(field_id))
+                       source=self._source(field_id), namespace=self.tenant)
 
     # -- roadmaps ----------------------------------------------------------------------------
     def _source(self, field_id: str):
@@ -162,9 +232,9 @@ class Runtime:
 
     def _job(self, field_id: str, key: str, params: RoadmapParams) -> BuildJob:
         with self._lock:
-            job = self._jobs.get(key)
+            job = self._jobs.get((self.tenant, key))
             if job is None or job.status == "failed":
-                job = self._jobs[key] = BuildJob(key, field_id, params)
+                job = self._jobs[(self.tenant, key)] = BuildJob(key, field_id, params)
             return job
 
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
@@ -196,7 +266,7 @@ class Runtime:
     def status(self, field_id: str, key: str) -> BuildJob | None:
         """The build status of a roadmap: in progress here, or stored, or None."""
         with self._lock:
-            job = self._jobs.get(key)
+            job = self._jobs.get((self.tenant, key))
         if job is not None and job.field_id == field_id:
             return job
         stored = self.store.get_roadmap(key)
@@ -215,7 +285,8 @@ class Runtime:
                                      1.0, "done", rec.vertex_count, rec.edge_count,
                                      rec.build_seconds)
         with self._lock:
-            for key, job in self._jobs.items():
-                if job.field_id == field_id and (key not in seen or job.status != "ready"):
+            for (tenant, key), job in self._jobs.items():
+                if tenant == self.tenant and job.field_id == field_id and (
+                        key not in seen or job.status != "ready"):
                     seen[key] = job
         return list(seen.values())

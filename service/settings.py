@@ -4,8 +4,17 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from pydantic import Field
+from typing import Literal
+
+from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
+
+
+class KeyGrant(BaseModel):
+    """What an API key may do: act for ``tenant`` with ``role``."""
+
+    tenant: str = Field(min_length=1, max_length=100)
+    role: Literal["read", "read-write"] = "read-write"
 
 
 class Settings(BaseSettings):
@@ -33,3 +42,28 @@ class Settings(BaseSettings):
     max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")
+    api_keys: dict[str, KeyGrant] = Field(
+        default_factory=dict, description="SHA-256 hex digests of API keys -> tenant and "
+        "role (JSON in CROWDPATH_API_KEYS; `crowdpath hash-key KEY` prints a digest).")
+    require_auth: bool = Field(False, description="Refuse to start without API keys.")
+    heavy_threads: int = Field(2, ge=1, le=64, description="Threads for CPU-heavy requests.")
+    heavy_queue: int = Field(16, ge=0, le=10_000, description="CPU-heavy requests that may "
+                             "wait for a thread; beyond that: 503 with Retry-After.")
+    request_timeout: float = Field(30.0, gt=0, le=3600, description="Seconds a CPU-heavy "
+                                   "request may take before it is answered 504.")
+
+    @field_validator("api_keys")
+    @classmethod
+    def _digests(cls, value: dict[str, KeyGrant]) -> dict[str, KeyGrant]:
+        for digest in value:
+            if len(digest) != 64 or any(c not in "0123456789abcdef" for c in digest):
+                raise ValueError("api_keys must map SHA-256 hex digests (64 lower-case hex "
+                                 "characters) of keys, not the keys themselves")
+        return value
+
+    @model_validator(mode="after")
+    def _auth_required(self) -> "Settings":
+        if self.require_auth and not self.api_keys:
+            raise ValueError("CROWDPATH_REQUIRE_AUTH is true but no CROWDPATH_API_KEYS are "
+                             "configured")
+        return self

@@ -66,19 +66,36 @@ class RoadmapRecord:
 
 
 class FieldStore(Protocol):
-    """What the service needs from storage; another backend can implement the same."""
+    """What the service needs from storage; another backend can implement the same.
 
-    def put_field(self, record: FieldRecord) -> bool: ...
-    def get_field(self, field_id: str) -> FieldRecord | None: ...
-    def get_summary(self, field_id: str) -> FieldSummary | None: ...
-    def list_fields(self, limit: int,
+    Every field and roadmap belongs to a tenant: the same content uploaded by two tenants is
+    two records, and nothing of one tenant's is visible through another's calls.
+    """
+
+    def put_field(self, tenant: str, record: FieldRecord) -> bool: ...
+    def get_field(self, tenant: str, field_id: str) -> FieldRecord | None: ...
+    def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None: ...
+    def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]: ...
-    def delete_field(self, field_id: str) -> bool: ...
-    def put_roadmap(self, record: RoadmapRecord) -> None: ...
-    def get_roadmap(self, key: str) -> RoadmapRecord | None: ...
-    def list_roadmaps(self, field_id: str) -> list[RoadmapRecord]: ...
+    def delete_field(self, tenant: str, field_id: str) -> bool: ...
+    def put_roadmap(self, tenant: str, record: RoadmapRecord) -> None: ...
+    def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
+    def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
     def ping(self) -> None: ...
     def close(self) -> None: ...
+
+
+class TenantStore:
+    """A store seen by one tenant: the FieldStore calls without the tenant argument."""
+
+    def __init__(self, store: FieldStore, tenant: str) -> None:
+        self._store, self.tenant = store, tenant
+
+    def __getattr__(self, name: str):
+        method = getattr(self._store, name)
+        if name in ("ping", "close"):
+            return method
+        return lambda *args, **kwargs: method(self.tenant, *args, **kwargs)
 
 
 def _pack(arrays: dict[str, np.ndarray]) -> bytes:
@@ -94,25 +111,33 @@ def _unpack(blob: bytes) -> dict[str, np.ndarray]:
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS fields (
-    id TEXT PRIMARY KEY,
+    tenant TEXT NOT NULL,
+    id TEXT NOT NULL,
     name TEXT,
     created REAL NOT NULL,
     meta TEXT NOT NULL,
-    grids BLOB NOT NULL
+    grids BLOB NOT NULL,
+    PRIMARY KEY (tenant, id)
 );
-CREATE INDEX IF NOT EXISTS fields_by_created ON fields (created, id);
+CREATE INDEX IF NOT EXISTS fields_by_created ON fields (tenant, created, id);
 CREATE TABLE IF NOT EXISTS roadmaps (
-    key TEXT PRIMARY KEY,
-    field_id TEXT NOT NULL REFERENCES fields (id) ON DELETE CASCADE,
+    tenant TEXT NOT NULL,
+    key TEXT NOT NULL,
+    field_id TEXT NOT NULL,
     params TEXT NOT NULL,
     created REAL NOT NULL,
     vertex_count INTEGER NOT NULL,
     edge_count INTEGER NOT NULL,
     build_seconds REAL NOT NULL,
-    arrays BLOB NOT NULL
+    arrays BLOB NOT NULL,
+    PRIMARY KEY (tenant, key),
+    FOREIGN KEY (tenant, field_id) REFERENCES fields (tenant, id) ON DELETE CASCADE
 );
-CREATE INDEX IF NOT EXISTS roadmaps_by_field ON roadmaps (field_id);
+CREATE INDEX IF NOT EXISTS roadmaps_by_field ON roadmaps (tenant, field_id);
 """
+
+#: Stores written before tenants existed: their rows become the open tenant's.
+LEGACY_TENANT = "public"
 
 
 class SqliteStore:
@@ -128,7 +153,34 @@ class SqliteStore:
         self._db.execute("PRAGMA journal_mode=WAL")
         self._db.execute("PRAGMA synchronous=FULL")
         self._db.execute("PRAGMA foreign_keys=ON")
+        self._migrate()
         self._db.executescript(SCHEMA)
+
+    def _migrate(self) -> None:
+        """Give a store from before tenants its tenant columns (one transaction)."""
+        columns = [row[1] for row in self._db.execute("PRAGMA table_info(fields)")]
+        if not columns or "tenant" in columns:
+            return
+        self._db.execute("BEGIN IMMEDIATE")
+        try:
+            self._db.execute("ALTER TABLE fields RENAME TO fields_v0")
+            self._db.execute("ALTER TABLE roadmaps RENAME TO roadmaps_v0")
+            self._db.execute("DROP INDEX IF EXISTS fields_by_created")
+            self._db.execute("DROP INDEX IF EXISTS roadmaps_by_field")
+            for statement in SCHEMA.split(";"):
+                if statement.strip():
+                    self._db.execute(statement)
+            self._db.execute("INSERT INTO fields SELECT ?, id, name, created, meta, grids "
+                             "FROM fields_v0", (LEGACY_TENANT,))
+            self._db.execute("INSERT INTO roadmaps SELECT ?, key, field_id, params, created, "
+                             "vertex_count, edge_count, build_seconds, arrays FROM roadmaps_v0",
+                             (LEGACY_TENANT,))
+            self._db.execute("DROP TABLE roadmaps_v0")
+            self._db.execute("DROP TABLE fields_v0")
+            self._db.execute("COMMIT")
+        except BaseException:
+            self._db.execute("ROLLBACK")
+            raise
 
     def _write(self, statements: list[tuple[str, tuple]]) -> list[int]:
         with self._lock:
@@ -145,18 +197,19 @@ class SqliteStore:
         with self._lock:
             return self._db.execute(sql, args).fetchall()
 
-    def put_field(self, record: FieldRecord) -> bool:
-        """Store a field unless one with its id exists; True if it was new."""
+    def put_field(self, tenant: str, record: FieldRecord) -> bool:
+        """Store a field unless the tenant has one with its id; True if it was new."""
         meta = json.dumps({"bounds": list(record.bounds), "shape": list(record.shape),
                            "obstacles": record.obstacles})
         (count,) = self._write([(
-            "INSERT OR IGNORE INTO fields (id, name, created, meta, grids) VALUES (?, ?, ?, ?, ?)",
-            (record.id, record.name, record.created, meta, _pack(record.grids)))])
+            "INSERT OR IGNORE INTO fields (tenant, id, name, created, meta, grids) "
+            "VALUES (?, ?, ?, ?, ?, ?)",
+            (tenant, record.id, record.name, record.created, meta, _pack(record.grids)))])
         return count == 1
 
-    def get_field(self, field_id: str) -> FieldRecord | None:
-        rows = self._read("SELECT id, name, created, meta, grids FROM fields WHERE id = ?",
-                          (field_id,))
+    def get_field(self, tenant: str, field_id: str) -> FieldRecord | None:
+        rows = self._read("SELECT id, name, created, meta, grids FROM fields "
+                          "WHERE tenant = ? AND id = ?", (tenant, field_id))
         if not rows:
             return None
         ident, name, created, meta, blob = rows[0]
@@ -164,8 +217,9 @@ class SqliteStore:
         return FieldRecord(ident, name, created, tuple(meta["bounds"]), _unpack(blob),
                            meta["obstacles"])
 
-    def get_summary(self, field_id: str) -> FieldSummary | None:
-        rows = self._read("SELECT id, name, created, meta FROM fields WHERE id = ?", (field_id,))
+    def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None:
+        rows = self._read("SELECT id, name, created, meta FROM fields WHERE tenant = ? AND "
+                          "id = ?", (tenant, field_id))
         return self._summary(rows[0]) if rows else None
 
     @staticmethod
@@ -175,37 +229,41 @@ class SqliteStore:
         return FieldSummary(ident, name, created, tuple(meta["bounds"]), tuple(meta["shape"]),
                             len(meta["obstacles"]))
 
-    def list_fields(self, limit: int,
+    def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]:
         """Fields in upload order, ``limit`` at most, after position (created, id)."""
         if after is None:
-            rows = self._read("SELECT id, name, created, meta FROM fields "
-                              "ORDER BY created, id LIMIT ?", (limit,))
+            rows = self._read("SELECT id, name, created, meta FROM fields WHERE tenant = ? "
+                              "ORDER BY created, id LIMIT ?", (tenant, limit))
         else:
             rows = self._read(
-                "SELECT id, name, created, meta FROM fields WHERE created > ? OR "
-                "(created = ? AND id > ?) ORDER BY created, id LIMIT ?",
-                (after[0], after[0], after[1], limit))
+                "SELECT id, name, created, meta FROM fields WHERE tenant = ? AND (created > ? "
+                "OR (created = ? AND id > ?)) ORDER BY created, id LIMIT ?",
+                (tenant, after[0], after[0], after[1], limit))
         return [self._summary(r) for r in rows]
 
-    def delete_field(self, field_id: str) -> bool:
-        (count,) = self._write([("DELETE FROM fields WHERE id = ?", (field_id,))])
+    def delete_field(self, tenant: str, field_id: str) -> bool:
+        (count,) = self._write([("DELETE FROM fields WHERE tenant = ? AND id = ?",
+                                 (tenant, field_id))])
         return count == 1
 
-    def put_roadmap(self, record: RoadmapRecord) -> None:
+    def put_roadmap(self, tenant: str, record: RoadmapRecord) -> None:
+        """Store a built roadmap of the tenant's field (nothing if the field is gone)."""
         assert record.vertices is not None and record.edges is not None
         blob = _pack({"vertices": record.vertices, "edges": record.edges})
         self._write([(
-            "INSERT OR REPLACE INTO roadmaps (key, field_id, params, created, vertex_count, "
-            "edge_count, build_seconds, arrays) SELECT ?, ?, ?, ?, ?, ?, ?, ? "
-            "WHERE EXISTS (SELECT 1 FROM fields WHERE id = ?)",
-            (record.key, record.field_id, json.dumps(record.params), record.created,
+            "INSERT OR REPLACE INTO roadmaps (tenant, key, field_id, params, created, "
+            "vertex_count, edge_count, build_seconds, arrays) "
+            "SELECT ?, ?, ?, ?, ?, ?, ?, ?, ? "
+            "WHERE EXISTS (SELECT 1 FROM fields WHERE tenant = ? AND id = ?)",
+            (tenant, record.key, record.field_id, json.dumps(record.params), record.created,
              record.vertex_count, record.edge_count, record.build_seconds, blob,
-             record.field_id))])
+             tenant, record.field_id))])
 
-    def get_roadmap(self, key: str) -> RoadmapRecord | None:
+    def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None:
         rows = self._read("SELECT key, field_id, params, created, vertex_count, edge_count, "
-                          "build_seconds, arrays FROM roadmaps WHERE key = ?", (key,))
+                          "build_seconds, arrays FROM roadmaps WHERE tenant = ? AND key = ?",
+                          (tenant, key))
         if not rows:
             return None
         k, field_id, params, created, nv, ne, seconds, blob = rows[0]
@@ -213,10 +271,10 @@ class SqliteStore:
         return RoadmapRecord(k, field_id, json.loads(params), created, nv, ne, seconds,
                              arrays["vertices"], arrays["edges"])
 
-    def list_roadmaps(self, field_id: str) -> list[RoadmapRecord]:
+    def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]:
         rows = self._read("SELECT key, field_id, params, created, vertex_count, edge_count, "
-                          "build_seconds FROM roadmaps WHERE field_id = ? ORDER BY created",
-                          (field_id,))
+                          "build_seconds FROM roadmaps WHERE tenant = ? AND field_id = ? "
+                          "ORDER BY created", (tenant, field_id))
         return [RoadmapRecord(k, f, json.loads(p), c, nv, ne, s) for k, f, p, c, nv, ne, s in rows]
 
     def ping(self) -> None:

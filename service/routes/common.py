@@ -7,9 +7,10 @@ from typing import Any
 
 import numpy as np
 import orjson
-from fastapi import Request
+from fastapi import Depends, Request
 from starlette.responses import Response
 
+from service.auth import Principal, reader, writer
 from service.runtime import BuildJob, Runtime
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
@@ -31,7 +32,19 @@ def _fallback(value: Any) -> Any:
     raise TypeError(f"cannot serialise {type(value).__name__}")
 
 
-def runtime(request: Request) -> Runtime:
+def runtime(principal: Principal = Depends(reader), request: Request = None) -> Runtime:
+    """The runtime as the request's tenant sees it (any valid key)."""
+    return request.app.state.runtime.view(principal.tenant)
+
+
+def writable_runtime(principal: Principal = Depends(writer),
+                     request: Request = None) -> Runtime:
+    """The runtime as the tenant sees it, for routes that store or delete (read-write key)."""
+    return request.app.state.runtime.view(principal.tenant)
+
+
+def service_runtime(request: Request) -> Runtime:
+    """The whole runtime, for operations endpoints (health, metrics)."""
     return request.app.state.runtime
 
 

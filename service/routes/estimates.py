@@ -18,7 +18,7 @@ from core.estimate import (
 )
 from service.convert import field_record, parse_body
 from service.problems import ServiceError, limit_exceeded, problem_responses
-from service.routes.common import JSONResponse, runtime
+from service.routes.common import JSONResponse, writable_runtime
 from service.routes.fields import etag, summary_json
 from service.runtime import Runtime
 from service.schemas import EstimatedFieldOut, EstimateRequest
@@ -52,7 +52,7 @@ def summary(est: Estimate) -> dict[str, Any]:
     summary="Estimate a field from pedestrian tracks")
 async def estimate(
     request: Request,
-    rt: Runtime = Depends(runtime),
+    rt: Runtime = Depends(writable_runtime),
     frame_interval: Annotated[float | None, Query(gt=0, description="text/plain files: "
                                                   "seconds between annotated frames")] = None,
     header: Annotated[bool, Query(description="text/csv: the first row names the columns "
@@ -92,7 +92,7 @@ async def estimate(
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
                            f"text/csv, not {kind!r}")
-    est = await run_in_threadpool(_estimate, options, rt)
+    est = await rt.heavy.run(_estimate, options, rt)
     record = field_record(est.field, options["name"])
     record.grids["support"] = np.asarray(est.support)
     created = await run_in_threadpool(rt.store.put_field, record)

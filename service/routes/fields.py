@@ -14,7 +14,7 @@ from starlette.responses import Response
 
 from service.convert import field_record, parse_json_field, parse_npz_field
 from service.problems import ServiceError, not_found, problem_responses
-from service.routes.common import JSONResponse, iso, job_json, runtime
+from service.routes.common import JSONResponse, iso, job_json, runtime, writable_runtime
 from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
 from service.store import FieldSummary
@@ -57,7 +57,7 @@ def etag(field_id: str) -> str:
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Upload a crowd flow field",
 )
-async def upload_field(request: Request, rt: Runtime = Depends(runtime)) -> Response:
+async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)) -> Response:
     """Store a field; its id is a digest of its content, so uploading it again is idempotent
     (201 the first time, 200 after). JSON or a compressed .npz archive."""
     kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
@@ -70,7 +70,7 @@ async def upload_field(request: Request, rt: Runtime = Depends(runtime)) -> Resp
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            f"send the field as application/json or application/x-npz, not "
                            f"{kind!r}")
-    field, name = await run_in_threadpool(parse, body, rt.settings)
+    field, name = await rt.heavy.run(parse, body, rt.settings)
     record = field_record(field, name)
     created = await run_in_threadpool(rt.store.put_field, record)
     summary = rt.store.get_summary(field.digest)
@@ -148,7 +148,7 @@ def _matches(header: str, tag: str) -> bool:
 
 @router.delete("/{field_id}", status_code=204, responses=READ_PROBLEMS,
                summary="Delete a field")
-def delete_field(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
+def delete_field(field_id: str, rt: Runtime = Depends(writable_runtime)) -> Response:
     """Delete a field with its roadmaps."""
     if not rt.store.delete_field(field_id):
         raise not_found("field", field_id)

@@ -10,7 +10,7 @@ from starlette.responses import Response
 from pydantic import BaseModel, Field
 
 from service.problems import problem_body, problem_response, problem_responses
-from service.routes.common import JSONResponse, runtime
+from service.routes.common import JSONResponse, service_runtime
 from service.runtime import Runtime
 
 router = APIRouter(tags=["operations"])
@@ -28,7 +28,7 @@ class ReadyOut(BaseModel):
 
 @router.get("/readyz", summary="Readiness", response_model=ReadyOut,
             responses=problem_responses(_503="The store does not answer"))
-async def readyz(rt: Runtime = Depends(runtime)) -> Response:
+async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
     """200 when the store answers, 503 otherwise."""
     try:
         await run_in_threadpool(rt.store.ping)
@@ -39,6 +39,6 @@ async def readyz(rt: Runtime = Depends(runtime)) -> Response:
 
 
 @router.get("/metrics", summary="Prometheus metrics", response_class=Response)
-def metrics(rt: Runtime = Depends(runtime)) -> Response:
+def metrics(rt: Runtime = Depends(service_runtime)) -> Response:
     """Request latency histograms, cache counters, roadmap build times and sizes."""
     return Response(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -6,7 +6,6 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
-from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
@@ -81,10 +80,10 @@ async def plan(
     # A plan whose trees are cached takes about a millisecond: answering it on the event loop
     # spares a thread hop and GIL contention. Anything that may search or build goes to the
     # thread pool, so the loop (and health checks) never wait on it.
-    warm = (field_id in rt.fields and not args["refine"]
+    warm = (rt.has_cached_field(field_id) and not args["refine"]
             and rt.planner(field_id).is_warm(request.start, request.goal, args["roadmap"],
                                              args["model"]))
-    result = answer() if warm else await run_in_threadpool(answer)
+    result = answer() if warm else await rt.heavy.run(answer)
     if format == "geojson":
         return JSONResponse(plan_geojson(result), media_type="application/geo+json")
     return JSONResponse(plan_json(result))
@@ -92,16 +91,21 @@ async def plan(
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
              summary="Plan many start/goal pairs")
-def plan_batch(field_id: str, request: BatchRequest, rt: Runtime = Depends(runtime)) -> Response:
+async def plan_batch(field_id: str, request: BatchRequest,
+                     rt: Runtime = Depends(runtime)) -> Response:
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
     if len(request.pairs) > rt.settings.max_batch:
         raise limit_exceeded("pairs per batch", rt.settings.max_batch, len(request.pairs),
                              "/pairs")
-    planner = rt.planner(field_id)
     args = plan_arguments(request, rt.settings)
-    planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
-    results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+
+    def work():
+        planner = rt.planner(field_id)
+        planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
+        return planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+
+    results = await rt.heavy.run(work)
     items = []
     for index, result in enumerate(results):
         if isinstance(result, PlanningError):
@@ -114,34 +118,39 @@ def plan_batch(field_id: str, request: BatchRequest, rt: Runtime = Depends(runti
 
 @router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
              summary="Invasiveness and duration matrices, starts x goals")
-def matrix(field_id: str, request: MatrixRequest, rt: Runtime = Depends(runtime)) -> Response:
+async def matrix(field_id: str, request: MatrixRequest,
+                 rt: Runtime = Depends(runtime)) -> Response:
     """Figures of the best path for every [start][goal], null where none exists, at the cost
     of one Dijkstra per distinct goal (or start, if fewer)."""
     cells = len(request.starts) * len(request.goals)
     if cells > rt.settings.max_matrix_cells:
         raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
                              cells, "/starts")
-    planner = rt.planner(field_id)
     args = plan_arguments(request, rt.settings)
-    m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
-                       model=args["model"], objective=args["objective"])
+
+    def work():
+        planner = rt.planner(field_id)
+        m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
+                           model=args["model"], objective=args["objective"])
+        return m, planner.roadmap(args["roadmap"])
+
+    m, rm = await rt.heavy.run(work)
     return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
                          "duration": m.duration, "length": m.length,
-                         "trees_grown": m.trees_grown,
-                         "roadmap": roadmap_info(planner.roadmap(args["roadmap"]))})
+                         "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
 
 
 @router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
              summary="The minimally invasive tree from (or to) a point")
-def tree(field_id: str, request: TreeRequest, rt: Runtime = Depends(runtime)) -> Response:
+async def tree(field_id: str, request: TreeRequest,
+               rt: Runtime = Depends(runtime)) -> Response:
     """Every roadmap vertex with its parent toward the root, its cost from the root
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
-    planner = rt.planner(field_id)
     args = plan_arguments(request, rt.settings)
     direction = TreeDirection(request.direction.value)
-    t = planner.tree(request.root, direction, args["roadmap"], args["model"],
-                     args["objective"], "root")
+    t = await rt.heavy.run(lambda: rt.planner(field_id).tree(
+        request.root, direction, args["roadmap"], args["model"], args["objective"], "root"))
     rm = t.roadmap
     points = np.vstack([rm.vertices, t.root.point[None]])
     parent = t.parent

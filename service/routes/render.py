@@ -35,7 +35,7 @@ def parse_point(text: str | None, name: str) -> list[float] | None:
             responses={200: {"content": {"image/png": {}}, "description": "A PNG picture"},
                        **problem_responses(_404="Unknown field",
                                            _422="Invalid parameters, or no path")})
-def render(
+async def render(
     field_id: str,
     rt: Runtime = Depends(runtime),
     start: Annotated[str | None, Query(description="x,y in metres: draw plans from here")] = None,
@@ -60,8 +60,14 @@ def render(
     if overlay == "tree" and start_p is None:
         raise ServiceError(422, "validation_error", "Invalid request",
                            "overlay=tree needs start (the tree's root)", "/start")
-    planner: Planner = rt.planner(field_id)
     params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings)
+    return Response(await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
+                                       layer, refine, width), media_type="image/png")
+
+
+def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, overlay: str,
+          layer, refine: bool, width: int) -> bytes:
+    planner: Planner = rt.planner(field_id)
     model = CostModel()
     result = tree = None
     if start_p is not None and goal_p is not None:
@@ -78,5 +84,4 @@ def render(
             ax.set_title(f"social {result.totals.invasiveness:.2f}, naive "
                          f"{result.baseline.invasiveness:.2f}")
         fig.tight_layout()
-        image = png_bytes(fig)
-    return Response(image, media_type="image/png")
+        return png_bytes(fig)

@@ -601,20 +601,20 @@ def test_each_app_has_its_own_metrics(make_client):
 
 def test_an_unexpected_error_is_a_500_problem_that_reveals_nothing(client, blob_id, allow_5xx,
                                                                   monkeypatch):
-    def broken(field_id):
+    def broken(tenant, field_id):
         raise RuntimeError("secret internals: /var/lib/crowdpath/db password=hunter2")
 
-    monkeypatch.setattr(client.app.state.runtime.store, "get_summary", broken)
+    monkeypatch.setattr(client.app.state.runtime.raw_store, "get_summary", broken)
     p = assert_problem(client.get(f"/v1/fields/{blob_id}"), 500, "internal_error")
     assert "secret" not in p["detail"] and "hunter2" not in str(p)
 
 
 def test_5xx_answers_are_counted_in_the_request_metrics(client, blob_id, monkeypatch,
                                                         allow_5xx):
-    def broken(field_id):
+    def broken(tenant, field_id):
         raise RuntimeError("store failure")
 
-    monkeypatch.setattr(client.app.state.runtime.store, "get_summary", broken)
+    monkeypatch.setattr(client.app.state.runtime.raw_store, "get_summary", broken)
     assert client.get(f"/v1/fields/{blob_id}").status_code == 500
     monkeypatch.undo()
     text = client.get("/metrics").text

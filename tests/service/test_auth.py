@@ -1,0 +1,122 @@
+"""API keys, tenants and roles: isolation across every field route, no leaks."""
+
+from __future__ import annotations
+
+import logging
+
+import pytest
+
+from service.auth import key_digest
+from tests.service.conftest import assert_problem, field_body
+
+KEYS = {"alpha-rw": ("alpha", "read-write"), "alpha-ro": ("alpha", "read"),
+        "beta-rw": ("beta", "read-write")}
+GRANTS = {key_digest(k): {"tenant": t, "role": r} for k, (t, r) in KEYS.items()}
+PLAN = {"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": 300}}
+
+
+def auth(key: str) -> dict[str, str]:
+    return {"Authorization": f"Bearer {key}"}
+
+
+@pytest.fixture
+def secured(make_client):
+    return make_client(api_keys=GRANTS)
+
+
+@pytest.fixture
+def alpha_field(secured) -> str:
+    r = secured.post("/v1/fields", json=field_body("blob"), headers=auth("alpha-rw"))
+    assert r.status_code == 201, r.text
+    return r.json()["id"]
+
+
+def test_missing_or_wrong_keys_are_401_with_a_challenge(secured):
+    for headers in ({}, {"Authorization": "Basic abc"}, auth("nope"), {"Authorization":
+                                                                          "Bearer "}):
+        r = secured.get("/v1/fields", headers=headers)
+        p = assert_problem(r, 401, "unauthorized")
+        assert r.headers["www-authenticate"].startswith("Bearer")
+        assert "Bearer" in p["detail"] or "not valid" in p["detail"]
+    assert secured.get("/healthz").status_code == 200  # operations stay open
+
+
+def test_read_only_keys_read_and_plan_but_cannot_write(secured, alpha_field):
+    ro = auth("alpha-ro")
+    assert secured.get(f"/v1/fields/{alpha_field}", headers=ro).status_code == 200
+    assert secured.post(f"/v1/fields/{alpha_field}/plan", json=PLAN, headers=ro).status_code \
+        == 200
+    assert_problem(secured.post("/v1/fields", json=field_body("vortex"), headers=ro), 403,
+                   "forbidden")
+    assert_problem(secured.delete(f"/v1/fields/{alpha_field}", headers=ro), 403, "forbidden")
+    assert_problem(secured.post("/v1/fields:estimate", headers=ro, json={
+        "tracks": [{"id": 1, "t": [0, 1], "x": [1, 2], "y": [1, 1]}]}), 403, "forbidden")
+
+
+ROUTES = [
+    ("GET", "/v1/fields/{id}", None),
+    ("GET", "/v1/fields/{id}?include=grids", None),
+    ("DELETE", "/v1/fields/{id}", None),
+    ("POST", "/v1/fields/{id}/plan", PLAN),
+    ("POST", "/v1/fields/{id}/plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}],
+                                       "roadmap": {"samples": 300}}),
+    ("POST", "/v1/fields/{id}/matrix", {"starts": [[1, 1]], "goals": [[9, 9]],
+                                        "roadmap": {"samples": 300}}),
+    ("POST", "/v1/fields/{id}/tree", {"root": [1, 1], "roadmap": {"samples": 300}}),
+    ("POST", "/v1/fields/{id}/invasiveness", {"points": [[1, 1]]}),
+    ("POST", "/v1/fields/{id}/roadmaps", {"samples": 300}),
+    ("GET", "/v1/fields/{id}/roadmaps", None),
+    ("GET", "/v1/fields/{id}/roadmaps/0123456789abcdef01234567", None),
+    ("GET", "/v1/fields/{id}/render.png", None),
+]
+
+
+@pytest.mark.parametrize("method, path, body", ROUTES)
+def test_another_tenant_gets_404_on_every_route(secured, alpha_field, method, path, body):
+    url = path.replace("{id}", alpha_field)
+    r = secured.request(method, url, json=body, headers=auth("beta-rw"))
+    p = assert_problem(r, 404, "not_found")
+    assert alpha_field in p["detail"] or "roadmap" in p["detail"]
+    # ... and the owner still has it, untouched.
+    assert secured.get(f"/v1/fields/{alpha_field}", headers=auth("alpha-ro")).status_code == 200
+
+
+def test_listings_and_identical_uploads_do_not_leak(secured, alpha_field):
+    assert secured.get("/v1/fields", headers=auth("beta-rw")).json()["items"] == []
+    # Beta uploading the same content is a first upload for beta: 201, not 200.
+    r = secured.post("/v1/fields", json=field_body("blob"), headers=auth("beta-rw"))
+    assert r.status_code == 201 and r.json()["id"] == alpha_field
+    assert secured.delete(f"/v1/fields/{alpha_field}", headers=auth("beta-rw")).status_code \
+        == 204
+    assert secured.get(f"/v1/fields/{alpha_field}", headers=auth("alpha-rw")).status_code == 200
+    listed = secured.get("/v1/fields", headers=auth("alpha-ro")).json()["items"]
+    assert [i["id"] for i in listed] == [alpha_field]
+
+
+def test_caches_are_per_tenant(secured, alpha_field):
+    """A tenant's warm plan must not make another tenant's identical plan warm."""
+    secured.post(f"/v1/fields/{alpha_field}/plan", json=PLAN, headers=auth("alpha-rw"))
+    secured.post("/v1/fields", json=field_body("blob"), headers=auth("beta-rw"))
+    trees = secured.app.state.runtime.cache.trees
+    before = trees.stats().misses
+    secured.post(f"/v1/fields/{alpha_field}/plan", json=PLAN, headers=auth("beta-rw"))
+    assert trees.stats().misses > before  # beta grew its own trees
+
+
+def test_open_mode_warns_and_require_auth_refuses(make_client, make_settings, caplog):
+    with caplog.at_level(logging.WARNING, logger="crowdpath"):
+        client = make_client()
+        assert client.get("/v1/fields").status_code == 200
+    assert any("OPEN" in r.getMessage() for r in caplog.records)
+    with pytest.raises(ValueError, match="no CROWDPATH_API_KEYS"):
+        make_settings(require_auth=True)
+    with pytest.raises(ValueError, match="digests"):
+        make_settings(api_keys={"plain-key": {"tenant": "a"}})
+
+
+def test_keys_never_reach_the_logs(secured, caplog):
+    with caplog.at_level(logging.DEBUG):
+        secured.get("/v1/fields", headers=auth("alpha-rw"))
+        secured.get("/v1/fields", headers=auth("wrong-key-xyz"))
+    text = "\n".join(r.getMessage() for r in caplog.records)
+    assert "alpha-rw" not in text and "wrong-key-xyz" not in text

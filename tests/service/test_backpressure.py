@@ -1,0 +1,67 @@
+"""The bounded pool for CPU-heavy work: 503 with Retry-After when full, 504 past the
+deadline, and health answering throughout."""
+
+from __future__ import annotations
+
+import asyncio
+import threading
+import time
+
+import pytest
+
+from service.problems import ServiceError
+from service.runtime import HeavyPool
+from tests.service.conftest import assert_problem, field_body
+
+
+def test_pool_refuses_beyond_threads_plus_queue_and_times_out():
+    pool = HeavyPool(threads=1, queue=1, timeout=0.5)
+    gate = threading.Event()
+
+    async def scenario():
+        slow = [asyncio.create_task(pool.run(gate.wait, 5)) for _ in range(2)]
+        await asyncio.sleep(0.05)
+        with pytest.raises(ServiceError) as full:
+            await pool.run(lambda: None)
+        assert full.value.status == 503 and full.value.headers["Retry-After"] == "1"
+        gate.set()
+        assert await asyncio.gather(*slow) == [True, True]
+        with pytest.raises(ServiceError) as late:
+            await pool.run(time.sleep, 1.0)
+        assert late.value.status == 504
+        await asyncio.sleep(0.6)  # the slow work finishes and frees its slot
+        assert await pool.run(lambda: 7) == 7
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        pool.close()
+
+
+def test_a_request_past_its_deadline_is_504(make_client, allow_5xx):
+    client = make_client(request_timeout=0.05, max_samples=50_000)
+    fid = client.post("/v1/fields", json=field_body("blob")).json()["id"]
+    r = client.post(f"/v1/fields/{fid}/plan",
+                    json={"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": 40000}})
+    p = assert_problem(r, 504, "timeout")
+    assert "roadmaps" in p["detail"]  # says what to do instead
+    assert client.get("/healthz").status_code == 200
+
+
+def test_a_full_pool_answers_503_while_health_answers(make_client, allow_5xx):
+    client = make_client(heavy_threads=1, heavy_queue=0, max_samples=50_000)
+    fid = client.post("/v1/fields", json=field_body("blob")).json()["id"]
+    statuses: list[int] = []
+
+    def cold(k: int) -> None:
+        body = {"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": 20000 + k}}
+        statuses.append(client.post(f"/v1/fields/{fid}/plan", json=body).status_code)
+
+    threads = [threading.Thread(target=cold, args=(k,)) for k in range(4)]
+    for t in threads:
+        t.start()
+    time.sleep(0.2)
+    assert client.get("/healthz").status_code == 200
+    for t in threads:
+        t.join()
+    assert 503 in statuses and 200 in statuses, statuses

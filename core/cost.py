@@ -28,6 +28,9 @@ from core.field import CrowdField
 #: is still and calm (there v* = sqrt(||mu||^2 + s2) = 0 would mean never arriving).
 DEFAULT_MIN_SPEED = 0.05
 
+#: Slowest speed a model may allow (m/s): below it, time and cost per metre overflow.
+MIN_SPEED_FLOOR = 1e-3
+
 #: Samples per chunk when integrating many segments: bounds temporaries to roughly 60 MB.
 CHUNK_SAMPLES = 1 << 18
 
@@ -54,10 +57,10 @@ class CostModel:
         return f"vmin={self.min_speed!r};vmax={self.max_speed!r};lambda={self.time_weight!r}"
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.min_speed) and self.min_speed > 0):
+        if not (math.isfinite(self.min_speed) and self.min_speed >= MIN_SPEED_FLOOR):
             raise InvalidParameterError(
-                f"min_speed must be a finite speed > 0 m/s, got {self.min_speed}",
-                parameter="min_speed",
+                f"min_speed must be a finite speed >= {MIN_SPEED_FLOOR:g} m/s, got "
+                f"{self.min_speed}", parameter="min_speed",
             )
         if self.max_speed is not None and not (
             math.isfinite(self.max_speed) and self.max_speed >= self.min_speed

@@ -27,7 +27,7 @@ import numpy as np
 import shapely
 from scipy.ndimage import gaussian_filter
 
-from core.errors import InvalidParameterError, PlanningError
+from core.errors import InvalidParameterError, LimitExceededError, PlanningError
 from core.field import CrowdField
 
 #: Gaps longer than this many nominal time steps are not bridged by a velocity.
@@ -166,8 +166,11 @@ def read_csv(text: str, header: bool = True) -> Tracks:
     """CSV with a header naming (case-insensitively) id, t, x, y columns (aliases like
     ``track``, ``time_s``, ``x_m`` are understood; other columns are ignored). Without a
     header the first four columns are t, id, x, y (the ATC layout)."""
-    reader = csv.reader(io.StringIO(text))
-    rows = [r for r in reader if r and not r[0].startswith("#")]
+    try:
+        rows = [r for r in csv.reader(io.StringIO(text, newline=""))
+                if r and not r[0].startswith("#")]
+    except csv.Error as exc:
+        raise TrackError(f"the CSV cannot be read: {exc}", parameter="tracks") from None
     if not rows:
         raise TrackError("the CSV holds no rows", parameter="tracks")
     if header:
@@ -292,19 +295,26 @@ def fit_bounds(tracks: Tracks, margin: float = 1.0) -> tuple[float, float, float
 
 
 class _Grid:
-    def __init__(self, bounds: Sequence[float], cell: float) -> None:
+    def __init__(self, bounds: Sequence[float], cell: float, max_nodes: int) -> None:
         xmin, ymin, xmax, ymax = (float(b) for b in bounds)
+        if not all(math.isfinite(v) and abs(v) <= 1e9 for v in (xmin, ymin, xmax, ymax)):
+            raise InvalidParameterError("bounds must be finite and within ±1e9 m",
+                                        parameter="bounds")
         if not (xmax > xmin and ymax > ymin):
             raise InvalidParameterError("bounds must have xmin < xmax and ymin < ymax",
                                         parameter="bounds")
         if not (math.isfinite(cell) and cell > 0):
             raise InvalidParameterError("cell_size must be > 0 m", parameter="cell_size")
+        nodes = (round((xmax - xmin) / cell) + 1) * (round((ymax - ymin) / cell) + 1)
+        if nodes > max_nodes:
+            raise LimitExceededError(f"a {cell:g} m grid over these bounds has {nodes} grid "
+                                     f"cells (nx * ny), more than the {max_nodes} allowed; "
+                                     "split the request (smaller bounds) or use a larger "
+                                     "cell_size",
+                                     parameter="cell_size", limit="grid cells (nx * ny)",
+                                     maximum=max_nodes, actual=nodes)
         self.nx = max(int(round((xmax - xmin) / cell)) + 1, 2)
         self.ny = max(int(round((ymax - ymin) / cell)) + 1, 2)
-        if self.nx * self.ny > 4_000_000:
-            raise InvalidParameterError(f"a {cell} m grid over these bounds has "
-                                        f"{self.nx * self.ny} nodes; use a larger cell_size",
-                                        parameter="cell_size")
         self.bounds = (xmin, ymin, xmax, ymax)
         self.dx = (xmax - xmin) / (self.nx - 1)
         self.dy = (ymax - ymin) / (self.ny - 1)
@@ -376,6 +386,7 @@ def estimate_field(
     prior_samples: float = PRIOR_SAMPLES,
     folds: int = 5,
     block_below: float | None = None,
+    max_nodes: int = 4_000_000,
 ) -> Estimate:
     """Estimate density, mean velocity and variance on a grid from pedestrian tracks.
 
@@ -397,7 +408,7 @@ def estimate_field(
     if len(m.velocity) == 0:
         raise TrackError("no track has two samples close enough in time to give a velocity",
                          parameter="tracks")
-    grid = _Grid(bounds if bounds is not None else fit_bounds(tracks), cell_size)
+    grid = _Grid(bounds if bounds is not None else fit_bounds(tracks), cell_size, max_nodes)
     speed2 = np.sum(m.velocity**2, axis=1)
     pooled_mean = np.average(m.velocity, axis=0, weights=m.dwell)
     prior_variance = float(np.average(speed2, weights=m.dwell) - pooled_mean @ pooled_mean)

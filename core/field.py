@@ -20,6 +20,10 @@ from core.errors import InvalidFieldError, InvalidObstacleError
 
 GRID_NAMES = ("density", "velocity_x", "velocity_y", "variance")
 
+#: Largest magnitude accepted for grid values and coordinates: far beyond any crowd or site,
+#: small enough that the cost arithmetic cannot overflow.
+MAX_MAGNITUDE = 1e6
+
 
 class Bounds(NamedTuple):
     """Axis-aligned workspace rectangle in metres."""
@@ -103,6 +107,12 @@ def _as_grid(name: str, values: object, shape: tuple[int, int] | None) -> np.nda
             row=int(row),
             column=int(col),
         )
+    if np.any(np.abs(grid) > MAX_MAGNITUDE):
+        row, col = np.argwhere(np.abs(grid) > MAX_MAGNITUDE)[0]
+        raise InvalidFieldError(
+            f"{name} is {grid[row, col]:g} at row {row}, column {col}; values must be within "
+            f"±{MAX_MAGNITUDE:g} (people/m^2, m/s, m^2/s^2)", parameter=name,
+            row=int(row), column=int(col))
     return np.ascontiguousarray(grid)
 
 
@@ -129,6 +139,9 @@ def _check_bounds(bounds: Sequence[float]) -> Bounds:
             "bounds must be four finite numbers [xmin, ymin, xmax, ymax]", parameter="bounds"
         )
     box = Bounds(*values)
+    if any(abs(v) > 1e9 for v in values):
+        raise InvalidFieldError(
+            f"bounds must be within ±1e9 m, got {values}", parameter="bounds")
     if not (box.xmax > box.xmin and box.ymax > box.ymin):
         raise InvalidFieldError(
             f"bounds are empty or inverted: need xmin < xmax and ymin < ymax, got {values}",

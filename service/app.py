@@ -15,7 +15,7 @@ from service.auth import OPEN_TENANT
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
-from service.schemas import EstimateRequest, FieldUpload
+from service.schemas import EstimateRequest, FieldUpload, PlanFeatureOut
 from service.settings import Settings
 from service.store import SqliteStore
 
@@ -147,7 +147,7 @@ def _document_upload_schema(app: FastAPI) -> None:
         if app.openapi_schema is None:
             schema = generate()
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (FieldUpload, EstimateRequest):
+            for model in (FieldUpload, EstimateRequest, PlanFeatureOut):
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body

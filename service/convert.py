@@ -5,6 +5,7 @@ from __future__ import annotations
 import io
 import json
 import zipfile
+import zlib
 from typing import Any, Optional, TypeVar, Union
 
 import numpy as np
@@ -148,9 +149,36 @@ def parse_body(body: bytes, model: type[M]) -> M:
                            problem["pointer"], errors=problem["errors"]) from None
 
 
+def _positions(value: Any) -> int:
+    """How many [x, y] positions a raw GeoJSON value holds."""
+    count, stack = 0, [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            if item and all(isinstance(v, (int, float)) for v in item):
+                count += 1
+            else:
+                stack.extend(item)
+        elif isinstance(item, dict):
+            stack.extend(item.values())
+    return count
+
+
 def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
     """A field from a JSON upload body (see :class:`FieldUpload`)."""
-    upload = parse_body(body, FieldUpload)
+    data = load_json(body)
+    if isinstance(data, dict) and data.get("obstacles") is not None:
+        # Count vertices on the raw JSON: validating a huge polygon first costs too much.
+        limit = settings.max_obstacle_vertices
+        count = _positions(data["obstacles"])
+        if count > limit:
+            raise limit_exceeded("obstacle vertices", limit, count, "/obstacles")
+    try:
+        upload = FieldUpload.model_validate(data)
+    except ValidationError as exc:
+        problem = validation_problem(list(exc.errors()))
+        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
+                           problem["pointer"], errors=problem["errors"]) from None
     return field_from_upload(upload, settings), upload.name
 
 
@@ -169,12 +197,35 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
     limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 8 * settings.max_obstacle_vertices
     if declared > limit:
         raise limit_exceeded("uncompressed .npz bytes", limit, declared)
+    for info in infos:  # the .npy headers say each array's shape: check before reading
+        if not info.filename.endswith(".npy"):
+            continue
+        try:
+            with archive.open(info) as member:
+                version = np.lib.format.read_magic(member)
+                read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
+                        else np.lib.format.read_array_header_2_0)
+                shape, _, _ = read(member)
+        except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
+            raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
+                               f"{info.filename} cannot be read: {exc}") from None
+        cells = int(np.prod(shape, dtype=object)) if shape else 1
+        if cells > settings.max_grid_cells:
+            array = info.filename[:-len(".npy")]
+            raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",
+                               f"{array} holds {cells} values; grid cells (nx * ny) are "
+                               f"limited to {settings.max_grid_cells}: split the request or "
+                               "ask the operator to raise the limit", "/" + array,
+                               limit="grid cells (nx * ny)", maximum=settings.max_grid_cells,
+                               actual=cells)
     try:
         with np.load(io.BytesIO(body), allow_pickle=False) as data:
             arrays = {name: data[name] for name in data.files}
-    except (ValueError, OSError, zipfile.BadZipFile, EOFError) as exc:
+    except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
         raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
                            f"an array in the archive cannot be read: {exc}") from None
+    except MemoryError:
+        raise limit_exceeded("uncompressed .npz bytes", limit, declared) from None
     missing = [n for n in ("bounds", *GRID_NAMES) if n not in arrays]
     if missing:
         raise ServiceError(422, "invalid_field", "Invalid crowd flow field",

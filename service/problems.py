@@ -7,6 +7,7 @@ Unexpected exceptions become a 500 that reveals nothing of the internals.
 
 from __future__ import annotations
 
+import json
 import logging
 import re
 from typing import Any
@@ -102,8 +103,11 @@ def problem_body(status: int, code: str, title: str, detail: str, pointer: str |
 
 def problem_response(status: int, body: dict[str, Any],
                      headers: dict[str, str] | None = None) -> Response:
-    return Response(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY), status_code=status,
-                    media_type=MEDIA_TYPE, headers=headers)
+    try:
+        content = orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY)
+    except TypeError:  # e.g. an echoed integer beyond 64 bits
+        content = json.dumps(body, default=str).encode()
+    return Response(content, status_code=status, media_type=MEDIA_TYPE, headers=headers)
 
 
 def core_problem(exc: PlanningError, pointer_prefix: str = "") -> tuple[int, dict[str, Any]]:
@@ -205,6 +209,12 @@ def install_handlers(app: FastAPI) -> None:
                 415: "unsupported_media_type"}.get(exc.status_code, "http_error")
         title = {404: "Not found", 405: "Method not allowed"}.get(exc.status_code, "Error")
         detail = exc.detail if isinstance(exc.detail, str) else title
+        if exc.status_code == 400 and "parsing the body" in detail:
+            return problem_response(400, problem_body(
+                400, "malformed_json", "Malformed JSON",
+                "the body is not valid JSON (not UTF-8 text, nested too "
+                "deeply, or holding a number too large to read); send a JSON object",
+                "/", request.url.path))
         if exc.status_code == 404 and detail == "Not Found":
             detail = f"no resource at {request.url.path}; see /docs for the API"
         return problem_response(exc.status_code, problem_body(

@@ -16,6 +16,8 @@ FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,
                                            description="[x, y] in metres",
                                            examples=[[1.0, 2.0]])]
+Velocity = Annotated[list[Annotated[float, Field(ge=-100, le=100)]], Field(
+    min_length=2, max_length=2, description="[vx, vy] in m/s", examples=[[0.5, 0.0]])]
 Grid = Annotated[list[list[FiniteFloat]], Field(min_length=2)]
 Position = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3)]
 Ring = Annotated[list[Position], Field(min_length=4)]
@@ -137,8 +139,8 @@ class RoadmapSpec(Strict):
 class RobotSpec(Strict):
     """Speed limits of the robot."""
 
-    min_speed: float = Field(0.05, gt=0.0, le=100.0, description="m/s (0.05)")
-    max_speed: float | None = Field(None, gt=0.0, le=100.0,
+    min_speed: float = Field(0.05, ge=0.001, le=100.0, description="m/s (0.05)")
+    max_speed: float | None = Field(None, ge=0.001, le=100.0,
                                     description="m/s, null for unbounded (null)")
 
 
@@ -215,7 +217,8 @@ class PlanOut(BaseModel):
 
     planner: PlannerName
     path: list[list[float]] = Field(description="waypoints [[x, y], ...] in metres")
-    profile: ProfileOut
+    profile: ProfileOut | None = Field(None, description="The dense profile (left out of "
+                                       "batch items unless include_profile)")
     invasiveness: float
     objective: float
     length: float = Field(description="m")
@@ -224,6 +227,21 @@ class PlanOut(BaseModel):
     improvement: float | None = Field(description="1 - invasiveness / naive invasiveness")
     refined: bool
     roadmap: RoadmapInfoOut
+
+
+class LineStringOut(BaseModel):
+    """GeoJSON LineString of the path, metres."""
+
+    type: Literal["LineString"]
+    coordinates: list[list[float]]
+
+
+class PlanFeatureOut(BaseModel):
+    """A plan as a GeoJSON Feature: the path as geometry, the rest as properties."""
+
+    type: Literal["Feature"]
+    geometry: LineStringOut
+    properties: dict
 
 
 class PairIn(Strict):
@@ -325,8 +343,8 @@ class PointQuery(Strict):
         {"points": [[5, 5], [1, 1]], "velocities": [[0.5, 0], [0, 0]]}]})
 
     points: list[Point] = Field(min_length=1, description="Points [x, y] in metres")
-    velocities: list[Point] | None = Field(None, description="Robot velocity [vx, vy] (m/s) "
-                                           "at each point; standing still if omitted")
+    velocities: list[Velocity] | None = Field(None, description="Robot velocity [vx, vy] "
+                                              "(m/s) at each point; standing still if omitted")
     robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits for the "
                              "optimal speed")
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda for the optimal speed")

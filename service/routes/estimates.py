@@ -121,4 +121,5 @@ def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
     return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
                           bounds=options["bounds"], bandwidth=options["bandwidth"],
-                          window=options["window"], block_below=options["block_below"])
+                          window=options["window"], block_below=options["block_below"],
+                          max_nodes=rt.settings.max_grid_cells)

@@ -59,6 +59,9 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
                              _422="Invalid request, or no path")
 
 
+# The GeoJSON form (format=geojson, application/geo+json, schema PlanFeatureOut) is described
+# in the operation rather than as a second 200 content type: openapi-python-client 0.29 then
+# types the answer by the last content type only, and clients would lose PlanOut.
 @router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
              summary="Plan a minimally invasive path")
 async def plan(

@@ -33,7 +33,7 @@ def parse_point(text: str | None, name: str) -> list[float] | None:
 @router.get("/render.png", summary="Draw the field, plans and tree",
             response_class=Response,
             responses={200: {"content": {"image/png": {}}, "description": "A PNG picture"},
-                       **problem_responses(_404="Unknown field",
+                       **problem_responses(_404="Unknown field", _413="Over a limit",
                                            _422="Invalid parameters, or no path")})
 async def render(
     field_id: str,
@@ -45,7 +45,7 @@ async def render(
     layer: Annotated[Literal["density", "variance", "speed"] | None, Query(
         description="Heat map (default: density, or variance if density is uniform)")] = None,
     samples: Annotated[int | None, Query(ge=2, description="Roadmap samples")] = None,
-    seed: Annotated[int, Query(ge=0, description="Roadmap seed")] = 0,
+    seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="Roadmap seed")] = 0,
     refine: Annotated[bool, Query(description="Refine the plans")] = False,
     width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px")] = 800,
 ) -> Response:
@@ -60,7 +60,8 @@ async def render(
     if overlay == "tree" and start_p is None:
         raise ServiceError(422, "validation_error", "Invalid request",
                            "overlay=tree needs start (the tree's root)", "/start")
-    params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings)
+    params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings,
+                                           pointer_prefix="")
     return Response(await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
                                        layer, refine, width), media_type="image/png")
 

@@ -326,7 +326,7 @@ def test_min_speed_must_be_positive(client, blob_id, min_speed):
     body = plan_body(robot={"min_speed": min_speed})
     p = assert_problem(client.post(f"/v1/fields/{blob_id}/plan", json=body), 422,
                        pointer="/robot/min_speed")
-    assert "greater than 0" in p["detail"] or "> 0" in p["detail"]
+    assert "greater than or equal to 0.001" in p["detail"]
 
 
 def test_max_speed_below_min_speed(client, blob_id):
@@ -548,3 +548,14 @@ def test_odd_but_valid_requests_never_answer_5xx(client, blob_id):
         assert r.status_code < 500, (method, path, r.text)
     metrics = client.get("/metrics").text
     assert not re.search(r'crowdpath_request_seconds_count\{[^}]*status="5\d\d"', metrics)
+
+
+def test_absurd_magnitudes_are_refused_at_upload(client):
+    """Values that would overflow the cost arithmetic never get stored."""
+    body = field_body("blob")
+    body["density"][0][0] = 1e308
+    p = assert_problem(client.post("/v1/fields", json=body), 422, "invalid_field", "/density")
+    assert "within" in p["detail"]
+    body = field_body("blob")
+    body["bounds"] = [-1e308, 0, 1e308, 10]
+    assert_problem(client.post("/v1/fields", json=body), 422, "invalid_field", "/bounds")

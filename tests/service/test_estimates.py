@@ -82,7 +82,8 @@ def test_files_csv_and_frames(client):
 
 
 @pytest.mark.skipif(not DATA.exists(), reason=f"pedestrian data not found at {DATA}")
-def test_a_real_scene_file(client):
+def test_a_real_scene_file(make_client):
+    client = make_client(max_grid_cells=10_000)
     text = (DATA / "zara1" / "crowds_zara01.txt").read_text()
     r = client.post("/v1/fields:estimate?frame_interval=0.4&name=zara1", content=text,
                     headers={"content-type": "text/plain"})

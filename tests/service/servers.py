@@ -1,0 +1,120 @@
+"""Real uvicorn servers for the crash tests: start on a data dir, SIGKILL, restart.
+
+Modelled on the ``Server`` of ``test_uvicorn.py`` (not imported, so that file stays as it
+is), plus :meth:`CrashServer.kill`, per-server environment overrides and a bounded
+``wait_for`` helper. Every server listens on 127.0.0.1 only.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import TypeVar
+
+import httpx
+
+ROOT = Path(__file__).resolve().parents[2]
+STARTUP_SECONDS = 60.0
+STOP_SECONDS = 20.0
+
+T = TypeVar("T")
+
+
+def free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class CrashServer:
+    """``python -m uvicorn service.main:app`` on a free local port over ``data_dir``."""
+
+    def __init__(self, data_dir: Path, log_path: Path, env: dict[str, str] | None = None) -> None:
+        self.data_dir = data_dir
+        self.log_path = log_path
+        self.extra_env = dict(env or {})
+        self.proc: subprocess.Popen | None = None
+        self.port = 0
+
+    @property
+    def url(self) -> str:
+        return f"http://127.0.0.1:{self.port}"
+
+    @property
+    def pid(self) -> int | None:
+        return self.proc.pid if self.proc is not None else None
+
+    def log(self) -> str:
+        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
+
+    def start(self) -> CrashServer:
+        env = {k: v for k, v in os.environ.items() if not k.startswith("CROWDPATH_")}
+        env.update(CROWDPATH_DATA_DIR=str(self.data_dir), PYTHONUNBUFFERED="1")
+        env.update(self.extra_env)
+        for _ in range(3):  # the free port can be taken between probe and bind
+            self.port = free_port()
+            with self.log_path.open("ab") as log:
+                self.proc = subprocess.Popen(
+                    [sys.executable, "-m", "uvicorn", "service.main:app", "--host",
+                     "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+                    cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            if self._wait_healthy():
+                return self
+            self.stop()
+        raise AssertionError(f"uvicorn did not come up on 127.0.0.1:\n{self.log()}")
+
+    def _wait_healthy(self) -> bool:
+        deadline = time.monotonic() + STARTUP_SECONDS
+        while time.monotonic() < deadline:
+            if self.proc is None or self.proc.poll() is not None:
+                return False
+            try:
+                if httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200:
+                    return True
+            except httpx.HTTPError:
+                pass
+            time.sleep(0.05)
+        return False
+
+    def kill(self) -> int | None:
+        """SIGKILL now (no shutdown, no lifespan, no flush) and reap; the exit status."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=STOP_SECONDS)
+        return proc.returncode
+
+    def stop(self) -> int | None:
+        """SIGTERM, then wait (SIGKILL if it will not go); the exit status."""
+        proc, self.proc = self.proc, None
+        if proc is None:
+            return None
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGTERM)
+            try:
+                proc.wait(timeout=STOP_SECONDS)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait(timeout=STOP_SECONDS)
+        return proc.returncode
+
+
+def wait_for(probe: Callable[[], T | None], seconds: float, interval: float = 0.05,
+             what: str = "condition") -> T:
+    """Call ``probe`` until it returns something other than None (bounded in time)."""
+    deadline = time.monotonic() + seconds
+    while True:
+        value = probe()
+        if value is not None:
+            return value
+        if time.monotonic() > deadline:
+            raise AssertionError(f"timed out after {seconds:g} s waiting for {what}")
+        time.sleep(interval)

@@ -1,0 +1,363 @@
+"""Property-based fuzzing of every operation of the OpenAPI document with schemathesis.
+
+Each operation gets its own app (open mode: no API keys), on a temporary store holding a few
+real fields and a roadmap, so that generated path parameters sometimes name things that
+exist. Requests are generated from the served OpenAPI document, both valid (positive) and
+invalid (negative) ones, with a fixed seed and no example database, and every answer must:
+
+* never be a 5xx (``not_a_server_error``);
+* have a status the operation documents (``status_code_conformance``);
+* have a documented content type for that status (``content_type_conformance``);
+* have a body that validates against the documented schema (``response_schema_conformance``).
+
+Limits are small so that the generated requests stay cheap (the file takes about 20 s on 2
+noisy cores). ``CROWDPATH_FUZZ_EXAMPLES`` and ``CROWDPATH_FUZZ_SEED`` make a deeper or
+different run. What deeper runs found is pinned in FINDINGS as fixed requests, checked the
+same way; each is a strict xfail until its bug is fixed.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from dataclasses import dataclass, field
+from typing import Any
+
+import pytest
+import schemathesis
+from fastapi.testclient import TestClient
+from hypothesis import HealthCheck, Phase, given, seed, settings
+from hypothesis import strategies as st
+from schemathesis import GenerationMode
+from schemathesis.checks import not_a_server_error
+from schemathesis.core import NOT_SET
+from schemathesis.specs.openapi.checks import (
+    content_type_conformance,
+    response_schema_conformance,
+    status_code_conformance,
+)
+
+from service.app import create_app
+from service.settings import Settings
+from tests.service.conftest import BLOCK, field_body
+
+#: Examples per operation, and the seed that makes the run repeatable (override both for a
+#: deeper or different exploration, e.g. CROWDPATH_FUZZ_EXAMPLES=500 CROWDPATH_FUZZ_SEED=7).
+MAX_EXAMPLES = int(os.environ.get("CROWDPATH_FUZZ_EXAMPLES", "25"))
+SEED = int(os.environ.get("CROWDPATH_FUZZ_SEED", "20240601"))
+
+#: Small limits: roadmaps of at most 2000 samples, tiny grids, bodies up to 1 MiB.
+FUZZ_LIMITS: dict[str, Any] = {
+    "max_samples": 2000,
+    "default_samples": 300,
+    "max_grid_cells": 2500,
+    "max_obstacle_vertices": 500,
+    "max_body_bytes": 1 << 20,
+    "max_batch": 8,
+    "max_matrix_cells": 32,
+    "max_points": 64,
+    "max_tracks": 50,
+    "max_page": 5,
+    "build_threads": 1,
+    "integration_threads": 1,
+    "cache_bytes": 128 << 20,
+    "field_cache_bytes": 32 << 20,
+}
+
+CHECKS = [not_a_server_error, status_code_conformance, content_type_conformance,
+          response_schema_conformance]
+
+FINDING_BATCH_PROFILE = (
+    "bug: PlanOut.profile is required but batch plans omit it unless include_profile, so "
+    "every default batch answer violates BatchOut (service/schemas.py PlanOut, "
+    "service/convert.py plan_json)")
+
+#: Every operation of the document. test_every_operation_is_fuzzed keeps this list complete;
+#: a known bug is marked on its operation with an xfail(strict=True) naming it.
+OPERATIONS = [
+    ("POST", "/v1/fields:estimate"),
+    ("POST", "/v1/fields"),
+    ("GET", "/v1/fields"),
+    ("GET", "/v1/fields/{field_id}"),
+    ("DELETE", "/v1/fields/{field_id}"),
+    ("POST", "/v1/fields/{field_id}/plan"),
+    ("POST", "/v1/fields/{field_id}/plans"),
+    ("POST", "/v1/fields/{field_id}/matrix"),
+    ("POST", "/v1/fields/{field_id}/tree"),
+    ("POST", "/v1/fields/{field_id}/invasiveness"),
+    ("POST", "/v1/fields/{field_id}/roadmaps"),
+    ("GET", "/v1/fields/{field_id}/roadmaps"),
+    ("GET", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),
+    ("GET", "/v1/fields/{field_id}/render.png"),
+    ("GET", "/healthz"),
+    ("GET", "/readyz"),
+    ("GET", "/metrics"),
+]
+
+#: Known bugs, by operation: {(method, path): reason}. Each makes that parametrisation an
+#: xfail(strict=True), so fixing the bug turns the test into an unexpected pass.
+KNOWN_BUGS: dict[tuple[str, str], str] = {}
+
+
+def operation_params() -> list:
+    params = []
+    for method, path in OPERATIONS:
+        reason = KNOWN_BUGS.get((method, path))
+        marks = [pytest.mark.xfail(strict=True, reason=reason)] if reason else []
+        params.append(pytest.param(method, path, id=f"{method} {path}", marks=marks))
+    return params
+
+
+# -- how requests reach the service ----------------------------------------------------------
+@dataclass(frozen=True)
+class Access:
+    """Settings overrides that configure access, and the headers every request carries."""
+
+    settings: dict[str, Any] = field(default_factory=dict)
+    headers: dict[str, str] = field(default_factory=dict)
+
+
+#: Open mode (no keys configured, no credentials). For API keys add e.g. ``"key":
+#: Access({"api_keys": {sha256(KEY.encode()).hexdigest(): {"tenant": "t1"}}},
+#: {"Authorization": f"Bearer {KEY}"})``: every test then also runs with that key.
+ACCESS = {"open": Access()}
+
+
+@pytest.fixture(params=sorted(ACCESS), ids=str)
+def access(request) -> Access:
+    return ACCESS[request.param]
+
+
+@pytest.fixture(scope="module")
+def openapi(tmp_path_factory) -> schemathesis.BaseSchema:
+    """The document the app serves, loaded once (limits do not change it)."""
+    app = create_app(Settings(data_dir=tmp_path_factory.mktemp("openapi"), **FUZZ_LIMITS))
+    with TestClient(app) as client:
+        document = client.get("/openapi.json").json()
+    return schemathesis.openapi.from_dict(document)
+
+
+@dataclass
+class Seeded:
+    """A fuzzing target: a client of a fresh app with a few real fields and a roadmap."""
+
+    client: TestClient
+    headers: dict[str, str]
+    bodies: list[dict[str, Any]]
+    field_ids: list[str]
+    roadmap_ids: list[str]
+
+    def reseed(self) -> None:
+        """Upload the seed fields again (a fuzzed DELETE may have removed them)."""
+        for body in self.bodies:
+            r = self.client.post("/v1/fields", json=body, headers=self.headers)
+            assert r.status_code in (200, 201), r.text
+
+
+@pytest.fixture
+def target(make_client, access) -> Seeded:
+    client = make_client(**(FUZZ_LIMITS | access.settings))
+    bodies = [field_body("blob"), field_body("vortex", obstacles=BLOCK, name="vortex")]
+    ids = []
+    for body in bodies:
+        r = client.post("/v1/fields", json=body, headers=access.headers)
+        assert r.status_code == 201, r.text
+        ids.append(r.json()["id"])
+    r = client.post(f"/v1/fields/{ids[0]}/roadmaps", json={"samples": 300},
+                    headers=access.headers)
+    assert r.status_code in (200, 202), r.text
+    roadmap = r.json()
+    deadline = time.monotonic() + 30
+    while roadmap["status"] in ("queued", "building") and time.monotonic() < deadline:
+        time.sleep(0.02)
+        roadmap = client.get(roadmap["href"], headers=access.headers).json()
+    assert roadmap["status"] == "ready", roadmap
+    return Seeded(client, access.headers, bodies, ids, [roadmap["id"]])
+
+
+# -- sending a schemathesis case through the test client ---------------------------------------
+def send(target: Seeded, case) -> Any:
+    """Send ``case`` with the test client (so the app's 5xx bookkeeping sees it too)."""
+    kwargs = case.as_transport_kwargs(base_url="http://testserver", headers=target.headers)
+    request: dict[str, Any] = {"method": kwargs["method"], "url": kwargs["url"],
+                               "headers": kwargs.get("headers") or {},
+                               "params": kwargs.get("params") or None}
+    if "json" in kwargs:
+        request["content"] = json.dumps(kwargs["json"]).encode()
+    elif "data" in kwargs:
+        data = kwargs["data"]
+        if isinstance(data, (bytes, str)):
+            request["content"] = data
+        else:
+            request["data"] = data
+    if kwargs.get("files"):
+        request["files"] = kwargs["files"]
+    if kwargs.get("cookies"):
+        target.client.cookies.clear()
+        for name, value in kwargs["cookies"].items():
+            target.client.cookies.set(name, str(value))
+    try:
+        return target.client.request(**request)
+    finally:
+        target.client.cookies.clear()
+
+
+def has_inputs(operation) -> bool:
+    return bool(operation.definition.raw.get("parameters")
+                or operation.definition.raw.get("requestBody"))
+
+
+@pytest.mark.parametrize(("method", "path"), operation_params())
+def test_operation_conforms_to_its_document(openapi, target, method, path):
+    operation = openapi[path][method]
+    params = operation.definition.raw.get("parameters", [])
+    names = {p["name"] for p in params if p.get("in") == "path"}
+    modes = [GenerationMode.POSITIVE]
+    if has_inputs(operation):
+        modes.append(GenerationMode.NEGATIVE)
+
+    @seed(SEED)
+    @settings(max_examples=MAX_EXAMPLES, database=None, deadline=None,
+              phases=[Phase.explicit, Phase.generate], print_blob=False,
+              suppress_health_check=list(HealthCheck))
+    @given(data=st.data())
+    def run(data) -> None:
+        known: dict[str, Any] = {}
+        # Half the time, name a seeded field (and roadmap), else let schemathesis make one up.
+        if "field_id" in names and data.draw(st.booleans(), label="known field"):
+            known["field_id"] = data.draw(st.sampled_from(target.field_ids), label="field_id")
+            if "roadmap_id" in names and data.draw(st.booleans(), label="known roadmap"):
+                known["roadmap_id"] = data.draw(st.sampled_from(target.roadmap_ids),
+                                                label="roadmap_id")
+        mode = data.draw(st.sampled_from(modes), label="mode")
+        case = data.draw(operation.as_strategy(mode, path_parameters=known or None),
+                         label="case")
+        response = send(target, case)
+        try:
+            case.validate_response(response, checks=CHECKS)
+        finally:
+            if method == "DELETE":
+                target.reseed()
+
+    run()
+
+
+# -- what fuzzing found, as fixed requests ------------------------------------------------------
+@dataclass(frozen=True)
+class Finding:
+    """A request that fails the checks: found by fuzzing (deeper runs, seeds 7 and 11, 400
+    examples per operation) or, for the overflow ones marked (probe), by trying the same
+    edges on the neighbouring inputs. ``field``: a field body to upload first and plan on
+    (default: the seeded blob)."""
+
+    method: str
+    path: str
+    reason: str
+    query: dict[str, Any] | None = None
+    body: Any = NOT_SET
+    media_type: str | None = None
+    field: dict[str, Any] | None = None
+
+
+TRACKS = [{"id": 1, "t": [0, 0.4, 0.8], "x": [1, 1.5, 2], "y": [2, 2, 2]},
+          {"id": 2, "t": [0, 0.4, 0.8], "x": [3, 3.5, 4], "y": [2, 2.5, 3]}]
+SUBNORMAL_ROBOT = {"min_speed": 5e-324, "max_speed": 5e-324}
+
+FINDINGS: dict[str, Finding] = {
+    "batch-plan-without-profile": Finding(
+        "POST", "/v1/fields/{field_id}/plans", FINDING_BATCH_PROFILE,
+        body={"pairs": [{"start": [1, 1], "goal": [9, 9]}]}),
+    "plan-geojson-content-type": Finding(
+        "POST", "/v1/fields/{field_id}/plan",
+        "known limitation: format=geojson answers application/geo+json (PlanFeatureOut), "
+        "described in the operation but not declared as a second 200 content type, because "
+        "openapi-python-client 0.29 would then type every plan answer by it "
+        "(service/routes/planning.py)",
+        query={"format": "geojson"}, body={"start": [1, 1], "goal": [9, 9]}),
+    "render-413-undocumented": Finding(
+        "GET", "/v1/fields/{field_id}/render.png",
+        "bug: render answers 413 for samples over max_samples, but documents only "
+        "200/404/422 (and points at /roadmap/samples, not the query parameter)",
+        query={"samples": 2001}),
+    "render-seed-over-63-bits": Finding(
+        "GET", "/v1/fields/{field_id}/render.png",
+        "bug: seed >= 2**63 passes Query(ge=0) but RoadmapSpec(le=2**63-1) raises a "
+        "ValidationError inside the route -> 500 (service/routes/render.py render)",
+        query={"seed": 2**63}),
+    "roadmap-samples-over-64-bits": Finding(
+        "POST", "/v1/fields/{field_id}/roadmaps",
+        "bug: limit_exceeded for samples >= 2**64 cannot be serialised (orjson: Integer "
+        "exceeds 64-bit range) -> 500 (service/problems.py problem_response)",
+        body={"samples": 2**64}),
+    "tree-subnormal-speed": Finding(
+        "POST", "/v1/fields/{field_id}/tree",
+        "bug: robot speeds accept subnormal values (gt=0); 1/speed overflows in "
+        "core/cost.py (RuntimeWarning, an error in this suite) -> 500",
+        body={"root": [1, 1], "robot": SUBNORMAL_ROBOT}),
+    "plan-subnormal-speed": Finding(
+        "POST", "/v1/fields/{field_id}/plan",
+        "bug: robot speeds accept subnormal values (gt=0); 1/speed overflows in "
+        "core/cost.py point_rates -> 500 here, a misleading no_path 422 in production",
+        body={"start": [1, 1], "goal": [9, 9], "robot": SUBNORMAL_ROBOT}),
+    "invasiveness-velocity-overflow": Finding(
+        "POST", "/v1/fields/{field_id}/invasiveness",
+        "bug (probe): a finite velocity like 1e200 overflows ||mu - v||^2 (core/cost.py "
+        "invasiveness_rate): 500 here, null for a float in production",
+        body={"points": [[5, 5]], "velocities": [[1e200, 0]]}),
+    "upload-bounds-whose-extent-overflows": Finding(
+        "POST", "/v1/fields",
+        "bug (probe): bounds [-1e308, 0, 1e308, 10] are accepted though xmax - xmin overflows: the "
+        "answer's spacing is [null, 1.0] (FieldSummaryOut.spacing is list[float])",
+        body=field_body("blob") | {"bounds": [-1e308, 0.0, 1e308, 10.0]},
+        media_type="application/json"),
+    "estimate-bounds-whose-extent-overflows": Finding(
+        "POST", "/v1/fields:estimate",
+        "bug (probe): bounds whose extent overflows raise OverflowError in core/estimate.py "
+        "_Grid.__init__ (int(round(inf))) -> 500",
+        body={"tracks": TRACKS, "bounds": [-1e308, 0, 1e308, 10], "cell_size": 100},
+        media_type="application/json"),
+    "estimate-csv-with-a-lone-carriage-return": Finding(
+        "POST", "/v1/fields:estimate",
+        "bug: csv.Error ('new-line character seen in unquoted field') from core/estimate.py "
+        "read_csv (io.StringIO without newline='') is not caught -> 500",
+        body="C\rx", media_type="text/csv"),
+}
+
+
+#: Findings not fixed yet (the others are regression tests now).
+OPEN_FINDINGS = {"plan-geojson-content-type"}
+
+
+def finding_params() -> list:
+    return [pytest.param(name, id=name, marks=[pytest.mark.xfail(strict=True, reason=f.reason)]
+                         if name in OPEN_FINDINGS else [])
+            for name, f in FINDINGS.items()]
+
+
+@pytest.mark.parametrize("name", finding_params())
+def test_fuzzing_finding(openapi, target, name):
+    """Each request the fuzzer found, checked exactly like a fuzzed one."""
+    finding = FINDINGS[name]
+    operation = openapi[finding.path][finding.method]
+    kwargs: dict[str, Any] = {}
+    if "{field_id}" in finding.path:
+        field_id = target.field_ids[0]
+        if finding.field is not None:
+            r = target.client.post("/v1/fields", json=finding.field, headers=target.headers)
+            assert r.status_code in (200, 201), r.text
+            field_id = r.json()["id"]
+        kwargs["path_parameters"] = {"field_id": field_id}
+    if finding.query is not None:
+        kwargs["query"] = finding.query
+    if finding.body is not NOT_SET:
+        kwargs["body"] = finding.body
+        kwargs["media_type"] = finding.media_type or "application/json"
+    case = operation.Case(**kwargs)
+    case.validate_response(send(target, case), checks=CHECKS)
+
+
+def test_every_operation_is_fuzzed(openapi):
+    """A new operation must join OPERATIONS (and so the fuzzing)."""
+    documented = {(op.ok().method.upper(), op.ok().path) for op in openapi.get_all_operations()}
+    assert documented == set(OPERATIONS)

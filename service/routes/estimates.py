@@ -23,7 +23,9 @@ from service.routes.fields import etag, summary_json
 from service.runtime import Runtime
 from service.schemas import EstimatedFieldOut, EstimateRequest
 
-router = APIRouter(prefix="/v1", tags=["fields"])
+router = APIRouter(prefix="/v1", tags=["fields"],
+                   responses=problem_responses(_401="Missing or invalid API key",
+                                               _403="The key may not do this"))
 
 TEXT_TYPES = ("text/plain", "text/csv")
 

@@ -19,7 +19,9 @@ from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
 from service.store import FieldSummary
 
-router = APIRouter(prefix="/v1/fields", tags=["fields"])
+router = APIRouter(prefix="/v1/fields", tags=["fields"],
+                   responses=problem_responses(_401="Missing or invalid API key",
+                                               _403="The key may not do this"))
 
 UPLOAD_PROBLEMS = problem_responses(
     _400="Malformed body", _413="Body or grid over a limit", _415="Unsupported content type",

@@ -52,7 +52,9 @@ def require_json(request: Request) -> None:
 
 
 router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"],
-                   dependencies=[Depends(require_json)])
+                   dependencies=[Depends(require_json)],
+                   responses=problem_responses(_401="Missing or invalid API key",
+                                               _403="The key may not do this"))
 
 PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadmap",
                              _413="Over a configured limit", _415="Body is not JSON",

@@ -15,7 +15,9 @@ from service.routes.common import runtime
 from service.runtime import Runtime
 from service.schemas import RoadmapSpec
 
-router = APIRouter(prefix="/v1/fields/{field_id}", tags=["render"])
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["render"],
+                   responses=problem_responses(_401="Missing or invalid API key",
+                                               _403="The key may not do this"))
 
 
 def parse_point(text: str | None, name: str) -> list[float] | None:

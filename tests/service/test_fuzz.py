@@ -18,6 +18,8 @@ same way; each is a strict xfail until its bug is fixed.
 
 from __future__ import annotations
 
+import hashlib
+
 import json
 import os
 import time
@@ -118,10 +120,15 @@ class Access:
     headers: dict[str, str] = field(default_factory=dict)
 
 
-#: Open mode (no keys configured, no credentials). For API keys add e.g. ``"key":
-#: Access({"api_keys": {sha256(KEY.encode()).hexdigest(): {"tenant": "t1"}}},
-#: {"Authorization": f"Bearer {KEY}"})``: every test then also runs with that key.
-ACCESS = {"open": Access()}
+#: Open mode (no keys configured, no credentials), and keys configured with a read-write
+#: key presented: every test runs both ways.
+FUZZ_KEY = "fuzz-key-0123456789"
+ACCESS = {
+    "open": Access(),
+    "key": Access({"api_keys": {hashlib.sha256(FUZZ_KEY.encode()).hexdigest():
+                                {"tenant": "fuzz", "role": "read-write"}}},
+                  {"Authorization": f"Bearer {FUZZ_KEY}"}),
+}
 
 
 @pytest.fixture(params=sorted(ACCESS), ids=str)

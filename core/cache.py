@@ -32,10 +32,14 @@ class CacheStats:
 class ByteLRUCache(Generic[V]):
     """LRU cache of values with ``nbytes``, holding at most ``max_bytes`` in total."""
 
-    def __init__(self, max_bytes: int) -> None:
+    def __init__(self, max_bytes: int,
+                 on_evict: Callable[[Hashable, V], None] | None = None) -> None:
+        """``on_evict(key, value)`` is called (outside the lock) for every value evicted to
+        make room, e.g. to drop what depends on it."""
         if max_bytes < 0:
             raise ValueError("max_bytes must be >= 0")
         self.max_bytes = int(max_bytes)
+        self._on_evict = on_evict
         self._lock = threading.Lock()
         self._entries: OrderedDict[Hashable, tuple[V, int]] = OrderedDict()
         self._pending: dict[Hashable, Future[V]] = {}
@@ -86,14 +90,21 @@ class ByteLRUCache(Generic[V]):
             raise
         with self._lock:
             del self._pending[key]
-            self._store(key, value)
+            evicted = self._store(key, value)
+        self._notify(evicted)
         future.set_result(value)
         return value
 
     def put(self, key: Hashable, value: V) -> None:
         """Store a value computed elsewhere."""
         with self._lock:
-            self._store(key, value)
+            evicted = self._store(key, value)
+        self._notify(evicted)
+
+    def _notify(self, evicted: list[tuple[Hashable, V]]) -> None:
+        if self._on_evict is not None:
+            for key, value in evicted:
+                self._on_evict(key, value)
 
     def discard(self, key: Hashable) -> None:
         """Forget ``key`` if cached."""
@@ -115,20 +126,23 @@ class ByteLRUCache(Generic[V]):
             return CacheStats(self._hits, self._misses, self._evictions, self._bytes,
                               len(self._entries), self.max_bytes)
 
-    def _store(self, key: Hashable, value: V) -> None:
+    def _store(self, key: Hashable, value: V) -> list[tuple[Hashable, V]]:
         size = int(getattr(value, "nbytes", 0))
         old = self._entries.pop(key, None)
         if old is not None:
             self._bytes -= old[1]
+        evicted: list[tuple[Hashable, V]] = []
         if size > self.max_bytes:
             # Larger than the whole budget: keep it alone rather than not at all, or every
             # use would rebuild it. Memory stays bounded by max(budget, largest value).
-            self._evictions += len(self._entries)
+            evicted = [(k, v) for k, (v, _) in self._entries.items()]
             self._entries.clear()
             self._bytes = 0
         self._entries[key] = (value, size)
         self._bytes += size
         while self._bytes > self.max_bytes and len(self._entries) > 1:
-            _, (_, dropped) = self._entries.popitem(last=False)
-            self._bytes -= dropped
-            self._evictions += 1
+            dropped_key, (dropped, dropped_size) = self._entries.popitem(last=False)
+            self._bytes -= dropped_size
+            evicted.append((dropped_key, dropped))
+        self._evictions += len(evicted)
+        return evicted

@@ -43,9 +43,17 @@ class PlannerCache:
     """Byte-bounded LRU caches of roadmaps, arc costs and trees, shared between planners."""
 
     def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES) -> None:
-        self.roadmaps: ByteLRUCache[Roadmap] = ByteLRUCache(int(max_bytes * 0.45))
+        # Arc costs and trees reference their roadmap: when it is evicted they go too, or
+        # they would keep it alive outside the budget.
+        self.roadmaps: ByteLRUCache[Roadmap] = ByteLRUCache(int(max_bytes * 0.45),
+                                                            self._roadmap_evicted)
         self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.35))
         self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.20))
+
+    def _roadmap_evicted(self, key: tuple, roadmap: Roadmap) -> None:
+        digest, namespace, token = key
+        self.arcs.discard_where(lambda k: k[:3] == (digest, namespace, roadmap.key))
+        self.trees.discard_where(lambda k: k[:3] == (digest, namespace, token))
 
     def forget_field(self, digest: str, namespace: str | None = None) -> None:
         """Drop everything derived from the field with this digest (in one namespace, or

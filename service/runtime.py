@@ -34,6 +34,7 @@ from service.convert import field_from_record, params_json
 from service.metrics import Metrics
 from service.problems import core_problem, not_found
 from service.settings import Settings
+from service import memory
 from service.auth import OPEN_TENANT
 from service.problems import ServiceError
 from service.store import FieldStore, RoadmapRecord, TenantStore, now
@@ -97,6 +98,9 @@ class HeavyPool:
     def _release(self, _future) -> None:
         with self._lock:
             self._admitted -= 1
+            idle = self._admitted == 0
+        if idle:  # a burst is over: give its temporaries back to the system
+            memory.trim()
 
     def close(self) -> None:
         self._executor.shutdown(wait=False, cancel_futures=True)
@@ -220,6 +224,7 @@ class Runtime:
             self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
                 rm.build_seconds, rm.vertices, rm.edges))
+            memory.trim()  # a build's temporaries are many times the roadmap's size
             self.metrics.builds.observe(rm.build_seconds)
             self.metrics.vertices.observe(rm.vertex_count)
             self.metrics.edges.observe(rm.edge_count)

@@ -98,7 +98,7 @@ async def estimate(
     record = field_record(est.field, options["name"])
     record.grids["support"] = np.asarray(est.support)
     created = await run_in_threadpool(rt.store.put_field, record)
-    stored = rt.store.get_summary(est.field.digest)
+    stored = await run_in_threadpool(rt.store.get_summary, est.field.digest)
     assert stored is not None
     body_out = summary_json(stored) | {"estimate": summary(est)}
     return JSONResponse(body_out, status_code=201 if created else 200,

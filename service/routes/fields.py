@@ -75,7 +75,7 @@ async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)
     field, name = await rt.heavy.run(parse, body, rt.settings)
     record = field_record(field, name)
     created = await run_in_threadpool(rt.store.put_field, record)
-    summary = rt.store.get_summary(field.digest)
+    summary = await run_in_threadpool(rt.store.get_summary, field.digest)
     assert summary is not None
     headers = {"ETag": etag(field.digest), "Location": f"/v1/fields/{field.digest}"}
     return JSONResponse(summary_json(summary), status_code=201 if created else 200,

@@ -80,3 +80,30 @@ def test_discard_where():
     cache.put(("f2", 1), Blob(1))
     assert cache.discard_where(lambda k: k[0] == "f1") == 1
     assert cache.get(("f1", 1)) is None and cache.get(("f2", 1)) is not None
+
+
+def test_evictions_are_reported_to_the_hook():
+    seen = []
+    cache = ByteLRUCache(100, on_evict=lambda k, v: seen.append(k))
+    cache.put("a", Blob(60))
+    cache.put("b", Blob(60))
+    assert seen == ["a"]
+    cache.put("huge", Blob(500))
+    assert seen == ["a", "b"]
+
+
+def test_planner_cache_drops_trees_and_arcs_of_an_evicted_roadmap():
+    """They reference their roadmap: kept, they would pin it outside the budget."""
+    from core import Planner, PlannerCache, RoadmapParams, build_roadmap
+    from tests.core.conftest import blob_field, vortex_field
+
+    params = RoadmapParams(samples=400)
+    size = build_roadmap(vortex_field(), params).nbytes
+    cache = PlannerCache(int(1.5 * size / 0.45))  # room for one roadmap, not two
+    Planner(vortex_field(), cache).plan((1, 1), (9, 9), roadmap=params)
+    assert cache.trees.stats().entries == 2 and cache.arcs.stats().entries == 1
+    Planner(blob_field(), cache).plan((1, 1), (9, 9), roadmap=params)  # evicts the first
+    assert cache.roadmaps.stats().entries == 1
+    digest = blob_field().digest
+    assert all(k[0] == digest for k in cache.trees._entries)
+    assert all(k[0] == digest for k in cache.arcs._entries)

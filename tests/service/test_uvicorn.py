@@ -7,89 +7,31 @@ import importlib
 import os
 import shutil
 import signal
-import socket
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import httpx
 import pytest
 
 from tests.service.conftest import BLOCK, field_body, metric, plan_body
+from tests.service.servers import CrashServer
 
 ROOT = Path(__file__).resolve().parents[2]
 SPEC = ROOT / "openapi" / "openapi.json"
 VENV_BIN = Path(sys.executable).parent
-STARTUP_SECONDS = 60.0
+
 SAMPLES = 600
 
 
-def free_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_STREAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+#: Settings of the servers these tests start (small, so that they come up and plan fast).
+SERVER_ENV = {"CROWDPATH_DEFAULT_SAMPLES": str(SAMPLES), "CROWDPATH_MAX_SAMPLES": "5000",
+              "CROWDPATH_INTEGRATION_THREADS": "1", "CROWDPATH_CACHE_BYTES": str(256 << 20)}
 
 
-class Server:
-    """``python -m uvicorn service.main:app`` on a free local port with its own store."""
-
-    def __init__(self, data_dir: Path, log_path: Path) -> None:
-        self.data_dir = data_dir
-        self.log_path = log_path
-        self.proc: subprocess.Popen | None = None
-        self.port = 0
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def log(self) -> str:
-        return self.log_path.read_text(errors="replace") if self.log_path.exists() else ""
-
-    def start(self) -> Server:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("CROWDPATH_")}
-        env.update(CROWDPATH_DATA_DIR=str(self.data_dir), CROWDPATH_DEFAULT_SAMPLES=str(SAMPLES),
-                   CROWDPATH_MAX_SAMPLES="5000", CROWDPATH_INTEGRATION_THREADS="1",
-                   CROWDPATH_CACHE_BYTES=str(256 << 20), PYTHONUNBUFFERED="1")
-        for attempt in range(3):  # the free port can be taken between probe and bind
-            self.port = free_port()
-            with self.log_path.open("ab") as log:
-                self.proc = subprocess.Popen(
-                    [sys.executable, "-m", "uvicorn", "service.main:app", "--host", "127.0.0.1",
-                     "--port", str(self.port), "--log-level", "warning"],
-                    cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-            if self._wait_healthy():
-                return self
-            self.stop()
-        raise AssertionError(f"uvicorn did not come up on 127.0.0.1:\n{self.log()}")
-
-    def _wait_healthy(self) -> bool:
-        deadline = time.monotonic() + STARTUP_SECONDS
-        while time.monotonic() < deadline:
-            if self.proc.poll() is not None:
-                return False
-            try:
-                if httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200:
-                    return True
-            except httpx.HTTPError:
-                pass
-            time.sleep(0.1)
-        return False
-
-    def stop(self) -> int | None:
-        """SIGTERM, then wait (kill if it will not go); the exit status."""
-        proc, self.proc = self.proc, None
-        if proc is None:
-            return None
-        if proc.poll() is None:
-            proc.send_signal(signal.SIGTERM)
-            try:
-                proc.wait(timeout=30)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait(timeout=30)
-        return proc.returncode
+def Server(data_dir: Path, log_path: Path) -> CrashServer:  # noqa: N802 (a constructor)
+    """A real uvicorn server over ``data_dir`` with this module's settings."""
+    return CrashServer(data_dir, log_path, SERVER_ENV)
 
 
 @pytest.fixture

@@ -17,7 +17,7 @@ import numpy as np
 
 from core.cache import ByteLRUCache
 from core.cost import CostModel, SegmentCosts, integrate_segments
-from core.errors import NoPathError, PlanningError
+from core.errors import NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
 from core.refine import length_cost, refine_path, social_cost
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
@@ -318,7 +318,7 @@ class Planner:
         direction = TreeDirection.TO_ROOT if by_goal else TreeDirection.FROM_ROOT
         shape = (len(roots), len(others))
         out = np.full((4,) + shape, np.nan)
-        links = [self._try_link(p, roadmap, model, f"{other_name}[{i}]")
+        links = [_unless_unconnected(self.link, p, roadmap, model, f"{other_name}[{i}]")
                  for i, p in enumerate(others)]
         # Grow the missing trees concurrently: scipy's Dijkstra releases the GIL.
         distinct: dict[tuple[float, float], int] = {}
@@ -329,8 +329,8 @@ class Planner:
         self.arc_costs(roadmap, model, rm)  # once, before the threads need it
 
         def grow(r: int) -> ShortestPathTree | None:
-            return self._try_tree(roots[r], direction, roadmap, model, objective,
-                                  f"{root_name}[{r}]")
+            return _unless_unconnected(self.tree, roots[r], direction, roadmap, model,
+                                       objective, f"{root_name}[{r}]")
 
         with ThreadPoolExecutor(max_workers=max(self.workers, 1)) as pool:
             trees = dict(zip(distinct, pool.map(grow, distinct.values())))
@@ -362,21 +362,14 @@ class Planner:
             out = out.transpose(0, 2, 1)
         return CostMatrix(out[0], out[1], out[2], out[3], grown)
 
-    def _try_link(self, point, params, model, parameter) -> PointLink | None:
-        try:
-            return self.link(point, params, model, parameter)
-        except PlanningError as exc:
-            if exc.code == "no_connection":
-                return None
-            raise
 
-    def _try_tree(self, root, direction, params, model, objective, parameter):
-        try:
-            return self.tree(root, direction, params, model, objective, parameter)
-        except PlanningError as exc:
-            if exc.code == "no_connection":
-                return None
-            raise
+def _unless_unconnected(make, *args):
+    """``make(*args)``, or None when its point cannot see the roadmap (a null row or column
+    of a matrix, not an error of the whole request)."""
+    try:
+        return make(*args)
+    except NoConnectionError:
+        return None
 
 
 class _QueryLinks:

@@ -6,7 +6,7 @@ import io
 import json
 import zipfile
 import zlib
-from typing import Any, Optional, TypeVar, Union
+from typing import Any, Callable, Optional, TypeVar, Union
 
 import numpy as np
 import orjson
@@ -44,13 +44,8 @@ def geometries_to_polygons(obstacles: Any) -> list:
         return []
     if not isinstance(obstacles, BaseModel) and not (
             isinstance(obstacles, list) and all(isinstance(o, BaseModel) for o in obstacles)):
-        try:
-            obstacles = OBSTACLES.validate_python(obstacles)
-        except ValidationError as exc:
-            problem = validation_problem(
-                [{**e, "loc": ("obstacles", *e["loc"])} for e in exc.errors()])
-            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle", problem["detail"],
-                               problem["pointer"], errors=problem["errors"]) from None
+        obstacles = validated(OBSTACLES.validate_python, obstacles, "invalid_obstacle",
+                              "Invalid obstacle", ("obstacles",))
         if obstacles is None:
             return []
     single = not isinstance(obstacles, list)
@@ -138,15 +133,22 @@ def load_json(body: bytes) -> Any:
 M = TypeVar("M", bound=BaseModel)
 
 
+def validated(validate: Callable[[Any], Any], data: Any, code: str = "validation_error",
+              title: str = "Invalid request", prefix: tuple[str, ...] = ()) -> Any:
+    """``validate(data)``, or a 422 problem listing every error with its pointer (locations
+    under ``prefix`` in the body)."""
+    try:
+        return validate(data)
+    except ValidationError as exc:
+        problem = validation_problem([{**e, "loc": (*prefix, *e["loc"])} for e in exc.errors()])
+        raise ServiceError(422, code, title, problem["detail"], problem["pointer"],
+                           errors=problem["errors"]) from None
+
+
 def parse_body(body: bytes, model: type[M]) -> M:
     """A JSON body validated as ``model``, or the 400 / 422 problem saying what is wrong
     (for routes that read their body themselves, e.g. to also accept files)."""
-    try:
-        return model.model_validate(load_json(body))
-    except ValidationError as exc:
-        problem = validation_problem(list(exc.errors()))
-        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
-                           problem["pointer"], errors=problem["errors"]) from None
+    return validated(model.model_validate, load_json(body))
 
 
 def _positions(value: Any) -> int:
@@ -173,12 +175,7 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
         count = _positions(data["obstacles"])
         if count > limit:
             raise limit_exceeded("obstacle vertices", limit, count, "/obstacles")
-    try:
-        upload = FieldUpload.model_validate(data)
-    except ValidationError as exc:
-        problem = validation_problem(list(exc.errors()))
-        raise ServiceError(422, "validation_error", "Invalid request", problem["detail"],
-                           problem["pointer"], errors=problem["errors"]) from None
+    upload = validated(FieldUpload.model_validate, data)
     return field_from_upload(upload, settings), upload.name
 
 

@@ -46,7 +46,8 @@ from core.roadmap import (
     roadmap_key,
 )
 from core.sampling import Sampler
-from core.search import Objective, PointLink, ShortestPathTree, TreeDirection
+from core.objective import Objective, Weighting
+from core.search import PointLink, ShortestPathTree, TreeDirection
 from core.trajectory import Profile, Totals, evaluate_path
 
 __all__ = [
@@ -56,6 +57,6 @@ __all__ = [
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
     "PlanResult", "Planner", "PlannerCache", "Progress", "RoadmapSource", "PlanningError", "PointLink", "Profile",
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
-    "TreeDirection", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
+    "TreeDirection", "Weighting", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
     "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field",
 ]

@@ -19,16 +19,10 @@ from core.cache import ByteLRUCache
 from core.cost import CostModel, SegmentCosts, integrate_segments
 from core.errors import NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
+from core.objective import Objective, Weighting
 from core.refine import length_cost, refine_path, social_cost
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
-from core.search import (
-    Objective,
-    PointLink,
-    ShortestPathTree,
-    TreeDirection,
-    grow_tree,
-    link_point,
-)
+from core.search import PointLink, ShortestPathTree, TreeDirection, grow_tree, link_point
 from core.trajectory import Profile, Totals, evaluate_path
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
@@ -126,8 +120,10 @@ class Planner:
         """Directed arc costs of the roadmap under ``model``, integrated once and cached."""
         roadmap = roadmap or self.roadmap(params)
         key = (*self._scope, roadmap.key, model.token())
-        return self.cache.arcs.get_or_compute(
+        arcs = self.cache.arcs.get_or_compute(
             key, lambda: integrate_arcs(roadmap, self.field, model, self.workers))
+        self._forget_if_orphaned(self.cache.arcs, key, params)
+        return arcs
 
     def link(self, point: Sequence[float], params: RoadmapParams, model: CostModel,
              parameter: str = "point", roadmap: Roadmap | None = None) -> PointLink:
@@ -152,31 +148,19 @@ class Planner:
         arcs = self.arc_costs(params, model, roadmap)
         if link is None:
             link = self.link(point, params, model, parameter, roadmap)
-        return self.cache.trees.get_or_compute(
+        tree = self.cache.trees.get_or_compute(
             key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction))
+        self._forget_if_orphaned(self.cache.trees, key, params)
+        return tree
 
-    def is_warm(self, start: Sequence[float], goal: Sequence[float],
-                params: RoadmapParams = RoadmapParams(),
-                model: CostModel = CostModel()) -> bool:
-        """Whether :meth:`plan` (unrefined) can answer from caches alone: roadmap, arc costs
-        and, for both objectives, a tree to the goal or from the start. Such a plan takes
-        about a millisecond; anything else may take a Dijkstra or a roadmap build."""
-        roadmaps, arcs, trees = self.cache.roadmaps, self.cache.arcs, self.cache.trees
-        rm_key = (*self._scope, params.token())
-        if rm_key not in roadmaps:
-            return False
-        rm = roadmaps.get(rm_key)
-        if rm is None or (*self._scope, rm.key, model.token()) not in arcs:
-            return False
-        start_p = np.asarray(start, dtype=np.float64)
-        goal_p = np.asarray(goal, dtype=np.float64)
-        if start_p.shape != (2,) or goal_p.shape != (2,):
-            return False
-        return all(
-            self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal_p) in trees
-            or self._tree_key(params, model, objective, TreeDirection.FROM_ROOT, start_p)
-            in trees
-            for objective in Objective)
+    def _forget_if_orphaned(self, cache: ByteLRUCache, key: tuple,
+                            params: RoadmapParams) -> None:
+        """Drop an entry just stored if its roadmap was evicted while it was computed: the
+        eviction's clean-up ran before the entry existed, and the entry would keep the
+        roadmap alive outside the budget. (Checked after storing, so an eviction racing
+        with the check still finds the entry and drops it.)"""
+        if (*self._scope, params.token()) not in self.cache.roadmaps:
+            cache.discard(key)
 
     def _tree_key(self, params, model, objective, direction, point) -> tuple:
         p = np.asarray(point, dtype=np.float64).reshape(-1)
@@ -200,15 +184,55 @@ class Planner:
         The baseline is the naive (shortest-length) path on the same roadmap, scored under the
         same cost model, so the answer can say how much less invasive the plan is. The social
         plan is never worse than the baseline under its own objective: if the baseline path
-        scores better, it is taken. ``prefer`` chooses which tree to grow when none is cached.
+        scores better, it is taken. Ties in the objective (an empty crowd costs nothing) go to
+        the shorter path, in the search and in every comparison. ``prefer`` chooses which
+        tree to grow when none is cached.
         """
-        objective = Objective(objective)
-        rm = self.roadmap(roadmap)
+        return self._plan(start, goal, roadmap, model, Objective(objective), refine, prefer,
+                          cached_only=False)
+
+    def warm_plan(
+        self,
+        start: Sequence[float],
+        goal: Sequence[float],
+        *,
+        roadmap: RoadmapParams = RoadmapParams(),
+        model: CostModel = CostModel(),
+        objective: Objective = Objective.SOCIAL,
+        refine: bool = False,
+        prefer: TreeDirection = TreeDirection.TO_ROOT,
+    ) -> PlanResult | None:
+        """:meth:`plan`, if it can be answered from cached roadmap, arc costs and trees alone
+        (about a millisecond); None if it would need a build, an integration, a search or a
+        refinement. It holds what it found, so an eviction meanwhile cannot make it compute:
+        safe to call where blocking is not (an event loop)."""
+        if refine:
+            return None
+        try:
+            return self._plan(start, goal, roadmap, model, Objective(objective), refine,
+                              prefer, cached_only=True)
+        except _NotCached:
+            return None
+
+    def _plan(self, start, goal, params: RoadmapParams, model: CostModel,
+              objective: Objective, refine: bool, prefer: TreeDirection,
+              cached_only: bool) -> PlanResult:
+        if cached_only:
+            rm = self.cached_roadmap(params)
+            arcs = None if rm is None else self.cache.arcs.get(
+                (*self._scope, rm.key, model.token()))
+            if arcs is None:
+                raise _NotCached
+        else:
+            rm = self.roadmap(params)
+            arcs = self.arc_costs(params, model, rm)
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
-        links = _QueryLinks(self, roadmap, model, start_p, goal_p, rm)
-        social_raw = self._route(links, Objective.SOCIAL, prefer)
-        naive_raw = self._route(links, Objective.NAIVE, prefer)
+        links = _QueryLinks(self, params, model, start_p, goal_p, rm)
+        social = arcs.weighting(Objective.SOCIAL)
+        naive = arcs.weighting(Objective.NAIVE)
+        social_raw = self._route(links, social, prefer, cached_only)
+        naive_raw = self._route(links, naive, prefer, cached_only)
         max_segment = 0.5 * rm.radius
         naive_path = naive_raw
         if refine:
@@ -222,11 +246,14 @@ class Planner:
             path = social_raw
             if refine:
                 path = refine_path(self.field, rm.free, social_raw,
-                                   social_cost(self.field, model), max_segment)
+                                   social_cost(self.field, model, social.tie), max_segment)
             profile, totals = evaluate_path(self.field, path, model)
             roadmap_objective = (evaluate_path(self.field, social_raw, model)[1].objective
                                  if refine else totals.objective)
-            if naive_totals.objective < totals.objective:
+            # Compared by search weight, so that an equally invasive baseline wins when it is
+            # shorter.
+            if (social.combine(naive_totals.objective, naive_totals.length)
+                    < social.combine(totals.objective, totals.length)):
                 path, profile, totals = naive_path, naive_profile, naive_totals
         return PlanResult(objective, path, profile, totals, naive_path, naive_totals, rm, refine,
                           roadmap_objective)
@@ -252,16 +279,19 @@ class Planner:
                 results.append(exc)
         return results
 
-    def _route(self, links: "_QueryLinks", objective: Objective,
-               prefer: TreeDirection) -> np.ndarray:
+    def _route(self, links: "_QueryLinks", weighting: Weighting, prefer: TreeDirection,
+               cached_only: bool = False) -> np.ndarray:
         """Waypoints (K, 2) of the best roadmap path (or the direct segment) start -> goal."""
         start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
         if np.array_equal(start, goal):
             return np.vstack([start, goal])
+        objective = weighting.objective
         to_goal = self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal)
         from_start = self._tree_key(params, model, objective, TreeDirection.FROM_ROOT, start)
         tree = self.cache.trees.get(to_goal) or self.cache.trees.get(from_start)
         if tree is None:
+            if cached_only:
+                raise _NotCached
             if prefer is TreeDirection.TO_ROOT:
                 tree = self.tree(goal, prefer, params, model, objective, "goal", links.goal())
             else:
@@ -269,16 +299,16 @@ class Planner:
         rm = tree.roadmap
         if tree.direction is TreeDirection.TO_ROOT:
             other = links.start()
-            totals = other.weights(objective, leaving=True) + tree.cost[other.vertices]
+            totals = other.weights(weighting, leaving=True) + tree.weight[other.vertices]
         else:
             other = links.goal()
-            totals = tree.cost[other.vertices] + other.weights(objective, leaving=False)
+            totals = tree.weight[other.vertices] + other.weights(weighting, leaving=False)
         best = int(np.argmin(totals))
-        best_cost = float(totals[best])
-        direct = links.direct(objective)
-        if direct is not None and direct <= best_cost:
+        best_weight = float(totals[best])
+        direct = links.direct(weighting)
+        if direct is not None and direct <= best_weight:
             return np.vstack([start, goal])
-        if not np.isfinite(best_cost):
+        if not np.isfinite(best_weight):
             raise NoPathError(
                 f"no path from start ({start[0]:g}, {start[1]:g}) to goal ({goal[0]:g}, "
                 f"{goal[1]:g}): they lie in parts of free space the roadmap does not connect "
@@ -317,7 +347,8 @@ class Planner:
         root_name, other_name = ("goals", "starts") if by_goal else ("starts", "goals")
         direction = TreeDirection.TO_ROOT if by_goal else TreeDirection.FROM_ROOT
         shape = (len(roots), len(others))
-        out = np.full((4,) + shape, np.nan)
+        # Rows: search weight, objective, invasiveness, duration, length.
+        out = np.full((5,) + shape, np.nan)
         links = [_unless_unconnected(self.link, p, roadmap, model, f"{other_name}[{i}]")
                  for i, p in enumerate(others)]
         # Grow the missing trees concurrently: scipy's Dijkstra releases the GIL.
@@ -326,7 +357,7 @@ class Planner:
             distinct.setdefault((float(root[0]), float(root[1])), r)
         grown = sum(self._tree_key(roadmap, model, objective, direction, roots[r])
                     not in self.cache.trees for r in distinct.values())
-        self.arc_costs(roadmap, model, rm)  # once, before the threads need it
+        weighting = self.arc_costs(roadmap, model, rm).weighting(objective)  # once, first
 
         def grow(r: int) -> ShortestPathTree | None:
             return _unless_unconnected(self.tree, roots[r], direction, roadmap, model,
@@ -340,7 +371,7 @@ class Planner:
                 continue
             for o, link in enumerate(links):
                 if link is not None:
-                    out[:, r, o] = _read_pair(tree, link, objective, model.time_weight)
+                    out[:, r, o] = _read_pair(tree, link)
         # The direct segment between a pair competes with the roadmap path.
         rr, oo = np.nonzero(np.ones(shape, dtype=bool))
         a = others[oo] if by_goal else roots[rr]
@@ -348,19 +379,17 @@ class Planner:
         free = rm.free.segments_free(a, b) & np.any(a != b, axis=1)
         if free.any():
             seg = integrate_segments(self.field, a[free], b[free], model)
-            weight = seg.length if objective is Objective.NAIVE else seg.objective_forward
+            direct = np.stack([weighting.combine(seg.objective_forward, seg.length),
+                               seg.objective_forward, seg.invasiveness_forward, seg.duration,
+                               seg.length])
             ri, oi = rr[free], oo[free]
-            better = ~(out[0, ri, oi] < weight)
-            ri, oi = ri[better], oi[better]
-            out[0, ri, oi] = weight[better]
-            out[1, ri, oi] = seg.invasiveness_forward[better]
-            out[2, ri, oi] = seg.duration[better]
-            out[3, ri, oi] = seg.length[better]
+            better = ~(out[0, ri, oi] < direct[0])  # as in plan: the direct segment wins ties
+            out[:, ri[better], oi[better]] = direct[:, better]
         same = np.all(roots[rr] == others[oo], axis=1)
         out[:, rr[same], oo[same]] = 0.0
         if by_goal:
             out = out.transpose(0, 2, 1)
-        return CostMatrix(out[0], out[1], out[2], out[3], grown)
+        return CostMatrix(out[1], out[2], out[3], out[4], grown)
 
 
 def _unless_unconnected(make, *args):
@@ -389,8 +418,8 @@ class _QueryLinks:
     def goal(self) -> PointLink:
         return self._get("goal", self.goal_point)
 
-    def direct(self, objective: Objective) -> float | None:
-        """Cost of the straight segment start -> goal, or None if it is blocked."""
+    def direct(self, weighting: Weighting) -> float | None:
+        """Search weight of the straight segment start -> goal, or None if it is blocked."""
         if self._direct is False:
             a, b = self.start_point[None], self.goal_point[None]
             self._direct = (integrate_segments(self.planner.field, a, b, self.model)
@@ -398,8 +427,7 @@ class _QueryLinks:
         if self._direct is None:
             return None
         costs = self._direct
-        return float(costs.length[0] if objective is Objective.NAIVE
-                     else costs.objective_forward[0])
+        return float(weighting.combine(costs.objective_forward[0], costs.length[0]))
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
         if name not in self._made:
@@ -408,18 +436,22 @@ class _QueryLinks:
         return self._made[name]
 
 
-def _read_pair(tree: ShortestPathTree, link: PointLink, objective: Objective,
-               time_weight: float) -> np.ndarray:
-    """(objective, invasiveness, duration, length) of the best path via one of link's arcs."""
+class _NotCached(Exception):
+    """Raised inside a cached-only plan where it would have to compute."""
+
+
+def _read_pair(tree: ShortestPathTree, link: PointLink) -> np.ndarray:
+    """(weight, objective, invasiveness, duration, length) of the best path via one of the
+    link's arcs."""
     leaving = tree.direction is TreeDirection.TO_ROOT
-    totals = link.weights(objective, leaving) + tree.cost[link.vertices]
-    best = int(np.argmin(totals))
-    if not np.isfinite(totals[best]):
-        return np.full(4, np.nan)
+    weights = link.weights(tree.weighting, leaving) + tree.weight[link.vertices]
+    best = int(np.argmin(weights))
+    if not np.isfinite(weights[best]):
+        return np.full(5, np.nan)
     c = link.costs
     vertex = link.vertices[best]
+    objective = (c.objective_forward if leaving else c.objective_backward)[best]
     inv = (c.invasiveness_forward if leaving else c.invasiveness_backward)[best]
-    invasiveness = inv + tree.invasiveness[vertex]
-    duration = c.duration[best] + tree.duration[vertex]
-    length = c.length[best] + tree.length[vertex]
-    return np.array([invasiveness + time_weight * duration, invasiveness, duration, length])
+    return np.array([weights[best], objective + tree.objective_value[vertex],
+                     inv + tree.invasiveness[vertex], c.duration[best] + tree.duration[vertex],
+                     c.length[best] + tree.length[vertex]])

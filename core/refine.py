@@ -40,9 +40,13 @@ ROUNDS = 1
 ITERATIONS = 150
 
 
-def social_cost(field: CrowdField, model: CostModel) -> SegmentCost:
-    """Segment cost a -> b: the objective integral of the cost model."""
-    return lambda a, b: integrate_segments(field, a, b, model).objective_forward
+def social_cost(field: CrowdField, model: CostModel, tie: float = 0.0) -> SegmentCost:
+    """Segment cost a -> b: the objective integral of the cost model, plus ``tie`` times the
+    length (m), the planner's tie-break (:mod:`core.objective`)."""
+    def cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        c = integrate_segments(field, a, b, model)
+        return c.objective_forward + tie * c.length
+    return cost
 
 
 def length_cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:

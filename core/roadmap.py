@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 from core.cost import CostModel, integrate_segments
 from core.errors import InvalidParameterError
 from core.field import CrowdField
+from core.objective import Objective, Weighting, weighting
 from core.obstacles import FreeSpace
 from core.sampling import Sampler, sample_free
 
@@ -273,7 +274,9 @@ class ArcCosts:
 
     objective (invasiveness + lambda * duration), invasiveness and duration (s), each (2E,);
     ``objective_transposed`` is the objective laid on the transposed graph (arc a carries the
-    cost of its reverse), ready for cost-to-go trees.
+    cost of its reverse), ready for cost-to-go trees. ``objective_per_metre`` is the arcs'
+    total objective over their total length, the scale of the tie-break between objective
+    and length (:mod:`core.objective`).
     """
 
     roadmap: Roadmap
@@ -283,10 +286,22 @@ class ArcCosts:
     invasiveness: np.ndarray
     duration: np.ndarray
     seconds: float
+    objective_per_metre: float
 
     @property
     def nbytes(self) -> int:
         return int(self.objective.nbytes * 4)
+
+    def weighting(self, objective: Objective) -> Weighting:
+        """How ``objective`` weighs arcs, links and paths on this roadmap (ties by length for
+        social plans, by the objective for naive ones)."""
+        return weighting(objective, self.objective_per_metre)
+
+    def weights(self, objective: Objective, transposed: bool = False) -> np.ndarray:
+        """Search weights (2E,) of the arcs, or laid on the transposed graph (each arc
+        carrying its reverse's weight) for cost-to-go trees."""
+        cost = self.objective_transposed if transposed else self.objective
+        return self.weighting(objective).combine(cost, self.roadmap.arc_length)
 
 
 def integrate_arcs(
@@ -332,5 +347,7 @@ def integrate_arcs(
     duration = np.take(duration, roadmap.arc_edge)
     for array in (objective, transposed, invasiveness, duration):
         array.setflags(write=False)
+    total_length = float(roadmap.arc_length.sum())
+    per_metre = float(objective.sum()) / total_length if total_length > 0 else 0.0
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
-                    time.perf_counter() - began)
+                    time.perf_counter() - began, per_metre)

@@ -19,17 +19,14 @@ from scipy.sparse.csgraph import dijkstra
 from core.cost import CostModel, SegmentCosts, integrate_segments
 from core.errors import NoConnectionError, NoPathError
 from core.field import CrowdField
+from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap
+
+__all__ = ["FALLBACK_NEIGHBOURS", "Objective", "PointLink", "ShortestPathTree",
+           "TreeDirection", "grow_tree", "link_point"]
 
 #: Most vertices tried when no vertex within the radius is visible from a query point.
 FALLBACK_NEIGHBOURS = 256
-
-
-class Objective(str, Enum):
-    """What a plan minimises: ``social`` (invasiveness + time weight) or ``naive`` (length)."""
-
-    SOCIAL = "social"
-    NAIVE = "naive"
 
 
 class TreeDirection(str, Enum):
@@ -51,11 +48,12 @@ class PointLink:
     vertices: np.ndarray
     costs: SegmentCosts
 
-    def weights(self, objective: Objective, leaving: bool) -> np.ndarray:
-        """Arc weights of the link: point -> vertices if ``leaving`` else vertices -> point."""
-        if objective is Objective.NAIVE:
-            return self.costs.length
-        return self.costs.objective_forward if leaving else self.costs.objective_backward
+    def weights(self, weighting: Weighting, leaving: bool) -> np.ndarray:
+        """Search weights of the link's arcs: point -> vertices if ``leaving``, else
+        vertices -> point."""
+        c = self.costs
+        return weighting.combine(c.objective_forward if leaving else c.objective_backward,
+                                 c.length)
 
 
 def link_point(
@@ -103,28 +101,41 @@ def _visible(roadmap: Roadmap, p: np.ndarray, clear_p: np.ndarray, candidates: n
 class ShortestPathTree:
     """Dijkstra tree rooted at a query point over a roadmap's arcs.
 
-    ``cost`` (n + 1,): cost-to-come from the root (``from_root``) or cost-to-go to it
-    (``to_root``), inf where unreachable; index n is the root itself (0). ``parent`` (n + 1,):
-    next vertex toward the root (n for vertices linked to the root directly, -1 for the root
-    and unreachable ones). ``arc`` (n + 1,): the CSR position of the arc between a vertex and
-    its parent, or -1 - link index where the parent is the root. ``totals`` gives the
-    invasiveness, duration (s) and length (m) accumulated along the tree to the root.
+    ``weight`` (n + 1,): the search weight (:mod:`core.objective`) from the root
+    (``from_root``, cost-to-come) or to it (``to_root``, cost-to-go), inf where unreachable;
+    index n is the root itself (0). ``parent`` (n + 1,): next vertex toward the root (n for
+    vertices linked to the root directly, -1 for the root and unreachable ones). ``arc``
+    (n + 1,): the CSR position of the arc between a vertex and its parent, or -1 - link index
+    where the parent is the root. ``objective`` (invasiveness + lambda * duration),
+    ``invasiveness``, ``duration`` (s) and ``length`` (m) are accumulated along the tree.
     """
 
     roadmap: Roadmap
-    objective: Objective
+    weighting: Weighting
     direction: TreeDirection
     root: PointLink
-    cost: np.ndarray
+    weight: np.ndarray
     parent: np.ndarray
     arc: np.ndarray
+    objective_value: np.ndarray
     invasiveness: np.ndarray
     duration: np.ndarray
     length: np.ndarray
 
     @property
+    def objective(self) -> Objective:
+        return self.weighting.objective
+
+    @property
+    def cost(self) -> np.ndarray:
+        """The objective's own criterion to or from the root: the objective integral in a
+        social tree, the length (m) in a naive one; inf where unreachable."""
+        return self.weighting.primary(self.objective_value, self.length)
+
+    @property
     def nbytes(self) -> int:
-        return int(sum(a.nbytes for a in (self.cost, self.parent, self.arc, self.invasiveness,
+        return int(sum(a.nbytes for a in (self.weight, self.parent, self.arc,
+                                          self.objective_value, self.invasiveness,
                                           self.duration, self.length)))
 
     def chain(self, vertex: int) -> list[int]:
@@ -142,32 +153,30 @@ class ShortestPathTree:
 
 def grow_tree(
     roadmap: Roadmap,
-    arcs: ArcCosts | None,
+    arcs: ArcCosts,
     root: PointLink,
     objective: Objective,
     direction: TreeDirection,
 ) -> ShortestPathTree:
     """One Dijkstra from a query point: cost-to-come (``from_root``) or cost-to-go (``to_root``).
 
-    ``arcs`` supplies the social weights (it may be None for ``naive``, which uses lengths).
-    Directed always: costs differ between the two directions of an edge in a moving crowd.
+    Arcs and the root's links are weighted by ``arcs.weighting(objective)``, so ties in the
+    objective go to the shorter path (and, for ``naive``, ties in length to the less
+    invasive one). Directed always: costs differ between the two directions of an edge in a
+    moving crowd.
     """
     n = roadmap.vertex_count
     leaving = direction is TreeDirection.FROM_ROOT
-    # The transposed graph has the same structure, arc a carrying its reverse's weight;
-    # lengths are the same both ways.
-    if objective is Objective.NAIVE:
-        data = roadmap.arc_length
-    else:
-        assert arcs is not None
-        data = arcs.objective if leaving else arcs.objective_transposed
+    weighting = arcs.weighting(objective)
+    # The transposed graph has the same structure, arc a carrying its reverse's weight.
+    data = arcs.weights(objective, transposed=not leaving)
     # The query vertex n is the last row: its arcs (the root's links) go at the end.
     graph = csr_array(
-        (np.concatenate([data, root.weights(objective, leaving)]),
+        (np.concatenate([data, root.weights(weighting, leaving)]),
          np.concatenate([roadmap.arc_target, root.vertices.astype(np.int32)]),
          np.concatenate([roadmap.indptr[:-1], [roadmap.indptr[-1] + len(root.vertices)]])),
         shape=(n + 1, n + 1))
-    cost, parent = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
+    weight, parent = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
     parent = parent.astype(np.int64)
     parent[parent < 0] = -1
     arc = np.full(n + 1, -1, dtype=np.int64)
@@ -179,44 +188,44 @@ def grow_tree(
         arc[child] = roadmap.arc_positions(child, parent[child])
     linked = np.flatnonzero(parent == n)
     arc[linked] = -1 - np.searchsorted(root.vertices, linked)
-    totals = _accumulate(roadmap, arcs, root, leaving, parent, arc, np.isfinite(cost))
-    for array in (cost, parent, arc, *totals):
+    totals = _accumulate(roadmap, arcs, root, leaving, parent, arc, np.isfinite(weight))
+    for array in (weight, parent, arc, *totals):
         array.setflags(write=False)
-    return ShortestPathTree(roadmap, objective, direction, root, cost, parent, arc, *totals)
+    return ShortestPathTree(roadmap, weighting, direction, root, weight, parent, arc, *totals)
 
 
 def _accumulate(
     roadmap: Roadmap,
-    arcs: ArcCosts | None,
+    arcs: ArcCosts,
     root: PointLink,
     leaving: bool,
     parent: np.ndarray,
     arc: np.ndarray,
     reached: np.ndarray,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Invasiveness, duration and length from each vertex along the tree to the root."""
-    n1 = len(parent)
+) -> tuple[np.ndarray, ...]:
+    """Objective, invasiveness, duration and length from each vertex along the tree to the
+    root."""
     inner = arc >= 0
     linked = (arc < 0) & (parent >= 0)
     link_index = -1 - arc[linked]
-    columns = []
     c = root.costs
+    # ``arc`` holds each tree arc in the direction of travel (parent -> child from a start,
+    # child -> parent to a goal), so the arcs' own values apply; links run point -> vertex
+    # (forward) from a start and vertex -> point (backward) to a goal.
+    link_objective = c.objective_forward if leaving else c.objective_backward
     link_inv = c.invasiveness_forward if leaving else c.invasiveness_backward
-    for arc_values, link_values in (
-        (None if arcs is None else arcs.invasiveness, link_inv),
-        (None if arcs is None else arcs.duration, c.duration),
+    values = np.zeros((4, len(parent)))
+    for row, (arc_values, link_values) in enumerate((
+        (arcs.objective, link_objective),
+        (arcs.invasiveness, link_inv),
+        (arcs.duration, c.duration),
         (roadmap.arc_length, c.length),
-    ):
-        value = np.zeros(n1)
-        if arc_values is None:
-            value[:] = np.nan
-        else:
-            value[inner] = np.take(arc_values, arc[inner])
-            value[linked] = link_values[link_index]
-        columns.append(value)
-    summed = _sum_to_root(parent, np.stack(columns))
+    )):
+        values[row, inner] = np.take(arc_values, arc[inner])
+        values[row, linked] = link_values[link_index]
+    summed = _sum_to_root(parent, values)
     summed[:, ~reached] = np.inf
-    return summed[0], summed[1], summed[2]
+    return tuple(summed)
 
 
 def _sum_to_root(parent: np.ndarray, values: np.ndarray) -> np.ndarray:

@@ -170,8 +170,6 @@ class Runtime:
             return field_from_record(record)
         return self.fields.get_or_compute((self.tenant, field_id), load)
 
-    def has_cached_field(self, field_id: str) -> bool:
-        return (self.tenant, field_id) in self.fields
 
     def forget(self, field_id: str) -> None:
         """Drop a deleted field from every cache and from the build registry."""
@@ -183,7 +181,16 @@ class Runtime:
                 del self._jobs[key]
 
     def planner(self, field_id: str) -> Planner:
-        field_ = self.field(field_id)
+        """A planner over the field (decoding it from the store if it is not cached)."""
+        return self._planner(field_id, self.field(field_id))
+
+    def cached_planner(self, field_id: str) -> Planner | None:
+        """A planner over the field if it is decoded in the cache, else None (never reads
+        the store or decodes: safe on the event loop)."""
+        field_ = self.fields.get((self.tenant, field_id))
+        return None if field_ is None else self._planner(field_id, field_)
+
+    def _planner(self, field_id: str, field_: CrowdField) -> Planner:
         return Planner(field_, self.cache, self.settings.integration_threads,
                        source=self._source(field_id), namespace=self.tenant)
 

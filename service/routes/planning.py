@@ -83,12 +83,13 @@ async def plan(
         return rt.planner(field_id).plan(request.start, request.goal, **args)
 
     # A plan whose trees are cached takes about a millisecond: answering it on the event loop
-    # spares a thread hop and GIL contention. Anything that may search or build goes to the
-    # thread pool, so the loop (and health checks) never wait on it.
-    warm = (rt.has_cached_field(field_id) and not args["refine"]
-            and rt.planner(field_id).is_warm(request.start, request.goal, args["roadmap"],
-                                             args["model"]))
-    result = answer() if warm else await rt.heavy.run(answer)
+    # spares a thread hop and GIL contention. warm_plan holds what it finds in the caches and
+    # answers None rather than compute, so anything that may search or build goes to the
+    # thread pool and the loop (and health checks) never wait on it.
+    warm = rt.cached_planner(field_id)
+    result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
+    if result is None:
+        result = await rt.heavy.run(answer)
     if format == "geojson":
         return JSONResponse(plan_geojson(result), media_type="application/geo+json")
     return JSONResponse(plan_json(result))

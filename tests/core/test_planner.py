@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import given, settings
+from hypothesis import assume, given, settings
 from hypothesis import strategies as st
 
 from core import (
@@ -22,7 +22,7 @@ from core import (
     Sampler,
     TreeDirection,
 )
-from core.field import uniform_field
+from core.field import CrowdField, uniform_field
 from core.refine import refine_path, social_cost
 
 from tests.core.conftest import blob_field, vortex_field
@@ -34,7 +34,7 @@ def roadmap_cost(planner, start, goal, params, model=CostModel()):
     """Best cost through the roadmap alone (no direct segment), read off a goal tree."""
     tree = planner.tree(goal, TreeDirection.TO_ROOT, params, model)
     link = planner.link(start, params, model, "start")
-    return float(np.min(link.weights(Objective.SOCIAL, True) + tree.cost[link.vertices]))
+    return float(np.min(link.costs.objective_forward + tree.cost[link.vertices]))
 
 
 def crosses(path, obstacles):
@@ -228,12 +228,131 @@ def test_refined_plans_match_a_lattice_reference_vortex():
     assert refined.totals.objective == pytest.approx(reference, rel=1e-2)
 
 
-def test_is_warm_says_when_a_plan_needs_no_search():
+def test_warm_plan_answers_from_caches_only():
     planner = Planner(vortex_field())
-    assert not planner.is_warm((1, 1), (9, 9), PARAMS)
+    assert planner.warm_plan((1, 1), (9, 9), roadmap=PARAMS) is None  # nothing built
+    assert planner.cached_roadmap(PARAMS) is None
     planner.plan((1, 1), (9, 9), roadmap=PARAMS)
-    assert planner.is_warm((3, 2), (9, 9), PARAMS)      # tree to the goal
-    assert not planner.is_warm((3, 2), (4, 8), PARAMS)  # neither
+    warm = planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS)   # tree to the goal
+    cold = planner.plan((3, 2), (9, 9), roadmap=PARAMS)
+    np.testing.assert_array_equal(warm.path, cold.path)
+    assert warm.totals == cold.totals
+    misses = planner.cache.trees.stats().misses
+    assert planner.warm_plan((3, 2), (4, 8), roadmap=PARAMS) is None  # neither tree
+    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS, refine=True) is None
+    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS,
+                             model=CostModel(min_speed=0.2)) is None  # no arc costs
+    assert planner.cache.trees.stats().misses == misses
     planner.plan((1, 1), (2, 9), roadmap=PARAMS, prefer=TreeDirection.FROM_ROOT)
-    assert planner.is_warm((1, 1), (4, 8), PARAMS)      # tree from the start
-    assert not planner.is_warm((3, 2), (9, 9), PARAMS, CostModel(min_speed=0.2))
+    assert planner.warm_plan((1, 1), (4, 8), roadmap=PARAMS) is not None  # tree from start
+
+
+def test_warm_plan_after_an_eviction_computes_nothing():
+    planner = Planner(vortex_field())
+    planner.plan((1, 1), (9, 9), roadmap=PARAMS)
+    planner.cache.roadmaps.discard_where(lambda key: True)
+    stats = [c.stats().misses for c in (planner.cache.roadmaps, planner.cache.arcs,
+                                         planner.cache.trees)]
+    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS) is None
+    assert [c.stats().misses for c in (planner.cache.roadmaps, planner.cache.arcs,
+                                       planner.cache.trees)] == stats
+
+
+DENSE_STILL = uniform_field((0, 0, 10, 10), density=2.0, velocity=(0.0, 0.0), variance=0.5)
+EMPTY = uniform_field((0, 0, 10, 10), density=0.0, velocity=(0.0, 0.0), variance=0.0)
+
+
+@pytest.mark.parametrize("objective", list(Objective))
+@pytest.mark.parametrize("field", [DENSE_STILL, EMPTY, vortex_field(obstacles=[WALL])],
+                         ids=["dense-still", "empty", "walled-vortex"])
+def test_matrix_cells_are_the_plans_figures_for_every_objective(objective, field):
+    # Pairs with a free straight segment (the direct path competes) and pairs behind a wall.
+    planner = Planner(field)
+    starts = [(1.0, 1.0), (2.0, 8.0), (1.5, 5.0)]
+    goals = [(9.0, 9.0), (9.0, 1.0)]
+    m = planner.matrix(starts, goals, roadmap=PARAMS, objective=objective)
+    for i, s in enumerate(starts):
+        for j, g in enumerate(goals):
+            plan = planner.plan(s, g, roadmap=PARAMS, objective=objective)
+            assert m.objective[i, j] == pytest.approx(plan.totals.objective, rel=1e-9, abs=1e-12)
+            assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=1e-9,
+                                                         abs=1e-12)
+            assert m.duration[i, j] == pytest.approx(plan.totals.duration, rel=1e-9)
+            assert m.length[i, j] == pytest.approx(plan.totals.length, rel=1e-9)
+
+
+def test_naive_matrix_of_a_straight_pair_is_the_straight_segment():
+    m = Planner(DENSE_STILL).matrix([(1, 5)], [(9, 5)], roadmap=PARAMS,
+                                    objective=Objective.NAIVE)
+    v = math.sqrt(0.5)
+    assert m.length[0, 0] == pytest.approx(8.0, rel=1e-12)
+    assert m.objective[0, 0] == pytest.approx(8.0 * 2.0 * 2 * v, rel=1e-9)  # 2 rho v* / m
+
+
+@pytest.mark.parametrize("objective", list(Objective))
+def test_ties_in_an_empty_crowd_go_to_the_shortest_path(objective):
+    # Every path costs 0: the social plan must still be the naive one in length, through
+    # the search itself (trees, matrices) and not only in the final comparison.
+    planner = Planner(uniform_field((0, 0, 10, 10), 0.0, (0.0, 0.0), 0.0, obstacles=[WALL]))
+    plan = planner.plan((2, 2), (8, 2), roadmap=PARAMS, objective=objective)
+    assert plan.totals.invasiveness == 0.0
+    assert plan.totals.length <= plan.baseline.length * (1 + 1e-9)
+    tree = planner.tree((8, 2), TreeDirection.TO_ROOT, PARAMS)
+    naive = planner.tree((8, 2), TreeDirection.TO_ROOT, PARAMS, objective=Objective.NAIVE)
+    reached = np.isfinite(naive.length)
+    np.testing.assert_allclose(tree.length[reached], naive.length[reached], rtol=1e-9)
+    m = planner.matrix([(2, 2), (1, 9)], [(8, 2)], roadmap=PARAMS, objective=objective)
+    np.testing.assert_allclose(
+        m.length[:, 0], [planner.plan(s, (8, 2), roadmap=PARAMS,
+                                      objective=Objective.NAIVE).totals.length
+                         for s in [(2, 2), (1, 9)]], rtol=1e-9)
+
+
+@settings(max_examples=25, deadline=None)
+@given(st.tuples(st.floats(0.5, 9.5), st.floats(0.5, 9.5)),
+       st.tuples(st.floats(0.5, 9.5), st.floats(0.5, 9.5)))
+def test_a_zero_density_region_never_lengthens_a_social_path(start, goal):
+    # Empty everywhere except a dense band along the top, with a wall in between: wherever
+    # the baseline meets nobody, the social plan must be no longer than it.
+    x, y = np.meshgrid(np.linspace(0, 10, 21), np.linspace(0, 10, 21))
+    rho = np.where(y > 9.8, 3.0, 0.0)
+    zeros = np.zeros_like(rho)
+    field = CrowdField.from_grids((0, 0, 10, 10), rho, zeros, zeros, zeros + 0.5, [WALL])
+    start, goal = (start[0], min(start[1], 9.0)), (goal[0], min(goal[1], 9.0))
+    assume(not any(WALL.buffer(0.05).contains(shapely.Point(p)) for p in (start, goal)))
+    plan = _EMPTY_BAND_PLANNERS.setdefault(field.digest, Planner(field)).plan(
+        start, goal, roadmap=PARAMS)
+    if plan.baseline.invasiveness == 0.0:
+        assert plan.totals.length <= plan.baseline.length * (1 + 1e-9)
+
+
+_EMPTY_BAND_PLANNERS: dict[str, Planner] = {}
+
+
+def test_nothing_outlives_an_evicted_roadmap(monkeypatch):
+    # Arc costs and trees whose roadmap is evicted while they are computed (e.g. by another
+    # tenant's build) must not be kept: they would hold the roadmap outside the budget.
+    import core.planner as planner_module
+
+    planner = Planner(vortex_field())
+    planner.roadmap(PARAMS)
+    evict = lambda: planner.cache.roadmaps.discard_where(lambda key: True)  # noqa: E731
+
+    def evicting(real):
+        def run(*args, **kwargs):
+            out = real(*args, **kwargs)
+            evict()
+            return out
+        return run
+
+    monkeypatch.setattr(planner_module, "integrate_arcs",
+                        evicting(planner_module.integrate_arcs))
+    arcs = planner.arc_costs(PARAMS, CostModel())
+    assert planner.cache.arcs.stats().entries == 0
+    monkeypatch.undo()
+    planner.roadmap(PARAMS)
+    planner.cache.arcs.put((*planner._scope, arcs.roadmap.key, CostModel().token()), arcs)
+    monkeypatch.setattr(planner_module, "grow_tree", evicting(planner_module.grow_tree))
+    tree = planner.tree((9, 9), TreeDirection.TO_ROOT, PARAMS)
+    assert tree.roadmap is arcs.roadmap
+    assert planner.cache.trees.stats().entries == 0

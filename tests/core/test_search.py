@@ -44,19 +44,30 @@ def test_tree_costs_match_an_independent_bellman_ford(setting, direction):
     n = rm.vertex_count
     src, dst = arc_endpoints(rm)
     leaving = direction is TreeDirection.FROM_ROOT
-    w = np.concatenate([arcs.objective, root.weights(Objective.SOCIAL, leaving)])
-    rows = np.concatenate([src, np.full(len(root.vertices), n)])
-    cols = np.concatenate([dst, root.vertices])
-    if not leaving:
-        # cost-to-go: arcs v -> root point, shortest distances to n in the original graph
-        w = np.concatenate([arcs.objective, root.costs.objective_backward])
-        rows = np.concatenate([src, root.vertices])
-        cols = np.concatenate([dst, np.full(len(root.vertices), n)])
-        graph = csr_array((w, (cols, rows)), shape=(n + 1, n + 1))  # transpose by hand
-    else:
-        graph = csr_array((w, (rows, cols)), shape=(n + 1, n + 1))
-    expected = bellman_ford(graph, directed=True, indices=n)
-    np.testing.assert_allclose(tree.cost, expected, rtol=1e-9)
+
+    def distances(arc_w, link_forward, link_backward):
+        if leaving:
+            w = np.concatenate([arc_w, link_forward])
+            rows = np.concatenate([src, np.full(len(root.vertices), n)])
+            cols = np.concatenate([dst, root.vertices])
+            graph = csr_array((w, (rows, cols)), shape=(n + 1, n + 1))
+        else:
+            # cost-to-go: arcs v -> root point, shortest distances to n in the original graph
+            w = np.concatenate([arc_w, link_backward])
+            rows = np.concatenate([src, root.vertices])
+            cols = np.concatenate([dst, np.full(len(root.vertices), n)])
+            graph = csr_array((w, (cols, rows)), shape=(n + 1, n + 1))  # transpose by hand
+        return bellman_ford(graph, directed=True, indices=n)
+
+    weighting = arcs.weighting(Objective.SOCIAL)
+    searched = distances(arcs.weights(Objective.SOCIAL), root.weights(weighting, True),
+                         root.weights(weighting, False))
+    np.testing.assert_allclose(tree.weight, searched, rtol=1e-9)
+    # The tie-break moves the objective by far less than anything integration resolves.
+    pure = distances(arcs.objective, root.costs.objective_forward,
+                     root.costs.objective_backward)
+    np.testing.assert_allclose(tree.cost, pure, rtol=1e-7)
+    assert np.all(tree.cost[np.isfinite(pure)] >= pure[np.isfinite(pure)] * (1 - 1e-12))
 
 
 @pytest.mark.parametrize("direction", list(TreeDirection))
@@ -69,12 +80,15 @@ def test_every_tree_arc_satisfies_the_bellman_equation_and_totals_add_up(setting
     p = tree.parent[v]
     inner = p < n
     w = np.empty(len(v))
-    w[inner] = arcs.objective[tree.arc[v[inner]]]
+    w[inner] = arcs.weights(Objective.SOCIAL)[tree.arc[v[inner]]]
     link_index = -1 - tree.arc[v[~inner]]
     leaving = direction is TreeDirection.FROM_ROOT
-    w[~inner] = root.weights(Objective.SOCIAL, leaving)[link_index]
-    np.testing.assert_allclose(tree.cost[v], tree.cost[p] + w, rtol=1e-9, atol=1e-12)
-    # Accumulated invasiveness equals the cost when there is no time weight.
+    w[~inner] = root.weights(tree.weighting, leaving)[link_index]
+    np.testing.assert_allclose(tree.weight[v], tree.weight[p] + w, rtol=1e-9, atol=1e-12)
+    # The search weight is the accumulated objective plus the tie term on the length.
+    np.testing.assert_allclose(tree.weight[v], tree.weighting.combine(tree.cost[v],
+                               tree.length[v]), rtol=1e-9, atol=1e-12)
+    # Accumulated invasiveness equals the objective when there is no time weight.
     np.testing.assert_allclose(tree.invasiveness[v], tree.cost[v], rtol=1e-9, atol=1e-12)
     # Length along the chain of one vertex, recomputed by walking it.
     far = int(v[np.argmax(tree.cost[v])])
@@ -92,12 +106,18 @@ def test_arc_direction_is_respected_in_each_tree(setting):
     assert np.mean(np.abs(out.cost[:-1][reached] - back.cost[:-1][reached]) > 1e-6) > 0.5
 
 
-def test_naive_trees_measure_length(setting):
+def test_naive_trees_are_shortest_length_trees(setting):
     field, rm, arcs = setting
     root = link_point(rm, field, MODEL, np.array([2.0, 5.0]), "root")
     tree = grow_tree(rm, arcs, root, Objective.NAIVE, TreeDirection.TO_ROOT)
-    ok = np.isfinite(tree.cost)
-    np.testing.assert_allclose(tree.cost[ok], tree.length[ok], rtol=1e-9, atol=1e-12)
+    n = rm.vertex_count
+    src, dst = arc_endpoints(rm)
+    rows = np.concatenate([src, root.vertices])
+    cols = np.concatenate([dst, np.full(len(root.vertices), n)])
+    lengths = np.concatenate([rm.arc_length, root.costs.length])
+    graph = csr_array((lengths, (cols, rows)), shape=(n + 1, n + 1))
+    shortest = bellman_ford(graph, directed=True, indices=n)
+    np.testing.assert_allclose(tree.cost, shortest, rtol=1e-7)
 
 
 def test_links_see_only_visible_vertices_within_the_radius(setting):

@@ -117,14 +117,22 @@ class PointRates(NamedTuple):
     """Direction-free per-metre terms at sample points, for the optimal speed.
 
     ``speed`` m/s; ``base`` rho (||mu||^2 + s2) / v + rho v (invasiveness per metre without
-    the flux term); ``pace`` 1/v (s/m); ``flux`` rho mu (N, 2). Invasiveness per metre along
-    unit u is base - 2 flux.u and the objective adds lambda * pace.
+    the flux term); ``pace`` 1/v (s/m); ``flux_x``, ``flux_y`` rho mu. Invasiveness per metre
+    along unit u is base - 2 flux.u, the rate I is the speed times that, and the objective
+    adds lambda * pace per metre.
     """
 
     speed: np.ndarray
     base: np.ndarray
     pace: np.ndarray
-    flux: np.ndarray
+    flux_x: np.ndarray
+    flux_y: np.ndarray
+
+    def rate_along(self, ux: np.ndarray, uy: np.ndarray) -> np.ndarray:
+        """I (per s) of the robot at the optimal speed along unit directions (ux, uy):
+        v (base - 2 flux.u) = rho (||mu - v u||^2 + s2), clipped at 0 against rounding."""
+        per_metre = self.base - 2.0 * (self.flux_x * ux + self.flux_y * uy)
+        return np.maximum(self.speed * per_metre, 0.0)
 
 
 def point_rates(values: np.ndarray, model: CostModel) -> PointRates:
@@ -134,7 +142,7 @@ def point_rates(values: np.ndarray, model: CostModel) -> PointRates:
     speed = optimal_speed(rho, mean_square, model)
     pace = 1.0 / speed
     base = rho * (mean_square * pace + speed)
-    return PointRates(speed, base, pace, np.stack([rho * mu_x, rho * mu_y], axis=-1))
+    return PointRates(speed, base, pace, rho * mu_x, rho * mu_y)
 
 
 class SegmentCosts(NamedTuple):
@@ -153,8 +161,32 @@ class SegmentCosts(NamedTuple):
 
 
 def default_step(field: CrowdField) -> float:
-    """Integration step (m): half the finer grid spacing, as required for < 0.1 % error."""
+    """A length scale of the integration (m): half the finer grid spacing."""
     return 0.5 * min(field.spacing)
+
+
+def piece_counts(field: CrowdField, delta: np.ndarray, step: float | None = None) -> np.ndarray:
+    """Equal pieces (>= 1) to cut each segment (E, 2) m into for the midpoint rule.
+
+    By default a piece spans at most half a grid cell along each axis: the number of
+    pieces is the segment's length measured in half cells, so it follows the grid's
+    resolution in each direction and is bounded by the grid's size (a segment within the
+    bounds crosses at most about 2 (nx + ny) half cells, however thin the cells are one
+    way). An explicit ``step`` (m) cuts pieces of at most that length instead.
+
+    Accuracy, measured against a 200x finer integration: below 0.06 % per segment on smooth
+    fields (a vortex and a density blob on 0.1 m cells). On rough fields (independent random
+    values at every node, mean speeds near 1 m/s) about 1-2 % summed over thousands of
+    segments, and up to tens of percent on single short segments where the optimal speed
+    changes several-fold inside one cell: give such fields a finer grid, or pass ``step``.
+    """
+    delta = np.asarray(delta, dtype=np.float64).reshape(-1, 2)
+    if step is None:
+        dx, dy = field.spacing
+        halves = np.hypot(delta[:, 0] / (0.5 * dx), delta[:, 1] / (0.5 * dy))
+    else:
+        halves = np.hypot(delta[:, 0], delta[:, 1]) / float(step)
+    return np.maximum(np.ceil(halves), 1).astype(np.int64)
 
 
 def integrate_segments(
@@ -166,18 +198,19 @@ def integrate_segments(
 ) -> SegmentCosts:
     """Integrate invasiveness, duration and objective along all segments a[k] -> b[k] at once.
 
-    a, b are (E, 2) arrays of points in metres. Each segment is split into
-    ceil(length / step) equal pieces evaluated at their midpoints (default step: half a grid
-    cell). Large batches integrate segments with the same number of pieces together as one
-    rectangular array, in chunks that bound memory; small ones (a query's links, a path) in
-    one ragged pass, which has less overhead. Degenerate segments cost 0.
+    a, b are (E, 2) arrays of points in metres. Each segment is split into equal pieces
+    (:func:`piece_counts`: half a grid cell, or ``step`` m) evaluated at their midpoints.
+    Large batches integrate segments with the same number of pieces together as one
+    rectangular array, in chunks of at most :data:`CHUNK_SAMPLES` samples (a segment with
+    more pieces than that is integrated in runs of pieces), so memory stays bounded; small
+    ones (a query's links, a path) in one ragged pass, which has less overhead. Degenerate
+    segments cost 0.
     """
     a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-    step = default_step(field) if step is None else float(step)
     delta = b - a
     length = np.hypot(delta[:, 0], delta[:, 1])
-    pieces = np.maximum(np.ceil(length / step), 1).astype(np.int64)
+    pieces = piece_counts(field, delta, step)
     # Grid units: x_grid = (a_x - xmin) / dx + t * delta_x / dx.
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
@@ -194,11 +227,19 @@ def integrate_segments(
         bounds = np.flatnonzero(np.diff(sorted_pieces)) + 1
         for group in np.split(order, bounds):
             m = int(pieces[group[0]])
-            per_chunk = max(CHUNK_SAMPLES // m, 1)
-            for lo in range(0, len(group), per_chunk):
-                members = group[lo:lo + per_chunk]
-                sums[:, members] = _integrate_equal_pieces(
-                    field, origin[members], span[members], m, model)
+            if m <= CHUNK_SAMPLES:
+                per_chunk = CHUNK_SAMPLES // m
+                for lo in range(0, len(group), per_chunk):
+                    members = group[lo:lo + per_chunk]
+                    sums[:, members] = _integrate_equal_pieces(
+                        field, origin[members], span[members], m, model)
+                continue
+            for member in group:  # longer than a chunk alone: runs of its pieces
+                one = slice(member, member + 1)
+                sums[:, member] = sum(
+                    _integrate_equal_pieces(field, origin[one], span[one], m, model, lo,
+                                            min(lo + CHUNK_SAMPLES, m))[:, 0]
+                    for lo in range(0, m, CHUNK_SAMPLES))
         sums *= length / pieces
     base, pace, flux_x, flux_y = sums
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -221,27 +262,20 @@ def _integrate_ragged(
     gx = origin[segment, 0] + span[segment, 0] * t
     gy = origin[segment, 1] + span[segment, 1] * t
     rates = point_rates(field.interpolate_grid(gx, gy), model)
-    weights = np.stack([rates.base, rates.pace, rates.flux[:, 0], rates.flux[:, 1]])
+    weights = np.stack([rates.base, rates.pace, rates.flux_x, rates.flux_y])
     return np.add.reduceat(weights, first, axis=1)
 
 
 def _integrate_equal_pieces(
-    field: CrowdField, origin: np.ndarray, span: np.ndarray, pieces: int, model: CostModel
+    field: CrowdField, origin: np.ndarray, span: np.ndarray, pieces: int, model: CostModel,
+    first: int = 0, last: int | None = None,
 ) -> np.ndarray:
-    """Sums over the midpoints of ``pieces`` equal pieces of (base, pace, flux_x, flux_y)."""
-    t = (np.arange(pieces) + 0.5) / pieces
+    """Sums of (base, pace, flux_x, flux_y) over the midpoints of pieces ``first`` to
+    ``last`` (default: all) of ``pieces`` equal pieces of each segment."""
+    t = (np.arange(first, pieces if last is None else last) + 0.5) / pieces
     gx = (origin[:, 0:1] + span[:, 0:1] * t).ravel()
     gy = (origin[:, 1:2] + span[:, 1:2] * t).ravel()
-    values = field.interpolate_grid(gx, gy)
-    rho, mu_x, mu_y, s2 = values
-    mean_square = mu_x * mu_x + mu_y * mu_y + s2
-    speed = optimal_speed(rho, mean_square, model)
-    pace = 1.0 / speed
-    base = rho * (mean_square * pace + speed)
-    out = np.empty((4, len(origin)))
-    shape = (len(origin), pieces)
-    out[0] = base.reshape(shape).sum(axis=1)
-    out[1] = pace.reshape(shape).sum(axis=1)
-    out[2] = (rho * mu_x).reshape(shape).sum(axis=1)
-    out[3] = (rho * mu_y).reshape(shape).sum(axis=1)
-    return out
+    rates = point_rates(field.interpolate_grid(gx, gy), model)
+    shape = (len(origin), len(t))
+    return np.stack([term.reshape(shape).sum(axis=1)
+                     for term in (rates.base, rates.pace, rates.flux_x, rates.flux_y)])

@@ -15,6 +15,13 @@ from scipy.stats import qmc
 from core.errors import InvalidParameterError
 from core.obstacles import FreeSpace
 
+#: Most candidate points drawn in the bounding box for one roadmap: sampling a free space
+#: that is a sliver of its bounds is refused rather than allowed to take without limit.
+MAX_DRAWS = 1 << 24
+
+#: Most candidates drawn and tested at once (bounds the temporaries, about 16 MB).
+DRAW_BATCH = 1 << 20
+
 
 class Sampler(str, Enum):
     """How roadmap vertices are placed: ``uniform`` random, ``halton`` (low-discrepancy,
@@ -28,8 +35,11 @@ class Sampler(str, Enum):
 def sample_free(free: FreeSpace, count: int, sampler: Sampler, rng: np.random.Generator) -> np.ndarray:
     """Return about ``count`` free points (exactly ``count`` unless ``lattice``) as (n, 2) m.
 
-    Rejection sampling in the bounds; a lattice uses spacing sqrt(free area / count), so its
-    number of free points is close to, not equal to, ``count``.
+    Rejection sampling in the bounds, in batches of at most :data:`DRAW_BATCH` candidates;
+    a lattice uses spacing sqrt(free area / count), so its number of free points is close
+    to, not equal to, ``count``. Raises InvalidParameterError when the free space is so small
+    a part of the bounds that ``count`` points would take more than :data:`MAX_DRAWS`
+    candidates (expected, or actually drawn).
     """
     if count < 2:
         raise InvalidParameterError(f"samples must be >= 2, got {count}", parameter="samples")
@@ -42,16 +52,22 @@ def sample_free(free: FreeSpace, count: int, sampler: Sampler, rng: np.random.Ge
     if sampler is Sampler.LATTICE:
         return _lattice(free, count)
     accept = free.area / box_area
+    if count / accept > MAX_DRAWS:
+        raise _too_small(free, count, accept, count / accept)
     if sampler is Sampler.HALTON:
         engine = qmc.Halton(d=2, scramble=True, seed=rng)
         draw = engine.random
     else:
         draw = lambda k: rng.random((k, 2))  # noqa: E731
     chosen: list[np.ndarray] = []
-    have = 0
+    have = drawn = 0
     while have < count:
+        if drawn > 2 * MAX_DRAWS:  # far beyond the expectation: the area estimate misled
+            raise _too_small(free, count, accept, drawn)
         want = count - have
-        batch = draw(int(math.ceil(want / accept * 1.05)) + 16)
+        size = min(int(math.ceil(want / accept * 1.05)) + 16, DRAW_BATCH)
+        batch = draw(size)
+        drawn += size
         points = np.column_stack(
             [b.xmin + batch[:, 0] * (b.xmax - b.xmin), b.ymin + batch[:, 1] * (b.ymax - b.ymin)]
         )
@@ -59,6 +75,17 @@ def sample_free(free: FreeSpace, count: int, sampler: Sampler, rng: np.random.Ge
         chosen.append(points)
         have += len(points)
     return np.concatenate(chosen)
+
+
+def _too_small(free: FreeSpace, count: int, accept: float,
+               draws: float) -> InvalidParameterError:
+    b = free.bounds
+    return InvalidParameterError(
+        f"the free space ({free.area:.3g} m^2) is only {accept:.3g} of the field's bounds "
+        f"({(b.xmax - b.xmin):.3g} m x {(b.ymax - b.ymin):.3g} m): {count} samples would take "
+        f"about {draws:.3g} random draws, more than the {MAX_DRAWS} allowed; crop the bounds "
+        "to where the robot can go, shrink the obstacles or the clearance, or ask for fewer "
+        "samples", parameter="samples", free_fraction=accept, maximum=MAX_DRAWS)
 
 
 def _lattice(free: FreeSpace, count: int) -> np.ndarray:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.cost import CostModel, default_step, optimal_speed
+from core.cost import CostModel, piece_counts, point_rates
 from core.field import CrowdField
 
 
@@ -48,12 +48,20 @@ class Profile:
     invasiveness: np.ndarray
 
 
+#: Most profile samples evaluated at once: bounds the temporaries of a long path.
+CHUNK_SAMPLES = 1 << 17
+
+
 def evaluate_path(
     field: CrowdField, path: np.ndarray, model: CostModel, step: float | None = None
 ) -> tuple[Profile, Totals]:
-    """Profile and totals of following ``path`` (K, 2) m at the model's optimal speed."""
+    """Profile and totals of following ``path`` (K, 2) m at the model's optimal speed.
+
+    Segments are cut into pieces as arcs are (:func:`core.cost.piece_counts`, ``step`` m if
+    given). Runs of whole segments of at most :data:`CHUNK_SAMPLES` samples are evaluated at
+    a time, so temporaries stay bounded however long the path.
+    """
     path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-    step = default_step(field) if step is None else step
     a, b = path[:-1], path[1:]
     delta = b - a
     length = np.hypot(delta[:, 0], delta[:, 1])
@@ -63,7 +71,35 @@ def evaluate_path(
         zero = np.zeros(1)
         profile = Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero)
         return profile, Totals(0.0, 0.0, 0.0, 0.0)
-    pieces = np.maximum(np.ceil(length / step), 1).astype(np.int64)
+    pieces = piece_counts(field, delta, step)
+    nodes = pieces + 1
+    ends = np.cumsum(nodes)
+    runs = []
+    lo = 0
+    while lo < len(a):
+        # Whole segments up to the chunk size, and always at least one.
+        hi = max(int(np.searchsorted(ends, ends[lo] - nodes[lo] + CHUNK_SAMPLES, "right")),
+                 lo + 1)
+        runs.append(_sample_segments(field, model, a[lo:hi], delta[lo:hi], length[lo:hi],
+                                     pieces[lo:hi]))
+        lo = hi
+    x, y, speed, rate, step_s, step_time, step_inv = (np.concatenate(column)
+                                                      for column in zip(*runs))
+    s = np.cumsum(step_s)
+    t = np.cumsum(step_time)
+    cumulative = np.cumsum(step_inv)
+    profile = Profile(s, t, x, y, speed, rate, cumulative)
+    duration = float(t[-1])
+    invasiveness = float(cumulative[-1])
+    totals = Totals(invasiveness, invasiveness + model.time_weight * duration,
+                    float(length.sum()), duration)
+    return profile, totals
+
+
+def _sample_segments(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray,
+                     length: np.ndarray, pieces: np.ndarray) -> tuple[np.ndarray, ...]:
+    """Per-sample position, speed and rate, and the arc length, time and invasiveness that
+    accrue just before each sample, for consecutive whole segments."""
     nodes = pieces + 1
     segment = np.repeat(np.arange(len(a)), nodes)
     first = np.cumsum(nodes) - nodes
@@ -76,22 +112,16 @@ def evaluate_path(
     x, y, speed, rate = _rates(field, model, a, delta, heading, segment, fraction)
     _, _, mid_speed, mid_rate = _rates(field, model, a, delta, heading, segment[inner],
                                        midpoint)
-    s = np.concatenate([[0.0], np.cumsum(length)[:-1]])[segment] + fraction * length[segment]
     ds = (length / pieces)[segment[inner]]
     # Per piece (midpoint rule), then laid on the samples: nothing accrues at a waypoint.
+    step_s = np.zeros(len(segment))
     step_time = np.zeros(len(segment))
     step_inv = np.zeros(len(segment))
     after = np.flatnonzero(inner) + 1
+    step_s[after] = ds
     step_time[after] = ds / mid_speed
     step_inv[after] = ds / mid_speed * mid_rate
-    t = np.cumsum(step_time)
-    cumulative = np.cumsum(step_inv)
-    profile = Profile(s, t, x, y, speed, rate, cumulative)
-    duration = float(t[-1])
-    invasiveness = float(cumulative[-1])
-    totals = Totals(invasiveness, invasiveness + model.time_weight * duration, float(s[-1]),
-                    duration)
-    return profile, totals
+    return x, y, speed, rate, step_s, step_time, step_inv
 
 
 def _rates(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray,
@@ -101,9 +131,5 @@ def _rates(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray
     y = a[segment, 1] + fraction * delta[segment, 1]
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
-    rho, mu_x, mu_y, s2 = field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy)
-    speed = optimal_speed(rho, mu_x * mu_x + mu_y * mu_y + s2, model)
-    # I = rho (||mu - v u||^2 + s2) with the robot at the optimal speed along the segment.
-    rel_x = mu_x - speed * heading[segment, 0]
-    rel_y = mu_y - speed * heading[segment, 1]
-    return x, y, speed, rho * (rel_x * rel_x + rel_y * rel_y + s2)
+    rates = point_rates(field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy), model)
+    return x, y, rates.speed, rates.rate_along(heading[segment, 0], heading[segment, 1])

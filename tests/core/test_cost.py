@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core import CostModel, InvalidParameterError, integrate_segments, optimal_speed
-from core.cost import invasiveness_rate
+from core.cost import invasiveness_rate, piece_counts
 from core.field import uniform_field
 
 from tests.core.conftest import blob_field, vortex_field
@@ -173,3 +173,46 @@ def test_batching_does_not_change_a_segments_cost():
     big = integrate_segments(f, a, b, CostModel()).objective_forward
     small = integrate_segments(f, a[:100], b[:100], CostModel()).objective_forward  # ragged
     np.testing.assert_allclose(big[:100], small, rtol=1e-12)
+
+
+def test_rough_fields_stay_within_the_documented_summed_error():
+    # core.cost.piece_counts documents about 1-2 % summed over many segments on rough fields.
+    rng = np.random.default_rng(0)
+    shape = (30, 30)
+    from core import CrowdField
+    f = CrowdField.from_grids((0, 0, 10, 10), rng.random(shape), rng.normal(size=shape),
+                              rng.normal(size=shape), rng.random(shape))
+    a, b = random_segments(rng, 2000, max_length=3.0)
+    coarse = integrate_segments(f, a, b, CostModel())
+    fine = integrate_segments(f, a, b, CostModel(), step=0.5 * min(f.spacing) / 200)
+    for name in ("invasiveness_forward", "invasiveness_backward", "duration"):
+        c, r = getattr(coarse, name), getattr(fine, name)
+        assert np.abs(c - r).sum() / r.sum() < 0.03, name
+
+
+def test_a_segment_longer_than_a_chunk_is_integrated_in_runs_with_the_same_result(
+        monkeypatch):
+    import core.cost as cost
+
+    f = vortex_field()
+    a, b = np.array([[0.1, 0.2], [9.0, 1.0]]), np.array([[9.9, 9.7], [1.0, 9.5]])
+    whole = integrate_segments(f, a, b, CostModel())
+    assert cost.piece_counts(f, b - a).min() > 40
+    monkeypatch.setattr(cost, "RAGGED_SAMPLES", 0)  # take the chunked path
+    monkeypatch.setattr(cost, "CHUNK_SAMPLES", 7)   # far fewer than each segment's pieces
+    runs = integrate_segments(f, a, b, CostModel())
+    for name in whole._fields:
+        np.testing.assert_allclose(getattr(runs, name), getattr(whole, name), rtol=1e-12)
+
+
+def test_pieces_follow_each_axis_so_thin_cells_do_not_explode_the_work():
+    # 1,000 km by 1 mm with a 2 x 2 grid: a piece of half the finer spacing would cut the
+    # long side into 2e12 pieces; half a cell along each axis needs 2 (and 4 diagonally).
+    from core import CrowdField
+    ones = np.ones((2, 2))
+    f = CrowdField.from_grids((0, 0, 1e6, 1e-3), ones, ones, 0 * ones, ones)
+    delta = np.array([[1e6, 0.0], [0.0, 1e-3], [1e6, 1e-3]])
+    np.testing.assert_array_equal(piece_counts(f, delta), [2, 2, 3])
+    costs = integrate_segments(f, np.zeros((1, 2)), np.array([[1e6, 0.0]]), CostModel())
+    v = math.sqrt(2.0)
+    assert costs.invasiveness_forward[0] == pytest.approx(1e6 * 2 * (v - 1.0), rel=1e-9)

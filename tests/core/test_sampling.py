@@ -44,3 +44,24 @@ def test_too_few_samples_and_no_free_space_are_errors():
     full = FreeSpace(uniform_field((0, 0, 1, 1), 1.0, obstacles=[shapely.box(-1, -1, 2, 2)]))
     with pytest.raises(InvalidParameterError, match="no free space"):
         sample_free(full, 10, Sampler.UNIFORM, np.random.default_rng(0))
+
+
+def test_a_free_space_too_small_to_sample_is_refused_before_drawing(monkeypatch):
+    # A 0.1 mm hole in a 10 m field: rejection sampling would need ~1e13 draws (terabytes).
+    hole = shapely.box(5.0, 5.0, 5.0001, 5.0001)
+    walls = shapely.box(0, 0, 10, 10).difference(hole)
+    free = FreeSpace(uniform_field((0, 0, 10, 10), 1.0, obstacles=[walls]))
+    assert 0 < free.area < 1e-7
+    monkeypatch.setattr(free, "contains", lambda points: pytest.fail("drew points"))
+    with pytest.raises(InvalidParameterError, match="crop the bounds") as err:
+        sample_free(free, 1000, Sampler.HALTON, np.random.default_rng(0))
+    assert err.value.parameter == "samples"
+
+
+@pytest.mark.parametrize("sampler", [Sampler.UNIFORM, Sampler.HALTON])
+def test_small_batches_give_the_same_count_of_free_points(sampler, monkeypatch):
+    import core.sampling as sampling
+
+    monkeypatch.setattr(sampling, "DRAW_BATCH", 64)
+    points = sample_free(FREE, 500, sampler, np.random.default_rng(3))
+    assert points.shape == (500, 2) and FREE.contains(points).all()

@@ -62,3 +62,17 @@ def test_a_point_path_is_all_zero():
     p, totals = evaluate_path(f, np.array([[2.0, 2.0], [2.0, 2.0]]), CostModel())
     assert totals.length == totals.duration == totals.invasiveness == 0.0
     assert len(p.s) == 1
+
+
+def test_long_paths_are_evaluated_in_runs_with_the_same_profile(monkeypatch):
+    import core.trajectory as trajectory
+
+    f = vortex_field()
+    path = np.array([[0.5, 0.5], [9.5, 1.0], [9.0, 9.0], [1.0, 9.5], [5.0, 5.0]])
+    whole, totals = evaluate_path(f, path, CostModel())
+    monkeypatch.setattr(trajectory, "CHUNK_SAMPLES", 5)  # less than one segment's samples
+    runs, run_totals = evaluate_path(f, path, CostModel())
+    for name in ("s", "t", "x", "y", "speed", "invasiveness_rate", "invasiveness"):
+        np.testing.assert_allclose(getattr(runs, name), getattr(whole, name), rtol=1e-12)
+    assert list(vars(run_totals).values()) == pytest.approx(list(vars(totals).values()),
+                                                            rel=1e-12)

@@ -1,16 +1,21 @@
-"""Pictures of fields, plans and trees (matplotlib, Agg: no display, no global state).
+"""Pictures of fields, plans and trees (matplotlib's Agg canvas, no display, no pyplot).
 
 Like the paper's figures: (a) the field as a heat map of density or variance with the mean
 velocity as arrows, the naive plan dotted, the social plan solid, the start as a circle and
 the goal as a cross; (b) the minimally invasive tree, edges coloured by invasiveness per
-metre, with a colour bar. Figures are built on ``matplotlib.figure.Figure`` directly, so
-they can be drawn from several threads at once.
+metre, with a colour bar.
+
+Figures are built on ``matplotlib.figure.Figure`` directly, but matplotlib is not
+thread-safe even across figures (its font and text-layout caches are shared), so drawing
+from several threads must be serialised: :func:`render_png` holds this module's lock while
+it composes and encodes a picture.
 """
 
 from __future__ import annotations
 
 import io
-from typing import Literal, Sequence
+import threading
+from typing import Callable, Literal, Sequence
 
 import numpy as np
 from matplotlib.backends.backend_agg import FigureCanvasAgg
@@ -26,6 +31,8 @@ Layer = Literal["density", "variance", "speed"]
 
 #: Arrows per axis of the velocity field.
 ARROWS = 18
+
+_DRAWING = threading.Lock()
 
 
 def auto_layer(field: CrowdField) -> Layer:
@@ -63,8 +70,14 @@ def draw_field(fig: Figure, ax, field: CrowdField, layer: Layer | None = None,
     else:
         values = np.hypot(field.velocity_x, field.velocity_y)
         label, cmap = "mean speed (m/s)", "Blues"
-    image = ax.imshow(values, origin="lower", extent=(b.xmin, b.xmax, b.ymin, b.ymax),
-                      cmap=cmap, interpolation="bilinear", aspect="equal")
+    # Grid values sit on nodes that span the bounds inclusively, and imshow puts values at
+    # pixel centres: reach half a cell past the bounds so that each centre is its node.
+    dx, dy = field.spacing
+    extent = (b.xmin - dx / 2, b.xmax + dx / 2, b.ymin - dy / 2, b.ymax + dy / 2)
+    image = ax.imshow(values, origin="lower", extent=extent, cmap=cmap,
+                      interpolation="bilinear", aspect="equal")
+    ax.set_xlim(b.xmin, b.xmax)
+    ax.set_ylim(b.ymin, b.ymax)
     fig.colorbar(image, ax=ax, label=label, shrink=0.85)
     if arrows and np.any(np.hypot(field.velocity_x, field.velocity_y) > 1e-6):
         xs = np.linspace(b.xmin, b.xmax, ARROWS + 2)[1:-1]
@@ -154,7 +167,14 @@ def tree_figure(field: CrowdField, tree: ShortestPathTree, title: str | None = N
 
 
 def png_bytes(fig: Figure) -> bytes:
-    """The figure as PNG bytes."""
+    """The figure as PNG bytes (call it inside :func:`render_png` when threads draw)."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     return buffer.getvalue()
+
+
+def render_png(compose: Callable[[], Figure]) -> bytes:
+    """Compose a figure and encode it as PNG bytes, one picture at a time in this process
+    (matplotlib's shared caches are not made for concurrent drawing)."""
+    with _DRAWING:
+        return png_bytes(compose())

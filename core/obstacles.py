@@ -17,6 +17,12 @@ from core.errors import BlockedPointError, InvalidParameterError, OutOfBoundsErr
 from core.field import Bounds, CrowdField
 
 
+#: Memory of one GEOS copy of the obstacles, prepared (measured: 36 B per coordinate for a
+#: 200,000-vertex obstacle set), and the number of per-thread copies a budget counts.
+PREPARED_BYTES_PER_COORDINATE = 40
+BUDGETED_COPIES = 4
+
+
 class FreeSpace:
     """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
 
@@ -38,6 +44,14 @@ class FreeSpace:
         self._local = threading.local()
         self.has_obstacles = not blocked.is_empty
         self.area = float(box.area - blocked.area)
+
+    @property
+    def nbytes(self) -> int:
+        """Estimated memory (bytes) of the obstacle geometry: its WKB, the shared copy and
+        up to :data:`BUDGETED_COPIES` per-thread prepared copies."""
+        coordinates = int(shapely.get_num_coordinates(self._shape))
+        return len(self._wkb) + PREPARED_BYTES_PER_COORDINATE * coordinates * (
+            1 + BUDGETED_COPIES)
 
     @property
     def blocked(self) -> shapely.Geometry:

@@ -149,7 +149,8 @@ class Roadmap:
                   self.arc_edge, self.arc_reversed, self.arc_reverse, self.arc_key,
                   self.arc_length)
         # cKDTree keeps a copy of the data plus an index and nodes: about 3x the points.
-        return int(sum(a.nbytes for a in arrays) + 3 * self.vertices.nbytes)
+        return int(sum(a.nbytes for a in arrays) + 3 * self.vertices.nbytes
+                   + self.free.nbytes)
 
     def arc_positions(self, source: np.ndarray, target: np.ndarray) -> np.ndarray:
         """CSR positions of the arcs source[k] -> target[k], which must exist."""

@@ -126,7 +126,6 @@ class Runtime:
         self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
         self._jobs: dict[tuple[str, str], BuildJob] = {}
         self._lock = threading.Lock()
-        self.render_lock = threading.Lock()
         self.heavy = HeavyPool(settings.heavy_threads, settings.heavy_queue,
                                settings.request_timeout)
 

@@ -8,7 +8,7 @@ from fastapi import APIRouter, Depends, Query
 from starlette.responses import Response
 
 from core import CostModel, Planner, RoadmapParams, TreeDirection
-from core.figures import draw_field, draw_plans, draw_tree, new_figure, png_bytes
+from core.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
 from service.problems import ServiceError, problem_responses
 from service.routes.common import runtime
@@ -77,7 +77,7 @@ def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, ov
         result = planner.plan(start_p, goal_p, roadmap=params, model=model, refine=refine)
     if overlay == "tree":
         tree = planner.tree(start_p, TreeDirection.FROM_ROOT, params, model, parameter="start")
-    with rt.render_lock:  # matplotlib's shared caches are not made for concurrent drawing
+    def compose():
         fig, ax = new_figure(planner.field, width)
         draw_field(fig, ax, planner.field, layer, arrows=tree is None)
         if tree is not None:
@@ -87,4 +87,6 @@ def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, ov
             ax.set_title(f"social {result.totals.invasiveness:.2f}, naive "
                          f"{result.baseline.invasiveness:.2f}")
         fig.tight_layout()
-        return png_bytes(fig)
+        return fig
+
+    return render_png(compose)

@@ -51,3 +51,49 @@ def test_tree_figure_is_a_non_blank_png(hall):
 def test_auto_layer_picks_variance_where_density_is_uniform():
     assert auto_layer(SCENARIOS["variance"]().field) == "variance"
     assert auto_layer(SCENARIOS["density"]().field) == "density"
+
+
+def test_heat_map_pixels_are_centred_on_the_grid_nodes():
+    # Nodes span the bounds inclusively; imshow centres values in pixels, so node j must be
+    # the centre of pixel j (a half-cell shift would move every hot spot).
+    from core import uniform_field
+    from core.figures import draw_field, new_figure
+
+    field = uniform_field((2.0, -1.0, 12.0, 4.0), 1.0, shape=(6, 11))
+    fig, ax = new_figure(field, 400)
+    draw_field(fig, ax, field, "density", arrows=False)
+    image = ax.get_images()[0]
+    x0, x1, y0, y1 = image.get_extent()
+    ny, nx = field.shape
+    centres_x = x0 + (np.arange(nx) + 0.5) * (x1 - x0) / nx
+    centres_y = y0 + (np.arange(ny) + 0.5) * (y1 - y0) / ny
+    np.testing.assert_allclose(centres_x, np.linspace(2.0, 12.0, nx))
+    np.testing.assert_allclose(centres_y, np.linspace(-1.0, 4.0, ny))
+    assert ax.get_xlim() == (2.0, 12.0) and ax.get_ylim() == (-1.0, 4.0)
+
+
+def test_render_png_draws_one_picture_at_a_time(hall):
+    import threading
+
+    from core import figures
+
+    scene, _, _, result = hall
+    inside, most = [0], [0]
+    guard = threading.Lock()
+
+    def compose():
+        with guard:
+            inside[0] += 1
+            most[0] = max(most[0], inside[0])
+        try:
+            return plan_figure(scene.field, result.path, result.baseline_path, width_px=200)
+        finally:
+            with guard:
+                inside[0] -= 1
+
+    threads = [threading.Thread(target=figures.render_png, args=(compose,)) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert most[0] == 1

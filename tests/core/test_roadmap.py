@@ -129,3 +129,16 @@ def test_restored_roadmap_equals_the_built_one(field):
                  "arc_length", "vertex_clearance"):
         assert np.array_equal(getattr(again, name), getattr(built, name)), name
     assert again.radius == built.radius
+
+
+def test_roadmap_size_counts_its_obstacle_geometry():
+    # 2,000 vertices of obstacle outline: the prepared copies outweigh a small roadmap.
+    ring = shapely.Point(5, 5).buffer(2.0, quad_segs=500)
+    params = RoadmapParams(samples=200)
+    bare = build_roadmap(vortex_field(), params)
+    walled = build_roadmap(vortex_field(obstacles=[ring]), params)
+    coordinates = shapely.get_num_coordinates(walled.free.blocked)
+    assert coordinates > 1900
+    assert walled.free.nbytes >= 40 * coordinates and bare.free.nbytes < 100
+    # Same sample count: the difference is the geometry, not the arrays.
+    assert walled.nbytes - bare.nbytes > 0.5 * walled.free.nbytes

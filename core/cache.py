@@ -4,6 +4,11 @@ Values report their size through an ``nbytes`` attribute. Concurrent requests fo
 is being computed wait for that one computation instead of starting their own; a failed
 computation is not cached and its error reaches every waiter. A value larger than the whole
 budget evicts everything else and is kept alone.
+
+Discarding a key (``discard``, ``discard_where``) also invalidates a computation of it that is
+still running: its result still reaches the callers that were waiting for it, but it is not
+stored, so what was discarded (e.g. a deleted field) cannot come back. Callers that ask after
+the discard start a computation of their own rather than join the stale one.
 """
 
 from __future__ import annotations
@@ -15,6 +20,17 @@ from dataclasses import dataclass
 from typing import Callable, Generic, Hashable, TypeVar
 
 V = TypeVar("V")
+
+
+class _Flight(Generic[V]):
+    """One running computation of a key: its future, and whether its result may be stored
+    (false once the key was discarded while it ran)."""
+
+    __slots__ = ("future", "current")
+
+    def __init__(self) -> None:
+        self.future: Future[V] = Future()
+        self.current = True
 
 
 @dataclass(frozen=True)
@@ -42,7 +58,7 @@ class ByteLRUCache(Generic[V]):
         self._on_evict = on_evict
         self._lock = threading.Lock()
         self._entries: OrderedDict[Hashable, tuple[V, int]] = OrderedDict()
-        self._pending: dict[Hashable, Future[V]] = {}
+        self._pending: dict[Hashable, _Flight[V]] = {}
         self._bytes = 0
         self._hits = self._misses = self._evictions = 0
 
@@ -69,31 +85,34 @@ class ByteLRUCache(Generic[V]):
                 self._entries.move_to_end(key)
                 self._hits += 1
                 return entry[0]
-            pending = self._pending.get(key)
-            if pending is None:
+            flight = self._pending.get(key)
+            if flight is None:
                 self._misses += 1
-                future: Future[V] = Future()
-                self._pending[key] = future
+                flight = self._pending[key] = _Flight()
                 owner = True
             else:
                 self._hits += 1
-                future = pending
                 owner = False
         if not owner:
-            return future.result()
+            return flight.future.result()
         try:
             value = compute()
         except BaseException as exc:
             with self._lock:
-                del self._pending[key]
-            future.set_exception(exc)
+                self._land(key, flight)
+            flight.future.set_exception(exc)
             raise
         with self._lock:
-            del self._pending[key]
-            evicted = self._store(key, value)
+            self._land(key, flight)
+            evicted = self._store(key, value) if flight.current else []
         self._notify(evicted)
-        future.set_result(value)
+        flight.future.set_result(value)
         return value
+
+    def _land(self, key: Hashable, flight: "_Flight[V]") -> None:
+        """Forget a finished flight, unless a discard already replaced it by a newer one."""
+        if self._pending.get(key) is flight:
+            del self._pending[key]
 
     def put(self, key: Hashable, value: V) -> None:
         """Store a value computed elsewhere."""
@@ -107,19 +126,30 @@ class ByteLRUCache(Generic[V]):
                 self._on_evict(key, value)
 
     def discard(self, key: Hashable) -> None:
-        """Forget ``key`` if cached."""
+        """Forget ``key`` if cached, and keep a computation of it now running from storing
+        its result (its waiters still get it)."""
         with self._lock:
             entry = self._entries.pop(key, None)
             if entry is not None:
                 self._bytes -= entry[1]
+            self._invalidate(key)
 
     def discard_where(self, predicate: Callable[[Hashable], bool]) -> int:
-        """Forget every key for which ``predicate`` is true; returns how many were dropped."""
+        """Forget every key for which ``predicate`` is true, cached or being computed (as
+        :meth:`discard`); returns how many cached entries were dropped."""
         with self._lock:
             doomed = [k for k in self._entries if predicate(k)]
             for k in doomed:
                 self._bytes -= self._entries.pop(k)[1]
+            for k in [k for k in self._pending if predicate(k)]:
+                self._invalidate(k)
             return len(doomed)
+
+    def _invalidate(self, key: Hashable) -> None:
+        # Unlisted, the flight is not joined by later callers; marked, it is not stored.
+        flight = self._pending.pop(key, None)
+        if flight is not None:
+            flight.current = False
 
     def stats(self) -> CacheStats:
         with self._lock:

@@ -107,3 +107,61 @@ def test_planner_cache_drops_trees_and_arcs_of_an_evicted_roadmap():
     digest = blob_field().digest
     assert all(k[0] == digest for k in cache.trees._entries)
     assert all(k[0] == digest for k in cache.arcs._entries)
+
+
+def _start_blocked_compute(cache, key, value):
+    """Start get_or_compute(key) on a thread whose compute blocks until released; returns
+    (thread, release event, list receiving the result) once the compute is running."""
+    running, release, results = threading.Event(), threading.Event(), []
+
+    def compute():
+        running.set()
+        assert release.wait(10), "the test never released the computation"
+        return value
+
+    thread = threading.Thread(target=lambda: results.append(cache.get_or_compute(key, compute)))
+    thread.start()
+    assert running.wait(10)
+    return thread, release, results
+
+
+@pytest.mark.parametrize("forget", [
+    lambda cache, key: cache.discard(key),
+    lambda cache, key: cache.discard_where(lambda k: k == key),
+], ids=["discard", "discard_where"])
+def test_a_computation_discarded_in_flight_reaches_its_waiters_but_is_not_stored(forget):
+    """A key discarded while its value is being computed (e.g. a field deleted during its
+    decode) must not come back when the computation finishes."""
+    cache = ByteLRUCache(1000)
+    value = Blob(1)
+    thread, release, results = _start_blocked_compute(cache, "k", value)
+    forget(cache, "k")
+    release.set()
+    thread.join(10)
+    assert results == [value]  # the caller that asked before the discard gets its answer
+    assert "k" not in cache and cache.get("k") is None
+    assert cache.stats().entries == 0 and cache.stats().bytes == 0
+    recomputed = Blob(2)
+    assert cache.get_or_compute("k", lambda: recomputed) is recomputed
+
+
+def test_a_request_after_an_in_flight_discard_does_not_join_the_stale_computation():
+    cache = ByteLRUCache(1000)
+    stale, fresh = Blob(1), Blob(2)
+    thread, release, _ = _start_blocked_compute(cache, "k", stale)
+    cache.discard("k")
+    assert cache.get_or_compute("k", lambda: fresh) is fresh  # not the pending stale one
+    release.set()
+    thread.join(10)
+    assert cache.get("k") is fresh  # the stale result did not overwrite the fresh one
+
+
+def test_discarding_other_keys_leaves_a_computation_in_flight_alone():
+    cache = ByteLRUCache(1000)
+    value = Blob(1)
+    thread, release, _ = _start_blocked_compute(cache, ("f1", 1), value)
+    cache.discard(("f2", 1))
+    cache.discard_where(lambda k: k[0] == "f2")
+    release.set()
+    thread.join(10)
+    assert cache.get(("f1", 1)) is value

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import threading
 
 import numpy as np
 import pytest
@@ -273,6 +274,35 @@ def test_reuploading_a_deleted_field_starts_afresh(client):
     assert r.status_code == 201 and r.json()["id"] == fid
     assert client.get(f"/v1/fields/{fid}").json()["roadmaps"] == []  # deleted with the field
     assert client.post(f"/v1/fields/{fid}/plan", json=plan_body()).status_code == 200
+
+
+def test_a_field_deleted_while_it_is_being_decoded_stays_deleted(client, monkeypatch):
+    """A plan whose field decode is still running when DELETE lands may finish, but the
+    decoded field must not be cached back: later plans are 404."""
+    import service.runtime
+
+    fid = upload(client, field_body("blob"))
+    decoding, release = threading.Event(), threading.Event()
+    real_decode = service.runtime.field_from_record
+
+    def slow_decode(record):
+        if not decoding.is_set():  # only the first decode waits for the delete
+            decoding.set()
+            assert release.wait(30), "the test never released the decode"
+        return real_decode(record)
+
+    monkeypatch.setattr(service.runtime, "field_from_record", slow_decode)
+    answers = []
+    first = threading.Thread(target=lambda: answers.append(
+        client.post(f"/v1/fields/{fid}/plan", json=plan_body())))
+    first.start()
+    assert decoding.wait(30)
+    assert client.delete(f"/v1/fields/{fid}").status_code == 204
+    release.set()
+    first.join(60)
+    assert answers and answers[0].status_code in (200, 404), answers[0].text
+    assert not client.app.state.runtime.has_cached_field(fid)
+    assert_problem(client.post(f"/v1/fields/{fid}/plan", json=plan_body()), 404, "not_found")
 
 
 # -- nothing stored on rejection ------------------------------------------------------------

@@ -3,7 +3,9 @@
 Values report their size through an ``nbytes`` attribute. Concurrent requests for a key that
 is being computed wait for that one computation instead of starting their own; a failed
 computation is not cached and its error reaches every waiter. A value larger than the whole
-budget evicts everything else and is kept alone.
+budget is returned to its callers but not cached (it would have to evict everything else,
+e.g. every other tenant's roadmaps): it counts as evicted on arrival, so ``on_evict`` can drop
+what depends on it.
 
 Discarding a key (``discard``, ``discard_where``) also invalidates a computation of it that is
 still running: its result still reaches the callers that were waiting for it, but it is not
@@ -163,11 +165,11 @@ class ByteLRUCache(Generic[V]):
             self._bytes -= old[1]
         evicted: list[tuple[Hashable, V]] = []
         if size > self.max_bytes:
-            # Larger than the whole budget: keep it alone rather than not at all, or every
-            # use would rebuild it. Memory stays bounded by max(budget, largest value).
-            evicted = [(k, v) for k, (v, _) in self._entries.items()]
-            self._entries.clear()
-            self._bytes = 0
+            # Keeping it would mean evicting everything else, every other user's entries
+            # included; memory stays bounded by the budget plus the values in use.
+            evicted = ([] if old is None else [(key, old[0])]) + [(key, value)]
+            self._evictions += len(evicted)
+            return evicted
         self._entries[key] = (value, size)
         self._bytes += size
         while self._bytes > self.max_bytes and len(self._entries) > 1:

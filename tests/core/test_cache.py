@@ -27,17 +27,24 @@ def test_evicts_least_recently_used_by_bytes():
     assert stats.bytes == 80 and stats.entries == 2 and stats.evictions == 1
 
 
-def test_a_value_larger_than_the_budget_is_kept_alone():
-    cache = ByteLRUCache(10)
-    cache.put("small", Blob(5))
+def test_a_value_larger_than_the_budget_is_returned_but_evicts_nothing():
+    """One oversized value (e.g. one tenant's huge roadmap) must not push out everything
+    else: it reaches its caller, is not cached, and is reported as evicted on arrival so
+    that what depends on it can be dropped."""
+    seen = []
+    cache = ByteLRUCache(10, on_evict=lambda k, v: seen.append(k))
+    small = Blob(5)
+    cache.put("small", small)
     calls = []
     big = lambda: calls.append(1) or Blob(50)  # noqa: E731
     assert cache.get_or_compute("x", big).nbytes == 50
-    assert cache.get_or_compute("x", big).nbytes == 50  # not rebuilt on every use
-    assert calls == [1] and cache.get("small") is None
-    assert cache.stats().entries == 1
-    cache.put("small", Blob(5))  # the next value pushes it out again
-    assert cache.get("x") is None and cache.stats().bytes == 5
+    assert cache.get("small") is small and "x" not in cache
+    assert seen == ["x"]
+    stats = cache.stats()
+    assert stats.entries == 1 and stats.bytes == 5 and stats.bytes <= stats.max_bytes
+    assert cache.get_or_compute("x", big).nbytes == 50 and calls == [1, 1]
+    cache.put("small", Blob(50))  # replacing a key by an oversized value drops the old one
+    assert "small" not in cache and cache.stats().bytes == 0
 
 
 def test_concurrent_requests_compute_once():
@@ -89,7 +96,7 @@ def test_evictions_are_reported_to_the_hook():
     cache.put("b", Blob(60))
     assert seen == ["a"]
     cache.put("huge", Blob(500))
-    assert seen == ["a", "b"]
+    assert seen == ["a", "huge"] and cache.get("b") is not None
 
 
 def test_planner_cache_drops_trees_and_arcs_of_an_evicted_roadmap():

@@ -39,6 +39,8 @@ from core.roadmap import (
     Roadmap,
     RoadmapParams,
     build_roadmap,
+    check_edge_budget,
+    expected_edges,
     integrate_arcs,
     prm_neighbours,
     prm_radius,
@@ -56,6 +58,6 @@ __all__ = [
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
     "PlanResult", "Planner", "PlannerCache", "Progress", "RoadmapSource", "PlanningError", "PointLink", "Profile",
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
-    "TreeDirection", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
+    "TreeDirection", "build_roadmap", "check_edge_budget", "evaluate_path", "expected_edges", "integrate_arcs", "integrate_segments",
     "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field",
 ]

@@ -25,7 +25,7 @@ from scipy.sparse import csr_array
 from scipy.spatial import cKDTree
 
 from core.cost import CostModel, integrate_segments
-from core.errors import InvalidParameterError
+from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
 from core.obstacles import FreeSpace
 from core.sampling import Sampler, sample_free
@@ -97,6 +97,51 @@ def prm_radius(count: int, free_area: float, factor: float = DEFAULT_RADIUS_FACT
 def prm_neighbours(count: int) -> int:
     """PRM* neighbour count k_n = ceil(e (1 + 1/d) log n)."""
     return int(math.ceil(math.e * (1.0 + 1.0 / DIMENSION) * math.log(count)))
+
+
+def expected_edges(samples: int, connection: Connection | str = Connection.RADIUS,
+                   radius_factor: float = DEFAULT_RADIUS_FACTOR) -> int:
+    """Expected edge count of a PRM* roadmap of ``samples`` vertices, known before sampling.
+
+    Radius rule: each vertex has about n pi r_n^2 / area_free neighbours; with r_n from
+    :func:`prm_radius`, pi r_n^2 = factor^2 4 (1 + 1/d) area_free log n / n, so the free area
+    cancels and E = (n / 2) n pi r_n^2 / area_free = 2 (1 + 1/d) factor^2 n log n (d = 2:
+    3 factor^2 n log n). The count ignores the disks clipped by the boundary and obstacles, so it is an
+    upper estimate (a few percent above the built count at 100,000 samples; about twice it
+    when r_n spans much of the field). k-nearest rule: n k_n, the candidate pairs before
+    removing the mutual ones. Both are capped by the complete graph's n (n - 1) / 2. The
+    count sizes a build's memory and time (about 250 bytes of peak memory per edge).
+    """
+    count = max(int(samples), 2)
+    complete = count * (count - 1) // 2
+    if Connection(connection) is Connection.K_NEAREST:
+        estimate = count * min(prm_neighbours(count), count - 1)
+    else:
+        estimate = math.ceil(2.0 * (1.0 + 1.0 / DIMENSION) * radius_factor**2 * count
+                             * math.log(count))
+    return int(min(estimate, complete))
+
+
+def check_edge_budget(params: RoadmapParams, max_edges: int) -> None:
+    """Refuse (``LimitExceededError``) a roadmap whose :func:`expected_edges` exceed
+    ``max_edges``, before any sampling or neighbour search, naming the parameter to lower:
+    ``radius_factor`` when it is above the default, else ``samples``."""
+    edges = expected_edges(params.samples, params.connection, params.radius_factor)
+    if edges <= max_edges:
+        return
+    blame_factor = (params.connection is Connection.RADIUS
+                    and params.radius_factor > DEFAULT_RADIUS_FACTOR)
+    rule = (f"radius_factor {params.radius_factor:g}" if params.connection is Connection.RADIUS
+            else "k_nearest connection")
+    advice = ("lower radius_factor (the default is "
+              f"{DEFAULT_RADIUS_FACTOR:g}; any value above 1 keeps PRM* optimal) or samples"
+              if blame_factor else "ask for fewer samples")
+    raise LimitExceededError(
+        f"a roadmap of {params.samples} samples with {rule} would have about {edges} edges, "
+        f"more than the {max_edges} allowed (roadmap edges); {advice}, or ask the operator "
+        "to raise the limit",
+        parameter="radius_factor" if blame_factor else "samples",
+        limit="roadmap edges (expected)", maximum=int(max_edges), actual=edges)
 
 
 @dataclass(frozen=True, eq=False)

@@ -27,6 +27,7 @@ from core import (
     Roadmap,
     RoadmapParams,
     build_roadmap,
+    check_edge_budget,
     restore_roadmap,
     roadmap_key,
 )
@@ -62,6 +63,15 @@ class BuildJob:
     def ready(self, rm: Roadmap) -> None:
         self.status, self.progress, self.stage = "ready", 1.0, "done"
         self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, rm.build_seconds
+
+
+def spec_problem(exc: PlanningError) -> dict[str, Any]:
+    """The problem body of a core error about a roadmap, with pointers relative to the
+    roadmap spec (the body of an explicit build) rather than to a plan request."""
+    body = core_problem(exc)[1]
+    if body.get("pointer", "").startswith("/roadmap/"):
+        body["pointer"] = body["pointer"][len("/roadmap"):]
+    return body
 
 
 class HeavyPool:
@@ -199,6 +209,9 @@ class Runtime:
                 if not restored.explicit:
                     restored.ready(rm)
                 return rm
+            # Refuse an over-budget build before any sampling, and without a job: nothing
+            # was started, so there is nothing to report on.
+            check_edge_budget(params, self.settings.max_roadmap_edges)
             job = self._job(field_id, key, params)
             job.status = "building"
 
@@ -211,9 +224,7 @@ class Runtime:
                 rm = build_roadmap(field_, params, report)
             except PlanningError as exc:
                 job.status = "failed"
-                job.error = core_problem(exc)[1]  # pointers relative to the roadmap spec
-                if job.error.get("pointer", "").startswith("/roadmap/"):
-                    job.error["pointer"] = job.error["pointer"][len("/roadmap"):]
+                job.error = spec_problem(exc)
                 raise
             except BaseException:
                 job.status = "failed"
@@ -249,6 +260,13 @@ class Runtime:
         status = self.status(field_id, key)
         if status is not None and status.status in ("ready", "building", "queued"):
             return status
+        try:
+            check_edge_budget(params, self.settings.max_roadmap_edges)
+        except PlanningError as exc:  # answered now, not as a failed job to poll
+            body = spec_problem(exc)
+            raise ServiceError(body["status"], body["code"], body["title"], body["detail"],
+                               body.get("pointer"), limit=body.get("limit"),
+                               maximum=body.get("maximum"), actual=body.get("actual")) from None
         job = self._job(field_id, key, params)
         job.explicit = True
         self.builder.submit(self._build, field_id, params, job)

@@ -35,6 +35,11 @@ class Settings(BaseSettings):
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")
     max_samples: int = Field(200_000, ge=2, description="Largest roadmap (samples).")
+    max_roadmap_edges: int = Field(
+        6_000_000, ge=1, description="Largest roadmap build in expected edges (PRM*: about "
+        "3 radius_factor^2 n ln n for radius connection, n k_n for k-nearest); a build needs "
+        "about 250 bytes per edge at its peak, and 6 M edges is about what the roadmap share "
+        "(45 %) of the default 1 GiB cache holds. Over it: 413 before any work.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
     max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")

@@ -129,3 +129,49 @@ def test_restored_roadmap_equals_the_built_one(field):
                  "arc_length", "vertex_clearance"):
         assert np.array_equal(getattr(again, name), getattr(built, name)), name
     assert again.radius == built.radius
+
+
+# -- edge budget ----------------------------------------------------------------------------
+@pytest.mark.parametrize("samples, factor, connection", [
+    (400, 1.1, Connection.RADIUS), (2000, 1.1, Connection.RADIUS),
+    (2000, 3.0, Connection.RADIUS), (1500, 10.0, Connection.RADIUS),
+    (1000, 1.1, Connection.K_NEAREST),
+])
+def test_expected_edges_bounds_the_built_count_from_above_within_a_factor_two(
+        samples, factor, connection):
+    """The estimate is an upper bound (it ignores disks clipped by the boundary and
+    obstacles), yet close enough on an open field to budget memory by."""
+    from core import expected_edges
+    from tests.core.conftest import blob_field
+
+    params = RoadmapParams(samples=samples, radius_factor=factor, connection=connection)
+    expected = expected_edges(samples, connection, factor)
+    open_field = build_roadmap(blob_field(), params).edge_count
+    walled = build_roadmap(vortex_field(obstacles=WALLS), params).edge_count
+    assert walled <= open_field <= expected <= 2 * open_field
+
+
+def test_expected_edges_grows_as_n_log_n_times_the_factor_squared():
+    from core import expected_edges
+
+    assert expected_edges(10_000, "radius", 2.2) == pytest.approx(
+        4 * expected_edges(10_000, "radius", 1.1), rel=1e-4)
+    assert expected_edges(20_000, "radius", 1.1) / expected_edges(10_000, "radius", 1.1) \
+        == pytest.approx(2 * math.log(20_000) / math.log(10_000), rel=1e-4)
+    assert expected_edges(50, "radius", 50.0) == 50 * 49 // 2  # never above the complete graph
+
+
+def test_the_edge_budget_refuses_before_sampling_naming_what_to_lower():
+    from core import LimitExceededError, check_edge_budget, expected_edges
+
+    wide = RoadmapParams(samples=5000, radius_factor=10.0)
+    with pytest.raises(LimitExceededError) as caught:
+        check_edge_budget(wide, 1_000_000)
+    err = caught.value
+    assert err.parameter == "radius_factor" and "radius_factor" in err.message
+    assert err.context["maximum"] == 1_000_000
+    assert err.context["actual"] == expected_edges(5000, "radius", 10.0) > 1_000_000
+    with pytest.raises(LimitExceededError) as caught:
+        check_edge_budget(RoadmapParams(samples=100_000), 1_000_000)
+    assert caught.value.parameter == "samples"
+    check_edge_budget(RoadmapParams(samples=100_000), expected_edges(100_000))  # at the limit

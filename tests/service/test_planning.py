@@ -620,3 +620,46 @@ def test_5xx_answers_are_counted_in_the_request_metrics(client, blob_id, monkeyp
     text = client.get("/metrics").text
     assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}",
                   status="500") == 1
+
+
+# -- roadmap edge budget --------------------------------------------------------------------
+WIDE = {"samples": 3000, "radius_factor": 10.0}  # ~4.5 M expected edges (the complete graph)
+
+
+def test_a_roadmap_over_the_edge_budget_is_refused_before_any_work(make_client, monkeypatch):
+    """Any key may ask for a plan: a huge radius_factor must not start a build that runs
+    the machine out of memory. The 413 names the limit and the parameter to lower."""
+    import service.runtime
+
+    client = make_client(max_roadmap_edges=1_000_000)
+    field_id = upload(client, field_body("blob"))
+    builds = []
+    real_build = service.runtime.build_roadmap
+    monkeypatch.setattr(service.runtime, "build_roadmap",
+                        lambda *args, **kw: builds.append(args) or real_build(*args, **kw))
+    for path, body in ((f"/v1/fields/{field_id}/plan", plan_body(roadmap=WIDE)),
+                       (f"/v1/fields/{field_id}/plans",
+                        {"pairs": [{"start": [1, 1], "goal": [9, 9]}], "roadmap": WIDE}),
+                       (f"/v1/fields/{field_id}/tree", {"root": [1, 1], "roadmap": WIDE})):
+        problem = assert_problem(client.post(path, json=body), 413, "limit_exceeded",
+                                 "/roadmap/radius_factor")
+        assert problem["limit"] == "roadmap edges (expected)"
+        assert problem["maximum"] == 1_000_000 and problem["actual"] > 1_000_000
+        assert "radius_factor" in problem["detail"]
+    problem = assert_problem(client.post(f"/v1/fields/{field_id}/roadmaps", json=WIDE), 413,
+                             "limit_exceeded", "/radius_factor")
+    assert problem["limit"] == "roadmap edges (expected)"
+    assert builds == []
+    assert client.get(f"/v1/fields/{field_id}/roadmaps").json() == []  # no job, nothing stored
+    assert plan(client, field_id)["roadmap"]["edges"] > 0  # a roadmap within budget builds
+
+
+def test_the_default_edge_budget_fits_the_default_and_benchmark_roadmaps():
+    from core import expected_edges
+    from service.settings import Settings
+
+    budget = Settings().max_roadmap_edges
+    assert expected_edges(Settings().default_samples) < budget / 10
+    assert expected_edges(100_000) < 0.75 * budget  # the benchmarks' largest, default factor
+    assert expected_edges(100_000, "k_nearest") < 0.8 * budget
+    assert expected_edges(5000, "radius", 10.0) > budget  # the review's 7 M-edge request

@@ -42,6 +42,9 @@ from service.store import FieldStore, RoadmapRecord, TenantStore, now
 
 log = logging.getLogger("crowdpath")
 
+#: Build statuses that no longer change.
+FINISHED = ("ready", "failed")
+
 
 @dataclass(eq=False)
 class BuildJob:
@@ -205,6 +208,7 @@ class Runtime:
             stored = self.store.get_roadmap(key)
             if stored is not None:
                 rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
+                self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
                 restored = self._job(field_id, key, params)
                 if not restored.explicit:
                     restored.ready(rm)
@@ -232,9 +236,10 @@ class Runtime:
                              "detail": "the roadmap build failed; the error was logged",
                              "code": "internal_error"}
                 raise
-            self.store.put_roadmap(RoadmapRecord(
+            evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
-                rm.build_seconds, rm.vertices, rm.edges))
+                rm.build_seconds, rm.vertices, rm.edges),
+                keep=self.settings.max_roadmaps_per_field)
             memory.trim()  # a build's temporaries are many times the roadmap's size
             self.metrics.builds.observe(rm.build_seconds)
             self.metrics.vertices.observe(rm.vertex_count)
@@ -243,6 +248,7 @@ class Runtime:
                 job.stage, job.progress = "arc costs", 0.8
             else:
                 job.ready(rm)
+            self._settle_jobs(evicted)
             return rm
         return source
 
@@ -251,7 +257,27 @@ class Runtime:
             job = self._jobs.get((self.tenant, key))
             if job is None or job.status == "failed":
                 job = self._jobs[(self.tenant, key)] = BuildJob(key, field_id, params)
+                self._prune_jobs()
             return job
+
+    def _prune_jobs(self) -> None:
+        """Forget the oldest finished builds beyond ``max_finished_builds`` (caller holds the
+        lock): every plan with a new seed adds one, and nothing else removes them. Builds in
+        progress stay, or their status requests would lose them."""
+        finished = [k for k, j in self._jobs.items() if j.status in FINISHED]
+        for key in finished[:max(len(finished) - self.settings.max_finished_builds, 0)]:
+            del self._jobs[key]
+
+    def _settle_jobs(self, evicted: list[str]) -> None:
+        """After a build finished: drop the builds of roadmaps the store has just evicted
+        (listings must not show them as ready) and the oldest finished builds beyond the
+        bound."""
+        with self._lock:
+            for key in evicted:
+                job = self._jobs.get((self.tenant, key))
+                if job is not None and job.status in FINISHED:
+                    del self._jobs[(self.tenant, key)]
+            self._prune_jobs()
 
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built."""
@@ -278,6 +304,7 @@ class Runtime:
             rm = planner.roadmap(params)
             planner.arc_costs(params, CostModel(), rm)  # ready means plans are fast
             job.ready(rm)
+            self._settle_jobs([])
         except Exception:  # recorded on the job; logged for operators
             log.exception("roadmap build failed for field %s", field_id)
             if job.status != "failed":

@@ -40,6 +40,14 @@ class Settings(BaseSettings):
         "3 radius_factor^2 n ln n for radius connection, n k_n for k-nearest); a build needs "
         "about 250 bytes per edge at its peak, and 6 M edges is about what the roadmap share "
         "(45 %) of the default 1 GiB cache holds. Over it: 413 before any work.")
+    max_roadmaps_per_field: int = Field(
+        8, ge=1, le=10_000, description="Roadmaps stored per field: storing one more deletes "
+        "the field's least recently used one (roadmaps are derived data; fields are never "
+        "evicted).")
+    max_finished_builds: int = Field(
+        256, ge=0, le=1_000_000, description="Finished builds (ready or failed) whose status "
+        "is kept in memory; older ones are forgotten (a stored roadmap's status is then read "
+        "from the store). Builds in progress are always kept.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
     max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")

@@ -4,6 +4,10 @@
 embedded SQLite database (WAL journal, synchronous=FULL, one transaction per write), so an
 upload that was acknowledged survives a restart or a crash, and a write that was cut off
 leaves nothing half-written behind. Arrays are stored as compressed ``.npz`` blobs.
+
+Only derived data is ever evicted: a field's roadmaps can be rebuilt from it, so storing one
+may delete the field's least recently used roadmaps beyond a cap (in the same transaction);
+uploaded fields are deleted only by request.
 """
 
 from __future__ import annotations
@@ -13,9 +17,10 @@ import json
 import sqlite3
 import threading
 import time
+from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Protocol
+from typing import Any, Iterator, Protocol
 
 import numpy as np
 
@@ -78,7 +83,9 @@ class FieldStore(Protocol):
     def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]: ...
     def delete_field(self, tenant: str, field_id: str) -> bool: ...
-    def put_roadmap(self, tenant: str, record: RoadmapRecord) -> None: ...
+    def put_roadmap(self, tenant: str, record: RoadmapRecord,
+                    keep: int | None = None) -> list[str]: ...
+    def touch_roadmap(self, tenant: str, key: str) -> None: ...
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
     def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
     def ping(self) -> None: ...
@@ -130,6 +137,7 @@ CREATE TABLE IF NOT EXISTS roadmaps (
     edge_count INTEGER NOT NULL,
     build_seconds REAL NOT NULL,
     arrays BLOB NOT NULL,
+    last_used REAL NOT NULL DEFAULT 0,
     PRIMARY KEY (tenant, key),
     FOREIGN KEY (tenant, field_id) REFERENCES fields (tenant, id) ON DELETE CASCADE
 );
@@ -155,6 +163,7 @@ class SqliteStore:
         self._db.execute("PRAGMA foreign_keys=ON")
         self._migrate()
         self._db.executescript(SCHEMA)
+        self._add_last_used()
 
     def _migrate(self) -> None:
         """Give a store from before tenants its tenant columns (one transaction)."""
@@ -172,8 +181,10 @@ class SqliteStore:
                     self._db.execute(statement)
             self._db.execute("INSERT INTO fields SELECT ?, id, name, created, meta, grids "
                              "FROM fields_v0", (LEGACY_TENANT,))
-            self._db.execute("INSERT INTO roadmaps SELECT ?, key, field_id, params, created, "
-                             "vertex_count, edge_count, build_seconds, arrays FROM roadmaps_v0",
+            self._db.execute("INSERT INTO roadmaps (tenant, key, field_id, params, created, "
+                             "vertex_count, edge_count, build_seconds, arrays, last_used) "
+                             "SELECT ?, key, field_id, params, created, vertex_count, "
+                             "edge_count, build_seconds, arrays, created FROM roadmaps_v0",
                              (LEGACY_TENANT,))
             self._db.execute("DROP TABLE roadmaps_v0")
             self._db.execute("DROP TABLE fields_v0")
@@ -182,16 +193,30 @@ class SqliteStore:
             self._db.execute("ROLLBACK")
             raise
 
-    def _write(self, statements: list[tuple[str, tuple]]) -> list[int]:
+    def _add_last_used(self) -> None:
+        """Give a store from before roadmap eviction its ``last_used`` column, the roadmaps'
+        creation time standing in for their last use."""
+        columns = [row[1] for row in self._db.execute("PRAGMA table_info(roadmaps)")]
+        if "last_used" in columns:
+            return
+        with self._transaction() as db:
+            db.execute("ALTER TABLE roadmaps ADD COLUMN last_used REAL NOT NULL DEFAULT 0")
+            db.execute("UPDATE roadmaps SET last_used = created")
+
+    @contextmanager
+    def _transaction(self) -> Iterator[sqlite3.Connection]:
         with self._lock:
             self._db.execute("BEGIN IMMEDIATE")
             try:
-                counts = [self._db.execute(sql, args).rowcount for sql, args in statements]
+                yield self._db
                 self._db.execute("COMMIT")
             except BaseException:
                 self._db.execute("ROLLBACK")
                 raise
-            return counts
+
+    def _write(self, statements: list[tuple[str, tuple]]) -> list[int]:
+        with self._transaction() as db:
+            return [db.execute(sql, args).rowcount for sql, args in statements]
 
     def _read(self, sql: str, args: tuple = ()) -> list[tuple]:
         with self._lock:
@@ -247,18 +272,39 @@ class SqliteStore:
                                  (tenant, field_id))])
         return count == 1
 
-    def put_roadmap(self, tenant: str, record: RoadmapRecord) -> None:
-        """Store a built roadmap of the tenant's field (nothing if the field is gone)."""
+    def put_roadmap(self, tenant: str, record: RoadmapRecord,
+                    keep: int | None = None) -> list[str]:
+        """Store a built roadmap of the tenant's field (nothing if the field is gone), as
+        just used; with ``keep``, delete in the same transaction the field's least recently
+        used roadmaps beyond ``keep`` (never this one). Returns the deleted roadmaps' keys."""
         assert record.vertices is not None and record.edges is not None
+        if keep is not None and keep < 1:
+            raise ValueError("keep must be >= 1: the roadmap being stored stays")
         blob = _pack({"vertices": record.vertices, "edges": record.edges})
-        self._write([(
-            "INSERT OR REPLACE INTO roadmaps (tenant, key, field_id, params, created, "
-            "vertex_count, edge_count, build_seconds, arrays) "
-            "SELECT ?, ?, ?, ?, ?, ?, ?, ?, ? "
-            "WHERE EXISTS (SELECT 1 FROM fields WHERE tenant = ? AND id = ?)",
-            (tenant, record.key, record.field_id, json.dumps(record.params), record.created,
-             record.vertex_count, record.edge_count, record.build_seconds, blob,
-             tenant, record.field_id))])
+        with self._transaction() as db:
+            stored = db.execute(
+                "INSERT OR REPLACE INTO roadmaps (tenant, key, field_id, params, created, "
+                "vertex_count, edge_count, build_seconds, arrays, last_used) "
+                "SELECT ?, ?, ?, ?, ?, ?, ?, ?, ?, ? "
+                "WHERE EXISTS (SELECT 1 FROM fields WHERE tenant = ? AND id = ?)",
+                (tenant, record.key, record.field_id, json.dumps(record.params),
+                 record.created, record.vertex_count, record.edge_count,
+                 record.build_seconds, blob, now(), tenant, record.field_id)).rowcount
+            if keep is None or not stored:
+                return []
+            # rowid breaks ties of last_used: a replaced row gets a new, larger one.
+            rows = db.execute(
+                "DELETE FROM roadmaps WHERE tenant = ? AND field_id = ? AND key != ? "
+                "AND key NOT IN (SELECT key FROM roadmaps WHERE tenant = ? AND field_id = ? "
+                "AND key != ? ORDER BY last_used DESC, rowid DESC LIMIT ?) RETURNING key",
+                (tenant, record.field_id, record.key, tenant, record.field_id, record.key,
+                 keep - 1)).fetchall()
+            return [key for (key,) in rows]
+
+    def touch_roadmap(self, tenant: str, key: str) -> None:
+        """Record that a stored roadmap was just used: its field's others go before it."""
+        self._write([("UPDATE roadmaps SET last_used = ? WHERE tenant = ? AND key = ?",
+                      (now(), tenant, key))])
 
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None:
         rows = self._read("SELECT key, field_id, params, created, vertex_count, edge_count, "

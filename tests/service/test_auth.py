@@ -120,3 +120,25 @@ def test_keys_never_reach_the_logs(secured, caplog):
         secured.get("/v1/fields", headers=auth("wrong-key-xyz"))
     text = "\n".join(r.getMessage() for r in caplog.records)
     assert "alpha-rw" not in text and "wrong-key-xyz" not in text
+
+
+def test_read_keys_cannot_fill_the_store_with_roadmaps(make_client):
+    """Every plan with a new seed builds and persists a roadmap: the store keeps the field's
+    most recently used ones only, and the build registry keeps a bounded number."""
+    client = make_client(api_keys=GRANTS, max_roadmaps_per_field=8, max_finished_builds=5)
+    r = client.post("/v1/fields", json=field_body("blob"), headers=auth("alpha-rw"))
+    field_id = r.json()["id"]
+    ro = auth("alpha-ro")
+    plans = [dict(PLAN, roadmap={"samples": 300, "seed": seed}) for seed in range(20)]
+    for body in plans:
+        assert client.post(f"/v1/fields/{field_id}/plan", json=body, headers=ro).status_code \
+            == 200
+    listed = client.get(f"/v1/fields/{field_id}/roadmaps", headers=ro).json()
+    assert len(listed) == 8 and all(rm["status"] == "ready" for rm in listed)
+    assert {rm["params"]["seed"] for rm in listed} == set(range(12, 20))  # the latest used
+    assert len(client.app.state.runtime._jobs) <= 5
+    # The field itself (an acknowledged upload) is never evicted, and a plan with an
+    # evicted roadmap's parameters just builds it again.
+    assert client.get(f"/v1/fields/{field_id}", headers=ro).status_code == 200
+    assert client.post(f"/v1/fields/{field_id}/plan", json=plans[0], headers=ro).status_code \
+        == 200

@@ -11,6 +11,7 @@ True
 """
 
 from core.cache import ByteLRUCache, CacheStats
+from core.cancel import Cancellation
 from core.cost import (
     CostModel,
     SegmentCosts,
@@ -20,6 +21,7 @@ from core.cost import (
 )
 from core.errors import (
     BlockedPointError,
+    CancelledError,
     InvalidFieldError,
     InvalidObstacleError,
     InvalidParameterError,
@@ -52,7 +54,8 @@ from core.search import Objective, PointLink, ShortestPathTree, TreeDirection
 from core.trajectory import Profile, Totals, evaluate_path
 
 __all__ = [
-    "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Connection",
+    "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Cancellation",
+    "CancelledError", "Connection",
     "CostMatrix", "CostModel", "CrowdField", "FlowComponent", "FlowSample", "FreeSpace",
     "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError",
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",

@@ -69,3 +69,9 @@ class LimitExceededError(PlanningError):
     """A request exceeds a configured size limit (samples, grid cells, batch size...)."""
 
     code = "limit_exceeded"
+
+
+class CancelledError(PlanningError):
+    """A computation stopped because its caller cancelled it (see :mod:`core.cancel`)."""
+
+    code = "cancelled"

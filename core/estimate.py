@@ -13,6 +13,11 @@ there. On a grid of the caller's choice, by Gaussian kernel smoothing of binned 
 
 The bandwidth, unless given, is chosen by track-wise cross-validation of the held-out
 Gaussian log-likelihood of the observed velocities.
+
+Cost: each smoothing is a separable Gaussian filter whose work is about the grid cells times
+the kernel radius in cells, so a wide bandwidth on fine cells over a large area costs far
+more than the body that asks for it; that product is bounded (``max_kernel_work``), and a
+:class:`core.cancel.Cancellation` stops an estimate between smoothings.
 """
 
 from __future__ import annotations
@@ -27,6 +32,7 @@ import numpy as np
 import shapely
 from scipy.ndimage import gaussian_filter
 
+from core.cancel import Cancellation
 from core.errors import InvalidParameterError, LimitExceededError, PlanningError
 from core.field import CrowdField
 
@@ -41,6 +47,17 @@ BANDWIDTH_CELLS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 
 #: Kernel mass below which a node has no velocity estimate of its own.
 TINY = 1e-12
+
+#: The Gaussian kernel is cut off at this many standard deviations (scipy's default).
+TRUNCATE = 4.0
+
+#: Smallest bandwidth, in grid cells: below it the kernel no longer smooths (cloud-in-cell
+#: binning already spreads a sample over one cell), and its normalisation 1 / h^2 blows up.
+MIN_BANDWIDTH_CELLS = 0.1
+
+#: Default bound on grid cells x kernel radius (cells) per smoothing: about 0.1-0.2 s of one
+#: core each; the largest cross-validation candidate (6 cells) fits it on a 4 M-cell grid.
+MAX_KERNEL_WORK = 100_000_000
 
 
 class TrackError(PlanningError):
@@ -341,7 +358,36 @@ class _Grid:
     def smooth(self, binned: np.ndarray, bandwidth: float) -> np.ndarray:
         """Convolve with a Gaussian of ``bandwidth`` m (zero outside the grid)."""
         return gaussian_filter(binned, sigma=(bandwidth / self.dy, bandwidth / self.dx),
-                               mode="constant", truncate=4.0)
+                               mode="constant", truncate=TRUNCATE)
+
+    def kernel_radius(self, bandwidth: float) -> int:
+        """Radius in cells of the truncated kernel of ``bandwidth`` m (as scipy cuts it)."""
+        return int(TRUNCATE * bandwidth / min(self.dx, self.dy) + 0.5)
+
+    def check_bandwidth(self, bandwidth: float, max_kernel_work: int,
+                        parameter: str = "bandwidth") -> None:
+        """Refuse a bandwidth (m) too small to smooth on this grid (InvalidParameterError)
+        or whose smoothing would cost more than ``max_kernel_work`` grid cells x kernel
+        radius in cells (LimitExceededError), naming what to change."""
+        cell = max(self.dx, self.dy)
+        if not (math.isfinite(bandwidth) and bandwidth >= MIN_BANDWIDTH_CELLS * cell):
+            raise InvalidParameterError(
+                f"bandwidth must be at least {MIN_BANDWIDTH_CELLS:g} grid cells "
+                f"({MIN_BANDWIDTH_CELLS * cell:g} m on this {cell:g} m grid), got "
+                f"{bandwidth:g} m: a narrower kernel does not smooth; give a larger "
+                "bandwidth or omit it to choose one by cross-validation",
+                parameter=parameter, minimum=MIN_BANDWIDTH_CELLS * cell)
+        cells = self.nx * self.ny
+        radius = self.kernel_radius(bandwidth)
+        work = cells * radius
+        if work > max_kernel_work:
+            raise LimitExceededError(
+                f"a {bandwidth:g} m bandwidth on {cell:g} m cells is a kernel of radius "
+                f"{radius} cells; over {cells} grid cells that is {work} (grid cells x kernel "
+                f"radius in cells), more than the {max_kernel_work} allowed; use a smaller "
+                "bandwidth, a larger cell_size or smaller bounds",
+                parameter=parameter, limit="grid cells x kernel radius (cells)",
+                maximum=int(max_kernel_work), actual=int(work))
 
     def sample(self, grid: np.ndarray, points: np.ndarray) -> np.ndarray:
         gx = np.clip((points[:, 0] - self.bounds[0]) / self.dx, 0, self.nx - 1)
@@ -354,14 +400,17 @@ class _Grid:
 
 
 def _moments(grid: _Grid, m: Motion, bandwidth: float, prior_variance: float,
-             prior_samples: float) -> tuple[np.ndarray, ...]:
+             prior_samples: float, cancellation: Cancellation) -> tuple[np.ndarray, ...]:
     """Smoothed (support, mu_x, mu_y, s2) on the grid from velocity samples."""
     ones = np.ones(len(m.position))
     area = grid.dx * grid.dy
-    # Kernel mass per node in "samples": binned counts smoothed, per unit cell area.
-    mass = grid.smooth(grid.bin(m.position, ones), bandwidth)
-    sums = [grid.smooth(grid.bin(m.position, values), bandwidth) for values in
-            (m.velocity[:, 0], m.velocity[:, 1], np.sum(m.velocity**2, axis=1))]
+    sums = []
+    # Kernel mass per node in "samples": binned counts smoothed, per unit cell area; then
+    # the kernel-weighted sums of u, v and |V|^2.
+    for values in (ones, m.velocity[:, 0], m.velocity[:, 1], np.sum(m.velocity**2, axis=1)):
+        cancellation.check()  # each smoothing is one long C call: check between them
+        sums.append(grid.smooth(grid.bin(m.position, values), bandwidth))
+    mass = sums.pop(0)
     # Shrink toward mu = 0 and s2 = prior with the weight of prior_samples samples.
     weight = mass + prior_samples * area / (2 * math.pi * bandwidth**2)
     mu_x, mu_y = sums[0] / weight, sums[1] / weight
@@ -387,6 +436,8 @@ def estimate_field(
     folds: int = 5,
     block_below: float | None = None,
     max_nodes: int = 4_000_000,
+    max_kernel_work: int = MAX_KERNEL_WORK,
+    cancellation: Cancellation | None = None,
 ) -> Estimate:
     """Estimate density, mean velocity and variance on a grid from pedestrian tracks.
 
@@ -396,7 +447,13 @@ def estimate_field(
     Places nobody was seen in have zero density, so a planner sees them as free and empty;
     ``block_below`` (kernel-weighted samples) turns the cells whose support is below it
     into obstacles instead, for scenes where unobserved means walls or out of view.
+
+    ``bandwidth`` must be at least :data:`MIN_BANDWIDTH_CELLS` cells, and grid cells times
+    the kernel radius in cells at most ``max_kernel_work`` (the cost of one smoothing);
+    ``cancellation``, when cancelled, stops the estimate at its next smoothing with a
+    :class:`core.errors.CancelledError`.
     """
+    cancellation = cancellation or Cancellation()
     tracks = tracks.window(*window)
     if tracks.count == 0:
         raise TrackError("no samples fall in the time window", parameter="window")
@@ -414,11 +471,17 @@ def estimate_field(
     prior_variance = float(np.average(speed2, weights=m.dwell) - pooled_mean @ pooled_mean)
     scores: dict[float, float] = {}
     if bandwidth is None:
-        bandwidth, scores = _cross_validate(grid, m, prior_variance, prior_samples, folds)
-    elif not (math.isfinite(bandwidth) and bandwidth > 0):
-        raise InvalidParameterError("bandwidth must be > 0 m", parameter="bandwidth")
-    support, mu_x, mu_y, s2 = _moments(grid, m, bandwidth, prior_variance, prior_samples)
+        # The widest candidate costs the most: if it fits, they all do.
+        grid.check_bandwidth(max(BANDWIDTH_CELLS) * max(grid.dx, grid.dy), max_kernel_work,
+                             parameter="cell_size")
+        bandwidth, scores = _cross_validate(grid, m, prior_variance, prior_samples, folds,
+                                            cancellation)
+    else:
+        grid.check_bandwidth(bandwidth, max_kernel_work)
+    support, mu_x, mu_y, s2 = _moments(grid, m, bandwidth, prior_variance, prior_samples,
+                                       cancellation)
     # Density: time each pedestrian spent near each node, per second of observation.
+    cancellation.check()
     presence = grid.bin(m.position, m.dwell) + grid.bin(m.presence_position,
                                                         m.presence_dwell)
     density = grid.smooth(presence, bandwidth) / (grid.dx * grid.dy) / m.duration
@@ -450,7 +513,7 @@ def _unsupported_cells(grid: _Grid, support: np.ndarray, threshold: float) -> li
 
 
 def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples: float,
-                    folds: int) -> tuple[float, dict[float, float]]:
+                    folds: int, cancellation: Cancellation) -> tuple[float, dict[float, float]]:
     """Bandwidth maximising the held-out log-likelihood, folds split by track."""
     fold = (m.track * 2654435761 % 2**32) % max(folds, 2)  # deterministic track hash
     scores = {}
@@ -463,7 +526,8 @@ def _cross_validate(grid: _Grid, m: Motion, prior_variance: float, prior_samples
                 continue
             train = Motion(m.position[~test], m.velocity[~test], m.dwell[~test],
                            m.track[~test], m.presence_position, m.presence_dwell, m.duration)
-            _, mu_x, mu_y, s2 = _moments(grid, train, h, prior_variance, prior_samples)
+            _, mu_x, mu_y, s2 = _moments(grid, train, h, prior_variance, prior_samples,
+                                         cancellation)
             p = m.position[test]
             mu = np.column_stack([grid.sample(mu_x, p), grid.sample(mu_y, p)])
             total += float(log_likelihood(mu, grid.sample(s2, p), m.velocity[test]).sum())

@@ -37,6 +37,8 @@ CORE_ERRORS: dict[str, tuple[int, str]] = {
     "limit_exceeded": (413, "Request exceeds a limit"),
     "invalid_tracks": (422, "Invalid pedestrian tracks"),
     "planning_error": (422, "Planning failed"),
+    # Only raised after the request was answered 504 (the pool cancels work it gave up on).
+    "cancelled": (504, "Request took too long"),
 }
 
 #: Where core's parameter names live in request bodies.

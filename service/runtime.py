@@ -18,6 +18,7 @@ from typing import Any
 
 from core import (
     ByteLRUCache,
+    Cancellation,
     CostModel,
     CrowdField,
     Planner,
@@ -80,7 +81,9 @@ def spec_problem(exc: PlanningError) -> dict[str, Any]:
 class HeavyPool:
     """A bounded pool for CPU-heavy requests: ``threads`` run, ``queue`` more may wait;
     beyond that a request is refused with 503 and Retry-After, and one that takes longer
-    than ``timeout`` seconds is answered 504 (its work, if not started, is dropped)."""
+    than ``timeout`` seconds is answered 504: its work, if not started, is dropped, and if
+    running, its ``cancellation`` (when it was given one) is cancelled so that it stops at
+    its next check instead of holding a thread for nobody."""
 
     def __init__(self, threads: int, queue: int, timeout: float) -> None:
         self._executor = ThreadPoolExecutor(threads, thread_name_prefix="heavy")
@@ -89,7 +92,7 @@ class HeavyPool:
         self._admitted = 0
         self._lock = threading.Lock()
 
-    async def run(self, work, *args):
+    async def run(self, work, *args, cancellation: Cancellation | None = None):
         with self._lock:
             if self._admitted >= self._capacity:
                 raise ServiceError(503, "overloaded", "Service overloaded",
@@ -103,6 +106,8 @@ class HeavyPool:
             return await asyncio.wait_for(asyncio.wrap_future(future), self._timeout)
         except asyncio.TimeoutError:
             future.cancel()
+            if cancellation is not None:
+                cancellation.cancel()
             raise ServiceError(504, "timeout", "Request took too long",
                                f"the request did not finish within {self._timeout:g} s; "
                                "ask for a smaller roadmap or batch, or build the roadmap "

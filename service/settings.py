@@ -53,6 +53,10 @@ class Settings(BaseSettings):
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")
     max_points: int = Field(100_000, ge=1, description="Most points in one point query.")
     max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
+    max_kernel_work: int = Field(
+        100_000_000, ge=1, description="Most grid cells x kernel radius (cells; 4 bandwidths "
+        "over the cell size) in one estimate: the cost of one smoothing (about 0.1-0.2 s). "
+        "Over it: 413 naming bandwidth, cell_size and bounds as what to change.")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")
     api_keys: dict[str, KeyGrant] = Field(

@@ -9,6 +9,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from core import Cancellation
 from core.estimate import (
     Estimate,
     estimate_field,
@@ -94,7 +95,8 @@ async def estimate(
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
                            f"text/csv, not {kind!r}")
-    est = await rt.heavy.run(_estimate, options, rt)
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
+    est = await rt.heavy.run(_estimate, options, rt, cancellation, cancellation=cancellation)
     record = field_record(est.field, options["name"])
     record.grids["support"] = np.asarray(est.support)
     created = await run_in_threadpool(rt.store.put_field, record)
@@ -117,11 +119,13 @@ def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
             "block_below": req.block_below}
 
 
-def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:
+def _estimate(options: dict[str, Any], rt: Runtime, cancellation: Cancellation) -> Estimate:
     tracks = options["read"]()
     if len(tracks.ids) > rt.settings.max_tracks:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
     return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
                           bounds=options["bounds"], bandwidth=options["bandwidth"],
                           window=options["window"], block_below=options["block_below"],
-                          max_nodes=rt.settings.max_grid_cells)
+                          max_nodes=rt.settings.max_grid_cells,
+                          max_kernel_work=rt.settings.max_kernel_work,
+                          cancellation=cancellation)

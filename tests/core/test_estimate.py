@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 from core.estimate import (
+    BANDWIDTH_CELLS,
     TrackError,
     estimate_field,
     log_likelihood,
@@ -166,3 +167,85 @@ def test_real_scene_estimate_beats_both_baselines_on_held_out_data(name, interva
     still = np.mean(np.sum(train.velocity**2, axis=1))
     zero_ll = log_likelihood(np.zeros((n, 2)), np.full(n, still), test.velocity).mean()
     assert ours > global_ll and ours > zero_ll
+
+
+# -- cost bounds and cancellation -----------------------------------------------------------
+def few_tracks():
+    return tracks_from_records([{"id": k, "t": [0, 1, 2], "x": [1, 2, 3], "y": [k, k, k]}
+                                for k in range(1, 4)])
+
+
+@pytest.mark.parametrize("bandwidth", [5e-324, 1e-10, 0.049, -1.0, float("nan")])
+def test_bandwidths_below_a_tenth_of_a_cell_are_refused_naming_the_minimum(bandwidth):
+    from core import InvalidParameterError
+
+    with pytest.raises(InvalidParameterError) as caught:
+        estimate_field(few_tracks(), cell_size=0.5, bandwidth=bandwidth)
+    assert caught.value.parameter == "bandwidth"
+    assert "0.05 m" in caught.value.message and "grid cells" in caught.value.message
+
+
+def test_the_smallest_allowed_bandwidth_gives_a_finite_field():
+    est = estimate_field(few_tracks(), cell_size=0.5, bandwidth=0.05)
+    for grid in (est.field.density, est.field.velocity_x, est.field.variance, est.support):
+        assert np.all(np.isfinite(grid))
+
+
+def test_a_wide_kernel_on_a_large_fine_grid_is_refused_before_smoothing(monkeypatch):
+    """A few hundred bytes must not buy tens of seconds of CPU: 100 m of bandwidth on 0.5 m
+    cells is an 800-cell kernel radius."""
+    import core.estimate
+    from core import LimitExceededError
+
+    monkeypatch.setattr(core.estimate, "gaussian_filter",
+                        lambda *a, **k: pytest.fail("smoothed before refusing"))
+    with pytest.raises(LimitExceededError) as caught:
+        estimate_field(few_tracks(), cell_size=0.5, bounds=(0, 0, 400, 400), bandwidth=100.0,
+                       max_kernel_work=100_000_000)
+    err = caught.value
+    assert err.parameter == "bandwidth" and err.context["maximum"] == 100_000_000
+    assert err.context["actual"] == 801 * 801 * 800
+    assert "cell_size" in err.message and "bandwidth" in err.message
+
+
+def test_the_kernel_bound_scales_with_cells_times_radius():
+    from core import LimitExceededError
+
+    grid = dict(cell_size=0.5, bounds=(0, 0, 20, 20), bandwidth=2.0)  # 41 x 41, radius 16
+    estimate_field(few_tracks(), **grid, max_kernel_work=41 * 41 * 16)
+    with pytest.raises(LimitExceededError):
+        estimate_field(few_tracks(), **grid, max_kernel_work=41 * 41 * 16 - 1)
+    with pytest.raises(LimitExceededError) as caught:  # cross-validation's widest candidate
+        estimate_field(few_tracks(), cell_size=0.5, bounds=(0, 0, 20, 20),
+                       max_kernel_work=41 * 41 * 24 - 1)
+    assert caught.value.parameter == "cell_size"
+
+
+class CancelAfter:
+    """A Cancellation that cancels itself at its ``limit``-th check, counting checks."""
+
+    def __init__(self, limit: int) -> None:
+        from core import Cancellation
+
+        self.token, self.limit, self.checks = Cancellation(), limit, 0
+
+    def check(self) -> None:
+        self.checks += 1
+        if self.checks >= self.limit:
+            self.token.cancel()
+        self.token.check()
+
+
+def test_a_cancelled_estimate_stops_at_its_next_smoothing():
+    from core import CancelledError
+
+    tracks = simulate([(0.0, 10.0, 1.0)], present=5, seconds=40.0)
+    finished = CancelAfter(10**9)
+    estimate_field(tracks, cell_size=0.5, cancellation=finished)
+    # Cross-validation smooths per candidate and fold: the checks run inside its loops.
+    assert finished.checks > 4 * len(BANDWIDTH_CELLS)
+    for limit in (1, 7, finished.checks // 2, finished.checks):
+        token = CancelAfter(limit)
+        with pytest.raises(CancelledError):
+            estimate_field(tracks, cell_size=0.5, cancellation=token)
+        assert token.checks == limit  # not one smoothing more

@@ -65,3 +65,40 @@ def test_a_full_pool_answers_503_while_health_answers(make_client, allow_5xx):
     for t in threads:
         t.join()
     assert 503 in statuses and 200 in statuses, statuses
+
+
+def test_the_pool_cancels_the_work_it_answered_504_for():
+    from core import Cancellation, CancelledError
+
+    pool = HeavyPool(threads=1, queue=0, timeout=0.2)
+    running, answered, stopped = threading.Event(), threading.Event(), threading.Event()
+    outcome = []
+
+    def work(cancellation: Cancellation) -> str:
+        running.set()
+        assert answered.wait(30)
+        try:
+            cancellation.check()
+        except CancelledError as exc:
+            outcome.append(exc)
+            raise
+        finally:
+            stopped.set()
+        return "finished for nobody"
+
+    async def scenario():
+        token = Cancellation()
+        with pytest.raises(ServiceError) as late:
+            await pool.run(work, token, cancellation=token)
+        assert late.value.status == 504 and running.is_set() and token.cancelled
+        answered.set()
+        assert stopped.wait(30)
+        uncancelled = Cancellation()
+        assert await pool.run(lambda c: c.cancelled, uncancelled,
+                              cancellation=uncancelled) is False
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        pool.close()
+    assert len(outcome) == 1

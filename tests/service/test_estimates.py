@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import threading
 from pathlib import Path
 
 import pytest
@@ -90,3 +91,62 @@ def test_a_real_scene_file(make_client):
     assert r.status_code == 201, r.text
     est = r.json()["estimate"]
     assert est["tracks"] == 148 and est["bandwidth"] > 0
+
+
+# -- cost bounds and cancellation -----------------------------------------------------------
+@pytest.mark.parametrize("bandwidth", [5e-324, 1e-10, 0.04])
+def test_tiny_bandwidths_are_422_naming_the_minimum(client, bandwidth):
+    body = {"tracks": lane_tracks(), "cell_size": 0.5, "bounds": [0, 0, 10, 5],
+            "bandwidth": bandwidth}
+    p = assert_problem(client.post("/v1/fields:estimate", json=body), 422,
+                       "invalid_parameter", "/bandwidth")
+    assert "0.05 m" in p["detail"]
+    assert client.get("/v1/fields").json()["items"] == []
+
+
+def test_a_wide_kernel_is_413_naming_the_limit_and_what_to_change(make_client):
+    client = make_client(max_kernel_work=10_000)
+    body = {"tracks": lane_tracks(), "cell_size": 0.5, "bounds": [0, 0, 15, 15],
+            "bandwidth": 10.0}  # 31 x 31 cells, kernel radius 80 cells
+    p = assert_problem(client.post("/v1/fields:estimate", json=body), 413, "limit_exceeded",
+                       "/bandwidth")
+    assert p["limit"] == "grid cells x kernel radius (cells)"
+    assert p["maximum"] == 10_000 and p["actual"] == 31 * 31 * 80
+    assert "cell_size" in p["detail"] and "bounds" in p["detail"]
+    body["bandwidth"] = 1.0  # radius 8 cells: 7,688
+    assert client.post("/v1/fields:estimate", json=body).status_code == 201
+
+
+def test_an_estimate_answered_504_stops_its_thread(make_client, monkeypatch, allow_5xx):
+    """Python cannot kill a thread: the pool cancels the estimate's token when it answers
+    504, and the estimate stops at its next smoothing instead of running on for nobody."""
+    import core.estimate
+    from core import CancelledError
+
+    client = make_client(request_timeout=0.3)
+    smoothing, answered, stopped = threading.Event(), threading.Event(), threading.Event()
+    calls, outcome = [], []
+    real_moments = core.estimate._moments
+
+    def moments(*args, **kwargs):
+        calls.append(1)
+        if len(calls) == 1:  # hold the first smoothing until the client has its 504
+            smoothing.set()
+            assert answered.wait(30), "the 504 never came"
+        try:
+            result = real_moments(*args, **kwargs)
+        except BaseException as exc:
+            outcome.append(exc)
+            stopped.set()
+            raise
+        return result
+
+    monkeypatch.setattr(core.estimate, "_moments", moments)
+    body = {"tracks": lane_tracks(), "cell_size": 0.5, "bounds": [0, 0, 10, 5]}  # CV: 41 runs
+    r = client.post("/v1/fields:estimate", json=body)
+    assert smoothing.is_set()
+    assert_problem(r, 504, "timeout")
+    answered.set()
+    assert stopped.wait(30), "the estimate ran on after its 504"
+    assert isinstance(outcome[0], CancelledError) and len(calls) == 1
+    assert client.get("/v1/fields").json()["items"] == []

@@ -11,6 +11,7 @@ True
 """
 
 from core.cache import ByteLRUCache, CacheStats
+from core.cancel import Cancellation
 from core.cost import (
     CostModel,
     SegmentCosts,
@@ -20,6 +21,7 @@ from core.cost import (
 )
 from core.errors import (
     BlockedPointError,
+    CancelledError,
     InvalidFieldError,
     InvalidObstacleError,
     InvalidParameterError,
@@ -39,6 +41,8 @@ from core.roadmap import (
     Roadmap,
     RoadmapParams,
     build_roadmap,
+    check_edge_budget,
+    expected_edges,
     integrate_arcs,
     prm_neighbours,
     prm_radius,
@@ -51,12 +55,14 @@ from core.search import PointLink, ShortestPathTree, TreeDirection
 from core.trajectory import Profile, Totals, evaluate_path
 
 __all__ = [
-    "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Connection",
+    "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Cancellation",
+    "CancelledError", "Connection",
     "CostMatrix", "CostModel", "CrowdField", "FlowComponent", "FlowSample", "FreeSpace",
     "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError",
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
     "PlanResult", "Planner", "PlannerCache", "Progress", "RoadmapSource", "PlanningError", "PointLink", "Profile",
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
-    "TreeDirection", "Weighting", "build_roadmap", "evaluate_path", "integrate_arcs", "integrate_segments",
+    "TreeDirection", "Weighting", "build_roadmap", "check_edge_budget", "evaluate_path",
+    "expected_edges", "integrate_arcs", "integrate_segments",
     "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field",
 ]

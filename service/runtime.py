@@ -18,6 +18,7 @@ from typing import Any
 
 from core import (
     ByteLRUCache,
+    Cancellation,
     CostModel,
     CrowdField,
     Planner,
@@ -27,6 +28,7 @@ from core import (
     Roadmap,
     RoadmapParams,
     build_roadmap,
+    check_edge_budget,
     restore_roadmap,
     roadmap_key,
 )
@@ -40,6 +42,9 @@ from service.problems import ServiceError
 from service.store import FieldStore, RoadmapRecord, TenantStore, now
 
 log = logging.getLogger("crowdpath")
+
+#: Build statuses that no longer change.
+FINISHED = ("ready", "failed")
 
 
 @dataclass(eq=False)
@@ -64,10 +69,21 @@ class BuildJob:
         self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, rm.build_seconds
 
 
+def spec_problem(exc: PlanningError) -> dict[str, Any]:
+    """The problem body of a core error about a roadmap, with pointers relative to the
+    roadmap spec (the body of an explicit build) rather than to a plan request."""
+    body = core_problem(exc)[1]
+    if body.get("pointer", "").startswith("/roadmap/"):
+        body["pointer"] = body["pointer"][len("/roadmap"):]
+    return body
+
+
 class HeavyPool:
     """A bounded pool for CPU-heavy requests: ``threads`` run, ``queue`` more may wait;
     beyond that a request is refused with 503 and Retry-After, and one that takes longer
-    than ``timeout`` seconds is answered 504 (its work, if not started, is dropped)."""
+    than ``timeout`` seconds is answered 504: its work, if not started, is dropped, and if
+    running, its ``cancellation`` (when it was given one) is cancelled so that it stops at
+    its next check instead of holding a thread for nobody."""
 
     def __init__(self, threads: int, queue: int, timeout: float) -> None:
         self._executor = ThreadPoolExecutor(threads, thread_name_prefix="heavy")
@@ -76,7 +92,7 @@ class HeavyPool:
         self._admitted = 0
         self._lock = threading.Lock()
 
-    async def run(self, work, *args):
+    async def run(self, work, *args, cancellation: Cancellation | None = None):
         with self._lock:
             if self._admitted >= self._capacity:
                 raise ServiceError(503, "overloaded", "Service overloaded",
@@ -90,6 +106,8 @@ class HeavyPool:
             return await asyncio.wait_for(asyncio.wrap_future(future), self._timeout)
         except asyncio.TimeoutError:
             future.cancel()
+            if cancellation is not None:
+                cancellation.cancel()
             raise ServiceError(504, "timeout", "Request took too long",
                                f"the request did not finish within {self._timeout:g} s; "
                                "ask for a smaller roadmap or batch, or build the roadmap "
@@ -201,10 +219,14 @@ class Runtime:
             stored = self.store.get_roadmap(key)
             if stored is not None:
                 rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
+                self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
                 restored = self._job(field_id, key, params)
                 if not restored.explicit:
                     restored.ready(rm)
                 return rm
+            # Refuse an over-budget build before any sampling, and without a job: nothing
+            # was started, so there is nothing to report on.
+            check_edge_budget(params, self.settings.max_roadmap_edges)
             job = self._job(field_id, key, params)
             job.status = "building"
 
@@ -217,9 +239,7 @@ class Runtime:
                 rm = build_roadmap(field_, params, report)
             except PlanningError as exc:
                 job.status = "failed"
-                job.error = core_problem(exc)[1]  # pointers relative to the roadmap spec
-                if job.error.get("pointer", "").startswith("/roadmap/"):
-                    job.error["pointer"] = job.error["pointer"][len("/roadmap"):]
+                job.error = spec_problem(exc)
                 raise
             except BaseException:
                 job.status = "failed"
@@ -227,9 +247,10 @@ class Runtime:
                              "detail": "the roadmap build failed; the error was logged",
                              "code": "internal_error"}
                 raise
-            self.store.put_roadmap(RoadmapRecord(
+            evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
-                rm.build_seconds, rm.vertices, rm.edges))
+                rm.build_seconds, rm.vertices, rm.edges),
+                keep=self.settings.max_roadmaps_per_field)
             memory.trim()  # a build's temporaries are many times the roadmap's size
             self.metrics.builds.observe(rm.build_seconds)
             self.metrics.vertices.observe(rm.vertex_count)
@@ -238,6 +259,7 @@ class Runtime:
                 job.stage, job.progress = "arc costs", 0.8
             else:
                 job.ready(rm)
+            self._settle_jobs(evicted)
             return rm
         return source
 
@@ -246,7 +268,27 @@ class Runtime:
             job = self._jobs.get((self.tenant, key))
             if job is None or job.status == "failed":
                 job = self._jobs[(self.tenant, key)] = BuildJob(key, field_id, params)
+                self._prune_jobs()
             return job
+
+    def _prune_jobs(self) -> None:
+        """Forget the oldest finished builds beyond ``max_finished_builds`` (caller holds the
+        lock): every plan with a new seed adds one, and nothing else removes them. Builds in
+        progress stay, or their status requests would lose them."""
+        finished = [k for k, j in self._jobs.items() if j.status in FINISHED]
+        for key in finished[:max(len(finished) - self.settings.max_finished_builds, 0)]:
+            del self._jobs[key]
+
+    def _settle_jobs(self, evicted: list[str]) -> None:
+        """After a build finished: drop the builds of roadmaps the store has just evicted
+        (listings must not show them as ready) and the oldest finished builds beyond the
+        bound."""
+        with self._lock:
+            for key in evicted:
+                job = self._jobs.get((self.tenant, key))
+                if job is not None and job.status in FINISHED:
+                    del self._jobs[(self.tenant, key)]
+            self._prune_jobs()
 
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built."""
@@ -255,6 +297,13 @@ class Runtime:
         status = self.status(field_id, key)
         if status is not None and status.status in ("ready", "building", "queued"):
             return status
+        try:
+            check_edge_budget(params, self.settings.max_roadmap_edges)
+        except PlanningError as exc:  # answered now, not as a failed job to poll
+            body = spec_problem(exc)
+            raise ServiceError(body["status"], body["code"], body["title"], body["detail"],
+                               body.get("pointer"), limit=body.get("limit"),
+                               maximum=body.get("maximum"), actual=body.get("actual")) from None
         job = self._job(field_id, key, params)
         job.explicit = True
         self.builder.submit(self._build, field_id, params, job)
@@ -266,6 +315,7 @@ class Runtime:
             rm = planner.roadmap(params)
             planner.arc_costs(params, CostModel(), rm)  # ready means plans are fast
             job.ready(rm)
+            self._settle_jobs([])
         except Exception:  # recorded on the job; logged for operators
             log.exception("roadmap build failed for field %s", field_id)
             if job.status != "failed":

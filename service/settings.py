@@ -35,11 +35,28 @@ class Settings(BaseSettings):
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")
     max_samples: int = Field(200_000, ge=2, description="Largest roadmap (samples).")
+    max_roadmap_edges: int = Field(
+        6_000_000, ge=1, description="Largest roadmap build in expected edges (PRM*: about "
+        "3 radius_factor^2 n ln n for radius connection, n k_n for k-nearest); a build needs "
+        "about 250 bytes per edge at its peak, and 6 M edges is about what the roadmap share "
+        "(45 %) of the default 1 GiB cache holds. Over it: 413 before any work.")
+    max_roadmaps_per_field: int = Field(
+        8, ge=1, le=10_000, description="Roadmaps stored per field: storing one more deletes "
+        "the field's least recently used one (roadmaps are derived data; fields are never "
+        "evicted).")
+    max_finished_builds: int = Field(
+        256, ge=0, le=1_000_000, description="Finished builds (ready or failed) whose status "
+        "is kept in memory; older ones are forgotten (a stored roadmap's status is then read "
+        "from the store). Builds in progress are always kept.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
     max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")
     max_points: int = Field(100_000, ge=1, description="Most points in one point query.")
     max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
+    max_kernel_work: int = Field(
+        100_000_000, ge=1, description="Most grid cells x kernel radius (cells; 4 bandwidths "
+        "over the cell size) in one estimate: the cost of one smoothing (about 0.1-0.2 s). "
+        "Over it: 413 naming bandwidth, cell_size and bounds as what to change.")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")
     api_keys: dict[str, KeyGrant] = Field(

@@ -301,7 +301,7 @@ def test_a_field_deleted_while_it_is_being_decoded_stays_deleted(client, monkeyp
     release.set()
     first.join(60)
     assert answers and answers[0].status_code in (200, 404), answers[0].text
-    assert not client.app.state.runtime.has_cached_field(fid)
+    assert client.app.state.runtime.cached_planner(fid) is None
     assert_problem(client.post(f"/v1/fields/{fid}/plan", json=plan_body()), 404, "not_found")
 
 

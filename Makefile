@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install run test bench experiments figures openapi clean
+.PHONY: install system-packages run test bench experiments figures openapi clean
 
 $(STAMP): pyproject.toml
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,11 @@ install: $(STAMP)
 run: install
 	$(BIN)/crowdpath serve --demo --host $(HOST) --port $(PORT)
 
-test: install
+# The tests start a throwaway PostgreSQL server and HAProxy themselves.
+system-packages:
+	.ci/system-packages
+
+test: install system-packages
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
 
 bench: install

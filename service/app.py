@@ -18,7 +18,7 @@ from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
 from service.schemas import EstimateRequest, FieldUpload, PlanFeatureOut
 from service.settings import Settings
-from service.store import SqliteStore
+from service.store import open_store
 
 API_VERSION = "1.0.0"
 
@@ -108,7 +108,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """A new application with its own store, caches and metrics."""
     settings = settings or Settings()
     memory.limit_arenas()
-    runtime = Runtime(settings, SqliteStore(settings.data_dir))
+    runtime = Runtime(settings, open_store(settings))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

@@ -19,8 +19,12 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
 from core import PlanningError
+from service.store.base import StoreUnavailable
 
 log = logging.getLogger("crowdpath")
+
+#: Seconds a client is asked to wait after a 503 for an unreachable store.
+STORE_RETRY_AFTER = 2
 
 PROBLEM_TYPE_BASE = "https://crowdpath.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
@@ -189,6 +193,15 @@ def install_handlers(app: FastAPI) -> None:
         body = problem_body(exc.status, exc.code, exc.title, exc.detail, exc.pointer,
                             request.url.path, **exc.extra)
         return problem_response(exc.status, body, exc.headers)
+
+    @app.exception_handler(StoreUnavailable)
+    async def _store(request: Request, exc: StoreUnavailable) -> Response:
+        log.warning("store unavailable on %s %s: %s", request.method, request.url.path, exc)
+        body = problem_body(503, "store_unavailable", "Store unavailable",
+                            f"the database cannot be reached just now ({exc}); nothing was "
+                            "lost: retry after the time in Retry-After", None,
+                            request.url.path)
+        return problem_response(503, body, {"Retry-After": str(STORE_RETRY_AFTER)})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> Response:

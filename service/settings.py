@@ -23,6 +23,14 @@ class Settings(BaseSettings):
     model_config = SettingsConfigDict(env_prefix="CROWDPATH_", frozen=True, extra="ignore")
 
     data_dir: Path = Field(Path("data"), description="Directory of the SQLite store.")
+    database_url: str | None = Field(
+        None, description="PostgreSQL connection URL (postgresql://user@host:5432/db): "
+        "replicas that share it serve every field and build each roadmap once. Unset: "
+        "the embedded SQLite store in data_dir.")
+    database_pool_size: int = Field(8, ge=1, le=200, description="PostgreSQL connections "
+                                    "per process.")
+    database_wait_seconds: float = Field(5.0, gt=0, le=120, description="Longest wait for "
+                                         "a database connection before answering 503.")
     cache_bytes: int = Field(1 << 30, ge=0, description="Memory for roadmaps, arc costs, trees.")
     field_cache_bytes: int = Field(256 << 20, ge=0, description="Memory for decoded fields.")
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes (each has "

@@ -13,7 +13,6 @@ the same SQLite store.
 
 from __future__ import annotations
 
-import io
 import sqlite3
 import threading
 import time
@@ -24,6 +23,7 @@ import httpx
 import numpy as np
 import pytest
 
+from service.codec import unpack_arrays
 from tests.service.conftest import GRID_NAMES, field_body, listed_ids, metric
 from tests.service.servers import CrashServer, wait_for
 
@@ -98,9 +98,9 @@ def check_database(path: Path) -> dict[str, int]:
         assert db.execute("PRAGMA foreign_key_check").fetchall() == []
         for key, nv, ne, blob in db.execute(
                 "SELECT key, vertex_count, edge_count, arrays FROM roadmaps"):
-            with np.load(io.BytesIO(blob), allow_pickle=False) as arrays:
-                assert arrays["vertices"].shape == (nv, 2), key
-                assert arrays["edges"].shape == (ne, 2), key
+            arrays = unpack_arrays(blob)  # refuses a blob that is cut short
+            assert arrays["vertices"].shape == (nv, 2), key
+            assert arrays["edges"].shape == (ne, 2), key
         (fields,) = db.execute("SELECT count(*) FROM fields").fetchone()
         (roadmaps,) = db.execute("SELECT count(*) FROM roadmaps").fetchone()
         return {"fields": fields, "roadmaps": roadmaps}

@@ -1,4 +1,5 @@
-"""SqliteStore: derived roadmaps are capped per field by last use; fields are never evicted."""
+"""The store contract, against both backends (SQLite and PostgreSQL): durable, atomic,
+tenant-isolated; derived roadmaps are capped per field by last use; fields never evicted."""
 
 from __future__ import annotations
 
@@ -14,11 +15,38 @@ from tests.core.conftest import blob_field, vortex_field
 TENANT = "alpha"
 
 
+def open_backend(backend: str, tmp_path, request):
+    if backend == "sqlite":
+        return SqliteStore(tmp_path)
+    from service.store.postgres import PostgresStore
+
+    url = getattr(request.node, "_database_url", None) or request.getfixturevalue(
+        "postgres_url")
+    request.node._database_url = url  # reopening a store finds the same database
+    return PostgresStore(url, pool_size=4, wait_seconds=2.0)
+
+
+@pytest.fixture(params=["sqlite", "postgres"])
+def backend(request) -> str:
+    return request.param
+
+
 @pytest.fixture
-def store(tmp_path):
-    opened = SqliteStore(tmp_path)
-    yield opened
-    opened.close()
+def reopen(backend, tmp_path, request):
+    """Open (again) the test's store of its backend, as a restarted replica would."""
+    opened = []
+
+    def make():
+        opened.append(open_backend(backend, tmp_path, request))
+        return opened[-1]
+    yield make
+    for store in opened:
+        store.close()
+
+
+@pytest.fixture
+def store(reopen):
+    return reopen()
 
 
 def roadmap(field_id: str, key: str) -> RoadmapRecord:
@@ -87,3 +115,141 @@ def test_a_store_from_before_eviction_is_upgraded_in_place(tmp_path):
         assert stored_keys(store, blob.id) == {"newer", "new"}
     finally:
         store.close()
+
+
+# -- the whole contract, on both backends ------------------------------------------------------
+def test_a_field_reads_back_bit_for_bit_and_survives_a_reopen(store, reopen):
+    record = field_record(vortex_field(obstacles=[]), "vortex")
+    assert store.put_field(TENANT, record) is True
+    assert store.put_field(TENANT, record) is False  # same content, same id: kept once
+    store.close()
+    again = reopen().get_field(TENANT, record.id)
+    assert again is not None and again.name == "vortex" and again.bounds == record.bounds
+    for name, grid in record.grids.items():
+        assert again.grids[name].dtype == grid.dtype
+        assert again.grids[name].tobytes() == grid.tobytes()
+    assert again.obstacles == record.obstacles
+
+
+def test_listing_pages_in_upload_order_and_tenants_are_apart(store):
+    records = [field_record(blob_field(shape=(5 + k, 5)), f"f{k}") for k in range(5)]
+    for k, record in enumerate(records):
+        store.put_field(TENANT, type(record)(record.id, record.name, 100.0 + k, record.bounds,
+                                             record.grids, record.obstacles))
+    first = store.list_fields(TENANT, 2, None)
+    rest = store.list_fields(TENANT, 10, (first[-1].created, first[-1].id))
+    assert [s.name for s in first + rest] == [f"f{k}" for k in range(5)]
+    assert first[0].shape == (5, 5) and first[0].obstacle_count == 0
+    assert store.list_fields("beta", 10, None) == []
+    assert store.get_field("beta", records[0].id) is None
+    assert store.get_summary("beta", records[0].id) is None
+    assert store.get_summary(TENANT, records[0].id).name == "f0"
+    assert store.delete_field("beta", records[0].id) is False
+
+
+def test_deleting_a_field_deletes_its_roadmaps_and_roadmaps_need_their_field(store):
+    blob = field_record(blob_field(), "blob")
+    store.put_field(TENANT, blob)
+    store.put_roadmap(TENANT, roadmap(blob.id, "r"))
+    assert store.put_roadmap(TENANT, roadmap("no-such-field", "orphan"), keep=2) == []
+    assert store.get_roadmap(TENANT, "orphan") is None
+    assert store.delete_field(TENANT, blob.id) is True
+    assert store.get_roadmap(TENANT, "r") is None and store.list_roadmaps(TENANT, blob.id) == []
+    assert store.delete_field(TENANT, blob.id) is False
+
+
+def test_roadmap_arrays_read_back_exactly(store):
+    blob = field_record(blob_field(), "blob")
+    store.put_field(TENANT, blob)
+    rng = np.random.default_rng(0)
+    vertices = rng.random((1000, 2))
+    edges = rng.integers(0, 1000, size=(5000, 2)).astype(np.int32)
+    store.put_roadmap(TENANT, RoadmapRecord("big", blob.id, {"samples": 1000}, 1.0, 1000, 5000,
+                                            0.5, vertices, edges))
+    back = store.get_roadmap(TENANT, "big")
+    assert back.params == {"samples": 1000} and (back.vertex_count, back.edge_count) == (1000,
+                                                                                        5000)
+    np.testing.assert_array_equal(back.vertices, vertices)
+    np.testing.assert_array_equal(back.edges, edges)
+    assert back.edges.dtype == np.int32
+    listed = store.list_roadmaps(TENANT, blob.id)
+    assert [r.key for r in listed] == ["big"] and listed[0].vertices is None
+
+
+def test_two_stores_on_one_postgres_database_see_each_others_writes(postgres_url):
+    from service.store.postgres import PostgresStore
+
+    one, two = PostgresStore(postgres_url), PostgresStore(postgres_url)
+    try:
+        blob = field_record(blob_field(), "blob")
+        one.put_field(TENANT, blob)
+        assert two.get_field(TENANT, blob.id) is not None
+        two.put_roadmap(TENANT, roadmap(blob.id, "r"))
+        assert one.get_roadmap(TENANT, "r") is not None
+        assert two.delete_field(TENANT, blob.id)
+        assert one.get_field(TENANT, blob.id) is None
+    finally:
+        one.close()
+        two.close()
+
+
+def test_replicas_starting_together_migrate_once(postgres_url):
+    import threading
+
+    from service.store.postgres import MIGRATIONS, PostgresStore
+
+    stores, errors = [], []
+
+    def start():
+        try:
+            stores.append(PostgresStore(postgres_url, pool_size=1))
+        except Exception as exc:  # collected: every start must succeed
+            errors.append(exc)
+
+    threads = [threading.Thread(target=start) for _ in range(6)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    try:
+        assert errors == [] and len(stores) == 6
+        with stores[0].transaction() as conn:
+            assert conn.execute("SELECT version FROM crowdpath_schema").fetchall() == [
+                (len(MIGRATIONS),)]
+    finally:
+        for s in stores:
+            s.close()
+
+
+def test_an_unreachable_database_is_a_retryable_error_and_the_store_recovers():
+    import time
+
+    from service.store import StoreUnavailable
+    from service.store.postgres import PostgresStore
+    from tests.postgres_cluster import PostgresCluster
+
+    own = PostgresCluster().start()  # its own server: this test stops it
+    try:
+        own.wait_ready()
+        store = PostgresStore(own.url, pool_size=2, wait_seconds=1.0)
+        blob = field_record(blob_field(), "blob")
+        store.put_field(TENANT, blob)
+        own.stop("immediate")
+        with pytest.raises(StoreUnavailable):
+            store.get_field(TENANT, blob.id)
+        with pytest.raises(StoreUnavailable):
+            store.ping()
+        own.start()
+        own.wait_ready()
+        deadline = time.monotonic() + 20
+        while True:  # the pool reconnects by itself; no new store
+            try:
+                store.ping()
+                break
+            except StoreUnavailable:
+                assert time.monotonic() < deadline, "the store never recovered"
+        assert store.get_field(TENANT, blob.id).grids["density"].tobytes() == \
+            blob.grids["density"].tobytes()
+        store.close()
+    finally:
+        own.destroy()

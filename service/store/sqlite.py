@@ -1,9 +1,10 @@
-"""Durable storage of uploaded fields and built roadmaps behind a small interface.
+"""The field store on an embedded SQLite file: the default, with nothing to run.
 
-:class:`FieldStore` is what the service needs; :class:`SqliteStore` implements it on an
-embedded SQLite database (WAL journal, synchronous=FULL, one transaction per write), so an
-upload that was acknowledged survives a restart or a crash, and a write that was cut off
-leaves nothing half-written behind. Arrays are stored as compressed ``.npz`` blobs.
+WAL journal, synchronous=FULL and one transaction per write, so an upload that was
+acknowledged survives a restart or a crash, and a write that was cut off leaves nothing
+half-written behind. Grids are compressed ``.npz`` blobs; roadmaps, derivable and written on
+every build, are in the fast raw form of :mod:`service.codec` (older ``.npz`` ones still
+read).
 
 Only derived data is ever evicted: a field's roadmaps can be rebuilt from it, so storing one
 may delete the field's least recently used roadmaps beyond a cap (in the same transaction);
@@ -12,109 +13,24 @@ uploaded fields are deleted only by request.
 
 from __future__ import annotations
 
-import io
 import json
 import sqlite3
 import threading
-import time
 from contextlib import contextmanager
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator, Protocol
+from typing import Iterator
 
-import numpy as np
-
-GRIDS = ("density", "velocity_x", "velocity_y", "variance")
-
-
-@dataclass(frozen=True)
-class FieldRecord:
-    """Stored field: id (content digest), metadata, grids (ny, nx) and obstacle GeoJSON."""
-
-    id: str
-    name: str | None
-    created: float
-    bounds: tuple[float, float, float, float]
-    grids: dict[str, np.ndarray]
-    obstacles: list[dict[str, Any]]
-
-    @property
-    def shape(self) -> tuple[int, int]:
-        return self.grids["density"].shape  # type: ignore[return-value]
-
-
-@dataclass(frozen=True)
-class FieldSummary:
-    """A field's metadata without its grids, for listings."""
-
-    id: str
-    name: str | None
-    created: float
-    bounds: tuple[float, float, float, float]
-    shape: tuple[int, int]
-    obstacle_count: int
-
-
-@dataclass(frozen=True)
-class RoadmapRecord:
-    """A stored roadmap: its key, field, parameters (JSON object), vertices and edges."""
-
-    key: str
-    field_id: str
-    params: dict[str, Any]
-    created: float
-    vertex_count: int
-    edge_count: int
-    build_seconds: float
-    vertices: np.ndarray | None = None
-    edges: np.ndarray | None = None
-
-
-class FieldStore(Protocol):
-    """What the service needs from storage; another backend can implement the same.
-
-    Every field and roadmap belongs to a tenant: the same content uploaded by two tenants is
-    two records, and nothing of one tenant's is visible through another's calls.
-    """
-
-    def put_field(self, tenant: str, record: FieldRecord) -> bool: ...
-    def get_field(self, tenant: str, field_id: str) -> FieldRecord | None: ...
-    def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None: ...
-    def list_fields(self, tenant: str, limit: int,
-                    after: tuple[float, str] | None) -> list[FieldSummary]: ...
-    def delete_field(self, tenant: str, field_id: str) -> bool: ...
-    def put_roadmap(self, tenant: str, record: RoadmapRecord,
-                    keep: int | None = None) -> list[str]: ...
-    def touch_roadmap(self, tenant: str, key: str) -> None: ...
-    def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
-    def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
-    def ping(self) -> None: ...
-    def close(self) -> None: ...
-
-
-class TenantStore:
-    """A store seen by one tenant: the FieldStore calls without the tenant argument."""
-
-    def __init__(self, store: FieldStore, tenant: str) -> None:
-        self._store, self.tenant = store, tenant
-
-    def __getattr__(self, name: str):
-        method = getattr(self._store, name)
-        if name in ("ping", "close"):
-            return method
-        return lambda *args, **kwargs: method(self.tenant, *args, **kwargs)
-
-
-def _pack(arrays: dict[str, np.ndarray]) -> bytes:
-    buffer = io.BytesIO()
-    np.savez_compressed(buffer, **arrays)
-    return buffer.getvalue()
-
-
-def _unpack(blob: bytes) -> dict[str, np.ndarray]:
-    with np.load(io.BytesIO(blob), allow_pickle=False) as data:
-        return {name: data[name] for name in data.files}
-
+from service.codec import pack_arrays, unpack_arrays
+from service.store.base import (
+    FieldRecord,
+    FieldSummary,
+    RoadmapRecord,
+    field_meta,
+    now,
+    pack_grids,
+    record_from_row,
+    summary_from_meta,
+)
 
 SCHEMA = """
 CREATE TABLE IF NOT EXISTS fields (
@@ -224,12 +140,11 @@ class SqliteStore:
 
     def put_field(self, tenant: str, record: FieldRecord) -> bool:
         """Store a field unless the tenant has one with its id; True if it was new."""
-        meta = json.dumps({"bounds": list(record.bounds), "shape": list(record.shape),
-                           "obstacles": record.obstacles})
+        meta = field_meta(record)
         (count,) = self._write([(
             "INSERT OR IGNORE INTO fields (tenant, id, name, created, meta, grids) "
             "VALUES (?, ?, ?, ?, ?, ?)",
-            (tenant, record.id, record.name, record.created, meta, _pack(record.grids)))])
+            (tenant, record.id, record.name, record.created, meta, pack_grids(record.grids)))])
         return count == 1
 
     def get_field(self, tenant: str, field_id: str) -> FieldRecord | None:
@@ -238,21 +153,12 @@ class SqliteStore:
         if not rows:
             return None
         ident, name, created, meta, blob = rows[0]
-        meta = json.loads(meta)
-        return FieldRecord(ident, name, created, tuple(meta["bounds"]), _unpack(blob),
-                           meta["obstacles"])
+        return record_from_row(ident, name, created, meta, unpack_arrays(blob))
 
     def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None:
         rows = self._read("SELECT id, name, created, meta FROM fields WHERE tenant = ? AND "
                           "id = ?", (tenant, field_id))
-        return self._summary(rows[0]) if rows else None
-
-    @staticmethod
-    def _summary(row: tuple) -> FieldSummary:
-        ident, name, created, meta = row
-        meta = json.loads(meta)
-        return FieldSummary(ident, name, created, tuple(meta["bounds"]), tuple(meta["shape"]),
-                            len(meta["obstacles"]))
+        return summary_from_meta(*rows[0]) if rows else None
 
     def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]:
@@ -265,7 +171,7 @@ class SqliteStore:
                 "SELECT id, name, created, meta FROM fields WHERE tenant = ? AND (created > ? "
                 "OR (created = ? AND id > ?)) ORDER BY created, id LIMIT ?",
                 (tenant, after[0], after[0], after[1], limit))
-        return [self._summary(r) for r in rows]
+        return [summary_from_meta(*r) for r in rows]
 
     def delete_field(self, tenant: str, field_id: str) -> bool:
         (count,) = self._write([("DELETE FROM fields WHERE tenant = ? AND id = ?",
@@ -280,7 +186,7 @@ class SqliteStore:
         assert record.vertices is not None and record.edges is not None
         if keep is not None and keep < 1:
             raise ValueError("keep must be >= 1: the roadmap being stored stays")
-        blob = _pack({"vertices": record.vertices, "edges": record.edges})
+        blob = pack_arrays({"vertices": record.vertices, "edges": record.edges})
         with self._transaction() as db:
             stored = db.execute(
                 "INSERT OR REPLACE INTO roadmaps (tenant, key, field_id, params, created, "
@@ -313,7 +219,7 @@ class SqliteStore:
         if not rows:
             return None
         k, field_id, params, created, nv, ne, seconds, blob = rows[0]
-        arrays = _unpack(blob)
+        arrays = unpack_arrays(blob)
         return RoadmapRecord(k, field_id, json.loads(params), created, nv, ne, seconds,
                              arrays["vertices"], arrays["edges"])
 
@@ -330,6 +236,3 @@ class SqliteStore:
         with self._lock:
             self._db.close()
 
-
-def now() -> float:
-    return time.time()

@@ -1,0 +1,135 @@
+"""What the service needs from storage, and the records it keeps: one contract, two backends.
+
+:class:`FieldStore` is the protocol; :mod:`service.store.sqlite` implements it on an
+embedded SQLite file (the default: nothing to run) and :mod:`service.store.postgres` on a
+PostgreSQL database shared by replicas. Both keep the same promises: an acknowledged write
+survives a restart or a crash, nothing half-written is ever visible, only derived data
+(roadmaps) is ever evicted, and nothing of one tenant's is visible through another's calls.
+The contract tests (tests/service/test_store.py) run against both.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import time
+from dataclasses import dataclass
+from typing import Any, Protocol
+
+import numpy as np
+
+GRIDS = ("density", "velocity_x", "velocity_y", "variance")
+
+
+@dataclass(frozen=True)
+class FieldRecord:
+    """Stored field: id (content digest), metadata, grids (ny, nx) and obstacle GeoJSON."""
+
+    id: str
+    name: str | None
+    created: float
+    bounds: tuple[float, float, float, float]
+    grids: dict[str, np.ndarray]
+    obstacles: list[dict[str, Any]]
+
+    @property
+    def shape(self) -> tuple[int, int]:
+        return self.grids["density"].shape  # type: ignore[return-value]
+
+
+@dataclass(frozen=True)
+class FieldSummary:
+    """A field's metadata without its grids, for listings."""
+
+    id: str
+    name: str | None
+    created: float
+    bounds: tuple[float, float, float, float]
+    shape: tuple[int, int]
+    obstacle_count: int
+
+
+@dataclass(frozen=True)
+class RoadmapRecord:
+    """A stored roadmap: its key, field, parameters (JSON object), vertices and edges."""
+
+    key: str
+    field_id: str
+    params: dict[str, Any]
+    created: float
+    vertex_count: int
+    edge_count: int
+    build_seconds: float
+    vertices: np.ndarray | None = None
+    edges: np.ndarray | None = None
+
+
+class FieldStore(Protocol):
+    """What the service needs from storage; another backend can implement the same.
+
+    Every field and roadmap belongs to a tenant: the same content uploaded by two tenants is
+    two records, and nothing of one tenant's is visible through another's calls.
+    """
+
+    def put_field(self, tenant: str, record: FieldRecord) -> bool: ...
+    def get_field(self, tenant: str, field_id: str) -> FieldRecord | None: ...
+    def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None: ...
+    def list_fields(self, tenant: str, limit: int,
+                    after: tuple[float, str] | None) -> list[FieldSummary]: ...
+    def delete_field(self, tenant: str, field_id: str) -> bool: ...
+    def put_roadmap(self, tenant: str, record: RoadmapRecord,
+                    keep: int | None = None) -> list[str]: ...
+    def touch_roadmap(self, tenant: str, key: str) -> None: ...
+    def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
+    def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
+    def ping(self) -> None: ...
+    def close(self) -> None: ...
+
+
+class TenantStore:
+    """A store seen by one tenant: the FieldStore calls without the tenant argument."""
+
+    def __init__(self, store: FieldStore, tenant: str) -> None:
+        self._store, self.tenant = store, tenant
+
+    def __getattr__(self, name: str):
+        method = getattr(self._store, name)
+        if name in ("ping", "close"):
+            return method
+        return lambda *args, **kwargs: method(self.tenant, *args, **kwargs)
+
+
+class StoreUnavailable(Exception):
+    """The store cannot be reached or gave no connection in time: retry later (503)."""
+
+
+def field_meta(record: FieldRecord) -> str:
+    """The JSON metadata column of a field: bounds, shape, obstacles."""
+    return json.dumps({"bounds": list(record.bounds), "shape": list(record.shape),
+                       "obstacles": record.obstacles})
+
+
+def summary_from_meta(ident: str, name: str | None, created: float, meta: str) -> FieldSummary:
+    """A field's summary from its id, name, upload time and metadata column."""
+    parsed = json.loads(meta)
+    return FieldSummary(ident, name, created, tuple(parsed["bounds"]), tuple(parsed["shape"]),
+                        len(parsed["obstacles"]))
+
+
+def record_from_row(ident: str, name: str | None, created: float, meta: str,
+                    grids: dict[str, np.ndarray]) -> FieldRecord:
+    """A field record from its columns and decoded grids."""
+    parsed = json.loads(meta)
+    return FieldRecord(ident, name, created, tuple(parsed["bounds"]), grids,
+                       parsed["obstacles"])
+
+
+def pack_grids(grids: dict[str, np.ndarray]) -> bytes:
+    """A field's grids, compressed (an upload is written once and may be large)."""
+    buffer = io.BytesIO()
+    np.savez_compressed(buffer, **grids)
+    return buffer.getvalue()
+
+
+def now() -> float:
+    return time.time()

@@ -12,7 +12,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from service import memory
-from service.auth import OPEN_TENANT
+from service.auth import OPEN_TENANT, AuthGate
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
@@ -135,8 +135,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(render.router)
     app.include_router(ops.router)
 
-    app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
+    # Outermost first: time everything; check the key before the body is touched (a client
+    # without a key cannot make us buffer its body); then bound the body.
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(AuthGate, routes=app.router.routes)
+    app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
     _document_upload_schema(app)
     return app
 

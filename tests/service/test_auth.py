@@ -120,3 +120,73 @@ def test_keys_never_reach_the_logs(secured, caplog):
         secured.get("/v1/fields", headers=auth("wrong-key-xyz"))
     text = "\n".join(r.getMessage() for r in caplog.records)
     assert "alpha-rw" not in text and "wrong-key-xyz" not in text
+
+
+# -- authentication comes before the body ----------------------------------------------------
+class BodyReads:
+    """ASGI wrapper counting the body messages the application pulls from the client."""
+
+    def __init__(self, app) -> None:
+        self.app, self.messages = app, 0
+
+    def __getattr__(self, name: str):  # TestClient users reach .state through .app
+        return getattr(self.app, name)
+
+    async def __call__(self, scope, receive, send) -> None:
+        async def counting_receive():
+            message = await receive()
+            if message["type"] == "http.request":
+                self.messages += 1
+            return message
+
+        await self.app(scope, counting_receive if scope["type"] == "http" else receive, send)
+
+
+@pytest.fixture
+def gated(make_settings):
+    """A secured app behind :class:`BodyReads`, and the wrapper."""
+    from fastapi.testclient import TestClient
+
+    from service.app import create_app
+    reads = BodyReads(create_app(make_settings(api_keys=GRANTS)))
+    with TestClient(reads, raise_server_exceptions=False) as client:
+        yield client, reads
+
+
+BODY_ROUTES = [("/v1/fields/abc/plan", PLAN), ("/v1/fields/abc/plans", {"pairs": [PLAN] * 3}),
+               ("/v1/fields/abc/matrix", {"starts": [[1, 1]], "goals": [[9, 9]]}),
+               ("/v1/fields/abc/tree", {"root": [1, 1]}),
+               ("/v1/fields/abc/invasiveness", {"points": [[1, 1]]}),
+               ("/v1/fields/abc/roadmaps", {"samples": 300}), ("/v1/fields", field_body()),
+               ("/v1/fields:estimate", {"tracks": []})]
+
+
+@pytest.mark.parametrize("path, body", BODY_ROUTES)
+def test_a_body_without_a_key_is_refused_before_it_is_read(gated, path, body):
+    client, reads = gated
+    for headers in ({}, auth("nope")):
+        r = client.post(path, json=body, headers=headers)
+        assert_problem(r, 401, "unauthorized")
+        assert r.headers["www-authenticate"].startswith("Bearer")
+    assert reads.messages == 0, "the body was read before the key was checked"
+
+
+@pytest.mark.parametrize("path", ["/v1/fields/abc/plans", "/v1/fields"])
+def test_a_malformed_body_without_a_key_is_401_not_400(secured, path):
+    r = secured.post(path, content=b"{not json", headers={"content-type": "application/json"})
+    assert_problem(r, 401, "unauthorized")
+
+
+def test_a_read_only_key_cannot_upload_and_its_body_is_not_read(gated):
+    client, reads = gated
+    r = client.post("/v1/fields", json=field_body(), headers=auth("alpha-ro"))
+    assert_problem(r, 403, "forbidden")
+    assert reads.messages == 0
+
+
+def test_refusals_are_timed_under_their_route(secured):
+    from tests.service.conftest import metric
+    secured.post("/v1/fields/abc/plans", json={"pairs": [PLAN]})
+    text = secured.get("/metrics").text
+    assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}/plans",
+                  status="401") == 1

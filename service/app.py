@@ -30,7 +30,13 @@ matrices and trees. Units: metres, seconds. Errors are RFC 9457 problem details.
 
 
 class BodyLimit:
-    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed."""
+    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed.
+
+    A declared Content-Length over the limit is refused unread (the server delivers no more
+    than a declared length). A body without one (Transfer-Encoding: chunked) is read here,
+    at most ``limit`` bytes, and refused as soon as it passes the limit; the application
+    then gets it as one message. Every route reads its whole body anyway, so nothing is
+    lost, and the 413 never depends on who reads the body or how it maps read errors."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -39,31 +45,33 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         declared = dict(scope.get("headers", [])).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.limit:
-            return await self._refuse(scope, receive, send, int(declared))
-        seen = 0
-        started = False
-
-        async def limited() -> Message:
-            nonlocal seen
+        if declared is not None and declared.isdigit():
+            if int(declared) > self.limit:
+                return await self._refuse(scope, receive, send, int(declared))
+            return await self.app(scope, receive, send)
+        chunks: list[bytes] = []
+        size = 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge(seen)
-            return message
+            if message["type"] != "http.request":
+                return  # the client left before its body ended: nobody to answer
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.limit:
+                return await self._refuse(scope, receive, send, size)
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body_sent = False
 
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
+        async def replay() -> Message:
+            nonlocal body_sent
+            if body_sent:
+                return await receive()  # e.g. waiting for http.disconnect
+            body_sent = True
+            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
 
-        try:
-            await self.app(scope, limited, tracking_send)
-        except _TooLarge as exc:
-            if not started:
-                await self._refuse(scope, receive, send, exc.size)
+        await self.app(scope, replay, send)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
         err = limit_exceeded("request body bytes", self.limit, size)
@@ -97,11 +105,6 @@ class RequestTimer:
             route = scope.get("route")
             self.histogram.labels(scope["method"], getattr(route, "path", "unmatched"),
                                   str(status)).observe(time.perf_counter() - began)
-
-
-class _TooLarge(Exception):
-    def __init__(self, size: int) -> None:
-        self.size = size
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:

@@ -218,6 +218,35 @@ def test_streamed_body_over_max_body_bytes_is_413(client):
     assert_problem(r, 413, "limit_exceeded")
 
 
+#: Every route that takes a body, with the content type it reads.
+BODY_ROUTES = [("/v1/fields", "application/json"), ("/v1/fields", "application/x-npz"),
+               ("/v1/fields:estimate", "application/json"), ("/v1/fields:estimate", "text/csv"),
+               ("/v1/fields/{id}/plan", "application/json"),
+               ("/v1/fields/{id}/plans", "application/json"),
+               ("/v1/fields/{id}/matrix", "application/json"),
+               ("/v1/fields/{id}/tree", "application/json"),
+               ("/v1/fields/{id}/invasiveness", "application/json"),
+               ("/v1/fields/{id}/roadmaps", "application/json")]
+
+
+@pytest.mark.parametrize("path, kind", BODY_ROUTES)
+def test_streamed_body_over_the_limit_is_413_on_every_route(client, blob_id, path, kind):
+    """Chunked (no Content-Length): the limit applies as the bytes arrive, whoever reads the
+    body (FastAPI for the planning models, the route itself for uploads)."""
+    def chunks():
+        yield b'{"pairs": ['
+        for _ in range(50):
+            yield b"[1, 1], " * 1250  # 10 kB a chunk, 500 kB in all (the limit is 400 kB)
+        yield b"[1, 1]]}"
+
+    r = client.post(path.replace("{id}", blob_id), content=chunks(),
+                    headers={"content-type": kind})
+    assert "content-length" not in {k.lower() for k in r.request.headers}
+    p = assert_problem(r, 413, "limit_exceeded")
+    assert p["limit"] == "request body bytes" and p["maximum"] == 400_000
+    assert p["actual"] > 400_000 and "400000" in p["detail"]
+
+
 def test_streamed_body_under_the_limit_is_accepted(client):
     data = json.dumps(field_body("blob")).encode()
 

@@ -8,15 +8,17 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.routing import iter_route_contexts
+from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service import memory
+from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
-from service.schemas import EstimateRequest, FieldUpload, PlanFeatureOut
+from service.schemas import PlanFeatureOut
 from service.settings import Settings
 from service.store import SqliteStore
 
@@ -143,19 +145,22 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
     app.add_middleware(AuthGate, routes=app.router.routes)
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
-    _document_upload_schema(app)
+    _document_body_schemas(app)
     return app
 
 
-def _document_upload_schema(app: FastAPI) -> None:
-    """The upload route reads its body itself (JSON or .npz); add its schema to the spec."""
+def _document_body_schemas(app: FastAPI) -> None:
+    """Routes that read their bodies themselves (uploads take JSON or files; planning
+    routes parse large bodies off the event loop) document them in ``openapi_extra`` by a
+    ``$ref`` to a model of :mod:`service.schemas`: add those models to the components, with
+    PlanFeatureOut (the GeoJSON form of a plan, described in prose)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate()
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (FieldUpload, EstimateRequest, PlanFeatureOut):
+            for model in (*_body_models(app), PlanFeatureOut):
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body
@@ -163,3 +168,16 @@ def _document_upload_schema(app: FastAPI) -> None:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _body_models(app: FastAPI) -> list[type[BaseModel]]:
+    """The models the routes' documented request bodies refer to, in route order."""
+    models: dict[str, type[BaseModel]] = {}
+    for context in iter_route_contexts(app.routes):
+        extra = getattr(context.original_route, "openapi_extra", None) or {}
+        for media in extra.get("requestBody", {}).get("content", {}).values():
+            ref = media.get("schema", {}).get("$ref", "")
+            if ref.startswith("#/components/schemas/"):
+                name = ref.rsplit("/", 1)[-1]
+                models[name] = getattr(schemas, name)
+    return list(models.values())

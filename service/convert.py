@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import zipfile
 import zlib
 from typing import Any, Callable, Optional, TypeVar, Union
@@ -119,7 +120,8 @@ def _field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
 
 def load_json(body: bytes) -> Any:
     """Parse a JSON body; NaN, Infinity and out-of-range numbers parse (as nan or inf) so
-    that validation can point at the offending value instead of calling the body malformed."""
+    that validation can point at the offending value instead of calling the body malformed.
+    A malformed body is a 400 problem saying where (position, line, column)."""
     try:
         return orjson.loads(body)
     except orjson.JSONDecodeError as exc:
@@ -127,7 +129,8 @@ def load_json(body: bytes) -> Any:
             return json.loads(body)
         except (ValueError, RecursionError):
             raise ServiceError(400, "malformed_json", "Malformed JSON",
-                               f"the body is not valid JSON: {exc}", "/") from None
+                               f"the body is not valid JSON at position {exc.pos}: {exc}",
+                               "/") from None
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -145,10 +148,47 @@ def validated(validate: Callable[[Any], Any], data: Any, code: str = "validation
                            errors=problem["errors"]) from None
 
 
-def parse_body(body: bytes, model: type[M]) -> M:
+def parse_body(body: bytes, model: type[M],
+               precheck: Callable[[Any], None] | None = None) -> M:
     """A JSON body validated as ``model``, or the 400 / 422 problem saying what is wrong
-    (for routes that read their body themselves, e.g. to also accept files)."""
-    return validated(model.model_validate, load_json(body))
+    (for routes that read their body themselves). ``precheck`` sees the parsed JSON before
+    validation, to refuse lists over a limit without validating every item."""
+    data = load_json(body)
+    if precheck is not None:
+        precheck(data)
+    try:
+        return model.model_validate(data)
+    except ValidationError:
+        if LONG_INTEGER.search(body) is not None:
+            data = _exact_integers(body, data)
+    return validated(model.model_validate, data)
+
+
+#: A run of 20 or more digits: maybe an integer beyond 64 bits, which orjson reads as a float.
+LONG_INTEGER = re.compile(rb"\d{20,}")
+
+
+def _exact_integers(body: bytes, data: Any) -> Any:
+    """``body`` parsed again by the standard library, whose integers are exact, so that
+    validation and limits name the number the client sent (``data`` if that fails)."""
+    try:
+        return json.loads(body)
+    except (ValueError, RecursionError):
+        return data
+
+
+def list_length(data: Any, key: str) -> int:
+    """How many items the list at ``data[key]`` of a parsed body holds (0 if it is not a
+    list: validation will say what is wrong with it)."""
+    value = data.get(key) if isinstance(data, dict) else None
+    return len(value) if isinstance(value, list) else 0
+
+
+def check_length(data: Any, key: str, limit: int, name: str) -> None:
+    """A 413 problem if the list ``data[key]`` holds more than ``limit`` items."""
+    count = list_length(data, key)
+    if count > limit:
+        raise limit_exceeded(name, limit, count, f"/{key}")
 
 
 def _positions(value: Any) -> int:

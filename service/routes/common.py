@@ -1,19 +1,51 @@
-"""Helpers shared by the routers: the runtime dependency and JSON responses from arrays."""
+"""Helpers shared by the routers: the runtime dependency, JSON bodies read off the event
+loop, and JSON responses from arrays."""
 
 from __future__ import annotations
 
 from datetime import datetime, timezone
-from typing import Any
+from collections.abc import Callable
+from typing import Any, TypeVar
 
 import numpy as np
 import orjson
 from fastapi import Depends, Request
+from pydantic import BaseModel
 from starlette.responses import Response
 
 from service.auth import Principal, reader, writer
+from service.convert import parse_body
 from service.runtime import BuildJob, Runtime
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
+
+#: Bodies up to this many bytes are parsed and validated on the event loop (a fraction of a
+#: millisecond, and a warm plan is answered there too); larger ones in the heavy pool, so
+#: that a 40 MB batch (seconds of parsing) never stalls other requests or health checks.
+INLINE_BODY_BYTES = 64 << 10
+
+M = TypeVar("M", bound=BaseModel)
+
+
+async def read_json(request: Request, rt: Runtime, model: type[M],
+                    precheck: Callable[[Any], None] | None = None) -> M:
+    """The request's JSON body validated as ``model`` (400 / 413 / 422 problems otherwise),
+    parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`.
+
+    Routes read their bodies through this rather than declaring a body parameter, because
+    FastAPI parses and validates body parameters on the event loop. Document the body with
+    ``openapi_extra=json_request_body(model)``."""
+    body = await request.body()
+    if len(body) <= INLINE_BODY_BYTES:
+        return parse_body(body, model, precheck)
+    return await rt.heavy.run(parse_body, body, model, precheck)
+
+
+def json_request_body(model: type[BaseModel]) -> dict[str, Any]:
+    """``openapi_extra`` documenting a required JSON body of ``model`` exactly as FastAPI
+    documents a body parameter (the app adds the model to the components)."""
+    return {"requestBody": {"content": {"application/json": {"schema": {
+        "$ref": f"#/components/schemas/{model.__name__}"}}}, "required": True}}
 
 
 class JSONResponse(Response):

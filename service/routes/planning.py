@@ -6,11 +6,14 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
 from service.convert import (
+    check_length,
     cost_model,
+    list_length,
     plan_arguments,
     plan_geojson,
     plan_json,
@@ -24,7 +27,7 @@ from service.problems import (
     not_found,
     problem_responses,
 )
-from service.routes.common import JSONResponse, job_json, runtime
+from service.routes.common import JSONResponse, job_json, json_request_body, read_json, runtime
 from service.runtime import Runtime
 from service.schemas import (
     BatchOut,
@@ -65,10 +68,11 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
 # in the operation rather than as a second 200 content type: openapi-python-client 0.29 then
 # types the answer by the last content type only, and clients would lose PlanOut.
 @router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path")
 async def plan(
     field_id: str,
-    request: PlanRequest,
+    http_request: Request,
     rt: Runtime = Depends(runtime),
     format: Annotated[Literal["json", "geojson"], Query(
         description="geojson: a Feature with the path as a LineString")] = "json",
@@ -77,6 +81,7 @@ async def plan(
     on the same roadmap. Builds the roadmap on first use (then cached and persisted). With
     ``format=geojson`` the answer is an ``application/geo+json`` Feature whose geometry is
     the path (LineString) and whose properties are the rest of the plan."""
+    request = await read_json(http_request, rt, PlanRequest)
     args = plan_arguments(request, rt.settings)
 
     def answer():
@@ -95,14 +100,14 @@ async def plan(
 
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(BatchRequest),
              summary="Plan many start/goal pairs")
-async def plan_batch(field_id: str, request: BatchRequest,
+async def plan_batch(field_id: str, http_request: Request,
                      rt: Runtime = Depends(runtime)) -> Response:
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
-    if len(request.pairs) > rt.settings.max_batch:
-        raise limit_exceeded("pairs per batch", rt.settings.max_batch, len(request.pairs),
-                             "/pairs")
+    request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
+        data, "pairs", rt.settings.max_batch, "pairs per batch"))
     args = plan_arguments(request, rt.settings)
 
     def work():
@@ -122,15 +127,19 @@ async def plan_batch(field_id: str, request: BatchRequest,
 
 
 @router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(MatrixRequest),
              summary="Invasiveness and duration matrices, starts x goals")
-async def matrix(field_id: str, request: MatrixRequest,
+async def matrix(field_id: str, http_request: Request,
                  rt: Runtime = Depends(runtime)) -> Response:
     """Figures of the best path for every [start][goal], null where none exists, at the cost
     of one Dijkstra per distinct goal (or start, if fewer)."""
-    cells = len(request.starts) * len(request.goals)
-    if cells > rt.settings.max_matrix_cells:
-        raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
-                             cells, "/starts")
+    def check_cells(data) -> None:
+        cells = list_length(data, "starts") * list_length(data, "goals")
+        if cells > rt.settings.max_matrix_cells:
+            raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
+                                 cells, "/starts")
+
+    request = await read_json(http_request, rt, MatrixRequest, check_cells)
     args = plan_arguments(request, rt.settings)
 
     def work():
@@ -146,12 +155,14 @@ async def matrix(field_id: str, request: MatrixRequest,
 
 
 @router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(TreeRequest),
              summary="The minimally invasive tree from (or to) a point")
-async def tree(field_id: str, request: TreeRequest,
+async def tree(field_id: str, http_request: Request,
                rt: Runtime = Depends(runtime)) -> Response:
     """Every roadmap vertex with its parent toward the root, its cost from the root
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
+    request = await read_json(http_request, rt, TreeRequest)
     args = plan_arguments(request, rt.settings)
     direction = TreeDirection(request.direction.value)
     t = await rt.heavy.run(lambda: rt.planner(field_id).tree(
@@ -172,12 +183,19 @@ async def tree(field_id: str, request: TreeRequest,
 
 
 @router.post("/invasiveness", response_model=PointQueryOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(PointQuery),
              summary="Field values, optimal speed and invasiveness at points")
-def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtime)) -> Response:
+async def point_query(field_id: str, http_request: Request,
+                      rt: Runtime = Depends(runtime)) -> Response:
     """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
     robot moving at the given velocities (standing still if none are given)."""
-    if len(request.points) > rt.settings.max_points:
-        raise limit_exceeded("points", rt.settings.max_points, len(request.points), "/points")
+    request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
+        data, "points", rt.settings.max_points, "points"))
+    return await run_in_threadpool(_point_values, field_id, request, rt)
+
+
+def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
+    """The point query's answer (blocking: the field may be decoded from the store)."""
     field_ = rt.field(field_id)
     points = np.asarray(request.points, dtype=float)
     b = field_.bounds
@@ -208,11 +226,14 @@ def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtim
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
              responses={200: {"model": RoadmapStatusOut, "description": "Already built"},
-                        **PROBLEMS}, summary="Build a roadmap in the background")
-def build(field_id: str, spec: RoadmapSpec, rt: Runtime = Depends(runtime)) -> Response:
+                        **PROBLEMS}, openapi_extra=json_request_body(RoadmapSpec),
+             summary="Build a roadmap in the background")
+async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
     that it is ready (200). Requests for the same roadmap share one build."""
-    job = rt.request_build(field_id, roadmap_params(spec, rt.settings, pointer_prefix=""))
+    spec = await read_json(http_request, rt, RoadmapSpec)
+    params = roadmap_params(spec, rt.settings, pointer_prefix="")
+    job = await run_in_threadpool(rt.request_build, field_id, params)
     body = job_json(job)
     return JSONResponse(body, status_code=200 if job.status == "ready" else 202,
                         headers={"Location": body["href"]})

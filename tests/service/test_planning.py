@@ -620,3 +620,89 @@ def test_5xx_answers_are_counted_in_the_request_metrics(client, blob_id, monkeyp
     text = client.get("/metrics").text
     assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}",
                   status="500") == 1
+
+
+# -- request bodies: limits before validation, large bodies parsed off the event loop ---------
+def test_a_batch_over_max_batch_is_413_before_its_pairs_are_validated(client, blob_id):
+    """Seven pairs, each invalid: the count is refused first, no list of errors is built."""
+    r = client.post(f"/v1/fields/{blob_id}/plans", json={"pairs": ["not a pair"] * 7})
+    p = assert_problem(r, 413, "limit_exceeded", "/pairs")
+    assert p["maximum"] == 6 and p["actual"] == 7
+
+
+def test_points_over_max_points_are_413_before_they_are_validated(client, blob_id):
+    r = client.post(f"/v1/fields/{blob_id}/invasiveness", json={"points": [None] * 51})
+    assert_problem(r, 413, "limit_exceeded", "/points")
+
+
+def test_a_matrix_over_max_matrix_cells_is_413_before_validation(client, blob_id):
+    r = client.post(f"/v1/fields/{blob_id}/matrix", json={"starts": [0] * 6, "goals": [0] * 6})
+    p = assert_problem(r, 413, "limit_exceeded", "/starts")
+    assert p["actual"] == 36
+
+
+BODY_ROUTES = [("plan", plan_body()), ("plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}],
+                                                 "roadmap": {"samples": SAMPLES}}),
+               ("matrix", {"starts": [[1, 1]], "goals": [[9, 9]],
+                           "roadmap": {"samples": SAMPLES}}),
+               ("tree", {"root": [1, 1], "roadmap": {"samples": SAMPLES}}),
+               ("invasiveness", {"points": [[1, 1]]}), ("roadmaps", {"samples": SAMPLES})]
+
+
+@pytest.mark.parametrize("route, body", BODY_ROUTES)
+def test_the_loop_answers_while_a_large_body_is_parsed(client, blob_id, monkeypatch, route,
+                                                       body):
+    """A body over INLINE_BODY_BYTES is parsed in a thread: /healthz (answered on the event
+    loop) is answered while the parse is held, which could not happen if the parse held the
+    loop. Ordering only, no timing."""
+    from service.routes import common
+    events: list[str] = []
+    release = threading.Event()
+    real_parse = common.parse_body
+
+    def held_parse(*args):
+        events.append("parse started")
+        release.wait(30)
+        events.append("parse finished")
+        return real_parse(*args)
+
+    monkeypatch.setattr(common, "parse_body", held_parse)
+    import json
+    padded = b" " * (common.INLINE_BODY_BYTES + 1) + json.dumps(body).encode()
+    answers = []
+    poster = threading.Thread(target=lambda: answers.append(client.post(
+        f"/v1/fields/{blob_id}/{route}", content=padded,
+        headers={"content-type": "application/json"})))
+    poster.start()
+    for _ in range(3000):
+        if events:
+            break
+        time.sleep(0.01)
+    assert events == ["parse started"]
+    assert client.get("/healthz").status_code == 200
+    events.append("healthz answered")
+    release.set()
+    poster.join(60)
+    assert events == ["parse started", "healthz answered", "parse finished"]
+    assert answers and answers[0].status_code in (200, 202), answers[0].text
+
+
+def test_small_bodies_are_parsed_inline(client, blob_id, monkeypatch):
+    """Below INLINE_BODY_BYTES the parse stays on the loop (a warm plan never leaves it)."""
+    import asyncio
+
+    from service.routes import common
+    on_loop = []
+    real_parse = common.parse_body
+
+    def recording_parse(*args):
+        try:
+            asyncio.get_running_loop()
+            on_loop.append(True)
+        except RuntimeError:
+            on_loop.append(False)
+        return real_parse(*args)
+
+    monkeypatch.setattr(common, "parse_body", recording_parse)
+    plan(client, blob_id)
+    assert on_loop == [True]

@@ -7,7 +7,7 @@ import json
 import re
 import zipfile
 import zlib
-from typing import Any, Callable, Optional, TypeVar, Union
+from typing import Any, Callable, Optional, TypeVar
 
 import numpy as np
 import orjson
@@ -28,12 +28,12 @@ from core import (
 )
 from core.field import GRID_NAMES
 from service.problems import ServiceError, limit_exceeded, validation_problem
-from service.schemas import FieldUpload, Geometry, PlanOptions, RoadmapSpec, RobotSpec
+from service.schemas import FieldUpload, Obstacles, PlanOptions, RoadmapSpec, RobotSpec
 from service.settings import Settings
 from service.store import FieldRecord, now
 
 
-OBSTACLES = TypeAdapter(Optional[Union[Geometry, list[Geometry]]])
+OBSTACLES = TypeAdapter(Optional[Obstacles])
 
 
 def geometries_to_polygons(obstacles: Any) -> list:

@@ -12,15 +12,41 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field
 
+#: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
+#: so that no body makes the service validate an unbounded list. The configurable limits of
+#: :class:`service.settings.Settings` apply below them; each bound is at least ten times the
+#: default of the limit it backs and is what a demanding client might send in one request.
+#: Pairs of one batch (``max_batch``, default 1000, may not exceed it).
+MAX_PAIRS = 10_000
+#: Starts, and goals, of one matrix (``max_matrix_cells`` = starts x goals, default 40 000).
+MAX_MATRIX_POINTS = 100_000
+#: Points (and velocities) of one point query (``max_points``, default 100 000, may not
+#: exceed it).
+MAX_QUERY_POINTS = 1_000_000
+#: Nodes along either axis of a grid: rows of a grid, values of a row (``max_grid_cells``
+#: bounds nx * ny, default 4 000 000 = 2000 x 2000).
+MAX_GRID_NODES = 100_000
+#: Component flows of one superposed field.
+MAX_COMPONENTS = 64
+#: Obstacle geometries of one field, polygons of a MultiPolygon, rings of a polygon, and
+#: positions of a ring (``max_obstacle_vertices`` bounds all positions, default 200 000).
+MAX_GEOMETRIES = 100_000
+MAX_RING_POSITIONS = 1_000_000
+#: Tracks of one estimate (``max_tracks``, default 100 000, may not exceed it), and samples
+#: of one track.
+MAX_TRACKS = 1_000_000
+MAX_TRACK_SAMPLES = 1_000_000
+
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,
                                            description="[x, y] in metres",
                                            examples=[[1.0, 2.0]])]
 Velocity = Annotated[list[Annotated[float, Field(ge=-100, le=100)]], Field(
     min_length=2, max_length=2, description="[vx, vy] in m/s", examples=[[0.5, 0.0]])]
-Grid = Annotated[list[list[FiniteFloat]], Field(min_length=2)]
+Grid = Annotated[list[Annotated[list[FiniteFloat], Field(max_length=MAX_GRID_NODES)]],
+                 Field(min_length=2, max_length=MAX_GRID_NODES)]
 Position = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3)]
-Ring = Annotated[list[Position], Field(min_length=4)]
+Ring = Annotated[list[Position], Field(min_length=4, max_length=MAX_RING_POSITIONS)]
 
 
 class Strict(BaseModel):
@@ -31,7 +57,7 @@ class PolygonGeometry(Strict):
     """GeoJSON Polygon: an exterior ring then holes, each closed, coordinates in metres."""
 
     type: Literal["Polygon"] = Field(description="Polygon")
-    coordinates: Annotated[list[Ring], Field(min_length=1)] = Field(
+    coordinates: Annotated[list[Ring], Field(min_length=1, max_length=MAX_GEOMETRIES)] = Field(
         description="Rings of [x, y] positions in metres, first = last",
         examples=[[[[4, 8], [6, 8], [6, 9], [4, 9], [4, 8]]]])
 
@@ -40,11 +66,15 @@ class MultiPolygonGeometry(Strict):
     """GeoJSON MultiPolygon, coordinates in metres."""
 
     type: Literal["MultiPolygon"] = Field(description="MultiPolygon")
-    coordinates: Annotated[list[Annotated[list[Ring], Field(min_length=1)]], Field(
-        min_length=1)] = Field(description="Polygons, each a list of rings in metres")
+    coordinates: Annotated[list[Annotated[list[Ring], Field(
+        min_length=1, max_length=MAX_GEOMETRIES)]], Field(
+        min_length=1, max_length=MAX_GEOMETRIES)] = Field(
+        description="Polygons, each a list of rings in metres")
 
 
 Geometry = Annotated[Union[PolygonGeometry, MultiPolygonGeometry], Field(discriminator="type")]
+#: Obstacles of a field: one geometry or a list of them.
+Obstacles = Geometry | Annotated[list[Geometry], Field(max_length=MAX_GEOMETRIES)]
 
 
 class FlowComponentIn(Strict):
@@ -74,8 +104,9 @@ class FieldUpload(Strict):
     variance: Grid | None = Field(None, description="velocity variance (m^2/s^2)",
                                   examples=[[[0.25, 0.25], [0.25, 0.25]]])
     components: list[FlowComponentIn] | None = Field(
-        None, min_length=1, description="Component flows to superpose instead of the grids")
-    obstacles: Geometry | list[Geometry] | None = Field(
+        None, min_length=1, max_length=MAX_COMPONENTS,
+        description="Component flows to superpose instead of the grids")
+    obstacles: Obstacles | None = Field(
         None, description="Obstacle polygons (GeoJSON geometry or a list of them)")
 
 
@@ -257,7 +288,8 @@ class BatchRequest(PlanOptions):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"pairs": [{"start": [1, 5], "goal": [9, 5]}, {"start": [1, 1], "goal": [9, 5]}]}]})
 
-    pairs: list[PairIn] = Field(min_length=1, description="Start/goal pairs")
+    pairs: list[PairIn] = Field(min_length=1, max_length=MAX_PAIRS, description="Start/goal "
+                                "pairs (the service may allow fewer: max_batch)")
     include_profile: bool = Field(False, description="Include each plan's profile")
 
 
@@ -291,8 +323,11 @@ class MatrixRequest(PlanOptions):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"starts": [[1, 5], [1, 1]], "goals": [[9, 5], [9, 9]]}]})
 
-    starts: list[Point] = Field(min_length=1, description="Start points [x, y] in metres")
-    goals: list[Point] = Field(min_length=1, description="Goal points [x, y] in metres")
+    starts: list[Point] = Field(min_length=1, max_length=MAX_MATRIX_POINTS,
+                                description="Start points [x, y] in metres (starts x goals "
+                                "is limited by the service: max_matrix_cells)")
+    goals: list[Point] = Field(min_length=1, max_length=MAX_MATRIX_POINTS,
+                               description="Goal points [x, y] in metres")
 
 
 class MatrixOut(BaseModel):
@@ -342,9 +377,12 @@ class PointQuery(Strict):
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
         {"points": [[5, 5], [1, 1]], "velocities": [[0.5, 0], [0, 0]]}]})
 
-    points: list[Point] = Field(min_length=1, description="Points [x, y] in metres")
-    velocities: list[Velocity] | None = Field(None, description="Robot velocity [vx, vy] "
-                                              "(m/s) at each point; standing still if omitted")
+    points: list[Point] = Field(min_length=1, max_length=MAX_QUERY_POINTS,
+                                description="Points [x, y] in metres (the service may allow "
+                                "fewer: max_points)")
+    velocities: list[Velocity] | None = Field(None, max_length=MAX_QUERY_POINTS,
+                                              description="Robot velocity [vx, vy] (m/s) at "
+                                              "each point; standing still if omitted")
     robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits for the "
                              "optimal speed")
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda for the optimal speed")
@@ -378,9 +416,10 @@ class TrackIn(Strict):
     """One pedestrian's samples, in time order."""
 
     id: Annotated[Union[str, int], Field(description="Track id (unique in the request)")]
-    t: list[FiniteFloat] = Field(description="Times, s (increasing)")
-    x: list[FiniteFloat] = Field(description="x, m")
-    y: list[FiniteFloat] = Field(description="y, m")
+    t: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES,
+                                 description="Times, s (increasing)")
+    x: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES, description="x, m")
+    y: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES, description="y, m")
 
 
 class EstimateRequest(Strict):
@@ -390,7 +429,8 @@ class EstimateRequest(Strict):
         {"tracks": [{"id": 1, "t": [0, 0.4, 0.8], "x": [1, 1.5, 2], "y": [2, 2, 2]}],
          "cell_size": 0.5, "name": "lobby, morning"}]})
 
-    tracks: list[TrackIn] = Field(min_length=1, description="Pedestrian tracks")
+    tracks: list[TrackIn] = Field(min_length=1, max_length=MAX_TRACKS, description="Pedestrian "
+                                  "tracks (the service may allow fewer: max_tracks)")
     cell_size: float | None = Field(None, gt=0, le=100, description="Grid spacing, m (0.5)")
     bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] | None = Field(
         None, description="[xmin, ymin, xmax, ymax] m; default: the data's extent + 1 m")

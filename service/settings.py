@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.schemas import MAX_PAIRS, MAX_QUERY_POINTS, MAX_TRACKS
+
 
 class KeyGrant(BaseModel):
     """What an API key may do: act for ``tenant`` with ``role``."""
@@ -36,10 +38,13 @@ class Settings(BaseSettings):
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")
     max_samples: int = Field(200_000, ge=2, description="Largest roadmap (samples).")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
-    max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
+    max_batch: int = Field(1000, ge=1, le=MAX_PAIRS, description="Most pairs in one batch "
+                           f"of plans (at most {MAX_PAIRS}, the API's bound).")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")
-    max_points: int = Field(100_000, ge=1, description="Most points in one point query.")
-    max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
+    max_points: int = Field(100_000, ge=1, le=MAX_QUERY_POINTS, description="Most points in "
+                            f"one point query (at most {MAX_QUERY_POINTS}, the API's bound).")
+    max_tracks: int = Field(100_000, ge=1, le=MAX_TRACKS, description="Most tracks in one "
+                            f"estimate (at most {MAX_TRACKS}, the API's bound).")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")
     api_keys: dict[str, KeyGrant] = Field(

@@ -165,3 +165,53 @@ def test_schema_refs_all_resolve(spec):
     names: set[str] = set()
     referenced(spec, spec["paths"], names)
     assert names <= set(spec["components"]["schemas"])
+
+
+#: Request lists and the bound the contract documents for them (and the setting below it).
+LIST_BOUNDS = [("BatchRequest", "pairs", 10_000, "max_batch"),
+               ("MatrixRequest", "starts", 100_000, "max_matrix_cells"),
+               ("MatrixRequest", "goals", 100_000, "max_matrix_cells"),
+               ("PointQuery", "points", 1_000_000, "max_points"),
+               ("EstimateRequest", "tracks", 1_000_000, "max_tracks"),
+               ("TrackIn", "t", 1_000_000, None),
+               ("PolygonGeometry", "coordinates", 100_000, None),
+               ("MultiPolygonGeometry", "coordinates", 100_000, None)]
+
+
+@pytest.mark.parametrize("model, prop, bound, setting", LIST_BOUNDS)
+def test_request_lists_have_documented_bounds_above_the_default_limits(spec, model, prop,
+                                                                       bound, setting):
+    from service.settings import Settings
+    schema = spec["components"]["schemas"][model]["properties"][prop]
+    assert schema["maxItems"] == bound
+    if setting is not None:
+        assert Settings.model_fields[setting].default <= bound
+
+
+def test_grids_and_obstacle_lists_are_bounded(spec):
+    density = spec["components"]["schemas"]["FieldUpload"]["properties"]["density"]
+    grid = next(m for m in density["anyOf"] if m.get("type") == "array")
+    assert grid["maxItems"] == 100_000 and grid["items"]["maxItems"] == 100_000
+    obstacles = spec["components"]["schemas"]["FieldUpload"]["properties"]["obstacles"]
+    listed = next(m for m in obstacles["anyOf"] if m.get("type") == "array")
+    assert listed["maxItems"] == 100_000
+    ring = spec["components"]["schemas"]["PolygonGeometry"]["properties"]["coordinates"]
+    assert ring["items"]["maxItems"] == 1_000_000
+
+
+@pytest.mark.parametrize("setting, value", [("max_batch", 10_001), ("max_points", 1_000_001),
+                                            ("max_tracks", 1_000_001)])
+def test_limits_cannot_be_set_above_the_documented_bounds(make_settings, setting, value):
+    with pytest.raises(ValueError, match="less than or equal"):
+        make_settings(**{setting: value})
+
+
+def test_a_list_over_its_bound_is_422_naming_the_bound(make_client):
+    """With a permissive max_matrix_cells, the per-list bound still holds (and is said)."""
+    from tests.service.conftest import assert_problem, field_body, upload
+    client = make_client(max_matrix_cells=10_000_000, max_body_bytes=4 << 20)
+    field_id = upload(client, field_body())
+    r = client.post(f"/v1/fields/{field_id}/matrix",
+                    json={"starts": [[1, 1]] * 100_001, "goals": [[9, 9]]})
+    p = assert_problem(r, 422, "validation_error", "/starts")
+    assert "100000" in p["detail"]

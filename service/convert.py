@@ -219,6 +219,18 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
     return field_from_upload(upload, settings), upload.name
 
 
+#: Characters of GeoJSON text an obstacle vertex may take in a .npz upload: ``[-1234.5678901,
+#: 1234.5678901], `` is 30; 48 leaves room for more digits and indentation.
+OBSTACLE_TEXT_CHARS_PER_VERTEX = 48
+#: Characters of obstacle text allowed besides the vertices (type names, brackets).
+OBSTACLE_TEXT_SLACK = 4096
+
+
+def obstacle_text_limit(settings: Settings) -> int:
+    """Most characters of obstacle GeoJSON text a .npz upload may hold."""
+    return OBSTACLE_TEXT_CHARS_PER_VERTEX * settings.max_obstacle_vertices + OBSTACLE_TEXT_SLACK
+
+
 def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
     """A field as a .npz archive: arrays ``bounds`` (4,), ``density``, ``velocity_x``,
     ``velocity_y``, ``variance`` (ny, nx), optional 0-d string arrays ``name`` and
@@ -229,9 +241,12 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
     except (zipfile.BadZipFile, ValueError, OSError) as exc:
         raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
                            f"the body is not a readable .npz (zip) archive: {exc}") from None
-    # Declared sizes guard against decompression bombs before anything is inflated.
+    # Declared sizes guard against decompression bombs before anything is inflated: five
+    # float64 grids, a MiB for small arrays, and the obstacle text (numpy stores text as
+    # UTF-32, 4 bytes a character).
     declared = sum(i.file_size for i in infos)
-    limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 8 * settings.max_obstacle_vertices
+    text_limit = obstacle_text_limit(settings)
+    limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 4 * text_limit
     if declared > limit:
         raise limit_exceeded("uncompressed .npz bytes", limit, declared)
     for info in infos:  # the .npy headers say each array's shape: check before reading
@@ -242,10 +257,12 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
                 version = np.lib.format.read_magic(member)
                 read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                         else np.lib.format.read_array_header_2_0)
-                shape, _, _ = read(member)
+                shape, _, dtype = read(member)
         except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
             raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
                                f"{info.filename} cannot be read: {exc}") from None
+        if info.filename == "obstacles.npy":
+            _check_obstacle_header(shape, dtype, text_limit)
         cells = int(np.prod(shape, dtype=object)) if shape else 1
         if cells > settings.max_grid_cells:
             array = info.filename[:-len(".npy")]
@@ -274,16 +291,46 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
                                f"/{name}")
     obstacles = []
     if "obstacles" in arrays:
-        try:
-            obstacles = geometries_to_polygons(json.loads(str(arrays["obstacles"][()])))
-        except json.JSONDecodeError as exc:
-            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
-                               f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
+        obstacles = geometries_to_polygons(_obstacle_json(arrays["obstacles"], settings))
     check_size(settings, arrays["density"].shape, obstacles)
     name = str(arrays["name"][()]) if "name" in arrays else None
     field = CrowdField.from_grids(arrays["bounds"].reshape(-1).tolist(),
                                   *(arrays[n] for n in GRID_NAMES), obstacles=obstacles)
     return field, name
+
+
+def _check_obstacle_header(shape: tuple[int, ...], dtype: np.dtype, text_limit: int) -> None:
+    """Refuse an obstacles member that is not one string, or longer than ``text_limit``
+    characters, from its .npy header (before it is inflated)."""
+    if shape != () or dtype.kind not in "US":
+        raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                           "obstacles must be one string (a 0-d str array) of GeoJSON text, "
+                           f"not an array of shape {tuple(shape)} and dtype {dtype}",
+                           "/obstacles")
+    characters = dtype.itemsize // (4 if dtype.kind == "U" else 1)
+    if characters > text_limit:
+        raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",
+                           f"the obstacles text holds {characters} characters; obstacle text "
+                           f"characters are limited to {text_limit} (48 a vertex): split the "
+                           "request or ask the operator to raise the limit", "/obstacles",
+                           limit="obstacle text characters", maximum=text_limit,
+                           actual=characters)
+
+
+def _obstacle_json(array: np.ndarray, settings: Settings) -> Any:
+    """The parsed GeoJSON of a .npz obstacles string, its vertices counted before any
+    validation or geometry (413 over max_obstacle_vertices); orjson's depth limit (1024)
+    turns deep nesting into a 422 instead of a RecursionError."""
+    try:
+        data = orjson.loads(str(array[()]))
+    except orjson.JSONDecodeError as exc:
+        raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                           f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
+    count = _positions(data)
+    if count > settings.max_obstacle_vertices:
+        raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, count,
+                             "/obstacles")
+    return data
 
 
 def field_record(field: CrowdField, name: str | None) -> FieldRecord:

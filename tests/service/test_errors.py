@@ -540,6 +540,63 @@ def test_npz_obstacles_that_are_not_json_is_422(client):
 
 
 
+@pytest.fixture
+def obstacle_builds(monkeypatch) -> list[int]:
+    """Counts calls of convert.geometries_to_polygons (validation and shapely building)."""
+    from service import convert
+    calls: list[int] = []
+    real = convert.geometries_to_polygons
+
+    def counting(obstacles):
+        calls.append(1)
+        return real(obstacles)
+
+    monkeypatch.setattr(convert, "geometries_to_polygons", counting)
+    return calls
+
+
+def npz_with_obstacle_text(text: str) -> bytes:
+    return npz_bytes({"bounds": np.asarray(BOUNDS)} | grids() | {"obstacles": np.array(text)})
+
+
+def test_npz_obstacle_text_over_its_size_bound_is_413_unparsed(client, obstacle_builds):
+    """The text's length (from the .npy header) is checked before it is read or parsed:
+    48 characters a vertex at most (max_obstacle_vertices = 200 here), plus 4096."""
+    ring = [[i % 7, 0] for i in range(5000)] + [[0, 0]]
+    text = json.dumps({"type": "Polygon", "coordinates": [ring]})
+    assert len(text) > 48 * 200 + 4096
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 413,
+                       "limit_exceeded", "/obstacles")
+    assert p["limit"] == "obstacle text characters" and p["maximum"] == 48 * 200 + 4096
+    assert p["actual"] == len(text)
+    assert obstacle_builds == []
+
+
+def test_npz_obstacle_vertices_are_counted_before_geometries_are_built(client,
+                                                                        obstacle_builds):
+    ring = [[i % 7, 0] for i in range(1000)] + [[0, 0]]
+    text = json.dumps({"type": "Polygon", "coordinates": [ring]}, separators=(",", ":"))
+    assert len(text) < 48 * 200 + 4096  # within the text bound: the count refuses it
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 413,
+                       "limit_exceeded", "/obstacles")
+    assert p["limit"] == "obstacle vertices" and p["actual"] == 1001
+    assert obstacle_builds == []
+
+
+def test_deeply_nested_npz_obstacle_text_is_422_not_a_crash(client):
+    text = "[" * 5000 + "]" * 5000
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 422,
+                       "invalid_obstacle", "/obstacles")
+    assert "GeoJSON" in p["detail"] and "depth" in p["detail"]
+
+
+def test_npz_obstacles_that_are_not_text_is_422(client):
+    arrays = {"bounds": np.asarray(BOUNDS)} | grids() | {"obstacles": np.zeros(3)}
+    p = assert_problem(upload_npz(client, npz_bytes(arrays)), 422, "invalid_obstacle",
+                       "/obstacles")
+    assert "string" in p["detail"]
+
+
 @pytest.mark.parametrize("text", [
     '{"foo": 1}',
     '{"type": "Polygon", "coordinates": "abc"}',

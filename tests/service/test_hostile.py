@@ -52,7 +52,7 @@ HOSTILE_LIMITS: dict[str, Any] = {
 
 #: What parse_npz_field accepts as the archive's declared uncompressed size at these limits.
 NPZ_DECLARED_LIMIT = (8 * 5 * HOSTILE_LIMITS["max_grid_cells"] + MIB
-                      + 8 * HOSTILE_LIMITS["max_obstacle_vertices"])
+                      + 4 * (48 * HOSTILE_LIMITS["max_obstacle_vertices"] + 4096))
 
 #: Growth of the process's peak memory a hostile request may cause (the server runs in the
 #: test process).

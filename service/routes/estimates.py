@@ -19,7 +19,7 @@ from core.estimate import (
 from service.convert import field_record, parse_body
 from service.problems import ServiceError, limit_exceeded, problem_responses
 from service.routes.common import JSONResponse, writable_runtime
-from service.routes.fields import etag, summary_json
+from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
 from service.schemas import EstimatedFieldOut, EstimateRequest
 
@@ -97,12 +97,10 @@ async def estimate(
     est = await rt.heavy.run(_estimate, options, rt)
     record = field_record(est.field, options["name"])
     record.grids["support"] = np.asarray(est.support)
-    created = await run_in_threadpool(rt.store.put_field, record)
-    stored = await run_in_threadpool(rt.store.get_summary, est.field.digest)
-    assert stored is not None
+    created, stored, tag = await run_in_threadpool(store_field, rt, record)
     body_out = summary_json(stored) | {"estimate": summary(est)}
     return JSONResponse(body_out, status_code=201 if created else 200,
-                        headers={"ETag": etag(stored.id), "Location": body_out["href"]})
+                        headers={"ETag": tag, "Location": body_out["href"]})
 
 
 def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:

@@ -4,10 +4,12 @@ from __future__ import annotations
 
 import base64
 import binascii
+import hashlib
 import json
 
 from typing import Annotated, Any, Literal
 
+import orjson
 from fastapi import APIRouter, Depends, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
@@ -17,7 +19,7 @@ from service.problems import ServiceError, not_found, problem_responses
 from service.routes.common import JSONResponse, iso, job_json, runtime, writable_runtime
 from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
-from service.store import FieldSummary
+from service.store import FieldRecord, FieldSummary
 
 router = APIRouter(prefix="/v1/fields", tags=["fields"],
                    responses=problem_responses(_401="Missing or invalid API key",
@@ -39,8 +41,24 @@ def summary_json(s: FieldSummary) -> dict[str, Any]:
             "href": f"/v1/fields/{s.id}"}
 
 
-def etag(field_id: str) -> str:
-    return f'"{field_id}"'
+def field_etag(body: dict[str, Any], include: str | None = None) -> str:
+    """A strong entity tag of the answer to GET /v1/fields/{id}: the field id, then a digest
+    of the metadata and roadmap statuses in ``body`` (a build, its progress or its end
+    changes it) and of ``include``. The grids and obstacles need no hashing: the id is
+    their content digest."""
+    state = {key: value for key, value in body.items() if key not in GRID_PARTS}
+    digest = hashlib.sha256(orjson.dumps([state, include])).hexdigest()[:16]
+    return f'"{body["id"]}-{digest}"'
+
+
+#: Parts of a field's answer fixed by its id (a digest of them), left out of its tag.
+GRID_PARTS = frozenset(("density", "velocity_x", "velocity_y", "variance", "obstacles"))
+
+
+def field_answer(s: FieldSummary, rt: Runtime) -> dict[str, Any]:
+    """What GET /v1/fields/{id} answers without ``include``: metadata and roadmaps
+    (blocking: roadmaps are listed from the store)."""
+    return summary_json(s) | {"roadmaps": [job_json(j) for j in rt.statuses(s.id)]}
 
 
 @router.post(
@@ -74,12 +92,19 @@ async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)
                            f"{kind!r}")
     field, name = await rt.heavy.run(parse, body, rt.settings)
     record = field_record(field, name)
-    created = await run_in_threadpool(rt.store.put_field, record)
-    summary = await run_in_threadpool(rt.store.get_summary, field.digest)
-    assert summary is not None
-    headers = {"ETag": etag(field.digest), "Location": f"/v1/fields/{field.digest}"}
+    created, summary, tag = await run_in_threadpool(store_field, rt, record)
+    headers = {"ETag": tag, "Location": f"/v1/fields/{field.digest}"}
     return JSONResponse(summary_json(summary), status_code=201 if created else 200,
                         headers=headers)
+
+
+def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, str]:
+    """Store a field (blocking): whether it is new, its summary as stored (the first upload's
+    name and time), and the entity tag GET /v1/fields/{id} now answers with."""
+    created = rt.store.put_field(record)
+    summary = rt.store.get_summary(record.id)
+    assert summary is not None
+    return created, summary, field_etag(field_answer(summary, rt))
 
 
 @router.get("", response_model=FieldPage, summary="List fields",
@@ -129,17 +154,17 @@ def get_field(
     summary = rt.store.get_summary(field_id)
     if summary is None:
         raise not_found("field", field_id)
-    if if_none_match is not None and _matches(if_none_match, etag(field_id)):
-        return Response(status_code=304, headers={"ETag": etag(field_id)})
-    body = summary_json(summary)
-    body["roadmaps"] = [job_json(j) for j in rt.statuses(field_id)]
+    body = field_answer(summary, rt)
+    tag = field_etag(body, include)
+    if if_none_match is not None and _matches(if_none_match, tag):
+        return Response(status_code=304, headers={"ETag": tag})
     if include == "grids":
         record = rt.store.get_field(field_id)
         if record is None:
             raise not_found("field", field_id)
         body.update({name: grid for name, grid in record.grids.items()})
         body["obstacles"] = record.obstacles
-    return JSONResponse(body, headers={"ETag": etag(field_id)})
+    return JSONResponse(body, headers={"ETag": tag})
 
 
 def _matches(header: str, tag: str) -> bool:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import re
+import time
 
 import numpy as np
 import pytest
@@ -34,7 +35,7 @@ def test_upload_is_201_then_200_for_the_identical_body(client):
     first = client.post("/v1/fields", json=body)
     assert first.status_code == 201, first.text
     fid = first.json()["id"]
-    assert first.headers["etag"] == f'"{fid}"'
+    assert first.headers["etag"].startswith(f'"{fid}-')
     assert first.headers["location"] == f"/v1/fields/{fid}"
     assert first.json()["href"] == f"/v1/fields/{fid}"
 
@@ -70,7 +71,7 @@ def test_different_content_gets_a_different_id(client, other):
 def test_npz_upload_gets_the_id_of_the_equivalent_json(client, content_type):
     r = upload_npz(client, field_npz("vortex", obstacles=[WALL], name="from npz"), content_type)
     assert r.status_code == 201, r.text
-    assert r.headers["etag"] == f'"{r.json()["id"]}"'
+    assert r.headers["etag"].startswith(f'"{r.json()["id"]}-')
     again = client.post("/v1/fields", json=field_body("vortex", obstacles=[WALL]))
     assert again.status_code == 200, again.text
     assert again.json()["id"] == r.json()["id"]
@@ -134,7 +135,7 @@ def test_metadata_describes_the_field(client):
                                     name="hall"))
     r = client.get(f"/v1/fields/{fid}")
     assert r.status_code == 200, r.text
-    assert r.headers["etag"] == f'"{fid}"'
+    assert r.headers["etag"].startswith(f'"{fid}-')
     meta = r.json()
     assert meta["id"] == fid
     assert meta["name"] == "hall"
@@ -181,12 +182,52 @@ def test_if_none_match_gives_304_without_a_body(client, blob_id):
     assert stale.status_code == 200 and stale.json()["id"] == blob_id
 
 
+def test_the_tag_changes_when_a_roadmap_is_built(client, blob_id):
+    """The answer lists the field's roadmaps: a build must change the tag, or a client
+    revalidating with the old one keeps a stale list (304 then, 200 after)."""
+    url = f"/v1/fields/{blob_id}"
+    before = client.get(url)
+    assert before.json()["roadmaps"] == []
+    old = before.headers["etag"]
+    assert client.get(url, headers={"If-None-Match": old}).status_code == 304
+    assert client.post(f"/v1/fields/{blob_id}/roadmaps", json={"samples": 300}).status_code \
+        in (200, 202)
+    for _ in range(600):  # until the build is ready (bounded; no timing asserted)
+        roadmaps = client.get(f"/v1/fields/{blob_id}/roadmaps").json()
+        if roadmaps and roadmaps[0]["status"] == "ready":
+            break
+        time.sleep(0.05)
+    after = client.get(url, headers={"If-None-Match": old})
+    assert after.status_code == 200, "the old tag still matched a body that changed"
+    assert [m["status"] for m in after.json()["roadmaps"]] == ["ready"]
+    new = after.headers["etag"]
+    assert new != old
+    assert client.get(url, headers={"If-None-Match": new}).status_code == 304
+
+
+def test_each_representation_has_its_own_tag(client, blob_id):
+    url = f"/v1/fields/{blob_id}"
+    plain = client.get(url).headers["etag"]
+    with_grids = client.get(url, params={"include": "grids"}).headers["etag"]
+    assert plain != with_grids
+    r = client.get(url, params={"include": "grids"}, headers={"If-None-Match": plain})
+    assert r.status_code == 200 and "density" in r.json()
+    assert client.get(url, params={"include": "grids"},
+                      headers={"If-None-Match": with_grids}).status_code == 304
+
+
+def test_an_upload_answers_the_tag_a_read_then_gives(client):
+    r = client.post("/v1/fields", json=field_body("vortex"))
+    assert r.status_code == 201
+    assert client.get(r.headers["location"]).headers["etag"] == r.headers["etag"]
+
+
 @pytest.mark.parametrize("header", [
     pytest.param("W/{tag}"),
     pytest.param("*"),
 ])
 def test_if_none_match_follows_rfc_9110(client, blob_id, header):
-    tag = f'"{blob_id}"'
+    tag = client.get(f"/v1/fields/{blob_id}").headers["etag"]
     r = client.get(f"/v1/fields/{blob_id}", headers={"If-None-Match": header.format(tag=tag)})
     assert r.status_code == 304
 

@@ -16,12 +16,13 @@ from core.estimate import (
     read_frames,
     tracks_from_records,
 )
-from service.convert import field_record, parse_body
+from service.convert import check_length, field_record, parse_body
 from service.problems import ServiceError, limit_exceeded, problem_responses
 from service.routes.common import JSONResponse, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
 from service.schemas import EstimatedFieldOut, EstimateRequest
+from service.store import FieldRecord
 
 router = APIRouter(prefix="/v1", tags=["fields"],
                    responses=problem_responses(_401="Missing or invalid API key",
@@ -79,14 +80,16 @@ async def estimate(
     if kind == "application/json" or kind.endswith("+json"):
         options = await run_in_threadpool(_parse_json, body, rt)
     elif kind in TEXT_TYPES:
-        text = body.decode("utf-8", errors="replace")
         layout = format or ("csv" if kind == "text/csv" else "frames")
         if layout == "frames" and frame_interval is None:
             raise ServiceError(422, "validation_error", "Invalid request",
                                "an ETH/UCY file needs frame_interval (s between frames, e.g. "
                                "0.4)", "/frame_interval")
-        read = ((lambda: read_frames(text, frame_interval)) if layout == "frames"
-                else (lambda: read_csv(text, header)))
+        def text() -> str:  # decoded with the rest of the estimate, off the event loop
+            return body.decode("utf-8", errors="replace")
+
+        read = ((lambda: read_frames(text(), frame_interval)) if layout == "frames"
+                else (lambda: read_csv(text(), header)))
         options = {"read": read, "cell_size": cell_size, "bounds": None,
                    "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
                    "block_below": block_below}
@@ -94,9 +97,7 @@ async def estimate(
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
                            f"text/csv, not {kind!r}")
-    est = await rt.heavy.run(_estimate, options, rt)
-    record = field_record(est.field, options["name"])
-    record.grids["support"] = np.asarray(est.support)
+    est, record = await rt.heavy.run(_estimate_record, options, rt)
     created, stored, tag = await run_in_threadpool(store_field, rt, record)
     body_out = summary_json(stored) | {"estimate": summary(est)}
     return JSONResponse(body_out, status_code=201 if created else 200,
@@ -104,15 +105,21 @@ async def estimate(
 
 
 def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
-    req = parse_body(body, EstimateRequest)
-    if len(req.tracks) > rt.settings.max_tracks:
-        raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(req.tracks),
-                             "/tracks")
+    req = parse_body(body, EstimateRequest, lambda data: check_length(
+        data, "tracks", rt.settings.max_tracks, "tracks per estimate"))
     records = [t.model_dump() for t in req.tracks]
     return {"read": lambda: tracks_from_records(records), "cell_size": req.cell_size,
             "bounds": req.bounds, "bandwidth": req.bandwidth,
             "window": tuple(req.window) if req.window else (None, None), "name": req.name,
             "block_below": req.block_below}
+
+
+def _estimate_record(options: dict[str, Any], rt: Runtime) -> tuple[Estimate, FieldRecord]:
+    """The estimate and the record to store (blocking)."""
+    est = _estimate(options, rt)
+    record = field_record(est.field, options["name"])
+    record.grids["support"] = np.asarray(est.support)
+    return est, record
 
 
 def _estimate(options: dict[str, Any], rt: Runtime) -> Estimate:

@@ -84,19 +84,19 @@ async def plan(
     request = await read_json(http_request, rt, PlanRequest)
     args = plan_arguments(request, rt.settings)
 
-    def answer():
-        return rt.planner(field_id).plan(request.start, request.goal, **args)
+    def answer() -> Response:
+        result = rt.planner(field_id).plan(request.start, request.goal, **args)
+        if format == "geojson":
+            return JSONResponse(plan_geojson(result), media_type="application/geo+json")
+        return JSONResponse(plan_json(result))
 
     # A plan whose trees are cached takes about a millisecond: answering it on the event loop
     # spares a thread hop and GIL contention. Anything that may search or build goes to the
-    # thread pool, so the loop (and health checks) never wait on it.
+    # thread pool, formatting included, so the loop (and health checks) never wait on it.
     warm = (rt.has_cached_field(field_id) and not args["refine"]
             and rt.planner(field_id).is_warm(request.start, request.goal, args["roadmap"],
                                              args["model"]))
-    result = answer() if warm else await rt.heavy.run(answer)
-    if format == "geojson":
-        return JSONResponse(plan_geojson(result), media_type="application/geo+json")
-    return JSONResponse(plan_json(result))
+    return answer() if warm else await rt.heavy.run(answer)
 
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
@@ -110,20 +110,21 @@ async def plan_batch(field_id: str, http_request: Request,
         data, "pairs", rt.settings.max_batch, "pairs per batch"))
     args = plan_arguments(request, rt.settings)
 
-    def work():
+    def work() -> Response:
         planner = rt.planner(field_id)
         planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
-        return planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+        results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+        items = []
+        for index, result in enumerate(results):
+            if isinstance(result, PlanningError):
+                status, problem = core_problem(result, f"/pairs/{index}")
+                items.append({"status": status, "problem": problem})
+            else:
+                items.append({"status": 200,
+                              "plan": plan_json(result, request.include_profile)})
+        return JSONResponse({"results": items})
 
-    results = await rt.heavy.run(work)
-    items = []
-    for index, result in enumerate(results):
-        if isinstance(result, PlanningError):
-            status, problem = core_problem(result, f"/pairs/{index}")
-            items.append({"status": status, "problem": problem})
-        else:
-            items.append({"status": 200, "plan": plan_json(result, request.include_profile)})
-    return JSONResponse({"results": items})
+    return await rt.heavy.run(work)
 
 
 @router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
@@ -142,16 +143,16 @@ async def matrix(field_id: str, http_request: Request,
     request = await read_json(http_request, rt, MatrixRequest, check_cells)
     args = plan_arguments(request, rt.settings)
 
-    def work():
+    def work() -> Response:
         planner = rt.planner(field_id)
         m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
                            model=args["model"], objective=args["objective"])
-        return m, planner.roadmap(args["roadmap"])
+        rm = planner.roadmap(args["roadmap"])
+        return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
+                             "duration": m.duration, "length": m.length,
+                             "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
 
-    m, rm = await rt.heavy.run(work)
-    return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
-                         "duration": m.duration, "length": m.length,
-                         "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
+    return await rt.heavy.run(work)
 
 
 @router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
@@ -165,8 +166,18 @@ async def tree(field_id: str, http_request: Request,
     request = await read_json(http_request, rt, TreeRequest)
     args = plan_arguments(request, rt.settings)
     direction = TreeDirection(request.direction.value)
-    t = await rt.heavy.run(lambda: rt.planner(field_id).tree(
-        request.root, direction, args["roadmap"], args["model"], args["objective"], "root"))
+
+    def work() -> Response:
+        t = rt.planner(field_id).tree(request.root, direction, args["roadmap"], args["model"],
+                                      args["objective"], "root")
+        return _tree_answer(t, direction)
+
+    return await rt.heavy.run(work)
+
+
+def _tree_answer(t, direction: TreeDirection) -> Response:
+    """A tree as drawn by clients: points (the root last), parents, costs and the cost per
+    metre of each arc to its parent (blocking: arrays of every roadmap vertex)."""
     rm = t.roadmap
     points = np.vstack([rm.vertices, t.root.point[None]])
     parent = t.parent

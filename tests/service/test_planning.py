@@ -706,3 +706,58 @@ def test_small_bodies_are_parsed_inline(client, blob_id, monkeypatch):
     monkeypatch.setattr(common, "parse_body", recording_parse)
     plan(client, blob_id)
     assert on_loop == [True]
+
+
+# -- CPU work of the routes runs off the event loop -------------------------------------------
+def _on_loop() -> bool:
+    import asyncio
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
+
+
+@pytest.fixture
+def rendered_on_loop(monkeypatch) -> list[str]:
+    """The paths whose JSON answers were serialised on the event loop."""
+    from service.routes import common
+    seen: list[str] = []
+    real_render = common.JSONResponse.render
+
+    def recording_render(self, content):
+        if _on_loop():
+            seen.append("on the loop")
+        return real_render(self, content)
+
+    monkeypatch.setattr(common.JSONResponse, "render", recording_render)
+    return seen
+
+
+@pytest.mark.parametrize("route, body", [
+    ("plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}] * 3, "include_profile": True,
+               "roadmap": {"samples": SAMPLES}}),
+    ("matrix", {"starts": [[1, 1], [2, 2]], "goals": [[9, 9]], "roadmap": {"samples": SAMPLES}}),
+    ("tree", {"root": [1, 1], "roadmap": {"samples": SAMPLES}}),
+    ("plan", plan_body(refine=True)),
+])
+def test_answers_of_heavy_routes_are_serialised_off_the_loop(client, blob_id, rendered_on_loop,
+                                                             route, body):
+    r = client.post(f"/v1/fields/{blob_id}/{route}", json=body)
+    assert r.status_code == 200, r.text
+    assert rendered_on_loop == []
+
+
+def test_an_uploaded_field_is_recorded_off_the_loop(client, monkeypatch):
+    """Turning obstacles into GeoJSON for the store takes ~0.5 s at 200 000 vertices."""
+    from service.routes import fields
+    on_loop: list[bool] = []
+    real_record = fields.field_record
+
+    def recording_record(*args):
+        on_loop.append(_on_loop())
+        return real_record(*args)
+
+    monkeypatch.setattr(fields, "field_record", recording_record)
+    assert client.post("/v1/fields", json=field_body("vortex")).status_code == 201
+    assert on_loop == [False]

@@ -20,8 +20,11 @@ from service.runtime import BuildJob, Runtime
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 
 #: Bodies up to this many bytes are parsed and validated on the event loop (a fraction of a
-#: millisecond, and a warm plan is answered there too); larger ones in the heavy pool, so
-#: that a 40 MB batch (seconds of parsing) never stalls other requests or health checks.
+#: millisecond, and a warm plan is answered there too); larger ones in the heavy pool, which
+#: bounds how many run at once and keeps pydantic validation off the loop. orjson holds the
+#: GIL while it parses one document, so the loop still pauses for that part (about 3 s for
+#: a 45 MB batch on a loaded 2-core machine): bounding a route's body by its list limits
+#: before parsing would remove it.
 INLINE_BODY_BYTES = 64 << 10
 
 M = TypeVar("M", bound=BaseModel)

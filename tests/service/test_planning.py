@@ -652,9 +652,10 @@ BODY_ROUTES = [("plan", plan_body()), ("plans", {"pairs": [{"start": [1, 1], "go
 @pytest.mark.parametrize("route, body", BODY_ROUTES)
 def test_the_loop_answers_while_a_large_body_is_parsed(client, blob_id, monkeypatch, route,
                                                        body):
-    """A body over INLINE_BODY_BYTES is parsed in a thread: /healthz (answered on the event
-    loop) is answered while the parse is held, which could not happen if the parse held the
-    loop. Ordering only, no timing."""
+    """A body over INLINE_BODY_BYTES is parsed in a worker thread: /healthz (answered on the
+    event loop) is answered while the parse is held, which could not happen if the parse ran
+    on the loop. Ordering only, no timing. (This proves where the parse runs, not that the
+    loop stays fast meanwhile: orjson holds the GIL for the whole of one document.)"""
     from service.routes import common
     events: list[str] = []
     release = threading.Event()

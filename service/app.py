@@ -8,15 +8,17 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
+from fastapi.routing import iter_route_contexts
+from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from service import memory
-from service.auth import OPEN_TENANT
+from service import memory, schemas
+from service.auth import OPEN_TENANT, AuthGate
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
-from service.schemas import EstimateRequest, FieldUpload, PlanFeatureOut
+from service.schemas import PlanFeatureOut
 from service.settings import Settings
 from service.store import open_store
 
@@ -30,7 +32,13 @@ matrices and trees. Units: metres, seconds. Errors are RFC 9457 problem details.
 
 
 class BodyLimit:
-    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed."""
+    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed.
+
+    A declared Content-Length over the limit is refused unread (the server delivers no more
+    than a declared length). A body without one (Transfer-Encoding: chunked) is read here,
+    at most ``limit`` bytes, and refused as soon as it passes the limit; the application
+    then gets it as one message. Every route reads its whole body anyway, so nothing is
+    lost, and the 413 never depends on who reads the body or how it maps read errors."""
 
     def __init__(self, app: ASGIApp, limit: int) -> None:
         self.app, self.limit = app, limit
@@ -39,31 +47,33 @@ class BodyLimit:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         declared = dict(scope.get("headers", [])).get(b"content-length")
-        if declared is not None and declared.isdigit() and int(declared) > self.limit:
-            return await self._refuse(scope, receive, send, int(declared))
-        seen = 0
-        started = False
-
-        async def limited() -> Message:
-            nonlocal seen
+        if declared is not None and declared.isdigit():
+            if int(declared) > self.limit:
+                return await self._refuse(scope, receive, send, int(declared))
+            return await self.app(scope, receive, send)
+        chunks: list[bytes] = []
+        size = 0
+        while True:
             message = await receive()
-            if message["type"] == "http.request":
-                seen += len(message.get("body", b""))
-                if seen > self.limit:
-                    raise _TooLarge(seen)
-            return message
+            if message["type"] != "http.request":
+                return  # the client left before its body ended: nobody to answer
+            chunk = message.get("body", b"")
+            size += len(chunk)
+            if size > self.limit:
+                return await self._refuse(scope, receive, send, size)
+            chunks.append(chunk)
+            if not message.get("more_body", False):
+                break
+        body_sent = False
 
-        async def tracking_send(message: Message) -> None:
-            nonlocal started
-            if message["type"] == "http.response.start":
-                started = True
-            await send(message)
+        async def replay() -> Message:
+            nonlocal body_sent
+            if body_sent:
+                return await receive()  # e.g. waiting for http.disconnect
+            body_sent = True
+            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
 
-        try:
-            await self.app(scope, limited, tracking_send)
-        except _TooLarge as exc:
-            if not started:
-                await self._refuse(scope, receive, send, exc.size)
+        await self.app(scope, replay, send)
 
     async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
         err = limit_exceeded("request body bytes", self.limit, size)
@@ -99,11 +109,6 @@ class RequestTimer:
                                   str(status)).observe(time.perf_counter() - began)
 
 
-class _TooLarge(Exception):
-    def __init__(self, size: int) -> None:
-        self.size = size
-
-
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A new application with its own store, caches and metrics."""
     settings = settings or Settings()
@@ -135,21 +140,27 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(render.router)
     app.include_router(ops.router)
 
-    app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
+    # Outermost first: time everything; check the key before the body is touched (a client
+    # without a key cannot make us buffer its body); then bound the body.
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
-    _document_upload_schema(app)
+    app.add_middleware(AuthGate, routes=app.router.routes)
+    app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
+    _document_body_schemas(app)
     return app
 
 
-def _document_upload_schema(app: FastAPI) -> None:
-    """The upload route reads its body itself (JSON or .npz); add its schema to the spec."""
+def _document_body_schemas(app: FastAPI) -> None:
+    """Routes that read their bodies themselves (uploads take JSON or files; planning
+    routes parse large bodies off the event loop) document them in ``openapi_extra`` by a
+    ``$ref`` to a model of :mod:`service.schemas`: add those models to the components, with
+    PlanFeatureOut (the GeoJSON form of a plan, described in prose)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate()
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (FieldUpload, EstimateRequest, PlanFeatureOut):
+            for model in (*_body_models(app), PlanFeatureOut):
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body
@@ -157,3 +168,16 @@ def _document_upload_schema(app: FastAPI) -> None:
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+def _body_models(app: FastAPI) -> list[type[BaseModel]]:
+    """The models the routes' documented request bodies refer to, in route order."""
+    models: dict[str, type[BaseModel]] = {}
+    for context in iter_route_contexts(app.routes):
+        extra = getattr(context.original_route, "openapi_extra", None) or {}
+        for media in extra.get("requestBody", {}).get("content", {}).values():
+            ref = media.get("schema", {}).get("$ref", "")
+            if ref.startswith("#/components/schemas/"):
+                name = ref.rsplit("/", 1)[-1]
+                models[name] = getattr(schemas, name)
+    return list(models.values())

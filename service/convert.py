@@ -4,9 +4,10 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import zipfile
 import zlib
-from typing import Any, Callable, Optional, TypeVar, Union
+from typing import Any, Callable, Optional, TypeVar
 
 import numpy as np
 import orjson
@@ -27,12 +28,12 @@ from core import (
 )
 from core.field import GRID_NAMES
 from service.problems import ServiceError, limit_exceeded, validation_problem
-from service.schemas import FieldUpload, Geometry, PlanOptions, RoadmapSpec, RobotSpec
+from service.schemas import FieldUpload, Obstacles, PlanOptions, RoadmapSpec, RobotSpec
 from service.settings import Settings
 from service.store import FieldRecord, now
 
 
-OBSTACLES = TypeAdapter(Optional[Union[Geometry, list[Geometry]]])
+OBSTACLES = TypeAdapter(Optional[Obstacles])
 
 
 def geometries_to_polygons(obstacles: Any) -> list:
@@ -119,7 +120,8 @@ def _field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
 
 def load_json(body: bytes) -> Any:
     """Parse a JSON body; NaN, Infinity and out-of-range numbers parse (as nan or inf) so
-    that validation can point at the offending value instead of calling the body malformed."""
+    that validation can point at the offending value instead of calling the body malformed.
+    A malformed body is a 400 problem saying where (position, line, column)."""
     try:
         return orjson.loads(body)
     except orjson.JSONDecodeError as exc:
@@ -127,7 +129,8 @@ def load_json(body: bytes) -> Any:
             return json.loads(body)
         except (ValueError, RecursionError):
             raise ServiceError(400, "malformed_json", "Malformed JSON",
-                               f"the body is not valid JSON: {exc}", "/") from None
+                               f"the body is not valid JSON at position {exc.pos}: {exc}",
+                               "/") from None
 
 
 M = TypeVar("M", bound=BaseModel)
@@ -145,10 +148,47 @@ def validated(validate: Callable[[Any], Any], data: Any, code: str = "validation
                            errors=problem["errors"]) from None
 
 
-def parse_body(body: bytes, model: type[M]) -> M:
+def parse_body(body: bytes, model: type[M],
+               precheck: Callable[[Any], None] | None = None) -> M:
     """A JSON body validated as ``model``, or the 400 / 422 problem saying what is wrong
-    (for routes that read their body themselves, e.g. to also accept files)."""
-    return validated(model.model_validate, load_json(body))
+    (for routes that read their body themselves). ``precheck`` sees the parsed JSON before
+    validation, to refuse lists over a limit without validating every item."""
+    data = load_json(body)
+    if precheck is not None:
+        precheck(data)
+    try:
+        return model.model_validate(data)
+    except ValidationError:
+        if LONG_INTEGER.search(body) is not None:
+            data = _exact_integers(body, data)
+    return validated(model.model_validate, data)
+
+
+#: A run of 20 or more digits: maybe an integer beyond 64 bits, which orjson reads as a float.
+LONG_INTEGER = re.compile(rb"\d{20,}")
+
+
+def _exact_integers(body: bytes, data: Any) -> Any:
+    """``body`` parsed again by the standard library, whose integers are exact, so that
+    validation and limits name the number the client sent (``data`` if that fails)."""
+    try:
+        return json.loads(body)
+    except (ValueError, RecursionError):
+        return data
+
+
+def list_length(data: Any, key: str) -> int:
+    """How many items the list at ``data[key]`` of a parsed body holds (0 if it is not a
+    list: validation will say what is wrong with it)."""
+    value = data.get(key) if isinstance(data, dict) else None
+    return len(value) if isinstance(value, list) else 0
+
+
+def check_length(data: Any, key: str, limit: int, name: str) -> None:
+    """A 413 problem if the list ``data[key]`` holds more than ``limit`` items."""
+    count = list_length(data, key)
+    if count > limit:
+        raise limit_exceeded(name, limit, count, f"/{key}")
 
 
 def _positions(value: Any) -> int:
@@ -179,6 +219,18 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
     return field_from_upload(upload, settings), upload.name
 
 
+#: Characters of GeoJSON text an obstacle vertex may take in a .npz upload: ``[-1234.5678901,
+#: 1234.5678901], `` is 30; 48 leaves room for more digits and indentation.
+OBSTACLE_TEXT_CHARS_PER_VERTEX = 48
+#: Characters of obstacle text allowed besides the vertices (type names, brackets).
+OBSTACLE_TEXT_SLACK = 4096
+
+
+def obstacle_text_limit(settings: Settings) -> int:
+    """Most characters of obstacle GeoJSON text a .npz upload may hold."""
+    return OBSTACLE_TEXT_CHARS_PER_VERTEX * settings.max_obstacle_vertices + OBSTACLE_TEXT_SLACK
+
+
 def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
     """A field as a .npz archive: arrays ``bounds`` (4,), ``density``, ``velocity_x``,
     ``velocity_y``, ``variance`` (ny, nx), optional 0-d string arrays ``name`` and
@@ -189,9 +241,12 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
     except (zipfile.BadZipFile, ValueError, OSError) as exc:
         raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
                            f"the body is not a readable .npz (zip) archive: {exc}") from None
-    # Declared sizes guard against decompression bombs before anything is inflated.
+    # Declared sizes guard against decompression bombs before anything is inflated: five
+    # float64 grids, a MiB for small arrays, and the obstacle text (numpy stores text as
+    # UTF-32, 4 bytes a character).
     declared = sum(i.file_size for i in infos)
-    limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 8 * settings.max_obstacle_vertices
+    text_limit = obstacle_text_limit(settings)
+    limit = 8 * 5 * settings.max_grid_cells + (1 << 20) + 4 * text_limit
     if declared > limit:
         raise limit_exceeded("uncompressed .npz bytes", limit, declared)
     for info in infos:  # the .npy headers say each array's shape: check before reading
@@ -202,10 +257,12 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
                 version = np.lib.format.read_magic(member)
                 read = (np.lib.format.read_array_header_1_0 if version == (1, 0)
                         else np.lib.format.read_array_header_2_0)
-                shape, _, _ = read(member)
+                shape, _, dtype = read(member)
         except (ValueError, OSError, zipfile.BadZipFile, EOFError, zlib.error) as exc:
             raise ServiceError(400, "malformed_npz", "Malformed .npz upload",
                                f"{info.filename} cannot be read: {exc}") from None
+        if info.filename == "obstacles.npy":
+            _check_obstacle_header(shape, dtype, text_limit)
         cells = int(np.prod(shape, dtype=object)) if shape else 1
         if cells > settings.max_grid_cells:
             array = info.filename[:-len(".npy")]
@@ -234,16 +291,46 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
                                f"/{name}")
     obstacles = []
     if "obstacles" in arrays:
-        try:
-            obstacles = geometries_to_polygons(json.loads(str(arrays["obstacles"][()])))
-        except json.JSONDecodeError as exc:
-            raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
-                               f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
+        obstacles = geometries_to_polygons(_obstacle_json(arrays["obstacles"], settings))
     check_size(settings, arrays["density"].shape, obstacles)
     name = str(arrays["name"][()]) if "name" in arrays else None
     field = CrowdField.from_grids(arrays["bounds"].reshape(-1).tolist(),
                                   *(arrays[n] for n in GRID_NAMES), obstacles=obstacles)
     return field, name
+
+
+def _check_obstacle_header(shape: tuple[int, ...], dtype: np.dtype, text_limit: int) -> None:
+    """Refuse an obstacles member that is not one string, or longer than ``text_limit``
+    characters, from its .npy header (before it is inflated)."""
+    if shape != () or dtype.kind not in "US":
+        raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                           "obstacles must be one string (a 0-d str array) of GeoJSON text, "
+                           f"not an array of shape {tuple(shape)} and dtype {dtype}",
+                           "/obstacles")
+    characters = dtype.itemsize // (4 if dtype.kind == "U" else 1)
+    if characters > text_limit:
+        raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",
+                           f"the obstacles text holds {characters} characters; obstacle text "
+                           f"characters are limited to {text_limit} (48 a vertex): split the "
+                           "request or ask the operator to raise the limit", "/obstacles",
+                           limit="obstacle text characters", maximum=text_limit,
+                           actual=characters)
+
+
+def _obstacle_json(array: np.ndarray, settings: Settings) -> Any:
+    """The parsed GeoJSON of a .npz obstacles string, its vertices counted before any
+    validation or geometry (413 over max_obstacle_vertices); orjson's depth limit (1024)
+    turns deep nesting into a 422 instead of a RecursionError."""
+    try:
+        data = orjson.loads(str(array[()]))
+    except orjson.JSONDecodeError as exc:
+        raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
+                           f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
+    count = _positions(data)
+    if count > settings.max_obstacle_vertices:
+        raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, count,
+                             "/obstacles")
+    return data
 
 
 def field_record(field: CrowdField, name: str | None) -> FieldRecord:

@@ -9,6 +9,8 @@ from typing import Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, SettingsConfigDict
 
+from service.schemas import MAX_PAIRS, MAX_QUERY_POINTS, MAX_TRACKS
+
 
 class KeyGrant(BaseModel):
     """What an API key may do: act for ``tenant`` with ``role``."""
@@ -57,10 +59,13 @@ class Settings(BaseSettings):
         "is kept in memory; older ones are forgotten (a stored roadmap's status is then read "
         "from the store). Builds in progress are always kept.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
-    max_batch: int = Field(1000, ge=1, description="Most pairs in one batch of plans.")
+    max_batch: int = Field(1000, ge=1, le=MAX_PAIRS, description="Most pairs in one batch "
+                           f"of plans (at most {MAX_PAIRS}, the API's bound).")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")
-    max_points: int = Field(100_000, ge=1, description="Most points in one point query.")
-    max_tracks: int = Field(100_000, ge=1, description="Most tracks in one estimate.")
+    max_points: int = Field(100_000, ge=1, le=MAX_QUERY_POINTS, description="Most points in "
+                            f"one point query (at most {MAX_QUERY_POINTS}, the API's bound).")
+    max_tracks: int = Field(100_000, ge=1, le=MAX_TRACKS, description="Most tracks in one "
+                            f"estimate (at most {MAX_TRACKS}, the API's bound).")
     max_kernel_work: int = Field(
         100_000_000, ge=1, description="Most grid cells x kernel radius (cells; 4 bandwidths "
         "over the cell size) in one estimate: the cost of one smoothing (about 0.1-0.2 s). "

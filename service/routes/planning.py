@@ -6,11 +6,14 @@ from typing import Annotated, Literal
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
+from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
 from service.convert import (
+    check_length,
     cost_model,
+    list_length,
     plan_arguments,
     plan_geojson,
     plan_json,
@@ -24,7 +27,7 @@ from service.problems import (
     not_found,
     problem_responses,
 )
-from service.routes.common import JSONResponse, job_json, runtime
+from service.routes.common import JSONResponse, job_json, json_request_body, read_json, runtime
 from service.runtime import Runtime
 from service.schemas import (
     BatchOut,
@@ -65,10 +68,11 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
 # in the operation rather than as a second 200 content type: openapi-python-client 0.29 then
 # types the answer by the last content type only, and clients would lose PlanOut.
 @router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path")
 async def plan(
     field_id: str,
-    request: PlanRequest,
+    http_request: Request,
     rt: Runtime = Depends(runtime),
     format: Annotated[Literal["json", "geojson"], Query(
         description="geojson: a Feature with the path as a LineString")] = "json",
@@ -77,86 +81,111 @@ async def plan(
     on the same roadmap. Builds the roadmap on first use (then cached and persisted). With
     ``format=geojson`` the answer is an ``application/geo+json`` Feature whose geometry is
     the path (LineString) and whose properties are the rest of the plan."""
+    request = await read_json(http_request, rt, PlanRequest)
     args = plan_arguments(request, rt.settings)
-
-    def answer():
-        return rt.planner(field_id).plan(request.start, request.goal, **args)
 
     # A plan whose trees are cached takes about a millisecond: answering it on the event loop
     # spares a thread hop and GIL contention. warm_plan holds what it finds in the caches and
     # answers None rather than compute, so anything that may search or build goes to the
-    # thread pool and the loop (and health checks) never wait on it.
+    # thread pool, formatting included, and the loop (and health checks) never wait on it.
     warm = rt.cached_planner(field_id)
     result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
-    if result is None:
-        result = await rt.heavy.run(answer)
+    if result is not None:
+        return _format_plan(result, format)
+
+    def answer() -> Response:
+        return _format_plan(rt.planner(field_id).plan(request.start, request.goal, **args),
+                           format)
+
+    return await rt.heavy.run(answer)
+
+
+def _format_plan(result, format: str) -> Response:
+    """A plan answer as JSON, or as a GeoJSON Feature."""
     if format == "geojson":
         return JSONResponse(plan_geojson(result), media_type="application/geo+json")
     return JSONResponse(plan_json(result))
 
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(BatchRequest),
              summary="Plan many start/goal pairs")
-async def plan_batch(field_id: str, request: BatchRequest,
+async def plan_batch(field_id: str, http_request: Request,
                      rt: Runtime = Depends(runtime)) -> Response:
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
-    if len(request.pairs) > rt.settings.max_batch:
-        raise limit_exceeded("pairs per batch", rt.settings.max_batch, len(request.pairs),
-                             "/pairs")
+    request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
+        data, "pairs", rt.settings.max_batch, "pairs per batch"))
     args = plan_arguments(request, rt.settings)
 
-    def work():
+    def work() -> Response:
         planner = rt.planner(field_id)
         planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
-        return planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+        results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+        items = []
+        for index, result in enumerate(results):
+            if isinstance(result, PlanningError):
+                status, problem = core_problem(result, f"/pairs/{index}")
+                items.append({"status": status, "problem": problem})
+            else:
+                items.append({"status": 200,
+                              "plan": plan_json(result, request.include_profile)})
+        return JSONResponse({"results": items})
 
-    results = await rt.heavy.run(work)
-    items = []
-    for index, result in enumerate(results):
-        if isinstance(result, PlanningError):
-            status, problem = core_problem(result, f"/pairs/{index}")
-            items.append({"status": status, "problem": problem})
-        else:
-            items.append({"status": 200, "plan": plan_json(result, request.include_profile)})
-    return JSONResponse({"results": items})
+    return await rt.heavy.run(work)
 
 
 @router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(MatrixRequest),
              summary="Invasiveness and duration matrices, starts x goals")
-async def matrix(field_id: str, request: MatrixRequest,
+async def matrix(field_id: str, http_request: Request,
                  rt: Runtime = Depends(runtime)) -> Response:
     """Figures of the best path for every [start][goal], null where none exists, at the cost
     of one Dijkstra per distinct goal (or start, if fewer)."""
-    cells = len(request.starts) * len(request.goals)
-    if cells > rt.settings.max_matrix_cells:
-        raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
-                             cells, "/starts")
+    def check_cells(data) -> None:
+        cells = list_length(data, "starts") * list_length(data, "goals")
+        if cells > rt.settings.max_matrix_cells:
+            raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
+                                 cells, "/starts")
+
+    request = await read_json(http_request, rt, MatrixRequest, check_cells)
     args = plan_arguments(request, rt.settings)
 
-    def work():
+    def work() -> Response:
         planner = rt.planner(field_id)
         m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
                            model=args["model"], objective=args["objective"])
-        return m, planner.roadmap(args["roadmap"])
+        rm = planner.roadmap(args["roadmap"])
+        return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
+                             "duration": m.duration, "length": m.length,
+                             "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
 
-    m, rm = await rt.heavy.run(work)
-    return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
-                         "duration": m.duration, "length": m.length,
-                         "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
+    return await rt.heavy.run(work)
 
 
 @router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(TreeRequest),
              summary="The minimally invasive tree from (or to) a point")
-async def tree(field_id: str, request: TreeRequest,
+async def tree(field_id: str, http_request: Request,
                rt: Runtime = Depends(runtime)) -> Response:
     """Every roadmap vertex with its parent toward the root, its cost from the root
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
+    request = await read_json(http_request, rt, TreeRequest)
     args = plan_arguments(request, rt.settings)
     direction = TreeDirection(request.direction.value)
-    t = await rt.heavy.run(lambda: rt.planner(field_id).tree(
-        request.root, direction, args["roadmap"], args["model"], args["objective"], "root"))
+
+    def work() -> Response:
+        t = rt.planner(field_id).tree(request.root, direction, args["roadmap"], args["model"],
+                                      args["objective"], "root")
+        return _tree_answer(t, direction)
+
+    return await rt.heavy.run(work)
+
+
+def _tree_answer(t, direction: TreeDirection) -> Response:
+    """A tree as drawn by clients: points (the root last), parents, costs and the cost per
+    metre of each arc to its parent (blocking: arrays of every roadmap vertex)."""
     rm = t.roadmap
     points = np.vstack([rm.vertices, t.root.point[None]])
     parent = t.parent
@@ -173,12 +202,19 @@ async def tree(field_id: str, request: TreeRequest,
 
 
 @router.post("/invasiveness", response_model=PointQueryOut, responses=PROBLEMS,
+             openapi_extra=json_request_body(PointQuery),
              summary="Field values, optimal speed and invasiveness at points")
-def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtime)) -> Response:
+async def point_query(field_id: str, http_request: Request,
+                      rt: Runtime = Depends(runtime)) -> Response:
     """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
     robot moving at the given velocities (standing still if none are given)."""
-    if len(request.points) > rt.settings.max_points:
-        raise limit_exceeded("points", rt.settings.max_points, len(request.points), "/points")
+    request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
+        data, "points", rt.settings.max_points, "points"))
+    return await run_in_threadpool(_point_values, field_id, request, rt)
+
+
+def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
+    """The point query's answer (blocking: the field may be decoded from the store)."""
     field_ = rt.field(field_id)
     points = np.asarray(request.points, dtype=float)
     b = field_.bounds
@@ -209,11 +245,14 @@ def point_query(field_id: str, request: PointQuery, rt: Runtime = Depends(runtim
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
              responses={200: {"model": RoadmapStatusOut, "description": "Already built"},
-                        **PROBLEMS}, summary="Build a roadmap in the background")
-def build(field_id: str, spec: RoadmapSpec, rt: Runtime = Depends(runtime)) -> Response:
+                        **PROBLEMS}, openapi_extra=json_request_body(RoadmapSpec),
+             summary="Build a roadmap in the background")
+async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
     that it is ready (200). Requests for the same roadmap share one build."""
-    job = rt.request_build(field_id, roadmap_params(spec, rt.settings, pointer_prefix=""))
+    spec = await read_json(http_request, rt, RoadmapSpec)
+    params = roadmap_params(spec, rt.settings, pointer_prefix="")
+    job = await run_in_threadpool(rt.request_build, field_id, params)
     body = job_json(job)
     return JSONResponse(body, status_code=200 if job.status == "ready" else 202,
                         headers={"Location": body["href"]})

@@ -218,6 +218,35 @@ def test_streamed_body_over_max_body_bytes_is_413(client):
     assert_problem(r, 413, "limit_exceeded")
 
 
+#: Every route that takes a body, with the content type it reads.
+BODY_ROUTES = [("/v1/fields", "application/json"), ("/v1/fields", "application/x-npz"),
+               ("/v1/fields:estimate", "application/json"), ("/v1/fields:estimate", "text/csv"),
+               ("/v1/fields/{id}/plan", "application/json"),
+               ("/v1/fields/{id}/plans", "application/json"),
+               ("/v1/fields/{id}/matrix", "application/json"),
+               ("/v1/fields/{id}/tree", "application/json"),
+               ("/v1/fields/{id}/invasiveness", "application/json"),
+               ("/v1/fields/{id}/roadmaps", "application/json")]
+
+
+@pytest.mark.parametrize("path, kind", BODY_ROUTES)
+def test_streamed_body_over_the_limit_is_413_on_every_route(client, blob_id, path, kind):
+    """Chunked (no Content-Length): the limit applies as the bytes arrive, whoever reads the
+    body (FastAPI for the planning models, the route itself for uploads)."""
+    def chunks():
+        yield b'{"pairs": ['
+        for _ in range(50):
+            yield b"[1, 1], " * 1250  # 10 kB a chunk, 500 kB in all (the limit is 400 kB)
+        yield b"[1, 1]]}"
+
+    r = client.post(path.replace("{id}", blob_id), content=chunks(),
+                    headers={"content-type": kind})
+    assert "content-length" not in {k.lower() for k in r.request.headers}
+    p = assert_problem(r, 413, "limit_exceeded")
+    assert p["limit"] == "request body bytes" and p["maximum"] == 400_000
+    assert p["actual"] > 400_000 and "400000" in p["detail"]
+
+
 def test_streamed_body_under_the_limit_is_accepted(client):
     data = json.dumps(field_body("blob")).encode()
 
@@ -509,6 +538,63 @@ def test_npz_obstacles_that_are_not_json_is_422(client):
     assert_problem(upload_npz(client, npz_bytes(arrays)), 422, "invalid_obstacle", "/obstacles")
 
 
+
+
+@pytest.fixture
+def obstacle_builds(monkeypatch) -> list[int]:
+    """Counts calls of convert.geometries_to_polygons (validation and shapely building)."""
+    from service import convert
+    calls: list[int] = []
+    real = convert.geometries_to_polygons
+
+    def counting(obstacles):
+        calls.append(1)
+        return real(obstacles)
+
+    monkeypatch.setattr(convert, "geometries_to_polygons", counting)
+    return calls
+
+
+def npz_with_obstacle_text(text: str) -> bytes:
+    return npz_bytes({"bounds": np.asarray(BOUNDS)} | grids() | {"obstacles": np.array(text)})
+
+
+def test_npz_obstacle_text_over_its_size_bound_is_413_unparsed(client, obstacle_builds):
+    """The text's length (from the .npy header) is checked before it is read or parsed:
+    48 characters a vertex at most (max_obstacle_vertices = 200 here), plus 4096."""
+    ring = [[i % 7, 0] for i in range(5000)] + [[0, 0]]
+    text = json.dumps({"type": "Polygon", "coordinates": [ring]})
+    assert len(text) > 48 * 200 + 4096
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 413,
+                       "limit_exceeded", "/obstacles")
+    assert p["limit"] == "obstacle text characters" and p["maximum"] == 48 * 200 + 4096
+    assert p["actual"] == len(text)
+    assert obstacle_builds == []
+
+
+def test_npz_obstacle_vertices_are_counted_before_geometries_are_built(client,
+                                                                        obstacle_builds):
+    ring = [[i % 7, 0] for i in range(1000)] + [[0, 0]]
+    text = json.dumps({"type": "Polygon", "coordinates": [ring]}, separators=(",", ":"))
+    assert len(text) < 48 * 200 + 4096  # within the text bound: the count refuses it
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 413,
+                       "limit_exceeded", "/obstacles")
+    assert p["limit"] == "obstacle vertices" and p["actual"] == 1001
+    assert obstacle_builds == []
+
+
+def test_deeply_nested_npz_obstacle_text_is_422_not_a_crash(client):
+    text = "[" * 5000 + "]" * 5000
+    p = assert_problem(upload_npz(client, npz_with_obstacle_text(text)), 422,
+                       "invalid_obstacle", "/obstacles")
+    assert "GeoJSON" in p["detail"] and "depth" in p["detail"]
+
+
+def test_npz_obstacles_that_are_not_text_is_422(client):
+    arrays = {"bounds": np.asarray(BOUNDS)} | grids() | {"obstacles": np.zeros(3)}
+    p = assert_problem(upload_npz(client, npz_bytes(arrays)), 422, "invalid_obstacle",
+                       "/obstacles")
+    assert "string" in p["detail"]
 
 
 @pytest.mark.parametrize("text", [

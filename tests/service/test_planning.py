@@ -663,3 +663,145 @@ def test_the_default_edge_budget_fits_the_default_and_benchmark_roadmaps():
     assert expected_edges(100_000) < 0.75 * budget  # the benchmarks' largest, default factor
     assert expected_edges(100_000, "k_nearest") < 0.8 * budget
     assert expected_edges(5000, "radius", 10.0) > budget  # the review's 7 M-edge request
+
+
+# -- request bodies: limits before validation, large bodies parsed off the event loop ---------
+def test_a_batch_over_max_batch_is_413_before_its_pairs_are_validated(client, blob_id):
+    """Seven pairs, each invalid: the count is refused first, no list of errors is built."""
+    r = client.post(f"/v1/fields/{blob_id}/plans", json={"pairs": ["not a pair"] * 7})
+    p = assert_problem(r, 413, "limit_exceeded", "/pairs")
+    assert p["maximum"] == 6 and p["actual"] == 7
+
+
+def test_points_over_max_points_are_413_before_they_are_validated(client, blob_id):
+    r = client.post(f"/v1/fields/{blob_id}/invasiveness", json={"points": [None] * 51})
+    assert_problem(r, 413, "limit_exceeded", "/points")
+
+
+def test_a_matrix_over_max_matrix_cells_is_413_before_validation(client, blob_id):
+    r = client.post(f"/v1/fields/{blob_id}/matrix", json={"starts": [0] * 6, "goals": [0] * 6})
+    p = assert_problem(r, 413, "limit_exceeded", "/starts")
+    assert p["actual"] == 36
+
+
+BODY_ROUTES = [("plan", plan_body()), ("plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}],
+                                                 "roadmap": {"samples": SAMPLES}}),
+               ("matrix", {"starts": [[1, 1]], "goals": [[9, 9]],
+                           "roadmap": {"samples": SAMPLES}}),
+               ("tree", {"root": [1, 1], "roadmap": {"samples": SAMPLES}}),
+               ("invasiveness", {"points": [[1, 1]]}), ("roadmaps", {"samples": SAMPLES})]
+
+
+@pytest.mark.parametrize("route, body", BODY_ROUTES)
+def test_the_loop_answers_while_a_large_body_is_parsed(client, blob_id, monkeypatch, route,
+                                                       body):
+    """A body over INLINE_BODY_BYTES is parsed in a worker thread: /healthz (answered on the
+    event loop) is answered while the parse is held, which could not happen if the parse ran
+    on the loop. Ordering only, no timing. (This proves where the parse runs, not that the
+    loop stays fast meanwhile: orjson holds the GIL for the whole of one document.)"""
+    from service.routes import common
+    events: list[str] = []
+    release = threading.Event()
+    real_parse = common.parse_body
+
+    def held_parse(*args):
+        events.append("parse started")
+        release.wait(30)
+        events.append("parse finished")
+        return real_parse(*args)
+
+    monkeypatch.setattr(common, "parse_body", held_parse)
+    import json
+    padded = b" " * (common.INLINE_BODY_BYTES + 1) + json.dumps(body).encode()
+    answers = []
+    poster = threading.Thread(target=lambda: answers.append(client.post(
+        f"/v1/fields/{blob_id}/{route}", content=padded,
+        headers={"content-type": "application/json"})))
+    poster.start()
+    for _ in range(3000):
+        if events:
+            break
+        time.sleep(0.01)
+    assert events == ["parse started"]
+    assert client.get("/healthz").status_code == 200
+    events.append("healthz answered")
+    release.set()
+    poster.join(60)
+    assert events == ["parse started", "healthz answered", "parse finished"]
+    assert answers and answers[0].status_code in (200, 202), answers[0].text
+
+
+def test_small_bodies_are_parsed_inline(client, blob_id, monkeypatch):
+    """Below INLINE_BODY_BYTES the parse stays on the loop (a warm plan never leaves it)."""
+    import asyncio
+
+    from service.routes import common
+    on_loop = []
+    real_parse = common.parse_body
+
+    def recording_parse(*args):
+        try:
+            asyncio.get_running_loop()
+            on_loop.append(True)
+        except RuntimeError:
+            on_loop.append(False)
+        return real_parse(*args)
+
+    monkeypatch.setattr(common, "parse_body", recording_parse)
+    plan(client, blob_id)
+    assert on_loop == [True]
+
+
+# -- CPU work of the routes runs off the event loop -------------------------------------------
+def _on_loop() -> bool:
+    import asyncio
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
+
+
+@pytest.fixture
+def rendered_on_loop(monkeypatch) -> list[str]:
+    """The paths whose JSON answers were serialised on the event loop."""
+    from service.routes import common
+    seen: list[str] = []
+    real_render = common.JSONResponse.render
+
+    def recording_render(self, content):
+        if _on_loop():
+            seen.append("on the loop")
+        return real_render(self, content)
+
+    monkeypatch.setattr(common.JSONResponse, "render", recording_render)
+    return seen
+
+
+@pytest.mark.parametrize("route, body", [
+    ("plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}] * 3, "include_profile": True,
+               "roadmap": {"samples": SAMPLES}}),
+    ("matrix", {"starts": [[1, 1], [2, 2]], "goals": [[9, 9]], "roadmap": {"samples": SAMPLES}}),
+    ("tree", {"root": [1, 1], "roadmap": {"samples": SAMPLES}}),
+    ("plan", plan_body(refine=True)),
+])
+def test_answers_of_heavy_routes_are_serialised_off_the_loop(client, blob_id, rendered_on_loop,
+                                                             route, body):
+    r = client.post(f"/v1/fields/{blob_id}/{route}", json=body)
+    assert r.status_code == 200, r.text
+    assert rendered_on_loop == []
+
+
+def test_an_uploaded_field_is_recorded_off_the_loop(client, monkeypatch):
+    """Turning obstacles into GeoJSON for the store takes ~0.5 s at 200 000 vertices."""
+    from service.routes import fields
+    on_loop: list[bool] = []
+    real_record = fields.field_record
+
+    def recording_record(*args):
+        on_loop.append(_on_loop())
+        return real_record(*args)
+
+    monkeypatch.setattr(fields, "field_record", recording_record)
+    assert client.post("/v1/fields", json=field_body("vortex")).status_code == 201
+    assert on_loop == [False]

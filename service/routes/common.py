@@ -15,6 +15,7 @@ from starlette.responses import Response
 
 from service.auth import Principal, reader, writer
 from service.convert import parse_body
+from service.problems import limit_exceeded
 from service.runtime import BuildJob, Runtime
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
@@ -22,23 +23,44 @@ JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 #: Bodies up to this many bytes are parsed and validated on the event loop (a fraction of a
 #: millisecond, and a warm plan is answered there too); larger ones in the heavy pool, which
 #: bounds how many run at once and keeps pydantic validation off the loop. orjson holds the
-#: GIL while it parses one document, so the loop still pauses for that part (about 3 s for
-#: a 45 MB batch on a loaded 2-core machine): bounding a route's body by its list limits
-#: before parsing would remove it.
+#: GIL while it parses one document, so the loop still pauses for that part: each route
+#: therefore also bounds its body by its list limits (:func:`body_budget`) before parsing.
 INLINE_BODY_BYTES = 64 << 10
+
+#: Bytes a planning body may spend besides its lists (options, roadmap, robot, names).
+BODY_OVERHEAD = 256 << 10
+
+#: Bytes allowed per point of a list: [x, y] at full precision is about 45 bytes; the rest
+#: leaves room for indentation and longer number forms.
+BYTES_PER_POINT = 128
+
+
+def body_budget(points: int) -> int:
+    """The largest body (bytes) of a route whose lists hold at most ``points`` points."""
+    return BODY_OVERHEAD + BYTES_PER_POINT * points
+
 
 M = TypeVar("M", bound=BaseModel)
 
 
 async def read_json(request: Request, rt: Runtime, model: type[M],
-                    precheck: Callable[[Any], None] | None = None) -> M:
+                    precheck: Callable[[Any], None] | None = None,
+                    max_bytes: int = BODY_OVERHEAD) -> M:
     """The request's JSON body validated as ``model`` (400 / 413 / 422 problems otherwise),
     parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`.
 
-    Routes read their bodies through this rather than declaring a body parameter, because
-    FastAPI parses and validates body parameters on the event loop. Document the body with
+    A body over ``max_bytes`` (the route's :func:`body_budget`) is refused with 413 as soon
+    as it is seen to be, before any of it is parsed. Routes read their bodies through this
+    rather than declaring a body parameter, because FastAPI parses and validates body
+    parameters on the event loop. Document the body with
     ``openapi_extra=json_request_body(model)``."""
-    body = await request.body()
+    chunks, size = [], 0
+    async for chunk in request.stream():
+        size += len(chunk)
+        if size > max_bytes:
+            raise limit_exceeded("body bytes for this request", max_bytes, size)
+        chunks.append(chunk)
+    body = b"".join(chunks)
     if len(body) <= INLINE_BODY_BYTES:
         return parse_body(body, model, precheck)
     return await rt.heavy.run(parse_body, body, model, precheck)

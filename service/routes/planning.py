@@ -27,7 +27,14 @@ from service.problems import (
     not_found,
     problem_responses,
 )
-from service.routes.common import JSONResponse, job_json, json_request_body, read_json, runtime
+from service.routes.common import (
+    JSONResponse,
+    body_budget,
+    job_json,
+    json_request_body,
+    read_json,
+    runtime,
+)
 from service.runtime import Runtime
 from service.schemas import (
     BatchOut,
@@ -115,7 +122,8 @@ async def plan_batch(field_id: str, http_request: Request,
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
     request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
-        data, "pairs", rt.settings.max_batch, "pairs per batch"))
+        data, "pairs", rt.settings.max_batch, "pairs per batch"),
+        body_budget(2 * rt.settings.max_batch))
     args = plan_arguments(request, rt.settings)
 
     def work() -> Response:
@@ -148,7 +156,9 @@ async def matrix(field_id: str, http_request: Request,
             raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
                                  cells, "/starts")
 
-    request = await read_json(http_request, rt, MatrixRequest, check_cells)
+    # starts x goals <= cells bounds starts + goals by cells + 1.
+    request = await read_json(http_request, rt, MatrixRequest, check_cells,
+                              body_budget(rt.settings.max_matrix_cells + 1))
     args = plan_arguments(request, rt.settings)
 
     def work() -> Response:
@@ -209,7 +219,8 @@ async def point_query(field_id: str, http_request: Request,
     """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
     robot moving at the given velocities (standing still if none are given)."""
     request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
-        data, "points", rt.settings.max_points, "points"))
+        data, "points", rt.settings.max_points, "points"),
+        body_budget(2 * rt.settings.max_points))  # points and their velocities
     return await run_in_threadpool(_point_values, field_id, request, rt)
 
 

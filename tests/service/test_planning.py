@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from tests.service.conftest import (
+    LIMITS,
     SAMPLES,
     assert_problem,
     field_body,
@@ -805,3 +806,33 @@ def test_an_uploaded_field_is_recorded_off_the_loop(client, monkeypatch):
     monkeypatch.setattr(fields, "field_record", recording_record)
     assert client.post("/v1/fields", json=field_body("vortex")).status_code == 201
     assert on_loop == [False]
+
+
+@pytest.mark.parametrize("route, lists", [("plans", 2 * LIMITS["max_batch"]),
+                                          ("matrix", LIMITS["max_matrix_cells"] + 1),
+                                          ("invasiveness", 2 * LIMITS["max_points"]),
+                                          ("plan", 0), ("tree", 0)])
+def test_a_body_over_its_routes_list_budget_is_413_before_any_parsing(client, blob_id,
+                                                                       monkeypatch, route,
+                                                                       lists):
+    """orjson holds the GIL for a whole document, so a huge body with a valid key would stall
+    the loop while it parses: each route refuses a body larger than its lists can need
+    before parsing any of it."""
+    from service.routes import common
+
+    parsed, real_parse = [], common.parse_body
+
+    def counted(*args):
+        parsed.append(args)
+        return real_parse(*args)
+
+    monkeypatch.setattr(common, "parse_body", counted)
+    budget = common.body_budget(lists)
+    body = b"{" + b" " * budget + b"}"
+    problem = assert_problem(client.post(f"/v1/fields/{blob_id}/{route}", content=body,
+                                         headers={"content-type": "application/json"}),
+                             413, "limit_exceeded")
+    assert problem["maximum"] == budget and parsed == []
+    fits = client.post(f"/v1/fields/{blob_id}/{route}", content=b"{" + b" " * (budget - 2)
+                       + b"}", headers={"content-type": "application/json"})
+    assert fits.status_code != 413 and len(parsed) == 1

@@ -315,8 +315,14 @@ def test_five_megabyte_name_near_the_body_limit_is_422(hostile):
 
 
 def test_five_megabyte_enum_value_is_422_without_echoing_it(hostile, field_id):
-    r = hostile.post(f"/v1/fields/{field_id}/plan", json=plan_body(planner="x" * 5_000_000))
+    from service.routes.common import BODY_OVERHEAD
+
+    r = hostile.post(f"/v1/fields/{field_id}/plan", json=plan_body(planner="x" * 200_000))
     assert_clear(r, 422, "validation_error", "/planner", "social", pointer="/planner")
+    # Five megabytes are more than a plan's body can need: refused before parsing.
+    r = hostile.post(f"/v1/fields/{field_id}/plan", json=plan_body(planner="x" * 5_000_000))
+    body = assert_limit(r, "body bytes for this request", BODY_OVERHEAD, pointer=None)
+    assert "xxxx" not in r.text and body["actual"] > BODY_OVERHEAD
 
 
 def test_giant_name_beyond_the_body_limit_is_413(hostile):
@@ -627,11 +633,16 @@ def test_batch_over_max_batch_is_413_naming_the_limit(hostile, field_id):
 
 
 def test_batch_far_over_max_batch_is_413_quickly(hostile, field_id):
+    from service.routes.common import body_budget
     pairs = [{"start": [1, 1], "goal": [9, 9]}] * 50_000
     started = time.perf_counter()
     r = hostile.post(f"/v1/fields/{field_id}/plans", json={"pairs": pairs})
-    assert_limit(r, "pairs per batch", 8, 50_000, pointer="/pairs")
+    # 50,000 pairs need far more bytes than 8 pairs may: refused by size, before parsing.
+    assert_limit(r, "body bytes for this request", body_budget(2 * 8), pointer=None)
     assert time.perf_counter() - started < 10
+    pairs = [{"start": [1, 1], "goal": [9, 9]}] * 100  # within the bytes, over the count
+    r = hostile.post(f"/v1/fields/{field_id}/plans", json={"pairs": pairs})
+    assert_limit(r, "pairs per batch", 8, 100, pointer="/pairs")
 
 
 def test_matrix_over_max_matrix_cells_is_413_naming_the_limit(hostile, field_id):

@@ -20,6 +20,7 @@ from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
 from service.schemas import PlanFeatureOut
 from service.settings import Settings
+from service.cluster import open_cluster
 from service.store import open_store
 
 API_VERSION = "1.0.0"
@@ -113,7 +114,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     """A new application with its own store, caches and metrics."""
     settings = settings or Settings()
     memory.limit_arenas()
-    runtime = Runtime(settings, open_store(settings))
+    store = open_store(settings)
+    runtime = Runtime(settings, store, open_cluster(settings, store))
 
     @asynccontextmanager
     async def lifespan(app: FastAPI):

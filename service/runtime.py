@@ -2,7 +2,9 @@
 
 It decodes stored fields (cached), gives each request a :class:`core.Planner` whose roadmap
 source loads persisted roadmaps before building (and persists what it builds), and runs
-explicit roadmap builds on a small thread pool, tracking their status and progress.
+explicit roadmap builds on a small thread pool, tracking their status and progress. Through
+its :class:`service.cluster.Coordinator` a build runs on one replica at a time (the others
+wait for it and load the result) and a delete anywhere drops what this replica cached.
 """
 
 from __future__ import annotations
@@ -38,6 +40,7 @@ from service.problems import core_problem, not_found
 from service.settings import Settings
 from service import memory
 from service.auth import OPEN_TENANT
+from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
 from service.store import FieldStore, RoadmapRecord, TenantStore, now
 
@@ -45,6 +48,11 @@ log = logging.getLogger("crowdpath")
 
 #: Build statuses that no longer change.
 FINISHED = ("ready", "failed")
+
+#: The error of a build that failed for a reason that is not the request's (logged).
+BUILD_FAILED = {"type": "about:blank", "title": "Build failed", "status": 500,
+                "detail": "the roadmap build failed; the error was logged",
+                "code": "internal_error"}
 
 
 @dataclass(eq=False)
@@ -63,6 +71,13 @@ class BuildJob:
     error: dict[str, Any] | None = None
     started: float = field(default_factory=time.time)
     explicit: bool = False  # an explicit build is ready only once its arc costs are too
+    claim: Claim | None = None  # this replica's claim while it builds
+
+    @classmethod
+    def of_cluster(cls, build: ClusterBuild) -> "BuildJob":
+        """The status of a build another replica runs (or that failed there)."""
+        return cls(build.key, build.field_id, RoadmapParams(**build.params), build.status,
+                   build.progress, build.stage, error=build.error, started=build.started)
 
     def ready(self, rm: Roadmap) -> None:
         self.status, self.progress, self.stage = "ready", 1.0, "done"
@@ -132,9 +147,12 @@ class Runtime:
     fields (its store, cache keys and build keys all carry the tenant).
     """
 
-    def __init__(self, settings: Settings, store: FieldStore) -> None:
+    def __init__(self, settings: Settings, store: FieldStore,
+                 cluster: Coordinator | None = None) -> None:
         self.settings = settings
         self.raw_store = store
+        self.cluster: Coordinator = cluster or LocalCoordinator()
+        self.cluster.on_field_deleted(self._deleted_elsewhere)
         self.tenant = OPEN_TENANT
         self.store: Any = TenantStore(store, self.tenant)
         self.cache = PlannerCache(settings.cache_bytes)
@@ -173,6 +191,7 @@ class Runtime:
         return ids
 
     def close(self) -> None:
+        self.cluster.close()
         self.builder.shutdown(wait=False, cancel_futures=True)
         self.heavy.close()
         self.raw_store.close()
@@ -197,6 +216,16 @@ class Runtime:
                         if k[0] == self.tenant and j.field_id == field_id]:
                 del self._jobs[key]
 
+    def _deleted_elsewhere(self, tenant: str | None, field_id: str | None) -> None:
+        """A delete announced by the cluster. (None, None): some may have been missed, so
+        drop every decoded field: a request then reads its field from the store again,
+        which answers 404 for a deleted one. Roadmaps and trees may stay, as they are keyed
+        by content, which a field id names once and for all.)"""
+        if tenant is None or field_id is None:
+            self.fields.discard_where(lambda key: True)
+            return
+        self.view(tenant).forget(field_id)
+
     def planner(self, field_id: str) -> Planner:
         """A planner over the field (decoding it from the store if it is not cached)."""
         return self._planner(field_id, self.field(field_id))
@@ -216,52 +245,107 @@ class Runtime:
         def source(field_: CrowdField, params: RoadmapParams,
                    progress: Progress | None) -> Roadmap:
             key = roadmap_key(field_.digest, params)
-            stored = self.store.get_roadmap(key)
-            if stored is not None:
-                rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
-                self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
-                restored = self._job(field_id, key, params)
-                if not restored.explicit:
-                    restored.ready(rm)
-                return rm
+            restored = self._restore(field_id, field_, params, key)
+            if restored is not None:
+                return restored
             # Refuse an over-budget build before any sampling, and without a job: nothing
             # was started, so there is nothing to report on.
             check_edge_budget(params, self.settings.max_roadmap_edges)
-            job = self._job(field_id, key, params)
-            job.status = "building"
+            claim = self._claim_or_wait(field_id, key, params)
+            if isinstance(claim, Roadmap):  # another replica built it meanwhile
+                return claim
+            return self._build_claimed(field_id, field_, params, key, claim, progress)
+        return source
 
-            def report(stage: str, done: float) -> None:
-                job.stage, job.progress = stage, 0.8 * done
-                if progress is not None:
-                    progress(stage, done)
+    def _restore(self, field_id: str, field_: CrowdField, params: RoadmapParams,
+                 key: str) -> Roadmap | None:
+        """The stored roadmap, restored (not a build), or None."""
+        stored = self.store.get_roadmap(key)
+        if stored is None:
+            return None
+        rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
+        self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
+        restored = self._job(field_id, key, params)
+        if not restored.explicit:
+            restored.ready(rm)
+        return rm
 
-            try:
-                rm = build_roadmap(field_, params, report)
-            except PlanningError as exc:
-                job.status = "failed"
-                job.error = spec_problem(exc)
-                raise
-            except BaseException:
-                job.status = "failed"
-                job.error = {"type": "about:blank", "title": "Build failed", "status": 500,
-                             "detail": "the roadmap build failed; the error was logged",
-                             "code": "internal_error"}
-                raise
+    def _claim_or_wait(self, field_id: str, key: str, params: RoadmapParams) -> Claim | Roadmap:
+        """This replica's claim on the build, or the roadmap another replica built while
+        this one waited. A claim whose builder died expires and is taken over here; a wait
+        longer than the request timeout answers 503 (the build goes on elsewhere)."""
+        deadline = time.monotonic() + self.settings.request_timeout
+        field_ = None
+        while True:
+            claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+            if claim is not None:
+                return claim
+            self.cluster.wait(self.tenant, key, POLL_SECONDS)
+            field_ = field_ or self.field(field_id)
+            restored = self._restore(field_id, field_, params, key)
+            if restored is not None:
+                return restored
+            if time.monotonic() > deadline:
+                raise ServiceError(503, "building_elsewhere", "Roadmap being built",
+                                   "another replica is building this roadmap and has not "
+                                   "finished yet; retry after the time in Retry-After, or "
+                                   "poll its status", headers={"Retry-After": "5"})
+
+    def _build_claimed(self, field_id: str, field_: CrowdField, params: RoadmapParams,
+                       key: str, claim: Claim, progress: Progress | None) -> Roadmap:
+        """Build and store a roadmap under this replica's claim, then release it (an
+        explicit build releases it once its arc costs are ready too)."""
+        job = self._job(field_id, key, params)
+        job.status, job.claim = "building", claim
+
+        def report(stage: str, done: float) -> None:
+            job.stage, job.progress = stage, 0.8 * done
+            claim.report(stage, job.progress)
+            if progress is not None:
+                progress(stage, done)
+
+        try:
+            rm = build_roadmap(field_, params, report)
             evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
                 rm.build_seconds, rm.vertices, rm.edges),
                 keep=self.settings.max_roadmaps_per_field)
-            memory.trim()  # a build's temporaries are many times the roadmap's size
-            self.metrics.builds.observe(rm.build_seconds)
-            self.metrics.vertices.observe(rm.vertex_count)
-            self.metrics.edges.observe(rm.edge_count)
-            if job.explicit:
-                job.stage, job.progress = "arc costs", 0.8
+        except PlanningError as exc:
+            job.status = "failed"
+            job.error = spec_problem(exc)
+            self._release(job)
+            raise
+        except BaseException:
+            job.status = "failed"
+            job.error = BUILD_FAILED
+            self._release(job)
+            raise
+        memory.trim()  # a build's temporaries are many times the roadmap's size
+        self.metrics.builds.observe(rm.build_seconds)
+        self.metrics.vertices.observe(rm.vertex_count)
+        self.metrics.edges.observe(rm.edge_count)
+        if job.explicit:
+            job.stage, job.progress = "arc costs", 0.8
+            claim.report(job.stage, job.progress)
+        else:
+            job.ready(rm)
+            self._release(job)
+        self._settle_jobs(evicted)
+        return rm
+
+    def _release(self, job: BuildJob) -> None:
+        """Give up this replica's claim on the job's build (keeping a failure's error for
+        the other replicas); an outage here only delays others until the lease expires."""
+        claim, job.claim = job.claim, None
+        if claim is None:
+            return
+        try:
+            if job.status == "failed":
+                claim.fail(job.error or BUILD_FAILED)
             else:
-                job.ready(rm)
-            self._settle_jobs(evicted)
-            return rm
-        return source
+                claim.finish()
+        except Exception:
+            log.warning("could not release the build claim of %s", job.key, exc_info=True)
 
     def _job(self, field_id: str, key: str, params: RoadmapParams) -> BuildJob:
         with self._lock:
@@ -320,34 +404,39 @@ class Runtime:
             log.exception("roadmap build failed for field %s", field_id)
             if job.status != "failed":
                 job.status = "failed"
-                job.error = {"type": "about:blank", "title": "Build failed", "status": 500,
-                             "detail": "the roadmap build failed; the error was logged",
-                             "code": "internal_error"}
+                job.error = BUILD_FAILED
+        finally:
+            self._release(job)
 
     def status(self, field_id: str, key: str) -> BuildJob | None:
-        """The build status of a roadmap: in progress here, or stored, or None."""
+        """The build status of a roadmap, the same on every replica: being built or failed
+        here, being built or failed on another replica, stored, or None."""
         with self._lock:
             job = self._jobs.get((self.tenant, key))
+        if job is not None and job.field_id == field_id and job.status != "ready":
+            return job
+        remote = self.cluster.build(self.tenant, key)
+        if remote is not None and remote.field_id == field_id:
+            return BuildJob.of_cluster(remote)
         if job is not None and job.field_id == field_id:
             return job
-        stored = self.store.get_roadmap(key)
-        if stored is None or stored.field_id != field_id:
-            return None
-        job = BuildJob(key, field_id, RoadmapParams(**stored.params), status="ready",
-                       progress=1.0, stage="done", vertices=stored.vertex_count,
-                       edges=stored.edge_count, seconds=stored.build_seconds)
-        return job
+        return next((stored_job(rec) for rec in self.store.list_roadmaps(field_id)
+                     if rec.key == key), None)
 
     def statuses(self, field_id: str) -> list[BuildJob]:
-        """Every roadmap of a field: stored ones and those being built."""
-        seen: dict[str, BuildJob] = {}
-        for rec in self.store.list_roadmaps(field_id):
-            seen[rec.key] = BuildJob(rec.key, field_id, RoadmapParams(**rec.params), "ready",
-                                     1.0, "done", rec.vertex_count, rec.edge_count,
-                                     rec.build_seconds)
+        """Every roadmap of a field: stored ones and those being built anywhere."""
+        seen = {rec.key: stored_job(rec) for rec in self.store.list_roadmaps(field_id)}
+        for build in self.cluster.builds_of_field(self.tenant, field_id):
+            seen[build.key] = BuildJob.of_cluster(build)
         with self._lock:
             for (tenant, key), job in self._jobs.items():
                 if tenant == self.tenant and job.field_id == field_id and (
                         key not in seen or job.status != "ready"):
                     seen[key] = job
         return list(seen.values())
+
+
+def stored_job(record: RoadmapRecord) -> BuildJob:
+    """The status of a stored roadmap: ready."""
+    return BuildJob(record.key, record.field_id, RoadmapParams(**record.params), "ready", 1.0,
+                    "done", record.vertex_count, record.edge_count, record.build_seconds)

@@ -6,7 +6,8 @@
 # BASE defaults to Debian bookworm slim; any bookworm-compatible root file system
 # works (.ci/image-check builds on a debootstrap minbase image, since image
 # registries are not reachable there).
-# Runtime settings (environment): CROWDPATH_DATA_DIR (default /data, a volume),
+# Runtime settings (environment): CROWDPATH_DATABASE_URL (PostgreSQL shared by replicas;
+# unset: SQLite in CROWDPATH_DATA_DIR), CROWDPATH_DATA_DIR (default /data, a volume),
 # CROWDPATH_WORKERS (uvicorn worker processes, default 1), CROWDPATH_LOG_LEVEL
 # (default info), CROWDPATH_HOST / CROWDPATH_PORT (default 0.0.0.0 / 8000; read only
 # by CMD and HEALTHCHECK).
@@ -31,7 +32,7 @@ RUN python3 -m venv /opt/crowdpath
 
 WORKDIR /src
 # README* so that the copy works whether or not README.md exists yet.
-COPY pyproject.toml README* ./
+COPY pyproject.toml constraints.txt README* ./
 COPY core ./core
 COPY service ./service
 
@@ -42,7 +43,8 @@ ARG PIP_CERT=
 # pip byte-compiles what it installs; the .pyc files are kept (the runtime venv is
 # read-only to the service user, so without them every start recompiles).
 # `python -I` so that the import check sees the venv, not /src.
-RUN /opt/crowdpath/bin/pip install --no-cache-dir . \
+# constraints.txt pins every dependency: all replicas run the same code.
+RUN /opt/crowdpath/bin/pip install --no-cache-dir -c constraints.txt . \
     && /opt/crowdpath/bin/python -I -c "import core, service"
 
 # ---------------------------------------------------------------------------

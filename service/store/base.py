@@ -13,10 +13,12 @@ from __future__ import annotations
 import io
 import json
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
+
+from service.codec import unpack_arrays
 
 GRIDS = ("density", "velocity_x", "velocity_y", "variance")
 
@@ -122,6 +124,20 @@ def record_from_row(ident: str, name: str | None, created: float, meta: str,
     parsed = json.loads(meta)
     return FieldRecord(ident, name, created, tuple(parsed["bounds"]), grids,
                        parsed["obstacles"])
+
+
+#: The columns of a roadmap's metadata, in the order :func:`roadmap_from_row` reads them.
+ROADMAP_COLUMNS = "key, field_id, params, created, vertex_count, edge_count, build_seconds"
+
+
+def roadmap_from_row(row: tuple, blob: bytes | None = None) -> RoadmapRecord:
+    """A roadmap record from its :data:`ROADMAP_COLUMNS` and, if given, its arrays' blob."""
+    key, field_id, params, created, vertices, edges, seconds = row
+    record = RoadmapRecord(key, field_id, json.loads(params), created, vertices, edges, seconds)
+    if blob is None:
+        return record
+    arrays = unpack_arrays(blob)
+    return replace(record, vertices=arrays["vertices"], edges=arrays["edges"])
 
 
 def pack_grids(grids: dict[str, np.ndarray]) -> bytes:

@@ -25,12 +25,14 @@ from service.codec import pack_arrays, unpack_arrays
 from service.store.base import (
     FieldRecord,
     FieldSummary,
+    ROADMAP_COLUMNS,
     RoadmapRecord,
     StoreUnavailable,
     field_meta,
     now,
     pack_grids,
     record_from_row,
+    roadmap_from_row,
     summary_from_meta,
 )
 
@@ -215,22 +217,15 @@ class PostgresStore:
                          (now(), tenant, key))
 
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None:
-        rows = self._rows("SELECT key, field_id, params, created, vertex_count, edge_count, "
-                          "build_seconds, arrays FROM roadmaps WHERE tenant = %s AND key = %s",
-                          (tenant, key), binary=True)
-        if not rows:
-            return None
-        k, field_id, params, created, nv, ne, seconds, blob = rows[0]
-        arrays = unpack_arrays(blob)
-        return RoadmapRecord(k, field_id, json.loads(params), created, nv, ne, seconds,
-                             arrays["vertices"], arrays["edges"])
+        rows = self._rows(f"SELECT {ROADMAP_COLUMNS}, arrays FROM roadmaps "
+                          "WHERE tenant = %s AND key = %s", (tenant, key), binary=True)
+        return roadmap_from_row(rows[0][:-1], rows[0][-1]) if rows else None
 
     def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]:
-        rows = self._rows("SELECT key, field_id, params, created, vertex_count, edge_count, "
-                          "build_seconds FROM roadmaps WHERE tenant = %s AND field_id = %s "
-                          "ORDER BY created", (tenant, field_id))
-        return [RoadmapRecord(k, f, json.loads(p), c, nv, ne, s)
-                for k, f, p, c, nv, ne, s in rows]
+        rows = self._rows(f"SELECT {ROADMAP_COLUMNS} FROM roadmaps "
+                          "WHERE tenant = %s AND field_id = %s ORDER BY created",
+                          (tenant, field_id))
+        return [roadmap_from_row(row) for row in rows]
 
     def ping(self) -> None:
         self._rows("SELECT 1")

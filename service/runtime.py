@@ -251,7 +251,7 @@ class Runtime:
             # Refuse an over-budget build before any sampling, and without a job: nothing
             # was started, so there is nothing to report on.
             check_edge_budget(params, self.settings.max_roadmap_edges)
-            claim = self._claim_or_wait(field_id, key, params)
+            claim = self._claim_or_wait(field_id, field_, key, params)
             if isinstance(claim, Roadmap):  # another replica built it meanwhile
                 return claim
             return self._build_claimed(field_id, field_, params, key, claim, progress)
@@ -270,18 +270,17 @@ class Runtime:
             restored.ready(rm)
         return rm
 
-    def _claim_or_wait(self, field_id: str, key: str, params: RoadmapParams) -> Claim | Roadmap:
+    def _claim_or_wait(self, field_id: str, field_: CrowdField, key: str,
+                       params: RoadmapParams) -> Claim | Roadmap:
         """This replica's claim on the build, or the roadmap another replica built while
         this one waited. A claim whose builder died expires and is taken over here; a wait
         longer than the request timeout answers 503 (the build goes on elsewhere)."""
         deadline = time.monotonic() + self.settings.request_timeout
-        field_ = None
         while True:
             claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
             if claim is not None:
                 return claim
             self.cluster.wait(self.tenant, key, POLL_SECONDS)
-            field_ = field_ or self.field(field_id)
             restored = self._restore(field_id, field_, params, key)
             if restored is not None:
                 return restored

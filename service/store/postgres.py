@@ -172,7 +172,9 @@ class PostgresStore:
         with self.transaction() as conn:
             deleted = conn.execute("DELETE FROM fields WHERE tenant = %s AND id = %s",
                                    (tenant, field_id)).rowcount == 1
-            if deleted:
+            if deleted:  # claims on its roadmaps too (a failed one would stay reported)
+                conn.execute("DELETE FROM builds WHERE tenant = %s AND field_id = %s",
+                             (tenant, field_id))
                 conn.execute("SELECT pg_notify(%s, %s)",
                              (FIELDS_CHANNEL, json.dumps([tenant, field_id])))
             return deleted

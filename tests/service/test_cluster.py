@@ -152,10 +152,16 @@ def test_every_replica_reports_the_same_build_status(replicas, monkeypatch):
     assert started.status_code == 202
     href = started.json()["href"]
     assert building.wait(30)
-    time.sleep(2.5)  # one lease renewal: the progress reaches the database
-    seen_a, seen_b = a.get(href).json(), b.get(href).json()
+    seen_b = b.get(href).json()
+    assert seen_b["status"] == "building"  # the claim, before any renewal
+    deadline = time.monotonic() + 15
+    while seen_b["stage"] != "sampling":  # a lease renewal carries the progress
+        assert time.monotonic() < deadline, seen_b
+        time.sleep(0.1)
+        seen_b = b.get(href).json()
+    seen_a = a.get(href).json()
     assert seen_a["status"] == seen_b["status"] == "building"
-    assert seen_b["stage"] == "sampling" and seen_b["id"] == seen_a["id"]
+    assert seen_b["id"] == seen_a["id"]
     assert [r["status"] for r in b.get(f"/v1/fields/{field_id}/roadmaps").json()] == [
         "building"]
     release.set()

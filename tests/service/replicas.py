@@ -125,9 +125,9 @@ class HAProxy:
     def url(self) -> str:
         return f"http://127.0.0.1:{self.port}"
 
-    def start(self) -> "HAProxy":
+    def start(self) -> HAProxy:
         check = subprocess.run(["haproxy", "-c", "-f", str(self.cfg_path)],
-                               capture_output=True, text=True, timeout=30)
+                               capture_output=True, text=True, timeout=30, check=False)
         assert check.returncode == 0, (check.stdout + check.stderr, self.cfg_path.read_text())
         with self.log_path.open("ab") as log:
             self.proc = subprocess.Popen(["haproxy", "-f", str(self.cfg_path), "-db"],
@@ -181,7 +181,7 @@ class HAProxy:
 
 
 def _backend_name(cfg: str) -> str:
-    found = re.findall(r"^(?:backend|listen)\s+(\S+)", cfg, re.M)
+    found = re.findall(r"^(?:backend|listen)\s+(\S+)", cfg, re.MULTILINE)
     assert found, "no backend in the HAProxy configuration"
     return found[0]
 
@@ -215,7 +215,7 @@ class Cluster:
         self.served_by_header = served_by_header
         self.haproxy: HAProxy | None = None
 
-    def start(self) -> "Cluster":
+    def start(self) -> Cluster:
         errors: list[BaseException] = []
 
         def start(server: CrashServer) -> None:

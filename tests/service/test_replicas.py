@@ -356,8 +356,8 @@ def test_mixed_load_with_a_replica_killed(cluster3):
           f"{state.kill_at - started:.1f} s, back up at {state.ready_at - started:.1f} s")
     print("answers:", dict(sorted(counts.items(), key=str)))
     print("failures inside the kill window:", dict(in_window) or "none")
-    print("delete checks:", len(state.delete_checks), "slowest %.3f s" % max(
-        [c["seconds"] for c in state.delete_checks if not c["late"]] or [0.0]))
+    slowest = max([c["seconds"] for c in state.delete_checks if not c["late"]] or [0.0])
+    print("delete checks:", len(state.delete_checks), f"slowest {slowest:.3f} s")
     # Every check is made and reported together, so that one failure does not hide another.
     problems: list = []
     if any(o.status == 500 for o in state.outcomes):

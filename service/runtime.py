@@ -251,7 +251,11 @@ class Runtime:
             # Refuse an over-budget build before any sampling, and without a job: nothing
             # was started, so there is nothing to report on.
             check_edge_budget(params, self.settings.max_roadmap_edges)
-            claim = self._claim_or_wait(field_id, field_, key, params)
+            with self._lock:
+                job = self._jobs.get((self.tenant, key))
+            # An explicit build claimed the roadmap before answering 202.
+            claim = job.claim if job is not None and job.claim is not None else \
+                self._claim_or_wait(field_id, field_, key, params)
             if isinstance(claim, Roadmap):  # another replica built it meanwhile
                 return claim
             return self._build_claimed(field_id, field_, params, key, claim, progress)
@@ -279,7 +283,13 @@ class Runtime:
         while True:
             claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
             if claim is not None:
-                return claim
+                # Another replica may have stored it and released its claim between the
+                # first look at the store and this claim: look again before building.
+                restored = self._restore(field_id, field_, params, key)
+                if restored is None:
+                    return claim
+                claim.finish()
+                return restored
             self.cluster.wait(self.tenant, key, POLL_SECONDS)
             restored = self._restore(field_id, field_, params, key)
             if restored is not None:
@@ -374,7 +384,9 @@ class Runtime:
             self._prune_jobs()
 
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
-        """Start building a roadmap in the background unless it exists or is being built."""
+        """Start building a roadmap in the background unless it exists or is being built
+        (here or on another replica). The build is claimed before this returns, so every
+        replica reports it from the moment its 202 is sent."""
         field_ = self.field(field_id)
         key = roadmap_key(field_.digest, params)
         status = self.status(field_id, key)
@@ -387,8 +399,11 @@ class Runtime:
             raise ServiceError(body["status"], body["code"], body["title"], body["detail"],
                                body.get("pointer"), limit=body.get("limit"),
                                maximum=body.get("maximum"), actual=body.get("actual")) from None
+        claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+        if claim is None:  # another replica took it meanwhile
+            return self.status(field_id, key) or BuildJob(key, field_id, params)
         job = self._job(field_id, key, params)
-        job.explicit = True
+        job.explicit, job.claim = True, claim
         self.builder.submit(self._build, field_id, params, job)
         return job
 

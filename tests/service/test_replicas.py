@@ -5,16 +5,17 @@
   client threads (uploads, cold and warm plans, matrices, the same new roadmap asked of
   every replica at once, deletes), one replica SIGKILLed and restarted meanwhile. Checked:
   every acknowledged upload reads back bit for bit; no 500 ever; failures are retryable
-  502/503/504 and only around the kill; a delete is seen by every replica within 1 s; every
-  roadmap is built once in the whole cluster.
+  502/503/504 and only around the kill (plus, at the kill instant, at most one answer per
+  client cut off half-sent: a SIGKILL cannot be hidden from a response already begun); a
+  delete is seen by every replica within 1 s; every roadmap is built once in the cluster.
 * ``test_a_replica_loads_what_another_built``: two replicas, no HAProxy; a roadmap built on
   A is loaded (not rebuilt) by B, its status is the same on both, a delete on A is a 404 on
   B within 1 s.
 * ``test_database_outage``: PostgreSQL stopped abruptly: 503 problem+json with Retry-After,
   /readyz 503, /healthz 200; started again: the same replica serves again.
 
-Several checks rely on the cluster coordination of issue 9 (single-flight builds across
-replicas, NOTIFY invalidation, shared build status, 503 on an unreachable database).
+Several checks rely on the cluster coordination (single-flight builds across replicas,
+NOTIFY invalidation, shared build status, 503 on an unreachable database).
 """
 
 from __future__ import annotations
@@ -340,7 +341,7 @@ def test_mixed_load_with_a_replica_killed(cluster3):
             assert got["name"] == body["name"] and not got["obstacles"], got["name"]
 
     counts = Counter()
-    bad, in_window = [], Counter()
+    bad, cut, in_window = [], [], Counter()
     for o in state.outcomes:
         counts[(o.kind, o.status)] += 1
         inside = window[0] <= o.at <= window[1]
@@ -350,6 +351,12 @@ def test_mixed_load_with_a_replica_killed(cluster3):
             in_window[(o.kind, o.status)] += 1
         elif o.status is None and o.via == VICTIM and inside:
             in_window[(o.kind, "refused: replica killed")] += 1  # direct to the dead one
+        elif o.status is None and abs(o.at - state.kill_at) <= 1.0:
+            # In flight on the killed replica with its answer already begun: HAProxy has
+            # forwarded the headers and can neither retry nor turn it into a 502. The
+            # client sees a cut answer (a retryable transport error); at most one per client.
+            in_window[(o.kind, "answer cut by the kill")] += 1
+            cut.append(o)
         else:
             bad.append(o)
     print(f"\n{len(state.outcomes)} requests; kill at "
@@ -362,6 +369,9 @@ def test_mixed_load_with_a_replica_killed(cluster3):
     problems: list = []
     if any(o.status == 500 for o in state.outcomes):
         problems.append("a 500 was answered")
+    if len(cut) > CLIENTS:
+        problems.append(("more answers cut at the kill than requests could be in flight",
+                         [(round(o.at - started, 2), o.kind, o.detail) for o in cut]))
     if bad:
         problems.append(("failures outside the kill window or not retryable",
                          [(round(o.at - started, 2), o.kind, o.status, o.via, o.detail)

@@ -19,10 +19,12 @@ from core.cache import ByteLRUCache
 from core.cost import CostModel, SegmentCosts, integrate_segments
 from core.errors import NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
+from core.matrix import EMPTY_DIRECT, DirectSegments, integrate_direct, point_keys, read_cells
 from core.objective import Objective, Weighting
 from core.refine import length_cost, refine_path, social_cost
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
-from core.search import PointLink, ShortestPathTree, TreeDirection, grow_tree, link_point
+from core.search import (PointLink, ShortestPathTree, TreeDirection, grow_tree, grow_trees,
+                         link_point)
 from core.trajectory import Profile, Totals, evaluate_path
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
@@ -34,25 +36,35 @@ DEFAULT_CACHE_BYTES = 1 << 30
 
 
 class PlannerCache:
-    """Byte-bounded LRU caches of roadmaps, arc costs and trees, shared between planners."""
+    """Byte-bounded LRU caches of roadmaps, arc costs, trees, point links and direct
+    segments, shared between planners.
+
+    Links (a point joined to a roadmap under a cost model) are keyed like trees, by point,
+    roadmap and cost model, so a repeated or overlapping matrix or plan does no geometry or
+    integration for points it has seen; ``directs`` holds the straight segments from a start
+    to the goals it has met in matrices. Both are a few kilobytes an entry.
+    """
 
     def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES) -> None:
-        # Arc costs and trees reference their roadmap: when it is evicted they go too, or
-        # they would keep it alive outside the budget.
+        # Arc costs, trees, links and direct segments reference their roadmap: when it is
+        # evicted they go too, or they would keep it alive outside the budget.
         self.roadmaps: ByteLRUCache[Roadmap] = ByteLRUCache(int(max_bytes * 0.45),
                                                             self._roadmap_evicted)
         self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.35))
-        self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.20))
+        self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.16))
+        self.links: ByteLRUCache[PointLink] = ByteLRUCache(int(max_bytes * 0.02))
+        self.directs: ByteLRUCache[DirectSegments] = ByteLRUCache(int(max_bytes * 0.02))
 
     def _roadmap_evicted(self, key: tuple, roadmap: Roadmap) -> None:
         digest, namespace, token = key
         self.arcs.discard_where(lambda k: k[:3] == (digest, namespace, roadmap.key))
-        self.trees.discard_where(lambda k: k[:3] == (digest, namespace, token))
+        for cache in (self.trees, self.links, self.directs):
+            cache.discard_where(lambda k: k[:3] == (digest, namespace, token))
 
     def forget_field(self, digest: str, namespace: str | None = None) -> None:
         """Drop everything derived from the field with this digest (in one namespace, or
         in all), e.g. after a delete."""
-        for cache in (self.roadmaps, self.arcs, self.trees):
+        for cache in (self.roadmaps, self.arcs, self.trees, self.links, self.directs):
             cache.discard_where(lambda key: key[0] == digest
                                 and (namespace is None or key[1] == namespace))
 
@@ -127,9 +139,21 @@ class Planner:
 
     def link(self, point: Sequence[float], params: RoadmapParams, model: CostModel,
              parameter: str = "point", roadmap: Roadmap | None = None) -> PointLink:
-        """Join a point to the roadmap (validates it: bounds, obstacles, visibility)."""
-        return link_point(roadmap or self.roadmap(params), self.field, model,
-                          np.asarray(point, float), parameter)
+        """Join a point to the roadmap (validates it: bounds, obstacles, visibility), once
+        per point, roadmap and cost model: later calls read the cached link. A point that
+        cannot be linked raises every time (its error names ``parameter``)."""
+        rm = roadmap or self.roadmap(params)
+        p = np.asarray(point, dtype=np.float64)
+        if p.shape != (2,) or not np.all(np.isfinite(p)):
+            return link_point(rm, self.field, model, p, parameter)  # raises, naming it
+        key = (*self._scope, params.token(), rm.key, model.token(), float(p[0]), float(p[1]))
+        cached = self.cache.links.get(key)
+        if cached is not None:
+            return cached
+        link = self.cache.links.get_or_compute(
+            key, lambda: link_point(rm, self.field, model, p, parameter))
+        self._forget_if_orphaned(self.cache.links, key, params)
+        return link
 
     def tree(self, root: Sequence[float], direction: TreeDirection,
              params: RoadmapParams = RoadmapParams(), model: CostModel = CostModel(),
@@ -331,65 +355,138 @@ class Planner:
     ) -> CostMatrix:
         """Figures of the best roadmap path for every start x goal, NaN where none exists.
 
-        Grows one tree per distinct goal (or per distinct start, if there are fewer) and
-        reads every pair off it: a vectorised minimum over each point's links.
+        Grows one tree per distinct goal (or per distinct start, if there are fewer; all
+        missing trees in one multi-source Dijkstra per worker thread) and reads every cell
+        off the trees with array operations (:func:`core.matrix.read_cells`). Links and
+        direct segments are cached, so a repeated request does no geometry or integration.
+        Each cell equals what :meth:`plan` reports for its pair.
         """
         objective = Objective(objective)
         rm = self.roadmap(roadmap)
-        start_pts = np.array([rm.free.check_point(p, f"starts[{i}]") for i, p in
-                              enumerate(starts)]).reshape(-1, 2)
-        goal_pts = np.array([rm.free.check_point(p, f"goals[{i}]") for i, p in
-                             enumerate(goals)]).reshape(-1, 2)
-        unique_starts = np.unique(start_pts, axis=0)
-        unique_goals = np.unique(goal_pts, axis=0)
+        start_pts = _checked_points(rm, starts, "starts")
+        goal_pts = _checked_points(rm, goals, "goals")
+        unique_starts, start_of = np.unique(start_pts, axis=0, return_inverse=True)
+        unique_goals, goal_of = np.unique(goal_pts, axis=0, return_inverse=True)
+        start_of, goal_of = start_of.reshape(-1), goal_of.reshape(-1)
         by_goal = len(unique_goals) <= len(unique_starts)
-        roots, others = (goal_pts, start_pts) if by_goal else (start_pts, goal_pts)
+        roots, others = (unique_goals, unique_starts) if by_goal else (unique_starts,
+                                                                       unique_goals)
+        # Names of the points for errors: the first index of each distinct point.
+        root_index, other_index = ((_first_index(goal_of, len(roots)),
+                                    _first_index(start_of, len(others))) if by_goal else
+                                   (_first_index(start_of, len(roots)),
+                                    _first_index(goal_of, len(others))))
         root_name, other_name = ("goals", "starts") if by_goal else ("starts", "goals")
         direction = TreeDirection.TO_ROOT if by_goal else TreeDirection.FROM_ROOT
-        shape = (len(roots), len(others))
-        # Rows: search weight, objective, invasiveness, duration, length.
-        out = np.full((5,) + shape, np.nan)
-        links = [_unless_unconnected(self.link, p, roadmap, model, f"{other_name}[{i}]")
+        arcs = self.arc_costs(roadmap, model, rm)
+        weighting = arcs.weighting(objective)
+        links = [_unless_unconnected(self.link, p, roadmap, model,
+                                     f"{other_name}[{other_index[i]}]", rm)
                  for i, p in enumerate(others)]
-        # Grow the missing trees concurrently: scipy's Dijkstra releases the GIL.
-        distinct: dict[tuple[float, float], int] = {}
-        for r, root in enumerate(roots):
-            distinct.setdefault((float(root[0]), float(root[1])), r)
-        grown = sum(self._tree_key(roadmap, model, objective, direction, roots[r])
-                    not in self.cache.trees for r in distinct.values())
-        weighting = self.arc_costs(roadmap, model, rm).weighting(objective)  # once, first
-
-        def grow(r: int) -> ShortestPathTree | None:
-            return _unless_unconnected(self.tree, roots[r], direction, roadmap, model,
-                                       objective, f"{root_name}[{r}]")
-
-        with ThreadPoolExecutor(max_workers=max(self.workers, 1)) as pool:
-            trees = dict(zip(distinct, pool.map(grow, distinct.values())))
-        for r, root in enumerate(roots):
-            tree = trees[(float(root[0]), float(root[1]))]
-            if tree is None:
-                continue
-            for o, link in enumerate(links):
-                if link is not None:
-                    out[:, r, o] = _read_pair(tree, link)
-        # The direct segment between a pair competes with the roadmap path.
-        rr, oo = np.nonzero(np.ones(shape, dtype=bool))
-        a = others[oo] if by_goal else roots[rr]
-        b = roots[rr] if by_goal else others[oo]
-        free = rm.free.segments_free(a, b) & np.any(a != b, axis=1)
-        if free.any():
-            seg = integrate_segments(self.field, a[free], b[free], model)
-            direct = np.stack([weighting.combine(seg.objective_forward, seg.length),
-                               seg.objective_forward, seg.invasiveness_forward, seg.duration,
-                               seg.length])
-            ri, oi = rr[free], oo[free]
-            better = ~(out[0, ri, oi] < direct[0])  # as in plan: the direct segment wins ties
-            out[:, ri[better], oi[better]] = direct[:, better]
-        same = np.all(roots[rr] == others[oo], axis=1)
-        out[:, rr[same], oo[same]] = 0.0
+        trees, grown = self._trees(roots, root_index, root_name, direction, roadmap, model,
+                                   objective, arcs)
+        # Rows: search weight, objective, invasiveness, duration, length; (roots, others).
+        out = read_cells(trees, links, weighting, leaving=by_goal)
         if by_goal:
-            out = out.transpose(0, 2, 1)
+            out = out.transpose(0, 2, 1)  # (starts, goals) from here on
+        # The direct segment between a pair competes with the roadmap path.
+        direct = self._direct(unique_starts, unique_goals, roadmap, model, rm)
+        direct_weight = weighting.combine(direct[0], direct[3])
+        better = np.isfinite(direct_weight) & ~(out[0] < direct_weight)  # it wins ties
+        out[0][better] = direct_weight[better]
+        out[1:, better] = direct[:, better]
+        same = (unique_starts[:, None, :] == unique_goals[None, :, :]).all(axis=2)
+        out[:, same] = 0.0
+        out = out[:, start_of][:, :, goal_of]
         return CostMatrix(out[1], out[2], out[3], out[4], grown)
+
+    def _trees(self, roots: np.ndarray, root_index: np.ndarray, root_name: str,
+               direction: TreeDirection, params: RoadmapParams, model: CostModel,
+               objective: Objective, arcs: ArcCosts) -> tuple[list, int]:
+        """The trees of distinct roots (None where a root cannot see the roadmap) and how
+        many had to be grown: the missing ones in one multi-source Dijkstra per worker
+        thread (scipy's Dijkstra releases the GIL; one call per thread also builds and
+        validates the graph once per thread, not once per root)."""
+        keys = [self._tree_key(params, model, objective, direction, r) for r in roots]
+        trees: list[ShortestPathTree | None] = [self.cache.trees.get(k) for k in keys]
+        missing = [i for i, t in enumerate(trees) if t is None]
+        root_links = {i: _unless_unconnected(self.link, roots[i], params, model,
+                                             f"{root_name}[{root_index[i]}]", arcs.roadmap)
+                      for i in missing}
+        todo = [i for i in missing if root_links[i] is not None]
+        if todo:
+            chunks = [c for c in np.array_split(np.array(todo), max(self.workers, 1)) if len(c)]
+
+            def grow(chunk: np.ndarray) -> list[ShortestPathTree]:
+                return grow_trees(arcs.roadmap, arcs, [root_links[i] for i in chunk],
+                                  objective, direction)
+
+            if len(chunks) == 1:
+                grown = [grow(chunks[0])]
+            else:
+                with ThreadPoolExecutor(max_workers=len(chunks)) as pool:
+                    grown = list(pool.map(grow, chunks))
+            for chunk, chunk_trees in zip(chunks, grown):
+                for i, tree in zip(chunk, chunk_trees):
+                    trees[i] = tree
+                    self.cache.trees.put(keys[i], tree)
+                    self._forget_if_orphaned(self.cache.trees, keys[i], params)
+        return trees, len(todo)
+
+    def _direct(self, starts: np.ndarray, goals: np.ndarray, params: RoadmapParams,
+                model: CostModel, rm: Roadmap) -> np.ndarray:
+        """(4, S, G) objective, invasiveness, duration, length of the straight segment of
+        every distinct start x goal, NaN where blocked; segments seen before come from the
+        cache (per start), the rest are integrated in one batch."""
+        goal_keys = point_keys(goals)
+        out = np.full((4, len(starts), len(goals)), np.nan)
+        prefix = (*self._scope, params.token(), rm.key, model.token())
+        tables, unknown = [], []
+        for s, p in enumerate(starts):
+            key = (*prefix, float(p[0]), float(p[1]))
+            table = self.cache.directs.get(key) or EMPTY_DIRECT
+            known, values = table.find(goal_keys)
+            out[:, s, known] = values[:, known]
+            tables.append((key, table))
+            unknown.append(np.flatnonzero(~known))
+        counts = np.array([len(u) for u in unknown])
+        if counts.sum() == 0:
+            return out
+        si = np.repeat(np.arange(len(starts)), counts)
+        gi = np.concatenate(unknown)
+        values = integrate_direct(self.field, rm.free, model, starts[si], goals[gi])
+        out[:, si, gi] = values
+        ends = np.cumsum(counts)
+        for s in np.flatnonzero(counts):
+            key, table = tables[s]
+            block = slice(ends[s] - counts[s], ends[s])
+            self.cache.directs.put(key, table.merged(goal_keys[gi[block]], values[:, block]))
+            self._forget_if_orphaned(self.cache.directs, key, params)
+        return out
+
+
+def _checked_points(rm: Roadmap, points: Sequence[Sequence[float]], name: str) -> np.ndarray:
+    """Points (N, 2) checked at once: inside the bounds and free; the first bad one raises
+    the error :meth:`FreeSpace.check_point` raises for it, named ``name[i]``."""
+    try:
+        pts = np.asarray(points, dtype=np.float64)
+    except (TypeError, ValueError):
+        pts = None
+    if pts is None or pts.ndim != 2 or pts.shape[1:] != (2,):
+        return np.array([rm.free.check_point(p, f"{name}[{i}]") for i, p in
+                         enumerate(points)]).reshape(-1, 2)
+    ok = np.isfinite(pts).all(axis=1)
+    ok[ok] = rm.free.contains(pts[ok])
+    for i in np.flatnonzero(~ok):
+        rm.free.check_point(pts[i], f"{name}[{i}]")  # raises for a bad point
+    return pts.reshape(-1, 2)
+
+
+def _first_index(inverse: np.ndarray, count: int) -> np.ndarray:
+    """For each of ``count`` distinct values, the first position where ``inverse`` has it."""
+    first = np.full(count, len(inverse), dtype=np.int64)
+    np.minimum.at(first, inverse, np.arange(len(inverse)))
+    return first
 
 
 def _unless_unconnected(make, *args):
@@ -438,20 +535,3 @@ class _QueryLinks:
 
 class _NotCached(Exception):
     """Raised inside a cached-only plan where it would have to compute."""
-
-
-def _read_pair(tree: ShortestPathTree, link: PointLink) -> np.ndarray:
-    """(weight, objective, invasiveness, duration, length) of the best path via one of the
-    link's arcs."""
-    leaving = tree.direction is TreeDirection.TO_ROOT
-    weights = link.weights(tree.weighting, leaving) + tree.weight[link.vertices]
-    best = int(np.argmin(weights))
-    if not np.isfinite(weights[best]):
-        return np.full(5, np.nan)
-    c = link.costs
-    vertex = link.vertices[best]
-    objective = (c.objective_forward if leaving else c.objective_backward)[best]
-    inv = (c.invasiveness_forward if leaving else c.invasiveness_backward)[best]
-    return np.array([weights[best], objective + tree.objective_value[vertex],
-                     inv + tree.invasiveness[vertex], c.duration[best] + tree.duration[vertex],
-                     c.length[best] + tree.length[vertex]])

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from enum import Enum
+from typing import Sequence
 
 import numpy as np
 from scipy.sparse import csr_array
@@ -23,7 +24,7 @@ from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap
 
 __all__ = ["FALLBACK_NEIGHBOURS", "Objective", "PointLink", "ShortestPathTree",
-           "TreeDirection", "grow_tree", "link_point"]
+           "TreeDirection", "grow_tree", "grow_trees", "link_point"]
 
 #: Most vertices tried when no vertex within the radius is visible from a query point.
 FALLBACK_NEIGHBOURS = 256
@@ -54,6 +55,12 @@ class PointLink:
         c = self.costs
         return weighting.combine(c.objective_forward if leaving else c.objective_backward,
                                  c.length)
+
+    @property
+    def nbytes(self) -> int:
+        """Bytes held by the link's arrays (what a cache of links counts)."""
+        return int(self.point.nbytes + self.vertices.nbytes
+                   + sum(a.nbytes for a in self.costs))
 
 
 def link_point(
@@ -165,20 +172,64 @@ def grow_tree(
     invasive one). Directed always: costs differ between the two directions of an edge in a
     moving crowd.
     """
+    return grow_trees(roadmap, arcs, [root], objective, direction)[0]
+
+
+def grow_trees(
+    roadmap: Roadmap,
+    arcs: ArcCosts,
+    roots: Sequence[PointLink],
+    objective: Objective,
+    direction: TreeDirection,
+) -> list[ShortestPathTree]:
+    """The trees of :func:`grow_tree` for several roots, in one pass through scipy.
+
+    Each root becomes a query vertex of its own (n, n + 1, ...; a query vertex has only
+    outgoing arcs, so no root's search can pass through another's) in one CSR graph, and
+    one multi-source ``dijkstra(indices=...)`` call runs every search: the graph is built
+    and validated once instead of once per root. Each tree equals the one
+    :func:`grow_tree` grows from its root alone (the same arcs, weights and search order).
+    """
     n = roadmap.vertex_count
+    count = len(roots)
+    if count == 0:
+        return []
     leaving = direction is TreeDirection.FROM_ROOT
     weighting = arcs.weighting(objective)
     # The transposed graph has the same structure, arc a carrying its reverse's weight.
     data = arcs.weights(objective, transposed=not leaving)
-    # The query vertex n is the last row: its arcs (the root's links) go at the end.
+    # The query vertices n, n + 1, ... are the last rows: their arcs (each root's links) go
+    # at the end.
+    sizes = np.array([len(r.vertices) for r in roots], dtype=np.int64)
+    # (The roadmap's own CSR has an empty row n for a single query vertex.)
+    indptr = np.concatenate([roadmap.indptr[:n].astype(np.int64),
+                             int(roadmap.indptr[n]) + np.concatenate([[0], np.cumsum(sizes)])])
     graph = csr_array(
-        (np.concatenate([data, root.weights(weighting, leaving)]),
-         np.concatenate([roadmap.arc_target, root.vertices.astype(np.int32)]),
-         np.concatenate([roadmap.indptr[:-1], [roadmap.indptr[-1] + len(root.vertices)]])),
-        shape=(n + 1, n + 1))
-    weight, parent = dijkstra(graph, directed=True, indices=n, return_predecessors=True)
-    parent = parent.astype(np.int64)
-    parent[parent < 0] = -1
+        (np.concatenate([data, *(r.weights(weighting, leaving) for r in roots)]),
+         np.concatenate([roadmap.arc_target.astype(np.int64),
+                         *(r.vertices.astype(np.int64) for r in roots)]),
+         indptr),
+        shape=(n + count, n + count))
+    weights, parents = dijkstra(graph, directed=True, indices=np.arange(n, n + count),
+                                return_predecessors=True)
+    weights, parents = np.atleast_2d(weights), np.atleast_2d(parents)
+    trees = []
+    for i, root in enumerate(roots):
+        # Each tree over the roadmap's n vertices and its own root, as index n.
+        columns = np.append(np.arange(n), n + i)
+        weight = weights[i, columns]
+        parent = parents[i, columns].astype(np.int64)
+        parent[parent < 0] = -1
+        parent[parent == n + i] = n
+        trees.append(_tree(roadmap, arcs, root, weighting, direction, weight, parent))
+    return trees
+
+
+def _tree(roadmap: Roadmap, arcs: ArcCosts, root: PointLink, weighting: Weighting,
+          direction: TreeDirection, weight: np.ndarray, parent: np.ndarray) -> ShortestPathTree:
+    """A tree from one search's weights and parents (root n, -1 where none)."""
+    n = roadmap.vertex_count
+    leaving = direction is TreeDirection.FROM_ROOT
     arc = np.full(n + 1, -1, dtype=np.int64)
     inner = (parent >= 0) & (parent < n)
     child = np.flatnonzero(inner)

@@ -16,6 +16,7 @@ import shapely.geometry
 from pydantic import BaseModel, TypeAdapter, ValidationError
 
 from core import (
+    CostMatrix,
     CostModel,
     CrowdField,
     FlowComponent,
@@ -370,6 +371,17 @@ def plan_arguments(options: PlanOptions, settings: Settings) -> dict[str, Any]:
     return {"roadmap": roadmap_params(options.roadmap, settings),
             "model": cost_model(options.robot, options.time_weight),
             "objective": Objective(options.planner.value), "refine": options.refine}
+
+
+def matrix_json(m: CostMatrix, annotations: list, precision: int | None) -> dict[str, Any]:
+    """The requested figures of a matrix (arrays, NaN for null), rounded to ``precision``
+    decimal places if given; ``annotations`` are MatrixAnnotation values."""
+    body: dict[str, Any] = {}
+    for name in dict.fromkeys(a.value for a in annotations):  # in request order, once
+        values = getattr(m, name)
+        body[name] = values if precision is None else np.round(values, precision)
+    body["trees_grown"] = m.trees_grown
+    return body
 
 
 def roadmap_info(rm: Roadmap) -> dict[str, Any]:

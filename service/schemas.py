@@ -317,26 +317,51 @@ class BatchOut(BaseModel):
     results: list[BatchItemOut]
 
 
+class MatrixAnnotation(str, Enum):
+    """A figure a matrix can return for each cell."""
+
+    invasiveness = "invasiveness"
+    duration = "duration"
+    length = "length"
+    objective = "objective"
+
+
+#: Most decimal places a matrix answer may be rounded to (float64 holds about 15-17).
+MAX_MATRIX_PRECISION = 15
+
+
 class MatrixRequest(PlanOptions):
     """Starts x goals."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
-        {"starts": [[1, 5], [1, 1]], "goals": [[9, 5], [9, 9]]}]})
+        {"starts": [[1, 5], [1, 1]], "goals": [[9, 5], [9, 9]]},
+        {"starts": [[1, 5], [1, 1]], "goals": [[9, 5], [9, 9]],
+         "annotations": ["duration", "invasiveness"], "precision": 2}]})
 
     starts: list[Point] = Field(min_length=1, max_length=MAX_MATRIX_POINTS,
                                 description="Start points [x, y] in metres (starts x goals "
                                 "is limited by the service: max_matrix_cells)")
     goals: list[Point] = Field(min_length=1, max_length=MAX_MATRIX_POINTS,
                                description="Goal points [x, y] in metres")
+    annotations: list[MatrixAnnotation] = Field(
+        default_factory=lambda: list(MatrixAnnotation), min_length=1, max_length=4,
+        description="Which figures to return (default: all four); the others are left out "
+        "of the answer, as a routing table's annotations are")
+    precision: int | None = Field(None, ge=0, le=MAX_MATRIX_PRECISION, description="Round "
+                                  "every figure to this many decimal places (default: full "
+                                  "precision), so that large matrices stay small")
 
 
 class MatrixOut(BaseModel):
-    """Figures of the best roadmap path per [start][goal]; null where no path exists."""
+    """Figures of the best roadmap path per [start][goal]; null where no path exists. Only
+    the requested ``annotations`` are present (by default all four)."""
 
-    invasiveness: list[list[float | None]]
-    objective: list[list[float | None]]
-    duration: list[list[float | None]] = Field(description="s")
-    length: list[list[float | None]] = Field(description="m")
+    invasiveness: list[list[float | None]] | None = Field(None, description="integral of "
+                                                          "I dt")
+    objective: list[list[float | None]] | None = Field(None, description="invasiveness + "
+                                                       "time_weight * duration")
+    duration: list[list[float | None]] | None = Field(None, description="s")
+    length: list[list[float | None]] | None = Field(None, description="m")
     trees_grown: int = Field(description="Dijkstra runs this request needed")
     roadmap: RoadmapInfoOut
 

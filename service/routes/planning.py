@@ -14,6 +14,7 @@ from service.convert import (
     check_length,
     cost_model,
     list_length,
+    matrix_json,
     plan_arguments,
     plan_geojson,
     plan_json,
@@ -149,7 +150,9 @@ async def plan_batch(field_id: str, http_request: Request,
 async def matrix(field_id: str, http_request: Request,
                  rt: Runtime = Depends(runtime)) -> Response:
     """Figures of the best path for every [start][goal], null where none exists, at the cost
-    of one Dijkstra per distinct goal (or start, if fewer)."""
+    of one Dijkstra per distinct goal (or start, if fewer); a repeated or overlapping request
+    reuses the trees, links and direct segments it has seen. ``annotations`` chooses which
+    figures to return and ``precision`` rounds them, so large matrices stay small."""
     def check_cells(data) -> None:
         cells = list_length(data, "starts") * list_length(data, "goals")
         if cells > rt.settings.max_matrix_cells:
@@ -166,9 +169,8 @@ async def matrix(field_id: str, http_request: Request,
         m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
                            model=args["model"], objective=args["objective"])
         rm = planner.roadmap(args["roadmap"])
-        return JSONResponse({"invasiveness": m.invasiveness, "objective": m.objective,
-                             "duration": m.duration, "length": m.length,
-                             "trees_grown": m.trees_grown, "roadmap": roadmap_info(rm)})
+        return JSONResponse({**matrix_json(m, request.annotations, request.precision),
+                             "roadmap": roadmap_info(rm)})
 
     return await rt.heavy.run(work)
 

@@ -306,6 +306,46 @@ def test_matrix_grows_one_tree_per_distinct_goal(client, vortex_id):
     assert again["invasiveness"] == first["invasiveness"]
 
 
+def test_matrix_returns_only_the_requested_annotations(client, walled_id):
+    starts, goals = [LEFT_A, RIGHT_A], [LEFT_B, RIGHT_B]
+    full = matrix(client, walled_id, starts, goals)
+    assert {"invasiveness", "objective", "duration", "length"} <= set(full)
+    part = matrix(client, walled_id, starts, goals, annotations=["duration", "length"])
+    assert {"duration", "length", "trees_grown", "roadmap"} == set(part)
+    assert part["duration"] == full["duration"] and part["length"] == full["length"]
+    assert part["duration"][0][1] is None  # null across the wall, as in the full answer
+    one = matrix(client, walled_id, starts, goals, annotations=["objective", "objective"])
+    assert one["objective"] == full["objective"] and "invasiveness" not in one
+
+
+@pytest.mark.parametrize("precision", [0, 2, 5])
+def test_matrix_precision_rounds_every_figure(client, vortex_id, precision):
+    starts, goals = [[1, 1], [2, 8], [8, 2]], [[9, 9], [5, 1]]
+    full = matrix(client, vortex_id, starts, goals)
+    r = client.post(f"/v1/fields/{vortex_id}/matrix", json={
+        "starts": starts, "goals": goals, "roadmap": {"samples": SAMPLES},
+        "precision": precision})
+    assert r.status_code == 200, r.text
+    rounded = r.json()
+    for key in ("invasiveness", "objective", "duration", "length"):
+        for got_row, full_row in zip(rounded[key], full[key]):
+            for got, value in zip(got_row, full_row):
+                assert got == round(got, precision)  # at most that many decimals
+                assert abs(got - value) <= 0.5 * 10.0 ** -precision * (1 + 1e-9)
+    assert len(r.content) < len(client.post(f"/v1/fields/{vortex_id}/matrix", json={
+        "starts": starts, "goals": goals, "roadmap": {"samples": SAMPLES}}).content)
+
+
+@pytest.mark.parametrize("body", [{"annotations": []}, {"annotations": ["speed"]},
+                                  {"precision": -1}, {"precision": 16},
+                                  {"precision": 1.5}])
+def test_matrix_options_out_of_range_are_422(client, vortex_id, body):
+    r = client.post(f"/v1/fields/{vortex_id}/matrix", json={
+        "starts": [[1, 1]], "goals": [[9, 9]], "roadmap": {"samples": SAMPLES}} | body)
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].startswith("application/problem+json")
+
+
 def test_matrix_grows_one_tree_per_distinct_start_when_fewer(client, vortex_id):
     m = matrix(client, vortex_id, [[1, 1]], [[9, 9], [5, 1], [2, 8]])
     assert m["trees_grown"] == 1

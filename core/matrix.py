@@ -63,22 +63,25 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
                       for c in costs], np.nan)
     link_duration = table([c.duration for c in costs], np.nan)
     link_length = table([c.length for c in costs], np.nan)
-    at = np.arange(len(chosen))
+    # Flat positions of the chosen link of each point: row start + argmin.
+    row_start = np.arange(len(chosen)) * width
+    link_values = [t.reshape(-1) for t in (link_objective, link_inv, link_duration,
+                                           link_length)]
     present = np.asarray(present)
+    weights = np.empty((len(chosen), width))
     for r, tree in enumerate(trees):
         if tree is None:
             continue
-        weights = link_weight + tree.weight[vertex]
-        best = np.argmin(weights, axis=1)
-        weight = weights[at, best]
-        v = vertex[at, best]
-        cell = np.stack([
-            weight,
-            link_objective[at, best] + tree.objective_value[v],
-            link_inv[at, best] + tree.invasiveness[v],
-            link_duration[at, best] + tree.duration[v],
-            link_length[at, best] + tree.length[v],
-        ])
+        np.take(tree.weight, vertex, out=weights)
+        weights += link_weight  # (the same sum, operand for operand, as one pair's)
+        flat = row_start + np.argmin(weights, axis=1)
+        weight = np.take(weights, flat)
+        v = np.take(vertex, flat)
+        cell = np.empty((CELL_ROWS, len(chosen)))
+        cell[0] = weight
+        for row, (values, along) in enumerate(zip(link_values, (
+                tree.objective_value, tree.invasiveness, tree.duration, tree.length)), 1):
+            np.add(np.take(values, flat), np.take(along, v), out=cell[row])
         cell[:, ~np.isfinite(weight)] = np.nan
         out[:, r, present] = cell
     return out

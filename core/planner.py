@@ -397,7 +397,7 @@ class Planner:
         out[1:, better] = direct[:, better]
         same = (unique_starts[:, None, :] == unique_goals[None, :, :]).all(axis=2)
         out[:, same] = 0.0
-        out = out[:, start_of][:, :, goal_of]
+        out = np.ascontiguousarray(out[:, start_of][:, :, goal_of])  # orjson reads it as is
         return CostMatrix(out[1], out[2], out[3], out[4], grown)
 
     def _trees(self, roots: np.ndarray, root_index: np.ndarray, root_name: str,

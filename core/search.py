@@ -85,13 +85,19 @@ def link_point(
             break
         wanted *= 4
     if len(visible) == 0:
-        raise NoConnectionError(
-            f"{parameter} ({p[0]:g}, {p[1]:g}) cannot see any roadmap vertex: it is walled in, "
-            "or the roadmap is too sparse there; move it or use more samples",
-            parameter=parameter, point=p.tolist())
+        raise no_connection(p, parameter)
     ends = np.take(roadmap.vertices, visible, axis=0)
     costs = integrate_segments(field, np.broadcast_to(p, ends.shape), ends, model)
     return PointLink(p, visible, costs)
+
+
+def no_connection(point: np.ndarray, parameter: str) -> NoConnectionError:
+    """The error of a point (2,) m, named ``parameter``, that sees no roadmap vertex."""
+    p = point
+    return NoConnectionError(
+        f"{parameter} ({p[0]:g}, {p[1]:g}) cannot see any roadmap vertex: it is walled in, "
+        "or the roadmap is too sparse there; move it or use more samples",
+        parameter=parameter, point=p.tolist())
 
 
 def _visible(roadmap: Roadmap, p: np.ndarray, clear_p: np.ndarray, candidates: np.ndarray):

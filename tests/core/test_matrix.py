@@ -191,3 +191,19 @@ def test_matrix_errors_name_the_first_bad_point():
     with pytest.raises(core.errors.OutOfBoundsError) as err:
         planner.matrix([(1, 1)], [(9, 9), (9, 9), (20, 1)], roadmap=PARAMS)
     assert err.value.parameter == "goals[2]"
+
+
+def test_a_point_that_sees_no_vertex_is_a_null_row_and_is_not_linked_again(monkeypatch):
+    # A walled courtyard of 10 cm x 10 cm: free, but no roadmap vertex lands in it.
+    hole = [(1.95, 1.95), (2.05, 1.95), (2.05, 2.05), (1.95, 2.05)]
+    box = shapely.Polygon([(1, 1), (3, 1), (3, 3), (1, 3)], [hole])
+    planner = Planner(vortex_field(obstacles=[box]))
+    starts, goals = [(2.0, 2.0), (5, 8)], [(9, 9), (8, 5)]
+    first = planner.matrix(starts, goals, roadmap=PARAMS)
+    assert np.isnan(first.objective[0]).all() and np.isfinite(first.objective[1]).all()
+    links = count_calls(monkeypatch, core.planner, "link_point")
+    again = planner.matrix(starts, goals, roadmap=PARAMS)
+    np.testing.assert_array_equal(again.objective, first.objective)
+    with pytest.raises(NoConnectionError, match=r"start \(2, 2\) cannot see"):
+        planner.plan((2.0, 2.0), (9, 9), roadmap=PARAMS)
+    assert not links

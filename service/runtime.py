@@ -158,7 +158,8 @@ class Runtime:
         self.cache = PlannerCache(settings.cache_bytes)
         self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
-                                "arcs": self.cache.arcs, "trees": self.cache.trees})
+                                "arcs": self.cache.arcs, "trees": self.cache.trees,
+                                "links": self.cache.links, "directs": self.cache.directs})
         self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
         self._jobs: dict[tuple[str, str], BuildJob] = {}
         self._lock = threading.Lock()

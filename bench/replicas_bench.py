@@ -35,6 +35,7 @@ killed at the end, also on errors and Ctrl-C. Writes ``bench/results/replicas.js
 from __future__ import annotations
 
 import argparse
+import statistics
 import json
 import math
 import os
@@ -192,33 +193,45 @@ def throughput(cluster: Cluster, fields: list[str], names: list[str], seconds: f
 
 
 # -- store load vs rebuild ------------------------------------------------------------------
-def store_load(cluster: Cluster) -> dict[str, Any]:
+def store_load(cluster: Cluster, trials: int = 3) -> dict[str, Any]:
+    """First plan on B of a roadmap A built (B loads it) against a cold plan on B of a fresh
+    field (B builds it): both include arc costs and trees. Each trial uses new fields, after
+    one warm-up build on each replica (a process's first large build pays for page faults
+    and thread start-up), and the order alternates between trials; medians are reported."""
     a, b = cluster.replicas["r0"].url, cluster.replicas["r1"].url
     plan = {"start": [0.5, 0.5], "goal": [9.5, 9.5], "roadmap": {"samples": STORE_SAMPLES}}
-    out: dict[str, Any] = {"samples": STORE_SAMPLES}
+    out: dict[str, Any] = {"samples": STORE_SAMPLES, "trials": []}
     with httpx.Client(timeout=300) as c:
-        shared = check(c.post(a + "/v1/fields", json=distinct_field(100)), 200, 201).json()["id"]
-        fresh = check(c.post(a + "/v1/fields", json=distinct_field(101)), 200, 201).json()["id"]
-        for fid in (shared, fresh):  # the field decoded on both: only roadmaps differ
-            for base in (a, b):
+        def field(k: int) -> str:
+            fid = check(c.post(a + "/v1/fields", json=distinct_field(k)), 200, 201).json()["id"]
+            for base in (a, b):  # decoded on both: only roadmaps differ
                 check(c.get(f"{base}/v1/fields/{fid}"))
-        builds_b = build_count(b)
-        t = time.perf_counter()
-        check(c.post(f"{a}/v1/fields/{shared}/plan", json=plan))
-        out["cold_build_on_a_s"] = time.perf_counter() - t
-        t = time.perf_counter()
-        check(c.post(f"{b}/v1/fields/{shared}/plan", json=plan))
-        out["first_plan_on_b_after_a_built_s"] = time.perf_counter() - t
-        out["b_built_it_too"] = build_count(b) > builds_b
-        t = time.perf_counter()
-        check(c.post(f"{b}/v1/fields/{fresh}/plan", json=plan))
-        out["cold_build_on_b_fresh_field_s"] = time.perf_counter() - t
-        out["b_builds_during"] = build_count(b) - builds_b
+            return fid
+
+        def timed(url: str) -> float:
+            t = time.perf_counter()
+            check(c.post(url, json=plan))
+            return time.perf_counter() - t
+
+        for base in (a, b):  # warm-up
+            timed(f"{base}/v1/fields/{field(90 + (base == b))}/plan")
+        for trial in range(trials):
+            shared, fresh = field(100 + 2 * trial), field(101 + 2 * trial)
+            builds_b = build_count(b)
+            row = {"cold_on_a_s": timed(f"{a}/v1/fields/{shared}/plan")}
+            first, second = (("load", shared), ("build", fresh)) if trial % 2 == 0 else (
+                ("build", fresh), ("load", shared))
+            for what, fid in (first, second):
+                row[f"{what}_on_b_s"] = timed(f"{b}/v1/fields/{fid}/plan")
+            row["b_builds"] = build_count(b) - builds_b  # 1: the fresh field's only
+            out["trials"].append(row)
         r = check(c.get(f"{a}/v1/fields/{shared}/roadmaps")).json()
         out["roadmap"] = {"vertices": r[0]["vertices"], "edges": r[0]["edges"],
                           "build_seconds": r[0]["build_seconds"]}
-    out["speedup"] = out["cold_build_on_b_fresh_field_s"] / out[
-        "first_plan_on_b_after_a_built_s"]
+    for name in ("cold_on_a_s", "load_on_b_s", "build_on_b_s"):
+        out[name] = statistics.median(t[name] for t in out["trials"])
+    out["b_built_shared_too"] = any(t["b_builds"] != 1 for t in out["trials"])
+    out["speedup"] = out["build_on_b_s"] / out["load_on_b_s"]
     return out
 
 
@@ -302,13 +315,17 @@ def render(res: dict[str, Any]) -> str:
     s = res["store_load"]
     lines += ["", f"## Serving a roadmap another replica built ({s['samples']} samples, "
               f"{s['roadmap']['vertices']} vertices, {s['roadmap']['edges']} edges)", "",
-              "| first plan | seconds |", "|---|---:|",
-              f"| on A, cold (A builds) | {s['cold_build_on_a_s']:.2f} |",
-              f"| on B after A built it (B loads from the store; B built it too: "
-              f"{s['b_built_it_too']}) | {s['first_plan_on_b_after_a_built_s']:.2f} |",
-              f"| on B, fresh field (B builds) | {s['cold_build_on_b_fresh_field_s']:.2f} |",
-              "", f"Load instead of rebuild: {s['speedup']:.1f}x faster "
-              f"(builds on B meanwhile: {s['b_builds_during']:g}, the fresh field's).",
+              f"First plans including arc costs and trees; median of {len(s['trials'])} "
+              "trials, new fields each, after a warm-up build on each replica.", "",
+              "| first plan | seconds (median) | trials |", "|---|---:|---|",
+              f"| on A, cold (A builds) | {s['cold_on_a_s']:.2f} | "
+              f"{[round(t['cold_on_a_s'], 2) for t in s['trials']]} |",
+              f"| on B after A built it (B loads it from the store) | {s['load_on_b_s']:.2f} | "
+              f"{[round(t['load_on_b_s'], 2) for t in s['trials']]} |",
+              f"| on B, fresh field (B builds) | {s['build_on_b_s']:.2f} | "
+              f"{[round(t['build_on_b_s'], 2) for t in s['trials']]} |",
+              "", f"Load instead of rebuild: {s['speedup']:.2f}x as fast (B also built a "
+              f"roadmap it could have loaded: {s['b_built_shared_too']}).",
               "", "## Failover after SIGKILL (through HAProxy, a field hashed to the victim)",
               "", "| trial | first 2xx GET s | first 200 plan s (served by) | HAProxy marks "
               "down s | failures seen (GET; plan) |", "|---:|---:|---:|---:|---|"]

@@ -40,6 +40,10 @@ pytestmark = pytest.mark.slow
 #: Roadmap sizes the load asks for: small, so that a build takes a few tens of ms.
 SAMPLES = (300, 400)
 CLIENTS = 4
+
+#: Builds one replica runs at once (heavy pool threads + background build threads, at
+#: their defaults): the most its counter can miss between its last reading and a SIGKILL.
+VICTIM_CONCURRENT_BUILDS = 4
 LOAD_SECONDS = 24.0
 MAX_ACTIONS = 400  # per client thread, a bound beside the time
 KILL_AT = 7.0  # seconds into the load
@@ -389,7 +393,10 @@ def test_mixed_load_with_a_replica_killed(cluster3):
     # replica had built before the kill (its counter died with it). Every (field, roadmap)
     # requested is built exactly once (single-flight across replicas; later requests load
     # it from the store) -- except that the one build the killed replica may have been
-    # running at the kill is redone by another replica, so one extra build is allowed.
+    # running at the kill is redone by another replica, so one extra build is allowed. The
+    # killed replica's counter is read just before the kill: a build it finished in between
+    # is done (its roadmap is stored and loaded by the settle plans above) but uncounted, so
+    # the count may fall short by as many builds as it can run at once.
     live = {name: build_count(s.url) for name, s in cluster.replicas.items()}
     total = sum(live.values()) + state.victim_builds_before_kill
     expected = len(state.keys) + len(state.deleted_built)
@@ -397,7 +404,8 @@ def test_mixed_load_with_a_replica_killed(cluster3):
           f"kill = {total:g}; distinct roadmaps requested: {expected} "
           f"(+ {len(state.deleted_unsure)} on deleted fields never answered); "
           f"lost with the killed replica and redone: {total - expected:g}")
-    if not expected <= total <= expected + len(state.deleted_unsure) + 1:
+    if not expected - VICTIM_CONCURRENT_BUILDS <= total <= \
+            expected + len(state.deleted_unsure) + 1:
         problems.append((f"{total:g} roadmap builds in the cluster for {expected} distinct "
                          "roadmaps requested", live, state.victim_builds_before_kill))
     assert not problems, (problems, cluster.logs())

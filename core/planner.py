@@ -416,9 +416,10 @@ class Planner:
                objective: Objective, arcs: ArcCosts) -> tuple[list, int]:
         """The trees of distinct roots (None where a root cannot see the roadmap) and how
         many had to be grown: the missing ones in multi-source Dijkstra calls of at most
-        :data:`MAX_ROOTS_PER_SEARCH` roots spread over the worker threads (scipy's Dijkstra
-        releases the GIL, and one call builds and validates the graph once for all its
-        roots; measured, this beat a thread per root by 2.7 times)."""
+        :data:`MAX_ROOTS_PER_SEARCH` roots spread over the worker threads. One call builds
+        and validates the graph once for all its roots (measured, 2.7 times faster than a
+        call per root). scipy's Dijkstra holds the GIL (32 sources: 0.29 s in one thread,
+        0.31 s over two), so the threads overlap only the numpy that lays out each tree."""
         keys = [self._tree_key(params, model, objective, direction, r) for r in roots]
         trees: list[ShortestPathTree | None] = [self.cache.trees.get(k) for k in keys]
         missing = [i for i, t in enumerate(trees) if t is None]

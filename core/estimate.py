@@ -5,7 +5,11 @@ Consecutive samples of a track (closer in time than ``max_gap`` nominal steps) g
 velocity at their midpoint, and the time between them is the time that pedestrian spent
 there. On a grid of the caller's choice, by Gaussian kernel smoothing of binned samples:
 
-- density = expected people per m^2, averaged over the observation window;
+- density = expected people per m^2 while someone was watching: the time pedestrians spent
+  near a node divided by the observed time, which is the union of the intervals the samples
+  cover (a stretch of more than ``max_gap`` seconds with no sample anywhere is not observed,
+  so sessions recorded hours or days apart pool without their gaps diluting the density), or
+  the ``observed`` intervals the caller gives, intersected with the time window;
 - mean velocity and scalar variance E||V - mu||^2 by Nadaraya-Watson regression;
 - where there is little data, mean velocity shrinks toward 0 and variance toward a prior
   (the pooled variance), with weight ``prior_samples``; ``support`` says, per node, how many
@@ -38,6 +42,14 @@ from core.field import CrowdField
 
 #: Gaps longer than this many nominal time steps are not bridged by a velocity.
 MAX_GAP_STEPS = 2.5
+
+#: Default longest stretch (s) with no sample anywhere that still counts as observed: longer
+#: than the empty spells of a sparse scene (at most 44 s in the ETH/UCY files), far shorter
+#: than the time between recording sessions (hours or days).
+MAX_GAP = 180.0
+
+#: Most observed intervals an estimate accepts from the caller.
+MAX_OBSERVED_INTERVALS = 10_000
 
 #: Prior strength (kernel-weighted samples) pulling sparse nodes toward the prior.
 PRIOR_SAMPLES = 3.0
@@ -88,6 +100,13 @@ class Tracks:
             keep &= self.t >= start
         if stop is not None:
             keep &= self.t < stop
+        return Tracks(self.ids, self.track[keep], self.t[keep], self.x[keep], self.y[keep])
+
+    def during(self, intervals: np.ndarray) -> "Tracks":
+        """The samples inside any of the sorted disjoint (K, 2) [from, to] intervals (s),
+        from <= t < to (as a window)."""
+        k = np.searchsorted(intervals[:, 0], self.t, side="right") - 1
+        keep = (k >= 0) & (self.t < intervals[np.maximum(k, 0), 1])
         return Tracks(self.ids, self.track[keep], self.t[keep], self.x[keep], self.y[keep])
 
 
@@ -267,12 +286,98 @@ class Motion:
     duration: float
 
 
+def nominal_step(tracks: Tracks) -> float:
+    """The median time (s) between consecutive samples of a track (1 s if no track has two
+    samples): the time one sample stands for."""
+    same = np.diff(tracks.track) == 0
+    return float(np.median(np.diff(tracks.t)[same])) if same.any() else 1.0
+
+
+def observed_intervals(times: np.ndarray, max_gap: float = MAX_GAP, step: float = 0.0,
+                       window: tuple[float | None, float | None] = (None, None)
+                       ) -> np.ndarray:
+    """The time someone was watching, inferred from sample times ``times`` (s, any order):
+    (K, 2) disjoint [from, to] intervals (s) sorted by time, intersected with ``window``
+    (start <= t < stop, either bound optional; times outside it are ignored).
+
+    Sample times closer than ``max_gap`` (s) to the next one belong to the same interval,
+    which reaches half a ``step`` (s, the time one sample stands for) beyond its first and
+    last sample; a longer stretch with no sample anywhere is not observed. A window bound
+    within ``max_gap`` of the nearest interval extends it to the bound (nobody in view at
+    the start or end of a window is still observed). Raises InvalidParameterError for a
+    ``max_gap`` that is not a finite time > 0 s.
+    """
+    if not (math.isfinite(max_gap) and max_gap > 0):
+        raise InvalidParameterError(f"max_gap must be a finite time > 0 s, got {max_gap!r}",
+                                    parameter="max_gap")
+    t = np.unique(np.asarray(times, dtype=np.float64))
+    start, stop = window
+    if start is not None:
+        t = t[t >= start]
+    if stop is not None:
+        t = t[t < stop]
+    if len(t) == 0:
+        return np.empty((0, 2))
+    breaks = np.flatnonzero(np.diff(t) > max_gap)
+    runs = np.column_stack([t[np.r_[0, breaks + 1]] - 0.5 * step,
+                            t[np.r_[breaks, len(t) - 1]] + 0.5 * step])
+    if start is not None and runs[0, 0] - start <= max_gap:
+        runs[0, 0] = min(runs[0, 0], start)
+    if stop is not None and stop - runs[-1, 1] <= max_gap:
+        runs[-1, 1] = max(runs[-1, 1], stop)
+    return clip_intervals(runs, window)
+
+
+def clip_intervals(intervals: np.ndarray, window: tuple[float | None, float | None]
+                   ) -> np.ndarray:
+    """Sorted disjoint (K, 2) intervals (s) intersected with ``window`` = (start, stop) s,
+    either bound optional; empty intersections are dropped."""
+    out = np.array(intervals, dtype=np.float64).reshape(-1, 2)
+    if window[0] is not None:
+        out[:, 0] = np.maximum(out[:, 0], window[0])
+    if window[1] is not None:
+        out[:, 1] = np.minimum(out[:, 1], window[1])
+    return out[out[:, 1] > out[:, 0]]
+
+
+def merge_intervals(intervals: Sequence[Sequence[float]]) -> np.ndarray:
+    """Caller-given [from, to] intervals (s) as sorted disjoint (K, 2) intervals, their
+    union. Raises InvalidParameterError naming the first interval that is not two finite
+    times with from < to, or if there are more than :data:`MAX_OBSERVED_INTERVALS`."""
+    if len(intervals) > MAX_OBSERVED_INTERVALS:
+        raise LimitExceededError(f"{len(intervals)} observed intervals, more than the "
+                                 f"{MAX_OBSERVED_INTERVALS} allowed; merge adjacent ones",
+                                 parameter="observed", limit="observed intervals",
+                                 maximum=MAX_OBSERVED_INTERVALS, actual=len(intervals))
+    if len(intervals) == 0:
+        raise InvalidParameterError("observed must hold at least one [from, to] interval",
+                                    parameter="observed")
+    rows = []
+    for k, pair in enumerate(intervals):
+        values = list(pair)
+        if not (len(values) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v)
+                                         for v in values) and values[0] < values[1]):
+            raise InvalidParameterError(f"observed[{k}] must be [from, to] with finite times "
+                                        f"and from < to, got {values!r}",
+                                        parameter=f"observed[{k}]")
+        rows.append(values)
+    data = np.asarray(rows, dtype=np.float64)
+    data = data[np.argsort(data[:, 0], kind="stable")]
+    merged = [data[0].copy()]
+    for lo, hi in data[1:]:
+        if lo <= merged[-1][1]:
+            merged[-1][1] = max(merged[-1][1], hi)
+        else:
+            merged.append(np.array([lo, hi]))
+    return np.asarray(merged)
+
+
 def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
     """Finite differences along each track, not across gaps of more than ``max_gap_steps``
     nominal steps (the median step of all tracks)."""
     same = np.diff(tracks.track) == 0
     dt = np.diff(tracks.t)
-    nominal = float(np.median(dt[same])) if same.any() else 1.0
+    nominal = nominal_step(tracks)
     pair = same & (dt <= max_gap_steps * nominal)
     i = np.flatnonzero(pair)
     p0 = np.column_stack([tracks.x[i], tracks.y[i]])
@@ -292,7 +397,8 @@ def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
 class Estimate:
     """An estimated field and how it was made: ``support`` (ny, nx) kernel-weighted velocity
     samples per node, the bandwidth (m), the cross-validation scores (bandwidth ->
-    mean held-out log-likelihood), and counts."""
+    mean held-out log-likelihood), counts, and the ``observed`` (K, 2) [from, to] intervals
+    (s, read-only) whose total length is ``duration`` (s), the time densities are per."""
 
     field: CrowdField
     support: np.ndarray
@@ -303,6 +409,7 @@ class Estimate:
     velocity_samples: int
     duration: float
     prior_variance: float
+    observed: np.ndarray
 
 
 def fit_bounds(tracks: Tracks, margin: float = 1.0) -> tuple[float, float, float, float]:
@@ -432,6 +539,8 @@ def estimate_field(
     bounds: Sequence[float] | None = None,
     bandwidth: float | None = None,
     window: tuple[float | None, float | None] = (None, None),
+    observed: Sequence[Sequence[float]] | None = None,
+    max_gap: float = MAX_GAP,
     prior_samples: float = PRIOR_SAMPLES,
     folds: int = 5,
     block_below: float | None = None,
@@ -444,6 +553,12 @@ def estimate_field(
     ``cell_size`` (m) and ``bounds`` (m, default: the data's extent plus 1 m) fix the grid;
     ``bandwidth`` (m) the Gaussian kernel, chosen by ``folds``-fold track-wise
     cross-validation when None; ``window`` (s) restricts the samples to start <= t < stop.
+    Density is people per m^2 while observed: presence divided by the observed time (s),
+    the union of the ``observed`` [from, to] intervals (s, in the tracks' clock) when given
+    (samples outside them are dropped), else inferred from the samples with gaps of more
+    than ``max_gap`` s unobserved (:func:`observed_intervals`), in both cases intersected
+    with ``window``; so the same recording given twice, far apart in time, gives the same
+    density as once.
     Places nobody was seen in have zero density, so a planner sees them as free and empty;
     ``block_below`` (kernel-weighted samples) turns the cells whose support is below it
     into obstacles instead, for scenes where unobserved means walls or out of view.
@@ -454,14 +569,25 @@ def estimate_field(
     :class:`core.errors.CancelledError`.
     """
     cancellation = cancellation or Cancellation()
+    if not (math.isfinite(max_gap) and max_gap > 0):
+        raise InvalidParameterError(f"max_gap must be a finite time > 0 s, got {max_gap!r}",
+                                    parameter="max_gap")
     tracks = tracks.window(*window)
     if tracks.count == 0:
         raise TrackError("no samples fall in the time window", parameter="window")
+    if observed is not None:
+        intervals = clip_intervals(merge_intervals(observed), window)
+        tracks = tracks.during(intervals)
+        if tracks.count == 0:
+            raise TrackError("no samples fall in the observed intervals (within the time "
+                             "window); give intervals in the tracks' clock",
+                             parameter="observed")
+    else:
+        intervals = observed_intervals(tracks.t, max_gap, nominal_step(tracks), window)
+    intervals.setflags(write=False)
     m = motion(tracks)
-    if window[0] is not None and window[1] is not None:
-        # Observed for the whole window, even if it starts or ends with nobody in view.
-        m = Motion(m.position, m.velocity, m.dwell, m.track, m.presence_position,
-                   m.presence_dwell, float(window[1] - window[0]))
+    m = Motion(m.position, m.velocity, m.dwell, m.track, m.presence_position,
+               m.presence_dwell, float(np.sum(intervals[:, 1] - intervals[:, 0])))
     if len(m.velocity) == 0:
         raise TrackError("no track has two samples close enough in time to give a velocity",
                          parameter="tracks")
@@ -490,7 +616,7 @@ def estimate_field(
                                   obstacles)
     support.setflags(write=False)
     return Estimate(field, support, float(bandwidth), scores, len(np.unique(tracks.track)),
-                    tracks.count, len(m.velocity), m.duration, prior_variance)
+                    tracks.count, len(m.velocity), m.duration, prior_variance, intervals)
 
 
 def _unsupported_cells(grid: _Grid, support: np.ndarray, threshold: float) -> list:

@@ -7,13 +7,17 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from core.errors import InvalidParameterError, LimitExceededError
 from core.estimate import (
     BANDWIDTH_CELLS,
+    MAX_OBSERVED_INTERVALS,
+    PRIOR_SAMPLES,
     TrackError,
     estimate_field,
     log_likelihood,
     make_tracks,
     motion,
+    observed_intervals,
     read_csv,
     read_frames,
     tracks_from_records,
@@ -249,3 +253,136 @@ def test_a_cancelled_estimate_stops_at_its_next_smoothing():
         with pytest.raises(CancelledError):
             estimate_field(tracks, cell_size=0.5, cancellation=token)
         assert token.checks == limit  # not one smoothing more
+
+
+# -- observation time: gaps between sessions are not observed -------------------------------
+def shifted(tracks, seconds, relabel=""):
+    """The same samples ``seconds`` later (ids prefixed by ``relabel`` when given)."""
+    ids = [f"{relabel}{tracks.ids[k]}" if relabel else tracks.ids[k] for k in tracks.track]
+    return ids, tracks.t + seconds, tracks.x, tracks.y
+
+
+def joined(*parts):
+    ids, t, x, y = ([], [], [], [])
+    for part in parts:
+        for out, values in zip((ids, t, x, y), part):
+            out.extend(list(values))
+    return make_tracks(ids, t, x, y)
+
+
+@pytest.mark.parametrize("relabel", ["", "copy-"])
+def test_the_same_recording_twice_far_apart_gives_the_same_field_as_once(relabel):
+    once = simulate([(0.0, 5.0, 1.0), (5.0, 10.0, -1.0)], present=10, seconds=200)
+    twice = joined(shifted(once, 0.0), shifted(once, 7 * 3600.0, relabel))
+    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    a, b = estimate_field(once, **options), estimate_field(twice, **options)
+    assert b.duration == pytest.approx(2 * a.duration)
+    assert len(b.observed) == 2 and len(a.observed) == 1
+    np.testing.assert_allclose(b.field.density, a.field.density, rtol=1e-9, atol=1e-12)
+    # Velocity and variance: the same kernel-weighted means of the same samples; only the
+    # prior's pull toward 0 (weight prior_samples against a node's support) halves, as twice
+    # the samples back each node. Without a prior they agree exactly ...
+    bare = [estimate_field(tr, prior_samples=0.0, **options) for tr in (once, twice)]
+    seen = a.support > 1.0
+    assert seen.mean() > 0.9
+    for name in ("velocity_x", "velocity_y", "variance"):
+        np.testing.assert_allclose(getattr(bare[1].field, name)[seen],
+                                   getattr(bare[0].field, name)[seen], rtol=1e-9, atol=1e-12)
+    # ... and with it they differ by at most the relative pull prior / (2 support).
+    bound = PRIOR_SAMPLES / (2 * a.support[seen])
+    for name in ("velocity_x", "velocity_y"):
+        got, want = getattr(b.field, name)[seen], getattr(a.field, name)[seen]
+        assert np.all(np.abs(got - want) <= bound * np.abs(want) + 1e-12)
+
+
+def test_a_recording_with_a_hole_gives_the_density_of_the_observed_part():
+    full = simulate([(0.0, 10.0, 1.0)], present=12, seconds=400)
+    hole = (full.t >= 100.0) & (full.t < 300.0)
+    holed = make_tracks([full.ids[k] for k in full.track[~hole]], full.t[~hole],
+                        full.x[~hole], full.y[~hole])
+    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    est = estimate_field(holed, **options)
+    assert est.duration == pytest.approx(200.0)
+    np.testing.assert_allclose(est.observed, [[-0.2, 99.8], [299.8, 399.8]], atol=1e-9)
+    # People seconds add up: the holed estimate is the time-weighted mean of its parts.
+    first = estimate_field(full, window=(None, 100.0), **options)
+    last = estimate_field(full, window=(300.0, None), **options)
+    pooled = (first.field.density * first.duration + last.field.density * last.duration) / (
+        first.duration + last.duration)
+    np.testing.assert_allclose(est.field.density, pooled, rtol=1e-9, atol=1e-12)
+    # And the uniform crowd has its density, not half of it: 12 people on 120 m^2.
+    inner = est.field.density[4:-4, 4:-4]
+    assert inner.mean() == pytest.approx(12 / 120, rel=0.05)
+
+
+def test_given_observed_intervals_override_the_inference():
+    full = simulate([(0.0, 10.0, 1.0)], present=12, seconds=400)
+    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    inferred = estimate_field(full, **options)
+    # The cameras ran twice as long as the samples show: half the density.
+    longer = estimate_field(full, observed=[[-0.2, 399.8], [1000.0, 1400.0]], **options)
+    assert longer.duration == pytest.approx(2 * inferred.duration)
+    np.testing.assert_allclose(longer.field.density, inferred.field.density / 2, rtol=1e-9)
+    # Samples outside the given intervals are dropped, as by a window; overlapping and
+    # unsorted intervals are merged; the window intersects them.
+    part = estimate_field(full, observed=[[50.0, 100.0], [0.0, 60.0]], **options)
+    windowed = estimate_field(full, window=(0.0, 100.0), **options)
+    np.testing.assert_allclose(part.observed, [[0.0, 100.0]])
+    np.testing.assert_allclose(part.field.density, windowed.field.density, rtol=1e-6)
+    clipped = estimate_field(full, observed=[[0.0, 100.0]], window=(20.0, None), **options)
+    np.testing.assert_allclose(clipped.observed, [[20.0, 100.0]])
+
+
+def test_observed_intervals_are_the_samples_coverage_split_at_long_gaps():
+    t = np.array([0.0, 1.0, 2.0, 10.0, 11.0, 500.0])
+    np.testing.assert_allclose(observed_intervals(t, max_gap=5.0, step=1.0),
+                               [[-0.5, 2.5], [9.5, 11.5], [499.5, 500.5]])
+    np.testing.assert_allclose(observed_intervals(t, max_gap=100.0, step=1.0),
+                               [[-0.5, 11.5], [499.5, 500.5]])
+    # A window bound within max_gap of the data extends the coverage to it; one further
+    # away does not; intervals outside the window are dropped.
+    np.testing.assert_allclose(observed_intervals(t, 100.0, 1.0, window=(-50.0, 20.0)),
+                               [[-50.0, 20.0]])
+    np.testing.assert_allclose(observed_intervals(t, 5.0, 1.0, window=(-50.0, 20.0)),
+                               [[-0.5, 2.5], [9.5, 11.5]])
+
+
+@pytest.mark.parametrize("observed, words", [
+    ([], "at least one"),
+    ([[0.0, 0.0]], r"observed\[0\].*from < to"),
+    ([[0.0, 1.0], [5.0, float("inf")]], r"observed\[1\].*finite"),
+    ([[0.0, 1.0, 2.0]], r"observed\[0\]"),
+])
+def test_bad_observed_intervals_are_named(observed, words):
+    with pytest.raises(InvalidParameterError, match=words):
+        estimate_field(few_tracks(), bandwidth=1.0, observed=observed)
+
+
+def test_too_many_observed_intervals_and_bad_gaps_are_refused():
+    many = [[2.0 * k, 2.0 * k + 1] for k in range(MAX_OBSERVED_INTERVALS + 1)]
+    with pytest.raises(LimitExceededError, match="observed intervals"):
+        estimate_field(few_tracks(), bandwidth=1.0, observed=many)
+    with pytest.raises(TrackError, match="observed intervals"):
+        estimate_field(few_tracks(), bandwidth=1.0, observed=[[100.0, 200.0]])
+    for gap in (0.0, -1.0, float("nan")):
+        with pytest.raises(InvalidParameterError, match="max_gap"):
+            estimate_field(few_tracks(), bandwidth=1.0, max_gap=gap)
+
+
+@pytest.mark.skipif(not DATA.exists(), reason=f"pedestrian data not found at {DATA}")
+def test_two_real_hours_pool_to_the_time_weighted_mean_of_their_densities():
+    """ATC, 10:00 and 14:00 the same day: four hours apart, one estimate per hour and one of
+    both together (train + test = the complete hour)."""
+    hours = []
+    for hour in ("10", "14"):
+        text = "".join((DATA / "atc" / f"atc-1024-{hour}_{part}.csv").read_text()
+                       for part in ("train", "test"))
+        hours.append(text)
+    options = dict(cell_size=1.0, bounds=(-42, -29, 49, 26), bandwidth=1.5)
+    each = [estimate_field(read_csv(text, header=False), **options) for text in hours]
+    both = estimate_field(read_csv("".join(hours), header=False), **options)
+    assert [len(e.observed) for e in each] == [1, 1] and len(both.observed) == 2
+    assert both.duration == pytest.approx(each[0].duration + each[1].duration)
+    assert 3500 < each[0].duration < 3700 and 3500 < each[1].duration < 3700
+    pooled = sum(e.field.density * e.duration for e in each) / both.duration
+    np.testing.assert_allclose(both.field.density, pooled, rtol=1e-9, atol=1e-12)

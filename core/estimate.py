@@ -102,7 +102,7 @@ class Tracks:
             keep &= self.t < stop
         return Tracks(self.ids, self.track[keep], self.t[keep], self.x[keep], self.y[keep])
 
-    def during(self, intervals: np.ndarray) -> "Tracks":
+    def during(self, intervals: np.ndarray) -> Tracks:
         """The samples inside any of the sorted disjoint (K, 2) [from, to] intervals (s),
         from <= t < to (as a window)."""
         k = np.searchsorted(intervals[:, 0], self.t, side="right") - 1

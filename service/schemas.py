@@ -10,7 +10,9 @@ from __future__ import annotations
 from enum import Enum
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, RootModel, model_validator
+
+from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS
 
 #: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
 #: so that no body makes the service validate an unbounded list. The configurable limits of
@@ -36,6 +38,7 @@ MAX_RING_POSITIONS = 1_000_000
 #: of one track.
 MAX_TRACKS = 1_000_000
 MAX_TRACK_SAMPLES = 1_000_000
+#: Observed [from, to] intervals of one estimate: core's MAX_OBSERVED_INTERVALS (imported).
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,
@@ -447,6 +450,20 @@ class TrackIn(Strict):
     y: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES, description="y, m")
 
 
+class ObservedInterval(RootModel[list[FiniteFloat]]):
+    """[from, to] s in the tracks' clock, from < to."""
+
+    root: list[FiniteFloat] = Field(min_length=2, max_length=2,
+                                    description="[from, to] s in the tracks' clock, from < to",
+                                    examples=[[0.0, 3600.0]])
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ObservedInterval:
+        if not self.root[0] < self.root[1]:
+            raise ValueError(f"an observed interval needs from < to, got {self.root}")
+        return self
+
+
 class EstimateRequest(Strict):
     """Tracks to estimate a crowd flow field from, and the grid to estimate it on."""
 
@@ -463,6 +480,18 @@ class EstimateRequest(Strict):
                                     "chosen by cross-validation if omitted")
     window: Annotated[list[FiniteFloat | None], Field(min_length=2, max_length=2)] | None = \
         Field(None, description="[from, to] s: use only samples with from <= t < to")
+    observed: list[ObservedInterval] | None = Field(
+        None, min_length=1, max_length=MAX_OBSERVED_INTERVALS,
+        description="When the cameras ran: [from, to] s intervals in the tracks' clock "
+                    "(merged if they overlap; samples outside them are dropped). Densities "
+                    "are people per m^2 while observed, so their total length is the time "
+                    "densities are per. Default: inferred from the samples (see max_gap). "
+                    "The window intersects them.")
+    max_gap: float | None = Field(None, gt=0, le=1e9, description="Without `observed`: a "
+                                  "stretch longer than this (s) with no sample anywhere is "
+                                  "not observed, so sessions hours or days apart pool "
+                                  "without their gaps "
+                                  f"({MAX_GAP:g})")
     name: str | None = Field(None, max_length=200, description="Label of the stored field")
     block_below: float | None = Field(None, ge=0, le=1e6, description="Turn cells whose "
                                       "support (kernel-weighted samples) is below this into "
@@ -477,7 +506,11 @@ class EstimateSummaryOut(BaseModel):
     tracks: int
     samples: int
     velocity_samples: int = Field(description="Finite differences used")
-    duration: float = Field(description="Observation window, s")
+    duration: float = Field(description="Observed time, s: the total length of `observed`; "
+                            "densities are people per m^2 during it")
+    observed: list[list[float]] = Field(description="The observed [from, to] s intervals "
+                                        "used: given, or inferred from the samples (gaps over "
+                                        "max_gap left out), intersected with the window")
     prior_variance: float = Field(description="Pooled variance sparse nodes shrink to, m^2/s^2")
     cell_size: list[float] = Field(description="[dx, dy] m")
 

@@ -11,6 +11,7 @@ from starlette.responses import Response
 
 from core import Cancellation
 from core.estimate import (
+    MAX_GAP,
     Estimate,
     estimate_field,
     read_csv,
@@ -22,7 +23,7 @@ from service.problems import ServiceError, limit_exceeded, problem_responses
 from service.routes.common import JSONResponse, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
-from service.schemas import EstimatedFieldOut, EstimateRequest
+from service.schemas import MAX_OBSERVED_INTERVALS, EstimatedFieldOut, EstimateRequest
 from service.store import FieldRecord
 
 router = APIRouter(prefix="/v1", tags=["fields"],
@@ -35,6 +36,7 @@ TEXT_TYPES = ("text/plain", "text/csv")
 def summary(est: Estimate) -> dict[str, Any]:
     return {"bandwidth": est.bandwidth, "tracks": est.tracks, "samples": est.samples,
             "velocity_samples": est.velocity_samples, "duration": est.duration,
+            "observed": est.observed.tolist(),
             "prior_variance": est.prior_variance, "cell_size": list(est.field.spacing)}
 
 
@@ -67,6 +69,14 @@ async def estimate(
                                              "bandwidth, m")] = None,
     window_from: Annotated[float | None, Query(description="files: first time, s")] = None,
     window_to: Annotated[float | None, Query(description="files: end time, s")] = None,
+    observed: Annotated[list[str] | None, Query(
+        max_length=MAX_OBSERVED_INTERVALS,
+        description="files: when the cameras ran, one `from,to` (s, the tracks' clock) per "
+                    "parameter, repeated for several intervals; default: inferred from the "
+                    "samples")] = None,
+    max_gap: Annotated[float | None, Query(gt=0, le=1e9, description="files, without "
+                                           "observed: a stretch longer than this (s) with no "
+                                           f"sample is not observed ({MAX_GAP:g})")] = None,
     name: Annotated[str | None, Query(max_length=200, description="files: label")] = None,
     block_below: Annotated[float | None, Query(ge=0, le=1e6, description="files: turn cells "
                                                "with less support into obstacles")] = None,
@@ -93,7 +103,8 @@ async def estimate(
                 else (lambda: read_csv(text(), header)))
         options = {"read": read, "cell_size": cell_size, "bounds": None,
                    "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
-                   "block_below": block_below}
+                   "block_below": block_below, "observed": _observed_query(observed),
+                   "max_gap": max_gap}
     else:
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
@@ -114,7 +125,28 @@ def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
     return {"read": lambda: tracks_from_records(records), "cell_size": req.cell_size,
             "bounds": req.bounds, "bandwidth": req.bandwidth,
             "window": tuple(req.window) if req.window else (None, None), "name": req.name,
-            "block_below": req.block_below}
+            "block_below": req.block_below,
+            "observed": [i.root for i in req.observed] if req.observed else None,
+            "max_gap": req.max_gap}
+
+
+def _observed_query(values: list[str] | None) -> list[list[float]] | None:
+    """Repeated ``observed=from,to`` query parameters as [from, to] pairs (s), or the 422
+    naming the first that is not two numbers; core checks they are finite and ordered."""
+    if not values:
+        return None
+    pairs = []
+    for k, value in enumerate(values):
+        try:
+            pair = [float(v) for v in value.split(",")]
+        except ValueError:
+            pair = []
+        if len(pair) != 2:
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               f"observed must be `from,to` (two numbers, s), got {value!r}",
+                               f"/observed/{k}")
+        pairs.append(pair)
+    return pairs
 
 
 def _estimate_record(options: dict[str, Any], rt: Runtime,
@@ -132,7 +164,9 @@ def _estimate(options: dict[str, Any], rt: Runtime, cancellation: Cancellation) 
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
     return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
                           bounds=options["bounds"], bandwidth=options["bandwidth"],
-                          window=options["window"], block_below=options["block_below"],
+                          window=options["window"], observed=options["observed"],
+                          max_gap=options["max_gap"] or MAX_GAP,
+                          block_below=options["block_below"],
                           max_nodes=rt.settings.max_grid_cells,
                           max_kernel_work=rt.settings.max_kernel_work,
                           cancellation=cancellation)

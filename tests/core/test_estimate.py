@@ -274,7 +274,7 @@ def joined(*parts):
 def test_the_same_recording_twice_far_apart_gives_the_same_field_as_once(relabel):
     once = simulate([(0.0, 5.0, 1.0), (5.0, 10.0, -1.0)], present=10, seconds=200)
     twice = joined(shifted(once, 0.0), shifted(once, 7 * 3600.0, relabel))
-    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    options = {"cell_size": 0.5, "bounds": (0, 0, 12, 10), "bandwidth": 1.0}
     a, b = estimate_field(once, **options), estimate_field(twice, **options)
     assert b.duration == pytest.approx(2 * a.duration)
     assert len(b.observed) == 2 and len(a.observed) == 1
@@ -300,7 +300,7 @@ def test_a_recording_with_a_hole_gives_the_density_of_the_observed_part():
     hole = (full.t >= 100.0) & (full.t < 300.0)
     holed = make_tracks([full.ids[k] for k in full.track[~hole]], full.t[~hole],
                         full.x[~hole], full.y[~hole])
-    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    options = {"cell_size": 0.5, "bounds": (0, 0, 12, 10), "bandwidth": 1.0}
     est = estimate_field(holed, **options)
     assert est.duration == pytest.approx(200.0)
     np.testing.assert_allclose(est.observed, [[-0.2, 99.8], [299.8, 399.8]], atol=1e-9)
@@ -317,7 +317,7 @@ def test_a_recording_with_a_hole_gives_the_density_of_the_observed_part():
 
 def test_given_observed_intervals_override_the_inference():
     full = simulate([(0.0, 10.0, 1.0)], present=12, seconds=400)
-    options = dict(cell_size=0.5, bounds=(0, 0, 12, 10), bandwidth=1.0)
+    options = {"cell_size": 0.5, "bounds": (0, 0, 12, 10), "bandwidth": 1.0}
     inferred = estimate_field(full, **options)
     # The cameras ran twice as long as the samples show: half the density.
     longer = estimate_field(full, observed=[[-0.2, 399.8], [1000.0, 1400.0]], **options)
@@ -378,7 +378,7 @@ def test_two_real_hours_pool_to_the_time_weighted_mean_of_their_densities():
         text = "".join((DATA / "atc" / f"atc-1024-{hour}_{part}.csv").read_text()
                        for part in ("train", "test"))
         hours.append(text)
-    options = dict(cell_size=1.0, bounds=(-42, -29, 49, 26), bandwidth=1.5)
+    options = {"cell_size": 1.0, "bounds": (-42, -29, 49, 26), "bandwidth": 1.5}
     each = [estimate_field(read_csv(text, header=False), **options) for text in hours]
     both = estimate_field(read_csv("".join(hours), header=False), **options)
     assert [len(e.observed) for e in each] == [1, 1] and len(both.observed) == 2

@@ -5,6 +5,7 @@ from __future__ import annotations
 import threading
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from tests.service.conftest import assert_problem
@@ -91,6 +92,108 @@ def test_a_real_scene_file(make_client):
     assert r.status_code == 201, r.text
     est = r.json()["estimate"]
     assert est["tracks"] == 148 and est["bandwidth"] > 0
+
+
+# -- observation time: pooled sessions -----------------------------------------------------
+SEVEN_HOURS = 7 * 3600.0
+
+
+def later(tracks, seconds, prefix):
+    return [dict(t, id=f"{prefix}{t['id']}", t=[ti + seconds for ti in t["t"]])
+            for t in tracks]
+
+
+def density(client, out):
+    grids = client.get(f"/v1/fields/{out['id']}", params={"include": "grids"}).json()
+    return np.asarray(grids["density"])
+
+
+def test_the_same_tracks_twice_seven_hours_apart_give_the_same_density(client):
+    body = {"cell_size": 0.5, "bounds": [0, 0, 10, 5], "bandwidth": 1.0}
+    once = client.post("/v1/fields:estimate", json=body | {"tracks": lane_tracks()})
+    twice = client.post("/v1/fields:estimate", json=body | {
+        "tracks": lane_tracks() + later(lane_tracks(), SEVEN_HOURS, "copy-")})
+    assert once.status_code == 201 and twice.status_code == 201, twice.text
+    a, b = once.json()["estimate"], twice.json()["estimate"]
+    assert a["duration"] == pytest.approx(8.0)
+    np.testing.assert_allclose(a["observed"], [[-0.2, 7.8]])
+    assert b["duration"] == pytest.approx(16.0)
+    np.testing.assert_allclose(b["observed"], [[-0.2, 7.8], [SEVEN_HOURS - 0.2,
+                                                             SEVEN_HOURS + 7.8]])
+    np.testing.assert_allclose(density(client, twice.json()), density(client, once.json()),
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_given_observed_intervals_override_the_inference_over_http(client):
+    body = {"cell_size": 0.5, "bounds": [0, 0, 10, 5], "bandwidth": 1.0,
+            "tracks": lane_tracks()}
+    inferred = client.post("/v1/fields:estimate", json=body).json()
+    given = client.post("/v1/fields:estimate", json=body | {
+        "observed": [[8.0, 16.0], [-0.2, 7.8]]}).json()
+    np.testing.assert_allclose(given["estimate"]["observed"], [[-0.2, 7.8], [8.0, 16.0]])
+    assert given["estimate"]["duration"] == pytest.approx(16.0)
+    np.testing.assert_allclose(density(client, given), density(client, inferred) / 2,
+                               rtol=1e-9, atol=1e-12)
+
+
+def test_csv_and_frames_files_pool_sessions_and_take_observed_as_query(client):
+    rows = [(t, k, x, y) for k, track in enumerate(lane_tracks())
+            for t, x, y in zip(track["t"], track["x"], track["y"])]
+    session = "".join(f"{t},{k},{x},{y}\n" for t, k, x, y in rows)
+    copy = "".join(f"{t + SEVEN_HOURS},{k},{x},{y}\n" for t, k, x, y in rows)
+    query = "cell_size=0.5&bandwidth=1.0&header=false"
+    csv = {"content-type": "text/csv"}
+    once = client.post(f"/v1/fields:estimate?{query}", content=session, headers=csv).json()
+    twice = client.post(f"/v1/fields:estimate?{query}", content=session + copy,
+                        headers=csv).json()
+    assert len(twice["estimate"]["observed"]) == 2
+    np.testing.assert_allclose(density(client, twice), density(client, once), rtol=1e-9,
+                               atol=1e-12)
+    # A max_gap longer than the pause bridges it; given intervals override the inference.
+    bridged = client.post(f"/v1/fields:estimate?{query}&max_gap=1e9", content=session + copy,
+                        headers=csv).json()
+    assert bridged["estimate"]["duration"] == pytest.approx(SEVEN_HOURS + 8.0)
+    given = client.post(f"/v1/fields:estimate?{query}&observed=-0.2,7.8&observed="
+                        f"{SEVEN_HOURS - 0.2},{SEVEN_HOURS + 7.8}&observed=100,108",
+                        content=session + copy, headers=csv).json()
+    assert given["estimate"]["duration"] == pytest.approx(24.0)
+    np.testing.assert_allclose(density(client, given), density(client, once) * 2 / 3,
+                               rtol=1e-9, atol=1e-12)
+    # ETH/UCY frames: the same file again 7 hours later (0.4 s per 10 frame ids).
+    frames = "".join(f"{round(t / 0.4) * 10} {k} {x} {y}\n" for t, k, x, y in rows)
+    later_frames = "".join(f"{round((t + SEVEN_HOURS) / 0.4) * 10} {k} {x} {y}\n"
+                           for t, k, x, y in rows)
+    plain = {"content-type": "text/plain"}
+    query = "cell_size=0.5&bandwidth=1.0&frame_interval=0.4"
+    f1 = client.post(f"/v1/fields:estimate?{query}", content=frames, headers=plain).json()
+    f2 = client.post(f"/v1/fields:estimate?{query}", content=frames + later_frames,
+                     headers=plain).json()
+    assert f2["estimate"]["duration"] == pytest.approx(2 * f1["estimate"]["duration"])
+    np.testing.assert_allclose(density(client, f2), density(client, f1), rtol=1e-9,
+                               atol=1e-12)
+
+
+@pytest.mark.parametrize("observed, code, pointer", [
+    ([[1.0, 0.0]], "validation_error", "/observed/0"),
+    ([[0.0, 1.0], [2.0]], "validation_error", "/observed/1"),
+    ([], "validation_error", "/observed"),
+    ([[0.0, 1.0]] * 10_001, "validation_error", "/observed"),
+    ([[500.0, 600.0]], "invalid_tracks", "/observed"),
+])
+def test_bad_observed_intervals_are_422_with_a_pointer(client, observed, code, pointer):
+    body = {"tracks": lane_tracks(), "observed": observed}
+    assert_problem(client.post("/v1/fields:estimate", json=body), 422, code, pointer)
+
+
+@pytest.mark.parametrize("query, code", [("observed=abc", "validation_error"),
+                                         ("observed=1,2,3", "validation_error"),
+                                         ("observed=5,1", "invalid_parameter"),
+                                         ("observed=0,inf", "invalid_parameter"),
+                                         ("max_gap=0", "validation_error")])
+def test_bad_observed_query_parameters_are_422(client, query, code):
+    csv = "t,id,x,y\n0,a,1,1\n0.5,a,1.5,1\n1.0,a,2,1\n"
+    assert_problem(client.post(f"/v1/fields:estimate?{query}", content=csv,
+                               headers={"content-type": "text/csv"}), 422, code)
 
 
 # -- cost bounds and cancellation -----------------------------------------------------------

@@ -29,6 +29,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import numbers
 from dataclasses import dataclass
 from typing import Any, Iterable, Sequence
 
@@ -343,7 +344,8 @@ def clip_intervals(intervals: np.ndarray, window: tuple[float | None, float | No
 def merge_intervals(intervals: Sequence[Sequence[float]]) -> np.ndarray:
     """Caller-given [from, to] intervals (s) as sorted disjoint (K, 2) intervals, their
     union. Raises InvalidParameterError naming the first interval that is not two finite
-    times with from < to, or if there are more than :data:`MAX_OBSERVED_INTERVALS`."""
+    times with from < to (or if there is none), LimitExceededError if there are more than
+    :data:`MAX_OBSERVED_INTERVALS`."""
     if len(intervals) > MAX_OBSERVED_INTERVALS:
         raise LimitExceededError(f"{len(intervals)} observed intervals, more than the "
                                  f"{MAX_OBSERVED_INTERVALS} allowed; merge adjacent ones",
@@ -355,7 +357,7 @@ def merge_intervals(intervals: Sequence[Sequence[float]]) -> np.ndarray:
     rows = []
     for k, pair in enumerate(intervals):
         values = list(pair)
-        if not (len(values) == 2 and all(isinstance(v, (int, float)) and math.isfinite(v)
+        if not (len(values) == 2 and all(isinstance(v, numbers.Real) and math.isfinite(v)
                                          for v in values) and values[0] < values[1]):
             raise InvalidParameterError(f"observed[{k}] must be [from, to] with finite times "
                                         f"and from < to, got {values!r}",

@@ -42,12 +42,23 @@ def auto_layer(field: CrowdField) -> Layer:
     return "density"
 
 
+#: Longest side of a picture (px): a tall, narrow field drawn at full width would otherwise
+#: make a picture of tens of thousands of pixels (2400 x 88,320 for a 1 m x 40 m field).
+MAX_SIDE_PX = 2400
+
+
 def new_figure(field: CrowdField, width_px: int = 800, dpi: int = 100) -> tuple[Figure, object]:
-    """A figure ``width_px`` wide whose axes keep the field's aspect ratio."""
+    """A figure ``width_px`` wide whose axes keep the field's aspect ratio; narrower if its
+    height would exceed :data:`MAX_SIDE_PX` (then it is that tall), never below 2 inches
+    either way."""
     b = field.bounds
     aspect = b.height / b.width
-    width = width_px / dpi
-    fig = Figure(figsize=(width, max(width * aspect * 0.92, 2.0)), dpi=dpi)
+    width = min(width_px, MAX_SIDE_PX) / dpi
+    height = max(width * aspect * 0.92, 2.0)
+    if height * dpi > MAX_SIDE_PX:
+        height = MAX_SIDE_PX / dpi
+        width = max(height / (aspect * 0.92), 2.0)
+    fig = Figure(figsize=(width, height), dpi=dpi)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     ax.set_xlim(b.xmin, b.xmax)

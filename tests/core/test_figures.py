@@ -97,3 +97,17 @@ def test_render_png_draws_one_picture_at_a_time(hall):
     for t in threads:
         t.join()
     assert most[0] == 1
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 0.0, 1.0, 40.0), (0.0, 0.0, 0.01, 1000.0),
+                                    (0.0, 0.0, 40.0, 1.0)])
+def test_no_side_of_a_picture_exceeds_the_cap_whatever_the_fields_shape(bounds):
+    from core import uniform_field
+    from core.figures import MAX_SIDE_PX, new_figure
+
+    field = uniform_field(bounds, 1.0)
+    fig, _ = new_figure(field, 2400)
+    width, height = fig.get_size_inches() * fig.dpi
+    assert max(width, height) <= MAX_SIDE_PX + 1e-6
+    image = decode(png_bytes(fig))
+    assert max(image.shape[:2]) <= MAX_SIDE_PX

@@ -30,7 +30,7 @@ import csv
 import io
 import math
 import numbers
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Iterable, Sequence
 
 import numpy as np
@@ -587,9 +587,7 @@ def estimate_field(
     else:
         intervals = observed_intervals(tracks.t, max_gap, nominal_step(tracks), window)
     intervals.setflags(write=False)
-    m = motion(tracks)
-    m = Motion(m.position, m.velocity, m.dwell, m.track, m.presence_position,
-               m.presence_dwell, float(np.sum(intervals[:, 1] - intervals[:, 0])))
+    m = replace(motion(tracks), duration=float(np.sum(intervals[:, 1] - intervals[:, 0])))
     if len(m.velocity) == 0:
         raise TrackError("no track has two samples close enough in time to give a velocity",
                          parameter="tracks")

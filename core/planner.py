@@ -9,6 +9,7 @@ whichever side is smaller).
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
@@ -16,7 +17,7 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from core.cache import ByteLRUCache
-from core.cost import CostModel, SegmentCosts, integrate_segments
+from core.cost import CostModel
 from core.errors import NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
 from core.matrix import EMPTY_DIRECT, DirectSegments, integrate_direct, point_keys, read_cells
@@ -150,7 +151,7 @@ class Planner:
         p = np.asarray(point, dtype=np.float64)
         if p.shape != (2,) or not np.all(np.isfinite(p)):
             return link_point(rm, self.field, model, p, parameter)  # raises, naming it
-        key = (*self._scope, params.token(), rm.key, model.token(), float(p[0]), float(p[1]))
+        key = (*self._scope, params.token(), model.token(), float(p[0]), float(p[1]))
         link = self.cache.links.get(key)
         if link is None:
             def compute() -> PointLink | _Unlinked:
@@ -457,7 +458,7 @@ class Planner:
         cache (per start), the rest are integrated in one batch."""
         goal_keys = point_keys(goals)
         out = np.full((4, len(starts), len(goals)), np.nan)
-        prefix = (*self._scope, params.token(), rm.key, model.token())
+        prefix = (*self._scope, params.token(), model.token())
         tables, unknown = [], []
         for s, p in enumerate(starts):
             key = (*prefix, float(p[0]), float(p[1]))
@@ -524,7 +525,7 @@ class _QueryLinks:
         self.roadmap = roadmap  # one roadmap object per query, even if evicted meanwhile
         self.start_point, self.goal_point = start, goal
         self._made: dict[str, PointLink] = {}
-        self._direct: SegmentCosts | None | bool = False  # False: not looked at yet
+        self._direct: np.ndarray | None = None  # (4,) as integrate_direct, once looked at
 
     def start(self) -> PointLink:
         return self._get("start", self.start_point)
@@ -534,14 +535,12 @@ class _QueryLinks:
 
     def direct(self, weighting: Weighting) -> float | None:
         """Search weight of the straight segment start -> goal, or None if it is blocked."""
-        if self._direct is False:
-            a, b = self.start_point[None], self.goal_point[None]
-            self._direct = (integrate_segments(self.planner.field, a, b, self.model)
-                            if self.roadmap.free.segments_free(a, b)[0] else None)
         if self._direct is None:
-            return None
-        costs = self._direct
-        return float(weighting.combine(costs.objective_forward[0], costs.length[0]))
+            self._direct = integrate_direct(self.planner.field, self.roadmap.free, self.model,
+                                            self.start_point[None], self.goal_point[None])[:, 0]
+        objective, _, _, length = self._direct
+        weight = float(weighting.combine(objective, length))
+        return None if math.isnan(weight) else weight
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
         if name not in self._made:

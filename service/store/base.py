@@ -20,9 +20,6 @@ import numpy as np
 
 from service.codec import unpack_arrays
 
-GRIDS = ("density", "velocity_x", "velocity_y", "variance")
-
-
 @dataclass(frozen=True)
 class FieldRecord:
     """Stored field: id (content digest), metadata, grids (ny, nx) and obstacle GeoJSON."""

@@ -10,7 +10,6 @@ whichever side is smaller).
 from __future__ import annotations
 
 import math
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Callable, Optional, Sequence
 
@@ -34,10 +33,6 @@ RoadmapSource = Callable[[CrowdField, RoadmapParams, Optional[Progress]], Roadma
 
 #: Default cache budget (bytes) when a Planner makes its own cache.
 DEFAULT_CACHE_BYTES = 1 << 30
-
-#: Most roots of one multi-source Dijkstra call when a matrix grows its trees: the call
-#: holds (roots, n) distances and predecessors (12 bytes each, 7.7 MB at 20k vertices).
-MAX_ROOTS_PER_SEARCH = 32
 
 
 class PlannerCache:
@@ -367,7 +362,7 @@ class Planner:
         """Figures of the best roadmap path for every start x goal, NaN where none exists.
 
         Grows one tree per distinct goal (or per distinct start, if there are fewer; the
-        missing trees in few multi-source Dijkstra calls on the worker threads) and reads
+        missing ones on the worker threads) and reads
         every cell off the trees with array operations (:func:`core.matrix.read_cells`).
         Links and direct segments are cached, so a repeated request does no geometry or
         integration.
@@ -416,11 +411,8 @@ class Planner:
                direction: TreeDirection, params: RoadmapParams, model: CostModel,
                objective: Objective, arcs: ArcCosts) -> tuple[list, int]:
         """The trees of distinct roots (None where a root cannot see the roadmap) and how
-        many had to be grown: the missing ones in multi-source Dijkstra calls of at most
-        :data:`MAX_ROOTS_PER_SEARCH` roots spread over the worker threads. One call builds
-        and validates the graph once for all its roots (measured, 2.7 times faster than a
-        call per root). scipy's Dijkstra holds the GIL (32 sources: 0.29 s in one thread,
-        0.31 s over two), so the threads overlap only the numpy that lays out each tree."""
+        many had to be grown: the missing ones on the worker threads (the search releases
+        the GIL, so they use as many cores)."""
         keys = [self._tree_key(params, model, objective, direction, r) for r in roots]
         trees: list[ShortestPathTree | None] = [self.cache.trees.get(k) for k in keys]
         missing = [i for i, t in enumerate(trees) if t is None]
@@ -428,27 +420,12 @@ class Planner:
                                              f"{root_name}[{root_index[i]}]", arcs.roadmap)
                       for i in missing}
         todo = [i for i in missing if root_links[i] is not None]
-        if todo:
-            # At least one chunk per worker, and at most MAX_ROOTS_PER_SEARCH roots in one
-            # call (its (roots, n) distance and predecessor arrays are held at once).
-            parts = max(self.workers, 1, -(-len(todo) // MAX_ROOTS_PER_SEARCH))
-            chunks = [c for c in np.array_split(np.array(todo), parts) if len(c)]
-
-            def grow(chunk: np.ndarray) -> list[ShortestPathTree]:
-                return grow_trees(arcs.roadmap, arcs, [root_links[i] for i in chunk],
-                                  objective, direction)
-
-            if len(chunks) == 1:
-                grown = [grow(chunks[0])]
-            else:
-                with ThreadPoolExecutor(max_workers=min(len(chunks),
-                                                        max(self.workers, 1))) as pool:
-                    grown = list(pool.map(grow, chunks))
-            for chunk, chunk_trees in zip(chunks, grown):
-                for i, tree in zip(chunk, chunk_trees):
-                    trees[i] = tree
-                    self.cache.trees.put(keys[i], tree)
-                    self._forget_if_orphaned(self.cache.trees, keys[i], params)
+        grown = grow_trees(arcs.roadmap, arcs, [root_links[i] for i in todo], objective,
+                           direction, self.workers)
+        for i, tree in zip(todo, grown):
+            trees[i] = tree
+            self.cache.trees.put(keys[i], tree)
+            self._forget_if_orphaned(self.cache.trees, keys[i], params)
         return trees, len(todo)
 
     def _direct(self, starts: np.ndarray, goals: np.ndarray, params: RoadmapParams,

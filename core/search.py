@@ -9,15 +9,15 @@ query from any other point costs one link and a vectorised minimum, not a new Di
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
 from typing import Sequence
 
 import numpy as np
-from scipy.sparse import csr_array
-from scipy.sparse.csgraph import dijkstra
 
 from core.cost import CostModel, SegmentCosts, integrate_segments
+from core.dijkstra import search_tree
 from core.errors import NoConnectionError, NoPathError
 from core.field import CrowdField
 from core.objective import Objective, Weighting
@@ -187,117 +187,40 @@ def grow_trees(
     roots: Sequence[PointLink],
     objective: Objective,
     direction: TreeDirection,
+    workers: int = 1,
 ) -> list[ShortestPathTree]:
-    """The trees of :func:`grow_tree` for several roots, in one pass through scipy.
+    """The trees of :func:`grow_tree` for several roots, on up to ``workers`` threads.
 
-    Each root becomes a query vertex of its own (n, n + 1, ...; a query vertex has only
-    outgoing arcs, so no root's search can pass through another's) in one CSR graph, and
-    one multi-source ``dijkstra(indices=...)`` call runs every search: the graph is built
-    and validated once instead of once per root. Each tree equals the one
-    :func:`grow_tree` grows from its root alone (the same arcs, weights and search order).
+    The search (:func:`core.dijkstra.search_tree`) releases the GIL, so trees grown on two
+    threads use two cores. The arcs' search weights are laid out once for all roots.
     """
-    n = roadmap.vertex_count
-    count = len(roots)
-    if count == 0:
+    if len(roots) == 0:
         return []
     leaving = direction is TreeDirection.FROM_ROOT
     weighting = arcs.weighting(objective)
-    # The transposed graph has the same structure, arc a carrying its reverse's weight.
-    data = arcs.weights(objective, transposed=not leaving)
-    # The query vertices n, n + 1, ... are the last rows: their arcs (each root's links) go
-    # at the end.
-    sizes = np.array([len(r.vertices) for r in roots], dtype=np.int64)
-    # (The roadmap's own CSR has an empty row n for a single query vertex.)
-    indptr = np.concatenate([roadmap.indptr[:n].astype(np.int64),
-                             int(roadmap.indptr[n]) + np.concatenate([[0], np.cumsum(sizes)])])
-    graph = csr_array(
-        (np.concatenate([data, *(r.weights(weighting, leaving) for r in roots)]),
-         np.concatenate([roadmap.arc_target.astype(np.int64),
-                         *(r.vertices.astype(np.int64) for r in roots)]),
-         indptr),
-        shape=(n + count, n + count))
-    weights, parents = dijkstra(graph, directed=True, indices=np.arange(n, n + count),
-                                return_predecessors=True)
-    weights, parents = np.atleast_2d(weights), np.atleast_2d(parents)
-    trees = []
-    for i, root in enumerate(roots):
-        # Each tree over the roadmap's n vertices and its own root, as index n.
-        columns = np.append(np.arange(n), n + i)
-        weight = weights[i, columns]
-        parent = parents[i, columns].astype(np.int64)
-        parent[parent < 0] = -1
-        parent[parent == n + i] = n
-        trees.append(_tree(roadmap, arcs, root, weighting, direction, weight, parent))
-    return trees
+    # A cost-to-go tree searches the transposed graph: the same structure, arc a carrying
+    # its reverse's weight, and the robot travelling arc_reverse[a].
+    weight = arcs.weights(objective, transposed=not leaving)
+    travel = None if leaving else roadmap.arc_reverse
+    values = (arcs.objective, arcs.invasiveness, arcs.duration, roadmap.arc_length)
 
+    def grow(root: PointLink) -> ShortestPathTree:
+        c = root.costs
+        # Links run point -> vertex (forward) from a start and vertex -> point (backward)
+        # to a goal.
+        link_values = np.stack([
+            c.objective_forward if leaving else c.objective_backward,
+            c.invasiveness_forward if leaving else c.invasiveness_backward,
+            c.duration, c.length])
+        best, parent, arc, totals = search_tree(
+            roadmap.indptr, roadmap.arc_target, weight, travel, values, root.vertices,
+            root.weights(weighting, leaving), link_values)
+        for array in (best, parent, arc, totals):
+            array.setflags(write=False)
+        return ShortestPathTree(roadmap, weighting, direction, root, best, parent, arc,
+                                *totals)
 
-def _tree(roadmap: Roadmap, arcs: ArcCosts, root: PointLink, weighting: Weighting,
-          direction: TreeDirection, weight: np.ndarray, parent: np.ndarray) -> ShortestPathTree:
-    """A tree from one search's weights and parents (root n, -1 where none)."""
-    n = roadmap.vertex_count
-    leaving = direction is TreeDirection.FROM_ROOT
-    arc = np.full(n + 1, -1, dtype=np.int64)
-    inner = (parent >= 0) & (parent < n)
-    child = np.flatnonzero(inner)
-    if leaving:
-        arc[child] = roadmap.arc_positions(parent[child], child)
-    else:
-        arc[child] = roadmap.arc_positions(child, parent[child])
-    linked = np.flatnonzero(parent == n)
-    arc[linked] = -1 - np.searchsorted(root.vertices, linked)
-    totals = _accumulate(roadmap, arcs, root, leaving, parent, arc, np.isfinite(weight))
-    for array in (weight, parent, arc, *totals):
-        array.setflags(write=False)
-    return ShortestPathTree(roadmap, weighting, direction, root, weight, parent, arc, *totals)
-
-
-def _accumulate(
-    roadmap: Roadmap,
-    arcs: ArcCosts,
-    root: PointLink,
-    leaving: bool,
-    parent: np.ndarray,
-    arc: np.ndarray,
-    reached: np.ndarray,
-) -> tuple[np.ndarray, ...]:
-    """Objective, invasiveness, duration and length from each vertex along the tree to the
-    root."""
-    inner = arc >= 0
-    linked = (arc < 0) & (parent >= 0)
-    link_index = -1 - arc[linked]
-    c = root.costs
-    # ``arc`` holds each tree arc in the direction of travel (parent -> child from a start,
-    # child -> parent to a goal), so the arcs' own values apply; links run point -> vertex
-    # (forward) from a start and vertex -> point (backward) to a goal.
-    link_objective = c.objective_forward if leaving else c.objective_backward
-    link_inv = c.invasiveness_forward if leaving else c.invasiveness_backward
-    values = np.zeros((4, len(parent)))
-    for row, (arc_values, link_values) in enumerate((
-        (arcs.objective, link_objective),
-        (arcs.invasiveness, link_inv),
-        (arcs.duration, c.duration),
-        (roadmap.arc_length, c.length),
-    )):
-        values[row, inner] = np.take(arc_values, arc[inner])
-        values[row, linked] = link_values[link_index]
-    summed = _sum_to_root(parent, values)
-    summed[:, ~reached] = np.inf
-    return tuple(summed)
-
-
-def _sum_to_root(parent: np.ndarray, values: np.ndarray) -> np.ndarray:
-    """Sum per-vertex values along parent pointers to the root, by pointer doubling.
-
-    values is (m, n + 1) with each vertex's value being that of the arc to its parent; the
-    root and unreached vertices point to themselves and carry 0. O(n log depth), no loop
-    over vertices.
-    """
-    up = np.where(parent >= 0, parent, np.arange(len(parent)))
-    total = values.copy()
-    total[:, parent < 0] = 0.0
-    while True:
-        ancestor = up[up]
-        if np.array_equal(ancestor, up):
-            return total
-        total += total[:, up]
-        up = ancestor
+    if workers <= 1 or len(roots) == 1:
+        return [grow(r) for r in roots]
+    with ThreadPoolExecutor(max_workers=min(workers, len(roots))) as pool:
+        return list(pool.map(grow, roots))

@@ -10,7 +10,10 @@ whichever side is smaller).
 from __future__ import annotations
 
 import math
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from dataclasses import field as dataclass_field
+from functools import cached_property
 from typing import Callable, Optional, Sequence
 
 import numpy as np
@@ -73,20 +76,29 @@ class PlannerCache:
 class PlanResult:
     """A plan and the naive baseline on the same roadmap, both scored under the same model.
 
-    ``path`` (K, 2) m from start to goal; ``profile`` and ``totals`` of following it;
+    ``path`` (K, 2) m from start to goal and ``totals`` of following it;
     ``baseline_path`` / ``baseline`` the shortest-length path's; ``roadmap_objective`` the
-    objective of the roadmap path before refinement.
+    objective of the roadmap path before refinement. ``profile``, the dense profile of the
+    path, is evaluated on first use: the totals of a roadmap path are sums of its arcs'
+    integrals, known from the trees, so an answer without a profile integrates nothing.
     """
 
     objective: Objective
     path: np.ndarray
-    profile: Profile
     totals: Totals
     baseline_path: np.ndarray
     baseline: Totals
     roadmap: Roadmap
     refined: bool
     roadmap_objective: float
+    field: CrowdField = dataclass_field(repr=False)
+    model: CostModel = dataclass_field(repr=False)
+
+    @cached_property
+    def profile(self) -> Profile:
+        """Where the robot is, how fast and how invasive, at every integration piece end
+        (:func:`core.trajectory.evaluate_path`); its last cumulative values are the totals."""
+        return evaluate_path(self.field, self.path, self.model)[0]
 
 
 @dataclass(frozen=True, eq=False)
@@ -261,32 +273,30 @@ class Planner:
         links = _QueryLinks(self, params, model, start_p, goal_p, rm)
         social = arcs.weighting(Objective.SOCIAL)
         naive = arcs.weighting(Objective.NAIVE)
-        social_raw = self._route(links, social, prefer, cached_only)
-        naive_raw = self._route(links, naive, prefer, cached_only)
+        if not cached_only:
+            self._grow_missing(links, (Objective.SOCIAL, Objective.NAIVE), prefer)
+        social_raw, social_totals = self._route(links, social, prefer, cached_only)
+        naive_raw, naive_totals = self._route(links, naive, prefer, cached_only)
+        naive_path, naive_roadmap_objective = naive_raw, naive_totals.objective
         max_segment = 0.5 * rm.radius
-        naive_path = naive_raw
         if refine:
             naive_path = refine_path(self.field, rm.free, naive_raw, length_cost, max_segment)
-        naive_profile, naive_totals = evaluate_path(self.field, naive_path, model)
+            naive_totals = evaluate_path(self.field, naive_path, model)[1]
         if objective is Objective.NAIVE:
-            path, profile, totals = naive_path, naive_profile, naive_totals
-            roadmap_objective = (evaluate_path(self.field, naive_raw, model)[1].objective
-                                 if refine else totals.objective)
+            path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
         else:
-            path = social_raw
+            path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
                 path = refine_path(self.field, rm.free, social_raw,
                                    social_cost(self.field, model, social.tie), max_segment)
-            profile, totals = evaluate_path(self.field, path, model)
-            roadmap_objective = (evaluate_path(self.field, social_raw, model)[1].objective
-                                 if refine else totals.objective)
+                totals = evaluate_path(self.field, path, model)[1]
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
             if (social.combine(naive_totals.objective, naive_totals.length)
                     < social.combine(totals.objective, totals.length)):
-                path, profile, totals = naive_path, naive_profile, naive_totals
-        return PlanResult(objective, path, profile, totals, naive_path, naive_totals, rm, refine,
-                          roadmap_objective)
+                path, totals = naive_path, naive_totals
+        return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
+                          roadmap_objective, self.field, model)
 
     def plan_many(
         self,
@@ -309,12 +319,37 @@ class Planner:
                 results.append(exc)
         return results
 
-    def _route(self, links: "_QueryLinks", weighting: Weighting, prefer: TreeDirection,
-               cached_only: bool = False) -> np.ndarray:
-        """Waypoints (K, 2) of the best roadmap path (or the direct segment) start -> goal."""
+    def _grow_missing(self, links: "_QueryLinks", objectives: Sequence[Objective],
+                      prefer: TreeDirection) -> None:
+        """Grow the trees a query needs and the cache lacks (neither the goal's nor the
+        start's tree of an objective), side by side on the worker threads: the search
+        releases the GIL, so a cold plan's social and naive trees take the time of one."""
         start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
         if np.array_equal(start, goal):
-            return np.vstack([start, goal])
+            return
+        missing = [o for o in objectives
+                   if self._tree_key(params, model, o, TreeDirection.TO_ROOT, goal)
+                   not in self.cache.trees
+                   and self._tree_key(params, model, o, TreeDirection.FROM_ROOT, start)
+                   not in self.cache.trees]
+        if len(missing) < 2 or self.workers < 2:
+            return  # grown (if at all) by _route, one at a time
+        root, name, link = ((goal, "goal", links.goal()) if prefer is TreeDirection.TO_ROOT
+                            else (start, "start", links.start()))
+
+        def grow(objective: Objective) -> None:
+            self.tree(root, prefer, params, model, objective, name, link)
+
+        with ThreadPoolExecutor(max_workers=min(self.workers, len(missing))) as pool:
+            list(pool.map(grow, missing))
+
+    def _route(self, links: "_QueryLinks", weighting: Weighting, prefer: TreeDirection,
+               cached_only: bool = False) -> tuple[np.ndarray, Totals]:
+        """Waypoints (K, 2) of the best roadmap path (or the direct segment) start -> goal,
+        and its totals: the sums of its links' and arcs' integrals, as the tree holds them."""
+        start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
+        if np.array_equal(start, goal):
+            return np.vstack([start, goal]), Totals(0.0, 0.0, 0.0, 0.0)
         objective = weighting.objective
         to_goal = self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal)
         from_start = self._tree_key(params, model, objective, TreeDirection.FROM_ROOT, start)
@@ -327,17 +362,15 @@ class Planner:
             else:
                 tree = self.tree(start, prefer, params, model, objective, "start", links.start())
         rm = tree.roadmap
-        if tree.direction is TreeDirection.TO_ROOT:
-            other = links.start()
-            totals = other.weights(weighting, leaving=True) + tree.weight[other.vertices]
-        else:
-            other = links.goal()
-            totals = tree.weight[other.vertices] + other.weights(weighting, leaving=False)
+        leaving = tree.direction is TreeDirection.TO_ROOT  # the other point's links leave it
+        other = links.start() if leaving else links.goal()
+        totals = other.weights(weighting, leaving) + tree.weight[other.vertices]
         best = int(np.argmin(totals))
         best_weight = float(totals[best])
         direct = links.direct(weighting)
         if direct is not None and direct <= best_weight:
-            return np.vstack([start, goal])
+            objective_, invasiveness, duration, length = map(float, links.direct_figures())
+            return np.vstack([start, goal]), Totals(invasiveness, objective_, length, duration)
         if not np.isfinite(best_weight):
             raise NoPathError(
                 f"no path from start ({start[0]:g}, {start[1]:g}) to goal ({goal[0]:g}, "
@@ -345,10 +378,19 @@ class Planner:
                 "(walled off from each other, or joined only by a passage too narrow for the "
                 "samples; try more samples or a smaller clearance)",
                 parameter="goal", start=start.tolist(), goal=goal.tolist())
-        chain = rm.vertices[tree.chain(int(other.vertices[best]))]
+        vertex = int(other.vertices[best])
+        c = other.costs
+        link = (c.objective_forward, c.invasiveness_forward) if leaving else \
+            (c.objective_backward, c.invasiveness_backward)
+        route_totals = Totals(
+            invasiveness=float(tree.invasiveness[vertex] + link[1][best]),
+            objective=float(tree.objective_value[vertex] + link[0][best]),
+            length=float(tree.length[vertex] + c.length[best]),
+            duration=float(tree.duration[vertex] + c.duration[best]))
+        chain = rm.vertices[tree.chain(vertex)]
         if tree.direction is TreeDirection.FROM_ROOT:
             chain = chain[::-1]
-        return np.vstack([start, chain, goal])
+        return np.vstack([start, chain, goal]), route_totals
 
     def matrix(
         self,
@@ -512,12 +554,17 @@ class _QueryLinks:
 
     def direct(self, weighting: Weighting) -> float | None:
         """Search weight of the straight segment start -> goal, or None if it is blocked."""
+        objective, _, _, length = self.direct_figures()
+        weight = float(weighting.combine(objective, length))
+        return None if math.isnan(weight) else weight
+
+    def direct_figures(self) -> np.ndarray:
+        """(4,) objective, invasiveness, duration and length of the straight segment start ->
+        goal (NaN if it is blocked), integrated once."""
         if self._direct is None:
             self._direct = integrate_direct(self.planner.field, self.roadmap.free, self.model,
                                             self.start_point[None], self.goal_point[None])[:, 0]
-        objective, _, _, length = self._direct
-        weight = float(weighting.combine(objective, length))
-        return None if math.isnan(weight) else weight
+        return self._direct
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
         if name not in self._made:

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from core.cost import CostModel, piece_counts, point_rates
+from core.errors import InvalidParameterError
 from core.field import CrowdField
 
 
@@ -47,6 +48,41 @@ class Profile:
     invasiveness_rate: np.ndarray
     invasiveness: np.ndarray
 
+
+    def sampled(self, max_points: int | None = None, spacing: float | None = None) -> "Profile":
+        """At most ``max_points`` of these samples (default :data:`DEFAULT_PROFILE_POINTS`),
+        spread evenly in arc length, or about ``spacing`` m apart if that needs no more.
+
+        The samples kept are samples of this profile, so their times and cumulative
+        invasiveness stay the exact integrals up to them, and the first and last are always
+        kept: the last still carries the path's totals. Never finer than the integration
+        pieces (half a grid cell).
+        """
+        max_points = DEFAULT_PROFILE_POINTS if max_points is None else int(max_points)
+        if max_points < 2:
+            raise InvalidParameterError(
+                f"a profile needs at least 2 points (its first and last), got {max_points}",
+                parameter="profile.max_points")
+        count = len(self.s)
+        length = float(self.s[-1])
+        if count <= 2 or length <= 0:
+            return self
+        if spacing is not None and length / spacing <= max_points - 1:
+            wanted = np.append(np.arange(0.0, length, spacing), length)
+        else:
+            wanted = np.linspace(0.0, length, max_points)
+        # The sample nearest each wanted arc length.
+        right = np.clip(np.searchsorted(self.s, wanted), 1, count - 1)
+        nearer_left = (wanted - self.s[right - 1]) <= (self.s[right] - wanted)
+        keep = np.unique(np.concatenate([[0], right - nearer_left, [count - 1]]))
+        return Profile(*(np.take(column, keep) for column in (
+            self.s, self.t, self.x, self.y, self.speed, self.invasiveness_rate,
+            self.invasiveness)))
+
+
+#: Profile samples a plan answer carries unless asked otherwise: enough for a robot's
+#: controller to follow speed and position along a room-sized path.
+DEFAULT_PROFILE_POINTS = 200
 
 #: Most profile samples evaluated at once: bounds the temporaries of a long path.
 CHUNK_SAMPLES = 1 << 17

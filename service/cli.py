@@ -71,7 +71,7 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 def cmd_plan(args: argparse.Namespace) -> int:
     from core import PlanningError
-    from service.convert import parse_json_field, plan_arguments, plan_json
+    from service.convert import parse_json_field, plan_arguments, plan_json, profile_request
     from service.schemas import PlanRequest
     from service.settings import Settings
     from core import Planner
@@ -97,7 +97,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
             raise
         print(f"crowdpath: {detail}", file=sys.stderr)
         return 2
-    body = plan_json(result, include_profile=args.profile)
+    body = plan_json(result, profile_request(args.profile))
     body["seconds"] = time.perf_counter() - began
     sys.stdout.write(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY |
                                   orjson.OPT_INDENT_2, default=lambda a: a.tolist()).decode())
@@ -237,7 +237,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--planner", choices=["social", "naive"], default="social")
     plan.add_argument("--refine", action="store_true", help="refine the path locally")
-    plan.add_argument("--profile", action="store_true", help="include the dense profile")
+    plan.add_argument("--profile", action="store_true",
+                      help="include the speed profile (at most 200 samples)")
     plan.add_argument("--progress", action="store_true", help="progress bar even if not a tty")
     plan.set_defaults(run=cmd_plan)
 

@@ -403,9 +403,20 @@ def totals_json(t) -> dict[str, float]:
             "duration": t.duration}
 
 
-def plan_json(result: PlanResult, include_profile: bool = True) -> dict[str, Any]:
+def profile_request(profile: Any) -> Any:
+    """The ProfileSpec a request's ``profile`` option stands for, or None to leave it out."""
+    from service.schemas import ProfileSpec
+    if profile is True:
+        return ProfileSpec()
+    if profile is False:
+        return None
+    return profile
+
+
+def plan_json(result: PlanResult, profile: Any = None) -> dict[str, Any]:
+    """A plan answer; ``profile`` is the ProfileSpec to sample it at, or None to leave it out
+    (then nothing is integrated: the totals come from the roadmap's arcs)."""
     t, b = result.totals, result.baseline
-    p = result.profile
     body: dict[str, Any] = {
         "planner": result.objective.value,
         "path": result.path,
@@ -416,15 +427,16 @@ def plan_json(result: PlanResult, include_profile: bool = True) -> dict[str, Any
         "refined": result.refined,
         "roadmap": roadmap_info(result.roadmap),
     }
-    if include_profile:
+    if profile is not None:
+        p = result.profile.sampled(profile.max_points, profile.spacing)
         body["profile"] = {"s": p.s, "t": p.t, "x": p.x, "y": p.y, "speed": p.speed,
                            "invasiveness_rate": p.invasiveness_rate,
                            "invasiveness": p.invasiveness}
     return body
 
 
-def plan_geojson(result: PlanResult) -> dict[str, Any]:
-    body = plan_json(result)
+def plan_geojson(result: PlanResult, profile: Any = None) -> dict[str, Any]:
+    body = plan_json(result, profile)
     path = body.pop("path")
     return {"type": "Feature",
             "geometry": {"type": "LineString", "coordinates": path},

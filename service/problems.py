@@ -129,7 +129,7 @@ def _jsonable(value: Any) -> bool:
 
 
 #: Location parts pydantic adds for union members and discriminator tags (not in the body).
-UNION_TAGS = {"Polygon", "MultiPolygon"}
+UNION_TAGS = {"Polygon", "MultiPolygon", "ProfileSpec", "bool"}
 
 
 def validation_pointer(loc: tuple[Any, ...]) -> str:
@@ -145,7 +145,8 @@ TYPE_MISMATCH = {"list_type", "model_type", "dict_type", "model_attributes_type"
 
 
 def _branch(loc: tuple[Any, ...]) -> str | None:
-    return next((p for p in loc if isinstance(p, str) and "[" in p), None)
+    return next((p for p in loc if isinstance(p, str) and ("[" in p or p in UNION_TAGS)),
+                None)
 
 
 def _matching_branch(errors: list[dict[str, Any]]) -> list[dict[str, Any]]:

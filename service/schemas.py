@@ -13,6 +13,7 @@ from typing import Annotated, Literal, Union
 from pydantic import BaseModel, ConfigDict, Field, RootModel, model_validator
 
 from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS
+from core.trajectory import DEFAULT_PROFILE_POINTS
 
 #: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
 #: so that no body makes the service validate an unbounded list. The configurable limits of
@@ -20,6 +21,9 @@ from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS
 #: default of the limit it backs and is what a demanding client might send in one request.
 #: Pairs of one batch (``max_batch``, default 1000, may not exceed it).
 MAX_PAIRS = 10_000
+
+#: Most samples a plan's profile may ask for (a 10 m path has about 800 in all).
+MAX_PROFILE_POINTS = 10_000
 #: Starts, and goals, of one matrix (``max_matrix_cells`` = starts x goals, default 40 000).
 MAX_MATRIX_POINTS = 100_000
 #: Points (and velocities) of one point query (``max_points``, default 100 000, may not
@@ -196,6 +200,19 @@ class PlanOptions(Strict):
                          "cost (slower, lower cost)")
 
 
+class ProfileSpec(Strict):
+    """How densely a plan's profile is sampled. Samples are those of the integration (pieces
+    of half a grid cell), so times and cumulative invasiveness stay exact integrals and the
+    last sample carries the totals, whatever the resolution."""
+
+    max_points: int = Field(DEFAULT_PROFILE_POINTS, ge=2, le=MAX_PROFILE_POINTS,
+                            description=f"Most samples, spread evenly in arc length "
+                            f"({DEFAULT_PROFILE_POINTS})")
+    spacing: float | None = Field(None, gt=0.0, le=1e9, description="About this many metres "
+                                  "between samples, if that needs no more than max_points "
+                                  "(null: max_points evenly)")
+
+
 class PlanRequest(PlanOptions):
     """Plan from start to goal."""
 
@@ -207,6 +224,11 @@ class PlanRequest(PlanOptions):
 
     start: Point = Field(description="Start [x, y] in metres")
     goal: Point = Field(description="Goal [x, y] in metres")
+    profile: ProfileSpec | bool = Field(
+        default_factory=ProfileSpec,
+        description=f"The speed profile's resolution; true for the default (at most "
+                    f"{DEFAULT_PROFILE_POINTS} samples), false to leave the profile out (the "
+                    "totals are the same either way)")
 
 
 class ProfileOut(BaseModel):
@@ -251,8 +273,9 @@ class PlanOut(BaseModel):
 
     planner: PlannerName
     path: list[list[float]] = Field(description="waypoints [[x, y], ...] in metres")
-    profile: ProfileOut | None = Field(None, description="The dense profile (left out of "
-                                       "batch items unless include_profile)")
+    profile: ProfileOut | None = Field(None, description="The profile, sampled as the request's "
+                                       "profile option asks (left out when it is false, and "
+                                       "of batch items by default)")
     invasiveness: float
     objective: float
     length: float = Field(description="m")
@@ -293,7 +316,10 @@ class BatchRequest(PlanOptions):
 
     pairs: list[PairIn] = Field(min_length=1, max_length=MAX_PAIRS, description="Start/goal "
                                 "pairs (the service may allow fewer: max_batch)")
-    include_profile: bool = Field(False, description="Include each plan's profile")
+    profile: ProfileSpec | bool = Field(False, description="Each plan's profile resolution "
+                                        "(as for a plan); false (the default) leaves them out")
+    include_profile: bool = Field(False, description="Same as profile: true (kept for older "
+                                  "clients)")
 
 
 class ProblemOut(BaseModel):

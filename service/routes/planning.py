@@ -18,6 +18,7 @@ from service.convert import (
     plan_arguments,
     plan_geojson,
     plan_json,
+    profile_request,
     roadmap_info,
     roadmap_params,
 )
@@ -98,21 +99,22 @@ async def plan(
     # thread pool, formatting included, and the loop (and health checks) never wait on it.
     warm = rt.cached_planner(field_id)
     result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
+    profile = profile_request(request.profile)
     if result is not None:
-        return _format_plan(result, format)
+        return _format_plan(result, format, profile)
 
     def answer() -> Response:
         return _format_plan(rt.planner(field_id).plan(request.start, request.goal, **args),
-                           format)
+                           format, profile)
 
     return await rt.heavy.run(answer)
 
 
-def _format_plan(result, format: str) -> Response:
-    """A plan answer as JSON, or as a GeoJSON Feature."""
+def _format_plan(result, format: str, profile) -> Response:
+    """A plan answer as JSON, or as a GeoJSON Feature, its profile sampled as asked."""
     if format == "geojson":
-        return JSONResponse(plan_geojson(result), media_type="application/geo+json")
-    return JSONResponse(plan_json(result))
+        return JSONResponse(plan_geojson(result, profile), media_type="application/geo+json")
+    return JSONResponse(plan_json(result, profile))
 
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
@@ -126,6 +128,7 @@ async def plan_batch(field_id: str, http_request: Request,
         data, "pairs", rt.settings.max_batch, "pairs per batch"),
         body_budget(2 * rt.settings.max_batch))
     args = plan_arguments(request, rt.settings)
+    profile = profile_request(request.profile or request.include_profile)
 
     def work() -> Response:
         planner = rt.planner(field_id)
@@ -138,7 +141,7 @@ async def plan_batch(field_id: str, http_request: Request,
                 items.append({"status": status, "problem": problem})
             else:
                 items.append({"status": 200,
-                              "plan": plan_json(result, request.include_profile)})
+                              "plan": plan_json(result, profile)})
         return JSONResponse({"results": items})
 
     return await rt.heavy.run(work)

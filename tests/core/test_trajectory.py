@@ -6,8 +6,10 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given, settings, strategies as st
 
 from core import CostModel, evaluate_path, integrate_segments
+from core.errors import InvalidParameterError
 from core.field import uniform_field
 
 from tests.core.conftest import vortex_field
@@ -76,3 +78,36 @@ def test_long_paths_are_evaluated_in_runs_with_the_same_profile(monkeypatch):
         np.testing.assert_allclose(getattr(runs, name), getattr(whole, name), rtol=1e-12)
     assert list(vars(run_totals).values()) == pytest.approx(list(vars(totals).values()),
                                                             rel=1e-12)
+
+
+@given(points=st.integers(2, 400), spacing=st.one_of(st.none(), st.floats(0.001, 20.0)),
+       seed=st.integers(0, 1000))
+@settings(max_examples=40, deadline=None)
+def test_a_sampled_profile_is_a_subset_that_keeps_the_ends_and_the_bound(points, spacing,
+                                                                         seed):
+    f = vortex_field()
+    rng = np.random.default_rng(seed)
+    path = rng.uniform(0.5, 9.5, (int(rng.integers(2, 8)), 2))
+    dense, totals = evaluate_path(f, path, CostModel())
+    coarse = dense.sampled(points, spacing)
+    assert 2 <= len(coarse.s) <= max(points, 2) or len(dense.s) < 2
+    assert len(coarse.s) <= len(dense.s)
+    # Every kept sample is a dense one, with the exact integrals up to it.
+    names = ("s", "t", "x", "y", "speed", "invasiveness_rate", "invasiveness")
+    rows = {tuple(r) for r in np.column_stack([getattr(dense, n) for n in names])}
+    assert all(tuple(r) in rows
+               for r in np.column_stack([getattr(coarse, n) for n in names]))
+    assert coarse.invasiveness[-1] == totals.invasiveness and coarse.t[-1] == totals.duration
+    assert (coarse.x[0], coarse.y[0]) == (path[0, 0], path[0, 1])
+    gaps = np.diff(coarse.s)
+    if spacing is not None and totals.length / spacing <= points - 1:
+        # About ``spacing`` apart: within one integration piece of it.
+        piece = np.diff(dense.s).max()
+        assert np.all(gaps[:-1] <= spacing + 2 * piece + 1e-12)
+
+
+def test_sampling_asks_for_the_first_and_last_points():
+    profile, _ = evaluate_path(vortex_field(), np.array([[1.0, 1.0], [9.0, 9.0]]), CostModel())
+    with pytest.raises(InvalidParameterError) as info:
+        profile.sampled(1)
+    assert info.value.parameter == "profile.max_points"

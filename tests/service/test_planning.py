@@ -186,6 +186,50 @@ def test_plan_respects_speed_limits(client, vortex_id):
 
 
 # -- batch ----------------------------------------------------------------------------------
+@pytest.mark.parametrize("profile", [{"max_points": 7}, {"spacing": 0.5},
+                                     {"spacing": 1e-4, "max_points": 50}, True, False])
+def test_a_profile_at_any_resolution_keeps_the_same_totals(client, vortex_id, profile):
+    start, goal = [1.0, 2.0], [9.0, 8.5]
+    dense = plan(client, vortex_id, start=start, goal=goal, profile={"max_points": 10000})
+    out = plan(client, vortex_id, start=start, goal=goal, profile=profile)
+    for key in ("invasiveness", "objective", "length", "duration", "naive", "path"):
+        assert out[key] == dense[key], key
+    if profile is False:
+        assert out.get("profile") is None
+        return
+    p, full = out["profile"], dense["profile"]
+    count = len(p["s"])
+    limit = 200 if profile is True else profile.get("max_points", 10000)
+    assert 2 <= count <= limit
+    # Samples of the dense profile: exact partial integrals, the totals at the end.
+    dense_rows = set(zip(*(full[k] for k in PROFILE_KEYS)))
+    assert all(row in dense_rows for row in zip(*(p[k] for k in PROFILE_KEYS)))
+    assert p["invasiveness"][-1] == full["invasiveness"][-1] and p["t"][-1] == full["t"][-1]
+    assert [p["x"][0], p["y"][0]] == start and [p["x"][-1], p["y"][-1]] == goal
+    if profile == {"spacing": 0.5}:
+        assert count == pytest.approx(out["length"] / 0.5 + 1, abs=2)
+
+
+def test_the_default_profile_is_small_and_a_bad_one_names_its_field(client, vortex_id):
+    out = plan(client, vortex_id, start=[1.0, 2.0], goal=[9.0, 8.5])
+    assert 2 <= len(out["profile"]["s"]) <= 200
+    r = client.post(f"/v1/fields/{vortex_id}/plan",
+                    json=plan_body(start=[1, 2], goal=[9, 8.5], profile={"max_points": 1}))
+    assert_problem(r, 422, pointer="/profile/max_points")
+    r = client.post(f"/v1/fields/{vortex_id}/plan",
+                    json=plan_body(start=[1, 2], goal=[9, 8.5], profile={"spacing": 0}))
+    assert_problem(r, 422, pointer="/profile/spacing")
+
+
+def test_batch_items_carry_profiles_when_asked(client, vortex_id):
+    pairs = [{"start": [1, 2], "goal": [9, 8.5]}, {"start": [2, 2], "goal": [8, 8]}]
+    r = client.post(f"/v1/fields/{vortex_id}/plans", json={
+        "pairs": pairs, "roadmap": {"samples": SAMPLES}, "profile": {"max_points": 9}})
+    assert r.status_code == 200, r.text
+    for item in r.json()["results"]:
+        assert 2 <= len(item["plan"]["profile"]["s"]) <= 9
+
+
 def test_batch_gives_each_pair_its_own_status(client, walled_id):
     pairs = [{"start": LEFT_A, "goal": LEFT_B},      # fine
              {"start": LEFT_A, "goal": RIGHT_B},     # across the wall

@@ -102,13 +102,13 @@ def _principal(request: Request, needed: Role) -> Principal:
                      request.headers.get("authorization", ""), needed)
 
 
-def reader(request: Request,
+async def reader(request: Request,
            _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """Dependency for routes that read or compute."""
     return _principal(request, Role.read)
 
 
-def writer(request: Request,
+async def writer(request: Request,
            _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """Dependency for routes that store or delete: needs the read-write role."""
     return _principal(request, Role.read_write)

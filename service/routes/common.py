@@ -89,18 +89,20 @@ def _fallback(value: Any) -> Any:
     raise TypeError(f"cannot serialise {type(value).__name__}")
 
 
-def runtime(principal: Principal = Depends(reader), request: Request = None) -> Runtime:
+# The dependencies are coroutines: they do no blocking work, and FastAPI runs a plain
+# function dependency in the thread pool, a thread hop per dependency per request.
+async def runtime(principal: Principal = Depends(reader), request: Request = None) -> Runtime:
     """The runtime as the request's tenant sees it (any valid key)."""
     return request.app.state.runtime.view(principal.tenant)
 
 
-def writable_runtime(principal: Principal = Depends(writer),
+async def writable_runtime(principal: Principal = Depends(writer),
                      request: Request = None) -> Runtime:
     """The runtime as the tenant sees it, for routes that store or delete (read-write key)."""
     return request.app.state.runtime.view(principal.tenant)
 
 
-def service_runtime(request: Request) -> Runtime:
+async def service_runtime(request: Request) -> Runtime:
     """The whole runtime, for operations endpoints (health, metrics)."""
     return request.app.state.runtime
 

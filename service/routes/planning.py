@@ -53,7 +53,7 @@ from service.schemas import (
     TreeRequest,
 )
 
-def require_json(request: Request) -> None:
+async def require_json(request: Request) -> None:
     """Bodies of these routes are JSON: say so instead of failing validation obscurely."""
     if request.method != "POST":
         return

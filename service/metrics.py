@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Iterable
 
-from prometheus_client import CollectorRegistry, Histogram
+from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
@@ -52,4 +52,8 @@ class Metrics:
         self.edges = Histogram("crowdpath_roadmap_edges", "Edges of built roadmaps",
                                buckets=(1e4, 3e4, 1e5, 3e5, 1e6, 3e6, 1e7),
                                registry=self.registry)
+        self.store_failures = Counter(
+            "crowdpath_roadmap_store_failures", "Built roadmaps the store could not write "
+            "(they serve from memory and are built again where needed)",
+            registry=self.registry)
         self.registry.register(CacheCollector(caches))

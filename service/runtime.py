@@ -14,7 +14,7 @@ import copy
 import logging
 import threading
 import time
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -161,6 +161,10 @@ class Runtime:
                                 "arcs": self.cache.arcs, "trees": self.cache.trees,
                                 "links": self.cache.links, "directs": self.cache.directs})
         self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
+        # Built roadmaps are stored here, after the plan that built one has its answer: a
+        # roadmap is derivable, so nothing acknowledged waits on its write.
+        self._writer = ThreadPoolExecutor(1, thread_name_prefix="store-roadmap")
+        self._writes: set[Future] = set()
         self._jobs: dict[tuple[str, str], BuildJob] = {}
         self._lock = threading.Lock()
         self.heavy = HeavyPool(settings.heavy_threads, settings.heavy_queue,
@@ -191,9 +195,17 @@ class Runtime:
             ids.append(scene.field.digest)
         return ids
 
+    def flush(self, timeout: float | None = None) -> bool:
+        """Wait until every built roadmap handed to the store has been written (or failed
+        to be); False if ``timeout`` seconds passed first."""
+        with self._lock:
+            pending = list(self._writes)
+        return not wait(pending, timeout).not_done
+
     def close(self) -> None:
-        self.cluster.close()
         self.builder.shutdown(wait=False, cancel_futures=True)
+        self._writer.shutdown(wait=True)  # built roadmaps are stored before the store closes
+        self.cluster.close()
         self.heavy.close()
         self.raw_store.close()
 
@@ -303,8 +315,9 @@ class Runtime:
 
     def _build_claimed(self, field_id: str, field_: CrowdField, params: RoadmapParams,
                        key: str, claim: Claim, progress: Progress | None) -> Roadmap:
-        """Build and store a roadmap under this replica's claim, then release it (an
-        explicit build releases it once its arc costs are ready too)."""
+        """Build a roadmap under this replica's claim and store it: a plan's roadmap after the
+        plan has its answer (the claim released once it is stored), an explicit build's
+        before its arc costs (the claim released once they are ready too)."""
         job = self._job(field_id, key, params)
         job.status, job.claim = "building", claim
 
@@ -316,10 +329,6 @@ class Runtime:
 
         try:
             rm = build_roadmap(field_, params, report)
-            evicted = self.store.put_roadmap(RoadmapRecord(
-                key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
-                rm.build_seconds, rm.vertices, rm.edges),
-                keep=self.settings.max_roadmaps_per_field)
         except PlanningError as exc:
             job.status = "failed"
             job.error = spec_problem(exc)
@@ -330,18 +339,48 @@ class Runtime:
             job.error = BUILD_FAILED
             self._release(job)
             raise
-        memory.trim()  # a build's temporaries are many times the roadmap's size
         self.metrics.builds.observe(rm.build_seconds)
         self.metrics.vertices.observe(rm.vertex_count)
         self.metrics.edges.observe(rm.edge_count)
         if job.explicit:
+            # Nobody waits for an explicit build's answer: store the roadmap first, so that
+            # from the "arc costs" stage on it survives a crash of this replica.
+            self._store_built(job, field_id, params, key, rm)
             job.stage, job.progress = "arc costs", 0.8
             claim.report(job.stage, job.progress)
-        else:
-            job.ready(rm)
-            self._release(job)
-        self._settle_jobs(evicted)
+            return rm
+        job.ready(rm)
+        write = self._writer.submit(self._store_built, job, field_id, params, key, rm)
+        with self._lock:
+            self._writes.add(write)
+        write.add_done_callback(self._written)
         return rm
+
+    def _store_built(self, job: BuildJob, field_id: str, params: RoadmapParams, key: str,
+                     rm: Roadmap) -> None:
+        """Store a roadmap this replica built, then (unless an explicit build still has arc
+        costs to integrate) give up the claim, so that waiting replicas restore it. A write
+        that fails costs a rebuild later, never the plan or build that made it: it is logged
+        and counted."""
+        memory.trim()  # a build's temporaries are many times the roadmap's size
+        evicted: list[str] = []
+        try:
+            evicted = self.store.put_roadmap(RoadmapRecord(
+                key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
+                rm.build_seconds, rm.vertices, rm.edges),
+                keep=self.settings.max_roadmaps_per_field)
+        except Exception:
+            self.metrics.store_failures.inc()
+            log.exception("could not store roadmap %s of field %s: it serves from memory "
+                          "here and is built again where it is needed", key, field_id)
+        finally:
+            if not job.explicit:
+                self._release(job)
+        self._settle_jobs(evicted)
+
+    def _written(self, write: Future) -> None:
+        with self._lock:
+            self._writes.discard(write)
 
     def _release(self, job: BuildJob) -> None:
         """Give up this replica's claim on the job's build (keeping a failure's error for

@@ -133,6 +133,7 @@ def test_read_keys_cannot_fill_the_store_with_roadmaps(make_client):
     for body in plans:
         assert client.post(f"/v1/fields/{field_id}/plan", json=body, headers=ro).status_code \
             == 200
+    assert client.app.state.runtime.flush(60)  # roadmaps are stored after the answers
     listed = client.get(f"/v1/fields/{field_id}/roadmaps", headers=ro).json()
     assert len(listed) == 8 and all(rm["status"] == "ready" for rm in listed)
     assert {rm["params"]["seed"] for rm in listed} == set(range(12, 20))  # the latest used

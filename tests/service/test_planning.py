@@ -920,3 +920,24 @@ def test_a_body_over_its_routes_list_budget_is_413_before_any_parsing(client, bl
     fits = client.post(f"/v1/fields/{blob_id}/{route}", content=b"{" + b" " * (budget - 2)
                        + b"}", headers={"content-type": "application/json"})
     assert fits.status_code != 413 and len(parsed) == 1
+
+
+def test_a_roadmap_the_store_cannot_write_still_answers_its_plan(make_client, caplog):
+    """A built roadmap is stored after the plan's answer; a write that fails (a full disk)
+    is logged and counted, never the plan's failure, and the roadmap serves from memory."""
+    client = make_client()
+    fid = upload(client, field_body("blob"))
+    runtime = client.app.state.runtime
+
+    def full_disk(*args, **kwargs):
+        raise OSError(28, "No space left on device")
+
+    runtime.raw_store.put_roadmap = full_disk
+    first = client.post(f"/v1/fields/{fid}/plan", json=plan_body())
+    assert first.status_code == 200, first.text
+    assert runtime.flush(60)
+    assert "could not store roadmap" in caplog.text and "No space left" in caplog.text
+    assert metric(client.get("/metrics").text, "crowdpath_roadmap_store_failures_total") == 1
+    again = client.post(f"/v1/fields/{fid}/plan", json=plan_body(start=(2.0, 1.0)))
+    assert again.status_code == 200, again.text
+    assert metric(client.get("/metrics").text, "crowdpath_roadmap_build_seconds_count") == 1

@@ -43,11 +43,11 @@ def search_tree(
     of travel; the root joins ``root_vertices`` (k,) by links of ``root_weights`` (k,) and
     criteria ``root_values`` (4, k).
 
-    Returns ``weight`` (n + 1,) from or to the root (inf where unreachable, 0 at the root
-    n), ``parent`` (n + 1,) toward the root (n for linked vertices, -1 for the root and the
-    unreached), ``arc`` (n + 1,) the CSR position of the arc of travel to the parent or
-    -1 - link index, and ``totals`` (4, n + 1) the criteria summed along the tree (inf where
-    unreachable).
+    Returns ``weight`` (n + 1,): the search weight from or to the root (inf where
+    unreachable, 0 at the root n); ``criteria`` (n + 1, 4): the four criteria summed along
+    the tree (inf where unreachable); ``parent`` (n + 1,) toward the root (n for linked
+    vertices, -1 for the root and the unreached); ``arc`` (n + 1,) the CSR position of the
+    arc of travel to the parent, or -1 - link index.
     """
     n = len(indptr) - 2
     transposed = travel_arc is not None
@@ -64,9 +64,11 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
             length, root_vertices, root_weights, root_values):  # pragma: no cover (compiled)
     size = n + 1
     best = np.full(size, np.inf)
+    # Per vertex, the four criteria side by side: a matrix gathers them at a vertex as one
+    # 32-byte row.
+    table = np.zeros((size, 4))
     parent = np.full(size, -1, dtype=np.int64)
     arc = np.full(size, -1, dtype=np.int64)
-    totals = np.zeros((4, size))
     settled = np.zeros(size, dtype=np.bool_)
     heap = np.empty(size, dtype=np.int64)
     where = np.full(size, -1, dtype=np.int64)  # heap position of a queued vertex, else -1
@@ -102,14 +104,14 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
         if p == n:
             link = -1 - a
             for r in range(4):
-                totals[r, u] = root_values[r, link]
+                table[u, r] = root_values[r, link]
         else:
             t = travel[a] if transposed else a
             arc[u] = t  # from here on, the arc the robot travels
-            totals[0, u] = totals[0, p] + objective[t]
-            totals[1, u] = totals[1, p] + invasiveness[t]
-            totals[2, u] = totals[2, p] + duration[t]
-            totals[3, u] = totals[3, p] + length[t]
+            table[u, 0] = table[p, 0] + objective[t]
+            table[u, 1] = table[p, 1] + invasiveness[t]
+            table[u, 2] = table[p, 2] + duration[t]
+            table[u, 3] = table[p, 3] + length[t]
         base = best[u]
         for e in range(indptr[u], indptr[u + 1]):
             v = target[e]
@@ -130,8 +132,8 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
     for v in range(size):
         if not settled[v]:  # never queued: weight inf, parent and arc -1 already
             for r in range(4):
-                totals[r, v] = np.inf
-    return best, parent, arc, totals
+                table[v, r] = np.inf
+    return best, table, parent, arc
 
 
 @njit(nogil=True, cache=True, inline="always")

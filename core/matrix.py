@@ -54,36 +54,31 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
         return padded
 
     costs = [link.costs for link in chosen]
-    vertex = table([link.vertices for link in chosen], 0, np.int64)
+    vertex = table([link.vertices for link in chosen], 0, np.int64).reshape(-1)
     # Padding weighs inf: it is never the first minimum of a row that has a finite one.
     link_weight = table([link.weights(weighting, leaving) for link in chosen], np.inf)
-    link_objective = table([c.objective_forward if leaving else c.objective_backward
-                            for c in costs], np.nan)
-    link_inv = table([c.invasiveness_forward if leaving else c.invasiveness_backward
-                      for c in costs], np.nan)
-    link_duration = table([c.duration for c in costs], np.nan)
-    link_length = table([c.length for c in costs], np.nan)
-    # Flat positions of the chosen link of each point: row start + argmin.
-    row_start = np.arange(len(chosen)) * width
-    link_values = [t.reshape(-1) for t in (link_objective, link_inv, link_duration,
-                                           link_length)]
-    present = np.asarray(present)
-    weights = np.empty((len(chosen), width))
-    for r, tree in enumerate(trees):
-        if tree is None:
-            continue
-        np.take(tree.weight, vertex, out=weights)
-        weights += link_weight  # (the same sum, operand for operand, as one pair's)
-        flat = row_start + np.argmin(weights, axis=1)
-        weight = np.take(weights, flat)
-        v = np.take(vertex, flat)
-        cell = np.empty((CELL_ROWS, len(chosen)))
-        cell[0] = weight
-        for row, (values, along) in enumerate(zip(link_values, (
-                tree.objective_value, tree.invasiveness, tree.duration, tree.length)), 1):
-            np.add(np.take(values, flat), np.take(along, v), out=cell[row])
-        cell[:, ~np.isfinite(weight)] = np.nan
-        out[:, r, present] = cell
+    link_values = np.stack([
+        table([c.objective_forward if leaving else c.objective_backward for c in costs],
+              np.nan),
+        table([c.invasiveness_forward if leaving else c.invasiveness_backward for c in costs],
+              np.nan),
+        table([c.duration for c in costs], np.nan),
+        table([c.length for c in costs], np.nan)]).reshape(4, -1)
+    grown = [r for r, tree in enumerate(trees) if tree is not None]
+    # Every tree's weight at every link vertex, one gather per tree; the least per point
+    # for all trees at once; then the criteria at the chosen vertices only.
+    weights = np.stack([np.take(trees[r].weight, vertex) for r in grown])
+    weights = weights.reshape(len(grown), len(chosen), width)
+    weights += link_weight  # (the same sum, operand for operand, as one pair's)
+    flat = np.arange(len(chosen)) * width + np.argmin(weights, axis=2)  # (trees, points)
+    chosen_vertex = np.take(vertex, flat)
+    along = np.stack([np.take(trees[r].criteria, chosen_vertex[i], axis=0)
+                      for i, r in enumerate(grown)])  # (trees, points, 4)
+    cells = np.empty((CELL_ROWS, len(grown), len(chosen)))
+    cells[0] = np.take_along_axis(weights.reshape(len(grown), -1), flat, axis=1)
+    np.add(np.take(link_values, flat, axis=1), along.transpose(2, 0, 1), out=cells[1:])
+    cells[:, ~np.isfinite(cells[0])] = np.nan
+    out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells
     return out
 
 

@@ -134,6 +134,9 @@ class ShortestPathTree:
     invasiveness: np.ndarray
     duration: np.ndarray
     length: np.ndarray
+    #: (n + 1, 4): the four criteria as the columns of one array (the fields above are views
+    #: of it), so that a matrix reads all four at a vertex in one gather.
+    criteria: np.ndarray
 
     @property
     def objective(self) -> Objective:
@@ -147,9 +150,8 @@ class ShortestPathTree:
 
     @property
     def nbytes(self) -> int:
-        return int(sum(a.nbytes for a in (self.weight, self.parent, self.arc,
-                                          self.objective_value, self.invasiveness,
-                                          self.duration, self.length)))
+        return int(self.weight.nbytes + self.criteria.nbytes + self.parent.nbytes
+                   + self.arc.nbytes)
 
     def chain(self, vertex: int) -> list[int]:
         """Roadmap vertices from ``vertex`` along the tree to (not including) the root."""
@@ -212,13 +214,13 @@ def grow_trees(
             c.objective_forward if leaving else c.objective_backward,
             c.invasiveness_forward if leaving else c.invasiveness_backward,
             c.duration, c.length])
-        best, parent, arc, totals = search_tree(
+        best, criteria, parent, arc = search_tree(
             roadmap.indptr, roadmap.arc_target, weight, travel, values, root.vertices,
             root.weights(weighting, leaving), link_values)
-        for array in (best, parent, arc, totals):
+        for array in (best, criteria, parent, arc):
             array.setflags(write=False)
         return ShortestPathTree(roadmap, weighting, direction, root, best, parent, arc,
-                                *totals)
+                                *criteria.T, criteria=criteria)
 
     if workers <= 1 or len(roots) == 1:
         return [grow(r) for r in roots]

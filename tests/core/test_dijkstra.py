@@ -37,8 +37,9 @@ def csr(n, source, target, data):
 def test_weights_and_totals_match_scipy_and_the_parent_chains(graph):
     n, source, target, weight, values, linked, link_w, link_v = graph
     indptr, tgt, _ = csr(n, source, target, weight)
-    best, parent, arc, totals = search_tree(indptr, tgt, weight, None, tuple(values), linked,
-                                            link_w, link_v)
+    best, table, parent, arc = search_tree(indptr, tgt, weight, None, tuple(values), linked, link_w,
+                                           link_v)
+    totals = table.T
     full = csr_array((np.concatenate([weight, link_w]),
                       (np.concatenate([source, np.full(len(linked), n)]),
                        np.concatenate([target, linked]))), shape=(n + 1, n + 1))
@@ -64,8 +65,9 @@ def test_a_transposed_search_reports_the_arcs_travelled_toward_the_root(graph):
     indptr, tgt, _ = csr(n, source, target, weight)
     key = source * (n + 1) + target
     reverse = np.searchsorted(key, target * (n + 1) + source)
-    best, parent, arc, totals = search_tree(indptr, tgt, weight[reverse], reverse,
-                                            tuple(values), linked, link_w, link_v)
+    best, table, parent, arc = search_tree(indptr, tgt, weight[reverse], reverse, tuple(values),
+                                           linked, link_w, link_v)
+    totals = table.T
     # Cost-to-go: Dijkstra on the reversed arcs from the root.
     full = csr_array((np.concatenate([weight, link_w]),
                       (np.concatenate([target, np.full(len(linked), n)]),

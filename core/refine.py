@@ -12,18 +12,27 @@ its interior waypoints in two stages:
    keeps the best collision-free move that lowers the cost, and halves its step otherwise.
 
 The cost never increases and the endpoints never move.
+
+:func:`quick_refine` is the fast variant meant to run on every plan (about a millisecond):
+the same cost, integrated by a compiled kernel term for term as
+:func:`core.cost.integrate_segments` does, with its analytic gradient; a few projected
+L-BFGS iterations inside clearance boxes re-centred every iteration; and a pattern search,
+with exact segment tests, only for the waypoints near obstacles, where the boxes hold the
+path back.
 """
 
 from __future__ import annotations
 
+import weakref
 from typing import Callable
 
+import numba
 import numpy as np
 import shapely
 
-
 from core.cost import CostModel, default_step, integrate_segments
 from core.field import CrowdField
+from core.objective import Objective, Weighting
 from core.obstacles import FreeSpace
 
 SegmentCost = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -238,3 +247,504 @@ def _feasible(free: FreeSpace, before: np.ndarray, middle: np.ndarray, after: np
     ok &= free.segments_free(before, middle, clear_b=clear_mid)
     ok &= free.segments_free(middle, after, clear_a=clear_mid)
     return ok
+
+
+# -- quick refinement: compiled cost, analytic gradient, projected L-BFGS, local polish ---
+
+#: Quasi-Newton iterations of the first descent of :func:`quick_refine`, and of each
+#: descent after a polish.
+QUICK_ITERATIONS = 15
+QUICK_POLISH_ITERATIONS = 5
+
+#: A descent goes on past its iterations, up to QUICK_MAX_ITERATIONS, while its last
+#: QUICK_WINDOW iterations lowered the cost by more than QUICK_PROGRESS (relative): a
+#: roadmap path starts within about 1 % of its optimum and stops on time, a poor path
+#: (a wide zig-zag) is still straightened.
+QUICK_MAX_ITERATIONS = 200
+QUICK_WINDOW = 5
+QUICK_PROGRESS = 1e-3
+
+#: Step halvings before a line search gives up (the step is then 1/64 of the first): in
+#: trials, longer searches found almost nothing and cost most of the time when they ran.
+QUICK_HALVINGS = 6
+
+#: Rounds of (polish of the waypoints near obstacles, then a descent) after the first
+#: descent; a round whose polish moves nothing ends the refinement.
+QUICK_ROUNDS = 1
+
+#: Pattern-search sweeps of one polish.
+QUICK_SWEEPS = 8
+
+#: A new segment must stay this far (m) from every inflated obstacle: far above the rounding
+#: of the distance arithmetic, far below anything a robot could measure.
+CLEARANCE_MARGIN = 1e-9
+
+#: Obstacle boundaries of free spaces already seen (edges, ring ranges, ring boxes).
+_BOUNDARIES: "weakref.WeakKeyDictionary[FreeSpace, tuple]" = weakref.WeakKeyDictionary()
+
+
+def quick_refine(
+    field: CrowdField,
+    free: FreeSpace,
+    path: np.ndarray,
+    model: CostModel,
+    weighting: Weighting,
+    max_segment: float,
+) -> np.ndarray:
+    """Return a path from the same start to the same goal whose search weight is <= ``path``'s.
+
+    The weight is ``weighting``'s (social: objective integral + tie * length; naive: length,
+    its 1e-9 tie term dropped since it cannot move a continuous optimum). ``path`` (K, 2) m
+    must be collision-free. It is subdivided into segments of at most ``max_segment`` m, and
+    the interior waypoints move by projected L-BFGS on the exact midpoint-rule cost of
+    :func:`core.cost.integrate_segments` and its analytic gradient, inside boxes smaller
+    than each segment's clearance; then waypoints near obstacles are polished by a pattern
+    search with exact segment checks, and the descent repeats. All of it runs compiled
+    (numba, no GIL). If nothing improves, ``path`` itself is returned.
+    """
+    path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
+    if len(path) <= 2:
+        return path.copy()
+    if weighting.objective is Objective.SOCIAL:
+        w_objective, w_length = 1.0, weighting.tie
+    else:
+        w_objective, w_length = 0.0, 1.0
+    xmin, ymin, xmax, ymax = field.bounds
+    dx, dy = field.spacing
+    par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
+                    w_objective, w_length])
+    grids = (field.density, field.velocity_x, field.velocity_y, field.variance)
+    edges, rings, ring_boxes = _boundaries(free)
+    fb = free.bounds
+    box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
+    start_value = _path_value(path, *grids, par, np.zeros((0, 2)))
+    if weighting.objective is Objective.SOCIAL:
+        points = subdivide(path, max_segment)
+    else:
+        # The shortest path is straight between obstacle corners: cut every corner the
+        # obstacles allow, then let the remaining waypoints slide towards the corners.
+        points = _shortcut(path, edges, rings, ring_boxes)
+    trust = 0.5 * max_segment
+    value = _refine_kernel(points, *grids, par, edges, rings, ring_boxes, box, trust,
+                           QUICK_ITERATIONS, QUICK_POLISH_ITERATIONS, QUICK_ROUNDS,
+                           QUICK_SWEEPS, default_step(field) / 8, QUICK_HALVINGS)
+    return points if value < start_value else path.copy()
+
+
+def _boundaries(free: FreeSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """The inflated obstacles' boundary as edges (E, 4) [x0, y0, x1, y1], the edge range of
+    each ring (R, 2) and each ring's bounding box (R, 4); cached per free space."""
+    known = _BOUNDARIES.get(free)
+    if known is not None:
+        return known
+    if free.has_obstacles:
+        rings = shapely.get_rings(shapely.get_parts(free.blocked))
+        coords, which = shapely.get_coordinates(rings, return_index=True)
+        same = which[1:] == which[:-1]  # consecutive vertices of one ring make an edge
+        edges = np.column_stack([coords[:-1][same], coords[1:][same]])
+        ring_of_edge = which[:-1][same]
+        counts = np.bincount(ring_of_edge, minlength=len(rings))
+        stop = np.cumsum(counts)
+        ranges = np.column_stack([stop - counts, stop]).astype(np.int64)
+        ring_boxes = shapely.bounds(rings)
+    else:
+        edges, ranges, ring_boxes = np.zeros((0, 4)), np.zeros((0, 2), np.int64), np.zeros((0, 4))
+    known = (np.ascontiguousarray(edges), ranges, np.ascontiguousarray(ring_boxes))
+    _BOUNDARIES[free] = known
+    return known
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _bilinear(grid, row, col, tx, ty):
+    """Value and grid-unit derivatives of one grid's bilinear patch, as the field computes
+    it (same coefficients, same order of operations)."""
+    g00 = grid[row, col]
+    g01 = grid[row, col + 1]
+    g10 = grid[row + 1, col]
+    g11 = grid[row + 1, col + 1]
+    c1 = g01 - g00
+    c2 = g10 - g00
+    c3 = g11 - g01 - g10 + g00
+    return g00 + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
+
+
+@numba.njit(nogil=True, cache=True)
+def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
+    """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
+    (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
+
+    The objective is integrate_segments' midpoint rule term by term. Its derivative uses the
+    envelope theorem: the speed minimises the per-metre cost, so the cost's derivative in the
+    field values is taken at fixed speed.
+    """
+    xmin, ymin, dx, dy = par[0], par[1], par[2], par[3]
+    vmin, vcap, lam, w_obj, w_len = par[4], par[5], par[6], par[7], par[8]
+    ny, nx = rho_g.shape
+    ddx = bx - ax
+    ddy = by - ay
+    length = np.hypot(ddx, ddy)
+    ux = ddx / length if length > 0 else 0.0
+    uy = ddy / length if length > 0 else 0.0
+    want = gradient.shape[0] == 4
+    if want:
+        gradient[0] = -w_len * ux
+        gradient[1] = -w_len * uy
+        gradient[2] = w_len * ux
+        gradient[3] = w_len * uy
+    cost = w_len * length
+    if w_obj == 0.0:
+        return cost
+    pieces = max(np.ceil(np.hypot(ddx / (0.5 * dx), ddy / (0.5 * dy))), 1.0)
+    m = int(pieces)
+    ox = (ax - xmin) / dx
+    oy = (ay - ymin) / dy
+    sx = ddx / dx
+    sy = ddy / dy
+    s_base = 0.0
+    s_pace = 0.0
+    s_fx = 0.0
+    s_fy = 0.0
+    all_x = 0.0  # sums over the samples of grad g and of t * grad g (world units)
+    all_y = 0.0
+    late_x = 0.0
+    late_y = 0.0
+    for k in range(m):
+        t = (k + 0.5) / m
+        gx = ox + sx * t
+        gy = oy + sy * t
+        inside_x = 0.0 <= gx <= nx - 1.0
+        inside_y = 0.0 <= gy <= ny - 1.0
+        gx = min(max(gx, 0.0), nx - 1.0)
+        gy = min(max(gy, 0.0), ny - 1.0)
+        col = min(int(gx), nx - 2)
+        row = min(int(gy), ny - 2)
+        tx = gx - col
+        ty = gy - row
+        rho, rho_x, rho_y = _bilinear(rho_g, row, col, tx, ty)
+        mux, mux_x, mux_y = _bilinear(mux_g, row, col, tx, ty)
+        muy, muy_x, muy_y = _bilinear(muy_g, row, col, tx, ty)
+        s2, s2_x, s2_y = _bilinear(s2_g, row, col, tx, ty)
+        mean_square = mux * mux + muy * muy + s2
+        squared = mean_square
+        if lam > 0:
+            squared = mean_square + (lam / rho if rho > 0 else np.inf)
+        speed = min(max(np.sqrt(squared), vmin), vcap)
+        pace = 1.0 / speed
+        s_base += rho * (mean_square * pace + speed)
+        s_pace += pace
+        s_fx += rho * mux
+        s_fy += rho * muy
+        if want:
+            # Per sample g = length * c - 2 f . delta, c the per-metre cost, f = rho mu.
+            d_rho = length * (mean_square * pace + speed) - 2.0 * (mux * ddx + muy * ddy)
+            d_mux = 2.0 * rho * (length * mux * pace - ddx)
+            d_muy = 2.0 * rho * (length * muy * pace - ddy)
+            d_s2 = length * rho * pace
+            gxw = (d_rho * rho_x + d_mux * mux_x + d_muy * muy_x + d_s2 * s2_x) / dx
+            gyw = (d_rho * rho_y + d_mux * mux_y + d_muy * muy_y + d_s2 * s2_y) / dy
+            if not inside_x:  # clamped to the grid's edge: flat outside
+                gxw = 0.0
+            if not inside_y:
+                gyw = 0.0
+            all_x += gxw
+            all_y += gyw
+            late_x += t * gxw
+            late_y += t * gyw
+    scale = length / pieces
+    base = s_base * scale
+    time = s_pace * scale
+    along = (s_fx * scale * ddx + s_fy * scale * ddy) / length if length > 0 else 0.0
+    cost += w_obj * (max(base - 2.0 * along, 0.0) + lam * time)
+    if want:
+        per_metre = s_base + lam * s_pace
+        w = w_obj / pieces
+        gradient[0] += w * (-per_metre * ux + 2.0 * s_fx + all_x - late_x)
+        gradient[1] += w * (-per_metre * uy + 2.0 * s_fy + all_y - late_y)
+        gradient[2] += w * (per_metre * ux - 2.0 * s_fx + late_x)
+        gradient[3] += w * (per_metre * uy - 2.0 * s_fy + late_y)
+    return cost
+
+
+@numba.njit(nogil=True, cache=True)
+def _path_value(points, rho_g, mux_g, muy_g, s2_g, par, gradient):
+    """Weighted cost of the polyline ``points`` (K, 2); its gradient in ``gradient`` (K, 2)
+    (endpoints included) unless that is empty."""
+    want = gradient.shape[0] > 0
+    if want:
+        gradient[:] = 0.0
+    one = np.zeros(4 if want else 0)
+    total = 0.0
+    for i in range(points.shape[0] - 1):
+        total += _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[i, 0], points[i, 1],
+                               points[i + 1, 0], points[i + 1, 1], one)
+        if want:
+            gradient[i, 0] += one[0]
+            gradient[i, 1] += one[1]
+            gradient[i + 1, 0] += one[2]
+            gradient[i + 1, 1] += one[3]
+    return total
+
+
+@numba.njit(nogil=True, cache=True, inline="always")
+def _point_segment_distance(px, py, ax, ay, bx, by):
+    dx = bx - ax
+    dy = by - ay
+    norm = dx * dx + dy * dy
+    t = 0.0 if norm == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / norm, 0.0), 1.0)
+    return np.hypot(px - ax - t * dx, py - ay - t * dy)
+
+
+@numba.njit(nogil=True, cache=True)
+def _clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
+    """Distance (m) from segment a -> b to the nearest obstacle edge, or ``cap`` if that is
+    smaller; 0 if they cross. Rings whose box is ``cap`` away or more are skipped."""
+    best = cap
+    lox = min(ax, bx)
+    hix = max(ax, bx)
+    loy = min(ay, by)
+    hiy = max(ay, by)
+    for r in range(rings.shape[0]):
+        gap_x = max(ring_boxes[r, 0] - hix, lox - ring_boxes[r, 2], 0.0)
+        gap_y = max(ring_boxes[r, 1] - hiy, loy - ring_boxes[r, 3], 0.0)
+        if np.hypot(gap_x, gap_y) >= best:
+            continue
+        for e in range(rings[r, 0], rings[r, 1]):
+            cx, cy, ex, ey = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            gap_x = max(min(cx, ex) - hix, lox - max(cx, ex), 0.0)
+            gap_y = max(min(cy, ey) - hiy, loy - max(cy, ey), 0.0)
+            if gap_x >= best or gap_y >= best:  # the boxes are already too far apart
+                continue
+            # Proper crossing: each segment's ends on strictly opposite sides of the other.
+            o1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            o2 = (bx - ax) * (ey - ay) - (by - ay) * (ex - ax)
+            o3 = (ex - cx) * (ay - cy) - (ey - cy) * (ax - cx)
+            o4 = (ex - cx) * (by - cy) - (ey - cy) * (bx - cx)
+            if o1 * o2 < 0.0 and o3 * o4 < 0.0:
+                return 0.0
+            # Otherwise the nearest pair of points includes an end of one of them.
+            d = min(_point_segment_distance(ax, ay, cx, cy, ex, ey),
+                    _point_segment_distance(bx, by, cx, cy, ex, ey),
+                    _point_segment_distance(cx, cy, ax, ay, bx, by),
+                    _point_segment_distance(ex, ey, ax, ay, bx, by))
+            if d < best:
+                best = d
+    return best
+
+
+@numba.njit(nogil=True, cache=True)
+def _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box, trust,
+             iterations, halvings):
+    """Move the interior waypoints of ``points`` (K, 2) in place by projected L-BFGS; every
+    accepted step lowers the cost. Before each step every waypoint gets a box of half-width
+    below its segments' clearance / sqrt(2) (and at most ``trust`` m): moving both ends of a
+    segment by less than d keeps it within d of where it was, so it stays free. Runs
+    ``iterations`` steps, more (up to :data:`QUICK_MAX_ITERATIONS`) while the last
+    :data:`QUICK_WINDOW` still gained more than :data:`QUICK_PROGRESS`. Returns the final
+    cost."""
+    memory = 8
+    k = points.shape[0]
+    n = 2 * (k - 2)
+    cap = trust * np.sqrt(2.0) / 0.99
+    full_grad = np.empty_like(points)
+    value = _path_value(points, rho_g, mux_g, muy_g, s2_g, par, full_grad)
+    x = points[1:-1].copy().ravel()
+    grad = full_grad[1:-1].copy().ravel()
+    steps = np.zeros((memory, n))
+    changes = np.zeros((memory, n))
+    rhos = np.zeros(memory)
+    alphas = np.zeros(memory)
+    stored = 0
+    newest = -1
+    trial = points.copy()
+    q = np.empty(n)
+    lo = np.empty(n)
+    hi = np.empty(n)
+    clear = np.empty(k - 1)
+    candidate = np.empty(n)
+    stalled = 0
+    slots = QUICK_WINDOW + 1
+    history = np.full(slots, np.inf)  # costs before the last QUICK_WINDOW steps, cyclic
+    for it in range(QUICK_MAX_ITERATIONS):
+        history[it % slots] = value
+        if it >= iterations and (history[(it + 1) % slots] - value
+                                 < QUICK_PROGRESS * abs(value)):
+            break
+        for j in range(k - 1):
+            clear[j] = _clearance(trial[j, 0], trial[j, 1], trial[j + 1, 0], trial[j + 1, 1],
+                                  edges, rings, ring_boxes, cap)
+        for i in range(k - 2):
+            limit = 0.99 / np.sqrt(2.0) * (min(clear[i], clear[i + 1]) - CLEARANCE_MARGIN)
+            limit = max(limit, 0.0)
+            for c in range(2):
+                j = 2 * i + c
+                lo[j] = max(x[j] - limit, box[c])
+                hi[j] = min(x[j] + limit, box[c + 2])
+        for j in range(n):  # bound-pinned components pushed outward are held still
+            pinned = (x[j] <= lo[j] and grad[j] > 0) or (x[j] >= hi[j] and grad[j] < 0)
+            q[j] = 0.0 if pinned else grad[j]
+        for back in range(stored):
+            slot = (newest - back) % memory
+            alphas[slot] = rhos[slot] * np.dot(steps[slot], q)
+            q -= alphas[slot] * changes[slot]
+        if stored:
+            q *= np.dot(steps[newest], changes[newest]) / np.dot(changes[newest], changes[newest])
+        for fwd in range(stored):
+            slot = (newest - stored + 1 + fwd) % memory
+            beta = rhos[slot] * np.dot(changes[slot], q)
+            q += (alphas[slot] - beta) * steps[slot]
+        slope = 0.0
+        for j in range(n):
+            pinned = (x[j] <= lo[j] and grad[j] > 0) or (x[j] >= hi[j] and grad[j] < 0)
+            q[j] = 0.0 if pinned else -q[j]
+            slope += q[j] * grad[j]
+        if slope >= 0 or stored == 0:  # (re)start with a steepest step of about trust / 4
+            biggest = 0.0
+            for j in range(n):
+                pinned = (x[j] <= lo[j] and grad[j] > 0) or (x[j] >= hi[j] and grad[j] < 0)
+                q[j] = 0.0 if pinned else -grad[j]
+                biggest = max(biggest, abs(q[j]))
+            if biggest == 0.0:
+                break
+            q *= 0.25 * trust / biggest
+            stored = 0
+        t = 1.0
+        accepted = False
+        new_value = value
+        for _ in range(halvings):
+            for j in range(n):
+                candidate[j] = min(max(x[j] + t * q[j], lo[j]), hi[j])
+            trial[1:-1] = candidate.reshape(-1, 2)
+            new_value = _path_value(trial, rho_g, mux_g, muy_g, s2_g, par, full_grad)
+            if new_value < value:
+                accepted = True
+                break
+            t *= 0.5
+        if not accepted:
+            trial[1:-1] = x.reshape(-1, 2)
+            break
+        new_grad = full_grad[1:-1].copy().ravel()
+        s = candidate - x
+        y = new_grad - grad
+        sy = np.dot(s, y)
+        if sy > 1e-16:
+            newest = (newest + 1) % memory
+            steps[newest] = s
+            changes[newest] = y
+            rhos[newest] = 1.0 / sy
+            stored = min(stored + 1, memory)
+        stalled = stalled + 1 if value - new_value < 1e-9 * abs(value) else 0
+        x[:] = candidate
+        grad = new_grad
+        value = new_value
+        if stalled >= 3:
+            break
+    points[1:-1] = x.reshape(-1, 2)
+    return value
+
+
+@numba.njit(nogil=True, cache=True)
+def _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box, near,
+            first_step, min_step, sweeps):
+    """Pattern search, Gauss-Seidel order, over the waypoints within ``near`` m of an
+    obstacle: each tries eight moves of its step with its neighbours fixed and takes the
+    cheapest whose two segments are free (exact test), else halves its step. Returns
+    whether anything moved."""
+    k = points.shape[0]
+    none = np.zeros(0)
+    cost = np.empty(k - 1)
+    for j in range(k - 1):
+        cost[j] = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[j, 0], points[j, 1],
+                                points[j + 1, 0], points[j + 1, 1], none)
+    step = np.zeros(k)
+    for i in range(1, k - 1):
+        close = min(_clearance(points[i - 1, 0], points[i - 1, 1], points[i, 0], points[i, 1],
+                               edges, rings, ring_boxes, near),
+                    _clearance(points[i, 0], points[i, 1], points[i + 1, 0], points[i + 1, 1],
+                               edges, rings, ring_boxes, near))
+        if close < near:
+            step[i] = first_step
+    diagonal = np.sqrt(0.5)
+    moved = False
+    for _ in range(sweeps):
+        active = False
+        for i in range(1, k - 1):
+            if step[i] < min_step:
+                continue
+            active = True
+            best = (cost[i - 1] + cost[i]) * (1.0 - 1e-12)
+            best_x = 0.0
+            best_y = 0.0
+            best_in = 0.0
+            best_out = 0.0
+            found = False
+            for d in range(8):
+                angle_x = (1.0, diagonal, 0.0, -diagonal, -1.0, -diagonal, 0.0, diagonal)[d]
+                angle_y = (0.0, diagonal, 1.0, diagonal, 0.0, -diagonal, -1.0, -diagonal)[d]
+                cx = points[i, 0] + step[i] * angle_x
+                cy = points[i, 1] + step[i] * angle_y
+                if not (box[0] <= cx <= box[2] and box[1] <= cy <= box[3]):
+                    continue
+                c_in = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[i - 1, 0],
+                                     points[i - 1, 1], cx, cy, none)
+                c_out = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, cx, cy,
+                                      points[i + 1, 0], points[i + 1, 1], none)
+                if c_in + c_out >= best:
+                    continue
+                # Only a cheaper move pays for the exact segment tests.
+                if _clearance(points[i - 1, 0], points[i - 1, 1], cx, cy, edges, rings,
+                              ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+                    continue
+                if _clearance(cx, cy, points[i + 1, 0], points[i + 1, 1], edges, rings,
+                              ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+                    continue
+                best = c_in + c_out
+                best_x, best_y, best_in, best_out = cx, cy, c_in, c_out
+                found = True
+            if found:
+                points[i, 0] = best_x
+                points[i, 1] = best_y
+                cost[i - 1] = best_in
+                cost[i] = best_out
+                moved = True
+            else:
+                step[i] *= 0.5
+        if not active:
+            break
+    return moved
+
+
+@numba.njit(nogil=True, cache=True)
+def _refine_kernel(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+                   trust, iterations, polish_iterations, rounds, sweeps, min_step, halvings):
+    """Descend, then up to ``rounds`` times polish near obstacles and descend again, in
+    place on ``points``; returns the final cost."""
+    value = _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+                     trust, iterations, halvings)
+    if edges.shape[0] == 0:
+        return value
+    for _ in range(rounds):
+        if not _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+                       4.0 * trust, 0.5 * trust, min_step, sweeps):
+            break
+        value = _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes,
+                         box, trust, polish_iterations, halvings)
+    return value
+
+
+@numba.njit(nogil=True, cache=True)
+def _shortcut(points, edges, rings, ring_boxes):
+    """The waypoints kept by greedy string pulling: from each kept waypoint, jump to the
+    farthest later one whose straight segment is free. Never longer than ``points``."""
+    k = points.shape[0]
+    keep = np.zeros(k, dtype=np.bool_)
+    keep[0] = True
+    i = 0
+    while i < k - 1:
+        j = k - 1
+        while j > i + 1 and _clearance(points[i, 0], points[i, 1], points[j, 0], points[j, 1],
+                                       edges, rings, ring_boxes,
+                                       2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+            j -= 1
+        keep[j] = True
+        i = j
+    return points[keep].copy()

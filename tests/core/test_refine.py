@@ -63,3 +63,181 @@ def test_refined_profile_is_cheaper_under_the_exact_evaluation():
     model = CostModel()
     out = refine_path(f, free, path, social_cost(f, model), max_segment=0.4)
     assert evaluate_path(f, out, model)[1].objective < evaluate_path(f, path, model)[1].objective
+
+
+# -- quick_refine: the compiled cost and the fast refinement ---------------------------------
+
+from hypothesis import assume, given, settings  # noqa: E402
+from hypothesis import strategies as st  # noqa: E402
+
+from core.cost import integrate_segments  # noqa: E402
+from core.field import CrowdField  # noqa: E402
+from core.objective import Objective, Weighting  # noqa: E402
+from core.refine import _clearance, _boundaries, _segment_cost, quick_refine  # noqa: E402
+
+from tests.core.conftest import blob_field  # noqa: E402
+
+
+def random_field(seed: int, obstacles=()) -> CrowdField:
+    """Rough random grids (independent values at every node) on a non-square grid."""
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(3, 30)), int(rng.integers(3, 30)))
+    return CrowdField.from_grids(
+        (0.0, 0.0, 10.0, 10.0), rng.uniform(0.0, 2.0, shape), rng.normal(0.0, 0.8, shape),
+        rng.normal(0.0, 0.8, shape), rng.uniform(0.0, 1.0, shape), obstacles)
+
+
+MODELS = (CostModel(), CostModel(max_speed=1.2), CostModel(min_speed=0.3, max_speed=1.5,
+                                                            time_weight=0.7))
+
+
+def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
+                    w_objective, w_length])
+    return (field.density, field.velocity_x, field.velocity_y, field.variance), par
+
+
+def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):
+    grids, par = kernel_parameters(field, model, w_objective, w_length)
+    none = np.zeros(0)
+    return np.array([_segment_cost(*grids, par, *p, *q, none) for p, q in zip(a, b)])
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
+def test_compiled_segment_cost_equals_integrate_segments(seed, model):
+    f = random_field(seed)
+    rng = np.random.default_rng(seed + 1)
+    a = rng.uniform(0, 10, (50, 2))
+    b = np.clip(a + rng.normal(0.0, rng.choice([0.05, 0.5, 3.0]), (50, 2)), 0, 10)
+    b[0] = a[0]  # a degenerate segment costs 0
+    expected = integrate_segments(f, a, b, model).objective_forward
+    assert kernel_costs(f, model, a, b) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    with_length = kernel_costs(f, model, a, b, 1.0, 0.25)
+    assert with_length == pytest.approx(expected + 0.25 * np.hypot(*(b - a).T), rel=1e-12,
+                                        abs=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
+def test_compiled_gradient_matches_central_differences(seed, model):
+    f = random_field(seed)
+    grids, par = kernel_parameters(f, model, 1.0, 0.1)
+    rng = np.random.default_rng(seed)
+    ends = np.tile(rng.uniform(1, 9, 2), 2)
+    ends[2:] = np.clip(ends[:2] + rng.normal(0.0, 0.7, 2), 0.5, 9.5)
+    gradient = np.zeros(4)
+    _segment_cost(*grids, par, *ends, gradient)
+    h = 1e-7
+    dx, dy = f.spacing
+    for c in range(4):
+        up, down = ends.copy(), ends.copy()
+        up[c] += h
+        down[c] -= h
+        pieces = [np.ceil(np.hypot((e[2] - e[0]) / (0.5 * dx), (e[3] - e[1]) / (0.5 * dy)))
+                  for e in (up, down)]
+        assume(pieces[0] == pieces[1])  # the gradient holds piece counts fixed
+        numeric = (_segment_cost(*grids, par, *up, np.zeros(0))
+                   - _segment_cost(*grids, par, *down, np.zeros(0))) / (2 * h)
+        assert gradient[c] == pytest.approx(numeric, rel=1e-4, abs=1e-6)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31))
+def test_compiled_clearance_equals_shapely_distance(seed):
+    rng = np.random.default_rng(seed)
+    obstacles = [shapely.box(2.0, 1.0, 3.0, 4.0), shapely.Point(7.0, 3.0).buffer(1.0)]
+    free = FreeSpace(blob_field(obstacles=obstacles), clearance=float(rng.uniform(0, 0.3)))
+    edges, rings, ring_boxes = _boundaries(free)
+    a = rng.uniform(0, 10, (30, 2))
+    b = np.clip(a + rng.normal(0, 1.5, (30, 2)), 0, 10)
+    lines = shapely.linestrings(np.stack([a, b], axis=1))
+    expected = np.minimum(shapely.distance(free.blocked, lines), 0.8)
+    # A segment inside an obstacle is 0 away from it by shapely and crosses no edge here.
+    inside = shapely.within(lines, free.blocked)
+    got = np.array([_clearance(*p, *q, edges, rings, ring_boxes, 0.8) for p, q in zip(a, b)])
+    assert got[~inside] == pytest.approx(expected[~inside], abs=1e-12)
+
+
+def random_free_path(free: FreeSpace, rng: np.random.Generator, count: int) -> np.ndarray:
+    """A collision-free random walk of ``count`` waypoints from the left edge (rejection
+    sampling of each next waypoint)."""
+    points = [np.array([0.5, rng.uniform(0.5, 9.5)])]
+    while len(points) < count:
+        candidate = np.clip(points[-1] + rng.normal(0.0, 0.8, 2), 0.0, 10.0)
+        if free.contains(candidate)[0] and free.segments_free(points[-1], candidate)[0]:
+            points.append(candidate)
+    return np.array(points)
+
+
+def weight(field, model, weighting, path):
+    c = integrate_segments(field, path[:-1], path[1:], model)
+    return float(weighting.combine(c.objective_forward, c.length).sum())
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS),
+       clearance=st.sampled_from([0.0, 0.15]),
+       objective=st.sampled_from([Objective.SOCIAL, Objective.NAIVE]))
+def test_quick_refine_never_costs_more_keeps_ends_and_stays_free(seed, model, clearance,
+                                                                    objective):
+    rng = np.random.default_rng(seed)
+    obstacles = [shapely.box(3.0, 0.0, 3.4, 6.0), shapely.Point(6.5, 6.0).buffer(0.8),
+                 shapely.box(8.0, 3.0, 9.0, 3.5)]
+    f = random_field(seed, obstacles) if seed % 2 else vortex_field(obstacles=obstacles)
+    free = FreeSpace(f, clearance)
+    path = random_free_path(free, rng, int(rng.integers(3, 25)))
+    weighting = Weighting(objective, 1e-9 if objective is Objective.SOCIAL else 0.0)
+    out = quick_refine(f, free, path, model, weighting, max_segment=float(rng.uniform(0.1, 0.6)))
+    assert np.array_equal(out[0], path[0]) and np.array_equal(out[-1], path[-1])
+    assert free.contains(out).all()
+    assert free.segments_free(out[:-1], out[1:]).all()
+    if objective is Objective.NAIVE:
+        assert path_cost(length_cost, out) <= path_cost(length_cost, path)
+    else:
+        assert weight(f, model, weighting, out) <= weight(f, model, weighting, path)
+
+
+def test_quick_refine_straightens_a_zigzag_in_a_uniform_still_crowd():
+    f = uniform_field((0, 0, 10, 10), 1.0, (0.0, 0.0), 1.0, shape=(11, 11))
+    free = FreeSpace(f)
+    zig = np.array([[1.0, 5.0], [2.0, 5.6], [3.0, 4.4], [4.0, 5.5], [5.0, 4.6], [9.0, 5.0]])
+    model = CostModel()
+    out = quick_refine(f, free, zig, model, Weighting(Objective.SOCIAL, 1e-9), max_segment=0.5)
+    straight = 8.0 * 2.0 * 1.0  # 2 rho sqrt(s2) per metre, 8 m
+    assert path_cost(social_cost(f, model), out) == pytest.approx(straight, rel=2e-3)
+    assert np.abs(out[:, 1] - 5.0).max() < 0.25  # was 0.6; the cost is flat near the line
+
+
+def test_quick_refine_pulls_the_shortest_path_taut_around_a_corner():
+    wall = shapely.box(4.0, 0.0, 5.0, 6.0)
+    f = vortex_field(obstacles=[wall])
+    free = FreeSpace(f, clearance=0.2)
+    path = np.array([[2.0, 2.0], [3.0, 5.0], [3.7, 6.3], [4.5, 6.6], [5.3, 6.3], [8.0, 2.0]])
+    assert free.segments_free(path[:-1], path[1:]).all()
+    out = quick_refine(f, free, path, CostModel(), Weighting(Objective.NAIVE, 0.0), 0.3)
+    assert free.segments_free(out[:-1], out[1:]).all()
+    corner_a, corner_b = np.array([3.8, 6.2]), np.array([5.2, 6.2])
+    shortest = (np.hypot(*(corner_a - path[0])) + np.hypot(*(corner_b - corner_a))
+                + np.hypot(*(path[-1] - corner_b)))
+    assert path_cost(length_cost, out) < shortest * 1.01
+
+
+def test_quick_refine_lowers_the_exact_objective_around_a_wall():
+    wall = shapely.box(4.0, 0.0, 5.0, 6.0)
+    f = vortex_field(obstacles=[wall])
+    free = FreeSpace(f)
+    path = np.array([[2.0, 2.0], [3.7, 6.3], [5.3, 6.3], [8.0, 2.0]])
+    model = CostModel()
+    out = quick_refine(f, free, path, model, Weighting(Objective.SOCIAL, 1e-9), 0.3)
+    assert free.segments_free(out[:-1], out[1:]).all()
+    assert evaluate_path(f, out, model)[1].objective < evaluate_path(f, path, model)[1].objective
+
+
+def test_quick_refine_returns_a_two_point_path_unchanged():
+    f = vortex_field()
+    path = np.array([[1.0, 1.0], [9.0, 9.0]])
+    out = quick_refine(f, FreeSpace(f), path, CostModel(), Weighting(Objective.SOCIAL, 0.0), 0.3)
+    assert np.array_equal(out, path)

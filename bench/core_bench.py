@@ -5,6 +5,7 @@ Run from the repository root::
 
     .venv/bin/python bench/core_bench.py            # full run, about 10 minutes
     .venv/bin/python bench/core_bench.py --quick    # smaller sizes, fewer repeats, < 2 minutes
+    .venv/bin/python bench/core_bench.py --quality  # refinement modes only (quality.json/.md)
 
 Writes ``bench/results/core.json`` (every number, plus the machine and a digest of core's
 sources) and ``bench/results/core.md`` (the tables, also printed).
@@ -49,6 +50,7 @@ from core import (
     FreeSpace,
     Planner,
     PlanningError,
+    PlanResult,
     RoadmapParams,
     Sampler,
     build_roadmap,
@@ -56,7 +58,8 @@ from core import (
     integrate_arcs,
     prm_radius,
 )
-from core.refine import refine_path, social_cost
+from core.objective import Objective
+from core.refine import length_cost, quick_refine, refine_path, social_cost
 
 T = TypeVar("T")
 Point = tuple[float, float]
@@ -722,6 +725,173 @@ def _quality_summary(scene: str, rows: list[Row]) -> Row:
 
 
 # ---------------------------------------------------------------------------------------------
+# 3b. Refinement modes: raw, refine_path and quick_refine on the same plans (``--quality``)
+
+#: Extra roadmap seeds the refinement comparison scores in a full run, beyond quality_seeds.
+REFINEMENT_EXTRA_SEEDS = (3, 4, 5)
+
+#: Timed repeats of each refinement of one plan (the median is kept); the old one is slow.
+QUICK_REFINE_REPEATS = 5
+OLD_REFINE_REPEATS = 1
+
+
+def refine_plan_pair(
+    planner: Planner, params: RoadmapParams, raw: PlanResult, quick: bool
+) -> tuple[np.ndarray, np.ndarray]:
+    """The social and naive roadmap paths of an unrefined plan refined as the planner would
+    refine them: both at max_segment = half the connection radius, the social one under the
+    social search weight, the naive one by length."""
+    rm = raw.roadmap
+    max_segment = 0.5 * rm.radius
+    arcs = planner.arc_costs(params, MODEL)
+    social = arcs.weighting(Objective.SOCIAL)
+    naive = arcs.weighting(Objective.NAIVE)
+    if quick:
+        return (quick_refine(planner.field, rm.free, raw.path, MODEL, social, max_segment),
+                quick_refine(planner.field, rm.free, raw.baseline_path, MODEL, naive,
+                             max_segment))
+    return (refine_path(planner.field, rm.free, raw.path,
+                        social_cost(planner.field, MODEL, social.tie), max_segment),
+            refine_path(planner.field, rm.free, raw.baseline_path, length_cost, max_segment))
+
+
+def _chosen(field: CrowdField, planner: Planner, params: RoadmapParams,
+            pair: tuple[np.ndarray, np.ndarray]) -> float:
+    """Invasiveness of the plan the planner would answer: the refined social path, or the
+    refined naive one where its search weight is lower."""
+    social = planner.arc_costs(params, MODEL).weighting(Objective.SOCIAL)
+    totals = [evaluate_path(field, path, MODEL)[1] for path in pair]
+    weights = [social.combine(t.objective, t.length) for t in totals]
+    return totals[int(np.argmin(weights))].invasiveness
+
+
+def bench_refinement(cfg: Config, log: Callable[[str], None]) -> Row:
+    """Gap to the reference of raw, refine_path and quick_refine plans, and the time of each
+    refinement per plan (social + naive path, as the planner refines both), in one run."""
+    seeds = cfg.quality_seeds + (REFINEMENT_EXTRA_SEEDS if cfg.name == "full" else ())
+    details: list[Row] = []
+    references_out: list[Row] = []
+    for name, scene in SCENES.items():
+        field = make_field(name, 200)
+        pairs = scene.pairs[: cfg.quality_pairs]
+        references, reference_s = timed(reference_plans, field, pairs, cfg)
+        log(f"  reference {name}: {reference_s:.1f} s")
+        for reference in references:
+            reference["scene"] = name
+        references_out.extend(references)
+        for seed in seeds:
+            planner = Planner(field)
+            params = RoadmapParams(samples=cfg.quality_samples, seed=seed)
+            planner.arc_costs(params, MODEL)
+            for (start, goal), reference in zip(pairs, references):
+                raw = planner.plan(start, goal, roadmap=params)
+                ref = reference["invasiveness"]
+                row: Row = {"scene": name, "seed": seed, "start": start, "goal": goal,
+                            "reference": ref, "raw": raw.totals.invasiveness,
+                            "raw_excess_pct": excess_pct(raw.totals.invasiveness, ref)}
+                for kind, quick, repeats in (("old", False, OLD_REFINE_REPEATS),
+                                             ("quick", True, QUICK_REFINE_REPEATS)):
+                    times = []
+                    for _ in range(repeats):
+                        pair, seconds = timed(refine_plan_pair, planner, params, raw, quick)
+                        times.append(seconds)
+                    value = _chosen(field, planner, params, pair)
+                    row[kind] = value
+                    row[f"{kind}_excess_pct"] = excess_pct(value, ref)
+                    row[f"{kind}_ms"] = float(np.median(times)) * 1e3
+                # The warm unrefined plan, for scale.
+                row["plan_ms"] = float(np.median(
+                    [timed(planner.plan, start, goal, roadmap=params)[1] for _ in range(5)])
+                ) * 1e3
+                details.append(row)
+        scene_rows = [d for d in details if d["scene"] == name]
+        log(f"  refinement {name}: " + ", ".join(
+            f"{kind} mean {np.mean([d[f'{kind}_excess_pct'] for d in scene_rows]):.3f} %"
+            for kind in ("raw", "old", "quick")))
+    summaries = [_refinement_summary(name, [d for d in details if d["scene"] == name])
+                 for name in SCENES]
+    summaries.append(_refinement_summary("all", details))
+    return {"seeds": list(seeds), "details": details, "summary": summaries,
+            "references": references_out}
+
+
+def _refinement_summary(scene: str, rows: list[Row]) -> Row:
+    """Mean and max gap per kind and median refinement times over some rows."""
+    out: Row = {"scene": scene, "plans": len(rows), "target_pct": TARGET_EXCESS_PCT}
+    for kind in ("raw", "old", "quick"):
+        values = np.array([r[f"{kind}_excess_pct"] for r in rows])
+        out[kind] = {"mean_pct": float(values.mean()), "max_pct": float(values.max())}
+        out[f"pass_{kind}"] = bool(values.max() <= TARGET_EXCESS_PCT)
+    for kind in ("old", "quick"):
+        out[f"{kind}_ms"] = float(np.median([r[f"{kind}_ms"] for r in rows]))
+    out["plan_ms"] = float(np.median([r["plan_ms"] for r in rows]))
+    out["speedup"] = out["old_ms"] / out["quick_ms"]
+    return out
+
+
+def refinement_markdown(results: Row) -> str:
+    """The refinement comparison as a markdown table."""
+    meta = results["meta"]
+    lines = [
+        "# Refinement modes against the near-optimal reference",
+        "",
+        f"{meta['started']}, {meta['machine']}, config {meta['config']}, core "
+        f"{meta['core_digest']}, load {meta['load_before']} -> {meta['load_after']}; "
+        f"{results['refinement']['seeds']} roadmap seeds at {meta['samples']} samples. "
+        "Gap = invasiveness above the reference (%); ms = median wall time per plan of "
+        "refining its social and naive paths (as the planner does); a warm unrefined plan takes "
+        f"{results['refinement']['summary'][-1]['plan_ms']:.2f} ms median in the same run.",
+        "",
+        "| scene | plans | raw mean % | raw max % | refine_path mean % | refine_path max % "
+        "| quick mean % | quick max % | refine_path ms | quick ms | speed-up | quick within "
+        "1 % |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for s in results["refinement"]["summary"]:
+        lines.append(
+            f"| {s['scene']} | {s['plans']} | {s['raw']['mean_pct']:.3f} | "
+            f"{s['raw']['max_pct']:.3f} | {s['old']['mean_pct']:.3f} | "
+            f"{s['old']['max_pct']:.3f} | {s['quick']['mean_pct']:.3f} | "
+            f"{s['quick']['max_pct']:.3f} | {s['old_ms']:.1f} | {s['quick_ms']:.2f} | "
+            f"{s['speedup']:.0f}x | {'yes' if s['pass_quick'] else 'NO'} |")
+    return "\n".join(lines)
+
+
+def run_refinement(cfg: Config, out_dir: Path) -> Row:
+    """Run the refinement comparison alone; write quality.json and quality.md."""
+    began = time.perf_counter()
+
+    def log(message: str) -> None:
+        print(f"[{time.perf_counter() - began:6.1f} s] {message}", flush=True)
+
+    results: Row = {"meta": {
+        "config": cfg.name,
+        "started": time.strftime("%Y-%m-%d %H:%M:%S %z"),
+        "machine": f"{platform.machine()}, {os.cpu_count()} CPUs",
+        "core_digest": core_digest(),
+        "load_before": load_average(),
+        "samples": cfg.quality_samples,
+    }}
+    # Load (or compile) the kernels before anything is timed.
+    warm_field = make_field("blob", 200)
+    warm = Planner(warm_field)
+    warm_params = RoadmapParams(samples=2_000, seed=0)
+    refine_plan_pair(warm, warm_params, warm.plan(*SCENES["blob"].pairs[0],
+                                                  roadmap=warm_params), quick=True)
+    results["refinement"] = bench_refinement(cfg, log)
+    results["meta"]["load_after"] = load_average()
+    results["meta"]["seconds"] = time.perf_counter() - began
+    out_dir.mkdir(parents=True, exist_ok=True)
+    _write_atomic(out_dir / "quality.json", json.dumps(results, indent=1, default=_jsonable))
+    table = refinement_markdown(results)
+    _write_atomic(out_dir / "quality.md", table + "\n")
+    print()
+    print(table)
+    log(f"wrote {out_dir / 'quality.json'} and {out_dir / 'quality.md'}")
+    return results
+
+
+# ---------------------------------------------------------------------------------------------
 # 4. OMPL side by side
 
 
@@ -1280,6 +1450,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         default=BENCH_DIR / "results",
         help="where core.json and core.md are written",
     )
+    parser.add_argument(
+        "--quality", action="store_true",
+        help="only compare the refinement modes (raw, refine_path, quick_refine) against the "
+             "reference; writes quality.json and quality.md")
     # Internal: what a child process measures.
     parser.add_argument(
         "--child", choices=("memory", "ompl", "solve-probe"), help=argparse.SUPPRESS
@@ -1299,6 +1473,9 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 0
     if args.child == "solve-probe":
         emit(child_solve_probe(bool(args.python_objective), args.samples, args.seconds))
+        return 0
+    if args.quality:
+        run_refinement(QUICK if args.quick else FULL, args.out_dir)
         return 0
     sections = [s.strip() for s in args.only.split(",") if s.strip()]
     unknown = set(sections) - set(SECTIONS)

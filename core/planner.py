@@ -24,7 +24,7 @@ from core.errors import NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
 from core.matrix import EMPTY_DIRECT, DirectSegments, integrate_direct, point_keys, read_cells
 from core.objective import Objective, Weighting
-from core.refine import length_cost, refine_path, social_cost
+from core.refine import quick_refine
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, grow_tree, grow_trees,
                          link_point, no_connection)
@@ -218,13 +218,18 @@ class Planner:
         roadmap: RoadmapParams = RoadmapParams(),
         model: CostModel = CostModel(),
         objective: Objective = Objective.SOCIAL,
-        refine: bool = False,
+        refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
     ) -> PlanResult:
-        """Best path from start to goal on the roadmap, optionally refined, with its baseline.
+        """Best path from start to goal on the roadmap, refined (unless ``refine=False``), with
+        its baseline.
 
-        The baseline is the naive (shortest-length) path on the same roadmap, scored under the
-        same cost model, so the answer can say how much less invasive the plan is. The social
+        Refinement (:func:`core.refine.quick_refine`, about a millisecond) moves the roadmap
+        path's waypoints off the sampled vertices under the exact cost, never raising it;
+        unrefined plans are the roadmap paths, whose figures the matrix reports. The
+        baseline is the naive (shortest-length) path on the same roadmap, refined the same
+        way and scored under the same cost model, so the answer can say how much less
+        invasive the plan is. The social
         plan is never worse than the baseline under its own objective: if the baseline path
         scores better, it is taken. Ties in the objective (an empty crowd costs nothing) go to
         the shorter path, in the search and in every comparison. ``prefer`` chooses which
@@ -241,15 +246,13 @@ class Planner:
         roadmap: RoadmapParams = RoadmapParams(),
         model: CostModel = CostModel(),
         objective: Objective = Objective.SOCIAL,
-        refine: bool = False,
+        refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
     ) -> PlanResult | None:
         """:meth:`plan`, if it can be answered from cached roadmap, arc costs and trees alone
-        (about a millisecond); None if it would need a build, an integration, a search or a
-        refinement. It holds what it found, so an eviction meanwhile cannot make it compute:
+        (a millisecond or two, refinement included); None if it would need a build, an arc
+        integration or a search. It holds what it found, so an eviction meanwhile cannot make it compute:
         safe to call where blocking is not (an event loop)."""
-        if refine:
-            return None
         try:
             return self._plan(start, goal, roadmap, model, Objective(objective), refine,
                               prefer, cached_only=True)
@@ -280,15 +283,14 @@ class Planner:
         naive_path, naive_roadmap_objective = naive_raw, naive_totals.objective
         max_segment = 0.5 * rm.radius
         if refine:
-            naive_path = refine_path(self.field, rm.free, naive_raw, length_cost, max_segment)
+            naive_path = quick_refine(self.field, rm.free, naive_raw, model, naive, max_segment)
             naive_totals = evaluate_path(self.field, naive_path, model)[1]
         if objective is Objective.NAIVE:
             path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
         else:
             path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
-                path = refine_path(self.field, rm.free, social_raw,
-                                   social_cost(self.field, model, social.tie), max_segment)
+                path = quick_refine(self.field, rm.free, social_raw, model, social, max_segment)
                 totals = evaluate_path(self.field, path, model)[1]
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.

@@ -236,7 +236,8 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--samples", type=int, default=5000)
     plan.add_argument("--seed", type=int, default=0)
     plan.add_argument("--planner", choices=["social", "naive"], default="social")
-    plan.add_argument("--refine", action="store_true", help="refine the path locally")
+    plan.add_argument("--refine", action=argparse.BooleanOptionalAction, default=True,
+                      help="refine the path locally (default; --no-refine: the roadmap path)")
     plan.add_argument("--profile", action="store_true",
                       help="include the speed profile (at most 200 samples)")
     plan.add_argument("--progress", action="store_true", help="progress bar even if not a tty")

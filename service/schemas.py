@@ -196,8 +196,9 @@ class PlanOptions(Strict):
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda: objective adds "
                                "lambda per second of travel (needs robot.max_speed if > 0)")
     roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec, description="PRM* parameters")
-    refine: bool = Field(False, description="Refine the roadmap path locally under the exact "
-                         "cost (slower, lower cost)")
+    refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
+                         "cost (about a millisecond; false: the roadmap path itself, whose "
+                         "figures matrices report)")
 
 
 class ProfileSpec(Strict):

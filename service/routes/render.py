@@ -48,7 +48,7 @@ async def render(
         description="Heat map (default: density, or variance if density is uniform)")] = None,
     samples: Annotated[int | None, Query(ge=2, description="Roadmap samples")] = None,
     seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="Roadmap seed")] = 0,
-    refine: Annotated[bool, Query(description="Refine the plans")] = False,
+    refine: Annotated[bool, Query(description="Refine the plans (as plans are by default)")] = True,
     width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px")] = 800,
 ) -> Response:
     """The field as a heat map with velocity arrows; with ``start`` and ``goal`` the social

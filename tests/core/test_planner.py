@@ -159,11 +159,14 @@ def test_matrix_grows_one_tree_per_distinct_goal_and_matches_plans():
     np.testing.assert_array_equal(m.objective[:, 0], m.objective[:, 2])
     for i, s in enumerate(starts):
         for j, g in enumerate(goals):
-            plan = planner.plan(s, g, roadmap=PARAMS)
-            # Matrix figures (tree sums of arc integrals) equal the plan's profile totals.
+            plan = planner.plan(s, g, roadmap=PARAMS, refine=False)
+            # Matrix figures (tree sums of arc integrals) equal the roadmap plan's totals,
+            # and refinement only ever lowers them.
             assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=1e-9)
             assert m.length[i, j] == pytest.approx(plan.totals.length, rel=1e-9)
             assert m.duration[i, j] == pytest.approx(plan.totals.duration, rel=1e-9)
+            refined = planner.plan(s, g, roadmap=PARAMS)
+            assert refined.totals.objective <= m.objective[i, j] * (1 + 1e-9)
     # More goals than starts: trees grow from the starts instead.
     wide = planner.matrix(starts[:1], goals + [(7, 7), (6, 9)], roadmap=PARAMS)
     assert wide.trees_grown == 1
@@ -221,7 +224,8 @@ def test_refined_plans_match_a_lattice_reference_vortex():
     reference_path = refine_path(f, lattice.roadmap.free, lattice.path, cost, 0.1)
     reference = cost(reference_path[:-1], reference_path[1:]).sum()
     assert reference > 0.995 * cost(lattice.path[:-1], lattice.path[1:]).sum()
-    unrefined = Planner(f).plan(start, goal, roadmap=RoadmapParams(samples=3000))
+    unrefined = Planner(f).plan(start, goal, roadmap=RoadmapParams(samples=3000),
+                                refine=False)
     refined = Planner(f).plan(start, goal, roadmap=RoadmapParams(samples=3000), refine=True)
     assert reference <= refined.totals.objective * (1 + 1e-3)
     assert refined.totals.objective < unrefined.totals.objective
@@ -239,7 +243,8 @@ def test_warm_plan_answers_from_caches_only():
     assert warm.totals == cold.totals
     misses = planner.cache.trees.stats().misses
     assert planner.warm_plan((3, 2), (4, 8), roadmap=PARAMS) is None  # neither tree
-    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS, refine=True) is None
+    raw = planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS, refine=False)
+    assert raw.totals.objective >= warm.totals.objective and not raw.refined
     assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS,
                              model=CostModel(min_speed=0.2)) is None  # no arc costs
     assert planner.cache.trees.stats().misses == misses
@@ -273,7 +278,7 @@ def test_matrix_cells_are_the_plans_figures_for_every_objective(objective, field
     m = planner.matrix(starts, goals, roadmap=PARAMS, objective=objective)
     for i, s in enumerate(starts):
         for j, g in enumerate(goals):
-            plan = planner.plan(s, g, roadmap=PARAMS, objective=objective)
+            plan = planner.plan(s, g, roadmap=PARAMS, objective=objective, refine=False)
             assert m.objective[i, j] == pytest.approx(plan.totals.objective, rel=1e-9, abs=1e-12)
             assert m.invasiveness[i, j] == pytest.approx(plan.totals.invasiveness, rel=1e-9,
                                                          abs=1e-12)
@@ -303,7 +308,7 @@ def test_ties_in_an_empty_crowd_go_to_the_shortest_path(objective):
     np.testing.assert_allclose(tree.length[reached], naive.length[reached], rtol=1e-9)
     m = planner.matrix([(2, 2), (1, 9)], [(8, 2)], roadmap=PARAMS, objective=objective)
     np.testing.assert_allclose(
-        m.length[:, 0], [planner.plan(s, (8, 2), roadmap=PARAMS,
+        m.length[:, 0], [planner.plan(s, (8, 2), roadmap=PARAMS, refine=False,
                                       objective=Objective.NAIVE).totals.length
                          for s in [(2, 2), (1, 9)]], rtol=1e-9)
 

@@ -20,6 +20,7 @@ from dataclasses import dataclass
 from typing import NamedTuple
 
 import numpy as np
+from numba import njit
 
 from core.errors import InvalidParameterError
 from core.field import CrowdField
@@ -30,12 +31,6 @@ DEFAULT_MIN_SPEED = 0.05
 
 #: Slowest speed a model may allow (m/s): below it, time and cost per metre overflow.
 MIN_SPEED_FLOOR = 1e-3
-
-#: Samples per chunk when integrating many segments: bounds temporaries to roughly 60 MB.
-CHUNK_SAMPLES = 1 << 18
-
-#: Batches with at most this many samples are integrated in one ragged pass.
-RAGGED_SAMPLES = 1 << 15
 
 
 @dataclass(frozen=True)
@@ -199,83 +194,136 @@ def integrate_segments(
     """Integrate invasiveness, duration and objective along all segments a[k] -> b[k] at once.
 
     a, b are (E, 2) arrays of points in metres. Each segment is split into equal pieces
-    (:func:`piece_counts`: half a grid cell, or ``step`` m) evaluated at their midpoints.
-    Large batches integrate segments with the same number of pieces together as one
-    rectangular array, in chunks of at most :data:`CHUNK_SAMPLES` samples (a segment with
-    more pieces than that is integrated in runs of pieces), so memory stays bounded; small
-    ones (a query's links, a path) in one ragged pass, which has less overhead. Degenerate
-    segments cost 0.
+    (:func:`piece_counts`: half a grid cell, or ``step`` m) evaluated at their midpoints, in
+    one compiled pass that interpolates the field, finds the optimal speed and sums the
+    per-metre terms without any per-sample temporary, so memory is O(E) however many pieces
+    there are. Degenerate segments cost 0.
     """
-    a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
-    b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
-    delta = b - a
-    length = np.hypot(delta[:, 0], delta[:, 1])
-    pieces = piece_counts(field, delta, step)
-    # Grid units: x_grid = (a_x - xmin) / dx + t * delta_x / dx.
-    xmin, ymin, _, _ = field.bounds
+    a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 2)
+    b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 2)
+    out = np.empty((4, len(a)))
+    _integrate_segments(*_grid_arguments(field, step), a, b, *_model_arguments(model), out)
+    length, duration, inv_fwd, inv_bwd = out
+    lam_time = model.time_weight * duration
+    return SegmentCosts(length, duration, inv_fwd, inv_bwd, inv_fwd + lam_time, inv_bwd + lam_time)
+
+
+def integrate_pairs(
+    field: CrowdField,
+    points: np.ndarray,
+    pairs: np.ndarray,
+    model: CostModel,
+    invasiveness: np.ndarray,
+    duration: np.ndarray,
+    step: float | None = None,
+) -> None:
+    """Integrate the segments points[pairs[k, 0]] -> points[pairs[k, 1]] into given arrays.
+
+    points (n, 2) m, pairs (E, 2) indices; writes invasiveness (E, 2) (forward, backward)
+    and duration (E,) s, the same values as :func:`integrate_segments` on the gathered
+    endpoints (objective = invasiveness + lambda * duration), without gathering them: the
+    roadmap's edges are integrated in place, in chunks on several threads (the compiled
+    loop releases the GIL).
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    _integrate_pairs(*_grid_arguments(field, step), points, pairs, *_model_arguments(model),
+                     invasiveness, duration)
+
+
+def _grid_arguments(field: CrowdField, step: float | None) -> tuple:
+    ny, nx = field.shape
     dx, dy = field.spacing
-    origin = np.column_stack([(a[:, 0] - xmin) / dx, (a[:, 1] - ymin) / dy])
-    span = np.column_stack([delta[:, 0] / dx, delta[:, 1] / dy])
-    sums = np.empty((4, len(a)))
-    total_pieces = int(pieces.sum())
-    if 0 < total_pieces <= RAGGED_SAMPLES:
-        sums = _integrate_ragged(field, origin, span, pieces, model)
-        sums *= length / pieces
-    elif len(a):
-        order = np.argsort(pieces, kind="stable")
-        sorted_pieces = pieces[order]
-        bounds = np.flatnonzero(np.diff(sorted_pieces)) + 1
-        for group in np.split(order, bounds):
-            m = int(pieces[group[0]])
-            if m <= CHUNK_SAMPLES:
-                per_chunk = CHUNK_SAMPLES // m
-                for lo in range(0, len(group), per_chunk):
-                    members = group[lo:lo + per_chunk]
-                    sums[:, members] = _integrate_equal_pieces(
-                        field, origin[members], span[members], m, model)
-                continue
-            for member in group:  # longer than a chunk alone: runs of its pieces
-                one = slice(member, member + 1)
-                sums[:, member] = sum(
-                    _integrate_equal_pieces(field, origin[one], span[one], m, model, lo,
-                                            min(lo + CHUNK_SAMPLES, m))[:, 0]
-                    for lo in range(0, m, CHUNK_SAMPLES))
-        sums *= length / pieces
-    base, pace, flux_x, flux_y = sums
-    with np.errstate(invalid="ignore", divide="ignore"):
-        along = np.where(length > 0, (flux_x * delta[:, 0] + flux_y * delta[:, 1]) / length, 0.0)
+    xmin, ymin, _, _ = field.bounds
+    return (field.cells, nx, ny, float(xmin), float(ymin), float(dx), float(dy),
+            0.0 if step is None else float(step))
+
+
+def _model_arguments(model: CostModel) -> tuple[float, float, float]:
+    return float(model.min_speed), float(model.speed_cap), float(model.time_weight)
+
+
+@njit(nogil=True, cache=True)
+def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, min_speed,
+                      speed_cap, time_weight):  # pragma: no cover - compiled
+    """(length m, duration s, invasiveness forward, backward) of the segment a -> b.
+
+    The midpoint rule of :func:`piece_counts` pieces, with the same arithmetic in the same
+    order as :meth:`CrowdField.interpolate_grid` (bilinear from the cells' 16 coefficients,
+    clamped to the grid) and :func:`point_rates`; compiled because the numpy version spent
+    most of its time allocating and re-reading (4, samples) temporaries.
+    """
+    delta_x = bx - ax
+    delta_y = by - ay
+    length = math.hypot(delta_x, delta_y)
+    if step > 0:
+        halves = length / step
+    else:
+        halves = math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy))
+    m = max(int(math.ceil(halves)), 1)
+    # Grid units: x_grid = (a_x - xmin) / dx + t * delta_x / dx.
+    ox = (ax - xmin) / dx
+    oy = (ay - ymin) / dy
+    sx = delta_x / dx
+    sy = delta_y / dy
+    last_x = nx - 1.0
+    last_y = ny - 1.0
+    base = 0.0
+    pace = 0.0
+    flux_x = 0.0
+    flux_y = 0.0
+    for p in range(m):
+        t = (p + 0.5) / m
+        gx = min(max(ox + sx * t, 0.0), last_x)
+        gy = min(max(oy + sy * t, 0.0), last_y)
+        col = min(int(gx), nx - 2)
+        row = min(int(gy), ny - 2)
+        tx = gx - col
+        ty = gy - row
+        c = row * (nx - 1) + col
+        rho = cells[0, c] + cells[4, c] * tx + (cells[8, c] + cells[12, c] * tx) * ty
+        mu_x = cells[1, c] + cells[5, c] * tx + (cells[9, c] + cells[13, c] * tx) * ty
+        mu_y = cells[2, c] + cells[6, c] * tx + (cells[10, c] + cells[14, c] * tx) * ty
+        s2 = cells[3, c] + cells[7, c] * tx + (cells[11, c] + cells[15, c] * tx) * ty
+        mean_square = mu_x * mu_x + mu_y * mu_y + s2
+        squared = mean_square
+        if time_weight > 0:  # optimal_speed: lambda / rho, unbounded where rho = 0
+            squared = mean_square + (time_weight / rho if rho > 0 else np.inf)
+        speed = min(max(math.sqrt(squared), min_speed), speed_cap)
+        inverse = 1.0 / speed
+        base += rho * (mean_square * inverse + speed)
+        pace += inverse
+        flux_x += rho * mu_x
+        flux_y += rho * mu_y
+    width = length / m
+    base *= width
+    pace *= width
+    along = (flux_x * width * delta_x + flux_y * width * delta_y) / length if length > 0 else 0.0
     # I >= 0 pointwise, so the integral is >= 0; clip away rounding below zero.
-    inv_fwd = np.maximum(base - 2.0 * along, 0.0)
-    inv_bwd = np.maximum(base + 2.0 * along, 0.0)
-    lam_time = model.time_weight * pace
-    return SegmentCosts(length, pace, inv_fwd, inv_bwd, inv_fwd + lam_time, inv_bwd + lam_time)
+    return length, pace, max(base - 2.0 * along, 0.0), max(base + 2.0 * along, 0.0)
 
 
-def _integrate_ragged(
-    field: CrowdField, origin: np.ndarray, span: np.ndarray, pieces: np.ndarray,
-    model: CostModel
-) -> np.ndarray:
-    """Sums of (base, pace, flux_x, flux_y) over each segment's piece midpoints, one pass."""
-    segment = np.repeat(np.arange(len(origin)), pieces)
-    first = np.cumsum(pieces) - pieces
-    t = (np.arange(len(segment)) - first[segment] + 0.5) / pieces[segment]
-    gx = origin[segment, 0] + span[segment, 0] * t
-    gy = origin[segment, 1] + span[segment, 1] * t
-    rates = point_rates(field.interpolate_grid(gx, gy), model)
-    weights = np.stack([rates.base, rates.pace, rates.flux_x, rates.flux_y])
-    return np.add.reduceat(weights, first, axis=1)
+@njit(nogil=True, cache=True)
+def _integrate_segments(cells, nx, ny, xmin, ymin, dx, dy, step, a, b, min_speed, speed_cap,
+                        time_weight, out):  # pragma: no cover - compiled
+    for k in range(a.shape[0]):
+        length, duration, forward, backward = _segment_integral(
+            cells, nx, ny, xmin, ymin, dx, dy, step, a[k, 0], a[k, 1], b[k, 0], b[k, 1],
+            min_speed, speed_cap, time_weight)
+        out[0, k] = length
+        out[1, k] = duration
+        out[2, k] = forward
+        out[3, k] = backward
 
 
-def _integrate_equal_pieces(
-    field: CrowdField, origin: np.ndarray, span: np.ndarray, pieces: int, model: CostModel,
-    first: int = 0, last: int | None = None,
-) -> np.ndarray:
-    """Sums of (base, pace, flux_x, flux_y) over the midpoints of pieces ``first`` to
-    ``last`` (default: all) of ``pieces`` equal pieces of each segment."""
-    t = (np.arange(first, pieces if last is None else last) + 0.5) / pieces
-    gx = (origin[:, 0:1] + span[:, 0:1] * t).ravel()
-    gy = (origin[:, 1:2] + span[:, 1:2] * t).ravel()
-    rates = point_rates(field.interpolate_grid(gx, gy), model)
-    shape = (len(origin), len(t))
-    return np.stack([term.reshape(shape).sum(axis=1)
-                     for term in (rates.base, rates.pace, rates.flux_x, rates.flux_y)])
+@njit(nogil=True, cache=True)
+def _integrate_pairs(cells, nx, ny, xmin, ymin, dx, dy, step, points, pairs, min_speed,
+                     speed_cap, time_weight, invasiveness, duration):  # pragma: no cover
+    for k in range(pairs.shape[0]):
+        i = pairs[k, 0]
+        j = pairs[k, 1]
+        _, time, forward, backward = _segment_integral(
+            cells, nx, ny, xmin, ymin, dx, dy, step, points[i, 0], points[i, 1],
+            points[j, 0], points[j, 1], min_speed, speed_cap, time_weight)
+        invasiveness[k, 0] = forward
+        invasiveness[k, 1] = backward
+        duration[k] = time

@@ -277,6 +277,14 @@ class CrowdField:
         return self.bounds.width / (nx - 1), self.bounds.height / (ny - 1)
 
     @property
+    def cells(self) -> np.ndarray:
+        """Bilinear coefficients (16, (ny - 1) (nx - 1)) of every cell, read-only: rows 0-3
+        the values (rho, mu_x, mu_y, s2) at the cell's lower-left node, 4-7 their x slopes,
+        8-11 their y slopes, 12-15 the cross terms, all per grid unit (see
+        :meth:`interpolate_grid`); cell (row, col) is column row * (nx - 1) + col."""
+        return self._cells
+
+    @property
     def nbytes(self) -> int:
         return int(self._cells.nbytes + 4 * self.density.nbytes)
 

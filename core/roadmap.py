@@ -21,10 +21,11 @@ from enum import Enum
 from typing import Callable
 
 import numpy as np
+from numba import njit
 from scipy.sparse import csr_array
 from scipy.spatial import cKDTree
 
-from core.cost import CostModel, integrate_segments
+from core.cost import CostModel, integrate_pairs
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
 from core.objective import Objective, Weighting, weighting
@@ -336,7 +337,9 @@ class ArcCosts:
 
     @property
     def nbytes(self) -> int:
-        return int(self.objective.nbytes * 4)
+        arrays = {id(a): a for a in (self.objective, self.objective_transposed,
+                                      self.invasiveness, self.duration)}
+        return int(sum(a.nbytes for a in arrays.values()))
 
     def weighting(self, objective: Objective) -> Weighting:
         """How ``objective`` weighs arcs, links and paths on this roadmap (ties by length for
@@ -355,45 +358,63 @@ def integrate_arcs(
 ) -> ArcCosts:
     """Integrate every edge once (both directions from one pass) and lay the costs on arcs.
 
-    Chunks of edges are integrated on ``workers`` threads (numpy releases the GIL in the
-    heavy array operations); each edge's integral is independent of its chunk, so the result
-    does not depend on the number of workers.
+    Chunks of edges are integrated on ``workers`` threads (the compiled integration releases
+    the GIL); each edge's integral is independent of its chunk, so the result does not
+    depend on the number of workers. Without a time weight the objective is the
+    invasiveness, and the two share one array.
     """
     began = time.perf_counter()
     edges = roadmap.edges
-    vertices = roadmap.vertices
     count = len(edges)
-    # Per edge, (forward, backward) pairs side by side so that one gather lays them on arcs.
-    objective_pair = np.empty((count, 2))
+    # Per edge, (forward, backward) side by side: one read per arc lays them on arcs.
     invasiveness_pair = np.empty((count, 2))
-    duration = np.empty(count)
+    edge_duration = np.empty(count)
+    arc_count = 2 * count
+    invasiveness = np.empty(arc_count)
+    objective = invasiveness if model.time_weight == 0 else np.empty(arc_count)
+    transposed = np.empty(arc_count)
+    duration = np.empty(arc_count)
 
-    def run(lo: int) -> None:
-        chunk = edges[lo:lo + WORK_CHUNK]
-        costs = integrate_segments(field_, np.take(vertices, chunk[:, 0], axis=0),
-                                   np.take(vertices, chunk[:, 1], axis=0), model)
-        hi = lo + len(chunk)
-        objective_pair[lo:hi, 0] = costs.objective_forward
-        objective_pair[lo:hi, 1] = costs.objective_backward
-        invasiveness_pair[lo:hi, 0] = costs.invasiveness_forward
-        invasiveness_pair[lo:hi, 1] = costs.invasiveness_backward
-        duration[lo:hi] = costs.duration
+    def integrate(lo: int) -> None:
+        hi = min(lo + WORK_CHUNK, count)
+        integrate_pairs(field_, roadmap.vertices, edges[lo:hi], model,
+                        invasiveness_pair[lo:hi], edge_duration[lo:hi])
 
-    starts = range(0, count, WORK_CHUNK)
-    if workers > 1 and count > WORK_CHUNK:
-        with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(run, starts))
-    else:
-        for lo in starts:
-            run(lo)
-    own = 2 * roadmap.arc_edge + roadmap.arc_reversed
-    objective = np.take(objective_pair.reshape(-1), own)
-    transposed = np.take(objective_pair.reshape(-1), own ^ 1)
-    invasiveness = np.take(invasiveness_pair.reshape(-1), own)
-    duration = np.take(duration, roadmap.arc_edge)
+    def lay(lo: int) -> None:
+        hi = min(lo + 2 * WORK_CHUNK, arc_count)
+        _lay_on_arcs(roadmap.arc_edge[lo:hi], roadmap.arc_reversed[lo:hi], invasiveness_pair,
+                     edge_duration, float(model.time_weight), invasiveness[lo:hi],
+                     objective[lo:hi], transposed[lo:hi], duration[lo:hi])
+
+    for task, size, total in ((integrate, WORK_CHUNK, count),
+                              (lay, 2 * WORK_CHUNK, arc_count)):
+        starts = range(0, total, size)
+        if workers > 1 and total > size:
+            with ThreadPoolExecutor(max_workers=workers) as pool:
+                list(pool.map(task, starts))
+        else:
+            for lo in starts:
+                task(lo)
     for array in (objective, transposed, invasiveness, duration):
         array.setflags(write=False)
     total_length = float(roadmap.arc_length.sum())
     per_metre = float(objective.sum()) / total_length if total_length > 0 else 0.0
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
                     time.perf_counter() - began, per_metre)
+
+
+@njit(nogil=True, cache=True)
+def _lay_on_arcs(arc_edge, arc_reversed, invasiveness_pair, edge_duration, time_weight,
+                 invasiveness, objective, transposed, duration):  # pragma: no cover - compiled
+    """Per arc: its own direction's invasiveness and objective, its reverse's objective
+    (the transposed graph's weight) and its edge's duration; objective = invasiveness +
+    lambda * duration, as :func:`core.cost.integrate_segments` computes it."""
+    for a in range(arc_edge.shape[0]):
+        e = arc_edge[a]
+        own = 1 if arc_reversed[a] else 0
+        time = edge_duration[e]
+        lam_time = time_weight * time
+        invasiveness[a] = invasiveness_pair[e, own]
+        objective[a] = invasiveness_pair[e, own] + lam_time
+        transposed[a] = invasiveness_pair[e, 1 - own] + lam_time
+        duration[a] = time

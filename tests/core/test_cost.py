@@ -190,19 +190,58 @@ def test_rough_fields_stay_within_the_documented_summed_error():
         assert np.abs(c - r).sum() / r.sum() < 0.03, name
 
 
-def test_a_segment_longer_than_a_chunk_is_integrated_in_runs_with_the_same_result(
-        monkeypatch):
-    import core.cost as cost
+def numpy_midpoint_rule(f, a, b, model, step=None):
+    """The midpoint rule in plain numpy, one sample per piece: interpolate_grid, then
+    point_rates (the code path of profiles), summed per segment."""
+    from core.cost import point_rates
+
+    delta = b - a
+    length = np.hypot(delta[:, 0], delta[:, 1])
+    pieces = piece_counts(f, delta, step)
+    segment = np.repeat(np.arange(len(a)), pieces)
+    first = np.cumsum(pieces) - pieces
+    t = (np.arange(len(segment)) - first[segment] + 0.5) / pieces[segment]
+    xy = a[segment] + delta[segment] * t[:, None]
+    (xmin, ymin, _, _), (dx, dy) = f.bounds, f.spacing
+    rates = point_rates(f.interpolate_grid((xy[:, 0] - xmin) / dx, (xy[:, 1] - ymin) / dy),
+                        model)
+    sums = [np.add.reduceat(term, first) * length / pieces
+            for term in (rates.base, rates.pace, rates.flux_x, rates.flux_y)]
+    along = (sums[2] * delta[:, 0] + sums[3] * delta[:, 1]) / length
+    return sums[1], np.maximum(sums[0] - 2 * along, 0), np.maximum(sums[0] + 2 * along, 0)
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 2**31), lam=st.sampled_from([0.0, 0.7]),
+       step=st.sampled_from([None, 0.013]), max_length=st.sampled_from([0.5, 12.0]))
+def test_the_compiled_integral_is_the_numpy_midpoint_rule(seed, lam, step, max_length):
+    """Long segments (hundreds of pieces) and short ones, with and without a time weight:
+    the compiled loop does the same arithmetic as interpolate_grid and point_rates."""
+    f = vortex_field()
+    model = CostModel(max_speed=1.5 if lam else None, time_weight=lam)
+    a, b = random_segments(np.random.default_rng(seed), 300, max_length=max_length)
+    seg = integrate_segments(f, a, b, model, step=step)
+    duration, forward, backward = numpy_midpoint_rule(f, a, b, model, step)
+    np.testing.assert_allclose(seg.duration, duration, rtol=1e-12)
+    np.testing.assert_allclose(seg.invasiveness_forward, forward, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(seg.invasiveness_backward, backward, rtol=1e-12, atol=1e-15)
+    np.testing.assert_allclose(seg.objective_forward, forward + lam * duration, rtol=1e-12)
+
+
+def test_indexed_pairs_integrate_exactly_as_gathered_segments():
+    from core.cost import integrate_pairs
 
     f = vortex_field()
-    a, b = np.array([[0.1, 0.2], [9.0, 1.0]]), np.array([[9.9, 9.7], [1.0, 9.5]])
-    whole = integrate_segments(f, a, b, CostModel())
-    assert cost.piece_counts(f, b - a).min() > 40
-    monkeypatch.setattr(cost, "RAGGED_SAMPLES", 0)  # take the chunked path
-    monkeypatch.setattr(cost, "CHUNK_SAMPLES", 7)   # far fewer than each segment's pieces
-    runs = integrate_segments(f, a, b, CostModel())
-    for name in whole._fields:
-        np.testing.assert_allclose(getattr(runs, name), getattr(whole, name), rtol=1e-12)
+    rng = np.random.default_rng(2)
+    points = rng.uniform(0, 10, size=(500, 2))
+    pairs = rng.integers(0, 500, size=(3000, 2)).astype(np.int32)
+    model = CostModel(max_speed=1.2, time_weight=0.4)
+    invasiveness, duration = np.empty((3000, 2)), np.empty(3000)
+    integrate_pairs(f, points, pairs, model, invasiveness, duration)
+    seg = integrate_segments(f, points[pairs[:, 0]], points[pairs[:, 1]], model)
+    assert np.array_equal(invasiveness[:, 0], seg.invasiveness_forward)
+    assert np.array_equal(invasiveness[:, 1], seg.invasiveness_backward)
+    assert np.array_equal(duration, seg.duration)
 
 
 def test_pieces_follow_each_axis_so_thin_cells_do_not_explode_the_work():

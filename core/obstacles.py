@@ -8,10 +8,12 @@ prepared geometry only for the few segments near an obstacle.
 
 from __future__ import annotations
 
+import math
 import threading
 
 import numpy as np
 import shapely
+from numba import njit
 
 from core.errors import BlockedPointError, InvalidParameterError, OutOfBoundsError
 from core.field import Bounds, CrowdField
@@ -114,6 +116,30 @@ class FreeSpace:
             free[unsure] = ~shapely.intersects(self.blocked, lines)
         return free
 
+    def pairs_free(
+        self, points: np.ndarray, pairs: np.ndarray, clearance: np.ndarray | None = None
+    ) -> np.ndarray:
+        """(E,) bool: whether each segment points[pairs[k, 0]] -> points[pairs[k, 1]] avoids
+        every inflated obstacle; the same answers as :meth:`segments_free` on the gathered
+        endpoints.
+
+        points (n, 2) m in the bounds, pairs (E, 2) indices, ``clearance`` (n,) the points'
+        distances to the obstacles if known. The disc filter runs compiled over the index
+        pairs, so only the few segments it cannot accept are gathered and tested by shapely.
+        """
+        points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+        free = np.ones(len(pairs), dtype=bool)
+        if not self.has_obstacles or len(pairs) == 0:
+            return free
+        if clearance is None:
+            clearance = self.distance_to_obstacles(points)
+        clearance = np.ascontiguousarray(clearance, dtype=np.float64)
+        unsure = np.flatnonzero(_discs_leave_uncovered(points, pairs, clearance))
+        if len(unsure):
+            ends = np.take(points, np.take(pairs, unsure, axis=0), axis=0)  # (U, 2, 2)
+            free[unsure] = ~shapely.intersects(self.blocked, shapely.linestrings(ends))
+        return free
+
     def check_point(self, point: np.ndarray, parameter: str) -> np.ndarray:
         """Return the point as a (2,) array, or raise OutOfBounds/BlockedPoint naming it."""
         p = np.asarray(point, dtype=np.float64).reshape(-1)
@@ -134,3 +160,16 @@ class FreeSpace:
                 parameter=parameter, point=p.tolist(), clearance=self.clearance,
             )
         return p
+
+
+@njit(nogil=True, cache=True)
+def _discs_leave_uncovered(points, pairs, clearance):  # pragma: no cover - compiled
+    """(E,) bool: segments that the endpoints' obstacle-free discs do not cover (their radii
+    add up to no more than the length), the test of :meth:`FreeSpace.segments_free`."""
+    out = np.empty(pairs.shape[0], dtype=np.bool_)
+    for k in range(pairs.shape[0]):
+        i = pairs[k, 0]
+        j = pairs[k, 1]
+        length = math.hypot(points[j, 0] - points[i, 0], points[j, 1] - points[i, 1])
+        out[k] = clearance[i] + clearance[j] <= length
+    return out

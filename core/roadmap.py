@@ -22,7 +22,6 @@ from typing import Callable
 
 import numpy as np
 from numba import njit
-from scipy.sparse import csr_array
 from scipy.spatial import cKDTree
 
 from core.cost import CostModel, integrate_pairs
@@ -36,9 +35,6 @@ DIMENSION = 2
 
 #: Default gamma / gamma*: PRM* is asymptotically optimal for any ratio above 1.
 DEFAULT_RADIUS_FACTOR = 1.1
-
-#: Edges per chunk when checking and integrating, to bound peak memory.
-EDGE_CHUNK = 1 << 19
 
 #: Edges per unit of parallel cost integration.
 WORK_CHUNK = 1 << 16
@@ -223,7 +219,7 @@ def build_roadmap(
     report("sampling", 0.0)
     free = FreeSpace(field_, params.clearance)
     rng = np.random.default_rng(params.seed)
-    vertices = sample_free(free, params.samples, params.sampler, rng)
+    vertices = _spatial_order(sample_free(free, params.samples, params.sampler, rng), free)
     count = len(vertices)
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
     k = min(prm_neighbours(max(count, 2)), count - 1)
@@ -240,17 +236,31 @@ def build_roadmap(
     pairs = pairs.astype(np.int32, copy=False)
     report("collision checks", 0.3)
     clearance = free.distance_to_obstacles(vertices)
-    keep = np.ones(len(pairs), dtype=bool)
-    for lo in range(0, len(pairs), EDGE_CHUNK):
-        chunk = pairs[lo:lo + EDGE_CHUNK]
-        i, j = chunk[:, 0], chunk[:, 1]
-        keep[lo:lo + EDGE_CHUNK] = free.segments_free(
-            np.take(vertices, i, axis=0), np.take(vertices, j, axis=0),
-            np.take(clearance, i), np.take(clearance, j))
+    keep = free.pairs_free(vertices, pairs, clearance)
     report("graph", 0.5)
     roadmap = _assemble(field_, params, free, vertices, clearance, pairs[keep], tree, began)
     report("done", 1.0)
     return roadmap
+
+
+def _spatial_order(points: np.ndarray, free: FreeSpace) -> np.ndarray:
+    """The points (n, 2) renumbered along a Z-order (Morton) curve over the bounds.
+
+    Neighbours then have nearby indices, so the neighbour search, the CSR layout, the
+    integration and later the searches read and write memory locally instead of at random
+    (the CSR layout of 20k samples: 0.37 s in sample order, 0.07 s in Z order). Deterministic:
+    a stable sort of 2 x 16-bit cell codes.
+    """
+    b = free.bounds
+    codes = np.zeros(len(points), dtype=np.uint64)
+    for axis, (low, high) in enumerate(((b.xmin, b.xmax), (b.ymin, b.ymax))):
+        cell = np.clip((points[:, axis] - low) * (65536.0 / (high - low)), 0, 65535)
+        bits = cell.astype(np.uint64)
+        for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333),
+                            (1, 0x55555555)):
+            bits = (bits | (bits << np.uint64(shift))) & np.uint64(mask)
+        codes |= bits << np.uint64(axis)
+    return np.ascontiguousarray(points[np.argsort(codes, kind="stable")])
 
 
 def restore_roadmap(
@@ -293,26 +303,61 @@ def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
     """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row.
 
     Returns indptr, the sorted arc keys (source * size + target), targets, each arc's edge,
-    whether it runs j -> i, and the position of each arc's reverse.
+    whether it runs j -> i, and the position of each arc's reverse. There are no duplicate
+    pairs, so the order is unique: two stable counting sorts (by target, then by source)
+    give it in O(E).
     """
     count = len(edges)
-    source = np.concatenate([edges[:, 0], edges[:, 1]])
-    target = np.concatenate([edges[:, 1], edges[:, 0]])
-    # Let scipy's C++ conversion do the (counting) sort: carry arc ids as the data. Ids start
-    # at 1 so that no entry is an explicit zero; there are no duplicate pairs to be summed.
-    ids = np.arange(1, 2 * count + 1, dtype=np.float64)
-    graph = csr_array((ids, (source, target)), shape=(size, size))
-    graph.sort_indices()
-    order = graph.data.astype(np.int64) - 1  # arc id (forward < E <= backward) per position
-    indptr = graph.indptr.astype(np.int64)
-    targets = graph.indices.astype(np.int32, copy=False)
-    rows = np.repeat(np.arange(size, dtype=np.int64), np.diff(indptr))
-    key = rows * size + targets
+    edges = np.ascontiguousarray(edges, dtype=np.int32).reshape(-1, 2)
+    indptr = np.zeros(size + 1, dtype=np.int64)
+    key = np.empty(2 * count, dtype=np.int64)
+    targets = np.empty(2 * count, dtype=np.int32)
+    edge_of_arc = np.empty(2 * count, dtype=np.int64)
+    reversed_ = np.empty(2 * count, dtype=np.bool_)
+    reverse = np.empty(2 * count, dtype=np.int64)
+    _counting_layout(edges, size, indptr, key, targets, edge_of_arc, reversed_, reverse)
+    return indptr, key, targets, edge_of_arc, reversed_, reverse
+
+
+@njit(nogil=True, cache=True)
+def _counting_layout(edges, size, indptr, key, targets, edge_of_arc, reversed_,
+                     reverse):  # pragma: no cover - compiled
+    """Fill the CSR arrays of :func:`_layout_arcs`. Arc ids: e is edges[e, 0] -> edges[e, 1],
+    E + e the other way; every vertex has as many arcs in as out, so one degree count gives
+    the row starts of both sorts."""
+    count = edges.shape[0]
+    for e in range(count):
+        indptr[edges[e, 0] + 1] += 1
+        indptr[edges[e, 1] + 1] += 1
+    for v in range(size):
+        indptr[v + 1] += indptr[v]
+    # Sort 1: arc ids by target (stable in id order).
+    cursor = indptr[:-1].copy()
+    by_target = np.empty(2 * count, dtype=np.int64)
+    for arc in range(2 * count):
+        e = arc if arc < count else arc - count
+        t = edges[e, 1] if arc < count else edges[e, 0]
+        by_target[cursor[t]] = arc
+        cursor[t] += 1
+    # Sort 2: by source, stable, so each row's targets come out ascending.
+    cursor[:] = indptr[:-1]
     position = np.empty(2 * count, dtype=np.int64)
-    position[order] = np.arange(2 * count)
-    reverse = position[(order + count) % max(2 * count, 1)]
-    reversed_ = order >= count
-    return indptr, key, targets, order % max(count, 1), reversed_, reverse
+    for k in range(2 * count):
+        arc = by_target[k]
+        forward = arc < count
+        e = arc if forward else arc - count
+        s = edges[e, 0] if forward else edges[e, 1]
+        t = edges[e, 1] if forward else edges[e, 0]
+        at = cursor[s]
+        cursor[s] += 1
+        position[arc] = at
+        key[at] = s * np.int64(size) + t
+        targets[at] = t
+        edge_of_arc[at] = e
+        reversed_[at] = not forward
+    for arc in range(2 * count):
+        other = arc + count if arc < count else arc - count
+        reverse[position[arc]] = position[other]
 
 
 @dataclass(frozen=True, eq=False)

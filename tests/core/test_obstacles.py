@@ -82,3 +82,29 @@ def test_concurrent_segment_checks_from_many_threads_agree():
         results = list(pool.map(lambda _: free.segments_free(a, b), range(32)))
     assert all(np.array_equal(r, expected) for r in results)
     assert free.blocked is free.blocked  # per thread, one copy reused
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.25]),
+       scale=st.sampled_from([0.3, 1.5, 4.0]))
+def test_index_pair_checks_agree_with_a_plain_shapely_check(seed, clearance, scale):
+    """pairs_free (compiled disc filter over index pairs, shapely for the rest) gives exactly
+    the edges of a full shapely test, on random free points and pairs of all lengths."""
+    free = make_free(clearance)
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, size=(3000, 2))
+    points = points[free.contains(points)][:400]
+    near = np.clip(points + rng.normal(scale=scale, size=points.shape), 0, 10)
+    points = np.concatenate([points, near[free.contains(near)]])
+    pairs = rng.integers(0, len(points), size=(2000, 2)).astype(np.int32)
+    lines = shapely.linestrings(np.stack([points[pairs[:, 0]], points[pairs[:, 1]]], axis=1))
+    expected = ~shapely.intersects(free.blocked, lines)
+    np.testing.assert_array_equal(free.pairs_free(points, pairs), expected)
+    clearance_known = free.distance_to_obstacles(points)
+    np.testing.assert_array_equal(free.pairs_free(points, pairs, clearance_known), expected)
+
+
+def test_index_pair_checks_without_obstacles_or_pairs():
+    free = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
+    assert free.pairs_free(np.zeros((3, 2)), np.array([[0, 1], [1, 2]])).all()
+    assert make_free().pairs_free(np.zeros((3, 2)), np.zeros((0, 2), np.int32)).shape == (0,)

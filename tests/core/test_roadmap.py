@@ -188,3 +188,17 @@ def test_the_edge_budget_refuses_before_sampling_naming_what_to_lower():
         check_edge_budget(RoadmapParams(samples=100_000), 1_000_000)
     assert caught.value.parameter == "samples"
     check_edge_budget(RoadmapParams(samples=100_000), expected_edges(100_000))  # at the limit
+
+
+def test_vertices_are_the_samples_renumbered_along_a_z_order_curve(field):
+    """Spatial numbering changes indices only: the vertex set is the sampler's, and
+    neighbouring vertices have nearby indices (which is what the order is for)."""
+    from core import FreeSpace
+    from core.sampling import sample_free
+
+    params = RoadmapParams(samples=2000, seed=5)
+    rm = build_roadmap(field, params)
+    samples = sample_free(FreeSpace(field), 2000, params.sampler, np.random.default_rng(5))
+    assert sorted(map(tuple, rm.vertices.tolist())) == sorted(map(tuple, samples.tolist()))
+    gap = np.abs(np.diff(rm.edges, axis=1))
+    assert np.median(gap) < 0.1 * rm.vertex_count

@@ -18,7 +18,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -219,14 +219,16 @@ def build_roadmap(
     report("sampling", 0.0)
     free = FreeSpace(field_, params.clearance)
     rng = np.random.default_rng(params.seed)
-    vertices = _spatial_order(sample_free(free, params.samples, params.sampler, rng), free)
-    count = len(vertices)
+    samples = sample_free(free, params.samples, params.sampler, rng)
+    count = len(samples)
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
+    grid = neighbour_grid(samples, radius)
+    vertices = np.ascontiguousarray(samples[spatial_order(samples, grid)])
     k = min(prm_neighbours(max(count, 2)), count - 1)
     report("neighbours", 0.1)
     tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
     if params.connection is Connection.RADIUS:
-        pairs = tree.query_pairs(radius, output_type="ndarray")
+        pairs = radius_pairs(vertices, radius, grid)
     else:
         _, nearest = tree.query(vertices, k=k + 1)
         rows = np.repeat(np.arange(count), k)
@@ -238,29 +240,145 @@ def build_roadmap(
     clearance = free.distance_to_obstacles(vertices)
     keep = free.pairs_free(vertices, pairs, clearance)
     report("graph", 0.5)
-    roadmap = _assemble(field_, params, free, vertices, clearance, pairs[keep], tree, began)
+    edges = pairs if keep.all() else pairs[keep]
+    del pairs
+    roadmap = _assemble(field_, params, free, vertices, clearance, edges, tree, began)
     report("done", 1.0)
     return roadmap
 
 
-def _spatial_order(points: np.ndarray, free: FreeSpace) -> np.ndarray:
-    """The points (n, 2) renumbered along a Z-order (Morton) curve over the bounds.
+class NeighbourGrid(NamedTuple):
+    """Square buckets of side ``cell`` >= the connection radius over the points' box, from
+    (x0, y0), ``nx`` x ``ny`` of them: a point's disc lies in the 3 x 3 block around its
+    bucket."""
 
-    Neighbours then have nearby indices, so the neighbour search, the CSR layout, the
-    integration and later the searches read and write memory locally instead of at random
-    (the CSR layout of 20k samples: 0.37 s in sample order, 0.07 s in Z order). Deterministic:
-    a stable sort of 2 x 16-bit cell codes.
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+
+
+def neighbour_grid(points: np.ndarray, radius: float) -> NeighbourGrid:
+    """Buckets of at least ``radius`` m for points (n, 2), and no more than about four per
+    point (or 65,536 along an axis), so that a tiny radius cannot blow the grid up."""
+    low = points.min(axis=0)
+    span = np.maximum(points.max(axis=0) - low, 1e-300)
+    cell = max(float(radius), math.sqrt(float(span[0] * span[1]) / (4.0 * len(points))),
+               float(max(span)) / 65535.0)
+    return NeighbourGrid(float(low[0]), float(low[1]), cell, int(span[0] / cell) + 1,
+                         int(span[1] / cell) + 1)
+
+
+def spatial_order(points: np.ndarray, grid: NeighbourGrid) -> np.ndarray:
+    """Indices that renumber points (n, 2) bucket by bucket along a Z-order (Morton) curve
+    of the buckets (stable inside a bucket).
+
+    Neighbours then have nearby indices, so the CSR layout, the integration and the searches
+    read and write memory locally instead of at random (the layout of 20k samples: 0.37 s in
+    sample order, 0.07 s in Z order), and each bucket's points are one index range, which
+    :func:`radius_pairs` scans.
     """
-    b = free.bounds
     codes = np.zeros(len(points), dtype=np.uint64)
-    for axis, (low, high) in enumerate(((b.xmin, b.xmax), (b.ymin, b.ymax))):
-        cell = np.clip((points[:, axis] - low) * (65536.0 / (high - low)), 0, 65535)
-        bits = cell.astype(np.uint64)
+    for axis, (low, count) in enumerate(((grid.x0, grid.nx), (grid.y0, grid.ny))):
+        bucket = np.minimum(((points[:, axis] - low) / grid.cell).astype(np.int64), count - 1)
+        bits = bucket.astype(np.uint64)
         for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333),
                             (1, 0x55555555)):
             bits = (bits | (bits << np.uint64(shift))) & np.uint64(mask)
         codes |= bits << np.uint64(axis)
-    return np.ascontiguousarray(points[np.argsort(codes, kind="stable")])
+    return np.argsort(codes, kind="stable")
+
+
+def radius_pairs(points: np.ndarray, radius: float, grid: NeighbourGrid) -> np.ndarray:
+    """(E, 2) int32 pairs i < j of points (n, 2) m at most ``radius`` m apart, sorted.
+
+    The pairs of ``cKDTree.query_pairs(radius)`` (which compares squared distances with
+    radius^2, as this does) in lexicographic order, for points in :func:`spatial_order` of
+    ``grid``: a compiled scan of each point's own bucket and of the neighbouring buckets
+    later in the order finds every pair once, already sorted, with no (E, 2) int64
+    temporaries; the order lets :func:`_layout_arcs` place every arc in one pass.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(points) < 2:
+        return np.zeros((0, 2), dtype=np.int32)
+    return _grid_pairs(points, grid.x0, grid.y0, grid.cell, grid.nx, grid.ny,
+                       float(radius) * float(radius))
+
+
+@njit(nogil=True, cache=True)
+def _morton(x, y):  # pragma: no cover - compiled
+    code = 0
+    for bit in range(16):
+        code |= ((x >> bit) & 1) << (2 * bit)
+        code |= ((y >> bit) & 1) << (2 * bit + 1)
+    return code
+
+
+@njit(nogil=True, cache=True)
+def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared):  # pragma: no cover
+    """Pairs i < j with squared distance <= radius_squared, sorted; see radius_pairs.
+    Points must be in spatial_order: each bucket's points are one index range, and a
+    bucket later in Z order holds only larger indices."""
+    n = points.shape[0]
+    bucket = np.empty(n, dtype=np.int64)
+    first = np.full(nx * ny, -1, dtype=np.int64)
+    last = np.full(nx * ny, -1, dtype=np.int64)
+    for i in range(n):
+        # The same arithmetic as spatial_order's, so that both see the same buckets.
+        cx = min(int((points[i, 0] - x0) / cell), nx - 1)
+        cy = min(int((points[i, 1] - y0) / cell), ny - 1)
+        b = cy * nx + cx
+        bucket[i] = b
+        if first[b] < 0:
+            first[b] = i
+        last[b] = i + 1
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    pairs = np.empty((0, 2), dtype=np.int32)
+    later = np.empty(8, dtype=np.int64)
+    for fill in range(2):  # first count each point's later neighbours, then write them
+        if fill:
+            for i in range(n):
+                offsets[i + 1] += offsets[i]
+            pairs = np.empty((offsets[n], 2), dtype=np.int32)
+        for i in range(n):
+            xi = points[i, 0]
+            yi = points[i, 1]
+            b = bucket[i]
+            cx = b % nx
+            cy = b // nx
+            own = _morton(cx, cy)
+            # Neighbouring buckets after this one in Z order, in that order (insertion sort
+            # of at most 8 by code), so that their index ranges come out increasing.
+            found = 0
+            for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    other = gy * nx + gx
+                    code = _morton(gx, gy)
+                    if code <= own or first[other] < 0:
+                        continue
+                    w = found
+                    while w > 0 and _morton(later[w - 1] % nx, later[w - 1] // nx) > code:
+                        later[w] = later[w - 1]
+                        w -= 1
+                    later[w] = other
+                    found += 1
+            at = offsets[i]
+            count = 0
+            for r in range(found + 1):
+                lo = i + 1 if r == 0 else first[later[r - 1]]
+                hi = last[b] if r == 0 else last[later[r - 1]]
+                for j in range(lo, hi):
+                    dx = xi - points[j, 0]
+                    dy = yi - points[j, 1]
+                    if dx * dx + dy * dy <= radius_squared:
+                        if fill:
+                            pairs[at + count, 0] = i
+                            pairs[at + count, 1] = j
+                        count += 1
+            if not fill:
+                offsets[i + 1] = count
+    return pairs
 
 
 def restore_roadmap(
@@ -281,12 +399,10 @@ def _assemble(field_, params, free, vertices, clearance, edges, tree, began) -> 
     count = len(vertices)
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
     k = min(prm_neighbours(max(count, 2)), count - 1)
-    indptr, arc_key, target, edge_of_arc, reversed_, reverse = _layout_arcs(edges, count + 1)
-    delta = np.take(vertices, edges[:, 1], axis=0) - np.take(vertices, edges[:, 0], axis=0)
-    edge_length = np.hypot(delta[:, 0], delta[:, 1])
+    indptr, arc_key, target, edge_of_arc, reversed_, reverse, length = _layout_arcs(
+        edges, vertices)
     if params.connection is Connection.K_NEAREST:
-        radius = float(np.max(edge_length, initial=0.0))
-    length = np.take(edge_length, edge_of_arc)
+        radius = float(np.max(length, initial=0.0))
     for array in (vertices, clearance, edges, indptr, arc_key, target, edge_of_arc, reversed_,
                   reverse, length):
         array.setflags(write=False)
@@ -299,15 +415,18 @@ def _assemble(field_, params, free, vertices, clearance, edges, tree, began) -> 
     )
 
 
-def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
-    """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row.
+def _layout_arcs(edges: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, ...]:
+    """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row, in
+    a graph of n + 1 vertices (n = len(vertices); the last is the query vertex).
 
-    Returns indptr, the sorted arc keys (source * size + target), targets, each arc's edge,
-    whether it runs j -> i, and the position of each arc's reverse. There are no duplicate
+    Returns indptr, the sorted arc keys (source * (n + 1) + target), targets, each arc's
+    edge, whether it runs j -> i, the position of each arc's reverse, and each arc's length
+    (m, that of its edge |v_j - v_i|, both directions bit-identical). There are no duplicate
     pairs, so the order is unique: two stable counting sorts (by target, then by source)
     give it in O(E).
     """
     count = len(edges)
+    size = len(vertices) + 1
     edges = np.ascontiguousarray(edges, dtype=np.int32).reshape(-1, 2)
     indptr = np.zeros(size + 1, dtype=np.int64)
     key = np.empty(2 * count, dtype=np.int64)
@@ -315,13 +434,67 @@ def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
     edge_of_arc = np.empty(2 * count, dtype=np.int64)
     reversed_ = np.empty(2 * count, dtype=np.bool_)
     reverse = np.empty(2 * count, dtype=np.int64)
-    _counting_layout(edges, size, indptr, key, targets, edge_of_arc, reversed_, reverse)
-    return indptr, key, targets, edge_of_arc, reversed_, reverse
+    length = np.empty(2 * count)
+    layout = _sorted_layout if _lexicographic(edges) else _counting_layout
+    layout(edges, np.ascontiguousarray(vertices, dtype=np.float64), size, indptr, key,
+           targets, edge_of_arc, reversed_, reverse, length)
+    return indptr, key, targets, edge_of_arc, reversed_, reverse, length
 
 
 @njit(nogil=True, cache=True)
-def _counting_layout(edges, size, indptr, key, targets, edge_of_arc, reversed_,
-                     reverse):  # pragma: no cover - compiled
+def _lexicographic(edges):  # pragma: no cover - compiled
+    """Whether every edge has i < j and the edges are in increasing (i, j) order."""
+    for e in range(edges.shape[0]):
+        if edges[e, 0] >= edges[e, 1]:
+            return False
+        if e and (edges[e - 1, 0] > edges[e, 0]
+                  or (edges[e - 1, 0] == edges[e, 0] and edges[e - 1, 1] >= edges[e, 1])):
+            return False
+    return True
+
+
+@njit(nogil=True, cache=True)
+def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, reversed_,
+                   reverse, length):  # pragma: no cover - compiled
+    """:func:`_counting_layout` for lexicographic edges (i < j), in one pass and without
+    temporaries: row v holds first the arcs v -> i of edges (i, v), i < v, met in increasing
+    i, then the arcs v -> j of edges (v, j) in increasing j, so each arc's place is a
+    running cursor of its row."""
+    count = edges.shape[0]
+    incoming = np.zeros(size, dtype=np.int64)
+    for e in range(count):
+        indptr[edges[e, 0] + 1] += 1
+        indptr[edges[e, 1] + 1] += 1
+        incoming[edges[e, 1]] += 1
+    for v in range(size):
+        indptr[v + 1] += indptr[v]
+    backward = indptr[:-1].copy()
+    forward = indptr[:-1] + incoming
+    for e in range(count):
+        i = edges[e, 0]
+        j = edges[e, 1]
+        here = forward[i]
+        forward[i] += 1
+        there = backward[j]
+        backward[j] += 1
+        metres = math.hypot(vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1])
+        key[here] = i * np.int64(size) + j
+        key[there] = j * np.int64(size) + i
+        targets[here] = j
+        targets[there] = i
+        edge_of_arc[here] = e
+        edge_of_arc[there] = e
+        reversed_[here] = False
+        reversed_[there] = True
+        reverse[here] = there
+        reverse[there] = here
+        length[here] = metres
+        length[there] = metres
+
+
+@njit(nogil=True, cache=True)
+def _counting_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, reversed_,
+                     reverse, length):  # pragma: no cover - compiled
     """Fill the CSR arrays of :func:`_layout_arcs`. Arc ids: e is edges[e, 0] -> edges[e, 1],
     E + e the other way; every vertex has as many arcs in as out, so one degree count gives
     the row starts of both sorts."""
@@ -355,6 +528,9 @@ def _counting_layout(edges, size, indptr, key, targets, edge_of_arc, reversed_,
         targets[at] = t
         edge_of_arc[at] = e
         reversed_[at] = not forward
+        i = edges[e, 0]
+        j = edges[e, 1]
+        length[at] = math.hypot(vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1])
     for arc in range(2 * count):
         other = arc + count if arc < count else arc - count
         reverse[position[arc]] = position[other]

@@ -7,6 +7,8 @@ import math
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from core import (
     Connection,
@@ -202,3 +204,49 @@ def test_vertices_are_the_samples_renumbered_along_a_z_order_curve(field):
     assert sorted(map(tuple, rm.vertices.tolist())) == sorted(map(tuple, samples.tolist()))
     gap = np.abs(np.diff(rm.edges, axis=1))
     assert np.median(gap) < 0.1 * rm.vertex_count
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), count=st.integers(2, 1500),
+       scale=st.sampled_from([1e-3, 0.05, 0.3, 3.0, 50.0]), lattice=st.booleans())
+def test_radius_pairs_are_the_kdtree_pairs_in_lexicographic_order(seed, count, scale, lattice):
+    """The bucket scan finds exactly cKDTree.query_pairs' pairs, sorted, whatever the radius
+    (tiny, a few neighbours, the whole box) and with repeated and lattice points."""
+    from scipy.spatial import cKDTree
+
+    from core.roadmap import neighbour_grid, radius_pairs, spatial_order
+
+    rng = np.random.default_rng(seed)
+    if lattice:
+        side = int(math.ceil(math.sqrt(count)))
+        points = np.stack(np.meshgrid(np.linspace(0, 10, side), np.linspace(0, 10, side)),
+                          axis=-1).reshape(-1, 2)[:count]
+    else:
+        points = rng.uniform(0, 10, size=(count, 2))
+        points[rng.random(count) < 0.05] = points[0]  # some repeated points
+    radius = scale * 10 / math.sqrt(count)
+    grid = neighbour_grid(points, radius)
+    points = points[spatial_order(points, grid)]
+    pairs = radius_pairs(points, radius, grid)
+    expected = cKDTree(points).query_pairs(radius, output_type="ndarray")
+    expected = expected[np.lexsort((expected[:, 1], expected[:, 0]))]
+    assert pairs.dtype == np.int32
+    np.testing.assert_array_equal(pairs, expected.reshape(-1, 2))
+
+
+def test_the_one_pass_layout_of_sorted_edges_equals_the_counting_sort(roadmap):
+    """Sorted edges (as built) take the one-pass layout; the same edges in any other order
+    take two counting sorts; both give the same CSR arrays."""
+    from core.roadmap import _layout_arcs
+
+    edges = roadmap.edges
+    assert np.all(edges[:, 0] < edges[:, 1])
+    assert np.all(np.diff(edges[:, 0].astype(np.int64) * roadmap.vertex_count + edges[:, 1]) > 0)
+    sorted_layout = _layout_arcs(edges, roadmap.vertices)
+    order = np.random.default_rng(0).permutation(len(edges))
+    shuffled = _layout_arcs(edges[order], roadmap.vertices)
+    for mine, theirs, name in zip(sorted_layout, shuffled, ("indptr", "key", "target", "edge",
+                                                              "reversed", "reverse", "length")):
+        if name == "edge":
+            theirs = order[theirs]  # edge ids refer to the shuffled array
+        np.testing.assert_array_equal(mine, theirs, err_msg=name)

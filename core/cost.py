@@ -208,26 +208,35 @@ def integrate_segments(
     return SegmentCosts(length, duration, inv_fwd, inv_bwd, inv_fwd + lam_time, inv_bwd + lam_time)
 
 
-def integrate_pairs(
+def integrate_arcs_into(
     field: CrowdField,
     points: np.ndarray,
-    pairs: np.ndarray,
+    indptr: np.ndarray,
+    target: np.ndarray,
+    reversed_: np.ndarray,
+    reverse: np.ndarray,
+    rows: tuple[int, int],
     model: CostModel,
     invasiveness: np.ndarray,
+    objective: np.ndarray,
+    transposed: np.ndarray,
     duration: np.ndarray,
-    step: float | None = None,
 ) -> None:
-    """Integrate the segments points[pairs[k, 0]] -> points[pairs[k, 1]] into given arrays.
+    """Integrate the directed arcs of a CSR graph over points (n, 2) m into given arrays.
 
-    points (n, 2) m, pairs (E, 2) indices; writes invasiveness (E, 2) (forward, backward)
-    and duration (E,) s, the same values as :func:`integrate_segments` on the gathered
-    endpoints (objective = invasiveness + lambda * duration), without gathering them: the
-    roadmap's edges are integrated in place, in chunks on several threads (the compiled
-    loop releases the GIL).
+    Arcs are both directions of straight segments: ``indptr``, ``target`` (CSR), whether
+    each arc is the second direction of its segment (``reversed_``) and the position of its
+    opposite (``reverse``). For the arcs leaving rows ``rows`` = (first, end) that are not
+    reversed, integrates the segment once, source -> target, with the arithmetic of
+    :func:`integrate_segments`, and writes both of its arcs: invasiveness, objective
+    (invasiveness + lambda * duration; may be the invasiveness array itself when lambda is
+    0), the opposite arc's objective (``transposed``) and duration (s). Disjoint row ranges
+    write disjoint arcs, so threads can fill one set of arrays (the loop releases the GIL).
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-    _integrate_pairs(*_grid_arguments(field, step), points, pairs, *_model_arguments(model),
-                     invasiveness, duration)
+    _integrate_csr(*_grid_arguments(field, None), points, indptr, target, reversed_, reverse,
+                   int(rows[0]), int(rows[1]), *_model_arguments(model), invasiveness,
+                   objective, transposed, duration)
 
 
 def _grid_arguments(field: CrowdField, step: float | None) -> tuple:
@@ -316,14 +325,24 @@ def _integrate_segments(cells, nx, ny, xmin, ymin, dx, dy, step, a, b, min_speed
 
 
 @njit(nogil=True, cache=True)
-def _integrate_pairs(cells, nx, ny, xmin, ymin, dx, dy, step, points, pairs, min_speed,
-                     speed_cap, time_weight, invasiveness, duration):  # pragma: no cover
-    for k in range(pairs.shape[0]):
-        i = pairs[k, 0]
-        j = pairs[k, 1]
-        _, time, forward, backward = _segment_integral(
-            cells, nx, ny, xmin, ymin, dx, dy, step, points[i, 0], points[i, 1],
-            points[j, 0], points[j, 1], min_speed, speed_cap, time_weight)
-        invasiveness[k, 0] = forward
-        invasiveness[k, 1] = backward
-        duration[k] = time
+def _integrate_csr(cells, nx, ny, xmin, ymin, dx, dy, step, points, indptr, target, reversed_,
+                   reverse, first, end, min_speed, speed_cap, time_weight, invasiveness,
+                   objective, transposed, duration):  # pragma: no cover - compiled
+    for v in range(first, end):
+        for a in range(indptr[v], indptr[v + 1]):
+            if reversed_[a]:
+                continue
+            j = target[a]
+            b = reverse[a]
+            _, time, forward, backward = _segment_integral(
+                cells, nx, ny, xmin, ymin, dx, dy, step, points[v, 0], points[v, 1],
+                points[j, 0], points[j, 1], min_speed, speed_cap, time_weight)
+            lam_time = time_weight * time
+            invasiveness[a] = forward
+            invasiveness[b] = backward
+            objective[a] = forward + lam_time
+            objective[b] = backward + lam_time
+            transposed[a] = backward + lam_time
+            transposed[b] = forward + lam_time
+            duration[a] = time
+            duration[b] = time

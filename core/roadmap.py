@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from core.cost import CostModel, integrate_pairs
+from core.cost import CostModel, integrate_arcs_into
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
 from core.objective import Objective, Weighting, weighting
@@ -36,8 +36,8 @@ DIMENSION = 2
 #: Default gamma / gamma*: PRM* is asymptotically optimal for any ratio above 1.
 DEFAULT_RADIUS_FACTOR = 1.1
 
-#: Edges per unit of parallel cost integration.
-WORK_CHUNK = 1 << 16
+#: Arcs per unit of parallel cost integration (rows of about this many arcs).
+WORK_CHUNK = 1 << 17
 
 Progress = Callable[[str, float], None]
 
@@ -579,63 +579,38 @@ def integrate_arcs(
 ) -> ArcCosts:
     """Integrate every edge once (both directions from one pass) and lay the costs on arcs.
 
-    Chunks of edges are integrated on ``workers`` threads (the compiled integration releases
-    the GIL); each edge's integral is independent of its chunk, so the result does not
-    depend on the number of workers. Without a time weight the objective is the
-    invasiveness, and the two share one array.
+    Ranges of rows of about :data:`WORK_CHUNK` arcs are integrated on ``workers`` threads
+    (the compiled integration releases the GIL), each writing both arcs of its edges
+    straight into the result arrays; each edge's integral is independent of its range, so
+    the result does not depend on the number of workers. Without a time weight the
+    objective is the invasiveness, and the two share one array.
     """
     began = time.perf_counter()
-    edges = roadmap.edges
-    count = len(edges)
-    # Per edge, (forward, backward) side by side: one read per arc lays them on arcs.
-    invasiveness_pair = np.empty((count, 2))
-    edge_duration = np.empty(count)
-    arc_count = 2 * count
+    arc_count = len(roadmap.arc_target)
     invasiveness = np.empty(arc_count)
     objective = invasiveness if model.time_weight == 0 else np.empty(arc_count)
     transposed = np.empty(arc_count)
     duration = np.empty(arc_count)
+    rows = len(roadmap.indptr) - 1
+    cuts = np.unique(np.concatenate([
+        [0], np.searchsorted(roadmap.indptr, np.arange(0, arc_count, WORK_CHUNK), "right") - 1,
+        [rows]]))
+    ranges = list(zip(cuts[:-1].tolist(), cuts[1:].tolist()))
 
-    def integrate(lo: int) -> None:
-        hi = min(lo + WORK_CHUNK, count)
-        integrate_pairs(field_, roadmap.vertices, edges[lo:hi], model,
-                        invasiveness_pair[lo:hi], edge_duration[lo:hi])
+    def integrate(span: tuple[int, int]) -> None:
+        integrate_arcs_into(field_, roadmap.vertices, roadmap.indptr, roadmap.arc_target,
+                            roadmap.arc_reversed, roadmap.arc_reverse, span, model,
+                            invasiveness, objective, transposed, duration)
 
-    def lay(lo: int) -> None:
-        hi = min(lo + 2 * WORK_CHUNK, arc_count)
-        _lay_on_arcs(roadmap.arc_edge[lo:hi], roadmap.arc_reversed[lo:hi], invasiveness_pair,
-                     edge_duration, float(model.time_weight), invasiveness[lo:hi],
-                     objective[lo:hi], transposed[lo:hi], duration[lo:hi])
-
-    for task, size, total in ((integrate, WORK_CHUNK, count),
-                              (lay, 2 * WORK_CHUNK, arc_count)):
-        starts = range(0, total, size)
-        if workers > 1 and total > size:
-            with ThreadPoolExecutor(max_workers=workers) as pool:
-                list(pool.map(task, starts))
-        else:
-            for lo in starts:
-                task(lo)
+    if workers > 1 and len(ranges) > 1:
+        with ThreadPoolExecutor(max_workers=workers) as pool:
+            list(pool.map(integrate, ranges))
+    else:
+        for span in ranges:
+            integrate(span)
     for array in (objective, transposed, invasiveness, duration):
         array.setflags(write=False)
     total_length = float(roadmap.arc_length.sum())
     per_metre = float(objective.sum()) / total_length if total_length > 0 else 0.0
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
                     time.perf_counter() - began, per_metre)
-
-
-@njit(nogil=True, cache=True)
-def _lay_on_arcs(arc_edge, arc_reversed, invasiveness_pair, edge_duration, time_weight,
-                 invasiveness, objective, transposed, duration):  # pragma: no cover - compiled
-    """Per arc: its own direction's invasiveness and objective, its reverse's objective
-    (the transposed graph's weight) and its edge's duration; objective = invasiveness +
-    lambda * duration, as :func:`core.cost.integrate_segments` computes it."""
-    for a in range(arc_edge.shape[0]):
-        e = arc_edge[a]
-        own = 1 if arc_reversed[a] else 0
-        time = edge_duration[e]
-        lam_time = time_weight * time
-        invasiveness[a] = invasiveness_pair[e, own]
-        objective[a] = invasiveness_pair[e, own] + lam_time
-        transposed[a] = invasiveness_pair[e, 1 - own] + lam_time
-        duration[a] = time

@@ -228,22 +228,6 @@ def test_the_compiled_integral_is_the_numpy_midpoint_rule(seed, lam, step, max_l
     np.testing.assert_allclose(seg.objective_forward, forward + lam * duration, rtol=1e-12)
 
 
-def test_indexed_pairs_integrate_exactly_as_gathered_segments():
-    from core.cost import integrate_pairs
-
-    f = vortex_field()
-    rng = np.random.default_rng(2)
-    points = rng.uniform(0, 10, size=(500, 2))
-    pairs = rng.integers(0, 500, size=(3000, 2)).astype(np.int32)
-    model = CostModel(max_speed=1.2, time_weight=0.4)
-    invasiveness, duration = np.empty((3000, 2)), np.empty(3000)
-    integrate_pairs(f, points, pairs, model, invasiveness, duration)
-    seg = integrate_segments(f, points[pairs[:, 0]], points[pairs[:, 1]], model)
-    assert np.array_equal(invasiveness[:, 0], seg.invasiveness_forward)
-    assert np.array_equal(invasiveness[:, 1], seg.invasiveness_backward)
-    assert np.array_equal(duration, seg.duration)
-
-
 def test_pieces_follow_each_axis_so_thin_cells_do_not_explode_the_work():
     # 1,000 km by 1 mm with a 2 x 2 grid: a piece of half the finer spacing would cut the
     # long side into 2e12 pieces; half a cell along each axis needs 2 (and 4 diagonally).

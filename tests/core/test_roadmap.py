@@ -79,6 +79,19 @@ def test_arc_costs_are_the_segment_integrals_in_each_direction(field, roadmap):
     direct = integrate_segments(field, roadmap.vertices[source[sel]],
                                 roadmap.vertices[target[sel]], CostModel())
     np.testing.assert_allclose(arcs.objective[sel], direct.objective_forward, rtol=1e-12)
+    # Exactly: each edge integrated once, i -> j, both of its arcs written from that pass.
+    i, j = roadmap.edges[:, 0], roadmap.edges[:, 1]
+    model = CostModel(max_speed=1.3, time_weight=0.5)
+    timed = integrate_arcs(roadmap, field, model, workers=3)
+    seg = integrate_segments(field, roadmap.vertices[i], roadmap.vertices[j], model)
+    own = np.where(roadmap.arc_reversed, seg.objective_backward[roadmap.arc_edge],
+                   seg.objective_forward[roadmap.arc_edge])
+    assert np.array_equal(timed.objective, own)
+    assert np.array_equal(timed.objective_transposed, own[roadmap.arc_reverse])
+    assert np.array_equal(timed.duration, seg.duration[roadmap.arc_edge])
+    assert np.array_equal(timed.invasiveness, np.where(
+        roadmap.arc_reversed, seg.invasiveness_backward[roadmap.arc_edge],
+        seg.invasiveness_forward[roadmap.arc_edge]))
     np.testing.assert_allclose(arcs.objective_transposed, arcs.objective[roadmap.arc_reverse])
     # In a moving crowd the two directions of an edge differ.
     assert np.mean(np.abs(arcs.objective - arcs.objective_transposed)

@@ -24,6 +24,12 @@ from core.field import Bounds, CrowdField
 PREPARED_BYTES_PER_COORDINATE = 40
 BUDGETED_COPIES = 4
 
+#: How much further than a clearance limit :meth:`FreeSpace.distance_up_to` grows the
+#: obstacles: a buffer's arcs are chords, 8 per quarter circle (shapely's default), inside
+#: the true offset by r (1 - cos(pi / 32)) < 0.5 % of r, and GEOS may simplify the input by
+#: up to 1 % of r; 5 % more covers both.
+ZONE_MARGIN = 1.05
+
 
 class FreeSpace:
     """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
@@ -87,6 +93,30 @@ class FreeSpace:
         if not self.has_obstacles:
             return np.full(len(points), np.inf)
         return shapely.distance(self.blocked, shapely.points(points))
+
+    def distance_up_to(self, points: np.ndarray, limit: float) -> np.ndarray:
+        """(N,) min(distance to the nearest inflated obstacle, ``limit``) in metres, for
+        free points (N, 2).
+
+        What a disc filter of segments no longer than ``limit`` needs, much cheaper than
+        :meth:`distance_to_obstacles` for all points: a point outside the obstacles grown by
+        :data:`ZONE_MARGIN` x ``limit`` is at least ``limit`` away (the buffer's chords and
+        simplification lose under 2 % of the radius), so only the few points inside that zone
+        get an exact distance. Obstacles with more coordinates than there are points (whose
+        buffer costs more than it saves) get exact distances throughout.
+        """
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        limit = float(limit)
+        out = np.full(len(points), limit)
+        if not self.has_obstacles or len(points) == 0:
+            return out
+        if shapely.get_num_coordinates(self._shape) > len(points) or not np.isfinite(limit):
+            return np.minimum(self.distance_to_obstacles(points), limit)
+        zone = shapely.buffer(self.blocked, ZONE_MARGIN * limit)
+        shapely.prepare(zone)  # this call's own copy: nothing shared between threads
+        near = np.flatnonzero(shapely.intersects_xy(zone, points[:, 0], points[:, 1]))
+        out[near] = np.minimum(self.distance_to_obstacles(points[near]), limit)
+        return out
 
     def segments_free(
         self,

@@ -108,3 +108,24 @@ def test_index_pair_checks_without_obstacles_or_pairs():
     free = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
     assert free.pairs_free(np.zeros((3, 2)), np.array([[0, 1], [1, 2]])).all()
     assert make_free().pairs_free(np.zeros((3, 2)), np.zeros((0, 2), np.int32)).shape == (0,)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.25]),
+       limit=st.sampled_from([0.01, 0.1, 0.35, 2.0, 20.0]))
+def test_capped_distances_are_the_exact_distances_capped(seed, clearance, limit):
+    """distance_up_to skips exact distances far from the obstacles; the result is still
+    exactly min(distance, limit), also just outside the limit around a disc's curve."""
+    free = make_free(clearance)
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, size=(4000, 2))
+    # Points just beyond the limit from the disc of radius 1 (+ clearance) at (7, 7).
+    angle = rng.uniform(0, 2 * np.pi, 500)
+    ring = 1.0 + clearance + limit * rng.uniform(0.98, 1.02, 500)
+    points = np.concatenate([points, 7 + ring[:, None] * np.column_stack(
+        [np.cos(angle), np.sin(angle)])])
+    points = points[free.contains(points)]
+    expected = np.minimum(free.distance_to_obstacles(points), limit)
+    np.testing.assert_array_equal(free.distance_up_to(points, limit), expected)
+    bare = FreeSpace(uniform_field((0, 0, 10, 10), 1.0))
+    assert np.all(bare.distance_up_to(points, limit) == limit)

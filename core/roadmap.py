@@ -24,7 +24,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
-from core.cost import CostModel, integrate_arcs_into
+from core.cost import CostModel, integrate_arcs_into, integrate_segments
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
 from core.objective import Objective, Weighting, weighting
@@ -629,3 +629,27 @@ def integrate_arcs(
     per_metre = float(objective.sum()) / total_length if total_length > 0 else 0.0
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
                     time.perf_counter() - began, per_metre)
+
+
+def warm_up_kernels() -> None:
+    """Load (or compile, the first time) the compiled kernels of building, restoring and
+    integrating roadmaps, with the argument types real builds use, on a 10 m x 10 m toy field.
+
+    The first call of any numba function in a process costs about 1 s on a slow machine even
+    from the on-disk cache, so a service calls this once at start-up rather than charging it
+    to the first cold plan. Takes a few milliseconds once loaded.
+    """
+    import shapely  # noqa: PLC0415 - only for the toy obstacle
+
+    from core.field import uniform_field  # noqa: PLC0415
+
+    toy = uniform_field((0.0, 0.0, 10.0, 10.0), 1.0, (0.5, 0.0), 0.25,
+                        obstacles=[shapely.box(4.0, 4.0, 6.0, 6.0)])
+    built = build_roadmap(toy, RoadmapParams(samples=60))
+    restore_roadmap(toy, built.params, built.vertices, built.edges[::-1])  # unsorted layout
+    for model in (CostModel(), CostModel(max_speed=1.5, time_weight=0.5)):
+        integrate_arcs(built, toy, model, workers=1)
+    # Segment integrals of fresh and of read-only (cached) point arrays: two specialisations.
+    ends = np.take(built.vertices, built.edges[:4], axis=0)
+    integrate_segments(toy, ends[:, 0], ends[:, 1], CostModel())
+    integrate_segments(toy, built.vertices[:4], built.vertices[4:8], CostModel())

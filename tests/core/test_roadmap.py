@@ -263,3 +263,10 @@ def test_the_one_pass_layout_of_sorted_edges_equals_the_counting_sort(roadmap):
         if name == "edge":
             theirs = order[theirs]  # edge ids refer to the shuffled array
         np.testing.assert_array_equal(mine, theirs, err_msg=name)
+
+
+def test_warm_up_runs_every_kernel_on_a_toy_field():
+    from core.roadmap import warm_up_kernels
+
+    warm_up_kernels()
+    warm_up_kernels()  # idempotent

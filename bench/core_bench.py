@@ -5,6 +5,11 @@ Run from the repository root::
 
     .venv/bin/python bench/core_bench.py            # full run, about 10 minutes
     .venv/bin/python bench/core_bench.py --quick    # smaller sizes, fewer repeats, < 2 minutes
+    .venv/bin/python bench/core_bench.py --scaling  # only the scaling curve, about 3 minutes
+
+A run of some sections (``--only``, ``--scaling``) replaces those sections in the existing
+``core.json`` and keeps the others, each section stamped with when and on which core digest
+it was measured.
 
 Writes ``bench/results/core.json`` (every number, plus the machine and a digest of core's
 sources) and ``bench/results/core.md`` (the tables, also printed).
@@ -76,6 +81,9 @@ TARGET_PEAK_MB = {100_000: 1500.0}
 TARGET_COLD_MS = 100.0
 TARGET_WARM_MS = 1.0
 TARGET_EXCESS_PCT = 1.0
+#: Scaling curve (issue 10): build + arc costs and peak RSS at the largest roadmap.
+TARGET_SCALING_S = {200_000: 15.0}
+TARGET_SCALING_PEAK_MB = {200_000: 2500.0}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -90,6 +98,8 @@ class Config:
     build_grids: tuple[int, ...]
     build_sizes: tuple[int, ...]
     build_repeats: tuple[tuple[int, int], ...]  # (largest n, repeats) in increasing n
+    scaling_sizes: tuple[int, ...]
+    scaling_repeats: tuple[tuple[int, int], ...]  # fresh processes per size, as build_repeats
     single_worker_timing: bool
     latency_scenes: tuple[str, ...]
     latency_samples: int
@@ -109,12 +119,13 @@ class Config:
     solve_probe_timeout_s: float
     solve_probe_attempts: int
 
-    def repeats(self, samples: int) -> int:
+    def repeats(self, samples: int, table: tuple[tuple[int, int], ...] | None = None) -> int:
         """How many times a roadmap of ``samples`` vertices is built for timing."""
-        for largest, count in self.build_repeats:
+        table = self.build_repeats if table is None else table
+        for largest, count in table:
             if samples <= largest:
                 return count
-        return self.build_repeats[-1][1]
+        return table[-1][1]
 
 
 FULL = Config(
@@ -122,6 +133,8 @@ FULL = Config(
     build_grids=(200, 100),
     build_sizes=(5_000, 20_000, 100_000),
     build_repeats=((20_000, 5), (10**9, 3)),
+    scaling_sizes=(5_000, 20_000, 100_000, 200_000),
+    scaling_repeats=((20_000, 5), (100_000, 3), (10**9, 3)),
     single_worker_timing=True,
     latency_scenes=("blob", "vortex", "walled"),
     latency_samples=20_000,
@@ -147,6 +160,8 @@ QUICK = Config(
     build_grids=(200, 100),
     build_sizes=(5_000, 20_000),
     build_repeats=((10**9, 3),),
+    scaling_sizes=(5_000, 20_000, 100_000, 200_000),
+    scaling_repeats=((20_000, 2), (10**9, 1)),
     single_worker_timing=False,
     latency_scenes=("blob",),
     latency_samples=20_000,
@@ -285,6 +300,14 @@ def current_rss_mb() -> float:
 def load_average() -> list[float]:
     """The 1, 5 and 15 minute load averages (the machine is shared and noisy)."""
     return [round(v, 2) for v in os.getloadavg()]
+
+
+def python_loop_s(iterations: int = 10_000_000) -> float:
+    """Seconds of an empty Python loop of ``iterations``: how fast this machine is today."""
+    began = time.perf_counter()
+    for _ in range(iterations):
+        pass
+    return time.perf_counter() - began
 
 
 def random_free_points(
@@ -487,6 +510,96 @@ def bench_memory(cfg: Config, log: Callable[[str], None]) -> list[Row]:
             else:
                 log(f"  memory grid {grid} n={samples}: {status}")
     return rows
+
+
+def child_scaling(scene: str, grid: int, samples: int) -> Row:
+    """In a fresh process: build + arc costs of ``samples`` vertices, timed, and peak RSS.
+
+    A 500-sample build on the same field comes first and is not timed: it loads the compiled
+    kernels, a one-off cost of a process (about 1 s here), which a service pays at start-up
+    and not per roadmap. Its arrays are freed before the baseline is read.
+    """
+    field = make_field(scene, grid)
+    began = time.perf_counter()
+    integrate_arcs(build_roadmap(field, RoadmapParams(500)), field, MODEL, 2)
+    warm_up_s = time.perf_counter() - began
+    gc.collect()
+    baseline = peak_rss_mb()
+    roadmap, build_s = timed(build_roadmap, field, RoadmapParams(samples))
+    after_build = peak_rss_mb()
+    arcs, integrate_s = timed(integrate_arcs, roadmap, field, MODEL, 2)
+    peak = peak_rss_mb()
+    return {
+        "scene": scene,
+        "grid": grid,
+        "samples": samples,
+        "edges": roadmap.edge_count,
+        "warm_up_s": warm_up_s,
+        "build_s": build_s,
+        "integrate_s": integrate_s,
+        "total_s": build_s + integrate_s,
+        "baseline_mb": baseline,
+        "peak_after_build_mb": after_build,
+        "peak_mb": peak,
+        "peak_above_baseline_mb": peak - baseline,
+        "retained_mb": (roadmap.nbytes + arcs.nbytes) / 1e6,
+    }
+
+
+def bench_scaling(cfg: Config, log: Callable[[str], None]) -> Row:
+    """Build + arc costs time and peak RSS per size (blob, grid 200), fresh process each.
+
+    Per size: medians over ``cfg.scaling_repeats`` processes of the build, integration and
+    total seconds, the largest peak RSS, and the total's ratio to the 20k total.
+    """
+    loop_s = python_loop_s()
+    log(f"  a 10M-iteration Python loop takes {loop_s:.2f} s here")
+    rows: list[Row] = []
+    for samples in cfg.scaling_sizes:
+        runs: list[Row] = []
+        failures: list[str] = []
+        for _ in range(cfg.repeats(samples, cfg.scaling_repeats)):
+            status, result, tail = run_child(
+                ["scaling", "--scene", "blob", "--grid", "200", "--samples", str(samples)],
+                timeout=900,
+            )
+            if status == "ok" and result is not None:
+                runs.append(result)
+            else:
+                failures.append(f"{status}: {tail}")
+        row: Row = {"samples": samples, "processes": len(runs), "failures": failures,
+                    "target_total_s": TARGET_SCALING_S.get(samples),
+                    "target_peak_mb": TARGET_SCALING_PEAK_MB.get(samples)}
+        if runs:
+            row.update({
+                "edges": runs[0]["edges"],
+                "build_s": summary([r["build_s"] for r in runs]),
+                "integrate_s": summary([r["integrate_s"] for r in runs]),
+                "total_s": summary([r["total_s"] for r in runs]),
+                "warm_up_s": summary([r["warm_up_s"] for r in runs]),
+                "baseline_mb": float(np.median([r["baseline_mb"] for r in runs])),
+                "peak_mb": max(r["peak_mb"] for r in runs),
+                "peak_above_baseline_mb": max(r["peak_above_baseline_mb"] for r in runs),
+                "retained_mb": runs[0]["retained_mb"],
+            })
+            log(f"  scaling n={samples}: total median {row['total_s']['median']:.2f} s "
+                f"(build {row['build_s']['median']:.2f}, integrate "
+                f"{row['integrate_s']['median']:.2f}), peak {row['peak_mb']:.0f} MB, "
+                f"{len(runs)} processes")
+        else:
+            log(f"  scaling n={samples}: every process failed: {failures[-1]}")
+        rows.append(row)
+    reference = next((r for r in rows if r["samples"] == 20_000 and "total_s" in r), None)
+    for row in rows:
+        row["ratio_to_20k"] = (row["total_s"]["median"] / reference["total_s"]["median"]
+                               if reference and "total_s" in row else None)
+        checks = []
+        if row["target_total_s"] is not None and "total_s" in row:
+            checks.append(row["total_s"]["median"] <= row["target_total_s"])
+        if row["target_peak_mb"] is not None and "peak_mb" in row:
+            checks.append(row["peak_mb"] <= row["target_peak_mb"])
+        row["pass"] = all(checks) if checks else None
+    return {"python_loop_s": loop_s, "load_after": load_average(), "rows": rows}
 
 
 # ---------------------------------------------------------------------------------------------
@@ -907,7 +1020,8 @@ def markdown(results: Row) -> str:
             f"{meta['started']}, {meta['machine']}, Python {meta['python']}, numpy "
             f"{meta['numpy']}, scipy {meta['scipy']}, shapely {meta['shapely']}; core digest "
             f"`{meta['core_digest']}`; load average before {meta['load_before']}, after "
-            f"{meta['load_after']}; run took {meta['seconds']:.0f} s."
+            f"{meta['load_after']}; this run ({', '.join(meta.get('sections', SECTIONS))}) "
+            f"took {meta['seconds']:.0f} s. Each section says when it was measured."
         ),
         "",
         (
@@ -923,6 +1037,8 @@ def markdown(results: Row) -> str:
     if "build" in results:
         lines += [
             "## 1. Roadmap build (blob scene, workers=2)",
+            "",
+            _provenance(results, "build"),
             "",
             (
                 "| grid | n | edges | build_roadmap s | integrate_arcs s | total s (min) "
@@ -945,6 +1061,8 @@ def markdown(results: Row) -> str:
         lines += [
             "## 1b. Peak memory (fresh process per size, build + integrate)",
             "",
+            _provenance(results, "memory"),
+            "",
             (
                 "| grid | n | baseline MB | peak after build MB | peak MB | peak - baseline MB "
                 "| retained (cache nbytes) MB | target | |"
@@ -963,9 +1081,52 @@ def markdown(results: Row) -> str:
                 f" | {mark(r['pass'])} |"
             )
         lines.append("")
+    if "scaling" in results:
+        sc = results["scaling"]
+        lines += [
+            "## 1c. Scaling curve (blob scene, grid 200, build_roadmap + integrate_arcs)",
+            "",
+            _provenance(results, "scaling"),
+            "",
+            (
+                "This machine is shared (2 CPUs; load averages above) and slower than a "
+                "typical one (about 5x, by issue 10's brief); in this run a 10M-iteration "
+                f"empty Python loop took {sc['python_loop_s']:.2f} s. The targets are for this "
+                "machine. Each size is "
+                "built in fresh processes (after an untimed 500-sample build that loads the "
+                "compiled kernels); times are medians, peak RSS (ru_maxrss) the largest, "
+                "x 20k the total's ratio to the 20k total."
+            ),
+            "",
+            (
+                "| n | edges | processes | build s | arc costs s | total s (min) | x 20k "
+                "| peak MB | peak - baseline MB | retained MB | target | |"
+            ),
+            "|---|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in sc["rows"]:
+            if "total_s" not in r:
+                lines.append(f"| {r['samples']:,} | | 0 | failed | | | | | | | | |")
+                continue
+            target = []
+            if r["target_total_s"] is not None:
+                target.append(f"<= {r['target_total_s']:g} s")
+            if r["target_peak_mb"] is not None:
+                target.append(f"<= {r['target_peak_mb']:.0f} MB")
+            lines.append(
+                f"| {r['samples']:,} | {r['edges']:,} | {r['processes']} | "
+                f"{r['build_s']['median']:.2f} | {r['integrate_s']['median']:.2f} | "
+                f"{r['total_s']['median']:.2f} ({r['total_s']['min']:.2f}) | "
+                f"{'' if r['ratio_to_20k'] is None else format(r['ratio_to_20k'], '.1f')} | "
+                f"{r['peak_mb']:.0f} | {r['peak_above_baseline_mb']:.0f} | "
+                f"{r['retained_mb']:.0f} | {', '.join(target)} | {mark(r['pass'])} |"
+            )
+        lines.append("")
     if "latency" in results:
         lines += [
             "## 2. Plan latency (n = 20k, in-process)",
+            "",
+            _provenance(results, "latency"),
             "",
             "| scene | kind | plans | median ms | p90 ms | max ms | target | |",
             "|---|---|---|---|---|---|---|---|",
@@ -990,6 +1151,8 @@ def markdown(results: Row) -> str:
         q = results["quality"]
         lines += [
             "## 3. Plan quality (n = 20k PRM*, excess invasiveness over the reference)",
+            "",
+            _provenance(results, "quality"),
             "",
             (
                 "| scene | plans | raw mean % | raw max % | refined mean % | refined max % "
@@ -1047,7 +1210,7 @@ def markdown(results: Row) -> str:
         lines.append("")
     if "ompl" in results:
         o = results["ompl"]
-        lines += ["## 4. OMPL PRM* side by side", ""]
+        lines += ["## 4. OMPL PRM* side by side", "", _provenance(results, "ompl"), ""]
         if not o["installed"]:
             lines += [f"OMPL could not be imported: `{o['version_or_error']}`", ""]
         else:
@@ -1150,6 +1313,18 @@ def collect_targets(results: Row) -> list[Row]:
                     "pass": r["pass"],
                 }
             )
+    for r in results.get("scaling", {}).get("rows", []):
+        if r.get("target_total_s") is not None and "total_s" in r:
+            out.append({
+                "target": f"scaling: build + arc costs n={r['samples']:,} <= "
+                          f"{r['target_total_s']:g} s (this machine)",
+                "measured": f"{r['total_s']['median']:.2f} s",
+                "pass": r["total_s"]["median"] <= r["target_total_s"]})
+        if r.get("target_peak_mb") is not None and "peak_mb" in r:
+            out.append({
+                "target": f"scaling: peak RSS n={r['samples']:,} <= {r['target_peak_mb']:.0f} MB",
+                "measured": f"{r['peak_mb']:.0f} MB",
+                "pass": r["peak_mb"] <= r["target_peak_mb"]})
     for r in results.get("latency", []):
         if r["target_ms"] is not None:
             out.append(
@@ -1178,7 +1353,15 @@ def collect_targets(results: Row) -> list[Row]:
 # Entry points
 
 
-SECTIONS = ("build", "memory", "latency", "quality", "ompl")
+SECTIONS = ("build", "memory", "scaling", "latency", "quality", "ompl")
+
+
+def _provenance(results: Row, section: str) -> str:
+    """When and on which core digest ``section`` was measured (sections of a partial run
+    sit beside older ones in one file)."""
+    p = results.get("provenance", {}).get(section) or results["meta"]
+    return (f"Measured {p['started']}, core digest `{p['core_digest']}`, {p['config']} "
+            f"config, load average before {p['load_before']}.")
 
 
 def run(cfg: Config, sections: Iterable[str], out_dir: Path) -> Row:
@@ -1212,6 +1395,9 @@ def run(cfg: Config, sections: Iterable[str], out_dir: Path) -> Row:
     if "memory" in wanted:
         log("1b. peak memory (subprocesses)")
         results["memory"] = bench_memory(cfg, log)
+    if "scaling" in wanted:
+        log("1c. scaling curve (subprocesses)")
+        results["scaling"] = bench_scaling(cfg, log)
     if "latency" in wanted:
         log("2. plan latency")
         results["latency"] = bench_latency(cfg, log)
@@ -1237,9 +1423,13 @@ def run(cfg: Config, sections: Iterable[str], out_dir: Path) -> Row:
     if "ompl" in wanted:
         log("4. OMPL side by side")
         results["ompl"] = bench_ompl(cfg, references, log)
-    results["targets"] = collect_targets(results)
     results["meta"]["load_after"] = load_average()
+    results["meta"]["sections"] = [section for section in SECTIONS if section in wanted]
     results["meta"]["seconds"] = time.perf_counter() - began
+    stamp = {k: results["meta"][k] for k in ("started", "core_digest", "config", "load_before")}
+    results["provenance"] = {section: stamp for section in SECTIONS if section in results}
+    results = _merge_previous(results, out_dir / "core.json")
+    results["targets"] = collect_targets(results)
     out_dir.mkdir(parents=True, exist_ok=True)
     _write_atomic(out_dir / "core.json", json.dumps(results, indent=1, default=_jsonable))
     table = markdown(results)
@@ -1247,6 +1437,25 @@ def run(cfg: Config, sections: Iterable[str], out_dir: Path) -> Row:
     print()
     print(table)
     log(f"wrote {out_dir / 'core.json'} and {out_dir / 'core.md'}")
+    return results
+
+
+def _merge_previous(results: Row, path: Path) -> Row:
+    """``results`` plus the sections of the previous ``path`` that this run did not measure,
+    with their own provenance (the previous run's meta when it had none)."""
+    if not path.exists():
+        return results
+    try:
+        previous = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return results
+    old_meta = previous.get("meta", {})
+    fallback = {k: old_meta.get(k) for k in ("started", "core_digest", "config", "load_before")}
+    for section in SECTIONS:
+        if section in results or section not in previous:
+            continue
+        results[section] = previous[section]
+        results["provenance"][section] = previous.get("provenance", {}).get(section, fallback)
     return results
 
 
@@ -1275,6 +1484,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         help=f"comma-separated sections to run, of {', '.join(SECTIONS)}",
     )
     parser.add_argument(
+        "--scaling", action="store_true",
+        help="only the scaling curve (same as --only scaling), merged into core.json",
+    )
+    parser.add_argument(
         "--out-dir",
         type=Path,
         default=BENCH_DIR / "results",
@@ -1282,7 +1495,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     )
     # Internal: what a child process measures.
     parser.add_argument(
-        "--child", choices=("memory", "ompl", "solve-probe"), help=argparse.SUPPRESS
+        "--child", choices=("memory", "scaling", "ompl", "solve-probe"), help=argparse.SUPPRESS
     )
     parser.add_argument("--scene", default="blob", help=argparse.SUPPRESS)
     parser.add_argument("--grid", type=int, default=200, help=argparse.SUPPRESS)
@@ -1294,13 +1507,17 @@ def main(argv: Sequence[str] | None = None) -> int:
     if args.child == "memory":
         emit(child_memory(args.scene, args.grid, args.samples))
         return 0
+    if args.child == "scaling":
+        emit(child_scaling(args.scene, args.grid, args.samples))
+        return 0
     if args.child == "ompl":
         emit(child_ompl(args.scene, args.samples, 0, args.pairs))
         return 0
     if args.child == "solve-probe":
         emit(child_solve_probe(bool(args.python_objective), args.samples, args.seconds))
         return 0
-    sections = [s.strip() for s in args.only.split(",") if s.strip()]
+    sections = ["scaling"] if args.scaling else [s.strip() for s in args.only.split(",")
+                                                  if s.strip()]
     unknown = set(sections) - set(SECTIONS)
     if unknown:
         parser.error(f"unknown sections: {', '.join(sorted(unknown))}")

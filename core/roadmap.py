@@ -108,7 +108,8 @@ def expected_edges(samples: int, connection: Connection | str = Connection.RADIU
     upper estimate (a few percent above the built count at 100,000 samples; about twice it
     when r_n spans much of the field). k-nearest rule: n k_n, the candidate pairs before
     removing the mutual ones. Both are capped by the complete graph's n (n - 1) / 2. The
-    count sizes a build's memory and time (about 250 bytes of peak memory per edge).
+    count sizes a build's memory and time (about 130 bytes of peak memory per edge for
+    build_roadmap + integrate_arcs, measured at 200,000 samples).
     """
     count = max(int(samples), 2)
     complete = count * (count - 1) // 2

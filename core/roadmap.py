@@ -18,13 +18,13 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
-from typing import Callable
+from typing import Callable, NamedTuple
 
 import numpy as np
-from scipy.sparse import csr_array
+from numba import njit
 from scipy.spatial import cKDTree
 
-from core.cost import CostModel, integrate_segments
+from core.cost import CostModel, integrate_arcs_into, integrate_segments
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
 from core.objective import Objective, Weighting, weighting
@@ -36,11 +36,8 @@ DIMENSION = 2
 #: Default gamma / gamma*: PRM* is asymptotically optimal for any ratio above 1.
 DEFAULT_RADIUS_FACTOR = 1.1
 
-#: Edges per chunk when checking and integrating, to bound peak memory.
-EDGE_CHUNK = 1 << 19
-
-#: Edges per unit of parallel cost integration.
-WORK_CHUNK = 1 << 16
+#: Arcs per unit of parallel cost integration (rows of about this many arcs).
+WORK_CHUNK = 1 << 17
 
 Progress = Callable[[str, float], None]
 
@@ -111,7 +108,8 @@ def expected_edges(samples: int, connection: Connection | str = Connection.RADIU
     upper estimate (a few percent above the built count at 100,000 samples; about twice it
     when r_n spans much of the field). k-nearest rule: n k_n, the candidate pairs before
     removing the mutual ones. Both are capped by the complete graph's n (n - 1) / 2. The
-    count sizes a build's memory and time (about 250 bytes of peak memory per edge).
+    count sizes a build's memory and time (about 130 bytes of peak memory per edge for
+    build_roadmap + integrate_arcs, measured at 200,000 samples).
     """
     count = max(int(samples), 2)
     complete = count * (count - 1) // 2
@@ -148,6 +146,10 @@ def check_edge_budget(params: RoadmapParams, max_edges: int) -> None:
 @dataclass(frozen=True, eq=False)
 class Roadmap:
     """Vertices (n, 2) m and collision-free edges (E, 2) of a PRM* roadmap, plus its arcs.
+
+    ``vertex_clearance`` (n,) is each vertex's distance (m) to the nearest inflated obstacle,
+    capped at ``radius`` under the radius rule (all a check of segments up to r_n long
+    needs; a lower bound of the distance for longer ones).
 
     Arc arrays (``arc_target``, ``arc_length``, ``arc_edge``, ``arc_reversed``,
     ``arc_reverse``, ``arc_key``) have 2E entries in CSR order (``indptr``) of a graph with
@@ -222,14 +224,16 @@ def build_roadmap(
     report("sampling", 0.0)
     free = FreeSpace(field_, params.clearance)
     rng = np.random.default_rng(params.seed)
-    vertices = sample_free(free, params.samples, params.sampler, rng)
-    count = len(vertices)
+    samples = sample_free(free, params.samples, params.sampler, rng)
+    count = len(samples)
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
+    grid = neighbour_grid(samples, radius)
+    vertices = np.ascontiguousarray(samples[spatial_order(samples, grid)])
     k = min(prm_neighbours(max(count, 2)), count - 1)
     report("neighbours", 0.1)
     tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
     if params.connection is Connection.RADIUS:
-        pairs = tree.query_pairs(radius, output_type="ndarray")
+        pairs = radius_pairs(vertices, radius, grid)
     else:
         _, nearest = tree.query(vertices, k=k + 1)
         rows = np.repeat(np.arange(count), k)
@@ -238,18 +242,148 @@ def build_roadmap(
         pairs = pairs[pairs[:, 0] != pairs[:, 1]]
     pairs = pairs.astype(np.int32, copy=False)
     report("collision checks", 0.3)
-    clearance = free.distance_to_obstacles(vertices)
-    keep = np.ones(len(pairs), dtype=bool)
-    for lo in range(0, len(pairs), EDGE_CHUNK):
-        chunk = pairs[lo:lo + EDGE_CHUNK]
-        i, j = chunk[:, 0], chunk[:, 1]
-        keep[lo:lo + EDGE_CHUNK] = free.segments_free(
-            np.take(vertices, i, axis=0), np.take(vertices, j, axis=0),
-            np.take(clearance, i), np.take(clearance, j))
+    clearance = _vertex_clearance(free, vertices, params, radius)
+    keep = free.pairs_free(vertices, pairs, clearance)
     report("graph", 0.5)
-    roadmap = _assemble(field_, params, free, vertices, clearance, pairs[keep], tree, began)
+    edges = pairs if keep.all() else pairs[keep]
+    del pairs
+    roadmap = _assemble(field_, params, free, vertices, clearance, edges, tree, began)
     report("done", 1.0)
     return roadmap
+
+
+class NeighbourGrid(NamedTuple):
+    """Square buckets of side ``cell`` >= the connection radius over the points' box, from
+    (x0, y0), ``nx`` x ``ny`` of them: a point's disc lies in the 3 x 3 block around its
+    bucket."""
+
+    x0: float
+    y0: float
+    cell: float
+    nx: int
+    ny: int
+
+
+def neighbour_grid(points: np.ndarray, radius: float) -> NeighbourGrid:
+    """Buckets of at least ``radius`` m for points (n, 2), and no more than about four per
+    point (or 65,536 along an axis), so that a tiny radius cannot blow the grid up."""
+    low = points.min(axis=0)
+    span = np.maximum(points.max(axis=0) - low, 1e-300)
+    cell = max(float(radius), math.sqrt(float(span[0] * span[1]) / (4.0 * len(points))),
+               float(max(span)) / 65535.0)
+    return NeighbourGrid(float(low[0]), float(low[1]), cell, int(span[0] / cell) + 1,
+                         int(span[1] / cell) + 1)
+
+
+def spatial_order(points: np.ndarray, grid: NeighbourGrid) -> np.ndarray:
+    """Indices that renumber points (n, 2) bucket by bucket along a Z-order (Morton) curve
+    of the buckets (stable inside a bucket).
+
+    Neighbours then have nearby indices, so the CSR layout, the integration and the searches
+    read and write memory locally instead of at random (the layout of 20k samples: 0.37 s in
+    sample order, 0.07 s in Z order), and each bucket's points are one index range, which
+    :func:`radius_pairs` scans.
+    """
+    codes = np.zeros(len(points), dtype=np.uint64)
+    for axis, (low, count) in enumerate(((grid.x0, grid.nx), (grid.y0, grid.ny))):
+        bucket = np.minimum(((points[:, axis] - low) / grid.cell).astype(np.int64), count - 1)
+        bits = bucket.astype(np.uint64)
+        for shift, mask in ((8, 0x00FF00FF), (4, 0x0F0F0F0F), (2, 0x33333333),
+                            (1, 0x55555555)):
+            bits = (bits | (bits << np.uint64(shift))) & np.uint64(mask)
+        codes |= bits << np.uint64(axis)
+    return np.argsort(codes, kind="stable")
+
+
+def radius_pairs(points: np.ndarray, radius: float, grid: NeighbourGrid) -> np.ndarray:
+    """(E, 2) int32 pairs i < j of points (n, 2) m at most ``radius`` m apart, sorted.
+
+    The pairs of ``cKDTree.query_pairs(radius)`` (which compares squared distances with
+    radius^2, as this does) in lexicographic order, for points in :func:`spatial_order` of
+    ``grid``: a compiled scan of each point's own bucket and of the neighbouring buckets
+    later in the order finds every pair once, already sorted, with no (E, 2) int64
+    temporaries; the order lets :func:`_layout_arcs` place every arc in one pass.
+    """
+    points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
+    if len(points) < 2:
+        return np.zeros((0, 2), dtype=np.int32)
+    return _grid_pairs(points, grid.x0, grid.y0, grid.cell, grid.nx, grid.ny,
+                       float(radius) * float(radius))
+
+
+@njit(nogil=True, cache=True)
+def _morton(x, y):  # pragma: no cover - compiled
+    code = 0
+    for bit in range(16):
+        code |= ((x >> bit) & 1) << (2 * bit)
+        code |= ((y >> bit) & 1) << (2 * bit + 1)
+    return code
+
+
+@njit(nogil=True, cache=True)
+def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared):  # pragma: no cover
+    """Pairs i < j with squared distance <= radius_squared, sorted; see radius_pairs.
+    Points must be in spatial_order: each bucket's points are one index range, and a
+    bucket later in Z order holds only larger indices."""
+    n = points.shape[0]
+    bucket = np.empty(n, dtype=np.int64)
+    first = np.full(nx * ny, -1, dtype=np.int64)
+    last = np.full(nx * ny, -1, dtype=np.int64)
+    for i in range(n):
+        # The same arithmetic as spatial_order's, so that both see the same buckets.
+        cx = min(int((points[i, 0] - x0) / cell), nx - 1)
+        cy = min(int((points[i, 1] - y0) / cell), ny - 1)
+        b = cy * nx + cx
+        bucket[i] = b
+        if first[b] < 0:
+            first[b] = i
+        last[b] = i + 1
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    pairs = np.empty((0, 2), dtype=np.int32)
+    later = np.empty(8, dtype=np.int64)
+    for fill in range(2):  # first count each point's later neighbours, then write them
+        if fill:
+            for i in range(n):
+                offsets[i + 1] += offsets[i]
+            pairs = np.empty((offsets[n], 2), dtype=np.int32)
+        for i in range(n):
+            xi = points[i, 0]
+            yi = points[i, 1]
+            b = bucket[i]
+            cx = b % nx
+            cy = b // nx
+            own = _morton(cx, cy)
+            # Neighbouring buckets after this one in Z order, in that order (insertion sort
+            # of at most 8 by code), so that their index ranges come out increasing.
+            found = 0
+            for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+                for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                    other = gy * nx + gx
+                    code = _morton(gx, gy)
+                    if code <= own or first[other] < 0:
+                        continue
+                    w = found
+                    while w > 0 and _morton(later[w - 1] % nx, later[w - 1] // nx) > code:
+                        later[w] = later[w - 1]
+                        w -= 1
+                    later[w] = other
+                    found += 1
+            at = offsets[i]
+            count = 0
+            for r in range(found + 1):
+                lo = i + 1 if r == 0 else first[later[r - 1]]
+                hi = last[b] if r == 0 else last[later[r - 1]]
+                for j in range(lo, hi):
+                    dx = xi - points[j, 0]
+                    dy = yi - points[j, 1]
+                    if dx * dx + dy * dy <= radius_squared:
+                        if fill:
+                            pairs[at + count, 0] = i
+                            pairs[at + count, 1] = j
+                        count += 1
+            if not fill:
+                offsets[i + 1] = count
+    return pairs
 
 
 def restore_roadmap(
@@ -262,20 +396,29 @@ def restore_roadmap(
     vertices = np.ascontiguousarray(vertices, dtype=np.float64)
     edges = np.ascontiguousarray(edges, dtype=np.int32)
     tree = cKDTree(vertices, balanced_tree=False, compact_nodes=False)
-    clearance = free.distance_to_obstacles(vertices)
+    radius = prm_radius(max(len(vertices), 2), free.area, params.radius_factor)
+    clearance = _vertex_clearance(free, vertices, params, radius)
     return _assemble(field_, params, free, vertices, clearance, edges, tree, began)
+
+
+def _vertex_clearance(free: FreeSpace, vertices: np.ndarray, params: RoadmapParams,
+                      radius: float) -> np.ndarray:
+    """Each vertex's distance to the obstacles, capped at r_n under the radius rule (edges
+    are no longer, so the disc filter needs no more; 20x cheaper at 200k samples), exact
+    under the k-nearest rule (whose edges have no bound known before the search)."""
+    if params.connection is Connection.RADIUS:
+        return free.distance_up_to(vertices, radius)
+    return free.distance_to_obstacles(vertices)
 
 
 def _assemble(field_, params, free, vertices, clearance, edges, tree, began) -> Roadmap:
     count = len(vertices)
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
     k = min(prm_neighbours(max(count, 2)), count - 1)
-    indptr, arc_key, target, edge_of_arc, reversed_, reverse = _layout_arcs(edges, count + 1)
-    delta = np.take(vertices, edges[:, 1], axis=0) - np.take(vertices, edges[:, 0], axis=0)
-    edge_length = np.hypot(delta[:, 0], delta[:, 1])
+    indptr, arc_key, target, edge_of_arc, reversed_, reverse, length = _layout_arcs(
+        edges, vertices)
     if params.connection is Connection.K_NEAREST:
-        radius = float(np.max(edge_length, initial=0.0))
-    length = np.take(edge_length, edge_of_arc)
+        radius = float(np.max(length, initial=0.0))
     for array in (vertices, clearance, edges, indptr, arc_key, target, edge_of_arc, reversed_,
                   reverse, length):
         array.setflags(write=False)
@@ -288,30 +431,125 @@ def _assemble(field_, params, free, vertices, clearance, edges, tree, began) -> 
     )
 
 
-def _layout_arcs(edges: np.ndarray, size: int) -> tuple[np.ndarray, ...]:
-    """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row.
+def _layout_arcs(edges: np.ndarray, vertices: np.ndarray) -> tuple[np.ndarray, ...]:
+    """CSR order of the 2E arcs (i -> j and j -> i per edge), columns sorted in each row, in
+    a graph of n + 1 vertices (n = len(vertices); the last is the query vertex).
 
-    Returns indptr, the sorted arc keys (source * size + target), targets, each arc's edge,
-    whether it runs j -> i, and the position of each arc's reverse.
+    Returns indptr, the sorted arc keys (source * (n + 1) + target), targets, each arc's
+    edge, whether it runs j -> i, the position of each arc's reverse, and each arc's length
+    (m, that of its edge |v_j - v_i|, both directions bit-identical). There are no duplicate
+    pairs, so the order is unique: two stable counting sorts (by target, then by source)
+    give it in O(E).
     """
     count = len(edges)
-    source = np.concatenate([edges[:, 0], edges[:, 1]])
-    target = np.concatenate([edges[:, 1], edges[:, 0]])
-    # Let scipy's C++ conversion do the (counting) sort: carry arc ids as the data. Ids start
-    # at 1 so that no entry is an explicit zero; there are no duplicate pairs to be summed.
-    ids = np.arange(1, 2 * count + 1, dtype=np.float64)
-    graph = csr_array((ids, (source, target)), shape=(size, size))
-    graph.sort_indices()
-    order = graph.data.astype(np.int64) - 1  # arc id (forward < E <= backward) per position
-    indptr = graph.indptr.astype(np.int64)
-    targets = graph.indices.astype(np.int32, copy=False)
-    rows = np.repeat(np.arange(size, dtype=np.int64), np.diff(indptr))
-    key = rows * size + targets
+    size = len(vertices) + 1
+    edges = np.ascontiguousarray(edges, dtype=np.int32).reshape(-1, 2)
+    indptr = np.zeros(size + 1, dtype=np.int64)
+    key = np.empty(2 * count, dtype=np.int64)
+    targets = np.empty(2 * count, dtype=np.int32)
+    edge_of_arc = np.empty(2 * count, dtype=np.int64)
+    reversed_ = np.empty(2 * count, dtype=np.bool_)
+    reverse = np.empty(2 * count, dtype=np.int64)
+    length = np.empty(2 * count)
+    layout = _sorted_layout if _lexicographic(edges) else _counting_layout
+    layout(edges, np.ascontiguousarray(vertices, dtype=np.float64), size, indptr, key,
+           targets, edge_of_arc, reversed_, reverse, length)
+    return indptr, key, targets, edge_of_arc, reversed_, reverse, length
+
+
+@njit(nogil=True, cache=True)
+def _lexicographic(edges):  # pragma: no cover - compiled
+    """Whether every edge has i < j and the edges are in increasing (i, j) order."""
+    for e in range(edges.shape[0]):
+        if edges[e, 0] >= edges[e, 1]:
+            return False
+        if e and (edges[e - 1, 0] > edges[e, 0]
+                  or (edges[e - 1, 0] == edges[e, 0] and edges[e - 1, 1] >= edges[e, 1])):
+            return False
+    return True
+
+
+@njit(nogil=True, cache=True)
+def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, reversed_,
+                   reverse, length):  # pragma: no cover - compiled
+    """:func:`_counting_layout` for lexicographic edges (i < j), in one pass and without
+    temporaries: row v holds first the arcs v -> i of edges (i, v), i < v, met in increasing
+    i, then the arcs v -> j of edges (v, j) in increasing j, so each arc's place is a
+    running cursor of its row."""
+    count = edges.shape[0]
+    incoming = np.zeros(size, dtype=np.int64)
+    for e in range(count):
+        indptr[edges[e, 0] + 1] += 1
+        indptr[edges[e, 1] + 1] += 1
+        incoming[edges[e, 1]] += 1
+    for v in range(size):
+        indptr[v + 1] += indptr[v]
+    backward = indptr[:-1].copy()
+    forward = indptr[:-1] + incoming
+    for e in range(count):
+        i = edges[e, 0]
+        j = edges[e, 1]
+        here = forward[i]
+        forward[i] += 1
+        there = backward[j]
+        backward[j] += 1
+        metres = math.hypot(vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1])
+        key[here] = i * np.int64(size) + j
+        key[there] = j * np.int64(size) + i
+        targets[here] = j
+        targets[there] = i
+        edge_of_arc[here] = e
+        edge_of_arc[there] = e
+        reversed_[here] = False
+        reversed_[there] = True
+        reverse[here] = there
+        reverse[there] = here
+        length[here] = metres
+        length[there] = metres
+
+
+@njit(nogil=True, cache=True)
+def _counting_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, reversed_,
+                     reverse, length):  # pragma: no cover - compiled
+    """Fill the CSR arrays of :func:`_layout_arcs`. Arc ids: e is edges[e, 0] -> edges[e, 1],
+    E + e the other way; every vertex has as many arcs in as out, so one degree count gives
+    the row starts of both sorts."""
+    count = edges.shape[0]
+    for e in range(count):
+        indptr[edges[e, 0] + 1] += 1
+        indptr[edges[e, 1] + 1] += 1
+    for v in range(size):
+        indptr[v + 1] += indptr[v]
+    # Sort 1: arc ids by target (stable in id order).
+    cursor = indptr[:-1].copy()
+    by_target = np.empty(2 * count, dtype=np.int64)
+    for arc in range(2 * count):
+        e = arc if arc < count else arc - count
+        t = edges[e, 1] if arc < count else edges[e, 0]
+        by_target[cursor[t]] = arc
+        cursor[t] += 1
+    # Sort 2: by source, stable, so each row's targets come out ascending.
+    cursor[:] = indptr[:-1]
     position = np.empty(2 * count, dtype=np.int64)
-    position[order] = np.arange(2 * count)
-    reverse = position[(order + count) % max(2 * count, 1)]
-    reversed_ = order >= count
-    return indptr, key, targets, order % max(count, 1), reversed_, reverse
+    for k in range(2 * count):
+        arc = by_target[k]
+        forward = arc < count
+        e = arc if forward else arc - count
+        s = edges[e, 0] if forward else edges[e, 1]
+        t = edges[e, 1] if forward else edges[e, 0]
+        at = cursor[s]
+        cursor[s] += 1
+        position[arc] = at
+        key[at] = s * np.int64(size) + t
+        targets[at] = t
+        edge_of_arc[at] = e
+        reversed_[at] = not forward
+        i = edges[e, 0]
+        j = edges[e, 1]
+        length[at] = math.hypot(vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1])
+    for arc in range(2 * count):
+        other = arc + count if arc < count else arc - count
+        reverse[position[arc]] = position[other]
 
 
 @dataclass(frozen=True, eq=False)
@@ -336,7 +574,9 @@ class ArcCosts:
 
     @property
     def nbytes(self) -> int:
-        return int(self.objective.nbytes * 4)
+        arrays = {id(a): a for a in (self.objective, self.objective_transposed,
+                                      self.invasiveness, self.duration)}
+        return int(sum(a.nbytes for a in arrays.values()))
 
     def weighting(self, objective: Objective) -> Weighting:
         """How ``objective`` weighs arcs, links and paths on this roadmap (ties by length for
@@ -355,45 +595,62 @@ def integrate_arcs(
 ) -> ArcCosts:
     """Integrate every edge once (both directions from one pass) and lay the costs on arcs.
 
-    Chunks of edges are integrated on ``workers`` threads (numpy releases the GIL in the
-    heavy array operations); each edge's integral is independent of its chunk, so the result
-    does not depend on the number of workers.
+    Ranges of rows of about :data:`WORK_CHUNK` arcs are integrated on ``workers`` threads
+    (the compiled integration releases the GIL), each writing both arcs of its edges
+    straight into the result arrays; each edge's integral is independent of its range, so
+    the result does not depend on the number of workers. Without a time weight the
+    objective is the invasiveness, and the two share one array.
     """
     began = time.perf_counter()
-    edges = roadmap.edges
-    vertices = roadmap.vertices
-    count = len(edges)
-    # Per edge, (forward, backward) pairs side by side so that one gather lays them on arcs.
-    objective_pair = np.empty((count, 2))
-    invasiveness_pair = np.empty((count, 2))
-    duration = np.empty(count)
+    arc_count = len(roadmap.arc_target)
+    invasiveness = np.empty(arc_count)
+    objective = invasiveness if model.time_weight == 0 else np.empty(arc_count)
+    transposed = np.empty(arc_count)
+    duration = np.empty(arc_count)
+    rows = len(roadmap.indptr) - 1
+    cuts = np.unique(np.concatenate([
+        [0], np.searchsorted(roadmap.indptr, np.arange(0, arc_count, WORK_CHUNK), "right") - 1,
+        [rows]]))
+    ranges = list(zip(cuts[:-1].tolist(), cuts[1:].tolist()))
 
-    def run(lo: int) -> None:
-        chunk = edges[lo:lo + WORK_CHUNK]
-        costs = integrate_segments(field_, np.take(vertices, chunk[:, 0], axis=0),
-                                   np.take(vertices, chunk[:, 1], axis=0), model)
-        hi = lo + len(chunk)
-        objective_pair[lo:hi, 0] = costs.objective_forward
-        objective_pair[lo:hi, 1] = costs.objective_backward
-        invasiveness_pair[lo:hi, 0] = costs.invasiveness_forward
-        invasiveness_pair[lo:hi, 1] = costs.invasiveness_backward
-        duration[lo:hi] = costs.duration
+    def integrate(span: tuple[int, int]) -> None:
+        integrate_arcs_into(field_, roadmap.vertices, roadmap.indptr, roadmap.arc_target,
+                            roadmap.arc_reversed, roadmap.arc_reverse, span, model,
+                            invasiveness, objective, transposed, duration)
 
-    starts = range(0, count, WORK_CHUNK)
-    if workers > 1 and count > WORK_CHUNK:
+    if workers > 1 and len(ranges) > 1:
         with ThreadPoolExecutor(max_workers=workers) as pool:
-            list(pool.map(run, starts))
+            list(pool.map(integrate, ranges))
     else:
-        for lo in starts:
-            run(lo)
-    own = 2 * roadmap.arc_edge + roadmap.arc_reversed
-    objective = np.take(objective_pair.reshape(-1), own)
-    transposed = np.take(objective_pair.reshape(-1), own ^ 1)
-    invasiveness = np.take(invasiveness_pair.reshape(-1), own)
-    duration = np.take(duration, roadmap.arc_edge)
+        for span in ranges:
+            integrate(span)
     for array in (objective, transposed, invasiveness, duration):
         array.setflags(write=False)
     total_length = float(roadmap.arc_length.sum())
     per_metre = float(objective.sum()) / total_length if total_length > 0 else 0.0
     return ArcCosts(roadmap, model, objective, transposed, invasiveness, duration,
                     time.perf_counter() - began, per_metre)
+
+
+def warm_up_kernels() -> None:
+    """Load (or compile, the first time) the compiled kernels of building, restoring and
+    integrating roadmaps, with the argument types real builds use, on a 10 m x 10 m toy field.
+
+    The first call of any numba function in a process costs about 1 s on a slow machine even
+    from the on-disk cache, so a service calls this once at start-up rather than charging it
+    to the first cold plan. Takes a few milliseconds once loaded.
+    """
+    import shapely  # noqa: PLC0415 - only for the toy obstacle
+
+    from core.field import uniform_field  # noqa: PLC0415
+
+    toy = uniform_field((0.0, 0.0, 10.0, 10.0), 1.0, (0.5, 0.0), 0.25,
+                        obstacles=[shapely.box(4.0, 4.0, 6.0, 6.0)])
+    built = build_roadmap(toy, RoadmapParams(samples=60))
+    restore_roadmap(toy, built.params, built.vertices, built.edges[::-1])  # unsorted layout
+    for model in (CostModel(), CostModel(max_speed=1.5, time_weight=0.5)):
+        integrate_arcs(built, toy, model, workers=1)
+    # Segment integrals of fresh and of read-only (cached) point arrays: two specialisations.
+    ends = np.take(built.vertices, built.edges[:4], axis=0)
+    integrate_segments(toy, ends[:, 0], ends[:, 1], CostModel())
+    integrate_segments(toy, built.vertices[:4], built.vertices[4:8], CostModel())

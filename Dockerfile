@@ -44,8 +44,10 @@ ARG PIP_CERT=
 # read-only to the service user, so without them every start recompiles).
 # `python -I` so that the import check sees the venv, not /src.
 # constraints.txt pins every dependency: all replicas run the same code.
+# The warm-up compiles core's numba kernels into the venv (their cache sits beside the
+# sources), so a container's first plans load machine code instead of compiling it.
 RUN /opt/crowdpath/bin/pip install --no-cache-dir -c constraints.txt . \
-    && /opt/crowdpath/bin/python -I -c "import core, service"
+    && /opt/crowdpath/bin/python -I -c "import core, service; core.warm_up()"
 
 # ---------------------------------------------------------------------------
 # runtime: python3 plus the venv, run as an unprivileged user.

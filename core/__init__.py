@@ -53,6 +53,7 @@ from core.sampling import Sampler
 from core.objective import Objective, Weighting
 from core.search import PointLink, ShortestPathTree, TreeDirection
 from core.trajectory import Profile, Totals, evaluate_path
+from core.warmup import warm_up
 
 __all__ = [
     "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Cancellation",
@@ -64,5 +65,5 @@ __all__ = [
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
     "TreeDirection", "Weighting", "build_roadmap", "check_edge_budget", "evaluate_path",
     "expected_edges", "integrate_arcs", "integrate_segments",
-    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field",
+    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field", "warm_up",
 ]

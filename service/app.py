@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import threading
 import time
 from contextlib import asynccontextmanager
 from typing import Any
@@ -13,6 +14,7 @@ from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
+from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
@@ -110,6 +112,29 @@ class RequestTimer:
                                   str(status)).observe(time.perf_counter() - began)
 
 
+_warm_up_lock = threading.Lock()
+_warm_up_started = False
+
+
+def _warm_up_once() -> None:
+    """Load core's compiled kernels on a background thread, once per process, so that the
+    first plans do not pay for it (a second or so from the disk cache; compiling them on a
+    fresh install takes tens of seconds). Requests meanwhile are served as usual."""
+    global _warm_up_started
+    with _warm_up_lock:
+        if _warm_up_started:
+            return
+        _warm_up_started = True
+
+    def run() -> None:
+        try:
+            log.info("crowdpath: compiled kernels ready in %.1f s", warm_up())
+        except Exception:  # never fatal: the first plans load the kernels themselves
+            log.exception("crowdpath: warming up the compiled kernels failed")
+
+    threading.Thread(target=run, name="warm-up", daemon=True).start()
+
+
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A new application with its own store, caches and metrics."""
     settings = settings or Settings()
@@ -128,6 +153,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         "CROWDPATH_API_KEYS for anything but local use", OPEN_TENANT)
         if settings.demo:
             await run_in_threadpool(runtime.load_demo)
+        _warm_up_once()
         yield
         runtime.close()
 

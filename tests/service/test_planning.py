@@ -55,7 +55,7 @@ def test_plan_answers_a_consistent_plan(client, kind):
     for key in ("planner", "path", "profile", "invasiveness", "objective", "length", "duration",
                 "naive", "improvement", "refined", "roadmap"):
         assert key in out, key
-    assert out["planner"] == "social" and out["refined"] is False
+    assert out["planner"] == "social" and out["refined"] is True  # refined by default
 
     path = out["path"]
     assert path[0] == start and path[-1] == goal  # exactly, not approximately
@@ -314,9 +314,14 @@ def assert_matrix_equals_plans(client, field_id, starts, goals, **options):
     m = matrix(client, field_id, starts, goals, **options)
     for i, s in enumerate(starts):
         for j, g in enumerate(goals):
-            single = plan(client, field_id, start=s, goal=g, **options)
+            # Cells are the roadmap paths' figures: those of unrefined plans; a (default)
+            # refined plan is never above its cell.
+            single = plan(client, field_id, start=s, goal=g, refine=False, **options)
             for key in ("invasiveness", "objective", "duration", "length"):
                 assert close(m[key][i][j], single[key]), (key, i, j, m[key][i][j], single[key])
+            refined = plan(client, field_id, start=s, goal=g, **options)
+            assert refined["refined"] is True
+            assert refined["objective"] <= m["objective"][i][j] * (1 + 1e-9)
 
 
 @pytest.fixture

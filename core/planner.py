@@ -28,7 +28,7 @@ from core.refine import quick_refine
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, grow_tree, grow_trees,
                          link_point, no_connection)
-from core.trajectory import Profile, Totals, evaluate_path
+from core.trajectory import Profile, Totals, evaluate_path, path_totals
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
 #: service passes one that loads persisted roadmaps first.
@@ -284,14 +284,14 @@ class Planner:
         max_segment = 0.5 * rm.radius
         if refine:
             naive_path = quick_refine(self.field, rm.free, naive_raw, model, naive, max_segment)
-            naive_totals = evaluate_path(self.field, naive_path, model)[1]
+            naive_totals = path_totals(self.field, naive_path, model)
         if objective is Objective.NAIVE:
             path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
         else:
             path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
                 path = quick_refine(self.field, rm.free, social_raw, model, social, max_segment)
-                totals = evaluate_path(self.field, path, model)[1]
+                totals = path_totals(self.field, path, model)
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
             if (social.combine(naive_totals.objective, naive_totals.length)

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.cost import CostModel, piece_counts, point_rates
+from core.cost import CostModel, integrate_segments, piece_counts, point_rates
 from core.errors import InvalidParameterError
 from core.field import CrowdField
 
@@ -86,6 +86,20 @@ DEFAULT_PROFILE_POINTS = 200
 
 #: Most profile samples evaluated at once: bounds the temporaries of a long path.
 CHUNK_SAMPLES = 1 << 17
+
+
+def path_totals(field: CrowdField, path: np.ndarray, model: CostModel) -> Totals:
+    """The totals of following ``path`` (K, 2) m at the model's optimal speed, without its
+    profile: the sums of its segments' integrals (one compiled pass), the same figures
+    :func:`evaluate_path` reports up to the order of summation."""
+    path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    if len(path) < 2:
+        return Totals(0.0, 0.0, 0.0, 0.0)
+    c = integrate_segments(field, path[:-1], path[1:], model)
+    invasiveness = float(c.invasiveness_forward.sum())
+    duration = float(c.duration.sum())
+    return Totals(invasiveness, invasiveness + model.time_weight * duration,
+                  float(c.length.sum()), duration)
 
 
 def evaluate_path(

@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from core import CostModel, evaluate_path, integrate_segments
+from core.trajectory import path_totals
 from core.errors import InvalidParameterError
 from core.field import uniform_field
 
@@ -111,3 +112,15 @@ def test_sampling_asks_for_the_first_and_last_points():
     with pytest.raises(InvalidParameterError) as info:
         profile.sampled(1)
     assert info.value.parameter == "profile.max_points"
+
+
+@given(seed=st.integers(0, 10_000), model=st.sampled_from(
+    [CostModel(), CostModel(max_speed=1.2, time_weight=0.7), CostModel(min_speed=0.3)]))
+@settings(max_examples=40, deadline=None)
+def test_path_totals_are_the_totals_of_the_profile(seed, model):
+    rng = np.random.default_rng(seed)
+    path = rng.uniform(0.5, 9.5, (int(rng.integers(2, 9)), 2))
+    _, totals = evaluate_path(vortex_field(), path, model)
+    quick = path_totals(vortex_field(), path, model)
+    for name in ("invasiveness", "objective", "length", "duration"):
+        assert getattr(quick, name) == pytest.approx(getattr(totals, name), rel=1e-12), name

@@ -48,7 +48,7 @@ class Settings(BaseSettings):
     max_roadmap_edges: int = Field(
         6_000_000, ge=1, description="Largest roadmap build in expected edges (PRM*: about "
         "3 radius_factor^2 n ln n for radius connection, n k_n for k-nearest); a build needs "
-        "about 250 bytes per edge at its peak, and 6 M edges is about what the roadmap share "
+        "about 130 bytes per edge at its peak, and 6 M edges is about what the roadmap share "
         "(45 %) of the default 1 GiB cache holds. Over it: 413 before any work.")
     max_roadmaps_per_field: int = Field(
         8, ge=1, le=10_000, description="Roadmaps stored per field: storing one more deletes "

@@ -610,7 +610,8 @@ def bench_scaling(cfg: Config, log: Callable[[str], None]) -> Row:
 
 
 def bench_latency(cfg: Config, log: Callable[[str], None]) -> list[Row]:
-    """Cold (new goal: two Dijkstra trees) and warm (cached goal tree) plan latency."""
+    """Cold (new goal: two Dijkstra trees) and warm (cached goal tree) latency of roadmap
+    plans (unrefined), and of refined (default) warm plans."""
     rows: list[Row] = []
     for scene in cfg.latency_scenes:
         field = make_field(scene, 200)
@@ -631,7 +632,8 @@ def bench_latency(cfg: Config, log: Callable[[str], None]) -> list[Row]:
         for goal in goals:
             start = random_start(free, rng, goal)
             try:
-                cold.append(timed(planner.plan, start, goal, roadmap=params)[1])
+                cold.append(timed(planner.plan, start, goal, roadmap=params,
+                                  refine=False)[1])
                 planned_goals.append(goal)
             except PlanningError:
                 failures += 1
@@ -639,7 +641,8 @@ def bench_latency(cfg: Config, log: Callable[[str], None]) -> list[Row]:
             for _ in range(cfg.warm_starts_per_goal):
                 start = random_start(free, rng, goal)
                 try:
-                    warm.append(timed(planner.plan, start, goal, roadmap=params)[1])
+                    warm.append(timed(planner.plan, start, goal, roadmap=params,
+                                      refine=False)[1])
                 except PlanningError:
                     failures += 1
         for index in range(cfg.refine_plans):
@@ -732,7 +735,7 @@ def reference_plans(
         prepare_s = time.perf_counter() - began
         for row, (start, goal) in zip(out, pairs):
             began = time.perf_counter()
-            result = planner.plan(start, goal, roadmap=params)
+            result = planner.plan(start, goal, roadmap=params, refine=False)
             path = refine_schedule(field, roadmap.free, result.path, schedule)
             refined = evaluate_path(field, path, MODEL)[1].invasiveness
             row[f"{name}_unrefined"] = result.totals.invasiveness
@@ -791,7 +794,7 @@ def bench_quality(
             planner = Planner(field)
             params = RoadmapParams(samples=cfg.quality_samples, seed=seed)
             for (start, goal), reference in zip(pairs, references):
-                raw = planner.plan(start, goal, roadmap=params)
+                raw = planner.plan(start, goal, roadmap=params, refine=False)
                 refined, refine_s = timed(planner.plan, start, goal, roadmap=params, refine=True)
                 ref = reference["invasiveness"]
                 details.append(
@@ -897,7 +900,7 @@ def bench_refinement(cfg: Config, log: Callable[[str], None]) -> Row:
             params = RoadmapParams(samples=cfg.quality_samples, seed=seed)
             planner.arc_costs(params, MODEL)
             for (start, goal), reference in zip(pairs, references):
-                raw = planner.plan(start, goal, roadmap=params)
+                raw = planner.plan(start, goal, roadmap=params, refine=False)
                 ref = reference["invasiveness"]
                 row: Row = {"scene": name, "seed": seed, "start": start, "goal": goal,
                             "reference": ref, "raw": raw.totals.invasiveness,
@@ -989,7 +992,7 @@ def run_refinement(cfg: Config, out_dir: Path) -> Row:
     warm_field = make_field("blob", 200)
     warm = Planner(warm_field)
     warm_params = RoadmapParams(samples=2_000, seed=0)
-    refine_plan_pair(warm, warm_params, warm.plan(*SCENES["blob"].pairs[0],
+    refine_plan_pair(warm, warm_params, warm.plan(*SCENES["blob"].pairs[0], refine=False,
                                                   roadmap=warm_params), quick=True)
     results["refinement"] = bench_refinement(cfg, log)
     results["meta"]["load_after"] = load_average()

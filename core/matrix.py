@@ -1,21 +1,22 @@
-"""Reading a starts x goals matrix off cached trees and links, with array operations only.
+"""Reading a starts x goals matrix off cached trees and links, without a loop per cell in Python.
 
 A matrix cell is the best of the paths through one of the free point's links into a tree
 (the point's link arc plus the tree's weight at that vertex, compared by search weight, as
 :func:`core.planner.Planner.plan` compares them) and the direct segment between the two
-points. :func:`read_cells` reads every cell of every tree at once: the links of all points
-are padded into one (points, links) table, so each tree costs a handful of numpy calls
-however many points there are. :class:`DirectSegments` holds the direct segments from one
+points. :func:`read_cells` pads the links of all points into one (points, links) table and
+reads each tree with one call of a compiled loop, however many points there are. :class:`DirectSegments` holds the direct segments from one
 start to the goals it has met, so a repeated or overlapping matrix does no geometry or
 integration for pairs it has seen.
 """
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
 
 import numpy as np
+from numba import njit
 
 from core.cost import CostModel, integrate_segments
 from core.field import CrowdField
@@ -28,7 +29,7 @@ CELL_ROWS = 5
 
 
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],
-               weighting: Weighting, leaving: bool) -> np.ndarray:
+               weighting: Weighting, leaving: bool, workers: int = 1) -> np.ndarray:
     """(5, trees, links) figures of the best path between each tree's root and each point.
 
     ``leaving``: the points are starts and the trees cost-to-go (to_root) trees, the link
@@ -36,7 +37,10 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
     the starts (vertex -> point). Rows: search weight, objective, invasiveness, duration
     (s), length (m); NaN where a tree or a link is None or no link reaches the tree. The
     figures are the per-pair sums (link arc + tree) taken at the first link of least search
-    weight, bit for bit what the same sums are for one pair at a time.
+    weight, bit for bit what the same sums are for one pair at a time. The links of all
+    points are padded into one (points, links) table; each tree is then read by one call of
+    a compiled loop (no temporaries the size of the table), the trees spread over
+    ``workers`` threads.
     """
     out = np.full((CELL_ROWS, len(trees), len(links)), np.nan)
     present = [o for o, link in enumerate(links) if link is not None]
@@ -54,7 +58,7 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
         return padded
 
     costs = [link.costs for link in chosen]
-    vertex = table([link.vertices for link in chosen], 0, np.int64).reshape(-1)
+    vertex = table([link.vertices for link in chosen], 0, np.int64)
     # Padding weighs inf: it is never the first minimum of a row that has a finite one.
     link_weight = table([link.weights(weighting, leaving) for link in chosen], np.inf)
     link_values = np.stack([
@@ -63,23 +67,46 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
         table([c.invasiveness_forward if leaving else c.invasiveness_backward for c in costs],
               np.nan),
         table([c.duration for c in costs], np.nan),
-        table([c.length for c in costs], np.nan)]).reshape(4, -1)
+        table([c.length for c in costs], np.nan)])
     grown = [r for r, tree in enumerate(trees) if tree is not None]
-    # Every tree's weight at every link vertex, one gather per tree; the least per point
-    # for all trees at once; then the criteria at the chosen vertices only.
-    weights = np.stack([np.take(trees[r].weight, vertex) for r in grown])
-    weights = weights.reshape(len(grown), len(chosen), width)
-    weights += link_weight  # (the same sum, operand for operand, as one pair's)
-    flat = np.arange(len(chosen)) * width + np.argmin(weights, axis=2)  # (trees, points)
-    chosen_vertex = np.take(vertex, flat)
-    along = np.stack([np.take(trees[r].criteria, chosen_vertex[i], axis=0)
-                      for i, r in enumerate(grown)])  # (trees, points, 4)
-    cells = np.empty((CELL_ROWS, len(grown), len(chosen)))
-    cells[0] = np.take_along_axis(weights.reshape(len(grown), -1), flat, axis=1)
-    np.add(np.take(link_values, flat, axis=1), along.transpose(2, 0, 1), out=cells[1:])
-    cells[:, ~np.isfinite(cells[0])] = np.nan
-    out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells
+    cells = np.empty((len(grown), CELL_ROWS, len(chosen)))
+
+    def read(i: int) -> None:
+        tree = trees[grown[i]]
+        _read_tree(tree.weight, tree.criteria, vertex, link_weight, link_values, cells[i])
+
+    if workers > 1 and len(grown) > 1:
+        with ThreadPoolExecutor(max_workers=min(workers, len(grown))) as pool:
+            list(pool.map(read, range(len(grown))))
+    else:
+        for i in range(len(grown)):
+            read(i)
+    out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells.transpose(1, 0, 2)
     return out
+
+
+@njit(nogil=True, cache=True)
+def _read_tree(weight, criteria, vertex, link_weight, link_values, out):  # pragma: no cover
+    """One tree's cells (5, points): for each point, the first link of least weight (tree
+    weight at its vertex + link weight), then the sums of its four criteria; NaN where no
+    link reaches the tree."""
+    points, width = link_weight.shape
+    for o in range(points):
+        best = np.inf
+        at = -1
+        for j in range(width):
+            w = weight[vertex[o, j]] + link_weight[o, j]
+            if w < best:
+                best = w
+                at = j
+        if at < 0:
+            for r in range(5):
+                out[r, o] = np.nan
+            continue
+        v = vertex[o, at]
+        out[0, o] = best
+        for r in range(4):
+            out[1 + r, o] = link_values[r, o, at] + criteria[v, r]
 
 
 def point_keys(points: np.ndarray) -> np.ndarray:

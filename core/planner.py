@@ -437,7 +437,7 @@ class Planner:
         trees, grown = self._trees(roots, root_index, root_name, direction, roadmap, model,
                                    objective, arcs)
         # Rows: search weight, objective, invasiveness, duration, length; (roots, others).
-        out = read_cells(trees, links, weighting, leaving=by_goal)
+        out = read_cells(trees, links, weighting, leaving=by_goal, workers=self.workers)
         if by_goal:
             out = out.transpose(0, 2, 1)  # (starts, goals) from here on
         # The direct segment between a pair competes with the roadmap path.

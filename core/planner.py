@@ -477,27 +477,30 @@ class Planner:
         """(4, S, G) objective, invasiveness, duration, length of the straight segment of
         every distinct start x goal, NaN where blocked; segments seen before come from the
         cache (per start), the rest are integrated in one batch."""
-        goal_keys = point_keys(goals)
+        goal_keys = point_keys(goals)  # sorted, as np.unique sorts the goals
         out = np.full((4, len(starts), len(goals)), np.nan)
         prefix = (*self._scope, params.token(), model.token())
-        tables, unknown = [], []
-        for s, p in enumerate(starts):
-            key = (*prefix, float(p[0]), float(p[1]))
-            table = self.cache.directs.get(key) or EMPTY_DIRECT
-            known, values = table.find(goal_keys)
-            out[:, s, known] = values[:, known]
-            tables.append((key, table))
-            unknown.append(np.flatnonzero(~known))
-        counts = np.array([len(u) for u in unknown])
-        if counts.sum() == 0:
+        keys = [(*prefix, float(p[0]), float(p[1])) for p in starts]
+        tables = [self.cache.directs.get(key) or EMPTY_DIRECT for key in keys]
+        # Every cached segment of every start, looked up among this request's goals at once.
+        known = np.zeros((len(starts), len(goals)), dtype=bool)
+        sizes = np.array([len(t.goals) for t in tables])
+        if sizes.sum():
+            seen = np.concatenate([t.goals for t in tables])
+            owner = np.repeat(np.arange(len(starts)), sizes)
+            at = np.minimum(np.searchsorted(goal_keys, seen), len(goals) - 1)
+            hit = goal_keys[at] == seen
+            known[owner[hit], at[hit]] = True
+            out[:, owner[hit], at[hit]] = np.concatenate([t.values for t in tables], 1)[:, hit]
+        si, gi = np.nonzero(~known)  # row-major: each start's unknown goals in one block
+        if len(si) == 0:
             return out
-        si = np.repeat(np.arange(len(starts)), counts)
-        gi = np.concatenate(unknown)
+        counts = np.bincount(si, minlength=len(starts))
         values = integrate_direct(self.field, rm.free, model, starts[si], goals[gi])
         out[:, si, gi] = values
         ends = np.cumsum(counts)
         for s in np.flatnonzero(counts):
-            key, table = tables[s]
+            key, table = keys[s], tables[s]
             block = slice(ends[s] - counts[s], ends[s])
             self.cache.directs.put(key, table.merged(goal_keys[gi[block]], values[:, block]))
             self._forget_if_orphaned(self.cache.directs, key, params)

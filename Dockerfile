@@ -44,8 +44,10 @@ ARG PIP_CERT=
 # read-only to the service user, so without them every start recompiles).
 # `python -I` so that the import check sees the venv, not /src.
 # constraints.txt pins every dependency: all replicas run the same code.
-# The warm-up compiles core's numba kernels into the venv (their cache sits beside the
-# sources), so a container's first plans load machine code instead of compiling it.
+# The warm-up compiles core's numba kernels into NUMBA_CACHE_DIR, so a container's first
+# plans load machine code instead of compiling it (tens of seconds). numba uses a cache
+# directory only if it may write there, so the runtime stage hands it to the service user.
+ENV NUMBA_CACHE_DIR=/var/cache/crowdpath-numba
 RUN /opt/crowdpath/bin/pip install --no-cache-dir -c constraints.txt . \
     && /opt/crowdpath/bin/python -I -c "import core, service; core.warm_up()"
 
@@ -67,11 +69,13 @@ RUN groupadd --system --gid 10001 crowdpath \
     && chown crowdpath:crowdpath /data
 
 COPY --from=builder /opt/crowdpath /opt/crowdpath
+COPY --from=builder --chown=10001:10001 /var/cache/crowdpath-numba /var/cache/crowdpath-numba
 
 ENV PATH=/opt/crowdpath/bin:$PATH \
     LANG=C.UTF-8 \
     PYTHONUNBUFFERED=1 \
     PYTHONDONTWRITEBYTECODE=1 \
+    NUMBA_CACHE_DIR=/var/cache/crowdpath-numba \
     CROWDPATH_DATA_DIR=/data \
     CROWDPATH_LOG_LEVEL=info \
     CROWDPATH_HOST=0.0.0.0 \

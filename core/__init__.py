@@ -65,5 +65,6 @@ __all__ = [
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
     "TreeDirection", "Weighting", "build_roadmap", "check_edge_budget", "evaluate_path",
     "expected_edges", "integrate_arcs", "integrate_segments",
-    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap", "roadmap_key", "uniform_field", "warm_up",
+    "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap",
+    "roadmap_key", "uniform_field", "warm_up",
 ]

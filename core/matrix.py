@@ -4,9 +4,9 @@ A matrix cell is the best of the paths through one of the free point's links int
 (the point's link arc plus the tree's weight at that vertex, compared by search weight, as
 :func:`core.planner.Planner.plan` compares them) and the direct segment between the two
 points. :func:`read_cells` pads the links of all points into one (points, links) table and
-reads each tree with one call of a compiled loop, however many points there are. :class:`DirectSegments` holds the direct segments from one
-start to the goals it has met, so a repeated or overlapping matrix does no geometry or
-integration for pairs it has seen.
+reads each tree with one call of a compiled loop, however many points there are.
+:class:`DirectSegments` holds the direct segments from one start to the goals it has met,
+so a repeated or overlapping matrix does no geometry or integration for pairs it has seen.
 """
 
 from __future__ import annotations

@@ -251,8 +251,8 @@ class Planner:
     ) -> PlanResult | None:
         """:meth:`plan`, if it can be answered from cached roadmap, arc costs and trees alone
         (a millisecond or two, refinement included); None if it would need a build, an arc
-        integration or a search. It holds what it found, so an eviction meanwhile cannot make it compute:
-        safe to call where blocking is not (an event loop)."""
+        integration or a search. It holds what it found, so an eviction meanwhile cannot make
+        it compute: safe to call where blocking is not (an event loop)."""
         try:
             return self._plan(start, goal, roadmap, model, Objective(objective), refine,
                               prefer, cached_only=True)

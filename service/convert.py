@@ -29,7 +29,8 @@ from core import (
 )
 from core.field import GRID_NAMES
 from service.problems import ServiceError, limit_exceeded, validation_problem
-from service.schemas import FieldUpload, Obstacles, PlanOptions, RoadmapSpec, RobotSpec
+from service.schemas import (FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec,
+                             RobotSpec)
 from service.settings import Settings
 from service.store import FieldRecord, now
 
@@ -403,9 +404,8 @@ def totals_json(t) -> dict[str, float]:
             "duration": t.duration}
 
 
-def profile_request(profile: Any) -> Any:
+def profile_request(profile: ProfileSpec | bool) -> ProfileSpec | None:
     """The ProfileSpec a request's ``profile`` option stands for, or None to leave it out."""
-    from service.schemas import ProfileSpec
     if profile is True:
         return ProfileSpec()
     if profile is False:
@@ -413,7 +413,7 @@ def profile_request(profile: Any) -> Any:
     return profile
 
 
-def plan_json(result: PlanResult, profile: Any = None) -> dict[str, Any]:
+def plan_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[str, Any]:
     """A plan answer; ``profile`` is the ProfileSpec to sample it at, or None to leave it out
     (then nothing is integrated: the totals come from the roadmap's arcs)."""
     t, b = result.totals, result.baseline
@@ -435,7 +435,7 @@ def plan_json(result: PlanResult, profile: Any = None) -> dict[str, Any]:
     return body
 
 
-def plan_geojson(result: PlanResult, profile: Any = None) -> dict[str, Any]:
+def plan_geojson(result: PlanResult, profile: ProfileSpec | None = None) -> dict[str, Any]:
     body = plan_json(result, profile)
     path = body.pop("path")
     return {"type": "Feature",

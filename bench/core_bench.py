@@ -460,10 +460,10 @@ def bench_build(cfg: Config, log: Callable[[str], None]) -> list[Row]:
     return rows
 
 
-def child_memory(scene: str, grid: int, samples: int) -> Row:
-    """In a fresh process: peak RSS after imports, after build_roadmap, after integrate_arcs."""
+def measure_build(scene: str, grid: int, samples: int, field: CrowdField) -> Row:
+    """Build + arc costs of ``samples`` vertices on ``field``: times and peak RSS before,
+    after the build and after the integration (the caller decides what ran before)."""
     baseline = peak_rss_mb()
-    field = make_field(scene, grid)
     roadmap, build_s = timed(build_roadmap, field, RoadmapParams(samples))
     after_build = peak_rss_mb()
     arcs, integrate_s = timed(integrate_arcs, roadmap, field, MODEL, 2)
@@ -473,16 +473,20 @@ def child_memory(scene: str, grid: int, samples: int) -> Row:
         "grid": grid,
         "samples": samples,
         "edges": roadmap.edge_count,
+        "build_s": build_s,
+        "integrate_s": integrate_s,
         "baseline_mb": baseline,
         "peak_after_build_mb": after_build,
         "peak_mb": peak,
         "peak_above_baseline_mb": peak - baseline,
-        "vm_hwm_mb": high_water_mb(),
-        "resident_after_mb": current_rss_mb(),
         "retained_mb": (roadmap.nbytes + arcs.nbytes) / 1e6,
-        "build_s": build_s,
-        "integrate_s": integrate_s,
     }
+
+
+def child_memory(scene: str, grid: int, samples: int) -> Row:
+    """In a fresh process: peak RSS after imports, after build_roadmap, after integrate_arcs."""
+    row = measure_build(scene, grid, samples, make_field(scene, grid))
+    return {**row, "vm_hwm_mb": high_water_mb(), "resident_after_mb": current_rss_mb()}
 
 
 def bench_memory(cfg: Config, log: Callable[[str], None]) -> list[Row]:
@@ -527,26 +531,8 @@ def child_scaling(scene: str, grid: int, samples: int) -> Row:
     integrate_arcs(build_roadmap(field, RoadmapParams(500)), field, MODEL, 2)
     warm_up_s = time.perf_counter() - began
     gc.collect()
-    baseline = peak_rss_mb()
-    roadmap, build_s = timed(build_roadmap, field, RoadmapParams(samples))
-    after_build = peak_rss_mb()
-    arcs, integrate_s = timed(integrate_arcs, roadmap, field, MODEL, 2)
-    peak = peak_rss_mb()
-    return {
-        "scene": scene,
-        "grid": grid,
-        "samples": samples,
-        "edges": roadmap.edge_count,
-        "warm_up_s": warm_up_s,
-        "build_s": build_s,
-        "integrate_s": integrate_s,
-        "total_s": build_s + integrate_s,
-        "baseline_mb": baseline,
-        "peak_after_build_mb": after_build,
-        "peak_mb": peak,
-        "peak_above_baseline_mb": peak - baseline,
-        "retained_mb": (roadmap.nbytes + arcs.nbytes) / 1e6,
-    }
+    row = measure_build(scene, grid, samples, field)
+    return {**row, "warm_up_s": warm_up_s, "total_s": row["build_s"] + row["integrate_s"]}
 
 
 def bench_scaling(cfg: Config, log: Callable[[str], None]) -> Row:

@@ -119,8 +119,10 @@ class ShortestPathTree:
     index n is the root itself (0). ``parent`` (n + 1,): next vertex toward the root (n for
     vertices linked to the root directly, -1 for the root and unreachable ones). ``arc``
     (n + 1,): the CSR position of the arc between a vertex and its parent, or -1 - link index
-    where the parent is the root. ``objective`` (invasiveness + lambda * duration),
-    ``invasiveness``, ``duration`` (s) and ``length`` (m) are accumulated along the tree.
+    where the parent is the root. ``criteria`` (n + 1, 4): the objective (invasiveness +
+    lambda * duration), invasiveness, duration (s) and length (m) accumulated along the tree,
+    one row per vertex so that a matrix reads all four at a vertex in one gather; the
+    properties of the same names are its columns.
     """
 
     roadmap: Roadmap
@@ -130,13 +132,23 @@ class ShortestPathTree:
     weight: np.ndarray
     parent: np.ndarray
     arc: np.ndarray
-    objective_value: np.ndarray
-    invasiveness: np.ndarray
-    duration: np.ndarray
-    length: np.ndarray
-    #: (n + 1, 4): the four criteria as the columns of one array (the fields above are views
-    #: of it), so that a matrix reads all four at a vertex in one gather.
     criteria: np.ndarray
+
+    @property
+    def objective_value(self) -> np.ndarray:
+        return self.criteria[:, 0]
+
+    @property
+    def invasiveness(self) -> np.ndarray:
+        return self.criteria[:, 1]
+
+    @property
+    def duration(self) -> np.ndarray:
+        return self.criteria[:, 2]
+
+    @property
+    def length(self) -> np.ndarray:
+        return self.criteria[:, 3]
 
     @property
     def objective(self) -> Objective:
@@ -220,7 +232,7 @@ def grow_trees(
         for array in (best, criteria, parent, arc):
             array.setflags(write=False)
         return ShortestPathTree(roadmap, weighting, direction, root, best, parent, arc,
-                                *criteria.T, criteria=criteria)
+                                criteria)
 
     if workers <= 1 or len(roots) == 1:
         return [grow(r) for r in roots]

@@ -202,7 +202,7 @@ def integrate_segments(
     a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 2)
     b = np.ascontiguousarray(b, dtype=np.float64).reshape(-1, 2)
     out = np.empty((4, len(a)))
-    _integrate_segments(*_grid_arguments(field, step), a, b, *_model_arguments(model), out)
+    _integrate_segments(*grid_arguments(field, step), a, b, *model_arguments(model), out)
     length, duration, inv_fwd, inv_bwd = out
     lam_time = model.time_weight * duration
     return SegmentCosts(length, duration, inv_fwd, inv_bwd, inv_fwd + lam_time, inv_bwd + lam_time)
@@ -234,12 +234,14 @@ def integrate_arcs_into(
     write disjoint arcs, so threads can fill one set of arrays (the loop releases the GIL).
     """
     points = np.ascontiguousarray(points, dtype=np.float64).reshape(-1, 2)
-    _integrate_csr(*_grid_arguments(field, None), points, indptr, target, reversed_, reverse,
-                   int(rows[0]), int(rows[1]), *_model_arguments(model), invasiveness,
+    _integrate_csr(*grid_arguments(field, None), points, indptr, target, reversed_, reverse,
+                   int(rows[0]), int(rows[1]), *model_arguments(model), invasiveness,
                    objective, transposed, duration)
 
 
-def _grid_arguments(field: CrowdField, step: float | None) -> tuple:
+def grid_arguments(field: CrowdField, step: float | None) -> tuple:
+    """A field's grid as compiled kernels take it: (cells, nx, ny, xmin, ymin, dx, dy,
+    step), step 0 meaning pieces of half a cell."""
     ny, nx = field.shape
     dx, dy = field.spacing
     xmin, ymin, _, _ = field.bounds
@@ -247,8 +249,36 @@ def _grid_arguments(field: CrowdField, step: float | None) -> tuple:
             0.0 if step is None else float(step))
 
 
-def _model_arguments(model: CostModel) -> tuple[float, float, float]:
+def model_arguments(model: CostModel) -> tuple[float, float, float]:
+    """A cost model as compiled kernels take it: (min_speed, speed cap, time weight)."""
     return float(model.min_speed), float(model.speed_cap), float(model.time_weight)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def field_values(cells, nx, ny, gx, gy):  # pragma: no cover - compiled
+    """(rho, mu_x, mu_y, s2) at grid coordinates (gx, gy), clamped to the grid: compiled
+    code's :meth:`CrowdField.interpolate_grid`, the same arithmetic in the same order."""
+    gx = min(max(gx, 0.0), nx - 1.0)
+    gy = min(max(gy, 0.0), ny - 1.0)
+    col = min(int(gx), nx - 2)
+    row = min(int(gy), ny - 2)
+    tx = gx - col
+    ty = gy - row
+    c = row * (nx - 1) + col
+    rho = cells[0, c] + cells[4, c] * tx + (cells[8, c] + cells[12, c] * tx) * ty
+    mu_x = cells[1, c] + cells[5, c] * tx + (cells[9, c] + cells[13, c] * tx) * ty
+    mu_y = cells[2, c] + cells[6, c] * tx + (cells[10, c] + cells[14, c] * tx) * ty
+    s2 = cells[3, c] + cells[7, c] * tx + (cells[11, c] + cells[15, c] * tx) * ty
+    return rho, mu_x, mu_y, s2
+
+
+@njit(nogil=True, cache=True, inline="always")
+def speed_at(rho, mean_square, min_speed, speed_cap, time_weight):  # pragma: no cover
+    """Compiled code's :func:`optimal_speed` (m/s) for one point."""
+    squared = mean_square
+    if time_weight > 0:  # lambda / rho, unbounded where rho = 0
+        squared = mean_square + (time_weight / rho if rho > 0 else np.inf)
+    return min(max(math.sqrt(squared), min_speed), speed_cap)
 
 
 @njit(nogil=True, cache=True)
@@ -274,30 +304,15 @@ def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, m
     oy = (ay - ymin) / dy
     sx = delta_x / dx
     sy = delta_y / dy
-    last_x = nx - 1.0
-    last_y = ny - 1.0
     base = 0.0
     pace = 0.0
     flux_x = 0.0
     flux_y = 0.0
     for p in range(m):
         t = (p + 0.5) / m
-        gx = min(max(ox + sx * t, 0.0), last_x)
-        gy = min(max(oy + sy * t, 0.0), last_y)
-        col = min(int(gx), nx - 2)
-        row = min(int(gy), ny - 2)
-        tx = gx - col
-        ty = gy - row
-        c = row * (nx - 1) + col
-        rho = cells[0, c] + cells[4, c] * tx + (cells[8, c] + cells[12, c] * tx) * ty
-        mu_x = cells[1, c] + cells[5, c] * tx + (cells[9, c] + cells[13, c] * tx) * ty
-        mu_y = cells[2, c] + cells[6, c] * tx + (cells[10, c] + cells[14, c] * tx) * ty
-        s2 = cells[3, c] + cells[7, c] * tx + (cells[11, c] + cells[15, c] * tx) * ty
+        rho, mu_x, mu_y, s2 = field_values(cells, nx, ny, ox + sx * t, oy + sy * t)
         mean_square = mu_x * mu_x + mu_y * mu_y + s2
-        squared = mean_square
-        if time_weight > 0:  # optimal_speed: lambda / rho, unbounded where rho = 0
-            squared = mean_square + (time_weight / rho if rho > 0 else np.inf)
-        speed = min(max(math.sqrt(squared), min_speed), speed_cap)
+        speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
         inverse = 1.0 / speed
         base += rho * (mean_square * inverse + speed)
         pace += inverse

@@ -251,9 +251,10 @@ def _feasible(free: FreeSpace, before: np.ndarray, middle: np.ndarray, after: np
 
 # -- quick refinement: compiled cost, analytic gradient, projected L-BFGS, local polish ---
 
-#: Quasi-Newton iterations of the first descent of :func:`quick_refine`, and of each
-#: descent after a polish.
-QUICK_ITERATIONS = 15
+#: Least quasi-Newton iterations of the first descent of :func:`quick_refine`, and of each
+#: descent after a polish. The progress rule below decides how long a descent really runs:
+#: on the benchmark scenes 5 and 15 gave the same plans within 0.02 %, 5 in 30 % less time.
+QUICK_ITERATIONS = 5
 QUICK_POLISH_ITERATIONS = 5
 
 #: A descent goes on past its iterations, up to QUICK_MAX_ITERATIONS, while its last
@@ -264,13 +265,18 @@ QUICK_MAX_ITERATIONS = 200
 QUICK_WINDOW = 5
 QUICK_PROGRESS = 1e-3
 
-#: Step halvings before a line search gives up (the step is then 1/64 of the first): in
+#: Step halvings before a line search gives up (the step is then 1/16 of the first): in
 #: trials, longer searches found almost nothing and cost most of the time when they ran.
-QUICK_HALVINGS = 6
+QUICK_HALVINGS = 4
 
 #: Rounds of (polish of the waypoints near obstacles, then a descent) after the first
 #: descent; a round whose polish moves nothing ends the refinement.
 QUICK_ROUNDS = 1
+
+#: Pieces of the integration while the waypoints move, in units of the exact rule's
+#: (half a cell): coarser pieces make each cost and gradient cheaper, and the result is
+#: still judged by the exact rule (it is kept only if its exact cost is lower).
+QUICK_PIECE_SCALE = 2.0
 
 #: Pattern-search sweeps of one polish.
 QUICK_SWEEPS = 8
@@ -312,7 +318,9 @@ def quick_refine(
     xmin, ymin, xmax, ymax = field.bounds
     dx, dy = field.spacing
     par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
-                    w_objective, w_length])
+                    w_objective, w_length, 1.0])
+    coarse = par.copy()
+    coarse[9] = QUICK_PIECE_SCALE
     grids = (field.density, field.velocity_x, field.velocity_y, field.variance)
     edges, rings, ring_boxes = _boundaries(free)
     fb = free.bounds
@@ -325,9 +333,10 @@ def quick_refine(
         # obstacles allow, then let the remaining waypoints slide towards the corners.
         points = _shortcut(path, edges, rings, ring_boxes)
     trust = 0.5 * max_segment
-    value = _refine_kernel(points, *grids, par, edges, rings, ring_boxes, box, trust,
-                           QUICK_ITERATIONS, QUICK_POLISH_ITERATIONS, QUICK_ROUNDS,
-                           QUICK_SWEEPS, default_step(field) / 8, QUICK_HALVINGS)
+    _refine_kernel(points, *grids, coarse, edges, rings, ring_boxes, box, trust,
+                   QUICK_ITERATIONS, QUICK_POLISH_ITERATIONS, QUICK_ROUNDS, QUICK_SWEEPS,
+                   default_step(field) / 8, QUICK_HALVINGS)
+    value = _path_value(points, *grids, par, np.zeros((0, 2)))
     return points if value < start_value else path.copy()
 
 
@@ -394,7 +403,8 @@ def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
     cost = w_len * length
     if w_obj == 0.0:
         return cost
-    pieces = max(np.ceil(np.hypot(ddx / (0.5 * dx), ddy / (0.5 * dy))), 1.0)
+    scale = 0.5 * par[9]  # pieces of at most scale cells along each axis
+    pieces = max(np.ceil(np.hypot(ddx / (scale * dx), ddy / (scale * dy))), 1.0)
     m = int(pieces)
     ox = (ax - xmin) / dx
     oy = (ay - ymin) / dy

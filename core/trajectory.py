@@ -14,7 +14,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from core.cost import CostModel, integrate_segments, piece_counts, point_rates
+from numba import njit
+
+from core.cost import (CostModel, field_values, grid_arguments, integrate_segments,
+                       model_arguments, piece_counts, speed_at)
 from core.errors import InvalidParameterError
 from core.field import CrowdField
 
@@ -84,10 +87,6 @@ class Profile:
 #: controller to follow speed and position along a room-sized path.
 DEFAULT_PROFILE_POINTS = 200
 
-#: Most profile samples evaluated at once: bounds the temporaries of a long path.
-CHUNK_SAMPLES = 1 << 17
-
-
 def path_totals(field: CrowdField, path: np.ndarray, model: CostModel) -> Totals:
     """The totals of following ``path`` (K, 2) m at the model's optimal speed, without its
     profile: the sums of its segments' integrals (one compiled pass), the same figures
@@ -108,8 +107,8 @@ def evaluate_path(
     """Profile and totals of following ``path`` (K, 2) m at the model's optimal speed.
 
     Segments are cut into pieces as arcs are (:func:`core.cost.piece_counts`, ``step`` m if
-    given). Runs of whole segments of at most :data:`CHUNK_SAMPLES` samples are evaluated at
-    a time, so temporaries stay bounded however long the path.
+    given); one compiled pass fills every sample's columns, so the cost is a few
+    nanoseconds per sample however many segments the path has.
     """
     path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
     a, b = path[:-1], path[1:]
@@ -122,19 +121,11 @@ def evaluate_path(
         profile = Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero)
         return profile, Totals(0.0, 0.0, 0.0, 0.0)
     pieces = piece_counts(field, delta, step)
-    nodes = pieces + 1
-    ends = np.cumsum(nodes)
-    runs = []
-    lo = 0
-    while lo < len(a):
-        # Whole segments up to the chunk size, and always at least one.
-        hi = max(int(np.searchsorted(ends, ends[lo] - nodes[lo] + CHUNK_SAMPLES, "right")),
-                 lo + 1)
-        runs.append(_sample_segments(field, model, a[lo:hi], delta[lo:hi], length[lo:hi],
-                                     pieces[lo:hi]))
-        lo = hi
-    x, y, speed, rate, step_s, step_time, step_inv = (np.concatenate(column)
-                                                      for column in zip(*runs))
+    columns = np.empty((_COLUMNS, int(pieces.sum() + len(pieces))))
+    cells, nx, ny, xmin, ymin, dx, dy, _ = grid_arguments(field, step)
+    _sample_path(cells, nx, ny, xmin, ymin, dx, dy, np.ascontiguousarray(a),
+                 np.ascontiguousarray(delta), length, pieces, *model_arguments(model), columns)
+    x, y, speed, rate, step_s, step_time, step_inv = columns
     s = np.cumsum(step_s)
     t = np.cumsum(step_time)
     cumulative = np.cumsum(step_inv)
@@ -146,40 +137,48 @@ def evaluate_path(
     return profile, totals
 
 
-def _sample_segments(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray,
-                     length: np.ndarray, pieces: np.ndarray) -> tuple[np.ndarray, ...]:
-    """Per-sample position, speed and rate, and the arc length, time and invasiveness that
-    accrue just before each sample, for consecutive whole segments."""
-    nodes = pieces + 1
-    segment = np.repeat(np.arange(len(a)), nodes)
-    first = np.cumsum(nodes) - nodes
-    fraction = (np.arange(int(nodes.sum())) - first[segment]) / pieces[segment]
-    # Piece midpoints: half a piece after every node except each segment's last one.
-    inner = np.ones(len(segment), dtype=bool)
-    inner[first + pieces] = False
-    midpoint = fraction[inner] + 0.5 / pieces[segment[inner]]
-    heading = delta / length[:, None]
-    x, y, speed, rate = _rates(field, model, a, delta, heading, segment, fraction)
-    _, _, mid_speed, mid_rate = _rates(field, model, a, delta, heading, segment[inner],
-                                       midpoint)
-    ds = (length / pieces)[segment[inner]]
-    # Per piece (midpoint rule), then laid on the samples: nothing accrues at a waypoint.
-    step_s = np.zeros(len(segment))
-    step_time = np.zeros(len(segment))
-    step_inv = np.zeros(len(segment))
-    after = np.flatnonzero(inner) + 1
-    step_s[after] = ds
-    step_time[after] = ds / mid_speed
-    step_inv[after] = ds / mid_speed * mid_rate
-    return x, y, speed, rate, step_s, step_time, step_inv
+#: Rows _sample_path fills: x, y, speed, rate at each sample, and the arc length, time and
+#: invasiveness that accrue just before it.
+_COLUMNS = 7
 
 
-def _rates(field: CrowdField, model: CostModel, a: np.ndarray, delta: np.ndarray,
-           heading: np.ndarray, segment: np.ndarray, fraction: np.ndarray):
-    """Position, optimal speed and invasiveness rate at fractions along segments."""
-    x = a[segment, 0] + fraction * delta[segment, 0]
-    y = a[segment, 1] + fraction * delta[segment, 1]
-    xmin, ymin, _, _ = field.bounds
-    dx, dy = field.spacing
-    rates = point_rates(field.interpolate_grid((x - xmin) / dx, (y - ymin) / dy), model)
-    return x, y, rates.speed, rates.rate_along(heading[segment, 0], heading[segment, 1])
+@njit(nogil=True, cache=True)
+def _sample_path(cells, nx, ny, xmin, ymin, dx, dy, a, delta, length, pieces, min_speed,
+                 speed_cap, time_weight, out):  # pragma: no cover - compiled
+    """Fill ``out`` (7, samples) for consecutive segments a[k] -> a[k] + delta[k], each cut
+    into pieces[k] equal pieces sampled at their ends (so pieces[k] + 1 samples, the
+    waypoints twice). A piece accrues by the midpoint rule, as in arc costs; nothing
+    accrues at a waypoint."""
+    i = 0
+    for k in range(a.shape[0]):
+        m = pieces[k]
+        ux = delta[k, 0] / length[k]
+        uy = delta[k, 1] / length[k]
+        ds = length[k] / m
+        for p in range(2 * m + 1):  # even p: a sample at p / 2m; odd p: a piece's midpoint
+            f = p / (2.0 * m)
+            x = a[k, 0] + f * delta[k, 0]
+            y = a[k, 1] + f * delta[k, 1]
+            rho, mu_x, mu_y, s2 = field_values(cells, nx, ny, (x - xmin) / dx, (y - ymin) / dy)
+            mean_square = mu_x * mu_x + mu_y * mu_y + s2
+            speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+            inverse = 1.0 / speed
+            per_metre = (rho * (mean_square * inverse + speed)
+                         - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
+            rate = max(speed * per_metre, 0.0)
+            if p % 2 == 1:  # the piece's figures accrue on the sample that ends it
+                out[4, i + 1] = ds
+                out[5, i + 1] = ds / speed
+                out[6, i + 1] = ds / speed * rate
+                continue
+            if p > 0:
+                i += 1
+            out[0, i] = x
+            out[1, i] = y
+            out[2, i] = speed
+            out[3, i] = rate
+            if p == 0:
+                out[4, i] = 0.0
+                out[5, i] = 0.0
+                out[6, i] = 0.0
+        i += 1

@@ -95,7 +95,7 @@ def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
     par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
-                    w_objective, w_length])
+                    w_objective, w_length, 1.0])
     return (field.density, field.velocity_x, field.velocity_y, field.variance), par
 
 

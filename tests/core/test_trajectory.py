@@ -9,6 +9,7 @@ import pytest
 from hypothesis import given, settings, strategies as st
 
 from core import CostModel, evaluate_path, integrate_segments
+from core.cost import point_rates
 from core.trajectory import path_totals
 from core.errors import InvalidParameterError
 from core.field import uniform_field
@@ -67,18 +68,41 @@ def test_a_point_path_is_all_zero():
     assert len(p.s) == 1
 
 
-def test_long_paths_are_evaluated_in_runs_with_the_same_profile(monkeypatch):
-    import core.trajectory as trajectory
-
+@given(seed=st.integers(0, 10_000),
+       limits=st.sampled_from([(None, 0.0), (0.8, 0.0), (1.5, 0.4)]))
+@settings(max_examples=30, deadline=None)
+def test_every_sample_is_the_field_evaluated_where_it_lies(seed, limits):
+    """Each sample's position, speed and rate are the (numpy) field and cost model at that
+    point, and each step accrues its piece's midpoint figures."""
     f = vortex_field()
-    path = np.array([[0.5, 0.5], [9.5, 1.0], [9.0, 9.0], [1.0, 9.5], [5.0, 5.0]])
-    whole, totals = evaluate_path(f, path, CostModel())
-    monkeypatch.setattr(trajectory, "CHUNK_SAMPLES", 5)  # less than one segment's samples
-    runs, run_totals = evaluate_path(f, path, CostModel())
-    for name in ("s", "t", "x", "y", "speed", "invasiveness_rate", "invasiveness"):
-        np.testing.assert_allclose(getattr(runs, name), getattr(whole, name), rtol=1e-12)
-    assert list(vars(run_totals).values()) == pytest.approx(list(vars(totals).values()),
-                                                            rel=1e-12)
+    cap, lam = limits
+    model = CostModel(max_speed=cap, time_weight=lam)
+    rng = np.random.default_rng(seed)
+    path = rng.uniform(0.2, 9.8, (int(rng.integers(2, 6)), 2))
+    p, _ = evaluate_path(f, path, model)
+    xmin, ymin, _, _ = f.bounds
+    dx, dy = f.spacing
+
+    def rates_at(x, y, ux, uy):
+        r = point_rates(f.interpolate_grid((x - xmin) / dx, (y - ymin) / dy), model)
+        return r.speed, r.rate_along(ux, uy)
+
+    # The heading of each sample: from its segment (a waypoint's second sample starts
+    # the next one, and consecutive samples at equal s share a waypoint).
+    ds = np.diff(p.s)
+    moving = ds > 0
+    hx = np.diff(p.x)[moving] / ds[moving]
+    hy = np.diff(p.y)[moving] / ds[moving]
+    speed, rate = rates_at(p.x[1:][moving], p.y[1:][moving], hx, hy)
+    np.testing.assert_allclose(p.speed[1:][moving], speed, rtol=1e-12)
+    np.testing.assert_allclose(p.invasiveness_rate[1:][moving], rate, rtol=1e-9, atol=1e-12)
+    mid_speed, mid_rate = rates_at((p.x[:-1] + p.x[1:])[moving] / 2,
+                                   (p.y[:-1] + p.y[1:])[moving] / 2, hx, hy)
+    np.testing.assert_allclose(np.diff(p.t)[moving], ds[moving] / mid_speed, rtol=1e-9)
+    np.testing.assert_allclose(np.diff(p.invasiveness)[moving],
+                               ds[moving] / mid_speed * mid_rate, rtol=1e-7, atol=1e-12)
+    # Nothing accrues at a waypoint.
+    assert np.all(np.diff(p.t)[~moving] == 0) and np.all(np.diff(p.invasiveness)[~moving] == 0)
 
 
 @given(points=st.integers(2, 400), spacing=st.one_of(st.none(), st.floats(0.001, 20.0)),

@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from functools import cached_property
 from typing import NamedTuple
 
 import numpy as np
@@ -49,6 +50,10 @@ class CostModel:
 
     def token(self) -> str:
         """Canonical text of the model, for cache keys."""
+        return self._token
+
+    @cached_property
+    def _token(self) -> str:  # built once: every cache lookup of a request asks for it
         return f"vmin={self.min_speed!r};vmax={self.max_speed!r};lambda={self.time_weight!r}"
 
     def __post_init__(self) -> None:

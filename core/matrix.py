@@ -28,6 +28,11 @@ from core.search import PointLink, ShortestPathTree
 CELL_ROWS = 5
 
 
+#: Cells below which a matrix is read on one thread: starting threads costs more than the
+#: reads of a small table.
+PARALLEL_CELLS = 20_000
+
+
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],
                weighting: Weighting, leaving: bool, workers: int = 1) -> np.ndarray:
     """(5, trees, links) figures of the best path between each tree's root and each point.
@@ -71,16 +76,20 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
     grown = [r for r, tree in enumerate(trees) if tree is not None]
     cells = np.empty((len(grown), CELL_ROWS, len(chosen)))
 
-    def read(i: int) -> None:
-        tree = trees[grown[i]]
-        _read_tree(tree.weight, tree.criteria, vertex, link_weight, link_values, cells[i])
+    def read(first: int, end: int) -> None:
+        for i in range(first, end):
+            tree = trees[grown[i]]
+            _read_tree(tree.weight, tree.criteria, vertex, link_weight, link_values, cells[i])
 
-    if workers > 1 and len(grown) > 1:
-        with ThreadPoolExecutor(max_workers=min(workers, len(grown))) as pool:
-            list(pool.map(read, range(len(grown))))
+    # One task per thread, each a run of trees: a task per tree cost more in hand-offs than
+    # the compiled reads save.
+    tasks = min(workers, len(grown)) if len(grown) * len(chosen) >= PARALLEL_CELLS else 1
+    bounds = np.linspace(0, len(grown), tasks + 1).astype(int)
+    if tasks > 1:
+        with ThreadPoolExecutor(max_workers=tasks) as pool:
+            list(pool.map(read, bounds[:-1], bounds[1:]))
     else:
-        for i in range(len(grown)):
-            read(i)
+        read(0, len(grown))
     out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells.transpose(1, 0, 2)
     return out
 

@@ -18,6 +18,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
+from functools import cached_property
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -81,6 +82,10 @@ class RoadmapParams:
 
     def token(self) -> str:
         """Canonical text of the parameters, for cache keys and digests."""
+        return self._token
+
+    @cached_property
+    def _token(self) -> str:  # built once: every cache lookup of a request asks for it
         return (f"n={self.samples};seed={self.seed};sampler={self.sampler.value};"
                 f"conn={self.connection.value};gamma={self.radius_factor!r};"
                 f"clearance={self.clearance!r}")

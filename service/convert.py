@@ -435,7 +435,8 @@ def plan_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[st
     return body
 
 
-def plan_geojson(result: PlanResult, profile: ProfileSpec | None = None) -> dict[str, Any]:
+def plan_feature_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[str, Any]:
+    """A plan answer as a GeoJSON Feature: the path as a LineString, the rest as properties."""
     body = plan_json(result, profile)
     path = body.pop("path")
     return {"type": "Feature",

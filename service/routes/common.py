@@ -11,6 +11,7 @@ import numpy as np
 import orjson
 from fastapi import Depends, Request
 from pydantic import BaseModel
+from starlette.responses import JSONResponse as StarletteJSONResponse
 from starlette.responses import Response
 
 from service.auth import Principal, reader, writer
@@ -73,13 +74,22 @@ def json_request_body(model: type[BaseModel]) -> dict[str, Any]:
         "$ref": f"#/components/schemas/{model.__name__}"}}}, "required": True}}
 
 
-class JSONResponse(Response):
-    """orjson-encoded JSON; numpy arrays go straight through, NaN and inf become null."""
+class JSONResponse(StarletteJSONResponse):
+    """orjson-encoded JSON; numpy arrays go straight through, NaN and inf become null.
+
+    (A starlette JSONResponse, so that FastAPI documents a route answering it with its
+    response model rather than as a string.)"""
 
     media_type = "application/json"
 
     def render(self, content: Any) -> bytes:
         return orjson.dumps(content, option=JSON_OPTIONS, default=_fallback)
+
+
+class GeoJSONResponse(JSONResponse):
+    """A JSON body that is GeoJSON (RFC 7946), with its own media type."""
+
+    media_type = "application/geo+json"
 
 
 def _fallback(value: Any) -> Any:

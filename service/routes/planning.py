@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from typing import Annotated, Literal
+from urllib.parse import urlencode
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
@@ -16,7 +17,7 @@ from service.convert import (
     list_length,
     matrix_json,
     plan_arguments,
-    plan_geojson,
+    plan_feature_json,
     plan_json,
     profile_request,
     roadmap_info,
@@ -30,6 +31,7 @@ from service.problems import (
     problem_responses,
 )
 from service.routes.common import (
+    GeoJSONResponse,
     JSONResponse,
     body_budget,
     job_json,
@@ -43,6 +45,7 @@ from service.schemas import (
     BatchRequest,
     MatrixOut,
     MatrixRequest,
+    PlanFeatureOut,
     PlanOut,
     PlanRequest,
     PointQuery,
@@ -73,10 +76,16 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
                              _422="Invalid request, or no path")
 
 
-# The GeoJSON form (format=geojson, application/geo+json, schema PlanFeatureOut) is described
-# in the operation rather than as a second 200 content type: openapi-python-client 0.29 then
-# types the answer by the last content type only, and clients would lose PlanOut.
-@router.post("/plan", response_model=PlanOut, responses=PROBLEMS,
+#: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.
+GEOJSON_REDIRECT = {307: {
+    "description": "Deprecated `format=geojson`: the same request is to be sent to "
+                   "`plan.geojson` (the Location); the method and body are kept",
+    "headers": {"Location": {"description": "The plan.geojson operation of the field, "
+                                             "with the request's other query parameters",
+                             "schema": {"type": "string"}}}}}
+
+
+@router.post("/plan", response_model=PlanOut, responses={**PROBLEMS, **GEOJSON_REDIRECT},
              openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path")
 async def plan(
@@ -84,14 +93,42 @@ async def plan(
     http_request: Request,
     rt: Runtime = Depends(runtime),
     format: Annotated[Literal["json", "geojson"], Query(
-        description="geojson: a Feature with the path as a LineString")] = "json",
+        deprecated=True,
+        description="Deprecated: `geojson` answers 307 to `plan.geojson`, which answers the "
+                    "plan as a GeoJSON Feature")] = "json",
 ) -> Response:
     """Plan from start to goal: waypoints, speed profile, totals, and the naive plan's totals
-    on the same roadmap. Builds the roadmap on first use (then cached and persisted). With
-    ``format=geojson`` the answer is an ``application/geo+json`` Feature whose geometry is
-    the path (LineString) and whose properties are the rest of the plan."""
+    on the same roadmap. Builds the roadmap on first use (then cached and persisted). The
+    same plan as a GeoJSON Feature: ``POST .../plan.geojson``."""
+    if format == "geojson":
+        query = [(k, v) for k, v in http_request.query_params.multi_items() if k != "format"]
+        target = "plan.geojson"  # relative to .../plan: no Host, prefix or id to echo
+        if query:
+            target += "?" + urlencode(query)
+        return Response(status_code=307, headers={"Location": target})
+    return await _answer_plan(field_id, http_request, rt, plan_json, JSONResponse)
+
+
+@router.post("/plan.geojson", response_model=PlanFeatureOut, response_class=GeoJSONResponse,
+             responses=PROBLEMS, openapi_extra=json_request_body(PlanRequest),
+             summary="Plan a minimally invasive path, as a GeoJSON Feature")
+async def plan_geojson(field_id: str, http_request: Request,
+                       rt: Runtime = Depends(runtime)) -> Response:
+    """The plan of ``POST .../plan`` as an ``application/geo+json`` Feature (RFC 7946): its
+    geometry is the path (a LineString, metres in the field's frame), its properties the
+    rest of the plan (totals, naive totals, profile, roadmap)."""
+    return await _answer_plan(field_id, http_request, rt, plan_feature_json, GeoJSONResponse)
+
+
+async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, formatter,
+                       response_class: type[JSONResponse]) -> Response:
+    """Read a PlanRequest, plan it and answer ``formatter(result, profile)``."""
     request = await read_json(http_request, rt, PlanRequest)
     args = plan_arguments(request, rt.settings)
+    profile = profile_request(request.profile)
+
+    def formatted(result) -> Response:
+        return response_class(formatter(result, profile))
 
     # A plan whose trees are cached takes about a millisecond: answering it on the event loop
     # spares a thread hop and GIL contention. warm_plan holds what it finds in the caches and
@@ -99,22 +136,10 @@ async def plan(
     # thread pool, formatting included, and the loop (and health checks) never wait on it.
     warm = rt.cached_planner(field_id)
     result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
-    profile = profile_request(request.profile)
     if result is not None:
-        return _format_plan(result, format, profile)
-
-    def answer() -> Response:
-        return _format_plan(rt.planner(field_id).plan(request.start, request.goal, **args),
-                           format, profile)
-
-    return await rt.heavy.run(answer)
-
-
-def _format_plan(result, format: str, profile) -> Response:
-    """A plan answer as JSON, or as a GeoJSON Feature, its profile sampled as asked."""
-    if format == "geojson":
-        return JSONResponse(plan_geojson(result, profile), media_type="application/geo+json")
-    return JSONResponse(plan_json(result, profile))
+        return formatted(result)
+    return await rt.heavy.run(
+        lambda: formatted(rt.planner(field_id).plan(request.start, request.goal, **args)))
 
 
 @router.post("/plans", response_model=BatchOut, responses=PROBLEMS,

@@ -84,6 +84,7 @@ OPERATIONS = [
     ("GET", "/v1/fields/{field_id}"),
     ("DELETE", "/v1/fields/{field_id}"),
     ("POST", "/v1/fields/{field_id}/plan"),
+    ("POST", "/v1/fields/{field_id}/plan.geojson"),
     ("POST", "/v1/fields/{field_id}/plans"),
     ("POST", "/v1/fields/{field_id}/matrix"),
     ("POST", "/v1/fields/{field_id}/tree"),
@@ -204,8 +205,8 @@ def send(target: Seeded, case) -> Any:
         target.client.cookies.clear()
         for name, value in kwargs["cookies"].items():
             target.client.cookies.set(name, str(value))
-    try:
-        return target.client.request(**request)
+    try:  # the answer of this operation itself, a redirect included
+        return target.client.request(**request, follow_redirects=False)
     finally:
         target.client.cookies.clear()
 
@@ -277,10 +278,8 @@ FINDINGS: dict[str, Finding] = {
         body={"pairs": [{"start": [1, 1], "goal": [9, 9]}]}),
     "plan-geojson-content-type": Finding(
         "POST", "/v1/fields/{field_id}/plan",
-        "known limitation: format=geojson answers application/geo+json (PlanFeatureOut), "
-        "described in the operation but not declared as a second 200 content type, because "
-        "openapi-python-client 0.29 would then type every plan answer by it "
-        "(service/routes/planning.py)",
+        "fixed: format=geojson answered application/geo+json, not a documented content type of "
+        "plan; it now answers a documented 307 to the plan.geojson operation",
         query={"format": "geojson"}, body={"start": [1, 1], "goal": [9, 9]}),
     "render-413-undocumented": Finding(
         "GET", "/v1/fields/{field_id}/render.png",
@@ -333,7 +332,7 @@ FINDINGS: dict[str, Finding] = {
 
 
 #: Findings not fixed yet (the others are regression tests now).
-OPEN_FINDINGS = {"plan-geojson-content-type"}
+OPEN_FINDINGS: set[str] = set()
 
 
 def finding_params() -> list:

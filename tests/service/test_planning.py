@@ -124,9 +124,9 @@ def test_plan_around_an_obstacle_stays_in_free_space(client, block_id):
     assert line.intersection(block.buffer(-1e-9)).is_empty
 
 
-def test_geojson_format_is_a_feature_with_a_linestring(client, vortex_id):
+def test_plan_geojson_is_a_feature_with_a_linestring(client, vortex_id):
     body = plan_body()
-    r = client.post(f"/v1/fields/{vortex_id}/plan", params={"format": "geojson"}, json=body)
+    r = client.post(f"/v1/fields/{vortex_id}/plan.geojson", json=body)
     assert r.status_code == 200, r.text
     assert r.headers["content-type"].split(";")[0] == "application/geo+json"
     feature = r.json()
@@ -136,8 +136,27 @@ def test_geojson_format_is_a_feature_with_a_linestring(client, vortex_id):
     assert feature["geometry"]["coordinates"] == plain["path"]
     props = feature["properties"]
     assert "path" not in props
-    for key in ("invasiveness", "length", "duration", "naive", "roadmap"):
+    for key in ("invasiveness", "length", "duration", "naive", "roadmap", "profile"):
         assert props[key] == plain[key]
+
+
+def test_plan_geojson_refuses_what_plan_refuses(client, vortex_id):
+    r = client.post(f"/v1/fields/{vortex_id}/plan.geojson", json=plan_body(goal=[50, 5]))
+    assert r.status_code == 422, r.text
+    assert r.headers["content-type"].split(";")[0] == "application/problem+json"
+    assert r.json()["code"] == "out_of_bounds"
+
+
+def test_the_old_geojson_format_redirects_with_method_and_body(client, vortex_id):
+    body = plan_body()
+    url = f"/v1/fields/{vortex_id}/plan"
+    r = client.post(url, params={"format": "geojson", "x": "1"}, json=body,
+                    follow_redirects=False)
+    assert r.status_code == 307
+    assert r.headers["location"] == "plan.geojson?x=1"
+    followed = client.post(url, params={"format": "geojson"}, json=body)
+    assert followed.status_code == 200, followed.text
+    assert followed.json() == client.post(f"{url}.geojson", json=body).json()
 
 
 def test_naive_planner_gives_the_shortest_path(client, blob_id):

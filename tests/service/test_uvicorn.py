@@ -169,6 +169,11 @@ def test_generated_client_plans(generated, server):
         assert result.invasiveness <= result.naive.invasiveness * (1 + 1e-9)
         assert len(result.profile.s) == len(result.profile.invasiveness)
 
+        plan_geojson = importlib.import_module(f"{generated.__name__}.api.planning.plan_geojson")
+        feature = plan_geojson.sync(fid, client=client, body=request)
+        assert isinstance(feature, models.PlanFeatureOut), feature
+        assert feature.geometry.coordinates == result.path
+
         outside = models.PlanRequest.from_dict(plan_body(start=start, goal=[20.0, 8.0]))
         problem = plan.sync(fid, client=client, body=outside)
         assert isinstance(problem, models.ProblemOut), problem

@@ -20,7 +20,6 @@ from service.auth import OPEN_TENANT, AuthGate
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.runtime import Runtime
-from service.schemas import PlanFeatureOut
 from service.settings import Settings
 from service.cluster import open_cluster
 from service.store import open_store
@@ -180,22 +179,51 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 def _document_body_schemas(app: FastAPI) -> None:
     """Routes that read their bodies themselves (uploads take JSON or files; planning
     routes parse large bodies off the event loop) document them in ``openapi_extra`` by a
-    ``$ref`` to a model of :mod:`service.schemas`: add those models to the components, with
-    PlanFeatureOut (the GeoJSON form of a plan, described in prose)."""
+    ``$ref`` to a model of :mod:`service.schemas`: add those models to the components. Then
+    add the links between operations (:data:`LINKS`)."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
         if app.openapi_schema is None:
             schema = generate()
             components = schema.setdefault("components", {}).setdefault("schemas", {})
-            for model in (*_body_models(app), PlanFeatureOut):
+            for model in _body_models(app):
                 body = model.model_json_schema(ref_template="#/components/schemas/{model}")
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body
+            _add_links(schema)
             app.openapi_schema = schema
         return app.openapi_schema
 
     app.openapi = openapi  # type: ignore[method-assign]
+
+
+#: Operations that use a new field's id (the ``id`` of an upload's or estimate's answer).
+FIELD_USERS = ("get_field", "plan", "plan_geojson", "plan_batch", "matrix", "tree",
+               "point_query", "build", "list_roadmaps", "render", "delete_field")
+
+#: OpenAPI links (3.0 ``links``): {operationId: ({status: {link name: link}})}. They tell
+#: clients and stateful fuzzers what an answer's ids lead to: upload -> plan, build ->
+#: roadmap status.
+LINKS: dict[str, dict[str, dict[str, dict[str, Any]]]] = {
+    producer: {status: {user: {"operationId": user,
+                               "parameters": {"field_id": "$response.body#/id"}}
+                        for user in FIELD_USERS} for status in ("200", "201")}
+    for producer in ("upload_field", "estimate")
+} | {
+    "build": {status: {"roadmap_status": {
+        "operationId": "roadmap_status",
+        "parameters": {"field_id": "$request.path.field_id",
+                       "roadmap_id": "$response.body#/id"}}} for status in ("200", "202")},
+}
+
+
+def _add_links(schema: dict[str, Any]) -> None:
+    """Lay :data:`LINKS` on the responses of the operations they start from."""
+    for operations in schema.get("paths", {}).values():
+        for operation in operations.values():
+            for status, links in LINKS.get(operation.get("operationId"), {}).items():
+                operation["responses"][status]["links"] = links
 
 
 def _body_models(app: FastAPI) -> list[type[BaseModel]]:

@@ -14,19 +14,25 @@ Limits are small so that the generated requests stay cheap (the file takes about
 noisy cores). ``CROWDPATH_FUZZ_EXAMPLES`` and ``CROWDPATH_FUZZ_SEED`` make a deeper or
 different run. What deeper runs found is pinned in FINDINGS as fixed requests, checked the
 same way; each is a strict xfail until its bug is fixed.
+
+A stateful run then chains operations along the spec's OpenAPI links (upload -> plan, tree,
+matrix...; build -> roadmap status), from a store reset before every scenario, with the
+same checks (``CROWDPATH_FUZZ_SCENARIOS`` scenarios).
 """
 
 from __future__ import annotations
 
+import copy
 import hashlib
-
 import json
 import os
 import time
+import zlib
 from dataclasses import dataclass, field
 from typing import Any
 
 import pytest
+import requests
 import schemathesis
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, Phase, given, seed, settings
@@ -34,6 +40,7 @@ from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.core import NOT_SET
+from schemathesis.core.transport import Response
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
     response_schema_conformance,
@@ -162,6 +169,15 @@ class Seeded:
             r = self.client.post("/v1/fields", json=body, headers=self.headers)
             assert r.status_code in (200, 201), r.text
 
+    def reset(self) -> None:
+        """Back to the seeded store: every field deleted, the seeds uploaded again and their
+        roadmap built again."""
+        listing = self.client.get("/v1/fields", params={"limit": 100}, headers=self.headers)
+        for item in listing.json()["items"]:
+            self.client.delete(f"/v1/fields/{item['id']}", headers=self.headers)
+        self.reseed()
+        self.roadmap_ids = [build_roadmap(self.client, self.field_ids[0], self.headers)]
+
 
 @pytest.fixture
 def target(make_client, access) -> Seeded:
@@ -172,16 +188,21 @@ def target(make_client, access) -> Seeded:
         r = client.post("/v1/fields", json=body, headers=access.headers)
         assert r.status_code == 201, r.text
         ids.append(r.json()["id"])
-    r = client.post(f"/v1/fields/{ids[0]}/roadmaps", json={"samples": 300},
-                    headers=access.headers)
+    return Seeded(client, access.headers, bodies, ids,
+                  [build_roadmap(client, ids[0], access.headers)])
+
+
+def build_roadmap(client: TestClient, field_id: str, headers: dict[str, str]) -> str:
+    """Build the seeded roadmap (300 samples) and wait for it; its id."""
+    r = client.post(f"/v1/fields/{field_id}/roadmaps", json={"samples": 300}, headers=headers)
     assert r.status_code in (200, 202), r.text
     roadmap = r.json()
     deadline = time.monotonic() + 30
     while roadmap["status"] in ("queued", "building") and time.monotonic() < deadline:
         time.sleep(0.02)
-        roadmap = client.get(roadmap["href"], headers=access.headers).json()
+        roadmap = client.get(roadmap["href"], headers=headers).json()
     assert roadmap["status"] == "ready", roadmap
-    return Seeded(client, access.headers, bodies, ids, [roadmap["id"]])
+    return roadmap["id"]
 
 
 # -- sending a schemathesis case through the test client ---------------------------------------
@@ -367,3 +388,78 @@ def test_every_operation_is_fuzzed(openapi):
     """A new operation must join OPERATIONS (and so the fuzzing)."""
     documented = {(op.ok().method.upper(), op.ok().path) for op in openapi.get_all_operations()}
     assert documented == set(OPERATIONS)
+
+
+# -- stateful: chains of operations along the spec's links --------------------------------------
+def coin(text: str) -> bool:
+    """A fair coin decided by ``text`` (the same in every process, unlike hash())."""
+    return zlib.crc32(text.encode("utf-8", "surrogatepass")) % 2 == 1
+
+
+#: Scenarios and steps per scenario of the stateful run.
+STATEFUL_SCENARIOS = int(os.environ.get("CROWDPATH_FUZZ_SCENARIOS", "30"))
+STATEFUL_STEPS = 8
+
+
+@pytest.mark.parametrize("access", ["key"], indirect=True)  # with a key: 401s are chained too
+def test_stateful_chains_follow_the_links(openapi, target):
+    """Scenarios chained along the spec's links (upload -> plan, tree, matrix, build ->
+    roadmap status...) pass the same checks as single requests, and do reach the linked
+    operations with the ids the earlier answers gave. Half the uploads are a real field and
+    half the generated ids are the seeded field's and roadmap's, so that chains get past
+    their first step."""
+    schema = schemathesis.openapi.from_dict(copy.deepcopy(openapi.raw_schema))
+    real_upload = field_body("vortex", obstacles=BLOCK, name="chained")
+
+    @schema.hook
+    def map_body(context, body):
+        if context.operation.label == "POST /v1/fields" and isinstance(body, dict):
+            # The generated body decides, so the choice shrinks and replays with it.
+            return real_upload if coin(json.dumps(body, sort_keys=True, default=str)) else body
+        return body
+
+    @schema.hook
+    def map_path_parameters(context, path_parameters):
+        if not path_parameters or "field_id" not in path_parameters:
+            return path_parameters
+        pinned = dict(path_parameters)
+        if coin(str(pinned["field_id"])):
+            pinned["field_id"] = target.field_ids[0]
+            if "roadmap_id" in pinned:
+                pinned["roadmap_id"] = target.roadmap_ids[0]
+        return pinned
+
+    reached: dict[tuple[str, int], int] = {}
+
+    class Chains(schema.as_state_machine()):
+        def call(self, case, **kwargs):
+            answer = send(target, case)
+            response = Response.from_any(answer)
+            # The scenario recorder reads the request's body: give it a prepared request.
+            prepared = requests.PreparedRequest()
+            prepared.method, prepared.url = answer.request.method, str(answer.request.url)
+            prepared.headers = requests.structures.CaseInsensitiveDict(answer.request.headers)
+            prepared.body = answer.request.content
+            response.request = prepared
+            key = (case.operation.label, response.status_code)
+            reached[key] = reached.get(key, 0) + 1
+            return response
+
+        def validate_response(self, response, case, **kwargs):
+            case.validate_response(response, checks=CHECKS)
+
+        def teardown(self):
+            # Every scenario starts from the same store, so that the same requests get the
+            # same answers (hypothesis replays scenarios and insists on it).
+            target.reset()
+
+    target.reset()
+    Chains.run(settings=settings(max_examples=STATEFUL_SCENARIOS,
+                                 stateful_step_count=STATEFUL_STEPS, database=None,
+                                 deadline=None, derandomize=True, print_blob=False,
+                                 suppress_health_check=list(HealthCheck)))
+    ok = {label for (label, status), _ in reached.items() if 200 <= status < 300}
+    assert ok & {"POST /v1/fields", "POST /v1/fields:estimate"}, sorted(reached.items())
+    planning = {f"POST /v1/fields/{{field_id}}/{name}" for name in
+                ("plan", "plan.geojson", "plans", "matrix", "tree", "invasiveness")}
+    assert ok & planning, f"no chain planned on a real field: {sorted(reached.items())}"

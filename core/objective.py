@@ -27,6 +27,9 @@ import numpy as np
 #: Relative size of the secondary criterion in a search weight.
 TIE_BREAK = 1e-9
 
+#: Least tie factor kept: the smallest normal double, so that tie * length keeps its digits.
+SMALLEST_TIE = float(np.finfo(np.float64).tiny)
+
 
 class Objective(str, Enum):
     """What a plan minimises: ``social`` (invasiveness + time weight) or ``naive`` (length)."""
@@ -63,7 +66,11 @@ def weighting(objective: Objective, objective_per_metre: float) -> Weighting:
     average (objective units per metre; 0 in an empty crowd without a time weight)."""
     objective = Objective(objective)
     scale = float(objective_per_metre)
-    usable = math.isfinite(scale) and scale > 0.0
+    # A scale so small that the tie underflows (or its inverse overflows) is a crowd too
+    # sparse to weigh: treated as the empty crowd, not as a tie of 0 or inf (whose products
+    # with zero objectives made every weight NaN).
+    usable = (math.isfinite(scale) and scale > 0.0 and TIE_BREAK * scale >= SMALLEST_TIE
+              and math.isfinite(TIE_BREAK / scale))
     if objective is Objective.SOCIAL:
         # In an empty crowd every social weight is the tie term alone: any positive factor
         # then makes the search exactly a shortest-length one.

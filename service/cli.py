@@ -64,8 +64,12 @@ def cmd_serve(args: argparse.Namespace) -> int:
     workers = args.workers or settings.workers
     print(f"crowdpath: serving on http://{args.host}:{args.port} (store {settings.data_dir}, "
           f"{workers} worker(s)); docs at /docs", file=sys.stderr)
+    # The edge protocol bounds header bytes and time (slowloris); limit_concurrency answers
+    # 503 beyond CROWDPATH_MAX_CONNECTIONS connections or running requests per worker.
     uvicorn.run("service.main:app", host=args.host, port=args.port, workers=workers,
-                log_level=args.log_level or settings.log_level, access_log=False)
+                log_level=args.log_level or settings.log_level, access_log=False,
+                http="service.edge_protocol:EdgeHttpToolsProtocol",
+                limit_concurrency=settings.max_connections)
     return 0
 
 
@@ -279,7 +283,9 @@ def build_parser() -> argparse.ArgumentParser:
     hashing = sub.add_parser("hash-key", help="print the CROWDPATH_API_KEYS entry for a key")
     hashing.add_argument("key")
     hashing.add_argument("--tenant", required=True)
-    hashing.add_argument("--role", choices=["read", "read-write"], default="read-write")
+    hashing.add_argument("--role", choices=["read", "read-write", "metrics"],
+                         default="read-write", help="metrics: a scraper's key, for /metrics "
+                         "only")
     hashing.set_defaults(run=cmd_hash_key)
 
     spec = sub.add_parser("openapi", help="write (or --check) the committed OpenAPI spec")

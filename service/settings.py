@@ -4,10 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from typing import Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, field_validator, model_validator
-from pydantic_settings import BaseSettings, SettingsConfigDict
+from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
 from service.schemas import MAX_PAIRS, MAX_QUERY_POINTS, MAX_TRACKS
 
@@ -16,7 +16,7 @@ class KeyGrant(BaseModel):
     """What an API key may do: act for ``tenant`` with ``role``."""
 
     tenant: str = Field(min_length=1, max_length=100)
-    role: Literal["read", "read-write"] = "read-write"
+    role: Literal["read", "read-write", "metrics"] = "read-write"
 
 
 class Settings(BaseSettings):
@@ -81,6 +81,41 @@ class Settings(BaseSettings):
                              "wait for a thread; beyond that: 503 with Retry-After.")
     request_timeout: float = Field(30.0, gt=0, le=3600, description="Seconds a CPU-heavy "
                                    "request may take before it is answered 504.")
+
+    trusted_hosts: Annotated[list[str], NoDecode] = Field(
+        default_factory=lambda: ["*"], description="Host header values the service answers "
+        "(comma-separated or a JSON list in CROWDPATH_TRUSTED_HOSTS; `*.example.com` matches "
+        "subdomains, `*` any host). Other hosts get 400. /healthz and /readyz answer any host, "
+        "for load balancers that probe by address.")
+    max_header_bytes: int = Field(
+        32 << 10, ge=1024, le=16 << 20, description="Largest request line plus headers "
+        "(bytes); above it the connection is answered 431 and closed (enforced by "
+        "`crowdpath serve`'s HTTP protocol).")
+    header_timeout: float = Field(
+        5.0, gt=0, le=600, description="Seconds a connection may take to send a request's "
+        "line and headers, counted from when it opens or its previous answer ends (plus "
+        "uvicorn's 5 s keep-alive); then it is answered 408 and closed (slowloris).")
+    max_connections: int | None = Field(
+        1000, ge=1, description="Open connections plus running requests per worker beyond "
+        "which new requests are answered 503 (uvicorn's limit_concurrency); unset: no limit.")
+
+    @field_validator("trusted_hosts", mode="before")
+    @classmethod
+    def _host_list(cls, value: Any) -> Any:
+        if isinstance(value, str):
+            text = value.strip()
+            if text.startswith("["):
+                import json
+                return json.loads(text)
+            return [host.strip() for host in text.split(",") if host.strip()]
+        return value
+
+    @field_validator("trusted_hosts")
+    @classmethod
+    def _hosts(cls, value: list[str]) -> list[str]:
+        if not value:
+            raise ValueError("trusted_hosts must name at least one host (or '*' for any)")
+        return [host.lower() for host in value]
 
     @field_validator("api_keys")
     @classmethod

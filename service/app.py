@@ -17,8 +17,10 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
+from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
+from service.routes.docs import install_docs
 from service.runtime import Runtime
 from service.schemas import PlanFeatureOut
 from service.settings import Settings
@@ -158,7 +160,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         runtime.close()
 
     app = FastAPI(title="crowdpath", version=API_VERSION, description=DESCRIPTION,
-                  lifespan=lifespan, generate_unique_id_function=lambda route: route.name)
+                  lifespan=lifespan, generate_unique_id_function=lambda route: route.name,
+                  docs_url=None, redoc_url=None)
+    # The key gate redirects trailing slashes itself, relatively and after the key check
+    # (the router's own redirect is absolute, built from the request's Host).
+    app.router.redirect_slashes = False
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
@@ -167,11 +173,16 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(planning.router)
     app.include_router(render.router)
     app.include_router(ops.router)
+    install_docs(app)
 
-    # Outermost first: time everything; check the key before the body is touched (a client
-    # without a key cannot make us buffer its body); then bound the body.
+    # Outermost first: time everything; label every answer (refusals too); refuse untrusted
+    # hosts; check the key before the body is touched (a client without a key cannot make
+    # us buffer its body); refuse cross-site writes in open mode; then bound the body.
     app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    app.add_middleware(CrossSiteWrites, enabled=not settings.api_keys)
     app.add_middleware(AuthGate, routes=app.router.routes)
+    app.add_middleware(TrustedHosts, patterns=settings.trusted_hosts)
+    app.add_middleware(EdgeHeaders, authenticated=bool(settings.api_keys))
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
     _document_body_schemas(app)
     return app

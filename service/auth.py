@@ -38,10 +38,13 @@ BEARER = HTTPBearer(auto_error=False, description="API key: `Authorization: Bear
 
 
 class Role(str, Enum):
-    """``read``: list, read, plan, render; ``read-write``: also upload and delete."""
+    """``read``: list, read, plan, render; ``read-write``: also upload and delete;
+    ``metrics``: scrape /metrics and nothing else (metrics count every tenant's activity, so
+    no tenant's key may read them, and a scraper's key reads no tenant's data)."""
 
     read = "read"
     read_write = "read-write"
+    metrics = "metrics"
 
 
 @dataclass(frozen=True)
@@ -54,6 +57,12 @@ class Principal:
     @property
     def can_write(self) -> bool:
         return self.role is Role.read_write
+
+    def may(self, needed: Role) -> bool:
+        """Whether this principal's role covers ``needed``."""
+        if needed is Role.metrics or self.role is Role.metrics:
+            return self.role is needed
+        return needed is Role.read or self.can_write
 
 
 def key_digest(key: str) -> str:
@@ -83,20 +92,25 @@ def authenticate(grants: dict[str, Any], authorization: str) -> Principal:
 
 
 def authorize(grants: dict[str, Any], authorization: str, needed: Role) -> Principal:
-    """:func:`authenticate`, then a 403 problem if the key's role is below ``needed``."""
+    """:func:`authenticate`, then a 403 problem if the key's role does not cover ``needed``
+    (in open mode, with no keys configured, everything is allowed)."""
     principal = authenticate(grants, authorization)
-    if needed is Role.read_write and not principal.can_write:
-        raise ServiceError(403, "forbidden", "Forbidden",
-                           "this API key is read-only; uploading and deleting need a "
-                           "read-write key")
-    return principal
+    if not grants or principal.may(needed):
+        return principal
+    if needed is Role.metrics:
+        detail = "/metrics needs a key with the metrics role (crowdpath hash-key KEY --role metrics)"
+    elif principal.role is Role.metrics:
+        detail = "this API key may only read /metrics; use a tenant's read or read-write key"
+    else:
+        detail = "this API key is read-only; uploading and deleting need a read-write key"
+    raise ServiceError(403, "forbidden", "Forbidden", detail)
 
 
 def _principal(request: Request, needed: Role) -> Principal:
     """The principal :class:`AuthGate` found for this request (checking the key here only
     if the gate did not run, e.g. for an app assembled without it)."""
     found = request.scope.get("state", {}).get(PRINCIPAL_KEY)
-    if isinstance(found, Principal) and (needed is Role.read or found.can_write):
+    if isinstance(found, Principal) and found.may(needed):
         return found
     return authorize(request.app.state.settings.api_keys,
                      request.headers.get("authorization", ""), needed)
@@ -114,12 +128,21 @@ async def writer(request: Request,
     return _principal(request, Role.read_write)
 
 
+async def metrics_reader(request: Request,
+                         _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
+    """Dependency for /metrics: needs a key with the metrics role when keys are configured."""
+    return _principal(request, Role.metrics)
+
+
 #: Where the gate leaves the principal in the ASGI scope's request state.
 PRINCIPAL_KEY = "principal"
 
 #: The role each role dependency stands for.
-ROLE_DEPENDENCIES: dict[Callable[..., Principal], Role] = {reader: Role.read,
-                                                           writer: Role.read_write}
+ROLE_DEPENDENCIES: dict[Callable[..., Principal], Role] = {
+    reader: Role.read, writer: Role.read_write, metrics_reader: Role.metrics}
+
+#: Which role wins when a route's dependencies ask for several.
+ROLE_RANK = {Role.read: 0, Role.read_write: 1, Role.metrics: 2}
 
 
 def required_role(dependant: Dependant) -> Role | None:
@@ -128,9 +151,8 @@ def required_role(dependant: Dependant) -> Role | None:
     while stack:
         item = stack.pop()
         role = ROLE_DEPENDENCIES.get(item.call)
-        if role is Role.read_write:
-            return role
-        needed = role or needed
+        if role is not None and (needed is None or ROLE_RANK[role] > ROLE_RANK[needed]):
+            needed = role
         stack.extend(item.dependencies)
     return needed
 
@@ -138,7 +160,10 @@ def required_role(dependant: Dependant) -> Role | None:
 class AuthGate:
     """Check the API key (401) and role (403) of requests to routes that need one, before
     routing reads the body: a client without a valid key cannot make the service receive,
-    parse or validate its body. The route is found as the router finds it (the first full
+    parse or validate its body. A path with a trailing slash that matches no route but
+    would without it is redirected here (307, with a relative ``Location``, after the key
+    check of the route it leads to), so that no redirect is built from the request's
+    ``Host`` and none is given to a client without a valid key. The route is found as the router finds it (the first full
     match among the app's routes, through included routers, by
     ``fastapi.routing.iter_route_contexts``); routes without a :func:`reader` or
     :func:`writer` dependency (health, metrics, docs) and requests that match no route
@@ -152,6 +177,13 @@ class AuthGate:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         route, needed = self._match(scope)
+        redirect = None
+        if route is None:
+            redirect = _without_trailing_slash(scope)
+            if redirect is not None:
+                route, needed = self._match({**scope, "path": redirect})
+                if route is None:
+                    redirect = None
         if needed is not None:
             grants = scope["app"].state.settings.api_keys
             try:
@@ -164,6 +196,8 @@ class AuthGate:
                 return await problem_response(exc.status, body, exc.headers)(scope, receive,
                                                                             send)
             scope.setdefault("state", {})[PRINCIPAL_KEY] = principal
+        if redirect is not None:
+            return await _redirect(scope, receive, send)
         await self.app(scope, receive, send)
 
     def _match(self, scope: Scope) -> tuple[BaseRoute | None, Role | None]:
@@ -176,6 +210,26 @@ class AuthGate:
             if match is Match.FULL:
                 return route, role
         return None, None
+
+
+def _without_trailing_slash(scope: Scope) -> str | None:
+    """The request's path without its trailing slash, if it has one to drop."""
+    path, raw = scope.get("path", ""), scope.get("raw_path") or b""
+    if (len(path) > 1 and path.endswith("/") and raw.endswith(b"/")
+            and not path.startswith("//") and not raw.startswith(b"//")):
+        return path[:-1]
+    return None
+
+
+async def _redirect(scope: Scope, receive: Receive, send: Send) -> None:
+    """307 to the same path without its trailing slash, as a relative reference (the raw
+    path as sent, so nothing decoded is echoed; never ``//...``, which would name a host)."""
+    target = scope["raw_path"][:-1]  # checked by _without_trailing_slash
+    if scope.get("query_string"):
+        target += b"?" + scope["query_string"]
+    await send({"type": "http.response.start", "status": 307,
+                "headers": [(b"location", target), (b"content-length", b"0")]})
+    await send({"type": "http.response.body", "body": b""})
 
 
 def _role_of(context: Any) -> Role | None:

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import logging
+
 from fastapi import APIRouter, Depends
 from prometheus_client import CONTENT_TYPE_LATEST, generate_latest
 from starlette.concurrency import run_in_threadpool
@@ -9,11 +11,13 @@ from starlette.responses import Response
 
 from pydantic import BaseModel, Field
 
+from service.auth import Principal, metrics_reader
 from service.problems import problem_body, problem_response, problem_responses
 from service.routes.common import JSONResponse, service_runtime
 from service.runtime import Runtime
 
 router = APIRouter(tags=["operations"])
+log = logging.getLogger("crowdpath")
 
 
 @router.get("/healthz", summary="Liveness")
@@ -29,16 +33,24 @@ class ReadyOut(BaseModel):
 @router.get("/readyz", summary="Readiness", response_model=ReadyOut,
             responses=problem_responses(_503="The store does not answer"))
 async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
-    """200 when the store answers, 503 otherwise."""
+    """200 when the store answers, 503 otherwise (the store's error is logged, not
+    answered: its text can name hosts, users and paths)."""
     try:
         await run_in_threadpool(rt.store.ping)
-    except Exception as exc:  # any store failure means not ready
-        return problem_response(503, problem_body(503, "not_ready", "Not ready",
-                                                  f"the store does not answer: {exc}"))
+    except Exception:  # any store failure means not ready
+        log.warning("readyz: the store does not answer", exc_info=True)
+        return problem_response(503, problem_body(
+            503, "not_ready", "Not ready", "the store does not answer; the service log "
+            "says why", instance="/readyz"))
     return JSONResponse({"status": "ready"})
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
-def metrics(rt: Runtime = Depends(service_runtime)) -> Response:
-    """Request latency histograms, cache counters, roadmap build times and sizes."""
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
+            responses=problem_responses(_401="No or unknown key (when keys are configured)",
+                                        _403="The key has no metrics role"))
+def metrics(rt: Runtime = Depends(service_runtime),
+            _: Principal = Depends(metrics_reader)) -> Response:
+    """Request latency histograms, cache counters, roadmap build times and sizes. They count
+    every tenant's activity, so with keys configured they need a key whose role is
+    `metrics` (which reads nothing else)."""
     return Response(generate_latest(rt.metrics.registry), media_type=CONTENT_TYPE_LATEST)

@@ -209,7 +209,8 @@ def test_a_read_only_key_cannot_upload_and_its_body_is_not_read(gated):
 
 def test_refusals_are_timed_under_their_route(secured):
     from tests.service.conftest import metric
+    from prometheus_client import generate_latest  # /metrics itself needs a metrics key
     secured.post("/v1/fields/abc/plans", json={"pairs": [PLAN]})
-    text = secured.get("/metrics").text
+    text = generate_latest(secured.app.state.runtime.metrics.registry).decode()
     assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}/plans",
                   status="401") == 1

@@ -6,6 +6,8 @@ import base64
 import binascii
 import hashlib
 import json
+import math
+import re
 
 from typing import Annotated, Any, Literal
 
@@ -137,14 +139,27 @@ def encode_cursor(summary: FieldSummary) -> str:
     return base64.urlsafe_b64encode(raw).decode().rstrip("=")
 
 
+#: What a cursor's field id may be (ids are content digests in lower-case hex).
+CURSOR_ID = re.compile(r"[0-9a-f]{1,64}")
+
+
 def decode_cursor(cursor: str) -> tuple[float, str]:
+    """The (created, id) position a ``next`` cursor stands for, or a 422 naming ``after``
+    for anything else: the position goes to the store as it is, so it must be exactly what
+    :func:`encode_cursor` writes (a lone surrogate in the id once reached the store's
+    encoder and answered 500)."""
     try:
-        created, ident = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
-        return float(created), str(ident)
-    except (ValueError, TypeError, binascii.Error):
-        raise ServiceError(422, "validation_error", "Invalid request",
-                           "after must be the `next` value of a previous page", "/after",
-                           ) from None
+        position = json.loads(base64.urlsafe_b64decode(cursor + "=" * (-len(cursor) % 4)))
+        if (isinstance(position, list) and len(position) == 2
+                and isinstance(position[0], (int, float)) and not isinstance(position[0], bool)
+                and math.isfinite(float(position[0])) and isinstance(position[1], str)
+                and CURSOR_ID.fullmatch(position[1])):
+            return float(position[0]), position[1]
+    except (ValueError, TypeError, OverflowError, RecursionError, binascii.Error):
+        pass
+    raise ServiceError(422, "validation_error", "Invalid request",
+                       "after must be the `next` value of a previous page, unchanged",
+                       "/after")
 
 
 @router.get("/{field_id}", response_model=FieldOut, summary="Read a field",

@@ -93,8 +93,12 @@ def test_the_issue_s_lone_surrogate_cursor_is_a_422_naming_after(client):
     assert "after" in body["detail"]
 
 
+#: Any text, lone surrogates included (the issue's 500; st.text leaves them out by default).
+TEXT = st.text(max_size=40) | st.text(st.characters(categories=["Cs", "Ll", "Nd"]),
+                                      max_size=8)
+
 JSON_VALUES = st.recursive(
-    st.none() | st.booleans() | st.integers() | st.floats() | st.text(max_size=40),
+    st.none() | st.booleans() | st.integers() | st.floats() | TEXT,
     lambda inner: st.lists(inner, max_size=3) | st.dictionaries(st.text(max_size=5), inner,
                                                                  max_size=3), max_leaves=6)
 
@@ -112,7 +116,7 @@ def test_every_malformed_cursor_is_a_422_naming_after(client):
     @hypothesis_settings(max_examples=150, deadline=None,
                          suppress_health_check=[HealthCheck.function_scoped_fixture])
     @given(st.one_of(st.text(max_size=120), JSON_VALUES.map(cursor),
-                     st.tuples(st.floats() | st.integers(), st.text(max_size=40)).map(
+                     st.tuples(st.floats() | st.integers(), TEXT).map(
                          lambda pair: cursor(list(pair)))))
     def any_cursor(after: str) -> None:
         check(after)

@@ -98,7 +98,8 @@ def authorize(grants: dict[str, Any], authorization: str, needed: Role) -> Princ
     if not grants or principal.may(needed):
         return principal
     if needed is Role.metrics:
-        detail = "/metrics needs a key with the metrics role (crowdpath hash-key KEY --role metrics)"
+        detail = ("/metrics needs a key with the metrics role (crowdpath hash-key KEY "
+                  "--role metrics)")
     elif principal.role is Role.metrics:
         detail = "this API key may only read /metrics; use a tenant's read or read-write key"
     else:
@@ -163,11 +164,11 @@ class AuthGate:
     parse or validate its body. A path with a trailing slash that matches no route but
     would without it is redirected here (307, with a relative ``Location``, after the key
     check of the route it leads to), so that no redirect is built from the request's
-    ``Host`` and none is given to a client without a valid key. The route is found as the router finds it (the first full
-    match among the app's routes, through included routers, by
-    ``fastapi.routing.iter_route_contexts``); routes without a :func:`reader` or
-    :func:`writer` dependency (health, metrics, docs) and requests that match no route
-    (404, 405) pass untouched."""
+    ``Host`` and none is given to a client without a valid key. The route is found as the
+    router finds it (the first full match among the app's routes, through included
+    routers, by ``fastapi.routing.iter_route_contexts``); routes without a role dependency
+    (:func:`reader`, :func:`writer`, :func:`metrics_reader`; e.g. health and docs) and
+    requests that match no route (404, 405) pass untouched."""
 
     def __init__(self, app: ASGIApp, routes: list) -> None:
         self.app, self.routes = app, routes

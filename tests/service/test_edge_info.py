@@ -10,7 +10,9 @@ import logging
 import re
 
 import pytest
-from hypothesis import HealthCheck, given, settings as hypothesis_settings, strategies as st
+from hypothesis import HealthCheck, given
+from hypothesis import settings as hypothesis_settings
+from hypothesis import strategies as st
 
 from service.auth import key_digest
 from tests.service.conftest import assert_problem, field_body, listed_ids, upload

@@ -255,7 +255,7 @@ HAPROXY_CFG = ROOT / "deploy" / "haproxy.cfg"
 
 
 def haproxy_setting(name: str) -> str:
-    match = re.search(rf"^\s*{re.escape(name)}\s+(\S+)", HAPROXY_CFG.read_text(), re.M)
+    match = re.search(rf"^\s*{re.escape(name)}\s+(\S+)", HAPROXY_CFG.read_text(), re.MULTILINE)
     assert match, f"deploy/haproxy.cfg sets no {name}"
     return match.group(1)
 
@@ -280,6 +280,6 @@ def test_haproxy_bounds_slow_clients_headers_and_connections_itself():
 
 @pytest.mark.skipif(shutil.which("haproxy") is None, reason="haproxy is not installed")
 def test_haproxy_accepts_the_config():
-    check = subprocess.run(["haproxy", "-c", "-f", str(HAPROXY_CFG)], capture_output=True,
-                           text=True, timeout=60)
+    check = subprocess.run(["haproxy", "-c", "-f", str(HAPROXY_CFG)], check=False,
+                           capture_output=True, text=True, timeout=60)
     assert check.returncode == 0, check.stdout + check.stderr

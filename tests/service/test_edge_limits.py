@@ -219,16 +219,24 @@ def test_a_kept_alive_connection_that_goes_idle_is_closed(server):
     assert status_of(answer) == 200
 
 
-def test_a_second_request_on_a_connection_gets_the_header_time_afresh(server):
+def test_a_second_request_on_a_connection_gets_the_header_time_afresh(tmp_path):
     """After an answer, the next request's header time starts with its first byte: a
-    prompt second request on a kept-alive connection is served."""
-    with server.connect() as sock:
-        request = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
-        sock.sendall(request)
-        first = sock.recv(65536)
-        time.sleep(DEFAULTS.header_timeout * 0.6)  # within keep-alive, past half the timeout
-        sock.sendall(request.replace(b"\r\n\r\n", b"\r\nConnection: close\r\n\r\n"))
-        second = read_all(sock)
+    second request sent after more than the header timeout (but within keep-alive) on a
+    kept-alive connection is served."""
+    server = ServeProcess(tmp_path / "store", tmp_path / "server.log",
+                          {"CROWDPATH_HEADER_TIMEOUT": "1.5"}).start()
+    try:
+        with server.connect() as sock:
+            request = b"GET /healthz HTTP/1.1\r\nHost: 127.0.0.1\r\n\r\n"
+            sock.sendall(request)
+            first = b""
+            while not first.endswith(b"}"):  # the whole first answer (a small JSON body)
+                first += sock.recv(65536)
+            time.sleep(2.5)  # past the header timeout, within uvicorn's 5 s keep-alive
+            sock.sendall(request.replace(b"\r\n\r\n", b"\r\nConnection: close\r\n\r\n"))
+            second = read_all(sock)
+    finally:
+        server.stop()
     assert status_of(first) == 200 and status_of(second) == 200
 
 

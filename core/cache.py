@@ -2,7 +2,9 @@
 
 Values report their size through an ``nbytes`` attribute. Concurrent requests for a key that
 is being computed wait for that one computation instead of starting their own; a failed
-computation is not cached and its error reaches every waiter. A value larger than the whole
+computation is not cached and its error reaches every waiter, except a cancelled one
+(:class:`core.errors.CancelledError`): its owner's caller gave up, not the waiters, so a
+waiter then computes the value itself. A value larger than the whole
 budget is returned to its callers but not cached (it would have to evict everything else,
 e.g. every other tenant's roadmaps): it counts as evicted on arrival, so ``on_evict`` can drop
 what depends on it.
@@ -21,7 +23,13 @@ from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Callable, Generic, Hashable, TypeVar
 
+from core.errors import CancelledError
+
 V = TypeVar("V")
+
+
+class _JoinedCancelled(Exception):
+    """Raised to a waiter whose joined computation was cancelled by its owner's caller."""
 
 
 class _Flight(Generic[V]):
@@ -81,6 +89,13 @@ class ByteLRUCache(Generic[V]):
 
     def get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
         """The cached value for ``key``, computing it once however many threads ask at once."""
+        while True:
+            try:
+                return self._get_or_compute(key, compute)
+            except _JoinedCancelled:
+                continue  # the computation we waited for was cancelled: start our own
+
+    def _get_or_compute(self, key: Hashable, compute: Callable[[], V]) -> V:
         with self._lock:
             entry = self._entries.get(key)
             if entry is not None:
@@ -96,7 +111,10 @@ class ByteLRUCache(Generic[V]):
                 self._hits += 1
                 owner = False
         if not owner:
-            return flight.future.result()
+            try:
+                return flight.future.result()
+            except CancelledError:
+                raise _JoinedCancelled from None
         try:
             value = compute()
         except BaseException as exc:

@@ -19,8 +19,9 @@ from typing import Callable, Optional, Sequence
 import numpy as np
 
 from core.cache import ByteLRUCache
+from core.cancel import Cancellation
 from core.cost import CostModel
-from core.errors import NoConnectionError, NoPathError, PlanningError
+from core.errors import CancelledError, NoConnectionError, NoPathError, PlanningError
 from core.field import CrowdField
 from core.matrix import EMPTY_DIRECT, DirectSegments, integrate_direct, point_keys, read_cells
 from core.objective import Objective, Weighting
@@ -118,10 +119,16 @@ class Planner:
 
     def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
                  workers: int = 2, source: RoadmapSource | None = None,
-                 namespace: str = "") -> None:
+                 namespace: str = "", cancellation: Cancellation | None = None) -> None:
         """``namespace`` separates the cache entries of planners that share a cache (e.g.
-        one per tenant, so that no one can time whether another computed the same)."""
+        one per tenant, so that no one can time whether another computed the same).
+        ``cancellation``, once cancelled, stops the planner's long work at its next check
+        with :class:`core.errors.CancelledError`: between the stages of a roadmap build
+        (reported through the source's progress), between ranges of an arc integration,
+        before each tree's search and before each pair of a batch. The compiled kernels
+        cannot look at a flag, so each check sits between two of their calls."""
         self.field = field
+        self.cancellation = cancellation or Cancellation()
         self._scope = (field.digest, namespace)
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
@@ -132,8 +139,15 @@ class Planner:
                 progress: Progress | None = None) -> Roadmap:
         """The PRM* roadmap for these parameters, built once and cached."""
         key = (*self._scope, params.token())
+
+        def checked(stage: str, done: float) -> None:
+            if done < 1.0:  # a finished build is kept: it cost its time already
+                self.cancellation.check()
+            if progress is not None:
+                progress(stage, done)
+
         return self.cache.roadmaps.get_or_compute(
-            key, lambda: self.source(self.field, params, progress))
+            key, lambda: self.source(self.field, params, checked))
 
     def cached_roadmap(self, params: RoadmapParams = RoadmapParams()) -> Roadmap | None:
         """The roadmap if it is cached, without building it."""
@@ -145,7 +159,8 @@ class Planner:
         roadmap = roadmap or self.roadmap(params)
         key = (*self._scope, roadmap.key, model.token())
         arcs = self.cache.arcs.get_or_compute(
-            key, lambda: integrate_arcs(roadmap, self.field, model, self.workers))
+            key, lambda: integrate_arcs(roadmap, self.field, model, self.workers,
+                                        self.cancellation))
         self._forget_if_orphaned(self.cache.arcs, key, params)
         return arcs
 
@@ -191,7 +206,8 @@ class Planner:
         if link is None:
             link = self.link(point, params, model, parameter, roadmap)
         tree = self.cache.trees.get_or_compute(
-            key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction))
+            key, lambda: grow_tree(arcs.roadmap, arcs, link, objective, direction,
+                                   self.cancellation))
         self._forget_if_orphaned(self.cache.trees, key, params)
         return tree
 
@@ -315,8 +331,11 @@ class Planner:
         prefer = TreeDirection.TO_ROOT if len(goals) <= len(starts) else TreeDirection.FROM_ROOT
         results: list[PlanResult | PlanningError] = []
         for start, goal in pairs:
+            self.cancellation.check()  # a cold pair grows trees: stop between pairs
             try:
                 results.append(self.plan(start, goal, prefer=prefer, **options))
+            except CancelledError:
+                raise  # the whole batch stops, not one pair
             except PlanningError as exc:
                 results.append(exc)
         return results
@@ -465,7 +484,7 @@ class Planner:
                       for i in missing}
         todo = [i for i in missing if root_links[i] is not None]
         grown = grow_trees(arcs.roadmap, arcs, [root_links[i] for i in todo], objective,
-                           direction, self.workers)
+                           direction, self.workers, self.cancellation)
         for i, tree in zip(todo, grown):
             trees[i] = tree
             self.cache.trees.put(keys[i], tree)

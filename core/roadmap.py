@@ -596,7 +596,8 @@ class ArcCosts:
 
 
 def integrate_arcs(
-    roadmap: Roadmap, field_: CrowdField, model: CostModel, workers: int = 2
+    roadmap: Roadmap, field_: CrowdField, model: CostModel, workers: int = 2,
+    cancellation: Cancellation | None = None,
 ) -> ArcCosts:
     """Integrate every edge once (both directions from one pass) and lay the costs on arcs.
 
@@ -604,7 +605,9 @@ def integrate_arcs(
     (the compiled integration releases the GIL), each writing both arcs of its edges
     straight into the result arrays; each edge's integral is independent of its range, so
     the result does not depend on the number of workers. Without a time weight the
-    objective is the invasiveness, and the two share one array.
+    objective is the invasiveness, and the two share one array. ``cancellation`` is
+    checked before each range (one compiled call), so a cancelled request stops within a
+    range per thread.
     """
     began = time.perf_counter()
     arc_count = len(roadmap.arc_target)
@@ -619,6 +622,8 @@ def integrate_arcs(
     ranges = list(zip(cuts[:-1].tolist(), cuts[1:].tolist()))
 
     def integrate(span: tuple[int, int]) -> None:
+        if cancellation is not None:
+            cancellation.check()
         integrate_arcs_into(field_, roadmap.vertices, roadmap.indptr, roadmap.arc_target,
                             roadmap.arc_reversed, roadmap.arc_reverse, span, model,
                             invasiveness, objective, transposed, duration)

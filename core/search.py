@@ -16,6 +16,7 @@ from typing import Sequence
 
 import numpy as np
 
+from core.cancel import Cancellation
 from core.cost import CostModel, SegmentCosts, integrate_segments
 from core.dijkstra import search_tree
 from core.errors import NoConnectionError, NoPathError
@@ -184,15 +185,17 @@ def grow_tree(
     root: PointLink,
     objective: Objective,
     direction: TreeDirection,
+    cancellation: Cancellation | None = None,
 ) -> ShortestPathTree:
     """One Dijkstra from a query point: cost-to-come (``from_root``) or cost-to-go (``to_root``).
 
     Arcs and the root's links are weighted by ``arcs.weighting(objective)``, so ties in the
     objective go to the shorter path (and, for ``naive``, ties in length to the less
     invasive one). Directed always: costs differ between the two directions of an edge in a
-    moving crowd.
+    moving crowd. ``cancellation`` is checked before the search.
     """
-    return grow_trees(roadmap, arcs, [root], objective, direction)[0]
+    return grow_trees(roadmap, arcs, [root], objective, direction,
+                      cancellation=cancellation)[0]
 
 
 def grow_trees(
@@ -202,11 +205,14 @@ def grow_trees(
     objective: Objective,
     direction: TreeDirection,
     workers: int = 1,
+    cancellation: Cancellation | None = None,
 ) -> list[ShortestPathTree]:
     """The trees of :func:`grow_tree` for several roots, on up to ``workers`` threads.
 
     The search (:func:`core.dijkstra.search_tree`) releases the GIL, so trees grown on two
     threads use two cores. The arcs' search weights are laid out once for all roots.
+    ``cancellation`` is checked before each root's search (one compiled call that cannot
+    check it), so a cancelled request stops within one search per thread.
     """
     if len(roots) == 0:
         return []
@@ -219,6 +225,8 @@ def grow_trees(
     values = (arcs.objective, arcs.invasiveness, arcs.duration, roadmap.arc_length)
 
     def grow(root: PointLink) -> ShortestPathTree:
+        if cancellation is not None:
+            cancellation.check()
         c = root.costs
         # Links run point -> vertex (forward) from a start and vertex -> point (backward)
         # to a goal.

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Iterable
+from typing import Callable, Iterable
 
 from prometheus_client import CollectorRegistry, Counter, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
@@ -34,6 +34,21 @@ class CacheCollector(Collector):
             used.add_metric([name], s.bytes)
             entries.add_metric([name], s.entries)
         return [hits, misses, evictions, used, entries]
+
+
+class PoolCollector(Collector):
+    """Requests running and waiting in the heavy pool, over all tenants, read when scraped
+    (running stays up after a 504 until the cancelled work reaches its next check)."""
+
+    def __init__(self, load: Callable[[], tuple[int, int]]) -> None:
+        self.load = load
+
+    def collect(self) -> Iterable:
+        running, queued = self.load()
+        return [GaugeMetricFamily("crowdpath_heavy_running", "CPU-heavy requests running",
+                                  value=running),
+                GaugeMetricFamily("crowdpath_heavy_queued", "CPU-heavy requests waiting for "
+                                  "a thread", value=queued)]
 
 
 class Metrics:

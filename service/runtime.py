@@ -14,6 +14,8 @@ import copy
 import logging
 import threading
 import time
+from collections import Counter, deque
+from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
@@ -21,6 +23,7 @@ from typing import Any
 from core import (
     ByteLRUCache,
     Cancellation,
+    CancelledError,
     CostModel,
     CrowdField,
     Planner,
@@ -35,7 +38,7 @@ from core import (
     roadmap_key,
 )
 from service.convert import field_from_record, params_json
-from service.metrics import Metrics
+from service.metrics import Metrics, PoolCollector
 from service.problems import core_problem, not_found
 from service.settings import Settings
 from service import memory
@@ -93,50 +96,188 @@ def spec_problem(exc: PlanningError) -> dict[str, Any]:
     return body
 
 
+@dataclass(eq=False)
+class _HeavyTask:
+    """One admitted request's work: queued in its tenant's lane, then running, then done."""
+
+    tenant: str
+    work: Callable[..., Any]
+    args: tuple
+    cancellation: Cancellation | None
+    future: Future = field(default_factory=Future)
+    state: str = "queued"  # queued -> running -> done, or queued -> dropped
+
+
 class HeavyPool:
-    """A bounded pool for CPU-heavy requests: ``threads`` run, ``queue`` more may wait;
-    beyond that a request is refused with 503 and Retry-After, and one that takes longer
-    than ``timeout`` seconds is answered 504: its work, if not started, is dropped, and if
-    running, its ``cancellation`` (when it was given one) is cancelled so that it stops at
-    its next check instead of holding a thread for nobody."""
+    """A bounded, tenant-fair pool for CPU-heavy requests.
+
+    ``threads`` run and ``queue`` more may wait, in one lane per tenant. A free thread
+    takes the next request of the tenant with the fewest running, taking turns between
+    tenants that tie, so a tenant that floods the pool waits behind its own requests, not
+    in front of others'. A tenant may hold more than its share of the ``threads + queue``
+    places (the places over the tenants that hold some) only while the others leave them
+    free: when the pool is full, a request of a tenant under its share takes the place of
+    the newest waiting request of the tenant most over its share, which is answered 503
+    with Retry-After; a request of a tenant at or over its share is the one refused.
+
+    A request that takes longer than ``timeout`` seconds is answered 504: its work, if not
+    started, is dropped, and if running, its ``cancellation`` (when it was given one) is
+    cancelled so that it stops at its next check instead of holding a thread for nobody.
+    """
 
     def __init__(self, threads: int, queue: int, timeout: float) -> None:
-        self._executor = ThreadPoolExecutor(threads, thread_name_prefix="heavy")
         self._capacity = threads + queue
         self._timeout = timeout
-        self._admitted = 0
-        self._lock = threading.Lock()
+        self._lanes: dict[str, deque[_HeavyTask]] = {}  # non-empty ones, in turn order
+        self._running: Counter[str] = Counter()
+        self._admitted: Counter[str] = Counter()  # queued + running, per tenant
+        self._closed = False
+        self._cond = threading.Condition()
+        self._threads = [threading.Thread(target=self._serve, name=f"heavy_{i}", daemon=True)
+                         for i in range(threads)]
+        for thread in self._threads:
+            thread.start()
 
-    async def run(self, work, *args, cancellation: Cancellation | None = None):
-        with self._lock:
-            if self._admitted >= self._capacity:
-                raise ServiceError(503, "overloaded", "Service overloaded",
-                                   "all planning threads are busy and the queue is full; "
-                                   "retry after the time in Retry-After",
-                                   headers={"Retry-After": "1"})
-            self._admitted += 1
-        future = self._executor.submit(work, *args)
-        future.add_done_callback(self._release)
+    def lane(self, tenant: str) -> "HeavyLane":
+        """The pool as ``tenant``'s requests use it."""
+        return HeavyLane(self, tenant)
+
+    def load(self) -> tuple[int, int]:
+        """(running, queued) requests, over all tenants."""
+        with self._cond:
+            running = sum(self._running.values())
+            return running, sum(self._admitted.values()) - running
+
+    async def run(self, work: Callable[..., Any], *args: Any,
+                  cancellation: Cancellation | None = None, tenant: str = OPEN_TENANT) -> Any:
+        """``work(*args)`` on a pool thread, for ``tenant``: its result, or a 503 (pool
+        full, or this request's place given to a tenant under its share) or 504 (took
+        longer than the timeout) :class:`ServiceError`."""
+        task = _HeavyTask(tenant, work, args, cancellation)
+        self._admit(task)
         try:
-            return await asyncio.wait_for(asyncio.wrap_future(future), self._timeout)
+            return await asyncio.wait_for(asyncio.wrap_future(task.future), self._timeout)
         except asyncio.TimeoutError:
-            future.cancel()
-            if cancellation is not None:
-                cancellation.cancel()
+            self._abandon(task)
             raise ServiceError(504, "timeout", "Request took too long",
                                f"the request did not finish within {self._timeout:g} s; "
                                "ask for a smaller roadmap or batch, or build the roadmap "
                                "first with POST /v1/fields/{id}/roadmaps") from None
+        except BaseException:  # e.g. the server shutting down: nobody waits any more
+            self._abandon(task)
+            raise
 
-    def _release(self, _future) -> None:
-        with self._lock:
-            self._admitted -= 1
-            idle = self._admitted == 0
-        if idle:  # a burst is over: give its temporaries back to the system
-            memory.trim()
+    def _admit(self, task: _HeavyTask) -> None:
+        with self._cond:
+            shed = None
+            if sum(self._admitted.values()) >= self._capacity:
+                shed = self._place_for(task.tenant)
+                if shed is None:
+                    raise overloaded()
+                self._dequeue(shed)
+            self._lanes.setdefault(task.tenant, deque()).append(task)
+            self._admitted[task.tenant] += 1
+            self._cond.notify()
+        if shed is not None and shed.future.set_running_or_notify_cancel():
+            shed.future.set_exception(overloaded())
+
+    def _place_for(self, tenant: str) -> _HeavyTask | None:
+        """In a full pool: the waiting request whose place a request of ``tenant`` takes
+        (the newest of the tenant most over its share), or None if ``tenant`` is at or over
+        its own share, or every request over a share is already running. (Lock held.)"""
+        holders = {t for t, n in self._admitted.items() if n > 0} | {tenant}
+        share = self._capacity / len(holders)
+        if self._admitted[tenant] >= share:
+            return None
+        over = sorted((t for t in holders if self._admitted[t] > share and self._lanes.get(t)),
+                      key=lambda t: self._admitted[t], reverse=True)
+        return self._lanes[over[0]][-1] if over else None
+
+    def _dequeue(self, task: _HeavyTask) -> None:
+        """Take a waiting task out of its lane and out of the counts. (Lock held.)"""
+        lane = self._lanes[task.tenant]
+        lane.remove(task)
+        if not lane:
+            del self._lanes[task.tenant]
+        task.state = "dropped"
+        self._admitted[task.tenant] -= 1
+
+    def _abandon(self, task: _HeavyTask) -> None:
+        """Nobody waits for the task any more: drop it if it waits, stop it if it runs."""
+        with self._cond:
+            if task.state == "queued":
+                self._dequeue(task)
+                task.future.cancel()
+                return
+        if task.cancellation is not None:
+            task.cancellation.cancel()
+
+    def _next(self) -> _HeavyTask:
+        """The next task to run: from the lane of the tenant with the fewest running, the
+        first such in turn order; that lane then goes to the back. (Lock held.)"""
+        tenant = min(self._lanes, key=lambda t: self._running[t])
+        lane = self._lanes.pop(tenant)
+        task = lane.popleft()
+        if lane:
+            self._lanes[tenant] = lane
+        task.state = "running"
+        self._running[tenant] += 1
+        return task
+
+    def _serve(self) -> None:
+        while True:
+            with self._cond:
+                while not self._lanes and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                task = self._next()
+            try:
+                if task.future.set_running_or_notify_cancel():
+                    try:
+                        result = task.work(*task.args)
+                    except BaseException as exc:
+                        task.future.set_exception(exc)
+                    else:
+                        task.future.set_result(result)
+            finally:
+                with self._cond:
+                    task.state = "done"
+                    self._running[task.tenant] -= 1
+                    self._admitted[task.tenant] -= 1
+                    idle = not any(self._admitted.values())
+                if idle:  # a burst is over: give its temporaries back to the system
+                    memory.trim()
 
     def close(self) -> None:
-        self._executor.shutdown(wait=False, cancel_futures=True)
+        """Stop the threads once their current work is done; waiting work is dropped."""
+        with self._cond:
+            self._closed = True
+            waiting = [task for lane in self._lanes.values() for task in lane]
+            for task in waiting:
+                self._dequeue(task)
+            self._cond.notify_all()
+        for task in waiting:
+            task.future.cancel()
+
+
+class HeavyLane:
+    """One tenant's use of the :class:`HeavyPool`: what a request's runtime view holds."""
+
+    def __init__(self, pool: HeavyPool, tenant: str) -> None:
+        self.pool, self.tenant = pool, tenant
+
+    async def run(self, work: Callable[..., Any], *args: Any,
+                  cancellation: Cancellation | None = None) -> Any:
+        """:meth:`HeavyPool.run` for this lane's tenant."""
+        return await self.pool.run(work, *args, cancellation=cancellation, tenant=self.tenant)
+
+
+def overloaded() -> ServiceError:
+    """The 503 of a full heavy pool."""
+    return ServiceError(503, "overloaded", "Service overloaded",
+                        "all planning threads are busy and the queue is full; "
+                        "retry after the time in Retry-After", headers={"Retry-After": "1"})
 
 
 class Runtime:
@@ -167,14 +308,17 @@ class Runtime:
         self._writes: set[Future] = set()
         self._jobs: dict[tuple[str, str], BuildJob] = {}
         self._lock = threading.Lock()
-        self.heavy = HeavyPool(settings.heavy_threads, settings.heavy_queue,
-                               settings.request_timeout)
+        self.heavy_pool = HeavyPool(settings.heavy_threads, settings.heavy_queue,
+                                    settings.request_timeout)
+        self.heavy = self.heavy_pool.lane(self.tenant)
+        self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
 
     def view(self, tenant: str) -> "Runtime":
         """This runtime as seen by ``tenant``."""
         bound = copy.copy(self)
         bound.tenant = tenant
         bound.store = TenantStore(self.raw_store, tenant)
+        bound.heavy = self.heavy_pool.lane(tenant)  # the tenant's fair share of the pool
         return bound
 
     def tenants(self) -> list[str]:
@@ -206,7 +350,7 @@ class Runtime:
         self.builder.shutdown(wait=False, cancel_futures=True)
         self._writer.shutdown(wait=True)  # built roadmaps are stored before the store closes
         self.cluster.close()
-        self.heavy.close()
+        self.heavy_pool.close()
         self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
@@ -239,9 +383,11 @@ class Runtime:
             return
         self.view(tenant).forget(field_id)
 
-    def planner(self, field_id: str) -> Planner:
-        """A planner over the field (decoding it from the store if it is not cached)."""
-        return self._planner(field_id, self.field(field_id))
+    def planner(self, field_id: str, cancellation: Cancellation | None = None) -> Planner:
+        """A planner over the field (decoding it from the store if it is not cached) whose
+        long work stops at its next check once ``cancellation`` is cancelled (the heavy
+        pool cancels it when it answers the request 504)."""
+        return self._planner(field_id, self.field(field_id), cancellation)
 
     def cached_planner(self, field_id: str) -> Planner | None:
         """A planner over the field if it is decoded in the cache, else None (never reads
@@ -249,9 +395,11 @@ class Runtime:
         field_ = self.fields.get((self.tenant, field_id))
         return None if field_ is None else self._planner(field_id, field_)
 
-    def _planner(self, field_id: str, field_: CrowdField) -> Planner:
+    def _planner(self, field_id: str, field_: CrowdField,
+                 cancellation: Cancellation | None = None) -> Planner:
         return Planner(field_, self.cache, self.settings.integration_threads,
-                       source=self._source(field_id), namespace=self.tenant)
+                       source=self._source(field_id), namespace=self.tenant,
+                       cancellation=cancellation)
 
     # -- roadmaps ----------------------------------------------------------------------------
     def _source(self, field_id: str):
@@ -329,6 +477,9 @@ class Runtime:
 
         try:
             rm = build_roadmap(field_, params, report)
+        except CancelledError:
+            self._abandon_build(job)
+            raise
         except PlanningError as exc:
             job.status = "failed"
             job.error = spec_problem(exc)
@@ -377,6 +528,19 @@ class Runtime:
             if not job.explicit:
                 self._release(job)
         self._settle_jobs(evicted)
+
+    def _abandon_build(self, job: BuildJob) -> None:
+        """A plan's build stopped because its request was answered 504: nothing failed, so
+        nothing is reported as failed. An explicit build keeps its job and claim (its own
+        thread builds it again: it was only waiting on the plan's build); a plan's build is
+        forgotten and its claim given up, so that the next request builds it afresh."""
+        if job.explicit:
+            job.status, job.stage, job.progress = "queued", None, 0.0
+            return
+        with self._lock:
+            if self._jobs.get((self.tenant, job.key)) is job:
+                del self._jobs[(self.tenant, job.key)]
+        self._release(job)
 
     def _written(self, write: Future) -> None:
         with self._lock:

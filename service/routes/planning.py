@@ -9,7 +9,7 @@ from fastapi import APIRouter, Depends, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from core import PlanningError, TreeDirection, invasiveness_rate, optimal_speed
+from core import Cancellation, PlanningError, TreeDirection, invasiveness_rate, optimal_speed
 from service.convert import (
     check_length,
     cost_model,
@@ -103,11 +103,13 @@ async def plan(
     if result is not None:
         return _format_plan(result, format, profile)
 
-    def answer() -> Response:
-        return _format_plan(rt.planner(field_id).plan(request.start, request.goal, **args),
-                           format, profile)
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
-    return await rt.heavy.run(answer)
+    def answer() -> Response:
+        planner = rt.planner(field_id, cancellation)
+        return _format_plan(planner.plan(request.start, request.goal, **args), format, profile)
+
+    return await rt.heavy.run(answer, cancellation=cancellation)
 
 
 def _format_plan(result, format: str, profile) -> Response:
@@ -130,8 +132,10 @@ async def plan_batch(field_id: str, http_request: Request,
     args = plan_arguments(request, rt.settings)
     profile = profile_request(request.profile or request.include_profile)
 
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
+
     def work() -> Response:
-        planner = rt.planner(field_id)
+        planner = rt.planner(field_id, cancellation)
         planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
         results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
         items = []
@@ -144,7 +148,7 @@ async def plan_batch(field_id: str, http_request: Request,
                               "plan": plan_json(result, profile)})
         return JSONResponse({"results": items})
 
-    return await rt.heavy.run(work)
+    return await rt.heavy.run(work, cancellation=cancellation)
 
 
 @router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
@@ -167,15 +171,17 @@ async def matrix(field_id: str, http_request: Request,
                               body_budget(rt.settings.max_matrix_cells + 1))
     args = plan_arguments(request, rt.settings)
 
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
+
     def work() -> Response:
-        planner = rt.planner(field_id)
+        planner = rt.planner(field_id, cancellation)
         m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
                            model=args["model"], objective=args["objective"])
         rm = planner.roadmap(args["roadmap"])
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
 
-    return await rt.heavy.run(work)
+    return await rt.heavy.run(work, cancellation=cancellation)
 
 
 @router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
@@ -190,12 +196,14 @@ async def tree(field_id: str, http_request: Request,
     args = plan_arguments(request, rt.settings)
     direction = TreeDirection(request.direction.value)
 
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
+
     def work() -> Response:
-        t = rt.planner(field_id).tree(request.root, direction, args["roadmap"], args["model"],
-                                      args["objective"], "root")
+        t = rt.planner(field_id, cancellation).tree(request.root, direction, args["roadmap"],
+                                                    args["model"], args["objective"], "root")
         return _tree_answer(t, direction)
 
-    return await rt.heavy.run(work)
+    return await rt.heavy.run(work, cancellation=cancellation)
 
 
 def _tree_answer(t, direction: TreeDirection) -> Response:

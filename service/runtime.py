@@ -112,8 +112,8 @@ class HeavyPool:
     """A bounded, tenant-fair pool for CPU-heavy requests.
 
     ``threads`` run and ``queue`` more may wait, in one lane per tenant. A free thread
-    takes the next request of the tenant with the fewest running, taking turns between
-    tenants that tie, so a tenant that floods the pool waits behind its own requests, not
+    takes the next request of the tenant with the fewest running, among those the one
+    served longest ago (round robin), so a tenant that floods the pool waits behind its own requests, not
     in front of others'. A tenant may hold more than its share of the ``threads + queue``
     places (the places over the tenants that hold some) only while the others leave them
     free: when the pool is full, a request of a tenant under its share takes the place of
@@ -128,9 +128,11 @@ class HeavyPool:
     def __init__(self, threads: int, queue: int, timeout: float) -> None:
         self._capacity = threads + queue
         self._timeout = timeout
-        self._lanes: dict[str, deque[_HeavyTask]] = {}  # non-empty ones, in turn order
+        self._lanes: dict[str, deque[_HeavyTask]] = {}  # the non-empty ones
         self._running: Counter[str] = Counter()
         self._admitted: Counter[str] = Counter()  # queued + running, per tenant
+        self._served: dict[str, int] = {}  # turn at which a busy tenant last got a thread
+        self._turn = 0
         self._closed = False
         self._cond = threading.Condition()
         self._threads = [threading.Thread(target=self._serve, name=f"heavy_{i}", daemon=True)
@@ -200,7 +202,16 @@ class HeavyPool:
         if not lane:
             del self._lanes[task.tenant]
         task.state = "dropped"
-        self._admitted[task.tenant] -= 1
+        self._leave(task.tenant)
+
+    def _leave(self, tenant: str) -> None:
+        """One of the tenant's requests left the pool; an idle tenant is forgotten (its
+        next request counts as new: it was not using its share). (Lock held.)"""
+        self._admitted[tenant] -= 1
+        if self._admitted[tenant] <= 0:
+            del self._admitted[tenant]
+            self._running.pop(tenant, None)
+            self._served.pop(tenant, None)
 
     def _abandon(self, task: _HeavyTask) -> None:
         """Nobody waits for the task any more: drop it if it waits, stop it if it runs."""
@@ -213,15 +224,17 @@ class HeavyPool:
             task.cancellation.cancel()
 
     def _next(self) -> _HeavyTask:
-        """The next task to run: from the lane of the tenant with the fewest running, the
-        first such in turn order; that lane then goes to the back. (Lock held.)"""
-        tenant = min(self._lanes, key=lambda t: self._running[t])
-        lane = self._lanes.pop(tenant)
+        """The next task to run: from the lane of the tenant with the fewest running, of
+        those the one served longest ago (a tenant new to the pool first). (Lock held.)"""
+        tenant = min(self._lanes, key=lambda t: (self._running[t], self._served.get(t, -1)))
+        lane = self._lanes[tenant]
         task = lane.popleft()
-        if lane:
-            self._lanes[tenant] = lane
+        if not lane:
+            del self._lanes[tenant]
         task.state = "running"
         self._running[tenant] += 1
+        self._turn += 1
+        self._served[tenant] = self._turn
         return task
 
     def _serve(self) -> None:
@@ -244,8 +257,8 @@ class HeavyPool:
                 with self._cond:
                     task.state = "done"
                     self._running[task.tenant] -= 1
-                    self._admitted[task.tenant] -= 1
-                    idle = not any(self._admitted.values())
+                    self._leave(task.tenant)
+                    idle = not self._admitted
                 if idle:  # a burst is over: give its temporaries back to the system
                     memory.trim()
 

@@ -24,7 +24,7 @@ import pytest
 
 from service.problems import ServiceError
 from service.runtime import HeavyPool
-from tests.service.conftest import field_body
+from tests.service.conftest import assert_problem, field_body, plan_body, upload
 from tests.service.servers import CrashServer, wait_for
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -296,3 +296,26 @@ def test_work_answered_504_stops_and_frees_its_thread(tmp_path, allow_5xx):
         assert quiet_plans(server, quiet_fid, 2) == [200, 200]
     finally:
         server.stop()
+
+
+# -- a cold plan's build, in process ----------------------------------------------------------
+def test_a_cold_plan_answered_504_stops_its_build_without_failing_it(make_client, allow_5xx):
+    client = make_client(request_timeout=0.2, max_samples=50_000)
+    fid = upload(client, field_body("blob"))
+    r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=40_000))
+    assert_problem(r, 504, "timeout")
+    rt = client.app.state.runtime
+    wait_for(lambda: True if rt.heavy_pool.load() == (0, 0) else None, 120, 0.02,
+             "the cancelled build to stop")
+    # Nothing failed (the request gave up), so no build is reported failed; the roadmap
+    # was not finished, so none is cached or stored.
+    listing = client.get(f"/v1/fields/{fid}/roadmaps").json()
+    assert [job for job in listing if job["params"]["samples"] == 40_000] == [], listing
+    assert rt.cache.roadmaps.stats().entries == 0
+    # Its claim was given up: an explicit build of the same roadmap runs and is ready.
+    r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": 40_000})
+    assert r.status_code == 202, r.text
+    href = r.json()["href"]
+    assert wait_for(lambda: client.get(href).json()["status"] in ("ready", "failed") or None,
+                    300, 0.1, "the explicit build")
+    assert client.get(href).json()["status"] == "ready"

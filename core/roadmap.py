@@ -25,6 +25,7 @@ import numpy as np
 from numba import njit
 from scipy.spatial import cKDTree
 
+from core.cancel import Cancellation
 from core.cost import CostModel, integrate_arcs_into, integrate_segments
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField

@@ -113,10 +113,10 @@ class HeavyPool:
 
     ``threads`` run and ``queue`` more may wait, in one lane per tenant. A free thread
     takes the next request of the tenant with the fewest running, among those the one
-    served longest ago (round robin), so a tenant that floods the pool waits behind its own requests, not
-    in front of others'. A tenant may hold more than its share of the ``threads + queue``
-    places (the places over the tenants that hold some) only while the others leave them
-    free: when the pool is full, a request of a tenant under its share takes the place of
+    served longest ago (round robin), so a tenant that floods the pool waits behind its
+    own requests, not in front of others'. A tenant may hold more than its share of the
+    ``threads + queue`` places (the places over the tenants that hold some) only while the
+    others leave them free: when the pool is full, a request of a tenant under its share takes the place of
     the newest waiting request of the tenant most over its share, which is answered 503
     with Retry-After; a request of a tenant at or over its share is the one refused.
 
@@ -135,10 +135,11 @@ class HeavyPool:
         self._turn = 0
         self._closed = False
         self._cond = threading.Condition()
+        # Started on first use, as a ThreadPoolExecutor's are: an app created before a
+        # server forks its workers must not count on threads the fork left behind.
         self._threads = [threading.Thread(target=self._serve, name=f"heavy_{i}", daemon=True)
                          for i in range(threads)]
-        for thread in self._threads:
-            thread.start()
+        self._started = False
 
     def lane(self, tenant: str) -> "HeavyLane":
         """The pool as ``tenant``'s requests use it."""
@@ -165,7 +166,7 @@ class HeavyPool:
                                f"the request did not finish within {self._timeout:g} s; "
                                "ask for a smaller roadmap or batch, or build the roadmap "
                                "first with POST /v1/fields/{id}/roadmaps") from None
-        except BaseException:  # e.g. the server shutting down: nobody waits any more
+        except asyncio.CancelledError:  # e.g. the server shutting down: nobody waits
             self._abandon(task)
             raise
 
@@ -180,6 +181,10 @@ class HeavyPool:
             self._lanes.setdefault(task.tenant, deque()).append(task)
             self._admitted[task.tenant] += 1
             self._cond.notify()
+            if not self._started:
+                self._started = True
+                for thread in self._threads:
+                    thread.start()
         if shed is not None and shed.future.set_running_or_notify_cancel():
             shed.future.set_exception(overloaded())
 

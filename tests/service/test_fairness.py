@@ -162,6 +162,9 @@ def test_a_request_that_times_out_waiting_gives_its_place_back_and_never_runs():
 KEYS = {"flood-key": "flood", "quiet-key": "quiet"}
 GRANTS = {hashlib.sha256(key.encode()).hexdigest(): {"tenant": tenant}
           for key, tenant in KEYS.items()}
+#: /metrics counts every tenant: it takes a key of the metrics role.
+METRICS_KEY = "metrics-key"
+GRANTS[hashlib.sha256(METRICS_KEY.encode()).hexdigest()] = {"tenant": "ops", "role": "metrics"}
 
 #: The flooder's roadmap: large enough that a pair of a batch (two Dijkstras) takes a good
 #: fraction of a second on a loaded test machine, so a 1,000-pair batch would take minutes.
@@ -182,7 +185,7 @@ def serve(tmp_path: Path, **settings: str) -> CrashServer:
 
 
 def heavy_running(server: CrashServer) -> int:
-    metrics = httpx.get(server.url + "/metrics", headers=auth("quiet-key"), timeout=10).text
+    metrics = httpx.get(server.url + "/metrics", headers=auth(METRICS_KEY), timeout=10).text
     line = next(l for l in metrics.splitlines() if l.startswith("crowdpath_heavy_running "))
     return int(float(line.split()[1]))
 

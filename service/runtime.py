@@ -39,6 +39,7 @@ from service.metrics import Metrics
 from service.problems import core_problem, not_found
 from service.settings import Settings
 from service import memory
+from service.admission import BuildQueue
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
@@ -160,7 +161,11 @@ class Runtime:
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
                                 "arcs": self.cache.arcs, "trees": self.cache.trees,
                                 "links": self.cache.links, "directs": self.cache.directs})
-        self.builder = ThreadPoolExecutor(settings.build_threads, thread_name_prefix="roadmap")
+        self.builds = BuildQueue(settings.build_threads, settings.max_builds_per_tenant,
+                                 settings.max_builds)
+        # One build request is checked and started at a time, so that identical requests
+        # racing each other answer one job and the queue's bounds are exact.
+        self._build_requests = threading.Lock()
         # Built roadmaps are stored here, after the plan that built one has its answer: a
         # roadmap is derivable, so nothing acknowledged waits on its write.
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="store-roadmap")
@@ -203,7 +208,7 @@ class Runtime:
         return not wait(pending, timeout).not_done
 
     def close(self) -> None:
-        self.builder.shutdown(wait=False, cancel_futures=True)
+        self.builds.close()
         self._writer.shutdown(wait=True)  # built roadmaps are stored before the store closes
         self.cluster.close()
         self.heavy.close()
@@ -425,27 +430,32 @@ class Runtime:
 
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built
-        (here or on another replica). The build is claimed before this returns, so every
-        replica reports it from the moment its 202 is sent."""
+        (here or on another replica): an identical request answers the existing job. The
+        build is claimed before this returns, so every replica reports it from the moment
+        its 202 is sent. A new build over the queue's bounds is refused (429 for the
+        tenant's bound, 503 for the service's) before anything is claimed."""
         field_ = self.field(field_id)
         key = roadmap_key(field_.digest, params)
-        status = self.status(field_id, key)
-        if status is not None and status.status in ("ready", "building", "queued"):
-            return status
-        try:
-            check_edge_budget(params, self.settings.max_roadmap_edges)
-        except PlanningError as exc:  # answered now, not as a failed job to poll
-            body = spec_problem(exc)
-            raise ServiceError(body["status"], body["code"], body["title"], body["detail"],
-                               body.get("pointer"), limit=body.get("limit"),
-                               maximum=body.get("maximum"), actual=body.get("actual")) from None
-        claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
-        if claim is None:  # another replica took it meanwhile
-            return self.status(field_id, key) or BuildJob(key, field_id, params)
-        job = self._job(field_id, key, params)
-        job.explicit, job.claim = True, claim
-        self.builder.submit(self._build, field_id, params, job)
-        return job
+        with self._build_requests:
+            status = self.status(field_id, key)
+            if status is not None and status.status in ("ready", "building", "queued"):
+                return status
+            try:
+                check_edge_budget(params, self.settings.max_roadmap_edges)
+            except PlanningError as exc:  # answered now, not as a failed job to poll
+                body = spec_problem(exc)
+                raise ServiceError(body["status"], body["code"], body["title"],
+                                   body["detail"], body.get("pointer"),
+                                   limit=body.get("limit"), maximum=body.get("maximum"),
+                                   actual=body.get("actual")) from None
+            self.builds.check(self.tenant)
+            claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+            if claim is None:  # another replica took it meanwhile
+                return self.status(field_id, key) or BuildJob(key, field_id, params)
+            job = self._job(field_id, key, params)
+            job.explicit, job.claim = True, claim
+            self.builds.submit(self.tenant, lambda: self._build(field_id, params, job))
+            return job
 
     def _build(self, field_id: str, params: RoadmapParams, job: BuildJob) -> None:
         try:

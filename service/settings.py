@@ -76,6 +76,14 @@ class Settings(BaseSettings):
         default_factory=dict, description="SHA-256 hex digests of API keys -> tenant and "
         "role (JSON in CROWDPATH_API_KEYS; `crowdpath hash-key KEY` prints a digest).")
     require_auth: bool = Field(False, description="Refuse to start without API keys.")
+    max_builds_per_tenant: int = Field(
+        8, ge=1, le=10_000, description="Background roadmap builds (POST .../roadmaps) one "
+        "tenant may have queued or running in this process; beyond: 429 with Retry-After. "
+        "Identical requests share one build and count once.")
+    max_builds: int = Field(
+        64, ge=1, le=100_000, description="Background roadmap builds all tenants together may "
+        "have queued or running in this process; beyond: 503 with Retry-After. Builds run "
+        "fairly: build_threads take the tenants' queues in turn.")
     heavy_threads: int = Field(2, ge=1, le=64, description="Threads for CPU-heavy requests.")
     heavy_queue: int = Field(16, ge=0, le=10_000, description="CPU-heavy requests that may "
                              "wait for a thread; beyond that: 503 with Retry-After.")

@@ -261,11 +261,19 @@ def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
              responses={200: {"model": RoadmapStatusOut, "description": "Already built"},
-                        **PROBLEMS}, openapi_extra=json_request_body(RoadmapSpec),
+                        **PROBLEMS, **problem_responses(
+                            _429="The tenant has max_builds_per_tenant builds queued or "
+                                 "running (Retry-After)",
+                            _503="The service has max_builds builds queued or running "
+                                 "(Retry-After)")},
+             openapi_extra=json_request_body(RoadmapSpec),
              summary="Build a roadmap in the background")
 async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
-    that it is ready (200). Requests for the same roadmap share one build."""
+    that it is ready (200). Requests for the same roadmap share one build: they answer the
+    existing job and take no more room in the queue. Each tenant may have
+    ``max_builds_per_tenant`` builds queued or running (429 beyond) and all together
+    ``max_builds`` (503 beyond), both with Retry-After; tenants' builds take turns."""
     spec = await read_json(http_request, rt, RoadmapSpec)
     params = roadmap_params(spec, rt.settings, pointer_prefix="")
     job = await run_in_threadpool(rt.request_build, field_id, params)

@@ -5,16 +5,22 @@ velocity as arrows, the naive plan dotted, the social plan solid, the start as a
 the goal as a cross; (b) the minimally invasive tree, edges coloured by invasiveness per
 metre, with a colour bar.
 
-Figures are built on ``matplotlib.figure.Figure`` directly, but matplotlib is not
-thread-safe even across figures (its font and text-layout caches are shared), so drawing
-from several threads must be serialised: :func:`render_png` holds this module's lock while
-it composes and encodes a picture.
+Figures are built on ``matplotlib.figure.Figure`` with their own Agg canvas, never through
+pyplot, so that threads may draw different figures at once: pyplot's global current figure
+is the state that must not be shared, and matplotlib keeps its fonts per thread. Texts are
+plain (Unicode superscripts, no ``$...$``), because mathtext's parser is one object shared
+by every thread. A figure itself belongs to the thread that draws it.
+
+Pictures are bounded: no side is over ``max_side_px`` and no picture has more than
+``max_pixels`` (a picture too large for them is drawn smaller, with the same aspect), and a
+grid finer than the picture is drawn from every k-th node, so that the memory of a picture
+follows its pixels (about 30 bytes each at the peak) and not its field.
 """
 
 from __future__ import annotations
 
 import io
-import threading
+import math
 from typing import Callable, Literal, Sequence
 
 import numpy as np
@@ -32,8 +38,6 @@ Layer = Literal["density", "variance", "speed"]
 #: Arrows per axis of the velocity field.
 ARROWS = 18
 
-_DRAWING = threading.Lock()
-
 
 def auto_layer(field: CrowdField) -> Layer:
     """Density, unless it is uniform and the variance is not (then variance)."""
@@ -46,19 +50,42 @@ def auto_layer(field: CrowdField) -> Layer:
 #: make a picture of tens of thousands of pixels (2400 x 88,320 for a 1 m x 40 m field).
 MAX_SIDE_PX = 2400
 
+#: Most pixels in a picture by default (about 2000 x 2000; some 120 MB to draw).
+MAX_PIXELS = 4_000_000
 
-def new_figure(field: CrowdField, width_px: int = 800, dpi: int = 100) -> tuple[Figure, object]:
-    """A figure ``width_px`` wide whose axes keep the field's aspect ratio; narrower if its
-    height would exceed :data:`MAX_SIDE_PX` (then it is that tall), never below 2 inches
-    either way."""
+#: Shortest side of a picture (px): room for the axes' labels.
+MIN_SIDE_PX = 200
+
+#: Pixels per velocity arrow along either side, at least: a thin, long field would
+#: otherwise get hundreds of rows of arrows drawn over each other.
+PX_PER_ARROW = 24
+
+
+def picture_size(field: CrowdField, width_px: int = 800, max_side_px: int = MAX_SIDE_PX,
+                 max_pixels: int = MAX_PIXELS) -> tuple[int, int]:
+    """(width, height) in pixels of a picture of ``field`` asked ``width_px`` wide: the
+    height follows the field's aspect; a picture with a side over ``max_side_px`` or more
+    than ``max_pixels`` pixels is made smaller with the same aspect, and no side is below
+    :data:`MIN_SIDE_PX` (nor above the caps: an extreme aspect gives up the aspect)."""
     b = field.bounds
-    aspect = b.height / b.width
-    width = min(width_px, MAX_SIDE_PX) / dpi
-    height = max(width * aspect * 0.92, 2.0)
-    if height * dpi > MAX_SIDE_PX:
-        height = MAX_SIDE_PX / dpi
-        width = max(height / (aspect * 0.92), 2.0)
-    fig = Figure(figsize=(width, height), dpi=dpi)
+    aspect = b.height / b.width * 0.92  # the colour bar takes some of the width
+    width = float(min(width_px, max_side_px))
+    height = width * aspect
+    scale = min(1.0, max_side_px / height, math.sqrt(max_pixels / (width * height)))
+    width, height = width * scale, height * scale
+    width = min(max(width, MIN_SIDE_PX), max_side_px)
+    height = min(max(height, MIN_SIDE_PX), max_side_px, max(max_pixels // int(width),
+                                                             MIN_SIDE_PX))
+    return int(width), int(height)
+
+
+def new_figure(field: CrowdField, width_px: int = 800, dpi: int = 100,
+               max_side_px: int = MAX_SIDE_PX,
+               max_pixels: int = MAX_PIXELS) -> tuple[Figure, object]:
+    """A figure of :func:`picture_size` whose axes keep the field's aspect ratio."""
+    b = field.bounds
+    width, height = picture_size(field, width_px, max_side_px, max_pixels)
+    fig = Figure(figsize=(width / dpi, height / dpi), dpi=dpi)
     FigureCanvasAgg(fig)
     ax = fig.add_subplot()
     ax.set_xlim(b.xmin, b.xmax)
@@ -74,25 +101,36 @@ def draw_field(fig: Figure, ax, field: CrowdField, layer: Layer | None = None,
     """Heat map of ``layer`` with a colour bar, velocity arrows and obstacles."""
     layer = layer or auto_layer(field)
     b = field.bounds
+    # A grid finer than the picture is drawn from every k-th node (still a node or more per
+    # pixel either way): the picture barely changes, and its memory follows its pixels.
+    width_px, height_px = fig.get_size_inches() * fig.dpi
+    ny, nx = field.shape
+    step_x, step_y = max(nx // int(width_px), 1), max(ny // int(height_px), 1)
+    nodes = (slice(None, None, step_y), slice(None, None, step_x))
     if layer == "density":
-        values, label, cmap = field.density, "density (people/m$^2$)", "Reds"
+        values, label, cmap = field.density[nodes], "density (people/m²)", "Reds"
     elif layer == "variance":
-        values, label, cmap = field.variance, "velocity variance (m$^2$/s$^2$)", "Purples"
+        values, label, cmap = field.variance[nodes], "velocity variance (m²/s²)", "Purples"
     else:
-        values = np.hypot(field.velocity_x, field.velocity_y)
+        values = np.hypot(field.velocity_x[nodes], field.velocity_y[nodes])
         label, cmap = "mean speed (m/s)", "Blues"
     # Grid values sit on nodes that span the bounds inclusively, and imshow puts values at
     # pixel centres: reach half a cell past the bounds so that each centre is its node.
-    dx, dy = field.spacing
-    extent = (b.xmin - dx / 2, b.xmax + dx / 2, b.ymin - dy / 2, b.ymax + dy / 2)
+    dx, dy = field.spacing[0] * step_x, field.spacing[1] * step_y
+    x_last = b.xmin + (values.shape[1] - 1) * dx
+    y_last = b.ymin + (values.shape[0] - 1) * dy
+    extent = (b.xmin - dx / 2, x_last + dx / 2, b.ymin - dy / 2, y_last + dy / 2)
     image = ax.imshow(values, origin="lower", extent=extent, cmap=cmap,
                       interpolation="bilinear", aspect="equal")
     ax.set_xlim(b.xmin, b.xmax)
     ax.set_ylim(b.ymin, b.ymax)
     fig.colorbar(image, ax=ax, label=label, shrink=0.85)
     if arrows and np.any(np.hypot(field.velocity_x, field.velocity_y) > 1e-6):
-        xs = np.linspace(b.xmin, b.xmax, ARROWS + 2)[1:-1]
-        ys = np.linspace(b.ymin, b.ymax, max(int(ARROWS * b.height / b.width), 2) + 2)[1:-1]
+        columns = min(ARROWS, max(int(width_px) // PX_PER_ARROW, 2))
+        rows = min(max(int(ARROWS * b.height / b.width), 2),
+                   max(int(height_px) // PX_PER_ARROW, 2))
+        xs = np.linspace(b.xmin, b.xmax, columns + 2)[1:-1]
+        ys = np.linspace(b.ymin, b.ymax, rows + 2)[1:-1]
         gx, gy = np.meshgrid(xs, ys)
         sample = field.sample(np.column_stack([gx.ravel(), gy.ravel()]))
         ax.quiver(gx.ravel(), gy.ravel(), sample.velocity[:, 0], sample.velocity[:, 1],
@@ -178,14 +216,13 @@ def tree_figure(field: CrowdField, tree: ShortestPathTree, title: str | None = N
 
 
 def png_bytes(fig: Figure) -> bytes:
-    """The figure as PNG bytes (call it inside :func:`render_png` when threads draw)."""
+    """The figure as PNG bytes."""
     buffer = io.BytesIO()
     fig.savefig(buffer, format="png")
     return buffer.getvalue()
 
 
 def render_png(compose: Callable[[], Figure]) -> bytes:
-    """Compose a figure and encode it as PNG bytes, one picture at a time in this process
-    (matplotlib's shared caches are not made for concurrent drawing)."""
-    with _DRAWING:
-        return png_bytes(compose())
+    """Compose a figure and encode it as PNG bytes. Threads may call this at once: each
+    figure is its own (see the module's docstring), so nothing is serialised here."""
+    return png_bytes(compose())

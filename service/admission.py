@@ -1,5 +1,6 @@
 """Admission of work that one tenant could otherwise pile up for everyone: background roadmap
-builds (bounded per tenant and overall, run fairly between tenants).
+builds (bounded per tenant and overall, run fairly between tenants) and pictures (a few at
+a time per tenant, a bounded number waiting their turn).
 
 Both refuse at once, with a problem that names the limit and a Retry-After, rather than
 queueing without end: a refused request costs nothing and the client knows when to retry.
@@ -7,10 +8,12 @@ queueing without end: a refused request costs nothing and the client knows when 
 
 from __future__ import annotations
 
+import asyncio
 import logging
 import threading
 from collections import deque
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
+from contextlib import asynccontextmanager
 
 from service.problems import ServiceError
 
@@ -19,6 +22,8 @@ log = logging.getLogger("crowdpath")
 #: Seconds a client is asked to wait after a refused build (builds take seconds).
 BUILD_RETRY_AFTER = 5
 
+#: Seconds a client is asked to wait after a refused picture.
+PICTURE_RETRY_AFTER = 1
 
 
 class BuildQueue:
@@ -137,3 +142,90 @@ class BuildQueue:
             self._queues.clear()
             self._turns.clear()
             self._changed.notify_all()
+
+
+class _Turns:
+    """One tenant's pictures: how many are being made, and who waits for a turn."""
+
+    def __init__(self) -> None:
+        self.running = 0
+        self.waiters: deque[tuple[asyncio.AbstractEventLoop, asyncio.Future]] = deque()
+
+
+class TenantSlots:
+    """At most ``running`` pieces of one kind of work per tenant at once, ``waiting`` more
+    waiting for their turn on the event loop (holding no thread), first come first served;
+    beyond, a 429 problem with Retry-After. Tenants never wait for each other here, so one
+    tenant's work cannot take every thread of a pool that others share."""
+
+    def __init__(self, running: int, waiting: int, what: str, setting: str,
+                 timeout: float) -> None:
+        self.running, self.waiting, self.what, self.setting = running, waiting, what, setting
+        self.timeout = timeout
+        self._tenants: dict[str, _Turns] = {}
+        self._lock = threading.Lock()
+
+    @asynccontextmanager
+    async def hold(self, tenant: str) -> AsyncIterator[None]:
+        """A turn of ``tenant`` for the duration of the block: at once, after the tenant's
+        earlier work (a 504 problem if that takes longer than ``timeout``), or the 429."""
+        loop = asyncio.get_running_loop()
+        waiter: asyncio.Future | None = None
+        with self._lock:
+            turns = self._tenants.setdefault(tenant, _Turns())
+            if turns.running < self.running and not turns.waiters:
+                turns.running += 1
+            elif len(turns.waiters) >= self.waiting:
+                raise ServiceError(
+                    429, "too_many_requests", f"Too many {self.what}",
+                    f"this key's tenant already has {turns.running} {self.what} being made "
+                    f"and {len(turns.waiters)} waiting, the most allowed ({self.setting} = "
+                    f"{self.waiting}); retry after the time in Retry-After",
+                    headers={"Retry-After": str(PICTURE_RETRY_AFTER)},
+                    limit=f"{self.what} waiting per tenant", maximum=self.waiting,
+                    actual=len(turns.waiters))
+            else:
+                waiter = loop.create_future()
+                turns.waiters.append((loop, waiter))
+        if waiter is not None:
+            try:
+                await asyncio.wait_for(asyncio.shield(waiter), self.timeout)
+            except BaseException as exc:
+                with self._lock:
+                    if (loop, waiter) in turns.waiters:  # never got its turn
+                        turns.waiters.remove((loop, waiter))
+                        handed = False
+                    else:  # the turn was handed over meanwhile: pass it on
+                        handed = True
+                if handed:
+                    self._release(tenant)
+                if isinstance(exc, asyncio.TimeoutError):
+                    raise ServiceError(
+                        504, "timeout", "Request took too long",
+                        f"this tenant's earlier {self.what} did not leave room within "
+                        f"{self.timeout:g} s; retry later") from None
+                raise
+        try:
+            yield
+        finally:
+            self._release(tenant)
+
+    def _release(self, tenant: str) -> None:
+        """End a turn: hand it to the tenant's next waiter, if any."""
+        with self._lock:
+            turns = self._tenants[tenant]
+            while turns.waiters:
+                loop, waiter = turns.waiters.popleft()
+                try:
+                    loop.call_soon_threadsafe(_wake, waiter)
+                    return
+                except RuntimeError:  # its event loop has closed: nobody waits there
+                    continue
+            turns.running -= 1
+            if not turns.running:
+                del self._tenants[tenant]
+
+
+def _wake(waiter: asyncio.Future) -> None:
+    if not waiter.done():
+        waiter.set_result(None)

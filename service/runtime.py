@@ -39,7 +39,7 @@ from service.metrics import Metrics
 from service.problems import core_problem, not_found
 from service.settings import Settings
 from service import memory
-from service.admission import BuildQueue
+from service.admission import BuildQueue, TenantSlots
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
@@ -166,6 +166,10 @@ class Runtime:
         # One build request is checked and started at a time, so that identical requests
         # racing each other answer one job and the queue's bounds are exact.
         self._build_requests = threading.Lock()
+        self.pictures = TenantSlots(settings.max_pictures_per_tenant,
+                                    settings.max_waiting_pictures_per_tenant, "pictures",
+                                    "max_waiting_pictures_per_tenant",
+                                    settings.request_timeout)
         # Built roadmaps are stored here, after the plan that built one has its answer: a
         # roadmap is derivable, so nothing acknowledged waits on its write.
         self._writer = ThreadPoolExecutor(1, thread_name_prefix="store-roadmap")

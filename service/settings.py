@@ -84,6 +84,21 @@ class Settings(BaseSettings):
         64, ge=1, le=100_000, description="Background roadmap builds all tenants together may "
         "have queued or running in this process; beyond: 503 with Retry-After. Builds run "
         "fairly: build_threads take the tenants' queues in turn.")
+    max_picture_side: int = Field(
+        2400, ge=200, le=2400, description="Longest side of a picture (px): a request whose "
+        "width is over it is a 422; a field too tall for its width is drawn narrower, so that "
+        "no side is over it.")
+    max_picture_pixels: int = Field(
+        4_000_000, ge=40_000, le=5_760_000, description="Most pixels in a picture (width x "
+        "height); a picture that would have more is drawn smaller with the same aspect. "
+        "Drawing takes about 30 bytes per pixel at its peak (measured: 151 MB for 2400 x 2208).")
+    max_pictures_per_tenant: int = Field(
+        1, ge=1, le=64, description="Pictures one tenant has drawn at once; its others wait "
+        "their turn without holding a thread, so one tenant's pictures cannot take every "
+        "heavy thread (keep it below heavy_threads).")
+    max_waiting_pictures_per_tenant: int = Field(
+        8, ge=0, le=1000, description="Pictures of one tenant that may wait for their turn; "
+        "beyond: 429 with Retry-After.")
     heavy_threads: int = Field(2, ge=1, le=64, description="Threads for CPU-heavy requests.")
     heavy_queue: int = Field(16, ge=0, le=10_000, description="CPU-heavy requests that may "
                              "wait for a thread; beyond that: 503 with Retry-After.")

@@ -36,7 +36,10 @@ def parse_point(text: str | None, name: str) -> list[float] | None:
             response_class=Response,
             responses={200: {"content": {"image/png": {}}, "description": "A PNG picture"},
                        **problem_responses(_404="Unknown field", _413="Over a limit",
-                                           _422="Invalid parameters, or no path")})
+                                           _422="Invalid parameters (width over "
+                                                "max_picture_side), or no path",
+                                           _429="The tenant has max_waiting_pictures_per_"
+                                                "tenant pictures waiting (Retry-After)")})
 async def render(
     field_id: str,
     rt: Runtime = Depends(runtime),
@@ -49,11 +52,25 @@ async def render(
     samples: Annotated[int | None, Query(ge=2, description="Roadmap samples")] = None,
     seed: Annotated[int, Query(ge=0, le=2**63 - 1, description="Roadmap seed")] = 0,
     refine: Annotated[bool, Query(description="Refine the plans (as plans are by default)")] = True,
-    width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px")] = 800,
+    width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px (at most "
+                                "max_picture_side; a field too tall for it, or a picture of "
+                                "more than max_picture_pixels, is drawn smaller)")] = 800,
 ) -> Response:
     """The field as a heat map with velocity arrows; with ``start`` and ``goal`` the social
     (solid) and naive (dotted) plans; with ``overlay=tree`` the minimally invasive tree from
-    ``start``, coloured by invasiveness per metre."""
+    ``start``, coloured by invasiveness per metre.
+
+    The height follows the field's aspect. A width over ``max_picture_side`` is a 422 (the
+    client asked for it); a height or pixel count over the limits is not the client's to
+    choose, so such a picture is drawn smaller with the same aspect instead. Each tenant has
+    ``max_pictures_per_tenant`` pictures drawn at once; the others wait their turn (429 when
+    ``max_waiting_pictures_per_tenant`` already wait)."""
+    if width > rt.settings.max_picture_side:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           f"width is limited to {rt.settings.max_picture_side} px "
+                           f"(max_picture_side), got {width}; ask for a narrower picture",
+                           "/width", limit="max_picture_side",
+                           maximum=rt.settings.max_picture_side, actual=width)
     start_p, goal_p = parse_point(start, "start"), parse_point(goal, "goal")
     if (start_p is None) != (goal_p is None) and overlay != "tree":
         raise ServiceError(422, "validation_error", "Invalid request",
@@ -64,8 +81,10 @@ async def render(
                            "overlay=tree needs start (the tree's root)", "/start")
     params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings,
                                            pointer_prefix="")
-    return Response(await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
-                                       layer, refine, width), media_type="image/png")
+    async with rt.pictures.hold(rt.tenant):
+        picture = await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
+                                     layer, refine, width)
+    return Response(picture, media_type="image/png")
 
 
 def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, overlay: str,
@@ -78,7 +97,8 @@ def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, ov
     if overlay == "tree":
         tree = planner.tree(start_p, TreeDirection.FROM_ROOT, params, model, parameter="start")
     def compose():
-        fig, ax = new_figure(planner.field, width)
+        fig, ax = new_figure(planner.field, width, max_side_px=rt.settings.max_picture_side,
+                             max_pixels=rt.settings.max_picture_pixels)
         draw_field(fig, ax, planner.field, layer, arrows=tree is None)
         if tree is not None:
             draw_tree(fig, ax, tree)

@@ -72,31 +72,27 @@ def test_heat_map_pixels_are_centred_on_the_grid_nodes():
     assert ax.get_xlim() == (2.0, 12.0) and ax.get_ylim() == (-1.0, 4.0)
 
 
-def test_render_png_draws_one_picture_at_a_time(hall):
-    import threading
+def test_pictures_drawn_by_threads_at_once_are_the_pictures_drawn_one_at_a_time(hall):
+    """No lock serialises pictures: each figure is its own, so concurrent drawing must give
+    byte for byte what serial drawing gives."""
+    from concurrent.futures import ThreadPoolExecutor
 
     from core import figures
 
-    scene, _, _, result = hall
-    inside, most = [0], [0]
-    guard = threading.Lock()
-
-    def compose():
-        with guard:
-            inside[0] += 1
-            most[0] = max(most[0], inside[0])
-        try:
-            return plan_figure(scene.field, result.path, result.baseline_path, width_px=200)
-        finally:
-            with guard:
-                inside[0] -= 1
-
-    threads = [threading.Thread(target=figures.render_png, args=(compose,)) for _ in range(4)]
-    for t in threads:
-        t.start()
-    for t in threads:
-        t.join()
-    assert most[0] == 1
+    scene, planner, params, result = hall
+    tree = planner.tree(scene.start, TreeDirection.FROM_ROOT, params)
+    composers = [
+        lambda: plan_figure(scene.field, result.path, result.baseline_path, scene.start,
+                            scene.goal, title="social", width_px=300),
+        lambda: plan_figure(SCENARIOS["variance"]().field, width_px=260),
+        lambda: tree_figure(scene.field, tree, title="tree", width_px=280),
+        lambda: plan_figure(SCENARIOS["velocity"]().field, layer="speed", width_px=240),
+    ]
+    serial = [figures.render_png(compose) for compose in composers]
+    with ThreadPoolExecutor(4) as pool:
+        for _ in range(3):
+            concurrent = list(pool.map(figures.render_png, composers * 2))
+            assert concurrent == serial * 2
 
 
 @pytest.mark.parametrize("bounds", [(0.0, 0.0, 1.0, 40.0), (0.0, 0.0, 0.01, 1000.0),
@@ -111,3 +107,19 @@ def test_no_side_of_a_picture_exceeds_the_cap_whatever_the_fields_shape(bounds):
     assert max(width, height) <= MAX_SIDE_PX + 1e-6
     image = decode(png_bytes(fig))
     assert max(image.shape[:2]) <= MAX_SIDE_PX
+
+
+def test_a_grid_finer_than_the_picture_is_drawn_from_one_or_two_nodes_per_pixel():
+    """A picture's memory follows its pixels, not its field: a 4 M-cell grid drawn 800 px
+    wide took 162 MB more than a small one before it was thinned."""
+    from core import uniform_field
+    from core.figures import draw_field, new_figure
+
+    field = uniform_field((0.0, 0.0, 10.0, 8.0), 1.0, shape=(1201, 1501))
+    fig, ax = new_figure(field, 300)
+    draw_field(fig, ax, field, "density", arrows=False)
+    drawn = ax.get_images()[0].get_array().shape
+    width, height = fig.get_size_inches() * fig.dpi
+    assert width <= drawn[1] <= 2 * width and height <= drawn[0] <= 2 * height
+    x0, x1, y0, y1 = ax.get_images()[0].get_extent()
+    assert x0 <= 0.0 and y0 <= 0.0 and x1 >= 10.0 - 1e-9 and y1 >= 8.0 - 1e-9  # all covered

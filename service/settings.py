@@ -91,7 +91,9 @@ class Settings(BaseSettings):
     max_picture_pixels: int = Field(
         4_000_000, ge=40_000, le=5_760_000, description="Most pixels in a picture (width x "
         "height); a picture that would have more is drawn smaller with the same aspect. "
-        "Drawing takes about 30 bytes per pixel at its peak (measured: 151 MB for 2400 x 2208).")
+        "Measured peaks: 113 MB at 4 M px, 261 MB at 4 M px over a 4 M-cell grid (a "
+        "grid is thinned to one or two nodes per pixel); heavy_threads pictures at most are "
+        "drawn at once.")
     max_pictures_per_tenant: int = Field(
         1, ge=1, le=64, description="Pictures one tenant has drawn at once; its others wait "
         "their turn without holding a thread, so one tenant's pictures cannot take every "

@@ -76,6 +76,31 @@ class Settings(BaseSettings):
         default_factory=dict, description="SHA-256 hex digests of API keys -> tenant and "
         "role (JSON in CROWDPATH_API_KEYS; `crowdpath hash-key KEY` prints a digest).")
     require_auth: bool = Field(False, description="Refuse to start without API keys.")
+    max_builds_per_tenant: int = Field(
+        8, ge=1, le=10_000, description="Background roadmap builds (POST .../roadmaps) one "
+        "tenant may have queued or running in this process; beyond: 429 with Retry-After. "
+        "Identical requests share one build and count once.")
+    max_builds: int = Field(
+        64, ge=1, le=100_000, description="Background roadmap builds all tenants together may "
+        "have queued or running in this process; beyond: 503 with Retry-After. Builds run "
+        "fairly: build_threads take the tenants' queues in turn.")
+    max_picture_side: int = Field(
+        2400, ge=200, le=2400, description="Longest side of a picture (px): a request whose "
+        "width is over it is a 422; a field too tall for its width is drawn narrower, so that "
+        "no side is over it.")
+    max_picture_pixels: int = Field(
+        4_000_000, ge=40_000, le=5_760_000, description="Most pixels in a picture (width x "
+        "height); a picture that would have more is drawn smaller with the same aspect. "
+        "Measured peaks: 113 MB at 4 M px, 261 MB at 4 M px over a 4 M-cell grid (a "
+        "grid is thinned to one or two nodes per pixel); heavy_threads pictures at most are "
+        "drawn at once.")
+    max_pictures_per_tenant: int = Field(
+        1, ge=1, le=64, description="Pictures one tenant has drawn at once; its others wait "
+        "their turn without holding a thread, so one tenant's pictures cannot take every "
+        "heavy thread (keep it below heavy_threads).")
+    max_waiting_pictures_per_tenant: int = Field(
+        8, ge=0, le=1000, description="Pictures of one tenant that may wait for their turn; "
+        "beyond: 429 with Retry-After.")
     heavy_threads: int = Field(2, ge=1, le=64, description="Threads for CPU-heavy requests.")
     heavy_queue: int = Field(16, ge=0, le=10_000, description="CPU-heavy requests that may "
                              "wait for a thread; beyond that: 503 with Retry-After.")

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from typing import Iterable
 
-from prometheus_client import CollectorRegistry, Counter, Histogram
+from prometheus_client import CollectorRegistry, Counter, Gauge, Histogram
 from prometheus_client.core import CounterMetricFamily, GaugeMetricFamily
 from prometheus_client.registry import Collector
 
@@ -56,4 +56,10 @@ class Metrics:
             "crowdpath_roadmap_store_failures", "Built roadmaps the store could not write "
             "(they serve from memory and are built again where needed)",
             registry=self.registry)
+        self.unsaved_roadmaps = Gauge(
+            "crowdpath_roadmaps_unsaved", "Built roadmaps kept in memory until the store "
+            "can take them", registry=self.registry)
+        self.store_full = Gauge(
+            "crowdpath_store_full", "1 while the store has no room to write (uploads "
+            "answer 507, /readyz is not ready), else 0", registry=self.registry)
         self.registry.register(CacheCollector(caches))

@@ -19,12 +19,15 @@ from starlette.exceptions import HTTPException as StarletteHTTPException
 from starlette.responses import Response
 
 from core import PlanningError
-from service.store.base import StoreUnavailable
+from service.store.base import StoreFull, StoreUnavailable
 
 log = logging.getLogger("crowdpath")
 
 #: Seconds a client is asked to wait after a 503 for an unreachable store.
 STORE_RETRY_AFTER = 2
+
+#: Seconds a client is asked to wait after a 507 for a full store (space is freed by hand).
+STORE_FULL_RETRY_AFTER = 60
 
 PROBLEM_TYPE_BASE = "https://crowdpath.dev/problems/"
 MEDIA_TYPE = "application/problem+json"
@@ -203,6 +206,16 @@ def install_handlers(app: FastAPI) -> None:
                             "lost: retry after the time in Retry-After", None,
                             request.url.path)
         return problem_response(503, body, {"Retry-After": str(STORE_RETRY_AFTER)})
+
+    @app.exception_handler(StoreFull)
+    async def _full(request: Request, exc: StoreFull) -> Response:
+        # The store's own error goes to the log only (it names files and databases).
+        log.warning("store full on %s %s: %s", request.method, request.url.path, exc)
+        body = problem_body(507, "insufficient_storage", "Insufficient storage",
+                            "the store has no room left to write, so nothing of this request "
+                            "was stored; retry after the time in Retry-After (the operator "
+                            "must free space on the store's disk)", None, request.url.path)
+        return problem_response(507, body, {"Retry-After": str(STORE_FULL_RETRY_AFTER)})
 
     @app.exception_handler(RequestValidationError)
     async def _validation(request: Request, exc: RequestValidationError) -> Response:

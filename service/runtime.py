@@ -42,12 +42,17 @@ from service import memory
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
-from service.store import FieldStore, RoadmapRecord, TenantStore, now
+from service.store import FieldStore, RoadmapRecord, StoreFull, TenantStore, now
+from service.store.watch import WatchedStore, WriteHealth
 
 log = logging.getLogger("crowdpath")
 
 #: Build statuses that no longer change.
 FINISHED = ("ready", "failed")
+
+#: Built roadmaps kept in memory, at most, until the store can take them (a roadmap is
+#: derivable: one dropped beyond this is built again where it is needed).
+UNSAVED_ROADMAPS = 16
 
 #: The error of a build that failed for a reason that is not the request's (logged).
 BUILD_FAILED = {"type": "about:blank", "title": "Build failed", "status": 500,
@@ -91,6 +96,37 @@ def spec_problem(exc: PlanningError) -> dict[str, Any]:
     if body.get("pointer", "").startswith("/roadmap/"):
         body["pointer"] = body["pointer"][len("/roadmap"):]
     return body
+
+
+@dataclass(eq=False)
+class UnsavedRoadmap:
+    """A built roadmap the store could not take yet, kept to store it later."""
+
+    tenant: str
+    job: BuildJob
+    field_id: str
+    params: RoadmapParams
+    rm: Roadmap
+
+
+class UnsavedRoadmaps:
+    """Built roadmaps whose write failed, oldest first, at most :data:`UNSAVED_ROADMAPS`;
+    shared by every view of a runtime, with whether a retry is already on its way."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[tuple[str, str], UnsavedRoadmap] = {}
+        self.retry_queued = False
+
+    def keep(self, item: UnsavedRoadmap) -> None:
+        with self.lock:
+            self.items.pop((item.tenant, item.job.key), None)
+            self.items[(item.tenant, item.job.key)] = item
+            while len(self.items) > UNSAVED_ROADMAPS:
+                del self.items[next(iter(self.items))]
+
+    def __len__(self) -> int:
+        return len(self.items)
 
 
 class HeavyPool:
@@ -150,11 +186,13 @@ class Runtime:
     def __init__(self, settings: Settings, store: FieldStore,
                  cluster: Coordinator | None = None) -> None:
         self.settings = settings
-        self.raw_store = store
+        self.store_health = WriteHealth(on_change=self._store_full_changed)
+        self.raw_store: Any = WatchedStore(store, self.store_health, self._store_written)
+        self._unsaved = UnsavedRoadmaps()
         self.cluster: Coordinator = cluster or LocalCoordinator()
         self.cluster.on_field_deleted(self._deleted_elsewhere)
         self.tenant = OPEN_TENANT
-        self.store: Any = TenantStore(store, self.tenant)
+        self.store: Any = TenantStore(self.raw_store, self.tenant)
         self.cache = PlannerCache(settings.cache_bytes)
         self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
@@ -281,7 +319,10 @@ class Runtime:
         if stored is None:
             return None
         rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
-        self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
+        try:
+            self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
+        except StoreFull:  # only eviction order is lost; the store's health logs it
+            pass
         restored = self._job(field_id, key, params)
         if not restored.explicit:
             restored.ready(rm)
@@ -363,20 +404,92 @@ class Runtime:
         that fails costs a rebuild later, never the plan or build that made it: it is logged
         and counted."""
         memory.trim()  # a build's temporaries are many times the roadmap's size
+        try:
+            self._put_roadmap(job, field_id, params, key, rm)
+        finally:
+            if not job.explicit:
+                self._release(job)
+
+    def _put_roadmap(self, job: BuildJob, field_id: str, params: RoadmapParams, key: str,
+                     rm: Roadmap) -> bool:
+        """Write a built roadmap to the store; True if it was written. One that cannot be
+        written is kept (a bounded few) to be written once the store takes a write again."""
         evicted: list[str] = []
         try:
             evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
                 rm.build_seconds, rm.vertices, rm.edges),
                 keep=self.settings.max_roadmaps_per_field)
-        except Exception:
+        except Exception as exc:
             self.metrics.store_failures.inc()
-            log.exception("could not store roadmap %s of field %s: it serves from memory "
-                          "here and is built again where it is needed", key, field_id)
-        finally:
-            if not job.explicit:
-                self._release(job)
+            self._unsaved.keep(UnsavedRoadmap(self.tenant, job, field_id, params, rm))
+            self.metrics.unsaved_roadmaps.set(len(self._unsaved))
+            if isinstance(exc, StoreFull):  # no traceback: the error says it all
+                log.error("could not store roadmap %s of field %s: %s; it serves from memory "
+                          "here and is stored once the store has room", key, field_id, exc)
+            else:
+                log.exception("could not store roadmap %s of field %s: it serves from "
+                              "memory here and is stored at the next successful write",
+                              key, field_id)
+            return False
         self._settle_jobs(evicted)
+        return True
+
+    def _store_written(self) -> None:
+        """After any successful write: store the roadmaps kept in memory, if any (once at a
+        time, on the roadmap writer, so that the write that got through is not delayed)."""
+        unsaved = self._unsaved
+        with unsaved.lock:
+            if not unsaved.items or unsaved.retry_queued:
+                return
+            unsaved.retry_queued = True
+        try:
+            write = self._writer.submit(self._store_unsaved)
+        except RuntimeError:  # shutting down: they are derivable
+            unsaved.retry_queued = False
+            return
+        with self._lock:
+            self._writes.add(write)
+        write.add_done_callback(self._written)
+
+    def _store_unsaved(self) -> None:
+        """Write the kept roadmaps, oldest first; stop at the first failure (the store has
+        no room again, and the next successful write will try again)."""
+        unsaved = self._unsaved
+        with unsaved.lock:
+            items = list(unsaved.items.values())
+            unsaved.items.clear()  # a failure below keeps its item again
+            unsaved.retry_queued = False
+        for done, item in enumerate(items):
+            view = self.view(item.tenant)
+            if not view._put_roadmap(item.job, item.field_id, item.params, item.job.key,
+                                     item.rm):
+                for later in items[done + 1:]:
+                    unsaved.keep(later)
+                break
+            log.info("stored roadmap %s of field %s, kept in memory until the store had "
+                     "room", item.job.key, item.field_id)
+        self.metrics.unsaved_roadmaps.set(len(unsaved))
+
+    def _store_full_changed(self, full: bool) -> None:
+        self.metrics.store_full.set(1 if full else 0)
+
+    def store_write_problem(self) -> str | None:
+        """Why the store cannot write just now, or None (blocking). While the last write
+        found no room, a small probe write tells whether there is room again (and, if there
+        is, the roadmaps kept in memory are written)."""
+        if not self.store_health.full:
+            return None
+        try:
+            self.raw_store.probe_write()
+        except Exception as exc:
+            if not isinstance(exc, StoreFull):
+                log.warning("the store's probe write failed", exc_info=True)
+            since = self.store_health.full_since or time.time()
+            return (f"the store has had no room to write (disk or database full) for "
+                    f"{time.time() - since:.0f} s: uploads answer 507; free space on the "
+                    "store's disk")
+        return None
 
     def _written(self, write: Future) -> None:
         with self._lock:

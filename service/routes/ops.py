@@ -27,14 +27,20 @@ class ReadyOut(BaseModel):
 
 
 @router.get("/readyz", summary="Readiness", response_model=ReadyOut,
-            responses=problem_responses(_503="The store does not answer"))
+            responses=problem_responses(_503="The store does not answer, or has no room "
+                                        "to write"))
 async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
-    """200 when the store answers, 503 otherwise."""
+    """200 when the store answers and can write, 503 otherwise (after a write found the
+    store full, each call probes with a small write until one succeeds)."""
     try:
         await run_in_threadpool(rt.store.ping)
     except Exception as exc:  # any store failure means not ready
         return problem_response(503, problem_body(503, "not_ready", "Not ready",
                                                   f"the store does not answer: {exc}"))
+    full = await run_in_threadpool(rt.store_write_problem)
+    if full is not None:
+        return problem_response(503, problem_body(503, "not_ready", "Not ready", full,
+                                                  reason="store_full"))
     return JSONResponse({"status": "ready"})
 
 

@@ -9,6 +9,7 @@ from service.store.base import (
     FieldStore,
     FieldSummary,
     RoadmapRecord,
+    StoreFull,
     StoreUnavailable,
     TenantStore,
     now,
@@ -16,7 +17,7 @@ from service.store.base import (
 from service.store.sqlite import SqliteStore
 
 __all__ = ["FieldRecord", "FieldStore", "FieldSummary", "RoadmapRecord", "SqliteStore",
-           "StoreUnavailable", "TenantStore", "now", "open_store"]
+           "StoreFull", "StoreUnavailable", "TenantStore", "now", "open_store"]
 
 
 def open_store(settings) -> FieldStore:

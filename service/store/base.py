@@ -82,6 +82,7 @@ class FieldStore(Protocol):
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
     def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
     def ping(self) -> None: ...
+    def probe_write(self) -> None: ...
     def close(self) -> None: ...
 
 
@@ -93,13 +94,23 @@ class TenantStore:
 
     def __getattr__(self, name: str):
         method = getattr(self._store, name)
-        if name in ("ping", "close"):
+        if name in ("ping", "probe_write", "close"):
             return method
         return lambda *args, **kwargs: method(self.tenant, *args, **kwargs)
 
 
 class StoreUnavailable(Exception):
     """The store cannot be reached or gave no connection in time: retry later (503)."""
+
+
+class StoreFull(Exception):
+    """The store cannot write for lack of space (a full disk, a database at its size limit):
+    nothing of the write was kept (507 for an upload; a derived write is kept in memory)."""
+
+
+#: Bytes :meth:`FieldStore.probe_write` writes: enough to need fresh pages on disk, so that
+#: a store with no room left fails it, and small next to any upload.
+PROBE_BYTES = 64 << 10
 
 
 def field_meta(record: FieldRecord) -> str:

@@ -23,10 +23,12 @@ from psycopg_pool import ConnectionPool, PoolTimeout
 
 from service.codec import pack_arrays, unpack_arrays
 from service.store.base import (
+    PROBE_BYTES,
     FieldRecord,
     FieldSummary,
     ROADMAP_COLUMNS,
     RoadmapRecord,
+    StoreFull,
     StoreUnavailable,
     field_meta,
     now,
@@ -91,6 +93,11 @@ MIGRATIONS: list[str] = [
         PRIMARY KEY (tenant, key)
     );
     """,
+    # The row PostgresStore.probe_write writes to learn whether the disk has room again.
+    """
+    CREATE TABLE crowdpath_probe (id INTEGER PRIMARY KEY, data BYTEA NOT NULL);
+    ALTER TABLE crowdpath_probe ALTER COLUMN data SET STORAGE EXTERNAL;
+    """,
 ]
 
 
@@ -122,6 +129,9 @@ class PostgresStore:
                     yield conn
         except PoolTimeout as exc:
             raise StoreUnavailable("no database connection came free in time") from exc
+        except psycopg.errors.DiskFull as exc:  # an OperationalError, but not an outage
+            raise StoreFull(f"the database has no room to write ({exc.sqlstate}: "
+                            f"{str(exc).strip()})") from exc
         except psycopg.OperationalError as exc:
             reason = exc.sqlstate or "no connection"
             raise StoreUnavailable(f"the database does not answer ({reason})") from exc
@@ -231,6 +241,15 @@ class PostgresStore:
 
     def ping(self) -> None:
         self._rows("SELECT 1")
+
+    def probe_write(self) -> None:
+        """Write (and commit) then delete a :data:`PROBE_BYTES` row: StoreFull while the
+        database has no room, as for any other write."""
+        with self.transaction() as conn:
+            conn.execute("INSERT INTO crowdpath_probe (id, data) VALUES (1, %s) ON CONFLICT "
+                         "(id) DO UPDATE SET data = EXCLUDED.data", (bytes(PROBE_BYTES),))
+        with self.transaction() as conn:
+            conn.execute("DELETE FROM crowdpath_probe")
 
     def close(self) -> None:
         self._pool.close()

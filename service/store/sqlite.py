@@ -13,7 +13,9 @@ uploaded fields are deleted only by request.
 
 from __future__ import annotations
 
+import errno
 import json
+import logging
 import sqlite3
 import threading
 from contextlib import contextmanager
@@ -22,10 +24,12 @@ from typing import Iterator
 
 from service.codec import pack_arrays, unpack_arrays
 from service.store.base import (
+    PROBE_BYTES,
     FieldRecord,
     FieldSummary,
     ROADMAP_COLUMNS,
     RoadmapRecord,
+    StoreFull,
     field_meta,
     now,
     pack_grids,
@@ -60,7 +64,19 @@ CREATE TABLE IF NOT EXISTS roadmaps (
     FOREIGN KEY (tenant, field_id) REFERENCES fields (tenant, id) ON DELETE CASCADE
 );
 CREATE INDEX IF NOT EXISTS roadmaps_by_field ON roadmaps (tenant, field_id);
+CREATE TABLE IF NOT EXISTS crowdpath_probe (id INTEGER PRIMARY KEY, data BLOB NOT NULL);
 """
+
+log = logging.getLogger("crowdpath")
+
+
+def is_full(exc: BaseException) -> bool:
+    """Whether a SQLite or OS error says there is no room left to write: SQLITE_FULL (a
+    full disk, or the database at its ``max_page_count``) or ENOSPC / EDQUOT."""
+    if isinstance(exc, sqlite3.Error):
+        return (getattr(exc, "sqlite_errorcode", None) == sqlite3.SQLITE_FULL
+                or "database or disk is full" in str(exc))
+    return isinstance(exc, OSError) and exc.errno in (errno.ENOSPC, errno.EDQUOT)
 
 #: Stores written before tenants existed: their rows become the open tenant's.
 LEGACY_TENANT = "public"
@@ -123,14 +139,32 @@ class SqliteStore:
 
     @contextmanager
     def _transaction(self) -> Iterator[sqlite3.Connection]:
+        """One write transaction; a write that finds no room raises StoreFull (with the
+        SQLite error as its cause), having kept nothing."""
         with self._lock:
-            self._db.execute("BEGIN IMMEDIATE")
             try:
-                yield self._db
-                self._db.execute("COMMIT")
-            except BaseException:
-                self._db.execute("ROLLBACK")
+                self._db.execute("BEGIN IMMEDIATE")
+                try:
+                    yield self._db
+                    self._db.execute("COMMIT")
+                except BaseException:
+                    self._rollback()
+                    raise
+            except (sqlite3.Error, OSError) as exc:
+                if is_full(exc):
+                    raise StoreFull(f"the SQLite store has no room to write ({exc})") from exc
                 raise
+
+    def _rollback(self) -> None:
+        # SQLite rolls a transaction back by itself after some errors, a full disk among
+        # them: a ROLLBACK then fails with "no transaction is active", which would hide the
+        # error that matters. A failing ROLLBACK is logged, never raised over that error.
+        if not self._db.in_transaction:
+            return
+        try:
+            self._db.execute("ROLLBACK")
+        except sqlite3.Error:
+            log.warning("rolling back a failed SQLite write failed too", exc_info=True)
 
     def _write(self, statements: list[tuple[str, tuple]]) -> list[int]:
         with self._transaction() as db:
@@ -226,6 +260,13 @@ class SqliteStore:
 
     def ping(self) -> None:
         self._read("SELECT 1")
+
+    def probe_write(self) -> None:
+        """Write (and commit) then delete a :data:`PROBE_BYTES` row: StoreFull while the
+        store has no room, as for any other write."""
+        self._write([("INSERT OR REPLACE INTO crowdpath_probe (id, data) VALUES (1, ?)",
+                      (bytes(PROBE_BYTES),))])
+        self._write([("DELETE FROM crowdpath_probe", ())])
 
     def close(self) -> None:
         with self._lock:

@@ -71,6 +71,11 @@ class Settings(BaseSettings):
         "over the cell size) in one estimate: the cost of one smoothing (about 0.1-0.2 s). "
         "Over it: 413 naming bandwidth, cell_size and bounds as what to change.")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
+    max_json_grid_cells: int = Field(
+        1_000_000, ge=4, description="Largest field (nx * ny) whose grids GET "
+        "/v1/fields/{id}?include=grids answers as JSON (about 28 bytes a cell: 1 M cells "
+        "is about 28 MB of JSON); larger ones answer 413 pointing to grids.npz, which serves "
+        "any field.")
     demo: bool = Field(False, description="Preload the paper's scenarios as fields at start.")
     api_keys: dict[str, KeyGrant] = Field(
         default_factory=dict, description="SHA-256 hex digests of API keys -> tenant and "

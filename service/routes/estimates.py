@@ -45,7 +45,8 @@ def summary(est: Estimate) -> dict[str, Any]:
     responses={200: {"model": EstimatedFieldOut, "description": "Already stored (same id)"},
                **problem_responses(_400="Malformed body", _413="Over a limit",
                                    _415="Unsupported content type",
-                                   _422="Invalid tracks or parameters")},
+                                   _422="Invalid tracks or parameters",
+                                   _507="The store has no room left (nothing was stored)")},
     openapi_extra={"requestBody": {
         "description": "Tracks as JSON (EstimateRequest), or a file: text/plain in the "
                        "ETH/UCY layout `frame ped_id x y` (give frame_interval), or text/csv "

@@ -1,14 +1,17 @@
-"""Fields: upload (JSON or .npz), list, read, delete."""
+"""Fields: upload (JSON or .npz), list, read (JSON, or the grids as .npz), delete."""
 
 from __future__ import annotations
 
 import base64
 import binascii
 import hashlib
+import io
 import json
+import zipfile
 
 from typing import Annotated, Any, Literal
 
+import numpy as np
 import orjson
 from fastapi import APIRouter, Depends, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
@@ -16,7 +19,14 @@ from starlette.responses import Response
 
 from service.convert import field_record, parse_json_field, parse_npz_field
 from service.problems import ServiceError, not_found, problem_responses
-from service.routes.common import JSONResponse, iso, job_json, runtime, writable_runtime
+from service.routes.common import (
+    JSON_OPTIONS,
+    JSONResponse,
+    iso,
+    job_json,
+    runtime,
+    writable_runtime,
+)
 from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
 from service.store import FieldRecord, FieldSummary
@@ -27,9 +37,10 @@ router = APIRouter(prefix="/v1/fields", tags=["fields"],
 
 UPLOAD_PROBLEMS = problem_responses(
     _400="Malformed body", _413="Body or grid over a limit", _415="Unsupported content type",
-    _422="Invalid field")
+    _422="Invalid field", _507="The store has no room left (nothing was stored)")
 READ_PROBLEMS = problem_responses(_404="Unknown field", _422="Invalid parameters")
 NPZ_TYPES = ("application/octet-stream", "application/x-npz", "application/zip")
+NPZ_MEDIA_TYPE = "application/x-npz"
 
 
 def summary_json(s: FieldSummary) -> dict[str, Any]:
@@ -148,29 +159,110 @@ def decode_cursor(cursor: str) -> tuple[float, str]:
 
 
 @router.get("/{field_id}", response_model=FieldOut, summary="Read a field",
-            responses={304: {"description": "Not modified"}, **READ_PROBLEMS})
-def get_field(
+            responses={304: {"description": "Not modified"},
+                       **problem_responses(_404="Unknown field", _422="Invalid parameters",
+                                           _413="include=grids on a field too large for "
+                                           "JSON: read its grids.npz",
+                                           _503="Overloaded (Retry-After)")})
+async def get_field(
     field_id: str,
     rt: Runtime = Depends(runtime),
     include: Annotated[Literal["grids"] | None, Query(description="grids: include the grids "
-                                                      "and obstacle geometries")] = None,
+                                                      "and obstacle geometries (fields of at "
+                                                      "most max_json_grid_cells cells; any "
+                                                      "field's grids: GET "
+                                                      "/v1/fields/{id}/grids.npz)")] = None,
     if_none_match: Annotated[str | None, Header()] = None,
 ) -> Response:
-    """A field's metadata and roadmaps; with ``include=grids`` also its data."""
-    summary = rt.store.get_summary(field_id)
-    if summary is None:
-        raise not_found("field", field_id)
-    body = field_answer(summary, rt)
+    """A field's metadata and roadmaps; with ``include=grids`` also its data, encoded in the
+    heavy pool (a large field's JSON is many times its grids' size)."""
+    summary, body = await run_in_threadpool(summary_answer, rt, field_id)
     tag = field_etag(body, include)
     if if_none_match is not None and _matches(if_none_match, tag):
         return Response(status_code=304, headers={"ETag": tag})
-    if include == "grids":
-        record = rt.store.get_field(field_id)
-        if record is None:
-            raise not_found("field", field_id)
-        body.update({name: grid for name, grid in record.grids.items()})
-        body["obstacles"] = record.obstacles
-    return JSONResponse(body, headers={"ETag": tag})
+    if include != "grids":
+        return JSONResponse(body, headers={"ETag": tag})
+    ny, nx = summary.shape
+    limit = rt.settings.max_json_grid_cells
+    if ny * nx > limit:
+        raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",
+                           f"include=grids answers JSON for fields of at most {limit} grid "
+                           f"cells (nx * ny; CROWDPATH_MAX_JSON_GRID_CELLS), this one has "
+                           f"{ny * nx}: read its grids as .npz from "
+                           f"/v1/fields/{field_id}/grids.npz", "/include",
+                           limit="grid cells (nx * ny) of a JSON answer", maximum=limit,
+                           actual=ny * nx, npz=f"/v1/fields/{field_id}/grids.npz")
+    content = await rt.heavy.run(grids_json, rt, field_id, body)
+    return Response(content, media_type="application/json", headers={"ETag": tag})
+
+
+def summary_answer(rt: Runtime, field_id: str) -> tuple[FieldSummary, dict[str, Any]]:
+    """A field's summary and its answer without grids, or a 404 (blocking)."""
+    summary = rt.store.get_summary(field_id)
+    if summary is None:
+        raise not_found("field", field_id)
+    return summary, field_answer(summary, rt)
+
+
+def grids_json(rt: Runtime, field_id: str, body: dict[str, Any]) -> bytes:
+    """The answer of include=grids, encoded (blocking, CPU-heavy: for the heavy pool)."""
+    record = rt.store.get_field(field_id)
+    if record is None:  # deleted since its summary was read
+        raise not_found("field", field_id)
+    body = body | {name: np.ascontiguousarray(grid) for name, grid in record.grids.items()}
+    body["obstacles"] = record.obstacles
+    return orjson.dumps(body, option=JSON_OPTIONS)
+
+
+@router.get("/{field_id}/grids.npz", summary="Download a field as .npz",
+            response_class=Response,
+            responses={200: {"content": {NPZ_MEDIA_TYPE: {"schema": {
+                "type": "string", "format": "binary"}}},
+                "description": "An np.savez_compressed archive in the upload's form: "
+                               "bounds, density, velocity_x, velocity_y, variance (and any "
+                               "other grid, e.g. an estimate's support), name and obstacles "
+                               "(GeoJSON text) when the field has them. Uploading it again "
+                               "gives the same field id."},
+                       304: {"description": "Not modified"},
+                       **problem_responses(_404="Unknown field", _422="Invalid parameters",
+                                           _503="Overloaded (Retry-After)")})
+async def get_field_npz(
+    field_id: str,
+    rt: Runtime = Depends(runtime),
+    if_none_match: Annotated[str | None, Header()] = None,
+) -> Response:
+    """A field's grids and obstacles as a compressed .npz archive, built in the heavy pool:
+    the form to read any field's data, however large (include=grids is for small ones)."""
+    tag = f'"{field_id}-npz"'  # the id is a digest of the content (a name is fixed at upload)
+    if if_none_match is not None and _matches(if_none_match, tag):
+        if await run_in_threadpool(rt.store.get_summary, field_id) is not None:
+            return Response(status_code=304, headers={"ETag": tag})
+    content = await rt.heavy.run(field_npz, rt, field_id)
+    return Response(content, media_type=NPZ_MEDIA_TYPE, headers={
+        "ETag": tag, "Content-Disposition": f'attachment; filename="{field_id}.npz"'})
+
+
+def field_npz(rt: Runtime, field_id: str) -> bytes:
+    """A stored field as the .npz archive an upload takes (blocking). The grids are stored
+    as a compressed .npz already: the other arrays are appended to that archive, which
+    leaves the grids' compressed entries as they are (compressing a 4M-cell field again
+    took 13 s; appending takes a copy)."""
+    stored = rt.store.get_field_archive(field_id)
+    if stored is None:
+        raise not_found("field", field_id)
+    record, grids = stored
+    arrays: dict[str, np.ndarray] = {"bounds": np.asarray(record.bounds, dtype=np.float64)}
+    if record.obstacles:
+        arrays["obstacles"] = np.array(json.dumps(record.obstacles))
+    if record.name is not None:
+        arrays["name"] = np.array(record.name)
+    buffer = io.BytesIO(grids)
+    buffer.seek(0, io.SEEK_END)
+    with zipfile.ZipFile(buffer, "a", zipfile.ZIP_DEFLATED) as archive:
+        for name, array in arrays.items():
+            with archive.open(f"{name}.npy", "w") as member:
+                np.lib.format.write_array(member, array, allow_pickle=False)
+    return buffer.getvalue()
 
 
 def _matches(header: str, tag: str) -> bool:

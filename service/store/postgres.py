@@ -159,6 +159,16 @@ class PostgresStore:
         ident, name, created, meta, blob = rows[0]
         return record_from_row(ident, name, created, meta, unpack_arrays(blob))
 
+    def get_field_archive(self, tenant: str,
+                          field_id: str) -> tuple[FieldRecord, bytes] | None:
+        """A field's record without grids, and its grids as stored: an .npz archive."""
+        rows = self._rows("SELECT id, name, created, meta, grids FROM fields "
+                          "WHERE tenant = %s AND id = %s", (tenant, field_id), binary=True)
+        if not rows:
+            return None
+        ident, name, created, meta, blob = rows[0]
+        return record_from_row(ident, name, created, meta, {}), bytes(blob)
+
     def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None:
         rows = self._rows("SELECT id, name, created, meta FROM fields WHERE tenant = %s AND "
                           "id = %s", (tenant, field_id))

@@ -401,8 +401,9 @@ class Runtime:
                      rm: Roadmap) -> None:
         """Store a roadmap this replica built, then (unless an explicit build still has arc
         costs to integrate) give up the claim, so that waiting replicas restore it. A write
-        that fails costs a rebuild later, never the plan or build that made it: it is logged
-        and counted."""
+        that fails never fails the plan or build that made it: it is logged and counted, and
+        the roadmap, serving from memory meanwhile, is written once the store takes a write
+        again."""
         memory.trim()  # a build's temporaries are many times the roadmap's size
         try:
             self._put_roadmap(job, field_id, params, key, rm)
@@ -431,6 +432,7 @@ class Runtime:
                 log.exception("could not store roadmap %s of field %s: it serves from "
                               "memory here and is stored at the next successful write",
                               key, field_id)
+            self._settle_jobs([])
             return False
         self._settle_jobs(evicted)
         return True

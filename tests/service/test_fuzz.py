@@ -92,6 +92,7 @@ OPERATIONS = [
     ("GET", "/v1/fields/{field_id}/roadmaps"),
     ("GET", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),
     ("GET", "/v1/fields/{field_id}/render.png"),
+    ("GET", "/v1/fields/{field_id}/grids.npz"),
     ("GET", "/healthz"),
     ("GET", "/readyz"),
     ("GET", "/metrics"),

@@ -335,7 +335,7 @@ class Runtime:
         longer than the request timeout answers 503 (the build goes on elsewhere)."""
         deadline = time.monotonic() + self.settings.request_timeout
         while True:
-            claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+            claim = self._claim(field_id, key, params)
             if claim is not None:
                 # Another replica may have stored it and released its claim between the
                 # first look at the store and this claim: look again before building.
@@ -353,6 +353,17 @@ class Runtime:
                                    "another replica is building this roadmap and has not "
                                    "finished yet; retry after the time in Retry-After, or "
                                    "poll its status", headers={"Retry-After": "5"})
+
+    def _claim(self, field_id: str, key: str, params: RoadmapParams) -> Claim | None:
+        """The cluster's claim on a build, or None if another replica holds it. A claim the
+        store has no room to record is taken locally instead: at worst two replicas build
+        the same roadmap, where failing would fail the plan or build that needs it."""
+        try:
+            return self.cluster.claim(self.tenant, key, field_id, params_json(params))
+        except StoreFull as exc:
+            log.warning("could not record the build claim of roadmap %s (%s): building it "
+                        "without one", key, exc)
+            return LocalCoordinator().claim(self.tenant, key, field_id, params_json(params))
 
     def _build_claimed(self, field_id: str, field_: CrowdField, params: RoadmapParams,
                        key: str, claim: Claim, progress: Progress | None) -> Roadmap:
@@ -554,7 +565,7 @@ class Runtime:
             raise ServiceError(body["status"], body["code"], body["title"], body["detail"],
                                body.get("pointer"), limit=body.get("limit"),
                                maximum=body.get("maximum"), actual=body.get("actual")) from None
-        claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+        claim = self._claim(field_id, key, params)
         if claim is None:  # another replica took it meanwhile
             return self.status(field_id, key) or BuildJob(key, field_id, params)
         job = self._job(field_id, key, params)

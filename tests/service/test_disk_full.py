@@ -209,3 +209,26 @@ def test_a_full_postgres_database_raises_store_full_not_unavailable(postgres_url
             assert conn.execute("SELECT count(*) FROM crowdpath_probe").fetchone() == (0,)
     finally:
         store.close()
+
+
+def test_plans_and_builds_answer_when_the_store_has_no_room_for_build_claims(full_client,
+                                                                           monkeypatch):
+    """With PostgreSQL, a build's claim is a row: on a full disk it cannot be written, and
+    the plan or build goes on without one rather than failing."""
+    fid = upload(full_client, field_body("blob"))
+    runtime = full_client.app.state.runtime
+
+    def full(*args, **kwargs):
+        raise StoreFull("the database has no room to write (53100: could not extend file)")
+
+    monkeypatch.setattr(runtime.cluster, "claim", full)
+    planned = full_client.post(f"/v1/fields/{fid}/plan", json=plan_body())
+    assert planned.status_code == 200, planned.text
+    built = full_client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": 400})
+    assert built.status_code == 202, built.text
+    for _ in range(600):
+        status = full_client.get(built.headers["Location"]).json()
+        if status["status"] not in ("building", "queued"):
+            break
+        time.sleep(0.05)
+    assert status["status"] == "ready", status

@@ -2,3 +2,4 @@ content_type_overrides:
   image/png: application/octet-stream
   text/csv: application/octet-stream
   text/plain: application/octet-stream
+  application/x-npz: application/octet-stream

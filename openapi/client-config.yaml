@@ -3,3 +3,4 @@ content_type_overrides:
   text/csv: application/octet-stream
   text/plain: application/octet-stream
   application/geo+json: application/json
+  application/x-npz: application/octet-stream

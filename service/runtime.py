@@ -46,12 +46,17 @@ from service.admission import BuildQueue, TenantSlots
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
-from service.store import FieldStore, RoadmapRecord, TenantStore, now
+from service.store import FieldStore, RoadmapRecord, StoreFull, TenantStore, now
+from service.store.watch import WatchedStore, WriteHealth
 
 log = logging.getLogger("crowdpath")
 
 #: Build statuses that no longer change.
 FINISHED = ("ready", "failed")
+
+#: Built roadmaps kept in memory, at most, until the store can take them (a roadmap is
+#: derivable: one dropped beyond this is built again where it is needed).
+UNSAVED_ROADMAPS = 16
 
 #: The error of a build that failed for a reason that is not the request's (logged).
 BUILD_FAILED = {"type": "about:blank", "title": "Build failed", "status": 500,
@@ -107,6 +112,37 @@ class _HeavyTask:
     cancellation: Cancellation | None
     future: Future = field(default_factory=Future)
     state: str = "queued"  # queued -> running -> done, or queued -> dropped
+
+
+@dataclass(eq=False)
+class UnsavedRoadmap:
+    """A built roadmap the store could not take yet, kept to store it later."""
+
+    tenant: str
+    job: BuildJob
+    field_id: str
+    params: RoadmapParams
+    rm: Roadmap
+
+
+class UnsavedRoadmaps:
+    """Built roadmaps whose write failed, oldest first, at most :data:`UNSAVED_ROADMAPS`;
+    shared by every view of a runtime, with whether a retry is already on its way."""
+
+    def __init__(self) -> None:
+        self.lock = threading.Lock()
+        self.items: dict[tuple[str, str], UnsavedRoadmap] = {}
+        self.retry_queued = False
+
+    def keep(self, item: UnsavedRoadmap) -> None:
+        with self.lock:
+            self.items.pop((item.tenant, item.job.key), None)
+            self.items[(item.tenant, item.job.key)] = item
+            while len(self.items) > UNSAVED_ROADMAPS:
+                del self.items[next(iter(self.items))]
+
+    def __len__(self) -> int:
+        return len(self.items)
 
 
 class HeavyPool:
@@ -310,11 +346,13 @@ class Runtime:
     def __init__(self, settings: Settings, store: FieldStore,
                  cluster: Coordinator | None = None) -> None:
         self.settings = settings
-        self.raw_store = store
+        self.store_health = WriteHealth(on_change=self._store_full_changed)
+        self.raw_store: Any = WatchedStore(store, self.store_health, self._store_written)
+        self._unsaved = UnsavedRoadmaps()
         self.cluster: Coordinator = cluster or LocalCoordinator()
         self.cluster.on_field_deleted(self._deleted_elsewhere)
         self.tenant = OPEN_TENANT
-        self.store: Any = TenantStore(store, self.tenant)
+        self.store: Any = TenantStore(self.raw_store, self.tenant)
         self.cache = PlannerCache(settings.cache_bytes)
         self.fields: ByteLRUCache[CrowdField] = ByteLRUCache(settings.field_cache_bytes)
         self.metrics = Metrics({"fields": self.fields, "roadmaps": self.cache.roadmaps,
@@ -456,7 +494,10 @@ class Runtime:
         if stored is None:
             return None
         rm = restore_roadmap(field_, params, stored.vertices, stored.edges)
-        self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
+        try:
+            self.store.touch_roadmap(key)  # used: the field's other roadmaps go first
+        except StoreFull:  # only eviction order is lost; the store's health logs it
+            pass
         restored = self._job(field_id, key, params)
         if not restored.explicit:
             restored.ready(rm)
@@ -469,7 +510,7 @@ class Runtime:
         longer than the request timeout answers 503 (the build goes on elsewhere)."""
         deadline = time.monotonic() + self.settings.request_timeout
         while True:
-            claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+            claim = self._claim(field_id, key, params)
             if claim is not None:
                 # Another replica may have stored it and released its claim between the
                 # first look at the store and this claim: look again before building.
@@ -487,6 +528,17 @@ class Runtime:
                                    "another replica is building this roadmap and has not "
                                    "finished yet; retry after the time in Retry-After, or "
                                    "poll its status", headers={"Retry-After": "5"})
+
+    def _claim(self, field_id: str, key: str, params: RoadmapParams) -> Claim | None:
+        """The cluster's claim on a build, or None if another replica holds it. A claim the
+        store has no room to record is taken locally instead: at worst two replicas build
+        the same roadmap, where failing would fail the plan or build that needs it."""
+        try:
+            return self.cluster.claim(self.tenant, key, field_id, params_json(params))
+        except StoreFull as exc:
+            log.warning("could not record the build claim of roadmap %s (%s): building it "
+                        "without one", key, exc)
+            return LocalCoordinator().claim(self.tenant, key, field_id, params_json(params))
 
     def _build_claimed(self, field_id: str, field_: CrowdField, params: RoadmapParams,
                        key: str, claim: Claim, progress: Progress | None) -> Roadmap:
@@ -538,23 +590,97 @@ class Runtime:
                      rm: Roadmap) -> None:
         """Store a roadmap this replica built, then (unless an explicit build still has arc
         costs to integrate) give up the claim, so that waiting replicas restore it. A write
-        that fails costs a rebuild later, never the plan or build that made it: it is logged
-        and counted."""
+        that fails never fails the plan or build that made it: it is logged and counted, and
+        the roadmap, serving from memory meanwhile, is written once the store takes a write
+        again."""
         memory.trim()  # a build's temporaries are many times the roadmap's size
+        try:
+            self._put_roadmap(job, field_id, params, key, rm)
+        finally:
+            if not job.explicit:
+                self._release(job)
+
+    def _put_roadmap(self, job: BuildJob, field_id: str, params: RoadmapParams, key: str,
+                     rm: Roadmap) -> bool:
+        """Write a built roadmap to the store; True if it was written. One that cannot be
+        written is kept (a bounded few) to be written once the store takes a write again."""
         evicted: list[str] = []
         try:
             evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
                 rm.build_seconds, rm.vertices, rm.edges),
                 keep=self.settings.max_roadmaps_per_field)
-        except Exception:
+        except Exception as exc:
             self.metrics.store_failures.inc()
-            log.exception("could not store roadmap %s of field %s: it serves from memory "
-                          "here and is built again where it is needed", key, field_id)
-        finally:
-            if not job.explicit:
-                self._release(job)
+            self._unsaved.keep(UnsavedRoadmap(self.tenant, job, field_id, params, rm))
+            self.metrics.unsaved_roadmaps.set(len(self._unsaved))
+            if isinstance(exc, StoreFull):  # no traceback: the error says it all
+                log.error("could not store roadmap %s of field %s: %s; it serves from memory "
+                          "here and is stored once the store has room", key, field_id, exc)
+            else:
+                log.exception("could not store roadmap %s of field %s: it serves from "
+                              "memory here and is stored at the next successful write",
+                              key, field_id)
+            self._settle_jobs([])
+            return False
         self._settle_jobs(evicted)
+        return True
+
+    def _store_written(self) -> None:
+        """After any successful write: store the roadmaps kept in memory, if any (once at a
+        time, on the roadmap writer, so that the write that got through is not delayed)."""
+        unsaved = self._unsaved
+        with unsaved.lock:
+            if not unsaved.items or unsaved.retry_queued:
+                return
+            unsaved.retry_queued = True
+        try:
+            write = self._writer.submit(self._store_unsaved)
+        except RuntimeError:  # shutting down: they are derivable
+            unsaved.retry_queued = False
+            return
+        with self._lock:
+            self._writes.add(write)
+        write.add_done_callback(self._written)
+
+    def _store_unsaved(self) -> None:
+        """Write the kept roadmaps, oldest first; stop at the first failure (the store has
+        no room again, and the next successful write will try again)."""
+        unsaved = self._unsaved
+        with unsaved.lock:
+            items = list(unsaved.items.values())
+            unsaved.items.clear()  # a failure below keeps its item again
+            unsaved.retry_queued = False
+        for done, item in enumerate(items):
+            view = self.view(item.tenant)
+            if not view._put_roadmap(item.job, item.field_id, item.params, item.job.key,
+                                     item.rm):
+                for later in items[done + 1:]:
+                    unsaved.keep(later)
+                break
+            log.info("stored roadmap %s of field %s, kept in memory until the store had "
+                     "room", item.job.key, item.field_id)
+        self.metrics.unsaved_roadmaps.set(len(unsaved))
+
+    def _store_full_changed(self, full: bool) -> None:
+        self.metrics.store_full.set(1 if full else 0)
+
+    def store_write_problem(self) -> str | None:
+        """Why the store cannot write just now, or None (blocking). While the last write
+        found no room, a small probe write tells whether there is room again (and, if there
+        is, the roadmaps kept in memory are written)."""
+        if not self.store_health.full:
+            return None
+        try:
+            self.raw_store.probe_write()
+        except Exception as exc:
+            if not isinstance(exc, StoreFull):
+                log.warning("the store's probe write failed", exc_info=True)
+            since = self.store_health.full_since or time.time()
+            return (f"the store has had no room to write (disk or database full) for "
+                    f"{time.time() - since:.0f} s: uploads answer 507; free space on the "
+                    "store's disk")
+        return None
 
     def _abandon_build(self, job: BuildJob) -> None:
         """A plan's build stopped because its request was answered 504: nothing failed, so
@@ -635,7 +761,7 @@ class Runtime:
                                    limit=body.get("limit"), maximum=body.get("maximum"),
                                    actual=body.get("actual")) from None
             self.builds.check(self.tenant)
-            claim = self.cluster.claim(self.tenant, key, field_id, params_json(params))
+            claim = self._claim(field_id, key, params)
             if claim is None:  # another replica took it meanwhile
                 return self.status(field_id, key) or BuildJob(key, field_id, params)
             job = self._job(field_id, key, params)

@@ -31,10 +31,12 @@ class ReadyOut(BaseModel):
 
 
 @router.get("/readyz", summary="Readiness", response_model=ReadyOut,
-            responses=problem_responses(_503="The store does not answer"))
+            responses=problem_responses(_503="The store does not answer, or has no room "
+                                        "to write"))
 async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
-    """200 when the store answers, 503 otherwise (the store's error is logged, not
-    answered: its text can name hosts, users and paths)."""
+    """200 when the store answers and can write, 503 otherwise (the store's error is
+    logged, not answered: its text can name hosts, users and paths; after a write found the
+    store full, each call probes with a small write until one succeeds)."""
     try:
         await run_in_threadpool(rt.store.ping)
     except Exception:  # any store failure means not ready
@@ -42,6 +44,10 @@ async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
         return problem_response(503, problem_body(
             503, "not_ready", "Not ready", "the store does not answer; the service log "
             "says why", instance="/readyz"))
+    full = await run_in_threadpool(rt.store_write_problem)
+    if full is not None:
+        return problem_response(503, problem_body(503, "not_ready", "Not ready", full,
+                                                  instance="/readyz", reason="store_full"))
     return JSONResponse({"status": "ready"})
 
 

@@ -7,7 +7,7 @@ from typing import Annotated, Literal
 from fastapi import APIRouter, Depends, Query
 from starlette.responses import Response
 
-from core import CostModel, Planner, RoadmapParams, TreeDirection
+from core import Cancellation, CostModel, Planner, RoadmapParams, TreeDirection
 from core.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
 from service.problems import ServiceError, problem_responses
@@ -81,15 +81,17 @@ async def render(
                            "overlay=tree needs start (the tree's root)", "/start")
     params: RoadmapParams = roadmap_params(RoadmapSpec(samples=samples, seed=seed), rt.settings,
                                            pointer_prefix="")
+    cancellation = Cancellation()  # cancelled by the pool if it answers 504
     async with rt.pictures.hold(rt.tenant):
         picture = await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
-                                     layer, refine, width)
+                                     layer, refine, width, cancellation,
+                                     cancellation=cancellation)
     return Response(picture, media_type="image/png")
 
 
 def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, overlay: str,
-          layer, refine: bool, width: int) -> bytes:
-    planner: Planner = rt.planner(field_id)
+          layer, refine: bool, width: int, cancellation: Cancellation) -> bytes:
+    planner: Planner = rt.planner(field_id, cancellation)
     model = CostModel()
     result = tree = None
     if start_p is not None and goal_p is not None:

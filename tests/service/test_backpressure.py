@@ -93,6 +93,9 @@ def test_the_pool_cancels_the_work_it_answered_504_for():
         assert late.value.status == 504 and running.is_set() and token.cancelled
         answered.set()
         assert stopped.wait(30)
+        deadline = time.monotonic() + 30  # the thread hands its place back just after
+        while pool.load() != (0, 0) and time.monotonic() < deadline:
+            await asyncio.sleep(0.01)
         uncancelled = Cancellation()
         assert await pool.run(lambda c: c.cancelled, uncancelled,
                               cancellation=uncancelled) is False

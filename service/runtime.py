@@ -9,13 +9,10 @@ wait for it and load the result) and a delete anywhere drops what this replica c
 
 from __future__ import annotations
 
-import asyncio
 import copy
 import logging
 import threading
 import time
-from collections import Counter, deque
-from collections.abc import Callable
 from concurrent.futures import Future, ThreadPoolExecutor, wait
 from dataclasses import dataclass, field
 from typing import Any
@@ -42,7 +39,7 @@ from service.metrics import Metrics, PoolCollector
 from service.problems import core_problem, not_found
 from service.settings import Settings
 from service import memory
-from service.admission import BuildQueue, TenantSlots
+from service.admission import BuildQueue, HeavyPool, TenantSlots
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
@@ -103,18 +100,6 @@ def spec_problem(exc: PlanningError) -> dict[str, Any]:
 
 
 @dataclass(eq=False)
-class _HeavyTask:
-    """One admitted request's work: queued in its tenant's lane, then running, then done."""
-
-    tenant: str
-    work: Callable[..., Any]
-    args: tuple
-    cancellation: Cancellation | None
-    future: Future = field(default_factory=Future)
-    state: str = "queued"  # queued -> running -> done, or queued -> dropped
-
-
-@dataclass(eq=False)
 class UnsavedRoadmap:
     """A built roadmap the store could not take yet, kept to store it later."""
 
@@ -143,196 +128,6 @@ class UnsavedRoadmaps:
 
     def __len__(self) -> int:
         return len(self.items)
-
-
-class HeavyPool:
-    """A bounded, tenant-fair pool for CPU-heavy requests.
-
-    ``threads`` run and ``queue`` more may wait, in one lane per tenant. A free thread
-    takes the next request of the tenant with the fewest running, among those the one
-    served longest ago (round robin), so a tenant that floods the pool waits behind its
-    own requests, not in front of others'. A tenant may hold more than its share of the
-    ``threads + queue`` places (the places over the tenants that hold some) only while the
-    others leave them free: when the pool is full, a request of a tenant under its share takes the place of
-    the newest waiting request of the tenant most over its share, which is answered 503
-    with Retry-After; a request of a tenant at or over its share is the one refused.
-
-    A request that takes longer than ``timeout`` seconds is answered 504: its work, if not
-    started, is dropped, and if running, its ``cancellation`` (when it was given one) is
-    cancelled so that it stops at its next check instead of holding a thread for nobody.
-    """
-
-    def __init__(self, threads: int, queue: int, timeout: float) -> None:
-        self._capacity = threads + queue
-        self._timeout = timeout
-        self._lanes: dict[str, deque[_HeavyTask]] = {}  # the non-empty ones
-        self._running: Counter[str] = Counter()
-        self._admitted: Counter[str] = Counter()  # queued + running, per tenant
-        self._served: dict[str, int] = {}  # turn at which a busy tenant last got a thread
-        self._turn = 0
-        self._closed = False
-        self._cond = threading.Condition()
-        # Started on first use, as a ThreadPoolExecutor's are: an app created before a
-        # server forks its workers must not count on threads the fork left behind.
-        self._threads = [threading.Thread(target=self._serve, name=f"heavy_{i}", daemon=True)
-                         for i in range(threads)]
-        self._started = False
-
-    def lane(self, tenant: str) -> "HeavyLane":
-        """The pool as ``tenant``'s requests use it."""
-        return HeavyLane(self, tenant)
-
-    def load(self) -> tuple[int, int]:
-        """(running, queued) requests, over all tenants."""
-        with self._cond:
-            running = sum(self._running.values())
-            return running, sum(self._admitted.values()) - running
-
-    async def run(self, work: Callable[..., Any], *args: Any,
-                  cancellation: Cancellation | None = None, tenant: str = OPEN_TENANT) -> Any:
-        """``work(*args)`` on a pool thread, for ``tenant``: its result, or a 503 (pool
-        full, or this request's place given to a tenant under its share) or 504 (took
-        longer than the timeout) :class:`ServiceError`."""
-        task = _HeavyTask(tenant, work, args, cancellation)
-        self._admit(task)
-        try:
-            return await asyncio.wait_for(asyncio.wrap_future(task.future), self._timeout)
-        except asyncio.TimeoutError:
-            self._abandon(task)
-            raise ServiceError(504, "timeout", "Request took too long",
-                               f"the request did not finish within {self._timeout:g} s; "
-                               "ask for a smaller roadmap or batch, or build the roadmap "
-                               "first with POST /v1/fields/{id}/roadmaps") from None
-        except asyncio.CancelledError:  # e.g. the server shutting down: nobody waits
-            self._abandon(task)
-            raise
-
-    def _admit(self, task: _HeavyTask) -> None:
-        with self._cond:
-            shed = None
-            if sum(self._admitted.values()) >= self._capacity:
-                shed = self._place_for(task.tenant)
-                if shed is None:
-                    raise overloaded()
-                self._dequeue(shed)
-            self._lanes.setdefault(task.tenant, deque()).append(task)
-            self._admitted[task.tenant] += 1
-            self._cond.notify()
-            if not self._started:
-                self._started = True
-                for thread in self._threads:
-                    thread.start()
-        if shed is not None and shed.future.set_running_or_notify_cancel():
-            shed.future.set_exception(overloaded())
-
-    def _place_for(self, tenant: str) -> _HeavyTask | None:
-        """In a full pool: the waiting request whose place a request of ``tenant`` takes
-        (the newest of the tenant most over its share), or None if ``tenant`` is at or over
-        its own share, or every request over a share is already running. (Lock held.)"""
-        holders = {t for t, n in self._admitted.items() if n > 0} | {tenant}
-        share = self._capacity / len(holders)
-        if self._admitted[tenant] >= share:
-            return None
-        over = sorted((t for t in holders if self._admitted[t] > share and self._lanes.get(t)),
-                      key=lambda t: self._admitted[t], reverse=True)
-        return self._lanes[over[0]][-1] if over else None
-
-    def _dequeue(self, task: _HeavyTask) -> None:
-        """Take a waiting task out of its lane and out of the counts. (Lock held.)"""
-        lane = self._lanes[task.tenant]
-        lane.remove(task)
-        if not lane:
-            del self._lanes[task.tenant]
-        task.state = "dropped"
-        self._leave(task.tenant)
-
-    def _leave(self, tenant: str) -> None:
-        """One of the tenant's requests left the pool; an idle tenant is forgotten (its
-        next request counts as new: it was not using its share). (Lock held.)"""
-        self._admitted[tenant] -= 1
-        if self._admitted[tenant] <= 0:
-            del self._admitted[tenant]
-            self._running.pop(tenant, None)
-            self._served.pop(tenant, None)
-
-    def _abandon(self, task: _HeavyTask) -> None:
-        """Nobody waits for the task any more: drop it if it waits, stop it if it runs."""
-        with self._cond:
-            if task.state == "queued":
-                self._dequeue(task)
-                task.future.cancel()
-                return
-        if task.cancellation is not None:
-            task.cancellation.cancel()
-
-    def _next(self) -> _HeavyTask:
-        """The next task to run: from the lane of the tenant with the fewest running, of
-        those the one served longest ago (a tenant new to the pool first). (Lock held.)"""
-        tenant = min(self._lanes, key=lambda t: (self._running[t], self._served.get(t, -1)))
-        lane = self._lanes[tenant]
-        task = lane.popleft()
-        if not lane:
-            del self._lanes[tenant]
-        task.state = "running"
-        self._running[tenant] += 1
-        self._turn += 1
-        self._served[tenant] = self._turn
-        return task
-
-    def _serve(self) -> None:
-        while True:
-            with self._cond:
-                while not self._lanes and not self._closed:
-                    self._cond.wait()
-                if self._closed:
-                    return
-                task = self._next()
-            try:
-                if task.future.set_running_or_notify_cancel():
-                    try:
-                        result = task.work(*task.args)
-                    except BaseException as exc:
-                        task.future.set_exception(exc)
-                    else:
-                        task.future.set_result(result)
-            finally:
-                with self._cond:
-                    task.state = "done"
-                    self._running[task.tenant] -= 1
-                    self._leave(task.tenant)
-                    idle = not self._admitted
-                if idle:  # a burst is over: give its temporaries back to the system
-                    memory.trim()
-
-    def close(self) -> None:
-        """Stop the threads once their current work is done; waiting work is dropped."""
-        with self._cond:
-            self._closed = True
-            waiting = [task for lane in self._lanes.values() for task in lane]
-            for task in waiting:
-                self._dequeue(task)
-            self._cond.notify_all()
-        for task in waiting:
-            task.future.cancel()
-
-
-class HeavyLane:
-    """One tenant's use of the :class:`HeavyPool`: what a request's runtime view holds."""
-
-    def __init__(self, pool: HeavyPool, tenant: str) -> None:
-        self.pool, self.tenant = pool, tenant
-
-    async def run(self, work: Callable[..., Any], *args: Any,
-                  cancellation: Cancellation | None = None) -> Any:
-        """:meth:`HeavyPool.run` for this lane's tenant."""
-        return await self.pool.run(work, *args, cancellation=cancellation, tenant=self.tenant)
-
-
-def overloaded() -> ServiceError:
-    """The 503 of a full heavy pool."""
-    return ServiceError(503, "overloaded", "Service overloaded",
-                        "all planning threads are busy and the queue is full; "
-                        "retry after the time in Retry-After", headers={"Retry-After": "1"})
 
 
 class Runtime:

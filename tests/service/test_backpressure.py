@@ -10,7 +10,7 @@ import time
 import pytest
 
 from service.problems import ServiceError
-from service.runtime import HeavyPool
+from service.admission import HeavyPool
 from tests.service.conftest import assert_problem, field_body
 
 

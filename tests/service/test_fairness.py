@@ -23,7 +23,7 @@ import numpy as np
 import pytest
 
 from service.problems import ServiceError
-from service.runtime import HeavyPool
+from service.admission import HeavyPool
 from tests.service.conftest import assert_problem, field_body, plan_body, upload
 from tests.service.servers import CrashServer, wait_for
 

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install system-packages run test bench experiments figures openapi constraints clean
+.PHONY: install system-packages warm-up run test bench experiments figures openapi constraints clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -22,7 +22,13 @@ run: install
 system-packages:
 	.ci/system-packages
 
-test: install system-packages
+# Compiles core's numba kernels into their cache first (tens of seconds on a fresh checkout,
+# a second after): otherwise the first requests of the tests would compile them, and a
+# plan that waits longer than the request timeout for that is answered 504.
+warm-up: install
+	$(BIN)/python -c "from core import warm_up; warm_up()"
+
+test: install system-packages warm-up
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
 
 bench: install

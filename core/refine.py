@@ -30,7 +30,7 @@ import numba
 import numpy as np
 import shapely
 
-from core.cost import CostModel, default_step, integrate_segments
+from core.cost import CostModel, default_step, integrate_segments, speed_at
 from core.field import CrowdField
 from core.objective import Objective, Weighting
 from core.obstacles import FreeSpace
@@ -435,10 +435,7 @@ def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
         muy, muy_x, muy_y = _bilinear(muy_g, row, col, tx, ty)
         s2, s2_x, s2_y = _bilinear(s2_g, row, col, tx, ty)
         mean_square = mux * mux + muy * muy + s2
-        squared = mean_square
-        if lam > 0:
-            squared = mean_square + (lam / rho if rho > 0 else np.inf)
-        speed = min(max(np.sqrt(squared), vmin), vcap)
+        speed = speed_at(rho, mean_square, vmin, vcap, lam)
         pace = 1.0 / speed
         s_base += rho * (mean_square * pace + speed)
         s_pace += pace

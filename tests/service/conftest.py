@@ -289,3 +289,17 @@ def walled_id(client) -> str:
 def block_id(client) -> str:
     """The blob with a 2 m block in the middle."""
     return upload(client, field_body("blob", obstacles=BLOCK))
+
+
+def assert_cancelled_build_left_nothing(client, field_id: str, samples: int) -> None:
+    """After a request answered 504 while it built a roadmap of ``samples``: the heavy
+    threads become free, no build of it is listed (failed or otherwise) and no roadmap is
+    cached, since the cancelled build never finished."""
+    from tests.service.servers import wait_for
+
+    rt = client.app.state.runtime
+    wait_for(lambda: True if rt.heavy_pool.load() == (0, 0) else None, 120, 0.02,
+             "the cancelled build to stop")
+    listing = client.get(f"/v1/fields/{field_id}/roadmaps").json()
+    assert [job for job in listing if job["params"]["samples"] == samples] == [], listing
+    assert rt.cache.roadmaps.stats().entries == 0

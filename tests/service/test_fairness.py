@@ -24,7 +24,8 @@ import pytest
 
 from service.problems import ServiceError
 from service.admission import HeavyPool
-from tests.service.conftest import assert_problem, field_body, plan_body, upload
+from tests.service.conftest import (assert_cancelled_build_left_nothing, assert_problem,
+                                    field_body, plan_body, upload)
 from tests.service.servers import CrashServer, wait_for
 
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -307,14 +308,9 @@ def test_a_cold_plan_answered_504_stops_its_build_without_failing_it(make_client
     fid = upload(client, field_body("blob"))
     r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=40_000))
     assert_problem(r, 504, "timeout")
-    rt = client.app.state.runtime
-    wait_for(lambda: True if rt.heavy_pool.load() == (0, 0) else None, 120, 0.02,
-             "the cancelled build to stop")
     # Nothing failed (the request gave up), so no build is reported failed; the roadmap
     # was not finished, so none is cached or stored.
-    listing = client.get(f"/v1/fields/{fid}/roadmaps").json()
-    assert [job for job in listing if job["params"]["samples"] == 40_000] == [], listing
-    assert rt.cache.roadmaps.stats().entries == 0
+    assert_cancelled_build_left_nothing(client, fid, 40_000)
     # Its claim was given up: an explicit build of the same roadmap runs and is ready.
     r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": 40_000})
     assert r.status_code == 202, r.text

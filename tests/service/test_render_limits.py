@@ -12,7 +12,8 @@ from matplotlib.image import imread
 
 import service.routes.render as render_module
 from service.auth import key_digest
-from tests.service.conftest import assert_problem, field_body, upload
+from tests.service.conftest import (assert_cancelled_build_left_nothing, assert_problem,
+                                    field_body, upload)
 
 KEYS = {"alpha-key": "alpha", "beta-key": "beta"}
 GRANTS = {key_digest(k): {"tenant": t, "role": "read-write"} for k, t in KEYS.items()}
@@ -155,16 +156,9 @@ def upload_as(client, body: dict, headers: dict) -> str:
 def test_a_picture_answered_504_stops_its_planning_work(make_client, allow_5xx):
     """A picture with plans on a cold roadmap that times out cancels its build: no roadmap
     is finished or reported failed, and the heavy threads are free again."""
-    from tests.service.servers import wait_for
-
     client = make_client(request_timeout=0.2, max_samples=50_000)
     fid = upload(client, field_body("blob"))
     r = client.get(f"/v1/fields/{fid}/render.png",
                    params={"start": "1,1", "goal": "9,9", "samples": 40_000})
     assert_problem(r, 504, "timeout")
-    rt = client.app.state.runtime
-    wait_for(lambda: True if rt.heavy_pool.load() == (0, 0) else None, 120, 0.02,
-             "the cancelled build to stop")
-    listing = client.get(f"/v1/fields/{fid}/roadmaps").json()
-    assert [job for job in listing if job["params"]["samples"] == 40_000] == [], listing
-    assert rt.cache.roadmaps.stats().entries == 0
+    assert_cancelled_build_left_nothing(client, fid, 40_000)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import asyncio
 import logging
 import threading
+import time
 from collections import Counter, deque
 from collections.abc import AsyncIterator, Callable
 from concurrent.futures import Future
@@ -282,6 +283,7 @@ class HeavyPool:
         self._threads = [threading.Thread(target=self._serve, name=f"heavy_{i}", daemon=True)
                          for i in range(threads)]
         self._started = False
+        self._trimmer = memory.BurstTrimmer()
 
     def lane(self, tenant: str) -> "HeavyLane":
         """The pool as ``tenant``'s requests use it."""
@@ -392,6 +394,7 @@ class HeavyPool:
                 if self._closed:
                     return
                 task = self._next()
+            began = time.monotonic()
             try:
                 if task.future.set_running_or_notify_cancel():
                     try:
@@ -406,8 +409,9 @@ class HeavyPool:
                     self._running[task.tenant] -= 1
                     self._leave(task.tenant)
                     idle = not self._admitted
+                self._trimmer.worked(time.monotonic() - began)
                 if idle:  # a burst is over: give its temporaries back to the system
-                    memory.trim()
+                    self._trimmer.idle()
 
     def close(self) -> None:
         """Stop the threads once their current work is done; waiting work is dropped."""

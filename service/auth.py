@@ -158,6 +158,10 @@ def required_role(dependant: Dependant) -> Role | None:
     return needed
 
 
+#: Paths whose route AuthGate remembers before it starts over.
+MATCH_MEMO_SIZE = 4096
+
+
 class AuthGate:
     """Check the API key (401) and role (403) of requests to routes that need one, before
     routing reads the body: a client without a valid key cannot make the service receive,
@@ -173,6 +177,7 @@ class AuthGate:
     def __init__(self, app: ASGIApp, routes: list) -> None:
         self.app, self.routes = app, routes
         self._table: list[tuple[Any, BaseRoute, Role | None]] | None = None
+        self._memo: dict[tuple, tuple[BaseRoute | None, Role | None]] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
@@ -202,15 +207,28 @@ class AuthGate:
         await self.app(scope, receive, send)
 
     def _match(self, scope: Scope) -> tuple[BaseRoute | None, Role | None]:
-        """The route the router will pick for this request, and the role it needs."""
+        """The route the router will pick for this request, and the role it needs.
+
+        Remembered per (type, method, root path, path): a fleet sends the same few paths
+        over and over, and trying every route's pattern on each request cost more than a
+        warm plan's search. The memo is cleared when full, so odd paths cannot grow it."""
+        key = (scope["type"], scope.get("method"), scope.get("root_path", ""), scope["path"])
+        known = self._memo.get(key)
+        if known is not None:
+            return known
         if self._table is None:  # routes are complete by the first request
             self._table = [(context, context.original_route, _role_of(context))
                            for context in iter_route_contexts(self.routes)]
+        found: tuple[BaseRoute | None, Role | None] = (None, None)
         for context, route, role in self._table:
             match, _ = context.matches(scope)
             if match is Match.FULL:
-                return route, role
-        return None, None
+                found = (route, role)
+                break
+        if len(self._memo) >= MATCH_MEMO_SIZE:
+            self._memo.clear()
+        self._memo[key] = found
+        return found
 
 
 def _without_trailing_slash(scope: Scope) -> str | None:

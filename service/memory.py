@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import ctypes
 import ctypes.util
+import threading
 
 M_ARENA_MAX = -8
 
@@ -36,3 +37,35 @@ def trim() -> None:
     """Return freed heap memory to the operating system."""
     if _LIBC is not None and hasattr(_LIBC, "malloc_trim"):
         _LIBC.malloc_trim(0)
+
+
+class BurstTrimmer:
+    """Decides when an idle moment is worth a :func:`trim`.
+
+    A trim walks the whole heap (about a millisecond with a few hundred MB cached), so
+    trimming after every request that passes through an idle pool would put that walk on
+    every sequential small request. Instead the busy time of the work since the last trim
+    is summed, and an idle moment trims only once it reaches ``after_busy_s``: a build or
+    a large matrix (whose temporaries are what a trim returns) trims at once, small
+    requests share one trim per ``after_busy_s`` of their work.
+    """
+
+    def __init__(self, after_busy_s: float = 0.05, release=trim) -> None:
+        self.after_busy_s = after_busy_s
+        self._release = release
+        self._busy = 0.0
+        self._lock = threading.Lock()
+
+    def worked(self, seconds: float) -> None:
+        """Count ``seconds`` of finished work since the last trim."""
+        with self._lock:
+            self._busy += seconds
+
+    def idle(self) -> bool:
+        """Trim if enough work has run since the last trim; True if it trimmed."""
+        with self._lock:
+            if self._busy < self.after_busy_s:
+                return False
+            self._busy = 0.0
+        self._release()
+        return True

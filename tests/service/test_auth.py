@@ -214,3 +214,20 @@ def test_refusals_are_timed_under_their_route(secured):
     text = generate_latest(secured.app.state.runtime.metrics.registry).decode()
     assert metric(text, "crowdpath_request_seconds_count", route="/v1/fields/{field_id}/plans",
                   status="401") == 1
+
+
+def test_route_memo_stays_bounded_and_keeps_checking_keys(secured, alpha_field, monkeypatch):
+    import service.auth as auth_module
+    monkeypatch.setattr(auth_module, "MATCH_MEMO_SIZE", 50)
+    plan_path = f"/v1/fields/{alpha_field}/plan"
+    for round_ in range(3):  # the same path, remembered or found again after a clear
+        assert_problem(secured.post(plan_path, json=PLAN), 401, "unauthorized")
+        assert_problem(secured.post(plan_path, json=PLAN, headers=auth("beta-rw")), 404,
+                       "not_found")
+        assert secured.post(plan_path, json=PLAN, headers=auth("alpha-ro")).status_code == 200
+        for i in range(60):  # more distinct paths than the memo holds
+            assert_problem(secured.get(f"/v1/fields/{round_}x{i}"), 401, "unauthorized")
+    gate = secured.app.middleware_stack
+    while not isinstance(gate, auth_module.AuthGate):
+        gate = gate.app
+    assert 0 < len(gate._memo) <= 50

@@ -27,8 +27,11 @@ from service.codec import unpack_arrays
 from tests.service.conftest import GRID_NAMES, field_body, listed_ids, metric
 from tests.service.servers import CrashServer, wait_for
 
-#: Settings of the crash servers: small caches, one integration thread (a 2-core machine).
-ENV = {"CROWDPATH_INTEGRATION_THREADS": "1", "CROWDPATH_CACHE_BYTES": str(256 << 20)}
+#: Settings of the crash servers: small caches, one integration thread (a 2-core machine),
+#: and a request timeout above BUILD_SECONDS: the plan on the rebuilt 100k roadmap builds it
+#: inside the request, which on a busy shared machine took longer than the default 30 s.
+ENV = {"CROWDPATH_INTEGRATION_THREADS": "1", "CROWDPATH_CACHE_BYTES": str(256 << 20),
+       "CROWDPATH_REQUEST_TIMEOUT": "120"}
 
 #: Uploads: stop after this many or this long, whichever comes first (the kill comes sooner).
 MAX_UPLOADS = 20_000

@@ -407,6 +407,37 @@ def restore_roadmap(
     return _assemble(field_, params, free, vertices, clearance, edges, tree, began)
 
 
+#: The arrays of a built roadmap: with its radius, neighbour count and build time, all that
+#: :func:`roadmap_from_parts` needs to put it together again without recomputing anything.
+BUILT_ARRAYS = ("vertices", "vertex_clearance", "edges", "indptr", "arc_target", "arc_edge",
+                "arc_reversed", "arc_reverse", "arc_key", "arc_length")
+
+
+def roadmap_parts(rm: Roadmap) -> tuple[dict[str, np.ndarray], dict[str, float]]:
+    """A built roadmap as plain arrays (:data:`BUILT_ARRAYS`) and scalars (radius m,
+    neighbours, build_seconds s), e.g. to hand it from the process that built it to the one
+    that serves it."""
+    arrays = {name: getattr(rm, name) for name in BUILT_ARRAYS}
+    scalars = {"radius": rm.radius, "neighbours": rm.neighbours,
+               "build_seconds": rm.build_seconds}
+    return arrays, scalars
+
+
+def roadmap_from_parts(field_: CrowdField, params: RoadmapParams,
+                       arrays: dict[str, np.ndarray], scalars: dict[str, float]) -> Roadmap:
+    """The roadmap whose :func:`roadmap_parts` these are, for the same field and parameters:
+    equal to the built one, array for array. Only the free space and the k-d tree over the
+    vertices are made again (milliseconds: neither is plain arrays)."""
+    free = FreeSpace(field_, params.clearance)
+    for array in arrays.values():
+        array.setflags(write=False)
+    tree = cKDTree(arrays["vertices"], balanced_tree=False, compact_nodes=False)
+    return Roadmap(key=roadmap_key(field_.digest, params), field_digest=field_.digest,
+                   params=params, free=free, **arrays, radius=float(scalars["radius"]),
+                   neighbours=int(scalars["neighbours"]),
+                   build_seconds=float(scalars["build_seconds"]), kdtree=tree)
+
+
 def _vertex_clearance(free: FreeSpace, vertices: np.ndarray, params: RoadmapParams,
                       radius: float) -> np.ndarray:
     """Each vertex's distance to the obstacles, capped at r_n under the radius rule (edges

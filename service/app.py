@@ -155,6 +155,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
         if settings.demo:
             await run_in_threadpool(runtime.load_demo)
         _warm_up_once()
+        if runtime.build_workers is not None:
+            runtime.build_workers.start()  # its imports and kernels load meanwhile
         yield
         runtime.close()
 

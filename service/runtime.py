@@ -36,10 +36,11 @@ from core import (
 )
 from service.convert import field_from_record, params_json
 from service.metrics import Metrics, PoolCollector
-from service.problems import core_problem, not_found
+from service.problems import core_problem, not_found, problem_body
 from service.settings import Settings
 from service import memory
 from service.admission import BuildQueue, HeavyPool, TenantSlots
+from service.build_workers import BuildProcessDied, BuildWorkers
 from service.auth import OPEN_TENANT
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.problems import ServiceError
@@ -54,6 +55,9 @@ FINISHED = ("ready", "failed")
 #: Built roadmaps kept in memory, at most, until the store can take them (a roadmap is
 #: derivable: one dropped beyond this is built again where it is needed).
 UNSAVED_ROADMAPS = 16
+
+#: Seconds after which a client may retry a build whose worker process died.
+RETRY_DIED_BUILD_SECONDS = 5
 
 #: The error of a build that failed for a reason that is not the request's (logged).
 BUILD_FAILED = {"type": "about:blank", "title": "Build failed", "status": 500,
@@ -97,6 +101,16 @@ def spec_problem(exc: PlanningError) -> dict[str, Any]:
     if body.get("pointer", "").startswith("/roadmap/"):
         body["pointer"] = body["pointer"][len("/roadmap"):]
     return body
+
+
+def died_problem(exc: BuildProcessDied) -> dict[str, Any]:
+    """The problem body of a build whose worker process died: the server lives on, and the
+    build may be asked for again (it gets a new worker)."""
+    detail = (f"{exc}; the server is unharmed. If it was killed for memory, ask for fewer "
+              "samples or ask the operator for more memory; otherwise retry after the time "
+              "in Retry-After")
+    return problem_body(503, "build_died", "Roadmap build died", detail,
+                        exit_code=exc.exit_code)
 
 
 @dataclass(eq=False)
@@ -171,6 +185,8 @@ class Runtime:
         self.heavy_pool = HeavyPool(settings.heavy_threads, settings.heavy_queue,
                                     settings.request_timeout)
         self.heavy = self.heavy_pool.lane(self.tenant)
+        self.build_workers = (BuildWorkers(settings.build_processes)
+                              if settings.build_processes else None)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
 
     def view(self, tenant: str) -> "Runtime":
@@ -211,6 +227,8 @@ class Runtime:
         self._writer.shutdown(wait=True)  # built roadmaps are stored before the store closes
         self.cluster.close()
         self.heavy_pool.close()
+        if self.build_workers is not None:
+            self.build_workers.close()
         self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
@@ -349,11 +367,19 @@ class Runtime:
             if progress is not None:
                 progress(stage, done)
 
+        build = build_roadmap if self.build_workers is None else self.build_workers.build
         try:
-            rm = build_roadmap(field_, params, report)
+            rm = build(field_, params, report)
         except CancelledError:
             self._abandon_build(job)
             raise
+        except BuildProcessDied as exc:
+            log.error("roadmap %s of field %s: %s", key, field_id, exc)
+            job.status = "failed"
+            job.error = died_problem(exc)
+            self._release(job)
+            raise ServiceError(503, "build_died", "Roadmap build died", job.error["detail"],
+                               headers={"Retry-After": str(RETRY_DIED_BUILD_SECONDS)}) from exc
         except PlanningError as exc:
             job.status = "failed"
             job.error = spec_problem(exc)

@@ -40,6 +40,11 @@ class Settings(BaseSettings):
     build_threads: int = Field(2, ge=1, le=64, description="Threads for background roadmap "
                                "builds.")
     integration_threads: int = Field(2, ge=1, le=64, description="Threads per cost integration.")
+    build_processes: int = Field(
+        1, ge=0, le=16, description="Worker processes that build roadmaps (sampling, "
+        "neighbours, collision checks), so that a build neither stalls requests nor, if it "
+        "is killed for memory, the server; builds beyond it wait. 0 builds in the serving "
+        "process.")
     log_level: str = Field("info", description="uvicorn log level.")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="Largest request body.")
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")

@@ -40,6 +40,9 @@ LIMITS = {
     "max_points": 50,
     "max_page": 4,
     "build_threads": 2,
+    # In-app tests build in-process: a worker process takes seconds to start, once per app.
+    # The real-server tests (tests/service/servers.py) and test_build_workers.py use them.
+    "build_processes": 0,
     "integration_threads": 1,
     "cache_bytes": 256 << 20,
     "field_cache_bytes": 64 << 20,

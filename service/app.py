@@ -18,6 +18,7 @@ from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
+from service.openapi_problems import document_problems
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render
 from service.routes.docs import install_docs
@@ -191,7 +192,8 @@ def _document_body_schemas(app: FastAPI) -> None:
     """Routes that read their bodies themselves (uploads take JSON or files; planning
     routes parse large bodies off the event loop) document them in ``openapi_extra`` by a
     ``$ref`` to a model of :mod:`service.schemas`: add those models to the components. Then
-    add the links between operations (:data:`LINKS`)."""
+    add the links between operations (:data:`LINKS`), then the error responses and optional
+    security of :mod:`service.openapi_problems`."""
     generate = app.openapi
 
     def openapi() -> dict[str, Any]:
@@ -203,6 +205,7 @@ def _document_body_schemas(app: FastAPI) -> None:
                 components.update(body.pop("$defs", {}))
                 components[model.__name__] = body
             _add_links(schema)
+            document_problems(schema)
             app.openapi_schema = schema
         return app.openapi_schema
 

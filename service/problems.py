@@ -68,14 +68,6 @@ class ServiceError(Exception):
         self.pointer, self.headers, self.extra = pointer, headers or {}, extra
 
 
-def problem_responses(**described: str) -> dict[int | str, dict[str, Any]]:
-    """OpenAPI entries for error answers, e.g. problem_responses(404="Unknown field")."""
-    return {int(code.lstrip("_")): {
-        "description": text,
-        "content": {MEDIA_TYPE: {"schema": {"$ref": "#/components/schemas/ProblemOut"}}}}
-        for code, text in described.items()}
-
-
 def not_found(kind: str, ident: str) -> ServiceError:
     return ServiceError(404, "not_found", f"{kind.capitalize()} not found",
                         f"there is no {kind} with id {ident!r}", id=ident)

@@ -323,16 +323,96 @@ class BatchRequest(PlanOptions):
                                   "clients)")
 
 
-class ProblemOut(BaseModel):
-    """RFC 9457 problem detail."""
+class ProblemCode(str, Enum):
+    """Every ``code`` a problem detail of the service can carry (its ``type`` is
+    ``https://crowdpath.dev/problems/`` + code). New codes come with a new API version."""
 
-    type: str
-    title: str
-    status: int
+    # Core's planning errors (422 unless said).
+    invalid_field = "invalid_field"
+    invalid_obstacle = "invalid_obstacle"
+    invalid_parameter = "invalid_parameter"
+    out_of_bounds = "out_of_bounds"
+    blocked_point = "blocked_point"
+    no_connection = "no_connection"
+    no_path = "no_path"
+    invalid_tracks = "invalid_tracks"
+    planning_error = "planning_error"
+    limit_exceeded = "limit_exceeded"  # 413
+    cancelled = "cancelled"  # 504
+    # The HTTP layer's.
+    validation_error = "validation_error"  # 422
+    malformed_json = "malformed_json"  # 400
+    malformed_npz = "malformed_npz"  # 400
+    untrusted_host = "untrusted_host"  # 400
+    unauthorized = "unauthorized"  # 401
+    forbidden = "forbidden"  # 403
+    cross_site_request = "cross_site_request"  # 403
+    not_found = "not_found"  # 404
+    method_not_allowed = "method_not_allowed"  # 405
+    not_acceptable = "not_acceptable"  # 406
+    unsupported_media_type = "unsupported_media_type"  # 415
+    too_many_requests = "too_many_requests"  # 429
+    too_many_builds = "too_many_builds"  # 429
+    internal_error = "internal_error"  # 500
+    overloaded = "overloaded"  # 503
+    build_queue_full = "build_queue_full"  # 503
+    building_elsewhere = "building_elsewhere"  # 503
+    store_unavailable = "store_unavailable"  # 503
+    not_ready = "not_ready"  # 503
+    timeout = "timeout"  # 504
+    insufficient_storage = "insufficient_storage"  # 507
+    http_error = "http_error"  # any other HTTP error of the framework
+
+
+class ProblemItemOut(BaseModel):
+    """One validation error: where (a JSON pointer into the request) and what."""
+
+    pointer: str = Field(description="JSON pointer to the input at fault")
     detail: str
-    code: str
-    pointer: str | None = None
-    instance: str | None = None
+
+
+class ProblemOut(BaseModel):
+    """RFC 9457 problem detail. ``code`` says what went wrong, ``pointer`` (when an input is
+    to blame) where; the optional members below appear where they apply."""
+
+    type: str = Field(description="https://crowdpath.dev/problems/ + code")
+    title: str
+    status: int = Field(description="The HTTP status (or, in a batch, the item's status)")
+    detail: str = Field(description="What went wrong and what to change, for people")
+    code: ProblemCode
+    pointer: str | None = Field(None, description="JSON pointer to the input at fault (into "
+                                "the body, or /name for a query parameter)")
+    instance: str | None = Field(None, description="The request's path")
+    errors: list[ProblemItemOut] | None = Field(None, description="validation_error: every "
+                                                "error found (at most 50)")
+    id: str | None = Field(None, description="not_found: the unknown id")
+    limit: str | None = Field(None, description="limit_exceeded and other refusals over a "
+                              "limit: what is limited")
+    maximum: float | None = Field(None, description="The limit's value (or the most allowed)")
+    minimum: float | None = Field(None, description="The least allowed value")
+    actual: float | None = Field(None, description="What the request asked for, against "
+                                 "maximum")
+    point: list[float] | None = Field(None, description="out_of_bounds, blocked_point, "
+                                      "no_connection: the point at fault [x, y], m")
+    bounds: list[float] | None = Field(None, description="out_of_bounds: the field's "
+                                       "[xmin, ymin, xmax, ymax], m")
+    clearance: float | None = Field(None, description="blocked_point: the robot radius "
+                                    "obstacles were inflated by, m")
+    start: list[float] | None = Field(None, description="no_path: the start [x, y], m")
+    goal: list[float] | None = Field(None, description="no_path: the goal [x, y], m")
+    shape: list[int] | None = Field(None, description="invalid_field: the grid's [ny, nx]")
+    expected: list[int] | None = Field(None, description="invalid_field: the [ny, nx] it "
+                                       "must have (density's)")
+    row: int | None = Field(None, description="invalid_field: grid row at fault")
+    column: int | None = Field(None, description="invalid_field: grid column at fault")
+    line: int | None = Field(None, description="invalid_tracks: line of the file at fault")
+    sample: int | None = Field(None, description="invalid_tracks: sample index at fault")
+    reason: str | None = Field(None, description="invalid_obstacle: why the geometry is "
+                               "invalid; not_ready: store_full")
+    free_fraction: float | None = Field(None, description="invalid_parameter (samples): the "
+                                        "free share of the field's bounds")
+    npz: str | None = Field(None, description="limit_exceeded of include=grids: where the "
+                            "field's grids can be read instead")
 
 
 class BatchItemOut(BaseModel):
@@ -524,6 +604,13 @@ class EstimateRequest(Strict):
                                       "support (kernel-weighted samples) is below this into "
                                       "obstacles, where unobserved means walls or out of "
                                       "view; by default they stay free with zero density")
+
+
+class TrackFileFormat(str, Enum):
+    """The layout of a tracks file: ETH/UCY frames (`frame ped_id x y`) or CSV."""
+
+    frames = "frames"
+    csv = "csv"
 
 
 class EstimateSummaryOut(BaseModel):

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Annotated, Any
 
 import numpy as np
 from fastapi import APIRouter, Depends, Query, Request
@@ -19,16 +19,19 @@ from core.estimate import (
     tracks_from_records,
 )
 from service.convert import check_length, field_record, parse_body
-from service.problems import ServiceError, limit_exceeded, problem_responses
+from service.problems import ServiceError, limit_exceeded
 from service.routes.common import JSONResponse, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
-from service.schemas import MAX_OBSERVED_INTERVALS, EstimatedFieldOut, EstimateRequest
+from service.schemas import (
+    MAX_OBSERVED_INTERVALS,
+    EstimatedFieldOut,
+    EstimateRequest,
+    TrackFileFormat,
+)
 from service.store import FieldRecord
 
-router = APIRouter(prefix="/v1", tags=["fields"],
-                   responses=problem_responses(_401="Missing or invalid API key",
-                                               _403="The key may not do this"))
+router = APIRouter(prefix="/v1", tags=["fields"])
 
 TEXT_TYPES = ("text/plain", "text/csv")
 
@@ -42,20 +45,17 @@ def summary(est: Estimate) -> dict[str, Any]:
 
 @router.post(
     "/fields:estimate", status_code=201, response_model=EstimatedFieldOut,
-    responses={200: {"model": EstimatedFieldOut, "description": "Already stored (same id)"},
-               **problem_responses(_400="Malformed body", _413="Over a limit",
-                                   _415="Unsupported content type",
-                                   _422="Invalid tracks or parameters",
-                                   _507="The store has no room left (nothing was stored)")},
+    responses={200: {"model": EstimatedFieldOut, "description": "Already stored (same id)"}},
     openapi_extra={"requestBody": {
         "description": "Tracks as JSON (EstimateRequest), or a file: text/plain in the "
                        "ETH/UCY layout `frame ped_id x y` (give frame_interval), or text/csv "
-                       "with a header naming id, t, x, y columns. For files, the grid options "
-                       "are query parameters.",
+                       "with a header naming id, t, x, y columns (`format` overrides the "
+                       "layout the content type implies). For files, the grid options are "
+                       "query parameters. UTF-8 text; bytes that are not are replaced.",
         "content": {"application/json": {"schema": {
             "$ref": "#/components/schemas/EstimateRequest"}},
-            "text/plain": {"schema": {"type": "string"}},
-            "text/csv": {"schema": {"type": "string"}}}}},
+            "text/plain": {"schema": {"type": "string", "format": "binary"}},
+            "text/csv": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Estimate a field from pedestrian tracks")
 async def estimate(
     request: Request,
@@ -81,8 +81,9 @@ async def estimate(
     name: Annotated[str | None, Query(max_length=200, description="files: label")] = None,
     block_below: Annotated[float | None, Query(ge=0, le=1e6, description="files: turn cells "
                                                "with less support into obstacles")] = None,
-    format: Annotated[Literal["frames", "csv"] | None, Query(
-        description="files: override the layout implied by the content type")] = None,
+    format: Annotated[TrackFileFormat | None, Query(
+        description="files: the layout, overriding the one the content type implies "
+                    "(text/plain: frames, text/csv: csv)")] = None,
 ) -> Response:
     """Estimate density, mean velocity and variance on a grid (kernel smoothing, bandwidth
     by cross-validation unless given) and store the field like an upload (201, or 200 if
@@ -92,7 +93,7 @@ async def estimate(
     if kind == "application/json" or kind.endswith("+json"):
         options = await run_in_threadpool(_parse_json, body, rt)
     elif kind in TEXT_TYPES:
-        layout = format or ("csv" if kind == "text/csv" else "frames")
+        layout = format.value if format else ("csv" if kind == "text/csv" else "frames")
         if layout == "frames" and frame_interval is None:
             raise ServiceError(422, "validation_error", "Invalid request",
                                "an ETH/UCY file needs frame_interval (s between frames, e.g. "

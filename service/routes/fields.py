@@ -20,7 +20,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from service.convert import field_record, parse_json_field, parse_npz_field
-from service.problems import ServiceError, not_found, problem_responses
+from service.problems import ServiceError, not_found
 from service.routes.common import (
     JSON_OPTIONS,
     JSONResponse,
@@ -33,14 +33,8 @@ from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
 from service.store import FieldRecord, FieldSummary
 
-router = APIRouter(prefix="/v1/fields", tags=["fields"],
-                   responses=problem_responses(_401="Missing or invalid API key",
-                                               _403="The key may not do this"))
+router = APIRouter(prefix="/v1/fields", tags=["fields"])
 
-UPLOAD_PROBLEMS = problem_responses(
-    _400="Malformed body", _413="Body or grid over a limit", _415="Unsupported content type",
-    _422="Invalid field", _507="The store has no room left (nothing was stored)")
-READ_PROBLEMS = problem_responses(_404="Unknown field", _422="Invalid parameters")
 NPZ_TYPES = ("application/octet-stream", "application/x-npz", "application/zip")
 NPZ_MEDIA_TYPE = "application/x-npz"
 
@@ -76,8 +70,7 @@ def field_answer(s: FieldSummary, rt: Runtime) -> dict[str, Any]:
 
 @router.post(
     "", status_code=201, response_model=FieldSummaryOut,
-    responses={200: {"model": FieldSummaryOut, "description": "Already stored (same id)"},
-               **UPLOAD_PROBLEMS},
+    responses={200: {"model": FieldSummaryOut, "description": "Already stored (same id)"}},
     # Not marked required: openapi-python-client 0.29 generates an unimportable module for a
     # required body with two media types (its issue 1451). The route requires one anyway.
     openapi_extra={"requestBody": {
@@ -126,8 +119,7 @@ def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, s
     return created, summary, field_etag(field_answer(summary, rt))
 
 
-@router.get("", response_model=FieldPage, summary="List fields",
-            responses=problem_responses(_422="Invalid page parameters"))
+@router.get("", response_model=FieldPage, summary="List fields")
 def list_fields(
     rt: Runtime = Depends(runtime),
     limit: Annotated[int, Query(ge=1, le=1000, description="Page size")] = 50,
@@ -174,11 +166,7 @@ def decode_cursor(cursor: str) -> tuple[float, str]:
 
 
 @router.get("/{field_id}", response_model=FieldOut, summary="Read a field",
-            responses={304: {"description": "Not modified"},
-                       **problem_responses(_404="Unknown field", _422="Invalid parameters",
-                                           _413="include=grids on a field too large for "
-                                           "JSON: read its grids.npz",
-                                           _503="Overloaded (Retry-After)")})
+            responses={304: {"description": "Not modified"}})
 async def get_field(
     field_id: str,
     rt: Runtime = Depends(runtime),
@@ -238,9 +226,7 @@ def grids_json(rt: Runtime, field_id: str, body: dict[str, Any]) -> bytes:
                                "other grid, e.g. an estimate's support), name and obstacles "
                                "(GeoJSON text) when the field has them. Uploading it again "
                                "gives the same field id."},
-                       304: {"description": "Not modified"},
-                       **problem_responses(_404="Unknown field", _422="Invalid parameters",
-                                           _503="Overloaded (Retry-After)")})
+                       304: {"description": "Not modified"}})
 async def get_field_npz(
     field_id: str,
     rt: Runtime = Depends(runtime),
@@ -286,8 +272,7 @@ def _matches(header: str, tag: str) -> bool:
     return "*" in candidates or tag in [c[2:] if c.startswith("W/") else c for c in candidates]
 
 
-@router.delete("/{field_id}", status_code=204, responses=READ_PROBLEMS,
-               summary="Delete a field")
+@router.delete("/{field_id}", status_code=204, summary="Delete a field")
 def delete_field(field_id: str, rt: Runtime = Depends(writable_runtime)) -> Response:
     """Delete a field with its roadmaps."""
     if not rt.store.delete_field(field_id):

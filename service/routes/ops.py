@@ -12,7 +12,7 @@ from starlette.responses import Response
 from pydantic import BaseModel, Field
 
 from service.auth import Principal, metrics_reader
-from service.problems import problem_body, problem_response, problem_responses
+from service.problems import problem_body, problem_response
 from service.routes.common import JSONResponse, service_runtime
 from service.runtime import Runtime
 
@@ -30,9 +30,7 @@ class ReadyOut(BaseModel):
     status: str = Field(description="ready")
 
 
-@router.get("/readyz", summary="Readiness", response_model=ReadyOut,
-            responses=problem_responses(_503="The store does not answer, or has no room "
-                                        "to write"))
+@router.get("/readyz", summary="Readiness", response_model=ReadyOut)
 async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
     """200 when the store answers and can write, 503 otherwise (the store's error is
     logged, not answered: its text can name hosts, users and paths; after a write found the
@@ -51,9 +49,7 @@ async def readyz(rt: Runtime = Depends(service_runtime)) -> Response:
     return JSONResponse({"status": "ready"})
 
 
-@router.get("/metrics", summary="Prometheus metrics", response_class=Response,
-            responses=problem_responses(_401="No or unknown key (when keys are configured)",
-                                        _403="The key has no metrics role"))
+@router.get("/metrics", summary="Prometheus metrics", response_class=Response)
 def metrics(rt: Runtime = Depends(service_runtime),
             _: Principal = Depends(metrics_reader)) -> Response:
     """Request latency histograms, cache counters, roadmap build times and sizes. They count

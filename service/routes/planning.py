@@ -28,7 +28,6 @@ from service.problems import (
     core_problem,
     limit_exceeded,
     not_found,
-    problem_responses,
 )
 from service.routes.common import (
     GeoJSONResponse,
@@ -67,14 +66,7 @@ async def require_json(request: Request) -> None:
 
 
 router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"],
-                   dependencies=[Depends(require_json)],
-                   responses=problem_responses(_401="Missing or invalid API key",
-                                               _403="The key may not do this"))
-
-PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadmap",
-                             _413="Over a configured limit", _415="Body is not JSON",
-                             _422="Invalid request, or no path")
-
+                   dependencies=[Depends(require_json)])
 
 #: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.
 GEOJSON_REDIRECT = {307: {
@@ -85,7 +77,7 @@ GEOJSON_REDIRECT = {307: {
                              "schema": {"type": "string"}}}}}
 
 
-@router.post("/plan", response_model=PlanOut, responses={**PROBLEMS, **GEOJSON_REDIRECT},
+@router.post("/plan", response_model=PlanOut, responses=GEOJSON_REDIRECT,
              openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path")
 async def plan(
@@ -110,7 +102,7 @@ async def plan(
 
 
 @router.post("/plan.geojson", response_model=PlanFeatureOut, response_class=GeoJSONResponse,
-             responses=PROBLEMS, openapi_extra=json_request_body(PlanRequest),
+             openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path, as a GeoJSON Feature")
 async def plan_geojson(field_id: str, http_request: Request,
                        rt: Runtime = Depends(runtime)) -> Response:
@@ -148,7 +140,7 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
     return await rt.heavy.run(answer, cancellation=cancellation)
 
 
-@router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
+@router.post("/plans", response_model=BatchOut,
              openapi_extra=json_request_body(BatchRequest),
              summary="Plan many start/goal pairs")
 async def plan_batch(field_id: str, http_request: Request,
@@ -180,7 +172,7 @@ async def plan_batch(field_id: str, http_request: Request,
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
-@router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
+@router.post("/matrix", response_model=MatrixOut,
              openapi_extra=json_request_body(MatrixRequest),
              summary="Invasiveness and duration matrices, starts x goals")
 async def matrix(field_id: str, http_request: Request,
@@ -213,7 +205,7 @@ async def matrix(field_id: str, http_request: Request,
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
-@router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
+@router.post("/tree", response_model=TreeOut,
              openapi_extra=json_request_body(TreeRequest),
              summary="The minimally invasive tree from (or to) a point")
 async def tree(field_id: str, http_request: Request,
@@ -253,7 +245,7 @@ def _tree_answer(t, direction: TreeDirection) -> Response:
                          "roadmap": roadmap_info(rm)})
 
 
-@router.post("/invasiveness", response_model=PointQueryOut, responses=PROBLEMS,
+@router.post("/invasiveness", response_model=PointQueryOut,
              openapi_extra=json_request_body(PointQuery),
              summary="Field values, optimal speed and invasiveness at points")
 async def point_query(field_id: str, http_request: Request,
@@ -297,12 +289,7 @@ def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
 
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
-             responses={200: {"model": RoadmapStatusOut, "description": "Already built"},
-                        **PROBLEMS, **problem_responses(
-                            _429="The tenant has max_builds_per_tenant builds queued or "
-                                 "running (Retry-After)",
-                            _503="The service has max_builds builds queued or running "
-                                 "(Retry-After)")},
+             responses={200: {"model": RoadmapStatusOut, "description": "Already built"}},
              openapi_extra=json_request_body(RoadmapSpec),
              summary="Build a roadmap in the background")
 async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
@@ -319,7 +306,7 @@ async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runt
                         headers={"Location": body["href"]})
 
 
-@router.get("/roadmaps", response_model=list[RoadmapStatusOut], responses=PROBLEMS,
+@router.get("/roadmaps", response_model=list[RoadmapStatusOut],
             summary="Roadmaps of a field")
 def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """Stored roadmaps and builds in progress."""
@@ -327,7 +314,7 @@ def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
     return JSONResponse([job_json(j) for j in rt.statuses(field_id)])
 
 
-@router.get("/roadmaps/{roadmap_id}", response_model=RoadmapStatusOut, responses=PROBLEMS,
+@router.get("/roadmaps/{roadmap_id}", response_model=RoadmapStatusOut,
             summary="Status of a roadmap build")
 def roadmap_status(field_id: str, roadmap_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """queued, building (with progress), ready or failed (with the problem)."""

@@ -10,14 +10,12 @@ from starlette.responses import Response
 from core import Cancellation, CostModel, Planner, RoadmapParams, TreeDirection
 from core.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
-from service.problems import ServiceError, problem_responses
+from service.problems import ServiceError
 from service.routes.common import runtime
 from service.runtime import Runtime
 from service.schemas import RoadmapSpec
 
-router = APIRouter(prefix="/v1/fields/{field_id}", tags=["render"],
-                   responses=problem_responses(_401="Missing or invalid API key",
-                                               _403="The key may not do this"))
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["render"])
 
 
 def parse_point(text: str | None, name: str) -> list[float] | None:
@@ -34,12 +32,8 @@ def parse_point(text: str | None, name: str) -> list[float] | None:
 
 @router.get("/render.png", summary="Draw the field, plans and tree",
             response_class=Response,
-            responses={200: {"content": {"image/png": {}}, "description": "A PNG picture"},
-                       **problem_responses(_404="Unknown field", _413="Over a limit",
-                                           _422="Invalid parameters (width over "
-                                                "max_picture_side), or no path",
-                                           _429="The tenant has max_waiting_pictures_per_"
-                                                "tenant pictures waiting (Retry-After)")})
+            responses={200: {"content": {"image/png": {"schema": {
+                "type": "string", "format": "binary"}}}, "description": "A PNG picture"}})
 async def render(
     field_id: str,
     rt: Runtime = Depends(runtime),

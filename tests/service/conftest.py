@@ -9,9 +9,15 @@ samples) so that the suite stays fast. Helpers are plain functions (import them 
 from __future__ import annotations
 
 import contextlib
+import importlib
 import io
 import json
+import os
+import shutil
+import subprocess
+import sys
 from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -303,3 +309,36 @@ def assert_cancelled_build_left_nothing(client, field_id: str, samples: int) -> 
     listing = client.get(f"/v1/fields/{field_id}/roadmaps").json()
     assert [job for job in listing if job["params"]["samples"] == samples] == [], listing
     assert rt.cache.roadmaps.stats().entries == 0
+
+
+# -- a generated client ---------------------------------------------------------------------
+ROOT = Path(__file__).resolve().parents[2]
+SPEC = ROOT / "openapi" / "openapi.json"
+VENV_BIN = Path(sys.executable).parent
+
+
+@pytest.fixture(scope="session")
+def generated(tmp_path_factory):
+    """The package openapi-python-client generates from the committed spec with the committed
+    config (as the README says), imported as ``crowdpath_client``; its folder is on
+    ``sys.path`` (``Path(generated.__file__).parents[1]``)."""
+    tool = shutil.which("openapi-python-client", path=f"{VENV_BIN}{os.pathsep}"
+                        f"{os.environ.get('PATH', '')}")
+    if tool is None:
+        pytest.skip("openapi-python-client is not installed (pip install -e '.[test]')")
+    base = tmp_path_factory.mktemp("client")
+    package = "crowdpath_client"
+    env = dict(os.environ, PATH=f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}")
+    done = subprocess.run(
+        [tool, "generate", "--path", str(SPEC), "--meta", "none", "--fail-on-warning",
+         "--config", str(SPEC.parent / "client-config.yaml"), "--output-path",
+         str(base / package)],
+        check=False, cwd=base, env=env, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, f"generation failed:\n{done.stdout}\n{done.stderr}"
+    sys.path.insert(0, str(base))
+    try:
+        yield importlib.import_module(package)
+    finally:
+        sys.path.remove(str(base))
+        for name in [n for n in sys.modules if n == package or n.startswith(package + ".")]:
+            del sys.modules[name]

@@ -4,11 +4,7 @@ same store, and a Python client generated from the committed OpenAPI document.""
 from __future__ import annotations
 
 import importlib
-import os
-import shutil
 import signal
-import subprocess
-import sys
 from pathlib import Path
 
 import httpx
@@ -16,10 +12,6 @@ import pytest
 
 from tests.service.conftest import BLOCK, field_body, metric, plan_body
 from tests.service.servers import CrashServer
-
-ROOT = Path(__file__).resolve().parents[2]
-SPEC = ROOT / "openapi" / "openapi.json"
-VENV_BIN = Path(sys.executable).parent
 
 SAMPLES = 600
 
@@ -113,34 +105,7 @@ def test_restart_restores_fields_and_roadmaps(make_server, tmp_path):
         assert metric(text, "crowdpath_cache_misses", cache="roadmaps") == 1
 
 
-# -- a generated client -----------------------------------------------------------------------
-@pytest.fixture(scope="module")
-def generated(tmp_path_factory):
-    """The package openapi-python-client generates from the committed spec, imported."""
-    tool = shutil.which("openapi-python-client", path=f"{VENV_BIN}{os.pathsep}"
-                        f"{os.environ.get('PATH', '')}")
-    if tool is None:
-        pytest.skip("openapi-python-client is not installed (pip install -e '.[test]')")
-    base = tmp_path_factory.mktemp("client")
-    package = "crowdpath_client"
-    env = dict(os.environ, PATH=f"{VENV_BIN}{os.pathsep}{os.environ.get('PATH', '')}")
-    done = subprocess.run(
-        [tool, "generate", "--path", str(SPEC), "--meta", "none", "--fail-on-warning",
-         "--config", str(SPEC.parent / "client-config.yaml"), "--output-path",
-         str(base / package)],
-        check=False, cwd=base, env=env, capture_output=True, text=True, timeout=300)
-    assert done.returncode == 0, f"generation failed:\n{done.stdout}\n{done.stderr}"
-    sys.path.insert(0, str(base))
-    try:
-        yield importlib.import_module(package)
-    finally:
-        sys.path.remove(str(base))
-        for name in [n for n in sys.modules if n == package or n.startswith(package + ".")]:
-            del sys.modules[name]
-
-
-
-
+# -- a generated client (the `generated` fixture: tests/service/conftest.py) ----------------
 def test_generated_client_has_every_operation(generated):
     for module in ("api.fields.list_fields", "api.fields.get_field", "api.fields.delete_field",
                    "api.planning.plan", "api.planning.plan_batch", "api.planning.matrix",

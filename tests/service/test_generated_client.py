@@ -1,0 +1,399 @@
+"""The client openapi-python-client generates from the committed spec (with the committed
+config), against live uvicorn servers: every operation, typed answers and typed problems.
+
+Each test calls the operations through :func:`operation`, which records them; the last test
+checks that every operation of the spec was called (a new operation needs a test here).
+"""
+
+from __future__ import annotations
+
+import importlib
+import importlib.util
+import io
+import json
+import os
+import subprocess
+import sys
+import threading
+import time
+import zipfile
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import httpx
+import pytest
+
+from tests.service.conftest import BLOCK, SPEC, field_body
+from tests.service.servers import CrashServer, wait_for
+
+ROOT = Path(__file__).resolve().parents[2]
+EXAMPLE = ROOT / "openapi" / "client_example.py"
+SAMPLES = 600
+PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+ZIP_MAGIC = b"PK\x03\x04"
+
+#: A server that plans fast (small roadmaps).
+SERVER_ENV = {"CROWDPATH_DEFAULT_SAMPLES": str(SAMPLES), "CROWDPATH_MAX_SAMPLES": "5000",
+              "CROWDPATH_INTEGRATION_THREADS": "1", "CROWDPATH_CACHE_BYTES": str(256 << 20)}
+
+#: A server with one heavy thread, no queue and a short timeout: a large roadmap's plan
+#: is answered 504, and anything heavy meanwhile 503.
+TIGHT_ENV = {**SERVER_ENV, "CROWDPATH_HEAVY_THREADS": "1", "CROWDPATH_HEAVY_QUEUE": "0",
+             "CROWDPATH_REQUEST_TIMEOUT": "0.5", "CROWDPATH_MAX_SAMPLES": "60000"}
+
+#: Samples of a roadmap that takes well over TIGHT_ENV's timeout to build (~2 s).
+SLOW_SAMPLES = 50_000
+
+CALLED: set[str] = set()
+
+
+def operation(generated: ModuleType, name: str) -> ModuleType:
+    """The module of operation ``name`` (e.g. ``planning.plan``), recorded as called."""
+    CALLED.add(name.rsplit(".", 1)[-1])
+    return importlib.import_module(f"{generated.__name__}.api.{name}")
+
+
+@pytest.fixture(scope="module")
+def server(tmp_path_factory):
+    base = tmp_path_factory.mktemp("generated-client")
+    s = CrashServer(base / "store", base / "server.log", SERVER_ENV)
+    try:
+        yield s.start()
+    finally:
+        s.stop()
+
+
+@pytest.fixture(scope="module")
+def tight(tmp_path_factory):
+    base = tmp_path_factory.mktemp("generated-client-tight")
+    s = CrashServer(base / "store", base / "server.log", TIGHT_ENV)
+    try:
+        yield s.start()
+    finally:
+        s.stop()
+
+
+@pytest.fixture
+def models(generated):
+    return importlib.import_module(f"{generated.__name__}.models")
+
+
+@pytest.fixture
+def client(generated, server):
+    """A plain (unauthenticated) Client: the service runs open."""
+    with generated.Client(base_url=server.url, timeout=httpx.Timeout(60.0)) as c:
+        yield c
+
+
+@pytest.fixture
+def field_id(generated, models, client) -> str:
+    upload = operation(generated, "fields.upload_field")
+    answer = upload.sync_detailed(client=client, body=models.FieldUpload.from_dict(
+        field_body("blob", obstacles=[BLOCK], name="generated")))
+    assert answer.status_code in (200, 201), answer.content
+    assert isinstance(answer.parsed, models.FieldSummaryOut)
+    return answer.parsed.id
+
+
+def types_module(generated: ModuleType) -> ModuleType:
+    return importlib.import_module(f"{generated.__name__}.types")
+
+
+def eth_text() -> str:
+    """Tracks in the ETH/UCY layout (frame ped_id x y): six people along two lanes."""
+    rows = []
+    for person in range(6):
+        y = 2.0 + person
+        for step in range(15):
+            x = 1.0 + 0.5 * step if person % 2 else 8.0 - 0.5 * step
+            rows.append(f"{10 * step} {person + 1} {x:.2f} {y:.2f}")
+    return "\n".join(rows) + "\n"
+
+
+def csv_text() -> str:
+    lines = ["id,t,x,y"]
+    for person in range(4):
+        for step in range(12):
+            lines.append(f"p{person},{0.4 * step:.1f},{1 + 0.5 * step:.2f},{2.0 + person:.1f}")
+    return "\n".join(lines) + "\n"
+
+
+# -- fields -----------------------------------------------------------------------------------
+def test_fields_upload_read_list_npz_and_delete(generated, models, client, field_id):
+    File = types_module(generated).File
+    got = operation(generated, "fields.get_field").sync(field_id, client=client,
+                                                        include="grids")
+    assert isinstance(got, models.FieldOut), got
+    assert got.id == field_id and len(got.density) == 11 and got.obstacle_count == 1
+
+    page = operation(generated, "fields.list_fields").sync(client=client, limit=1000)
+    assert isinstance(page, models.FieldPage)
+    assert field_id in [item.id for item in page.items]
+
+    npz = operation(generated, "fields.get_field_npz").sync(field_id, client=client)
+    assert isinstance(npz, File), npz
+    data = npz.payload.read()
+    assert data[:4] == ZIP_MAGIC
+    assert {"density.npy", "bounds.npy"} <= set(zipfile.ZipFile(io.BytesIO(data)).namelist())
+
+    # The archive uploads again (a File body, application/octet-stream) to the same field.
+    again = operation(generated, "fields.upload_field").sync_detailed(
+        client=client, body=File(payload=io.BytesIO(data), mime_type="application/x-npz"))
+    assert again.status_code == 200 and again.parsed.id == field_id
+
+    # Another field, deleted: 204, then a typed 404 naming the id.
+    other = operation(generated, "fields.upload_field").sync(
+        client=client, body=models.FieldUpload.from_dict(field_body("uniform")))
+    delete = operation(generated, "fields.delete_field")
+    assert delete.sync_detailed(other.id, client=client).status_code == 204
+    gone = delete.sync(other.id, client=client)
+    assert isinstance(gone, models.ProblemOut), gone
+    assert gone.code is models.ProblemCode.NOT_FOUND and gone.id == other.id
+
+
+def test_estimates_from_an_eth_text_file_a_csv_file_and_json(generated, models, client):
+    File = types_module(generated).File
+    estimate = operation(generated, "fields.estimate")
+    eth = estimate.sync_detailed(client=client, body=File(payload=io.BytesIO(
+        eth_text().encode())), frame_interval=0.4, cell_size=1.0, name="eth text")
+    assert eth.status_code in (200, 201), eth.content
+    assert isinstance(eth.parsed, models.EstimatedFieldOut)
+    assert eth.parsed.estimate.tracks == 6 and eth.parsed.name == "eth text"
+
+    # A file body is sent as text/plain by the generated client: `format` says it is CSV.
+    csv = estimate.sync_detailed(client=client, body=File(payload=io.BytesIO(
+        csv_text().encode())), format_=models.TrackFileFormat.CSV, cell_size=1.0)
+    assert csv.status_code in (200, 201), csv.content
+    assert csv.parsed.estimate.tracks == 4
+
+    tracks = [{"id": k, "t": [0.0, 0.4, 0.8], "x": [1.0, 1.5, 2.0], "y": [2.0 + k] * 3}
+              for k in range(3)]
+    js = estimate.sync(client=client, body=models.EstimateRequest.from_dict(
+        {"tracks": tracks, "cell_size": 1.0}))
+    assert isinstance(js, models.EstimatedFieldOut) and js.estimate.tracks == 3
+
+    bad = estimate.sync(client=client, body=File(payload=io.BytesIO(b"0 1 1.0\n")),
+                        frame_interval=0.4)
+    assert isinstance(bad, models.ProblemOut), bad
+    assert bad.code is models.ProblemCode.INVALID_TRACKS and bad.line == 1
+
+
+# -- planning ---------------------------------------------------------------------------------
+def test_plans_batches_matrices_trees_and_point_queries(generated, models, client, field_id):
+    roadmap = {"samples": SAMPLES}
+    plan = operation(generated, "planning.plan").sync(
+        field_id, client=client, body=models.PlanRequest.from_dict(
+            {"start": [1, 2], "goal": [9, 8], "roadmap": roadmap}))
+    assert isinstance(plan, models.PlanOut), plan
+    assert plan.path[0] == [1, 2] and plan.path[-1] == [9, 8]
+
+    feature = operation(generated, "planning.plan_geojson").sync(
+        field_id, client=client, body=models.PlanRequest.from_dict(
+            {"start": [1, 2], "goal": [9, 8], "roadmap": roadmap}))
+    assert isinstance(feature, models.PlanFeatureOut), feature
+    assert feature.geometry.coordinates == plan.path
+
+    batch = operation(generated, "planning.plan_batch").sync(
+        field_id, client=client, body=models.BatchRequest.from_dict(
+            {"pairs": [{"start": [1, 2], "goal": [9, 8]}, {"start": [5, 5], "goal": [9, 8]}],
+             "roadmap": roadmap}))
+    assert isinstance(batch, models.BatchOut)
+    assert batch.results[0].status == 200 and batch.results[0].plan.path == plan.path
+    inside = batch.results[1].problem  # (5, 5) is inside BLOCK
+    assert inside.code is models.ProblemCode.BLOCKED_POINT and inside.pointer == "/pairs/1/start"
+    assert inside.point == [5, 5]
+
+    matrix = operation(generated, "planning.matrix").sync(
+        field_id, client=client, body=models.MatrixRequest.from_dict(
+            {"starts": [[1, 2], [1, 8]], "goals": [[9, 8]], "roadmap": roadmap}))
+    assert isinstance(matrix, models.MatrixOut), matrix
+    assert len(matrix.invasiveness) == 2 and len(matrix.invasiveness[0]) == 1
+
+    tree = operation(generated, "planning.tree").sync(
+        field_id, client=client, body=models.TreeRequest.from_dict(
+            {"root": [1, 2], "roadmap": roadmap}))
+    assert isinstance(tree, models.TreeOut), tree
+    assert len(tree.points) == len(tree.parent) == len(tree.cost)
+
+    values = operation(generated, "planning.point_query").sync(
+        field_id, client=client, body=models.PointQuery.from_dict({"points": [[1, 2], [9, 8]]}))
+    assert isinstance(values, models.PointQueryOut) and len(values.density) == 2
+
+    outside = operation(generated, "planning.plan").sync(
+        field_id, client=client, body=models.PlanRequest.from_dict(
+            {"start": [1, 2], "goal": [20, 8], "roadmap": roadmap}))
+    assert isinstance(outside, models.ProblemOut), outside
+    assert outside.code is models.ProblemCode.OUT_OF_BOUNDS and outside.pointer == "/goal"
+    assert outside.point == [20, 8] and outside.bounds == [0, 0, 10, 10]
+
+
+def test_roadmap_builds_and_their_status(generated, models, client, field_id):
+    spec = models.RoadmapSpec.from_dict({"samples": 700, "seed": 3})
+    started = operation(generated, "planning.build").sync_detailed(field_id, client=client,
+                                                                   body=spec)
+    assert started.status_code in (200, 202), started.content
+    assert isinstance(started.parsed, models.RoadmapStatusOut)
+    status = operation(generated, "planning.roadmap_status")
+
+    def ready():
+        s = status.sync(field_id, started.parsed.id, client=client)
+        return s if isinstance(s, models.RoadmapStatusOut) and s.status == "ready" else None
+
+    done = wait_for(ready, 60.0, 0.1, "the roadmap build")
+    assert done.vertices > 0
+    listed = operation(generated, "planning.list_roadmaps").sync(field_id, client=client)
+    assert started.parsed.id in [r.id for r in listed]
+    unknown = status.sync(field_id, "nope", client=client)
+    assert isinstance(unknown, models.ProblemOut) and unknown.code is models.ProblemCode.NOT_FOUND
+
+    over = operation(generated, "planning.build").sync(
+        field_id, client=client, body=models.RoadmapSpec.from_dict({"samples": 6000}))
+    assert isinstance(over, models.ProblemOut), over
+    assert over.status == 413 and over.code is models.ProblemCode.LIMIT_EXCEEDED
+    assert over.maximum == 5000 and over.actual == 6000 and over.pointer == "/samples"
+
+
+def test_render_answers_png_bytes(generated, models, client, field_id):
+    File = types_module(generated).File
+    render = operation(generated, "render.render")
+    picture = render.sync(field_id, client=client, start="1,2", goal="9,8", samples=SAMPLES,
+                          width=300)
+    assert isinstance(picture, File), picture
+    assert picture.payload.read()[:8] == PNG_MAGIC
+
+    half = render.sync(field_id, client=client, start="1,2")
+    assert isinstance(half, models.ProblemOut), half
+    assert half.code is models.ProblemCode.VALIDATION_ERROR and half.pointer == "/goal"
+
+
+# -- operations -------------------------------------------------------------------------------
+def test_probes_and_metrics(generated, client):
+    assert operation(generated, "operations.healthz").sync_detailed(
+        client=client).status_code == 200
+    ready = operation(generated, "operations.readyz").sync(client=client)
+    assert ready.status == "ready"
+    metrics = operation(generated, "operations.metrics").sync_detailed(client=client)
+    assert metrics.status_code == 200 and b"crowdpath_" in metrics.content
+
+
+# -- overload and timeout ---------------------------------------------------------------------
+def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, tight):
+    """One heavy thread, no queue, a 0.5 s timeout: a plan that builds a large roadmap is
+    answered 504 (timeout); while it holds the thread, a grids.npz read is answered 503
+    (overloaded) with Retry-After, both typed ProblemOut, the header in sync_detailed."""
+    with generated.Client(base_url=tight.url, timeout=httpx.Timeout(60.0)) as c:
+        fid = operation(generated, "fields.upload_field").sync(
+            client=c, body=models.FieldUpload.from_dict(field_body("blob"))).id
+        plan = operation(generated, "planning.plan")
+        npz = operation(generated, "fields.get_field_npz")
+        answers: list[Any] = []
+        slow = threading.Thread(target=lambda: answers.append(plan.sync_detailed(
+            fid, client=c, body=models.PlanRequest.from_dict(
+                {"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": SLOW_SAMPLES}}))))
+        slow.start()
+        refused = None
+        while slow.is_alive() and refused is None:
+            r = npz.sync_detailed(fid, client=c)
+            refused = r if r.status_code == 503 else None
+        slow.join(60)
+        assert refused is not None, "no 503 while the only heavy thread was busy"
+        assert isinstance(refused.parsed, models.ProblemOut), refused.content
+        assert refused.parsed.code is models.ProblemCode.OVERLOADED
+        assert refused.headers["Retry-After"] == "1"
+
+        (timed_out,) = answers
+        assert timed_out.status_code == 504, timed_out.content
+        assert isinstance(timed_out.parsed, models.ProblemOut)
+        assert timed_out.parsed.code is models.ProblemCode.TIMEOUT
+
+
+def load_example(generated) -> ModuleType:
+    spec = importlib.util.spec_from_file_location("client_example", EXAMPLE)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_example_helper_raises_one_exception_with_the_problem(generated, models, tight):
+    """ok() answers the typed value or raises ProblemError, whose retry_after a caller can
+    wait for (the previous test's cancelled build may still hold the only heavy thread)."""
+    example = load_example(generated)
+    with generated.Client(base_url=tight.url, timeout=httpx.Timeout(60.0)) as c:
+        upload = operation(generated, "fields.upload_field")
+        body = models.FieldUpload.from_dict(field_body("vortex"))
+        for _ in range(30):
+            try:
+                fid = example.ok(upload.sync_detailed(client=c, body=body)).id
+                break
+            except example.ProblemError as error:
+                assert error.status == 503 and error.problem.code is models.ProblemCode.OVERLOADED
+                time.sleep(min(error.retry_after, 0.2))  # (the service asks for 1 s)
+        else:
+            pytest.fail("the heavy pool stayed busy")
+        with pytest.raises(example.ProblemError) as caught:
+            example.ok(operation(generated, "planning.plan").sync_detailed(
+                fid, client=c, body=models.PlanRequest.from_dict(
+                    {"start": [1, 1], "goal": [9, 9],
+                     "roadmap": {"samples": SLOW_SAMPLES, "seed": 7}})))
+        assert caught.value.status == 504
+        assert caught.value.problem.code is models.ProblemCode.TIMEOUT
+        assert caught.value.retry_after is None
+        assert "504 timeout: " in str(caught.value)
+
+
+# -- the README example -----------------------------------------------------------------------
+def test_the_readme_example_runs_against_a_live_server(generated, server):
+    base = Path(generated.__file__).parents[1]
+    env = dict(os.environ, PYTHONPATH=str(base))
+    done = subprocess.run([sys.executable, str(EXAMPLE), server.url], env=env,
+                          capture_output=True, text=True, timeout=120)
+    assert done.returncode == 0, done.stderr
+    first, second = done.stdout.strip().splitlines()
+    social, naive, end = first.split(" ", 2)
+    assert float(social) <= float(naive) * (1 + 1e-9) and json.loads(end) == [9, 5]
+    assert second == "422 out_of_bounds /goal"
+    CALLED.update({"upload_field", "plan"})
+
+
+def test_the_readme_example_type_checks_with_a_plain_client(generated, tmp_path):
+    """mypy --strict on the example (the generated package's own code is not checked)."""
+    base = Path(generated.__file__).parents[1]
+    done = subprocess.run(
+        [sys.executable, "-m", "mypy", "--strict", "--follow-imports=silent",
+         "--cache-dir", str(tmp_path / "mypy-cache"), str(EXAMPLE)],
+        env=dict(os.environ, MYPYPATH=str(base)), capture_output=True, text=True,
+        timeout=300, cwd=tmp_path)
+    assert done.returncode == 0, done.stdout + done.stderr
+
+
+def test_a_keyed_service_answers_a_plain_client_401_as_a_typed_problem(generated, models,
+                                                                       tmp_path):
+    """With keys, the plain client gets a typed 401 with WWW-Authenticate; an
+    AuthenticatedClient with a valid key gets through."""
+    from service.auth import key_digest
+    keys = json.dumps({key_digest("k1"): {"tenant": "t1", "role": "read-write"}})
+    s = CrashServer(tmp_path / "store", tmp_path / "keyed.log",
+                    {**SERVER_ENV, "CROWDPATH_API_KEYS": keys})
+    s.start()
+    try:
+        list_fields = operation(generated, "fields.list_fields")
+        with generated.Client(base_url=s.url) as plain:
+            r = list_fields.sync_detailed(client=plain)
+        assert r.status_code == 401 and isinstance(r.parsed, models.ProblemOut)
+        assert r.parsed.code is models.ProblemCode.UNAUTHORIZED
+        assert r.headers["WWW-Authenticate"].startswith("Bearer")
+        with generated.AuthenticatedClient(base_url=s.url, token="k1") as keyed:
+            page = list_fields.sync(client=keyed)
+        assert isinstance(page, models.FieldPage) and page.items == []
+    finally:
+        s.stop()
+
+
+# -- coverage ---------------------------------------------------------------------------------
+def test_every_operation_of_the_spec_was_called():
+    """(Runs last in this file.) Every operationId of the committed spec went through the
+    generated client in the tests above."""
+    spec = json.loads(SPEC.read_text())
+    ids = {op["operationId"] for item in spec["paths"].values() for op in item.values()}
+    assert ids - CALLED == set(), f"operations no test here calls: {sorted(ids - CALLED)}"

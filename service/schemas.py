@@ -10,7 +10,7 @@ from __future__ import annotations
 from enum import Enum
 from typing import Annotated, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, RootModel, model_validator
+from pydantic import BaseModel, ConfigDict, Field, RootModel, create_model, model_validator
 
 from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS
 from core.trajectory import DEFAULT_PROFILE_POINTS
@@ -294,12 +294,20 @@ class LineStringOut(BaseModel):
     coordinates: list[list[float]]
 
 
+#: A plan's Feature properties: every member of PlanOut but the path (its geometry).
+PlanPropertiesOut = create_model(
+    "PlanPropertiesOut", __doc__="The plan of a GeoJSON Feature: a PlanOut without its path "
+    "(the Feature's geometry).",
+    **{name: (info.annotation, info) for name, info in PlanOut.model_fields.items()
+       if name != "path"})
+
+
 class PlanFeatureOut(BaseModel):
     """A plan as a GeoJSON Feature: the path as geometry, the rest as properties."""
 
     type: Literal["Feature"]
     geometry: LineStringOut
-    properties: dict
+    properties: PlanPropertiesOut
 
 
 class PairIn(Strict):

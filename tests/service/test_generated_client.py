@@ -193,6 +193,9 @@ def test_plans_batches_matrices_trees_and_point_queries(generated, models, clien
             {"start": [1, 2], "goal": [9, 8], "roadmap": roadmap}))
     assert isinstance(feature, models.PlanFeatureOut), feature
     assert feature.geometry.coordinates == plan.path
+    assert isinstance(feature.properties, models.PlanPropertiesOut)
+    assert feature.properties.invasiveness == plan.invasiveness
+    assert feature.properties.roadmap.id == plan.roadmap.id
 
     batch = operation(generated, "planning.plan_batch").sync(
         field_id, client=client, body=models.BatchRequest.from_dict(

@@ -54,8 +54,10 @@ def summary(est: Estimate) -> dict[str, Any]:
                        "query parameters. UTF-8 text; bytes that are not are replaced.",
         "content": {"application/json": {"schema": {
             "$ref": "#/components/schemas/EstimateRequest"}},
-            "text/plain": {"schema": {"type": "string", "format": "binary"}},
-            "text/csv": {"schema": {"type": "string", "format": "binary"}}}}},
+            # text/plain last, as in the committed (sorted) spec: a generated client sends
+            # a file body as the last file type listed (see openapi/client-config.yaml).
+            "text/csv": {"schema": {"type": "string", "format": "binary"}},
+            "text/plain": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Estimate a field from pedestrian tracks")
 async def estimate(
     request: Request,

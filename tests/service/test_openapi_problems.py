@@ -176,3 +176,15 @@ def test_every_code_the_service_can_raise_is_a_problem_code_with_its_status():
     undeclared = [c for c in ProblemCode if c not in CODES and c.value not in
                   ("method_not_allowed", "not_acceptable", "http_error")]
     assert not undeclared, f"codes with no entry in service.openapi_problems.CODES: {undeclared}"
+
+
+def test_a_file_body_of_an_estimate_is_sent_as_text_plain_whichever_spec_is_used(client):
+    """A generated client sends a file body as the last file type the operation lists; the
+    served document and the committed (key-sorted) one both list text/plain last, so a
+    client generated from either sends the same (CSV needs format=csv either way)."""
+    from service.cli import SPEC_PATH
+    for spec in (client.get("/openapi.json").json(), json.loads(SPEC_PATH.read_text())):
+        content = spec["paths"]["/v1/fields:estimate"]["post"]["requestBody"]["content"]
+        assert list(content)[-2:] == ["text/csv", "text/plain"]
+        assert all(content[kind]["schema"] == {"type": "string", "format": "binary"}
+                   for kind in ("text/csv", "text/plain"))

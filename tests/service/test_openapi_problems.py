@@ -188,3 +188,31 @@ def test_a_file_body_of_an_estimate_is_sent_as_text_plain_whichever_spec_is_used
         assert list(content)[-2:] == ["text/csv", "text/plain"]
         assert all(content[kind]["schema"] == {"type": "string", "format": "binary"}
                    for kind in ("text/csv", "text/plain"))
+
+
+#: Keyword arguments of the error constructors that are not extension members.
+NOT_MEMBERS = {"parameter", "headers", "pointer", "instance"}
+
+
+def extension_members() -> dict[str, str]:
+    """Every keyword written to a core error (its context), a ServiceError or problem_body
+    in core/ and service/: the members problems may carry, with one place each is written."""
+    found: dict[str, str] = {}
+    for path in [*(ROOT / "core").rglob("*.py"), *(ROOT / "service").rglob("*.py")]:
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Call):
+                name = getattr(node.func, "id", getattr(node.func, "attr", ""))
+                if name.endswith("Error") or name == "problem_body":
+                    for keyword in node.keywords:
+                        if keyword.arg and keyword.arg not in NOT_MEMBERS:
+                            found.setdefault(keyword.arg, f"{path.relative_to(ROOT)}:"
+                                                          f"{node.lineno}")
+    return found
+
+
+def test_every_extension_member_written_is_a_typed_member_of_problem_out():
+    from service.schemas import ProblemOut
+    found = extension_members()
+    assert {"point", "bounds", "maximum", "actual", "row", "shape", "id"} <= set(found)
+    untyped = {k: where for k, where in found.items() if k not in ProblemOut.model_fields}
+    assert not untyped, f"problem members not declared in ProblemOut: {untyped}"

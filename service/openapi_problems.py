@@ -14,7 +14,8 @@ the codes and whose headers are those the service sends with them (``Retry-After
 - routes that run work in the heavy pool (:class:`service.admission.HeavyPool`: planning,
   pictures, uploads, estimates, grid reads, and any JSON body over 64 KiB) answer 503
   ``overloaded`` and 504 ``timeout``; those that need a roadmap another replica is
-  building answer 503 ``building_elsewhere``;
+  building answer 503 ``building_elsewhere``, and 503 ``build_died`` if the worker process
+  building it dies;
 - JSON bodies answer 400 ``malformed_json``, 415, 422 ``validation_error`` and 413 (the
   body limit of :class:`service.app.BodyLimit`, and each route's own limits).
 
@@ -67,6 +68,8 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.overloaded: (503, "every heavy thread is busy and the queue is full", True),
     C.build_queue_full: (503, "the service has max_builds builds queued or running", True),
     C.building_elsewhere: (503, "another replica is still building the roadmap", True),
+    C.build_died: (503, "the process building the roadmap died (killed for memory, say); "
+                   "the build may be asked for again", True),
     C.store_unavailable: (503, "the database does not answer just now", True),
     C.not_ready: (503, "the store does not answer or has no room to write", False),
     C.timeout: (504, "the request took longer than request_timeout (its work is cancelled)",
@@ -85,7 +88,7 @@ JSON_BODY = [C.malformed_json, C.unsupported_media_type, C.validation_error, C.l
 HEAVY = [C.overloaded, C.timeout]
 POINTS = [C.out_of_bounds, C.blocked_point, C.no_connection]
 PLANNING = [*WRITE, *JSON_BODY, *HEAVY, *POINTS, C.not_found, C.invalid_parameter, C.no_path,
-            C.planning_error, C.building_elsewhere]
+            C.planning_error, C.building_elsewhere, C.build_died]
 
 #: operationId -> the problem codes the operation can answer.
 OPERATIONS: dict[str, list[C]] = {
@@ -109,7 +112,7 @@ OPERATIONS: dict[str, list[C]] = {
     "roadmap_status": [*READ, C.not_found],
     "render": [*READ, *HEAVY, *POINTS, C.not_found, C.validation_error, C.limit_exceeded,
                C.invalid_parameter, C.no_path, C.planning_error, C.building_elsewhere,
-               C.too_many_requests],
+               C.build_died, C.too_many_requests],
     "healthz": [C.internal_error],
     "readyz": [C.not_ready, C.internal_error],
     "metrics": KEYED,

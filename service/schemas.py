@@ -365,6 +365,7 @@ class ProblemCode(str, Enum):
     overloaded = "overloaded"  # 503
     build_queue_full = "build_queue_full"  # 503
     building_elsewhere = "building_elsewhere"  # 503
+    build_died = "build_died"  # 503
     store_unavailable = "store_unavailable"  # 503
     not_ready = "not_ready"  # 503
     timeout = "timeout"  # 504
@@ -421,6 +422,9 @@ class ProblemOut(BaseModel):
                                         "free share of the field's bounds")
     npz: str | None = Field(None, description="limit_exceeded of include=grids: where the "
                             "field's grids can be read instead")
+    exit_code: int | None = Field(None, description="build_died: the build worker's exit "
+                                  "code, negative for the signal that ended it (-9: killed, "
+                                  "e.g. by the kernel for memory)")
 
 
 class BatchItemOut(BaseModel):

@@ -5,7 +5,8 @@ in numpy and shapely calls that hold the GIL: in the serving process they delay 
 request, health checks included, by tens to hundreds of milliseconds at a time. Here each
 build runs in one of a few long-lived worker processes (new interpreters, never forks of
 the threaded server), which sends its progress back as it goes and then the
-roadmap's arrays, read by the server straight into arrays of its own.
+roadmap's arrays in an anonymous shared file (memfd) whose descriptor goes over the socket:
+the server maps it and copies nothing.
 
 A worker that dies (killed by the kernel for memory, or by anyone) fails only the build it
 was running (:class:`BuildProcessDied`); the next build gets a new worker. A worker asks the
@@ -16,6 +17,7 @@ kernel to kill it before the server when memory runs out. A build whose request 
 from __future__ import annotations
 
 import logging
+import mmap
 import os
 import socket
 import subprocess
@@ -185,9 +187,8 @@ class _Worker:
                 self.clean = True
                 raise _rebuilt_exception(*message[1:])
             elif kind == "built":
-                _, scalars, layout = message
-                arrays = {name: self._receive_array(dtype, shape)
-                          for name, dtype, shape in layout}
+                _, scalars, layout, size = message
+                arrays = self._receive_arrays(layout, size)
                 self.clean = True
                 return roadmap_from_parts(field_, params, arrays, scalars)
 
@@ -203,19 +204,24 @@ class _Worker:
         except (EOFError, ConnectionResetError, OSError):
             raise self._died() from None
 
-    def _receive_array(self, dtype: str, shape: tuple[int, ...]) -> np.ndarray:
-        array = np.empty(shape, dtype=np.dtype(dtype))
-        view = memoryview(array).cast("B")
-        got = 0
+    def _receive_arrays(self, layout: list[tuple[str, str, tuple, int]],
+                        size: int) -> dict[str, np.ndarray]:
+        """The arrays the worker wrote into an anonymous shared file (memfd), whose
+        descriptor comes over the socket: mapped read-only, nothing copied, the mapping
+        freed with the last array that uses it."""
         try:
-            while got < len(view):
-                count = self.sock.recv_into(view[got:])
-                if count == 0:
-                    raise EOFError
-                got += count
+            _, fds, _, _ = socket.recv_fds(self.sock, 1, 1)
         except (EOFError, ConnectionResetError, OSError):
             raise self._died() from None
-        return array
+        if len(fds) != 1:
+            raise self._died()
+        try:
+            mapped = mmap.mmap(fds[0], max(size, 1), prot=mmap.PROT_READ) if size else b""
+        finally:
+            os.close(fds[0])
+        return {name: np.frombuffer(mapped, dtype=np.dtype(dtype),
+                                    count=int(np.prod(shape)), offset=offset).reshape(shape)
+                for name, dtype, shape, offset in layout}
 
     def _died(self) -> BuildProcessDied:
         try:
@@ -301,10 +307,12 @@ def serve(fd: int) -> None:
             continue
         arrays, scalars = roadmap_parts(rm)
         del rm
-        layout = [(name, a.dtype.str, a.shape) for name, a in arrays.items()]
-        conn.send(("built", scalars, layout))
-        for array in arrays.values():
-            sock.sendall(memoryview(np.ascontiguousarray(array)).cast("B"))
+        fd, layout, size = _shared_copy(arrays)
+        try:
+            conn.send(("built", scalars, layout, size))
+            socket.send_fds(sock, [b"m"], [fd])
+        finally:
+            os.close(fd)  # the server holds its own descriptor from here on
         del arrays
         memory.trim()  # a build's temporaries are several times the roadmap
 
@@ -338,6 +346,26 @@ def _be_killed_first() -> None:
             f.write("1000")
     except OSError:
         pass  # not Linux, or not allowed: the build still runs
+
+
+def _shared_copy(arrays: dict[str, np.ndarray]) -> tuple[int, list, int]:
+    """The arrays copied into one anonymous shared file (memfd) at aligned offsets: its
+    descriptor, the layout [(name, dtype, shape, offset)] and its size in bytes."""
+    layout, size = [], 0
+    for name, array in arrays.items():
+        size = -(-size // 64) * 64  # 64-byte aligned, as numpy's own allocations
+        layout.append((name, array.dtype.str, array.shape, size))
+        size += array.nbytes
+    fd = os.memfd_create("crowdpath-roadmap", os.MFD_CLOEXEC)
+    os.ftruncate(fd, size)
+    for (_, _, _, offset), array in zip(layout, arrays.values()):
+        # pwrite fills the file's pages three times faster than faulting them in by a copy
+        # through a mapping.
+        view = memoryview(np.ascontiguousarray(array)).cast("B")
+        written = 0
+        while written < len(view):
+            written += os.pwrite(fd, view[written:], offset + written)
+    return fd, layout, size
 
 
 def _widen(sock: socket.socket) -> None:

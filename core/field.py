@@ -174,6 +174,25 @@ def _check_obstacles(obstacles: Sequence[BaseGeometry]) -> tuple[shapely.Polygon
     return tuple(polygons)
 
 
+def _check_free_space(box: Bounds, polygons: Sequence[shapely.Polygon]) -> None:
+    """Raise InvalidObstacleError (naming ``obstacles``) if the obstacles leave no free
+    space inside the bounds: nothing could be planned on such a field. The union is only
+    formed when the obstacles' areas inside the bounds add up to the bounds' area at least,
+    so a field whose obstacles cannot cover it costs one intersection per polygon."""
+    if not polygons:
+        return
+    area = shapely.box(*box)
+    inside = shapely.intersection(np.asarray(polygons, dtype=object), area)
+    if float(np.sum(shapely.area(inside))) < area.area * (1 - 1e-12):
+        return
+    free = area.difference(shapely.union_all(inside))
+    if free.is_empty or free.area <= area.area * 1e-12:
+        raise InvalidObstacleError(
+            f"the obstacles cover the whole field [{box.xmin:g}, {box.ymin:g}, {box.xmax:g}, "
+            f"{box.ymax:g}], leaving no free space to plan in; leave some of it free",
+            parameter="obstacles", bounds=list(box))
+
+
 @dataclass(frozen=True, eq=False)
 class CrowdField:
     """A crowd flow field over a bounded 2-D workspace with obstacles.
@@ -223,7 +242,9 @@ class CrowdField:
         ]
         _check_non_negative("density", grids[0])
         _check_non_negative("variance", grids[3])
-        return cls(box, *(_readonly(g) for g in grids), obstacles=_check_obstacles(obstacles))
+        polygons = _check_obstacles(obstacles)
+        _check_free_space(box, polygons)
+        return cls(box, *(_readonly(g) for g in grids), obstacles=polygons)
 
     @classmethod
     def superpose(

@@ -19,10 +19,21 @@ import numpy as np
 from numba import njit
 
 from core.cost import CostModel, integrate_segments
+from core.errors import PlanningError
 from core.field import CrowdField
 from core.objective import Weighting
 from core.obstacles import FreeSpace
 from core.search import PointLink, ShortestPathTree
+
+@dataclass(frozen=True)
+class PointProblem:
+    """Why a matrix's start or goal has no cells: ``side`` "starts" or "goals", its
+    ``index`` in that list, and the error a plan from or to it raises."""
+
+    side: str
+    index: int
+    error: PlanningError
+
 
 #: Rows of a cell array: search weight, objective, invasiveness, duration (s), length (m).
 CELL_ROWS = 5

@@ -21,9 +21,11 @@ import numpy as np
 from core.cache import ByteLRUCache
 from core.cancel import Cancellation
 from core.cost import CostModel
-from core.errors import CancelledError, NoConnectionError, NoPathError, PlanningError
+from core.errors import (BlockedPointError, CancelledError, NoConnectionError, NoPathError,
+                         OutOfBoundsError, PlanningError)
 from core.field import CrowdField
-from core.matrix import EMPTY_DIRECT, DirectSegments, integrate_direct, point_keys, read_cells
+from core.matrix import (CELL_ROWS, EMPTY_DIRECT, DirectSegments, PointProblem,
+                         integrate_direct, point_keys, read_cells)
 from core.objective import Objective, Weighting
 from core.refine import quick_refine
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
@@ -112,6 +114,9 @@ class CostMatrix:
     duration: np.ndarray
     length: np.ndarray
     trees_grown: int
+    #: The starts and goals whose rows or columns are NaN because they cannot be used,
+    #: starts first, each side by index.
+    problems: tuple[PointProblem, ...] = ()
 
 
 class Planner:
@@ -430,22 +435,57 @@ class Planner:
         Links and direct segments are cached, so a repeated request does no geometry or
         integration.
         Each cell equals what :meth:`plan` reports for its pair.
+
+        A point that cannot be planned from or to (outside the bounds, inside an obstacle,
+        or seeing no roadmap vertex) leaves its row (or column) NaN, every cell of it, and
+        its error in ``problems``, as a routing table's null entries; the other cells are
+        computed as if it were not there. Only when every start or every goal is unusable
+        does the matrix raise, the error of the first of them.
         """
         objective = Objective(objective)
         rm = self.roadmap(roadmap)
-        start_pts = _checked_points(rm, starts, "starts")
-        goal_pts = _checked_points(rm, goals, "goals")
+        start_pts, start_bad = _usable_points(rm, starts, "starts")
+        goal_pts, goal_bad = _usable_points(rm, goals, "goals")
+        _raise_if_all_unusable(start_bad, len(start_pts))
+        _raise_if_all_unusable(goal_bad, len(goal_pts))
+        start_ok = np.setdiff1d(np.arange(len(start_pts)), list(start_bad))
+        goal_ok = np.setdiff1d(np.arange(len(goal_pts)), list(goal_bad))
+        out, grown, unlinked = self._usable_cells(start_pts[start_ok], goal_pts[goal_ok],
+                                                  start_ok, goal_ok, roadmap, model,
+                                                  objective, rm)
+        for side, index in unlinked:
+            bad, points = (start_bad, start_pts) if side == "starts" else (goal_bad, goal_pts)
+            bad[index] = no_connection(points[index], f"{side}[{index}]")
+        _raise_if_all_unusable(start_bad, len(start_pts))
+        _raise_if_all_unusable(goal_bad, len(goal_pts))
+        full = np.full((CELL_ROWS - 1, len(start_pts), len(goal_pts)), np.nan)
+        full[:, start_ok[:, None], goal_ok[None, :]] = out[1:]
+        full[:, sorted(start_bad)] = np.nan  # a point found unlinkable has no cell at all
+        full[:, :, sorted(goal_bad)] = np.nan
+        problems = tuple([PointProblem("starts", i, start_bad[i]) for i in sorted(start_bad)]
+                         + [PointProblem("goals", j, goal_bad[j]) for j in sorted(goal_bad)])
+        full = np.ascontiguousarray(full)  # orjson reads it as is
+        return CostMatrix(full[0], full[1], full[2], full[3], grown, problems)
+
+    def _usable_cells(self, start_pts: np.ndarray, goal_pts: np.ndarray,
+                      start_index: np.ndarray, goal_index: np.ndarray, roadmap: RoadmapParams,
+                      model: CostModel, objective: Objective, rm: Roadmap
+                      ) -> tuple[np.ndarray, int, list[tuple[str, int]]]:
+        """(5, S, G) cells of free points (rows as :func:`read_cells`), trees grown, and the
+        (side, request index) of every point that sees no roadmap vertex. ``start_index``
+        and ``goal_index`` are the points' indices in the request (for names)."""
         unique_starts, start_of = np.unique(start_pts, axis=0, return_inverse=True)
         unique_goals, goal_of = np.unique(goal_pts, axis=0, return_inverse=True)
         start_of, goal_of = start_of.reshape(-1), goal_of.reshape(-1)
         by_goal = len(unique_goals) <= len(unique_starts)
         roots, others = (unique_goals, unique_starts) if by_goal else (unique_starts,
                                                                        unique_goals)
-        # Names of the points for errors: the first index of each distinct point.
-        root_index, other_index = ((_first_index(goal_of, len(roots)),
-                                    _first_index(start_of, len(others))) if by_goal else
-                                   (_first_index(start_of, len(roots)),
-                                    _first_index(goal_of, len(others))))
+        root_of, other_of = (goal_of, start_of) if by_goal else (start_of, goal_of)
+        root_request, other_request = ((goal_index, start_index) if by_goal else
+                                       (start_index, goal_index))
+        # Names of the points for errors: the first index in the request of each distinct one.
+        root_index = root_request[_first_index(root_of, len(roots))]
+        other_index = other_request[_first_index(other_of, len(others))]
         root_name, other_name = ("goals", "starts") if by_goal else ("starts", "goals")
         direction = TreeDirection.TO_ROOT if by_goal else TreeDirection.FROM_ROOT
         arcs = self.arc_costs(roadmap, model, rm)
@@ -467,8 +507,11 @@ class Planner:
         out[1:, better] = direct[:, better]
         same = (unique_starts[:, None, :] == unique_goals[None, :, :]).all(axis=2)
         out[:, same] = 0.0
-        out = np.ascontiguousarray(out[:, start_of][:, :, goal_of])  # orjson reads it as is
-        return CostMatrix(out[1], out[2], out[3], out[4], grown)
+        unlinked = ([(other_name, int(other_request[k])) for k in np.flatnonzero(np.isin(
+                        other_of, [i for i, link in enumerate(links) if link is None]))]
+                    + [(root_name, int(root_request[k])) for k in np.flatnonzero(np.isin(
+                        root_of, [i for i, t in enumerate(trees) if t is None]))])
+        return out[:, start_of][:, :, goal_of], grown, unlinked
 
     def _trees(self, roots: np.ndarray, root_index: np.ndarray, root_name: str,
                direction: TreeDirection, params: RoadmapParams, model: CostModel,
@@ -526,21 +569,33 @@ class Planner:
         return out
 
 
-def _checked_points(rm: Roadmap, points: Sequence[Sequence[float]], name: str) -> np.ndarray:
-    """Points (N, 2) checked at once: inside the bounds and free; the first bad one raises
-    the error :meth:`FreeSpace.check_point` raises for it, named ``name[i]``."""
+def _usable_points(rm: Roadmap, points: Sequence[Sequence[float]],
+                   name: str) -> tuple[np.ndarray, dict[int, PlanningError]]:
+    """Points (N, 2) checked at once, and the error of each one outside the bounds or
+    inside an obstacle (what :meth:`FreeSpace.check_point` raises for it, named
+    ``name[i]``) by index."""
     try:
         pts = np.asarray(points, dtype=np.float64)
     except (TypeError, ValueError):
         pts = None
     if pts is None or pts.ndim != 2 or pts.shape[1:] != (2,):
-        return np.array([rm.free.check_point(p, f"{name}[{i}]") for i, p in
-                         enumerate(points)]).reshape(-1, 2)
+        pts = np.array([rm.free.check_point(p, f"{name}[{i}]") for i, p in
+                        enumerate(points)]).reshape(-1, 2)
     ok = np.isfinite(pts).all(axis=1)
     ok[ok] = rm.free.contains(pts[ok])
+    bad: dict[int, PlanningError] = {}
     for i in np.flatnonzero(~ok):
-        rm.free.check_point(pts[i], f"{name}[{i}]")  # raises for a bad point
-    return pts.reshape(-1, 2)
+        try:
+            rm.free.check_point(pts[i], f"{name}[{i}]")  # raises for a bad point
+        except (OutOfBoundsError, BlockedPointError) as exc:
+            bad[int(i)] = exc
+    return pts.reshape(-1, 2), bad
+
+
+def _raise_if_all_unusable(bad: dict[int, PlanningError], count: int) -> None:
+    """Raise the first error if every one of ``count`` points is unusable."""
+    if count and len(bad) == count:
+        raise bad[min(bad)]
 
 
 def _first_index(inverse: np.ndarray, count: int) -> np.ndarray:

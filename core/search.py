@@ -166,6 +166,36 @@ class ShortestPathTree:
         return int(self.weight.nbytes + self.criteria.nbytes + self.parent.nbytes
                    + self.arc.nbytes)
 
+    @property
+    def reached(self) -> int:
+        """Roadmap vertices the tree reaches (the root not counted)."""
+        return int(np.isfinite(self.weight[:self.roadmap.vertex_count]).sum())
+
+    def nearest(self, max_vertices: int | None = None,
+                max_length: float | None = None) -> np.ndarray:
+        """Sorted roadmap vertices of the part of the tree nearest its root: the reached
+        vertices whose tree path is at most ``max_length`` metres long, of those the
+        ``max_vertices`` of least search weight (ties by index), and every ancestor of a
+        kept vertex, so that what is kept is a tree (search weights grow along every arc of
+        positive length, so ancestors are normally kept already)."""
+        n = self.roadmap.vertex_count
+        keep = np.isfinite(self.weight[:n])
+        if max_length is not None:
+            keep &= self.length[:n] <= max_length
+        kept = np.flatnonzero(keep)
+        if max_vertices is not None and len(kept) > max_vertices:
+            order = np.lexsort((kept, self.weight[kept]))
+            kept = kept[order[:max_vertices]]
+        mask = np.zeros(n, dtype=bool)
+        mask[kept] = True
+        frontier = kept
+        while len(frontier):
+            up = self.parent[frontier]
+            up = np.unique(up[(up >= 0) & (up < n)])
+            frontier = up[~mask[up]]
+            mask[frontier] = True
+        return np.flatnonzero(mask)
+
     def chain(self, vertex: int) -> list[int]:
         """Roadmap vertices from ``vertex`` along the tree to (not including) the root."""
         root = self.roadmap.query_vertex

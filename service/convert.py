@@ -28,7 +28,7 @@ from core import (
     RoadmapParams,
 )
 from core.field import GRID_NAMES
-from service.problems import ServiceError, limit_exceeded, validation_problem
+from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
 from service.schemas import (FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec,
                              RobotSpec)
 from service.settings import Settings
@@ -368,8 +368,24 @@ def cost_model(robot: RobotSpec, time_weight: float) -> CostModel:
                      time_weight=time_weight)
 
 
-def plan_arguments(options: PlanOptions, settings: Settings) -> dict[str, Any]:
-    return {"roadmap": roadmap_params(options.roadmap, settings),
+def plan_arguments(options: PlanOptions, settings: Settings,
+                   roadmap: RoadmapParams | None = None) -> dict[str, Any]:
+    """Core arguments of a request's plan options. With ``roadmap_id`` the roadmap's
+    parameters are the stored ones, looked up by the caller (``roadmap``); giving both
+    ``roadmap_id`` and ``roadmap`` is a 422 naming ``/roadmap_id``."""
+    if options.roadmap_id is not None:
+        if "roadmap" in options.model_fields_set:
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               "give either roadmap (parameters, built on first use) or "
+                               "roadmap_id (a roadmap built already), not both",
+                               "/roadmap_id")
+        if roadmap is None:
+            raise ServiceError(422, "validation_error", "Invalid request",
+                               "roadmap_id names a roadmap of the service's store; here give "
+                               "roadmap parameters instead", "/roadmap_id")
+    elif roadmap is None:
+        roadmap = roadmap_params(options.roadmap, settings)
+    return {"roadmap": roadmap,
             "model": cost_model(options.robot, options.time_weight),
             "objective": Objective(options.planner.value), "refine": options.refine}
 
@@ -382,6 +398,8 @@ def matrix_json(m: CostMatrix, annotations: list, precision: int | None) -> dict
         values = getattr(m, name)
         body[name] = values if precision is None else np.round(values, precision)
     body["trees_grown"] = m.trees_grown
+    body["problems"] = [{"side": p.side, "index": p.index,
+                         "problem": core_problem(p.error)[1]} for p in m.problems]
     return body
 
 

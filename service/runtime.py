@@ -48,6 +48,9 @@ from service.store.watch import WatchedStore, WriteHealth
 
 log = logging.getLogger("crowdpath")
 
+#: Seconds a request naming a roadmap still being built is asked to wait before retrying.
+NOT_READY_RETRY_AFTER = 2
+
 #: Build statuses that no longer change.
 FINISHED = ("ready", "failed")
 
@@ -70,7 +73,7 @@ class BuildJob:
     params: RoadmapParams
     status: str = "queued"
     progress: float = 0.0
-    stage: str | None = None
+    stage: str | None = "queued"
     vertices: int | None = None
     edges: int | None = None
     seconds: float | None = None
@@ -78,16 +81,38 @@ class BuildJob:
     started: float = field(default_factory=time.time)
     explicit: bool = False  # an explicit build is ready only once its arc costs are too
     claim: Claim | None = None  # this replica's claim while it builds
+    began: float | None = None  # time.perf_counter() when this replica began building
 
     @classmethod
     def of_cluster(cls, build: ClusterBuild) -> "BuildJob":
         """The status of a build another replica runs (or that failed there)."""
+        stage = "failed" if build.status == "failed" else OLDER_STAGES.get(build.stage,
+                                                                           build.stage)
         return cls(build.key, build.field_id, RoadmapParams(**build.params), build.status,
-                   build.progress, build.stage, error=build.error, started=build.started)
+                   build.progress, stage, error=build.error, started=build.started)
 
-    def ready(self, rm: Roadmap) -> None:
+    def ready(self, rm: Roadmap, seconds: float) -> None:
+        """Ready: stage done, progress 1, and ``seconds`` the whole build took."""
+        self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, seconds
         self.status, self.progress, self.stage = "ready", 1.0, "done"
-        self.vertices, self.edges, self.seconds = rm.vertex_count, rm.edge_count, rm.build_seconds
+
+    def elapsed(self) -> float:
+        """Seconds since this replica began building."""
+        return time.perf_counter() - (self.began if self.began is not None else
+                                      time.perf_counter())
+
+
+#: Stages core's build reports (:func:`core.build_roadmap`) -> stages of a build status.
+#: Core's "done" means the graph is laid out: the service then stores it (explicit builds
+#: next integrate arc costs); a plan's build is ready at once and stored after its answer.
+CORE_STAGES = {"sampling": "sampling", "neighbours": "neighbours",
+               "collision checks": "collision_checks", "graph": "graph", "done": "storing"}
+
+#: Stage names an older replica may have recorded in the cluster's table, as they are now.
+OLDER_STAGES = {"collision checks": "collision_checks", "arc costs": "arc_costs", None: "queued"}
+
+#: Progress of a build status at each stage (core's fraction is scaled into the build's).
+STORING_PROGRESS, ARC_COSTS_PROGRESS = 0.7, 0.8
 
 
 def spec_problem(exc: PlanningError) -> dict[str, Any]:
@@ -295,7 +320,7 @@ class Runtime:
             pass
         restored = self._job(field_id, key, params)
         if not restored.explicit:
-            restored.ready(rm)
+            restored.ready(rm, stored.build_seconds)
         return rm
 
     def _claim_or_wait(self, field_id: str, field_: CrowdField, key: str,
@@ -341,11 +366,14 @@ class Runtime:
         plan has its answer (the claim released once it is stored), an explicit build's
         before its arc costs (the claim released once they are ready too)."""
         job = self._job(field_id, key, params)
-        job.status, job.claim = "building", claim
+        job.status, job.claim, job.began = "building", claim, time.perf_counter()
 
         def report(stage: str, done: float) -> None:
-            job.stage, job.progress = stage, 0.8 * done
-            claim.report(stage, job.progress)
+            stage_ = CORE_STAGES.get(stage, "graph")
+            if stage_ == "storing" and not job.explicit:
+                stage_ = "graph"  # a plan's build is ready next, stored after its answer
+            job.stage, job.progress = stage_, STORING_PROGRESS * done
+            claim.report(stage_, job.progress)
             if progress is not None:
                 progress(stage, done)
 
@@ -355,12 +383,12 @@ class Runtime:
             self._abandon_build(job)
             raise
         except PlanningError as exc:
-            job.status = "failed"
+            job.status, job.stage = "failed", "failed"
             job.error = spec_problem(exc)
             self._release(job)
             raise
         except BaseException:
-            job.status = "failed"
+            job.status, job.stage = "failed", "failed"
             job.error = BUILD_FAILED
             self._release(job)
             raise
@@ -371,10 +399,10 @@ class Runtime:
             # Nobody waits for an explicit build's answer: store the roadmap first, so that
             # from the "arc costs" stage on it survives a crash of this replica.
             self._store_built(job, field_id, params, key, rm)
-            job.stage, job.progress = "arc costs", 0.8
+            job.stage, job.progress = "arc_costs", ARC_COSTS_PROGRESS
             claim.report(job.stage, job.progress)
             return rm
-        job.ready(rm)
+        job.ready(rm, job.elapsed())  # the store write's seconds are added once it is done
         write = self._writer.submit(self._store_built, job, field_id, params, key, rm)
         with self._lock:
             self._writes.add(write)
@@ -390,10 +418,30 @@ class Runtime:
         again."""
         memory.trim()  # a build's temporaries are many times the roadmap's size
         try:
-            self._put_roadmap(job, field_id, params, key, rm)
+            stored = self._put_roadmap(job, field_id, params, key, rm)
+            if stored and not job.explicit:  # a plan's build ends with its store write
+                job.seconds = job.elapsed()
+                self._record_seconds(key, job.seconds)
         finally:
             if not job.explicit:
                 self._release(job)
+
+    @staticmethod
+    def _seconds_so_far(job: BuildJob, rm: Roadmap) -> float:
+        """The build's seconds as far as they are known when its roadmap is written: all of
+        them once it is ready (a write retried later), else those until now."""
+        if job.status == "ready" and job.seconds is not None:
+            return job.seconds
+        return job.elapsed() if job.began is not None else rm.build_seconds
+
+    def _record_seconds(self, key: str, seconds: float) -> None:
+        """Store the whole build's seconds with its roadmap (written before they were
+        known); a failure only leaves the roadmap's seconds short, so it is logged."""
+        try:
+            self.store.set_build_seconds(key, seconds)
+        except Exception:
+            log.warning("could not record the build seconds of roadmap %s", key,
+                        exc_info=True)
 
     def _put_roadmap(self, job: BuildJob, field_id: str, params: RoadmapParams, key: str,
                      rm: Roadmap) -> bool:
@@ -403,7 +451,7 @@ class Runtime:
         try:
             evicted = self.store.put_roadmap(RoadmapRecord(
                 key, field_id, params_json(params), now(), rm.vertex_count, rm.edge_count,
-                rm.build_seconds, rm.vertices, rm.edges),
+                self._seconds_so_far(job, rm), rm.vertices, rm.edges),
                 keep=self.settings.max_roadmaps_per_field)
         except Exception as exc:
             self.metrics.store_failures.inc()
@@ -483,7 +531,7 @@ class Runtime:
         thread builds it again: it was only waiting on the plan's build); a plan's build is
         forgotten and its claim given up, so that the next request builds it afresh."""
         if job.explicit:
-            job.status, job.stage, job.progress = "queued", None, 0.0
+            job.status, job.stage, job.progress = "queued", "queued", 0.0
             return
         with self._lock:
             if self._jobs.get((self.tenant, job.key)) is job:
@@ -569,15 +617,49 @@ class Runtime:
             planner = self.planner(field_id)
             rm = planner.roadmap(params)
             planner.arc_costs(params, CostModel(), rm)  # ready means plans are fast
-            job.ready(rm)
+            if job.began is None:  # restored, not built: its stored seconds stand
+                stored = self.store.get_roadmap(job.key)
+                seconds = stored.build_seconds if stored is not None else rm.build_seconds
+            else:
+                seconds = job.elapsed()
+                self._record_seconds(job.key, seconds)
+            job.ready(rm, seconds)
             self._settle_jobs([])
         except Exception:  # recorded on the job; logged for operators
             log.exception("roadmap build failed for field %s", field_id)
             if job.status != "failed":
-                job.status = "failed"
+                job.status, job.stage = "failed", "failed"
                 job.error = BUILD_FAILED
         finally:
             self._release(job)
+
+    def ready_params(self, field_id: str, key: str) -> RoadmapParams | None:
+        """The parameters of a roadmap this replica knows to be ready, or None (never reads
+        the store: safe on the event loop)."""
+        with self._lock:
+            job = self._jobs.get((self.tenant, key))
+        if job is not None and job.field_id == field_id and job.status == "ready":
+            return job.params
+        return None
+
+    def roadmap_params_of(self, field_id: str, key: str) -> RoadmapParams:
+        """The parameters of the field's roadmap with id ``key`` (a ``roadmap_id``), ready
+        here, on another replica, or in the store; a 404 if the field has no such roadmap,
+        a 409 if it is not ready (blocking)."""
+        known = self.ready_params(field_id, key)
+        if known is not None:
+            return known
+        self.field(field_id)  # an unknown field is a 404 about the field
+        job = self.status(field_id, key)
+        if job is None:
+            raise ServiceError(404, "not_found", "Roadmap not found",
+                               f"field {field_id!r} has no roadmap with id {key!r} (never "
+                               "built, deleted with the field, or evicted from the store to "
+                               "make room): build it with POST .../roadmaps and use the id "
+                               "it answers, or plan with `roadmap`", "/roadmap_id", id=key)
+        if job.status != "ready":
+            raise roadmap_unusable(job)
+        return job.params
 
     def status(self, field_id: str, key: str) -> BuildJob | None:
         """The build status of a roadmap, the same on every replica: being built or failed
@@ -611,3 +693,23 @@ def stored_job(record: RoadmapRecord) -> BuildJob:
     """The status of a stored roadmap: ready."""
     return BuildJob(record.key, record.field_id, RoadmapParams(**record.params), "ready", 1.0,
                     "done", record.vertex_count, record.edge_count, record.build_seconds)
+
+
+def roadmap_unusable(job: BuildJob) -> ServiceError:
+    """The answer to a request naming, by ``roadmap_id``, a roadmap that is not ready: 409
+    while it is queued or building (Retry-After, and where to poll), 409 once it failed
+    (with the build's problem)."""
+    href = f"/v1/fields/{job.field_id}/roadmaps/{job.key}"
+    if job.status == "failed":
+        error = job.error or BUILD_FAILED
+        return ServiceError(409, "roadmap_failed", "Roadmap build failed",
+                            f"the build of roadmap {job.key!r} failed ({error.get('detail')}); "
+                            "fix its parameters and build it again with POST .../roadmaps, "
+                            "or plan with `roadmap` instead", "/roadmap_id", id=job.key,
+                            href=href, error=error)
+    return ServiceError(409, "roadmap_not_ready", "Roadmap not ready",
+                        f"roadmap {job.key!r} is still being built ({job.status}, stage "
+                        f"{job.stage}, {100 * job.progress:.0f}% done); retry after the time "
+                        "in Retry-After, or poll its status at href", "/roadmap_id",
+                        headers={"Retry-After": str(NOT_READY_RETRY_AFTER)}, id=job.key,
+                        href=href)

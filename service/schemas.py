@@ -137,7 +137,8 @@ class FieldOut(FieldSummaryOut):
     velocity_x: list[list[float]] | None = None
     velocity_y: list[list[float]] | None = None
     variance: list[list[float]] | None = None
-    obstacles: list[dict] | None = Field(None, description="GeoJSON geometries")
+    obstacles: list[Geometry] | None = Field(None, description="GeoJSON Polygon and "
+                                             "MultiPolygon geometries, metres")
     roadmaps: list["RoadmapStatusOut"] = Field(default_factory=list)
 
 
@@ -157,6 +158,10 @@ class SamplerName(str, Enum):
 class ConnectionName(str, Enum):
     radius = "radius"
     k_nearest = "k_nearest"
+
+
+#: What a roadmap id looks like: lower-case hex (24 digits today).
+ROADMAP_ID_PATTERN = r"^[0-9a-f]{1,64}$"
 
 
 class RoadmapSpec(Strict):
@@ -195,7 +200,15 @@ class PlanOptions(Strict):
     robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits")
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda: objective adds "
                                "lambda per second of travel (needs robot.max_speed if > 0)")
-    roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec, description="PRM* parameters")
+    roadmap: RoadmapSpec = Field(default_factory=RoadmapSpec, description="PRM* parameters "
+                                 "(built on first use); or give roadmap_id instead")
+    roadmap_id: str | None = Field(None, pattern=ROADMAP_ID_PATTERN, description="The id of a "
+                                   "roadmap of this field (from POST .../roadmaps, or the "
+                                   "`roadmap.id` of an answer), to plan on it as it was built, "
+                                   "instead of giving `roadmap`: 404 if the field has no such "
+                                   "roadmap, 409 (with Retry-After) while it is still being "
+                                   "built, 409 if its build failed",
+                                   examples=["3f2a9c0d1e4b5a6978c1d2e3"])
     refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
                          "cost (about a millisecond; false: the roadmap path itself, whose "
                          "figures matrices report)")
@@ -260,8 +273,8 @@ class RoadmapInfoOut(BaseModel):
     id: str
     samples: int
     seed: int
-    sampler: str
-    connection: str
+    sampler: SamplerName
+    connection: ConnectionName
     radius_factor: float
     clearance: float
     vertices: int
@@ -393,12 +406,44 @@ class MatrixOut(BaseModel):
     duration: list[list[float | None]] | None = Field(None, description="s")
     length: list[list[float | None]] | None = Field(None, description="m")
     trees_grown: int = Field(description="Dijkstra runs this request needed")
+    problems: list["MatrixPointProblemOut"] = Field(
+        default_factory=list, description="Starts and goals that cannot be used (outside "
+        "the bounds, inside an obstacle, or seeing no roadmap vertex), starts first, each in "
+        "index order: every cell of their rows (starts) or columns (goals) is null; the "
+        "other cells are computed. Empty when every point is usable. (When every start or "
+        "every goal is unusable the whole request is a 422 instead.)")
     roadmap: RoadmapInfoOut
+
+
+class MatrixSideName(str, Enum):
+    starts = "starts"
+    goals = "goals"
+
+
+class MatrixPointProblemOut(BaseModel):
+    """Why one start (a null row) or goal (a null column) of a matrix has no cells."""
+
+    side: MatrixSideName = Field(description="starts: row `index` is null; goals: column "
+                                 "`index` is null")
+    index: int = Field(description="Position of the point in the request's starts or goals")
+    problem: "ProblemOut" = Field(description="What a plan from or to this point answers "
+                                  "(its pointer names the point, e.g. /starts/3)")
 
 
 class TreeDirectionName(str, Enum):
     from_root = "from_root"
     to_root = "to_root"
+
+
+#: Most vertices a tree request may ask to keep (above any roadmap the service builds).
+MAX_TREE_VERTICES = 100_000_000
+
+
+class TreeArrayName(str, Enum):
+    """A per-vertex array a tree answer can include besides points and cost."""
+
+    parent = "parent"
+    cost_per_metre = "cost_per_metre"
 
 
 class TreeRequest(PlanOptions):
@@ -410,19 +455,42 @@ class TreeRequest(PlanOptions):
     root: Point = Field(description="Root [x, y] in metres")
     direction: TreeDirectionName = Field(TreeDirectionName.from_root, description="from_root: "
                                          "cost-to-come from the root; to_root: cost-to-go")
+    max_vertices: int | None = Field(None, ge=1, le=MAX_TREE_VERTICES, description="Keep "
+                                     "only the vertices nearest the root by search weight "
+                                     "(cost, ties broken by length), at most this many "
+                                     "(null: every reached vertex)")
+    radius: float | None = Field(None, ge=0.0, le=1e9, description="Keep only vertices whose "
+                                 "tree path to or from the root is at most this many metres "
+                                 "long (so also within this straight-line distance; null: "
+                                 "no limit)")
+    include: list[TreeArrayName] = Field(
+        default_factory=lambda: list(TreeArrayName), max_length=2,
+        description="Which per-vertex arrays besides points and cost to return (default "
+        "both); [] answers the costs only, about half the bytes")
 
 
 class TreeOut(BaseModel):
     """Tree over the roadmap: vertex i at points[i] (the root last), its parent index (-1
     for the root and unreached vertices), cost to or from the root, and the cost per metre
-    of the arc to its parent (null where there is none)."""
+    of the arc to its parent (null where there is none).
+
+    With ``max_vertices`` or ``radius`` only the kept vertices are listed (in roadmap order,
+    the root last) and ``parent`` indexes into this answer's points; every kept vertex's
+    parent is kept too, so the answer is still a tree. ``parent`` and ``cost_per_metre`` are
+    present only if ``include`` asks for them.
+
+    The tree's costs are those of roadmap paths. A plan to the same vertex may cost less: it
+    compares the roadmap path with the direct segment between its two points (and refines
+    the path locally), so its cost is at most the tree's, never more."""
 
     root: list[float]
     direction: TreeDirectionName
     points: list[list[float]]
-    parent: list[int]
+    parent: list[int] | None = None
     cost: list[float | None]
-    cost_per_metre: list[float | None]
+    cost_per_metre: list[float | None] | None = None
+    reached: int = Field(description="Roadmap vertices the tree reaches, whether kept or not "
+                         "(the root not counted)")
     roadmap: RoadmapInfoOut
 
 
@@ -451,18 +519,58 @@ class PointQueryOut(BaseModel):
     invasiveness_rate: list[float] = Field(description="I at the given velocities, per s")
 
 
+class BuildStatusName(str, Enum):
+    queued = "queued"
+    building = "building"
+    ready = "ready"
+    failed = "failed"
+
+
+class BuildStageName(str, Enum):
+    """What a build is doing, in order: ``queued``; ``sampling`` vertices in free space;
+    finding ``neighbours``; ``collision_checks`` of candidate edges; laying out the
+    ``graph``; ``storing`` it; integrating ``arc_costs`` (explicit builds, so plans on the
+    roadmap are fast); ``done`` (only with status ready) or ``failed`` (only with status
+    failed)."""
+
+    queued = "queued"
+    sampling = "sampling"
+    neighbours = "neighbours"
+    collision_checks = "collision_checks"
+    graph = "graph"
+    storing = "storing"
+    arc_costs = "arc_costs"
+    done = "done"
+    failed = "failed"
+
+
+class RoadmapParamsOut(BaseModel):
+    """The parameters a roadmap was built with (those of a RoadmapSpec, samples resolved)."""
+
+    samples: int = Field(description="Vertices asked for")
+    seed: int
+    sampler: SamplerName
+    connection: ConnectionName
+    radius_factor: float
+    clearance: float = Field(description="m")
+
+
 class RoadmapStatusOut(BaseModel):
-    """A roadmap build: queued, building, ready or failed."""
+    """A roadmap build: queued, building, ready or failed. Plan on it with ``roadmap_id``
+    set to its ``id``."""
 
     id: str
     field_id: str
-    status: Literal["queued", "building", "ready", "failed"]
-    progress: float = Field(description="0..1")
-    stage: str | None = None
-    params: dict
+    status: BuildStatusName
+    progress: float = Field(description="0..1; 1 only when ready")
+    stage: BuildStageName | None = Field(None, description="What the build is doing; done "
+                                         "exactly when status is ready")
+    params: RoadmapParamsOut
     vertices: int | None = None
     edges: int | None = None
-    build_seconds: float | None = None
+    build_seconds: float | None = Field(None, description="Seconds the whole build took "
+                                        "(sampling to the roadmap's store write, and for "
+                                        "explicit builds its arc costs), once ready")
     error: ProblemOut | None = None
     href: str
 
@@ -549,3 +657,4 @@ class EstimatedFieldOut(FieldSummaryOut):
 
 
 FieldOut.model_rebuild()
+MatrixOut.model_rebuild()

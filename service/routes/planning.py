@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Literal
+from typing import Annotated, Any, Literal
 from urllib.parse import urlencode
 
 import numpy as np
@@ -10,7 +10,8 @@ from fastapi import APIRouter, Depends, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from core import Cancellation, PlanningError, TreeDirection, invasiveness_rate, optimal_speed
+from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
+                  optimal_speed)
 from service.convert import (
     check_length,
     cost_model,
@@ -75,6 +76,11 @@ PROBLEMS = problem_responses(_400="Malformed JSON", _404="Unknown field or roadm
                              _413="Over a configured limit", _415="Body is not JSON",
                              _422="Invalid request, or no path")
 
+#: Problems of the operations that take ``roadmap_id``.
+PLAN_PROBLEMS = {**PROBLEMS, **problem_responses(
+    _409="roadmap_id names a roadmap still being built (roadmap_not_ready, Retry-After) or "
+         "whose build failed (roadmap_failed)")}
+
 
 #: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.
 GEOJSON_REDIRECT = {307: {
@@ -85,7 +91,25 @@ GEOJSON_REDIRECT = {307: {
                              "schema": {"type": "string"}}}}}
 
 
-@router.post("/plan", response_model=PlanOut, responses={**PROBLEMS, **GEOJSON_REDIRECT},
+def options_of(request, rt: Runtime, field_id: str,
+               known: RoadmapParams | None = None) -> dict[str, Any] | None:
+    """The request's core arguments, or None when its ``roadmap_id`` is to be looked up
+    (in the store: :func:`resolved_options`, off the event loop). ``known``: the roadmap's
+    parameters if this replica knows it to be ready."""
+    if request.roadmap_id is not None and known is None:
+        plan_arguments(request, rt.settings, RoadmapParams())  # only to check the options
+        return None
+    return plan_arguments(request, rt.settings, known)
+
+
+def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
+    """The request's core arguments with its ``roadmap_id`` looked up: 404 for an unknown
+    roadmap, 409 for one being built or whose build failed (blocking)."""
+    params = rt.roadmap_params_of(field_id, request.roadmap_id)
+    return plan_arguments(request, rt.settings, params)
+
+
+@router.post("/plan", response_model=PlanOut, responses={**PLAN_PROBLEMS, **GEOJSON_REDIRECT},
              openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path")
 async def plan(
@@ -110,7 +134,7 @@ async def plan(
 
 
 @router.post("/plan.geojson", response_model=PlanFeatureOut, response_class=GeoJSONResponse,
-             responses=PROBLEMS, openapi_extra=json_request_body(PlanRequest),
+             responses=PLAN_PROBLEMS, openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path, as a GeoJSON Feature")
 async def plan_geojson(field_id: str, http_request: Request,
                        rt: Runtime = Depends(runtime)) -> Response:
@@ -124,7 +148,9 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
                        response_class: type[JSONResponse]) -> Response:
     """Read a PlanRequest, plan it and answer ``formatter(result, profile)``."""
     request = await read_json(http_request, rt, PlanRequest)
-    args = plan_arguments(request, rt.settings)
+    known = None if request.roadmap_id is None else rt.ready_params(field_id,
+                                                                    request.roadmap_id)
+    args = options_of(request, rt, field_id, known)
     profile = profile_request(request.profile)
 
     def formatted(result) -> Response:
@@ -134,7 +160,7 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
     # spares a thread hop and GIL contention. warm_plan holds what it finds in the caches and
     # answers None rather than compute, so anything that may search or build goes to the
     # thread pool, formatting included, and the loop (and health checks) never wait on it.
-    warm = rt.cached_planner(field_id)
+    warm = rt.cached_planner(field_id) if args is not None else None
     result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
     if result is not None:
         return formatted(result)
@@ -143,12 +169,13 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
 
     def answer() -> Response:
         planner = rt.planner(field_id, cancellation)
-        return formatted(planner.plan(request.start, request.goal, **args))
+        plan_args = args or resolved_options(request, rt, field_id)
+        return formatted(planner.plan(request.start, request.goal, **plan_args))
 
     return await rt.heavy.run(answer, cancellation=cancellation)
 
 
-@router.post("/plans", response_model=BatchOut, responses=PROBLEMS,
+@router.post("/plans", response_model=BatchOut, responses=PLAN_PROBLEMS,
              openapi_extra=json_request_body(BatchRequest),
              summary="Plan many start/goal pairs")
 async def plan_batch(field_id: str, http_request: Request,
@@ -158,15 +185,16 @@ async def plan_batch(field_id: str, http_request: Request,
     request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
         data, "pairs", rt.settings.max_batch, "pairs per batch"),
         body_budget(2 * rt.settings.max_batch))
-    args = plan_arguments(request, rt.settings)
+    args = options_of(request, rt, field_id)
     profile = profile_request(request.profile or request.include_profile)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
     def work() -> Response:
+        args_ = args or resolved_options(request, rt, field_id)
         planner = rt.planner(field_id, cancellation)
-        planner.roadmap(args["roadmap"])  # a bad roadmap fails the whole request, once
-        results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args)
+        planner.roadmap(args_["roadmap"])  # a bad roadmap fails the whole request, once
+        results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args_)
         items = []
         for index, result in enumerate(results):
             if isinstance(result, PlanningError):
@@ -180,7 +208,7 @@ async def plan_batch(field_id: str, http_request: Request,
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
-@router.post("/matrix", response_model=MatrixOut, responses=PROBLEMS,
+@router.post("/matrix", response_model=MatrixOut, responses=PLAN_PROBLEMS,
              openapi_extra=json_request_body(MatrixRequest),
              summary="Invasiveness and duration matrices, starts x goals")
 async def matrix(field_id: str, http_request: Request,
@@ -198,22 +226,23 @@ async def matrix(field_id: str, http_request: Request,
     # starts x goals <= cells bounds starts + goals by cells + 1.
     request = await read_json(http_request, rt, MatrixRequest, check_cells,
                               body_budget(rt.settings.max_matrix_cells + 1))
-    args = plan_arguments(request, rt.settings)
+    args = options_of(request, rt, field_id)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
     def work() -> Response:
+        args_ = args or resolved_options(request, rt, field_id)
         planner = rt.planner(field_id, cancellation)
-        m = planner.matrix(request.starts, request.goals, roadmap=args["roadmap"],
-                           model=args["model"], objective=args["objective"])
-        rm = planner.roadmap(args["roadmap"])
+        m = planner.matrix(request.starts, request.goals, roadmap=args_["roadmap"],
+                           model=args_["model"], objective=args_["objective"])
+        rm = planner.roadmap(args_["roadmap"])
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
 
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
-@router.post("/tree", response_model=TreeOut, responses=PROBLEMS,
+@router.post("/tree", response_model=TreeOut, responses=PLAN_PROBLEMS,
              openapi_extra=json_request_body(TreeRequest),
              summary="The minimally invasive tree from (or to) a point")
 async def tree(field_id: str, http_request: Request,
@@ -222,35 +251,51 @@ async def tree(field_id: str, http_request: Request,
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
     request = await read_json(http_request, rt, TreeRequest)
-    args = plan_arguments(request, rt.settings)
+    args = options_of(request, rt, field_id)
     direction = TreeDirection(request.direction.value)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
     def work() -> Response:
-        t = rt.planner(field_id, cancellation).tree(request.root, direction, args["roadmap"],
-                                                    args["model"], args["objective"], "root")
-        return _tree_answer(t, direction)
+        args_ = args or resolved_options(request, rt, field_id)
+        t = rt.planner(field_id, cancellation).tree(request.root, direction, args_["roadmap"],
+                                                    args_["model"], args_["objective"], "root")
+        return _tree_answer(t, direction, request)
 
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
-def _tree_answer(t, direction: TreeDirection) -> Response:
+def _tree_answer(t, direction: TreeDirection, request: TreeRequest) -> Response:
     """A tree as drawn by clients: points (the root last), parents, costs and the cost per
-    metre of each arc to its parent (blocking: arrays of every roadmap vertex)."""
+    metre of each arc to its parent (blocking: arrays of every kept roadmap vertex). Without
+    ``max_vertices`` or ``radius`` every roadmap vertex is listed, reached or not."""
     rm = t.roadmap
-    points = np.vstack([rm.vertices, t.root.point[None]])
-    parent = t.parent
-    has_parent = parent >= 0
-    per_metre = np.full(len(parent), np.nan)
-    child = np.flatnonzero(has_parent)
-    arc_cost = t.cost[child] - t.cost[parent[child]]
-    length = np.hypot(*(points[child] - points[parent[child]]).T)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        per_metre[child] = np.where(length > 0, arc_cost / length, 0.0)
-    return JSONResponse({"root": t.root.point, "direction": direction.value, "points": points,
-                         "parent": parent, "cost": t.cost, "cost_per_metre": per_metre,
-                         "roadmap": roadmap_info(rm)})
+    n = rm.vertex_count
+    if request.max_vertices is None and request.radius is None:
+        kept = np.arange(n)
+    else:
+        kept = t.nearest(request.max_vertices, request.radius)
+    rows = np.append(kept, n)  # the root last
+    points = np.vstack([rm.vertices[kept], t.root.point[None]])
+    position = np.full(n + 1, -1, dtype=np.int64)
+    position[rows] = np.arange(len(rows))
+    tree_parent = t.parent[rows]
+    parent = np.where(tree_parent >= 0, position[np.maximum(tree_parent, 0)], -1)
+    cost = np.ascontiguousarray(t.cost[rows])
+    body = {"root": t.root.point, "direction": direction.value, "points": points,
+            "cost": cost, "reached": t.reached, "roadmap": roadmap_info(rm)}
+    include = {name.value for name in request.include}
+    if "parent" in include:
+        body["parent"] = parent
+    if "cost_per_metre" in include:
+        per_metre = np.full(len(rows), np.nan)
+        child = np.flatnonzero(parent >= 0)
+        arc_cost = cost[child] - cost[parent[child]]
+        length = np.hypot(*(points[child] - points[parent[child]]).T)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            per_metre[child] = np.where(length > 0, arc_cost / length, 0.0)
+        body["cost_per_metre"] = per_metre
+    return JSONResponse(body)
 
 
 @router.post("/invasiveness", response_model=PointQueryOut, responses=PROBLEMS,

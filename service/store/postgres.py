@@ -238,6 +238,13 @@ class PostgresStore:
             conn.execute("UPDATE roadmaps SET last_used = %s WHERE tenant = %s AND key = %s",
                          (now(), tenant, key))
 
+    def set_build_seconds(self, tenant: str, key: str, seconds: float) -> None:
+        """Record the whole build's seconds of a stored roadmap (known only after it was
+        written: an explicit build integrates its arc costs next)."""
+        with self.transaction() as conn:
+            conn.execute("UPDATE roadmaps SET build_seconds = %s WHERE tenant = %s AND "
+                         "key = %s", (seconds, tenant, key))
+
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None:
         rows = self._rows(f"SELECT {ROADMAP_COLUMNS}, arrays FROM roadmaps "
                           "WHERE tenant = %s AND key = %s", (tenant, key), binary=True)

@@ -258,6 +258,12 @@ class SqliteStore:
         self._write([("UPDATE roadmaps SET last_used = ? WHERE tenant = ? AND key = ?",
                       (now(), tenant, key))])
 
+    def set_build_seconds(self, tenant: str, key: str, seconds: float) -> None:
+        """Record the whole build's seconds of a stored roadmap (known only after it was
+        written: an explicit build integrates its arc costs next)."""
+        self._write([("UPDATE roadmaps SET build_seconds = ? WHERE tenant = ? AND key = ?",
+                      (seconds, tenant, key))])
+
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None:
         rows = self._read(f"SELECT {ROADMAP_COLUMNS}, arrays FROM roadmaps "
                           "WHERE tenant = ? AND key = ?", (tenant, key))

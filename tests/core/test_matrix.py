@@ -183,14 +183,14 @@ def test_links_and_direct_segments_are_counted_in_bytes_and_dropped_with_their_r
     assert cache.links.stats().entries == cache.directs.stats().entries == 0
 
 
-def test_matrix_errors_name_the_first_bad_point():
+def test_matrix_errors_name_the_first_bad_point_when_every_start_or_goal_is_bad():
     planner = Planner(vortex_field(obstacles=[WALL]))
     with pytest.raises(core.errors.BlockedPointError) as err:
-        planner.matrix([(1, 1), (5.0, 3.0), (5.0, 2.0)], [(9, 9)], roadmap=PARAMS)
-    assert err.value.parameter == "starts[1]"
+        planner.matrix([(5.0, 3.0), (5.0, 2.0)], [(9, 9)], roadmap=PARAMS)
+    assert err.value.parameter == "starts[0]"
     with pytest.raises(core.errors.OutOfBoundsError) as err:
-        planner.matrix([(1, 1)], [(9, 9), (9, 9), (20, 1)], roadmap=PARAMS)
-    assert err.value.parameter == "goals[2]"
+        planner.matrix([(1, 1)], [(20, 1), (5.0, 3.0)], roadmap=PARAMS)
+    assert err.value.parameter == "goals[0]"
 
 
 def test_a_point_that_sees_no_vertex_is_a_null_row_and_is_not_linked_again(monkeypatch):

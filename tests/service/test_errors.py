@@ -325,9 +325,11 @@ def test_start_and_goal_across_a_wall_is_no_path(client, walled_id):
 
 
 def test_matrix_point_out_of_bounds_names_its_index(client, blob_id):
-    body = {"starts": [[1, 1], [-8, 1]], "goals": [[9, 9]], "roadmap": {"samples": 500}}
+    # One bad start is a null row (tests/service/test_matrix_problems.py); every start bad
+    # is the 422 of the first.
+    body = {"starts": [[-8, 1], [-8, 2]], "goals": [[9, 9]], "roadmap": {"samples": 500}}
     assert_problem(client.post(f"/v1/fields/{blob_id}/matrix", json=body), 422,
-                   "out_of_bounds", "/starts/1")
+                   "out_of_bounds", "/starts/0")
 
 
 def test_tree_root_out_of_bounds(client, blob_id):

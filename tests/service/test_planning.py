@@ -379,7 +379,7 @@ def test_matrix_returns_only_the_requested_annotations(client, walled_id):
     full = matrix(client, walled_id, starts, goals)
     assert {"invasiveness", "objective", "duration", "length"} <= set(full)
     part = matrix(client, walled_id, starts, goals, annotations=["duration", "length"])
-    assert {"duration", "length", "trees_grown", "roadmap"} == set(part)
+    assert {"duration", "length", "trees_grown", "problems", "roadmap"} == set(part)
     assert part["duration"] == full["duration"] and part["length"] == full["length"]
     assert part["duration"][0][1] is None  # null across the wall, as in the full answer
     one = matrix(client, walled_id, starts, goals, annotations=["objective", "objective"])

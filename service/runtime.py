@@ -82,6 +82,7 @@ class BuildJob:
     explicit: bool = False  # an explicit build is ready only once its arc costs are too
     claim: Claim | None = None  # this replica's claim while it builds
     began: float | None = None  # time.perf_counter() when this replica began building
+    stored: bool = False  # whether this replica's write of the roadmap got through
 
     @classmethod
     def of_cluster(cls, build: ClusterBuild) -> "BuildJob":
@@ -417,14 +418,16 @@ class Runtime:
         the roadmap, serving from memory meanwhile, is written once the store takes a write
         again."""
         memory.trim()  # a build's temporaries are many times the roadmap's size
+        stored = False
         try:
             stored = self._put_roadmap(job, field_id, params, key, rm)
             if stored and not job.explicit:  # a plan's build ends with its store write
                 job.seconds = job.elapsed()
-                self._record_seconds(key, job.seconds)
         finally:
             if not job.explicit:
-                self._release(job)
+                self._release(job)  # first: waiting replicas need only the roadmap
+        if stored and not job.explicit:
+            self._record_seconds(key, job.seconds)
 
     @staticmethod
     def _seconds_so_far(job: BuildJob, rm: Roadmap) -> float:
@@ -466,6 +469,7 @@ class Runtime:
                               key, field_id)
             self._settle_jobs([])
             return False
+        job.stored = True
         self._settle_jobs(evicted)
         return True
 
@@ -622,7 +626,8 @@ class Runtime:
                 seconds = stored.build_seconds if stored is not None else rm.build_seconds
             else:
                 seconds = job.elapsed()
-                self._record_seconds(job.key, seconds)
+                if job.stored:  # else the later write of the kept roadmap carries them
+                    self._record_seconds(job.key, seconds)
             job.ready(rm, seconds)
             self._settle_jobs([])
         except Exception:  # recorded on the job; logged for operators

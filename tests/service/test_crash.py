@@ -214,7 +214,7 @@ def kill_during_build(server: CrashServer, http: httpx.Client, href: str, store:
                       moment: str) -> dict[str, Any]:
     """Follow the build's status and SIGKILL the server at ``moment``; the last status."""
     seen: list[tuple[str, str | None]] = []
-    wanted = {"writing": ("done",), "stored": ("arc costs",)}[moment]
+    wanted = {"writing": ("storing",), "stored": ("arc_costs",)}[moment]
 
     def reached():
         status = http.get(href).json()
@@ -233,7 +233,7 @@ def kill_during_build(server: CrashServer, http: httpx.Client, href: str, store:
             polls[0] += 1
             if wal_size(store) > before:
                 return True
-            if polls[0] % 100 == 0 and http.get(href).json()["stage"] != "done":
+            if polls[0] % 100 == 0 and http.get(href).json()["stage"] != "storing":
                 return False  # the write was over before it could be seen: kill anyway
             return None
 

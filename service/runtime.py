@@ -674,8 +674,12 @@ class Runtime:
         if job is not None and job.field_id == field_id and job.status != "ready":
             return job
         remote = self.cluster.build(self.tenant, key)
-        if remote is not None and remote.field_id == field_id:
+        if remote is not None and remote.field_id == field_id and not (
+                job is not None and job.field_id == field_id
+                and remote.owner == self.cluster.replica):
             return BuildJob.of_cluster(remote)
+        # This replica's own claim outlives its ready roadmap until the store write is done:
+        # the roadmap serves meanwhile, so it is ready.
         if job is not None and job.field_id == field_id:
             return job
         return next((stored_job(rec) for rec in self.store.list_roadmaps(field_id)
@@ -684,12 +688,15 @@ class Runtime:
     def statuses(self, field_id: str) -> list[BuildJob]:
         """Every roadmap of a field: stored ones and those being built anywhere."""
         seen = {rec.key: stored_job(rec) for rec in self.store.list_roadmaps(field_id)}
+        own = set()  # this replica's claims: its own jobs say more (ready while storing)
         for build in self.cluster.builds_of_field(self.tenant, field_id):
             seen[build.key] = BuildJob.of_cluster(build)
+            if build.owner == self.cluster.replica:
+                own.add(build.key)
         with self._lock:
             for (tenant, key), job in self._jobs.items():
                 if tenant == self.tenant and job.field_id == field_id and (
-                        key not in seen or job.status != "ready"):
+                        key not in seen or job.status != "ready" or key in own):
                     seen[key] = job
         return list(seen.values())
 

@@ -458,10 +458,13 @@ class Planner:
             bad[index] = no_connection(points[index], f"{side}[{index}]")
         _raise_if_all_unusable(start_bad, len(start_pts))
         _raise_if_all_unusable(goal_bad, len(goal_pts))
-        full = np.full((CELL_ROWS - 1, len(start_pts), len(goal_pts)), np.nan)
-        full[:, start_ok[:, None], goal_ok[None, :]] = out[1:]
-        full[:, sorted(start_bad)] = np.nan  # a point found unlinkable has no cell at all
-        full[:, :, sorted(goal_bad)] = np.nan
+        if start_bad or goal_bad:
+            full = np.full((CELL_ROWS - 1, len(start_pts), len(goal_pts)), np.nan)
+            full[:, start_ok[:, None], goal_ok[None, :]] = out[1:]
+            full[:, sorted(start_bad)] = np.nan  # an unlinkable point has no cell at all
+            full[:, :, sorted(goal_bad)] = np.nan
+        else:  # every point usable: the cells as read (no copy into a larger table)
+            full = out[1:]
         problems = tuple([PointProblem("starts", i, start_bad[i]) for i in sorted(start_bad)]
                          + [PointProblem("goals", j, goal_bad[j]) for j in sorted(goal_bad)])
         full = np.ascontiguousarray(full)  # orjson reads it as is

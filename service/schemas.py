@@ -544,17 +544,6 @@ class BuildStageName(str, Enum):
     failed = "failed"
 
 
-class RoadmapParamsOut(BaseModel):
-    """The parameters a roadmap was built with (those of a RoadmapSpec, samples resolved)."""
-
-    samples: int = Field(description="Vertices asked for")
-    seed: int
-    sampler: SamplerName
-    connection: ConnectionName
-    radius_factor: float
-    clearance: float = Field(description="m")
-
-
 class RoadmapStatusOut(BaseModel):
     """A roadmap build: queued, building, ready or failed. Plan on it with ``roadmap_id``
     set to its ``id``."""
@@ -565,7 +554,8 @@ class RoadmapStatusOut(BaseModel):
     progress: float = Field(description="0..1; 1 only when ready")
     stage: BuildStageName | None = Field(None, description="What the build is doing; done "
                                          "exactly when status is ready")
-    params: RoadmapParamsOut
+    params: RoadmapSpec = Field(description="The parameters it was built with, samples "
+                                "resolved: the same roadmap as `roadmap` in a request")
     vertices: int | None = None
     edges: int | None = None
     build_seconds: float | None = Field(None, description="Seconds the whole build took "

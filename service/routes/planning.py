@@ -91,7 +91,7 @@ GEOJSON_REDIRECT = {307: {
                              "schema": {"type": "string"}}}}}
 
 
-def options_of(request, rt: Runtime, field_id: str,
+def options_of(request, rt: Runtime,
                known: RoadmapParams | None = None) -> dict[str, Any] | None:
     """The request's core arguments, or None when its ``roadmap_id`` is to be looked up
     (in the store: :func:`resolved_options`, off the event loop). ``known``: the roadmap's
@@ -150,7 +150,7 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
     request = await read_json(http_request, rt, PlanRequest)
     known = None if request.roadmap_id is None else rt.ready_params(field_id,
                                                                     request.roadmap_id)
-    args = options_of(request, rt, field_id, known)
+    args = options_of(request, rt, known)
     profile = profile_request(request.profile)
 
     def formatted(result) -> Response:
@@ -185,7 +185,7 @@ async def plan_batch(field_id: str, http_request: Request,
     request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
         data, "pairs", rt.settings.max_batch, "pairs per batch"),
         body_budget(2 * rt.settings.max_batch))
-    args = options_of(request, rt, field_id)
+    args = options_of(request, rt)
     profile = profile_request(request.profile or request.include_profile)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
@@ -226,7 +226,7 @@ async def matrix(field_id: str, http_request: Request,
     # starts x goals <= cells bounds starts + goals by cells + 1.
     request = await read_json(http_request, rt, MatrixRequest, check_cells,
                               body_budget(rt.settings.max_matrix_cells + 1))
-    args = options_of(request, rt, field_id)
+    args = options_of(request, rt)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
@@ -251,7 +251,7 @@ async def tree(field_id: str, http_request: Request,
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
     request = await read_json(http_request, rt, TreeRequest)
-    args = options_of(request, rt, field_id)
+    args = options_of(request, rt)
     direction = TreeDirection(request.direction.value)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504

@@ -41,7 +41,10 @@ def test_lattice_is_a_square_grid_of_about_count_points():
 def test_too_few_samples_and_no_free_space_are_errors():
     with pytest.raises(InvalidParameterError):
         sample_free(FREE, 1, Sampler.UNIFORM, np.random.default_rng(0))
-    full = FreeSpace(uniform_field((0, 0, 1, 1), 1.0, obstacles=[shapely.box(-1, -1, 2, 2)]))
+    # A field whose obstacles cover it is refused when it is made (tests/core/
+    # test_tree_nearest.py); a clearance can still inflate them over the last free strip.
+    strip = uniform_field((0, 0, 1, 1), 1.0, obstacles=[shapely.box(-1, -1, 2, 0.9)])
+    full = FreeSpace(strip, clearance=0.5)
     with pytest.raises(InvalidParameterError, match="no free space"):
         sample_free(full, 10, Sampler.UNIFORM, np.random.default_rng(0))
 

@@ -45,6 +45,10 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.cross_site_request: (403, "a write sent by a page of another site to an open service",
                            False),
     C.not_found: (404, "no field (or roadmap) with this id", False),
+    C.roadmap_not_ready: (409, "roadmap_id names a roadmap still queued or being built "
+                           "(href: its status)", True),
+    C.roadmap_failed: (409, "roadmap_id names a roadmap whose build failed (error: why)",
+                       False),
     C.limit_exceeded: (413, "over a configured limit (limit, maximum and actual say which)",
                        False),
     C.unsupported_media_type: (415, "a body of a content type this operation does not take",
@@ -88,7 +92,8 @@ JSON_BODY = [C.malformed_json, C.unsupported_media_type, C.validation_error, C.l
 HEAVY = [C.overloaded, C.timeout]
 POINTS = [C.out_of_bounds, C.blocked_point, C.no_connection]
 PLANNING = [*WRITE, *JSON_BODY, *HEAVY, *POINTS, C.not_found, C.invalid_parameter, C.no_path,
-            C.planning_error, C.building_elsewhere, C.build_died]
+            C.planning_error, C.building_elsewhere, C.build_died, C.roadmap_not_ready,
+            C.roadmap_failed]
 
 #: operationId -> the problem codes the operation can answer.
 OPERATIONS: dict[str, list[C]] = {

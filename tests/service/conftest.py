@@ -300,6 +300,11 @@ def block_id(client) -> str:
     return upload(client, field_body("blob", obstacles=BLOCK))
 
 
+#: A roadmap whose build takes seconds in-process, far beyond a 0.2 s request timeout even
+#: when a busy machine delays the timeout: a 40,000-sample one sometimes finished first.
+CANCELLED_SAMPLES = 120_000
+
+
 def assert_cancelled_build_left_nothing(client, field_id: str, samples: int) -> None:
     """After a request answered 504 while it built a roadmap of ``samples``: the heavy
     threads become free, no build of it is listed (failed or otherwise) and no roadmap is

@@ -24,7 +24,8 @@ import pytest
 
 from service.problems import ServiceError
 from service.admission import HeavyPool
-from tests.service.conftest import (assert_cancelled_build_left_nothing, assert_problem,
+from tests.service.conftest import (CANCELLED_SAMPLES, assert_cancelled_build_left_nothing,
+                                    assert_problem,
                                     field_body, plan_body, upload)
 from tests.service.servers import CrashServer, wait_for
 
@@ -304,15 +305,15 @@ def test_work_answered_504_stops_and_frees_its_thread(tmp_path, allow_5xx):
 
 # -- a cold plan's build, in process ----------------------------------------------------------
 def test_a_cold_plan_answered_504_stops_its_build_without_failing_it(make_client, allow_5xx):
-    client = make_client(request_timeout=0.2, max_samples=50_000)
+    client = make_client(request_timeout=0.2, max_samples=CANCELLED_SAMPLES)
     fid = upload(client, field_body("blob"))
-    r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=40_000))
+    r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=CANCELLED_SAMPLES))
     assert_problem(r, 504, "timeout")
     # Nothing failed (the request gave up), so no build is reported failed; the roadmap
     # was not finished, so none is cached or stored.
-    assert_cancelled_build_left_nothing(client, fid, 40_000)
+    assert_cancelled_build_left_nothing(client, fid, CANCELLED_SAMPLES)
     # Its claim was given up: an explicit build of the same roadmap runs and is ready.
-    r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": 40_000})
+    r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": CANCELLED_SAMPLES})
     assert r.status_code == 202, r.text
     href = r.json()["href"]
     assert wait_for(lambda: client.get(href).json()["status"] in ("ready", "failed") or None,

@@ -291,21 +291,27 @@ def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, t
         plan = operation(generated, "planning.plan")
         npz = operation(generated, "fields.get_field_npz")
         answers: list[Any] = []
-        slow = threading.Thread(target=lambda: answers.append(plan.sync_detailed(
-            fid, client=c, body=models.PlanRequest.from_dict(
-                {"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": SLOW_SAMPLES}}))))
-        slow.start()
         refused = None
-        while slow.is_alive() and refused is None:
-            r = npz.sync_detailed(fid, client=c)
-            refused = r if r.status_code == 503 else None
-        slow.join(60)
+        # The window is the slow plan's hold on the thread (its 0.5 s and the cancellation
+        # after): on a busy machine the first read may land after it, so try a few seeds.
+        for seed in range(5):
+            slow = threading.Thread(target=lambda seed=seed: answers.append(plan.sync_detailed(
+                fid, client=c, body=models.PlanRequest.from_dict(
+                    {"start": [1, 1], "goal": [9, 9],
+                     "roadmap": {"samples": SLOW_SAMPLES, "seed": 100 + seed}}))))
+            slow.start()
+            while slow.is_alive() and refused is None:
+                r = npz.sync_detailed(fid, client=c)
+                refused = r if r.status_code == 503 else None
+            slow.join(60)
+            if refused is not None:
+                break
         assert refused is not None, "no 503 while the only heavy thread was busy"
         assert isinstance(refused.parsed, models.ProblemOut), refused.content
         assert refused.parsed.code is models.ProblemCode.OVERLOADED
         assert refused.headers["Retry-After"] == "1"
 
-        (timed_out,) = answers
+        timed_out = answers[-1]
         assert timed_out.status_code == 504, timed_out.content
         assert isinstance(timed_out.parsed, models.ProblemOut)
         assert timed_out.parsed.code is models.ProblemCode.TIMEOUT

@@ -12,7 +12,8 @@ from matplotlib.image import imread
 
 import service.routes.render as render_module
 from service.auth import key_digest
-from tests.service.conftest import (assert_cancelled_build_left_nothing, assert_problem,
+from tests.service.conftest import (CANCELLED_SAMPLES, assert_cancelled_build_left_nothing,
+                                    assert_problem,
                                     field_body, upload)
 
 KEYS = {"alpha-key": "alpha", "beta-key": "beta"}
@@ -156,9 +157,9 @@ def upload_as(client, body: dict, headers: dict) -> str:
 def test_a_picture_answered_504_stops_its_planning_work(make_client, allow_5xx):
     """A picture with plans on a cold roadmap that times out cancels its build: no roadmap
     is finished or reported failed, and the heavy threads are free again."""
-    client = make_client(request_timeout=0.2, max_samples=50_000)
+    client = make_client(request_timeout=0.2, max_samples=CANCELLED_SAMPLES)
     fid = upload(client, field_body("blob"))
     r = client.get(f"/v1/fields/{fid}/render.png",
-                   params={"start": "1,1", "goal": "9,9", "samples": 40_000})
+                   params={"start": "1,1", "goal": "9,9", "samples": CANCELLED_SAMPLES})
     assert_problem(r, 504, "timeout")
-    assert_cancelled_build_left_nothing(client, fid, 40_000)
+    assert_cancelled_build_left_nothing(client, fid, CANCELLED_SAMPLES)

@@ -8,8 +8,9 @@ the threaded server), which sends its progress back as it goes and then the
 roadmap's arrays in an anonymous shared file (memfd) whose descriptor goes over the socket:
 the server maps it and copies nothing.
 
-A worker that dies (killed by the kernel for memory, or by anyone) fails only the build it
-was running (:class:`BuildProcessDied`); the next build gets a new worker. A worker asks the
+Workers run at a lower CPU priority than the server (nice 10), so that on a busy machine a
+build waits for the requests rather than the other way round. A worker that dies (killed by
+the kernel for memory, or by anyone) fails only the build it was running (:class:`BuildProcessDied`); the next build gets a new worker. A worker asks the
 kernel to kill it before the server when memory runs out. A build whose request gave up
 (its progress callback raises) has its worker killed at once rather than waited for.
 """
@@ -277,6 +278,7 @@ def serve(fd: int) -> None:
     it is asked, send progress, then the roadmap's scalars, array layout and raw arrays (or
     the error)."""
     _be_killed_first()
+    _yield_to_the_server()
     _warm_up()
     sock = socket.socket(fileno=fd)
     _widen(sock)
@@ -337,6 +339,20 @@ def _warm_up() -> None:
     grid = np.zeros((3, 3))
     tiny = CrowdField.from_grids((0.0, 0.0, 1.0, 1.0), grid, grid, grid, grid)
     build_roadmap(tiny, RoadmapParams(samples=64))
+
+
+#: How much lower the workers' CPU priority is than the server's (nice increment): on a busy
+#: machine the requests go first and the builds take the time left over.
+BUILD_NICENESS = 10
+
+
+def _yield_to_the_server() -> None:
+    """Lower this process's CPU priority, so that a build competing with the server for a
+    core delays the build rather than health checks and warm plans."""
+    try:
+        os.nice(BUILD_NICENESS)
+    except OSError:
+        pass
 
 
 def _be_killed_first() -> None:

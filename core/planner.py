@@ -21,6 +21,7 @@ import numpy as np
 from core.cache import ByteLRUCache
 from core.cancel import Cancellation
 from core.cost import CostModel
+from core.detour import Candidate, DetourOutcome, check_max_detour, search_multiplier
 from core.errors import (BlockedPointError, CancelledError, NoConnectionError, NoPathError,
                          OutOfBoundsError, PlanningError)
 from core.field import CrowdField
@@ -81,7 +82,8 @@ class PlanResult:
 
     ``path`` (K, 2) m from start to goal and ``totals`` of following it;
     ``baseline_path`` / ``baseline`` the shortest-length path's; ``roadmap_objective`` the
-    objective of the roadmap path before refinement. ``profile``, the dense profile of the
+    objective of the roadmap path before refinement; ``detour`` how a plan with a
+    ``max_detour`` met it (None without one). ``profile``, the dense profile of the
     path, is evaluated on first use: the totals of a roadmap path are sums of its arcs'
     integrals, known from the trees, so an answer without a profile integrates nothing.
     """
@@ -96,6 +98,7 @@ class PlanResult:
     roadmap_objective: float
     field: CrowdField = dataclass_field(repr=False)
     model: CostModel = dataclass_field(repr=False)
+    detour: DetourOutcome | None = None
 
     @cached_property
     def profile(self) -> Profile:
@@ -241,6 +244,7 @@ class Planner:
         objective: Objective = Objective.SOCIAL,
         refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
+        max_detour: float | None = None,
     ) -> PlanResult:
         """Best path from start to goal on the roadmap, refined (unless ``refine=False``), with
         its baseline.
@@ -255,9 +259,20 @@ class Planner:
         scores better, it is taken. Ties in the objective (an empty crowd costs nothing) go to
         the shorter path, in the search and in every comparison. ``prefer`` chooses which
         tree to grow when none is cached.
+
+        ``max_detour`` (a ratio >= 1, or None for the paper's objective alone) caps the
+        plan's length at ``max_detour`` times the naive path's length (metres over metres;
+        the naive path is the baseline the result reports: refined when the plan is): the
+        plan is then the least invasive roadmap path within the cap, found by Lagrangian
+        relaxation on length (:mod:`core.detour`, a few more Dijkstras, each cached as a
+        tree so a repeat is warm), refined under the relaxed cost and kept refined only if
+        the refined path still meets the cap. If the uncapped plan meets it, it is the
+        answer; if no roadmap path but the naive one does, the naive path is.
+        ``result.detour`` says which (:class:`core.detour.DetourOutcome`). A value below 1
+        raises InvalidParameterError naming ``max_detour``.
         """
         return self._plan(start, goal, roadmap, model, Objective(objective), refine, prefer,
-                          cached_only=False)
+                          cached_only=False, max_detour=check_max_detour(max_detour))
 
     def warm_plan(
         self,
@@ -269,6 +284,7 @@ class Planner:
         objective: Objective = Objective.SOCIAL,
         refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
+        max_detour: float | None = None,
     ) -> PlanResult | None:
         """:meth:`plan`, if it can be answered from cached roadmap, arc costs and trees alone
         (a millisecond or two, refinement included); None if it would need a build, an arc
@@ -276,13 +292,13 @@ class Planner:
         it compute: safe to call where blocking is not (an event loop)."""
         try:
             return self._plan(start, goal, roadmap, model, Objective(objective), refine,
-                              prefer, cached_only=True)
+                              prefer, cached_only=True, max_detour=check_max_detour(max_detour))
         except _NotCached:
             return None
 
     def _plan(self, start, goal, params: RoadmapParams, model: CostModel,
               objective: Objective, refine: bool, prefer: TreeDirection,
-              cached_only: bool) -> PlanResult:
+              cached_only: bool, max_detour: float | None = None) -> PlanResult:
         if cached_only:
             rm = self.cached_roadmap(params)
             arcs = None if rm is None else self.cache.arcs.get(
@@ -302,6 +318,7 @@ class Planner:
         social_raw, social_totals = self._route(links, social, prefer, cached_only)
         naive_raw, naive_totals = self._route(links, naive, prefer, cached_only)
         naive_path, naive_roadmap_objective = naive_raw, naive_totals.objective
+        naive_roadmap = naive_totals
         max_segment = 0.5 * rm.radius
         if refine:
             naive_path = quick_refine(self.field, rm.free, naive_raw, model, naive, max_segment)
@@ -318,8 +335,15 @@ class Planner:
             if (social.combine(naive_totals.objective, naive_totals.length)
                     < social.combine(totals.objective, totals.length)):
                 path, totals = naive_path, naive_totals
+        detour = None
+        if max_detour is not None:
+            capped = _Capped(self, links, arcs, prefer, cached_only, refine, max_segment)
+            path, totals, roadmap_objective, detour = capped.plan(
+                max_detour, objective, (path, totals, roadmap_objective),
+                (social_raw, social_totals), (naive_raw, naive_roadmap),
+                (naive_path, naive_totals))
         return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
-                          roadmap_objective, self.field, model)
+                          roadmap_objective, self.field, model, detour)
 
     def plan_many(
         self,
@@ -387,6 +411,13 @@ class Planner:
                 tree = self.tree(goal, prefer, params, model, objective, "goal", links.goal())
             else:
                 tree = self.tree(start, prefer, params, model, objective, "start", links.start())
+        return self._read_route(links, tree, weighting)
+
+    def _read_route(self, links: "_QueryLinks", tree: ShortestPathTree,
+                    weighting: Weighting) -> tuple[np.ndarray, Totals]:
+        """The best path start -> goal through ``tree`` (or the direct segment, if it weighs
+        no more under ``weighting``) and its totals."""
+        start, goal = links.start_point, links.goal_point
         rm = tree.roadmap
         leaving = tree.direction is TreeDirection.TO_ROOT  # the other point's links leave it
         other = links.start() if leaving else links.goal()
@@ -653,6 +684,155 @@ class _QueryLinks:
             self._made[name] = self.planner.link(point, self.params, self.model, name,
                                                  self.roadmap)
         return self._made[name]
+
+
+class _Capped:
+    """The capped part of one plan (``max_detour``): the multiplier search over Lagrangian
+    trees (cached like the plan's own trees, keyed by their multiplier) and the refinement,
+    which must keep the cap."""
+
+    def __init__(self, planner: Planner, links: _QueryLinks, arcs: ArcCosts,
+                 prefer: TreeDirection, cached_only: bool, refine: bool,
+                 max_segment: float) -> None:
+        self.planner, self.links, self.arcs = planner, links, arcs
+        self.prefer, self.cached_only = prefer, cached_only
+        self.refine, self.max_segment = refine, max_segment
+        self.social = arcs.weighting(Objective.SOCIAL)
+        self.met: list[ShortestPathTree] = []
+
+    def plan(self, max_detour: float, objective: Objective,
+             uncapped: tuple[np.ndarray, Totals, float],
+             social_route: tuple[np.ndarray, Totals], naive_route: tuple[np.ndarray, Totals],
+             naive_plan: tuple[np.ndarray, Totals]
+             ) -> tuple[np.ndarray, Totals, float, DetourOutcome]:
+        """(path, totals, roadmap objective, outcome) of the capped plan, given the uncapped
+        plan, the social and naive roadmap routes and the (refined) naive plan."""
+        path, totals, roadmap_objective = uncapped
+        naive_path, naive_totals = naive_plan
+        reference = naive_totals.length
+        budget = max_detour * reference
+
+        def ratio(t: Totals) -> float:
+            return t.length / reference if reference > 0 else 1.0
+
+        social_weight = float(self.social.combine(social_route[1].objective,
+                                                  social_route[1].length))
+        if objective is Objective.NAIVE:
+            return path, totals, roadmap_objective, DetourOutcome(
+                max_detour, ratio(totals), None, False, True, 0, -math.inf)
+        if totals.length <= budget:
+            return path, totals, roadmap_objective, DetourOutcome(
+                max_detour, ratio(totals), 0.0, False, path is naive_path, 0, social_weight)
+        if max_detour == 1.0:  # nothing is shorter than the naive path: no search needed
+            return naive_path, naive_totals, naive_route[1].objective, DetourOutcome(
+                max_detour, ratio(naive_totals), None, True, True, 0, -math.inf)
+
+        def candidate(route: tuple[np.ndarray, Totals]) -> Candidate:
+            t = route[1]
+            return Candidate(float(self.social.combine(t.objective, t.length)), t.length, route)
+
+        def solve(mu: float) -> Candidate:
+            relaxed = Weighting(Objective.SOCIAL, self.social.tie + mu)
+            return candidate(self.planner._read_route(self.links, self._tree(mu, relaxed),
+                                                      relaxed))
+
+        naive_candidate = candidate(naive_route)
+        best, mu, searches, lower = search_multiplier(solve, candidate(social_route),
+                                                      naive_candidate, budget)
+        if best is not None and mu is not None and searches:
+            via = self._via(mu, budget)
+            if via is not None and via.weight < best.weight:
+                best = via
+                searches += 1
+        if best is None or best is naive_candidate:
+            return naive_path, naive_totals, naive_route[1].objective, DetourOutcome(
+                max_detour, ratio(naive_totals), mu, True, True, searches, lower)
+        raw, raw_totals = best.path
+        options = [(raw, raw_totals)]
+        if self.refine:
+            planner, rm = self.planner, self.links.roadmap
+            # Refined under the relaxed cost (which the capped path minimises, so it stays
+            # about as long) and under the social cost alone; kept only within the cap.
+            for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
+                refined = quick_refine(planner.field, rm.free, raw, self.links.model, w,
+                                       self.max_segment)
+                refined_totals = path_totals(planner.field, refined, self.links.model)
+                if refined_totals.length <= budget:
+                    options.append((refined, refined_totals))
+        options.append((naive_path, naive_totals))
+        chosen, chosen_totals = min(options, key=lambda o: float(
+            self.social.combine(o[1].objective, o[1].length)))
+        is_naive = chosen is naive_path
+        return chosen, chosen_totals, (naive_route[1] if is_naive else raw_totals).objective, \
+            DetourOutcome(max_detour, ratio(chosen_totals), mu, True, is_naive, searches, lower)
+
+    def _via(self, mu: float, budget: float) -> Candidate | None:
+        """Closing the duality gap: the best path within ``budget`` that runs along a tree
+        from the start to some vertex v and along a tree from v to the goal, over every v
+        and every pair of a tree of the search (one direction) and the tree of the last
+        multiplier in the other direction (one more Dijkstra); None if none fits.
+
+        The hull search only meets paths on the lower convex hull of (length, weight);
+        these via-vertex paths fill the lengths between hull vertices (which is where the
+        optimum lies when the gap is not zero), at the cost of a vectorised minimum per
+        tree."""
+        relaxed = Weighting(Objective.SOCIAL, self.social.tie + mu)
+        other = (TreeDirection.FROM_ROOT if self.prefer is TreeDirection.TO_ROOT
+                 else TreeDirection.TO_ROOT)
+        opposite = self._tree(mu, relaxed, other)
+        n = self.arcs.roadmap.vertex_count
+        tie = self.social.tie
+        best: tuple[float, ShortestPathTree, int] | None = None
+        for tree in self.met:
+            crit = tree.criteria[:n] + opposite.criteria[:n]  # objective, ..., length
+            weight = crit[:, 0] + tie * crit[:, 3]
+            weight[~(crit[:, 3] <= budget)] = np.inf
+            v = int(np.argmin(weight))
+            if np.isfinite(weight[v]) and (best is None or weight[v] < best[0]):
+                best = (float(weight[v]), tree, v)
+        if best is None:
+            return None
+        _, tree, v = best
+        from_start, to_goal = ((opposite, tree) if self.prefer is TreeDirection.TO_ROOT
+                               else (tree, opposite))
+        rm = self.arcs.roadmap
+        chain = from_start.chain(v)[::-1] + to_goal.chain(v)[1:]
+        path = np.vstack([self.links.start_point, rm.vertices[chain], self.links.goal_point])
+        c = from_start.criteria[v] + to_goal.criteria[v]
+        totals = Totals(invasiveness=float(c[1]), objective=float(c[0]), length=float(c[3]),
+                        duration=float(c[2]))
+        return Candidate(float(self.social.combine(totals.objective, totals.length)),
+                         totals.length, (path, totals))
+
+    def _tree(self, mu: float, weighting: Weighting,
+              direction: TreeDirection | None = None) -> ShortestPathTree:
+        """The tree of the relaxed weighting at multiplier ``mu`` in ``direction`` (default:
+        from the cache rooted at the goal or at the start, else grown toward ``prefer``'s
+        root), cached. Trees of the search (not the one ``direction`` asks for) are kept in
+        ``met``."""
+        planner, links = self.planner, self.links
+        prefix = (*planner._scope, links.params.token(), links.model.token(),
+                  f"social+{mu!r}")
+        to_goal = (*prefix, TreeDirection.TO_ROOT.value, *map(float, links.goal_point))
+        from_start = (*prefix, TreeDirection.FROM_ROOT.value, *map(float, links.start_point))
+        wanted = direction or self.prefer
+        if direction is None:
+            tree = planner.cache.trees.get(to_goal) or planner.cache.trees.get(from_start)
+        else:
+            tree = planner.cache.trees.get(to_goal if wanted is TreeDirection.TO_ROOT
+                                           else from_start)
+        if tree is None:
+            if self.cached_only:
+                raise _NotCached
+            key, link = ((to_goal, links.goal) if wanted is TreeDirection.TO_ROOT
+                         else (from_start, links.start))
+            tree = planner.cache.trees.get_or_compute(key, lambda: grow_trees(
+                self.arcs.roadmap, self.arcs, [link()], Objective.SOCIAL, wanted,
+                cancellation=planner.cancellation, weighting=weighting)[0])
+            planner._forget_if_orphaned(planner.cache.trees, key, links.params)
+        if direction is None:
+            self.met.append(tree)
+        return tree
 
 
 class _Unlinked:

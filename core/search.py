@@ -236,21 +236,26 @@ def grow_trees(
     direction: TreeDirection,
     workers: int = 1,
     cancellation: Cancellation | None = None,
+    weighting: Weighting | None = None,
 ) -> list[ShortestPathTree]:
     """The trees of :func:`grow_tree` for several roots, on up to ``workers`` threads.
 
     The search (:func:`core.dijkstra.search_tree`) releases the GIL, so trees grown on two
     threads use two cores. The arcs' search weights are laid out once for all roots.
     ``cancellation`` is checked before each root's search (one compiled call that cannot
-    check it), so a cancelled request stops within one search per thread.
+    check it), so a cancelled request stops within one search per thread. ``weighting``
+    replaces ``arcs.weighting(objective)`` (a capped plan's Lagrangian searches weigh
+    length by tie + multiplier, :mod:`core.detour`).
     """
     if len(roots) == 0:
         return []
     leaving = direction is TreeDirection.FROM_ROOT
-    weighting = arcs.weighting(objective)
+    if weighting is None:
+        weighting = arcs.weighting(objective)
     # A cost-to-go tree searches the transposed graph: the same structure, arc a carrying
     # its reverse's weight, and the robot travelling arc_reverse[a].
-    weight = arcs.weights(objective, transposed=not leaving)
+    weight = weighting.combine(arcs.objective if leaving else arcs.objective_transposed,
+                               roadmap.arc_length)
     travel = None if leaving else roadmap.arc_reverse
     values = (arcs.objective, arcs.invasiveness, arcs.duration, roadmap.arc_length)
 

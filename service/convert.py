@@ -385,9 +385,12 @@ def plan_arguments(options: PlanOptions, settings: Settings,
                                "roadmap parameters instead", "/roadmap_id")
     elif roadmap is None:
         roadmap = roadmap_params(options.roadmap, settings)
+    max_detour = (options.max_detour if "max_detour" in options.model_fields_set
+                  else settings.default_max_detour)
     return {"roadmap": roadmap,
             "model": cost_model(options.robot, options.time_weight),
-            "objective": Objective(options.planner.value), "refine": options.refine}
+            "objective": Objective(options.planner.value), "refine": options.refine,
+            "max_detour": max_detour}
 
 
 def matrix_json(m: CostMatrix, annotations: list, precision: int | None) -> dict[str, Any]:
@@ -422,6 +425,12 @@ def totals_json(t) -> dict[str, float]:
             "duration": t.duration}
 
 
+def detour_json(d) -> dict[str, Any]:
+    """The ``detour`` member of a plan answer (a core DetourOutcome)."""
+    return {"max_detour": d.max_detour, "detour": d.detour, "multiplier": d.multiplier,
+            "binding": d.binding, "naive_only": d.naive_only, "searches": d.searches}
+
+
 def profile_request(profile: ProfileSpec | bool) -> ProfileSpec | None:
     """The ProfileSpec a request's ``profile`` option stands for, or None to leave it out."""
     if profile is True:
@@ -444,6 +453,7 @@ def plan_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[st
         "improvement": (1.0 - t.invasiveness / b.invasiveness) if b.invasiveness > 0 else None,
         "refined": result.refined,
         "roadmap": roadmap_info(result.roadmap),
+        "detour": None if result.detour is None else detour_json(result.detour),
     }
     if profile is not None:
         p = result.profile.sampled(profile.max_points, profile.spacing)

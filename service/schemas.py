@@ -212,6 +212,12 @@ class PlanOptions(Strict):
     refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
                          "cost (about a millisecond; false: the roadmap path itself, whose "
                          "figures matrices report)")
+    max_detour: float | None = Field(
+        None, ge=1.0, le=1e6, description="Plans and batches only: the least invasive path "
+        "whose length is at most max_detour times the naive path's length (the `naive` "
+        "totals of the answer; a ratio, >= 1). Default: the service's default_max_detour, "
+        "unset unless the operator sets one (the paper's objective alone); null opts out of "
+        "the service's default. Matrices and trees refuse it (422).", examples=[1.15])
 
 
 class ProfileSpec(Strict):
@@ -282,6 +288,21 @@ class RoadmapInfoOut(BaseModel):
     radius: float = Field(description="connection radius r_n, m")
 
 
+class DetourOut(BaseModel):
+    """How a plan with a max_detour met it."""
+
+    max_detour: float = Field(description="The cap: most length / naive length")
+    detour: float = Field(description="Achieved: the plan's length / the naive path's length")
+    multiplier: float | None = Field(description="Lagrange multiplier on length of the last "
+                                     "search (objective units per metre): 0 when the uncapped "
+                                     "plan meets the cap, null when no roadmap path but the "
+                                     "naive one does")
+    binding: bool = Field(description="The uncapped plan is longer than the cap allows")
+    naive_only: bool = Field(description="The answer is the naive path (no other path found "
+                                         "within the cap is less invasive)")
+    searches: int = Field(description="Dijkstras the multiplier search ran")
+
+
 class PlanOut(BaseModel):
     """A plan, its profile and totals, and the naive plan's totals for comparison."""
 
@@ -298,6 +319,8 @@ class PlanOut(BaseModel):
     improvement: float | None = Field(description="1 - invasiveness / naive invasiveness")
     refined: bool
     roadmap: RoadmapInfoOut
+    detour: DetourOut | None = Field(None, description="With a max_detour (the request's or "
+                                     "the service's default): the cap and how it was met")
 
 
 class LineStringOut(BaseModel):

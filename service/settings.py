@@ -64,6 +64,10 @@ class Settings(BaseSettings):
         "is kept in memory; older ones are forgotten (a stored roadmap's status is then read "
         "from the store). Builds in progress are always kept.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
+    default_max_detour: float | None = Field(
+        None, ge=1.0, le=1e6, description="max_detour of every plan and batch that does not "
+        "give one (a request's explicit null opts out): plans then stay within this many times "
+        "the naive path's length. Unset: the paper's objective alone.")
     max_batch: int = Field(1000, ge=1, le=MAX_PAIRS, description="Most pairs in one batch "
                            f"of plans (at most {MAX_PAIRS}, the API's bound).")
     max_matrix_cells: int = Field(40_000, ge=1, description="Most starts x goals in a matrix.")

@@ -30,8 +30,8 @@ from core.matrix import (CELL_ROWS, EMPTY_DIRECT, DirectSegments, PointProblem,
 from core.objective import Objective, Weighting
 from core.refine import quick_refine
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
-from core.search import (PointLink, ShortestPathTree, TreeDirection, grow_tree, grow_trees,
-                         link_point, no_connection)
+from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
+                         grow_trees, link_point, no_connection, within_vertices)
 from core.trajectory import Profile, Totals, evaluate_path, path_totals
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
@@ -699,6 +699,8 @@ class _Capped:
         self.refine, self.max_segment = refine, max_segment
         self.social = arcs.weighting(Objective.SOCIAL)
         self.met: list[ShortestPathTree] = []
+        self.budget = math.inf  # set by plan; the searches keep to its ellipse
+        self._within: Within | None = None
 
     def plan(self, max_detour: float, objective: Objective,
              uncapped: tuple[np.ndarray, Totals, float],
@@ -711,6 +713,7 @@ class _Capped:
         naive_path, naive_totals = naive_plan
         reference = naive_totals.length
         budget = max_detour * reference
+        self.budget = budget
 
         def ratio(t: Totals) -> float:
             return t.length / reference if reference > 0 else 1.0
@@ -811,8 +814,10 @@ class _Capped:
         root), cached. Trees of the search (not the one ``direction`` asks for) are kept in
         ``met``."""
         planner, links = self.planner, self.links
+        # Keyed by the ellipse too: the tree only spans the vertices the budget allows.
         prefix = (*planner._scope, links.params.token(), links.model.token(),
-                  f"social+{mu!r}")
+                  f"social+{mu!r}", f"within {self.budget!r}",
+                  *map(float, links.start_point), *map(float, links.goal_point))
         to_goal = (*prefix, TreeDirection.TO_ROOT.value, *map(float, links.goal_point))
         from_start = (*prefix, TreeDirection.FROM_ROOT.value, *map(float, links.start_point))
         wanted = direction or self.prefer
@@ -828,11 +833,26 @@ class _Capped:
                          else (from_start, links.start))
             tree = planner.cache.trees.get_or_compute(key, lambda: grow_trees(
                 self.arcs.roadmap, self.arcs, [link()], Objective.SOCIAL, wanted,
-                cancellation=planner.cancellation, weighting=weighting)[0])
+                cancellation=planner.cancellation, weighting=weighting,
+                within=self._ellipse())[0])
             planner._forget_if_orphaned(planner.cache.trees, key, links.params)
         if direction is None:
             self.met.append(tree)
         return tree
+
+
+    def _ellipse(self) -> Within:
+        """The roadmap vertices v with |start - v| + |v - goal| <= budget and the arcs between
+        them: no path within the budget passes any other vertex (triangle inequality), so
+        the Lagrangian searches skip them; for a cap of 1.15 that is about a third of an open
+        field's vertices, and each search computes only their arcs' weights."""
+        if self._within is None:
+            vertices = self.arcs.roadmap.vertices
+            through = (np.hypot(*(vertices - self.links.start_point).T)
+                       + np.hypot(*(vertices - self.links.goal_point).T))
+            self._within = within_vertices(self.arcs.roadmap,
+                                           through <= self.budget * (1.0 + 1e-9) + 1e-9)
+        return self._within
 
 
 class _Unlinked:

@@ -196,6 +196,15 @@ class Roadmap:
         """Index of the reserved vertex that stands for a start or goal point."""
         return len(self.vertices)
 
+    @cached_property
+    def arc_source(self) -> np.ndarray:
+        """The vertex each arc leaves (2E,), in CSR order (made on first use: only searches
+        kept to part of the roadmap need it)."""
+        counts = np.diff(self.indptr)
+        source = np.repeat(np.arange(len(counts), dtype=np.int32), counts)
+        source.setflags(write=False)
+        return source
+
     @property
     def nbytes(self) -> int:
         arrays = (self.vertices, self.vertex_clearance, self.edges, self.indptr, self.arc_target,

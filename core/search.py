@@ -12,7 +12,7 @@ from __future__ import annotations
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
-from typing import Sequence
+from typing import NamedTuple, Sequence
 
 import numpy as np
 
@@ -228,6 +228,24 @@ def grow_tree(
                       cancellation=cancellation)[0]
 
 
+class Within(NamedTuple):
+    """Part of a roadmap a search may use: ``vertices`` (n,) bool, ``arcs`` the indices of
+    the arcs whose both ends are among them, and ``weight`` a buffer of arc weights (2E,),
+    infinite but at ``arcs``, which each search overwrites there (so searches that share
+    one Within must run one at a time)."""
+
+    vertices: np.ndarray
+    arcs: np.ndarray
+    weight: np.ndarray
+
+
+def within_vertices(roadmap: Roadmap, keep: np.ndarray) -> Within:
+    """The :class:`Within` of the vertices ``keep`` (n,) bool selects."""
+    keep_all = np.append(keep, False)  # the query vertex n is never kept
+    arcs = np.flatnonzero(keep_all[roadmap.arc_source] & keep_all[roadmap.arc_target])
+    return Within(keep, arcs, np.full(len(roadmap.arc_length), np.inf))
+
+
 def grow_trees(
     roadmap: Roadmap,
     arcs: ArcCosts,
@@ -237,6 +255,7 @@ def grow_trees(
     workers: int = 1,
     cancellation: Cancellation | None = None,
     weighting: Weighting | None = None,
+    within: "Within | None" = None,
 ) -> list[ShortestPathTree]:
     """The trees of :func:`grow_tree` for several roots, on up to ``workers`` threads.
 
@@ -245,7 +264,10 @@ def grow_trees(
     ``cancellation`` is checked before each root's search (one compiled call that cannot
     check it), so a cancelled request stops within one search per thread. ``weighting``
     replaces ``arcs.weighting(objective)`` (a capped plan's Lagrangian searches weigh
-    length by tie + multiplier, :mod:`core.detour`).
+    length by tie + multiplier, :mod:`core.detour`). ``within``, if given, keeps the search
+    to a set of vertices and the arcs between them (the others are never entered, seeded or
+    settled: their weights stay infinite), e.g. the ellipse a length budget allows; only
+    those arcs' weights are computed.
     """
     if len(roots) == 0:
         return []
@@ -254,8 +276,13 @@ def grow_trees(
         weighting = arcs.weighting(objective)
     # A cost-to-go tree searches the transposed graph: the same structure, arc a carrying
     # its reverse's weight, and the robot travelling arc_reverse[a].
-    weight = weighting.combine(arcs.objective if leaving else arcs.objective_transposed,
-                               roadmap.arc_length)
+    objective_of_arc = arcs.objective if leaving else arcs.objective_transposed
+    if within is None:
+        weight = weighting.combine(objective_of_arc, roadmap.arc_length)
+    else:
+        weight = within.weight
+        weight[within.arcs] = weighting.combine(objective_of_arc[within.arcs],
+                                                roadmap.arc_length[within.arcs])
     travel = None if leaving else roadmap.arc_reverse
     values = (arcs.objective, arcs.invasiveness, arcs.duration, roadmap.arc_length)
 
@@ -269,9 +296,12 @@ def grow_trees(
             c.objective_forward if leaving else c.objective_backward,
             c.invasiveness_forward if leaving else c.invasiveness_backward,
             c.duration, c.length])
+        seeds = root.weights(weighting, leaving)
+        if within is not None:
+            seeds = np.where(within.vertices[root.vertices], seeds, np.inf)
         best, criteria, parent, arc = search_tree(
             roadmap.indptr, roadmap.arc_target, weight, travel, values, root.vertices,
-            root.weights(weighting, leaving), link_values)
+            seeds, link_values)
         for array in (best, criteria, parent, arc):
             array.setflags(write=False)
         return ShortestPathTree(roadmap, weighting, direction, root, best, parent, arc,

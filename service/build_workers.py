@@ -283,6 +283,13 @@ def serve(fd: int) -> None:
     sock = socket.socket(fileno=fd)
     _widen(sock)
     conn = Connection(os.dup(fd))
+    try:
+        _serve(sock, conn)
+    except (BrokenPipeError, ConnectionResetError, EOFError):
+        pass  # the server went away (even mid-build: its next progress report finds out)
+
+
+def _serve(sock: socket.socket, conn: Connection) -> None:
     fields: OrderedDict[str, CrowdField] = OrderedDict()
     while True:
         try:

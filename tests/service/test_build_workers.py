@@ -168,3 +168,18 @@ def test_a_server_whose_build_worker_is_killed_reports_the_build_failed_and_serv
             assert server.proc.poll() is None
     finally:
         server.stop()
+
+
+def test_a_worker_whose_server_dies_mid_build_stops_quietly():
+    pool = BuildWorkers(1)
+    pool.start()
+    (pid,) = pool.worker_pids()
+    (worker,) = pool._idle
+    worker.fields[blob_field().digest] = None
+    worker.conn.send(("field", blob_field().digest, blob_field()))
+    worker.conn.send(("build", blob_field().digest, RoadmapParams(samples=150_000)))
+    assert worker.conn.recv()[0] == "progress"  # building
+    worker.conn.close()  # the server's end goes away, as when it is killed
+    worker.sock.close()
+    code = worker.process.wait(60.0)
+    assert code == 0, code  # it noticed at its next report and ended (an error: exit 1)

@@ -8,7 +8,7 @@ the threaded server), which sends its progress back as it goes and then the
 roadmap's arrays in an anonymous shared file (memfd) whose descriptor goes over the socket:
 the server maps it and copies nothing.
 
-Workers run at a lower CPU priority than the server (nice 10), so that on a busy machine a
+Workers run at a lower CPU priority than the server (nice 5), so that on a busy machine a
 build waits for the requests rather than the other way round. A worker that dies (killed by
 the kernel for memory, or by anyone) fails only the build it was running (:class:`BuildProcessDied`); the next build gets a new worker. A worker asks the
 kernel to kill it before the server when memory runs out. A build whose request gave up
@@ -41,6 +41,9 @@ Progress = Callable[[str, float], None]
 #: Fields a worker keeps between builds (most recent first), so that builds of several
 #: roadmaps of one field send its grids once.
 FIELDS_PER_WORKER = 2
+
+#: Seconds between the repeats of a build's last progress report (see _Worker.build).
+HEARTBEAT_SECONDS = 0.1
 
 #: Seconds a worker is given to stop when the workers are closed, before it is killed.
 STOP_SECONDS = 2.0
@@ -178,12 +181,20 @@ class _Worker:
             while len(self.fields) > FIELDS_PER_WORKER:
                 self.fields.popitem()
         self._send(("build", field_.digest, params))
+        last: tuple[str, float] | None = None
         while True:
+            # Between the worker's reports (a stage can take seconds), the last one is given
+            # again now and then, so that a request that gave up (its progress callback
+            # raises) kills the worker within a beat, not at the next stage.
+            while progress is not None and last is not None and last[1] < 1.0 \
+                    and not self._ready(HEARTBEAT_SECONDS):
+                progress(*last)
             message = self._receive()
             kind = message[0]
             if kind == "progress":
+                last = (message[1], message[2])
                 if progress is not None:
-                    progress(message[1], message[2])
+                    progress(*last)
             elif kind == "error":
                 self.clean = True
                 raise _rebuilt_exception(*message[1:])
@@ -192,6 +203,13 @@ class _Worker:
                 arrays = self._receive_arrays(layout, size)
                 self.clean = True
                 return roadmap_from_parts(field_, params, arrays, scalars)
+
+    def _ready(self, timeout: float) -> bool:
+        """Whether a message (or the end of the pipe) is there to read within ``timeout`` s."""
+        try:
+            return self.conn.poll(timeout)
+        except (EOFError, ConnectionResetError, OSError):
+            return True  # _receive finds out what happened
 
     def _send(self, message: tuple) -> None:
         try:
@@ -348,9 +366,11 @@ def _warm_up() -> None:
     build_roadmap(tiny, RoadmapParams(samples=64))
 
 
-#: How much lower the workers' CPU priority is than the server's (nice increment): on a busy
-#: machine the requests go first and the builds take the time left over.
-BUILD_NICENESS = 10
+#: How much lower the workers' CPU priority is than the server's (nice increment). At 5 a
+#: build competing for a core gets about a third of a request thread's share: on a busy
+#: machine requests go first, yet a cold plan's own build is not starved (at 10, under a
+#: load of 12, a 200k build took a minute to reach its second stage).
+BUILD_NICENESS = 5
 
 
 def _yield_to_the_server() -> None:

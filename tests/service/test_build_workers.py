@@ -6,7 +6,6 @@ from __future__ import annotations
 import os
 import signal
 import threading
-import time
 
 import httpx
 import numpy as np
@@ -110,14 +109,20 @@ def test_a_cancelled_build_stops_its_worker_at_once():
         pool.start()
         (pid,) = pool.worker_pids()
 
+        reports: list[str] = []
+        gave_up = threading.Event()
+
         def cancel(stage: str, done: float) -> None:
-            if stage != "sampling":
+            if not reports:  # the build has begun: give up half a second into it
+                threading.Timer(0.5, gave_up.set).start()
+            reports.append(stage)
+            if gave_up.is_set():
                 raise CancelledError("the request gave up")
 
-        began = time.monotonic()
         with pytest.raises(CancelledError):
             pool.build(blob_field(), RoadmapParams(samples=200_000), cancel)
-        assert time.monotonic() - began < 30.0
+        # Noticed within a heartbeat, not at the next stage: the repeats of the last report.
+        assert reports.count("sampling") > 1, reports
         assert pid not in pool.worker_pids()  # killed, not left building for nobody
         with pytest.raises(ProcessLookupError):
             os.kill(pid, 0)

@@ -106,14 +106,16 @@ MEMORY_EVERY = 5.0
 MB = 1024.0
 
 
-def replica_env() -> dict[str, str]:
+def replica_env(cache_mb: int) -> dict[str, str]:
     grants = {hashlib.sha256(k.encode()).hexdigest(): {"tenant": t, "role": "read-write"}
               for t, k in KEYS.items()}
     grants[hashlib.sha256(METRICS_KEY.encode()).hexdigest()] = {"tenant": "ops",
                                                                 "role": "metrics"}
     return {"CROWDPATH_API_KEYS": json.dumps(grants), "CROWDPATH_LOG_LEVEL": "warning",
             "CROWDPATH_DATABASE_WAIT_SECONDS": "3", "CROWDPATH_REQUEST_TIMEOUT": "60",
-            "CROWDPATH_DEFAULT_SAMPLES": str(PLAN_SAMPLES[0])}
+            "CROWDPATH_DEFAULT_SAMPLES": str(PLAN_SAMPLES[0]),
+            "CROWDPATH_CACHE_BYTES": str(cache_mb << 20),
+            "CROWDPATH_FIELD_CACHE_BYTES": str(max(16, cache_mb // 4) << 20)}
 
 
 # -- what happened ----------------------------------------------------------------------------
@@ -316,7 +318,7 @@ def follow_build(state: State, http: httpx.Client, tenant: str, fid: str, spec: 
                 continue
             job = r.json()
             href = job["href"]
-            record["served_by"] = r.headers.get("x-served-by")
+            record.setdefault("served_by", []).append(r.headers.get("x-served-by"))
         else:
             time.sleep(BUILD_POLL)
             r = send(state, http, f"{op}_status", tenant, "GET", href)
@@ -584,7 +586,7 @@ def render(res: dict[str, Any]) -> str:
              f"commit {res['source']['commit'][:10]}"
              + (", service/core modified" if res["source"]["dirty"] else "") + ".",
              f"{s['clients']} clients (tenants {', '.join(TENANTS)}), think time "
-             f"{s['think']:g} s; a replica SIGKILLed every {s['restart_every']:g} s and "
+             f"{s['think']:g} s; caches {s['cache_mb']} MiB per replica; a replica SIGKILLed every {s['restart_every']:g} s and "
              f"restarted {s['down']:g} s later; errors 'near a fault' end within "
              f"{s['window']:g} s after the replica/database is back.", "",
              "## Requests", "",
@@ -625,7 +627,8 @@ def render(res: dict[str, Any]) -> str:
               f"lost status: {b['reposted']}; orphaned build workers after kills: "
               f"{res['orphan_workers']}.", ""]
     p = res["phases"]
-    lines += [f"Wall time: setup {p['setup_s']:.0f} s, load {res['run_seconds']:.0f} s "
+    lines += [f"Wall time: setup {p['setup_s']:.0f} s (PostgreSQL {p['postgres_s']:.0f} s), "
+              f"load {res['run_seconds']:.0f} s "
               f"(drain {p['drain_s']:.0f} s), upload check {p['verify_s']:.0f} s.", ""]
     if res["harness_errors"]:
         lines += ["## Harness errors", "", *[f"- {e}" for e in res["harness_errors"]], ""]
@@ -641,22 +644,30 @@ def num(v: float | None, digits: int = 0) -> str:
 
 
 # -- main -------------------------------------------------------------------------------------
-def run(args) -> dict[str, Any]:
+def run(args, database: tuple[PostgresCluster, str] | None = None) -> dict[str, Any]:
+    """The soak; ``database`` (a running server and the URL of an empty database on it)
+    instead of a throwaway server of its own."""
     workdir = Path(tempfile.mkdtemp(prefix="crowdpath-soak-"))
-    pg = PostgresCluster()
+    own_pg = database is None
+    pg = PostgresCluster() if own_pg else database[0]
     cluster: Cluster | None = None
     state = State()
     phases: dict[str, float] = {}
     began = time.monotonic()
     try:
-        pg.start()
-        pg.wait_ready()
-        import psycopg
-        name = f"soak_{uuid.uuid4().hex[:8]}"
-        with psycopg.connect(pg.url, autocommit=True) as conn:
-            conn.execute(f'CREATE DATABASE "{name}"')
-        cluster = Cluster(pg.url.rsplit("/", 1)[0] + f"/{name}", REPLICAS, workdir / "cluster",
-                          env=replica_env(), served_by_header=True).start()
+        if own_pg:
+            pg.start()
+            pg.wait_ready()
+            import psycopg
+            name = f"soak_{uuid.uuid4().hex[:8]}"
+            with psycopg.connect(pg.url, autocommit=True) as conn:
+                conn.execute(f'CREATE DATABASE "{name}"')
+            url = pg.url.rsplit("/", 1)[0] + f"/{name}"
+        else:
+            url = database[1]
+        phases["postgres_s"] = time.monotonic() - began
+        cluster = Cluster(url, REPLICAS, workdir / "cluster", env=replica_env(args.cache_mb),
+                          served_by_header=True).start()
         load_start = os.getloadavg()[0]
         phases["setup_s"] = time.monotonic() - began
         serial = itertools.count()
@@ -701,7 +712,7 @@ def run(args) -> dict[str, Any]:
             "settings": {"minutes": args.minutes, "clients": args.clients, "think": args.think,
                          "restart_every": args.restart_every, "down": args.down,
                          "window": args.window, "pg_restart": args.pg_restart,
-                         "faults": args.faults, "mix": MIX, "plan_samples": PLAN_SAMPLES,
+                         "faults": args.faults, "cache_mb": args.cache_mb, "mix": MIX, "plan_samples": PLAN_SAMPLES,
                          "build_samples": BUILD_SAMPLES,
                          "fault_build_samples": FAULT_BUILD_SAMPLES,
                          "field_shape": FIELD_SHAPE},
@@ -743,7 +754,8 @@ def run(args) -> dict[str, Any]:
                     os.kill(pid, signal.SIGKILL)
                 except (ProcessLookupError, PermissionError):
                     pass
-        pg.destroy()
+        if own_pg:
+            pg.destroy()
         shutil.rmtree(workdir, ignore_errors=True)
 
 
@@ -763,6 +775,10 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
                     "requests")
     ap.add_argument("--faults", type=int, default=0, help="stop after this many kills (0: "
                     "no limit)")
+    ap.add_argument("--cache-mb", type=int, default=256, help="each replica's cache for "
+                    "roadmaps, arc costs and trees (CROWDPATH_CACHE_BYTES; decoded fields get "
+                    "a quarter): small, so that caches fill within a replica's lifetime "
+                    "between kills and the memory slope shows growth beyond them")
     ap.add_argument("--no-pg-restart", dest="pg_restart", action="store_false")
     ap.add_argument("--out", type=Path, default=RESULTS)
     args = ap.parse_args(argv)

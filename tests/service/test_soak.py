@@ -31,12 +31,12 @@ pytestmark = [
 WINDOW = 3.0
 
 
-def test_quick_soak_with_one_replica_killed(tmp_path):
+def test_quick_soak_with_one_replica_killed(postgres_server, postgres_url, tmp_path):
     sys.path.insert(0, str(ROOT / "bench"))
     import soak_bench
 
     args = soak_bench.parse(["--quick", "--window", str(WINDOW), "--out", str(tmp_path)])
-    res = soak_bench.run(args)
+    res = soak_bench.run(args, database=(postgres_server, postgres_url))
     print("\n" + soak_bench.render(res))
 
     assert not res["harness_errors"], res["harness_errors"]

@@ -128,6 +128,7 @@ class Outcome:
     status: int | None  # None: transport error
     kind: str  # "ok", "404 not_found", "502 -", "conn: ReadError", ...
     served_by: str | None = None
+    detail: str = ""  # the start of an error answer's body (a problem's detail)
 
 
 @dataclass
@@ -179,7 +180,8 @@ def send(state: State, client: httpx.Client, op: str, tenant: str, method: str, 
                           f"conn: {type(exc).__name__}"))
         return None
     state.add(Outcome(op, tenant, began, time.monotonic(), r.status_code, kind_of(r),
-                      r.headers.get("x-served-by")))
+                      r.headers.get("x-served-by"),
+                      r.text[:200] if r.status_code >= 400 else ""))
     return r
 
 
@@ -742,6 +744,9 @@ def run(args, database: tuple[PostgresCluster, str] | None = None) -> dict[str, 
             "outcomes_5xx": [asdict(o) | {"began": o.began - t0, "ended": o.ended - t0}
                              for o in state.outcomes
                              if o.status is None or o.status >= 500][:200],
+            "outcomes_4xx": [asdict(o) | {"began": o.began - t0, "ended": o.ended - t0}
+                             for o in state.outcomes
+                             if o.status is not None and 400 <= o.status < 500][:200],
         }
         return res
     finally:

@@ -11,7 +11,9 @@ The harness is the replica tests' (``tests/service/replicas.py``: uvicorn replic
 its own process, and HAProxy running ``deploy/haproxy.cfg`` rewritten for loopback, here
 with an ``X-Served-By`` header) on a throwaway PostgreSQL server
 (``tests/postgres_cluster.py``). The replicas have API keys for two tenants (``alpha``,
-``beta``) and a metrics key.
+``beta``) and a metrics key, and small caches (``--cache-mb``, 256 MiB for roadmaps, arc
+costs and trees, a quarter of it for fields) so that they fill within a replica's lifetime
+between kills.
 
 Load: ``--clients`` threads (tenants alternate), each a closed loop through HAProxy over
 its own kept-alive connection, choosing among: uploads of new fields, cold plans (new start

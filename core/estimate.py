@@ -58,6 +58,25 @@ PRIOR_SAMPLES = 3.0
 #: Candidate bandwidths for cross-validation, in grid cells.
 BANDWIDTH_CELLS = (0.5, 0.75, 1.0, 1.5, 2.0, 3.0, 4.0, 6.0)
 
+#: Largest |x|, |y| of a track sample (m): that of any field's bounds.
+MAX_COORDINATE = 1e9
+
+#: Largest |t| of a track sample (s): about 31,700 years, room for any clock (Unix seconds
+#: and milliseconds included) while differences of times stay exact enough and finite.
+MAX_TIME = 1e12
+
+#: Fastest a track may move between two samples (m/s): far above any pedestrian or tracker
+#: glitch, and low enough that squares and sums of velocities stay finite.
+MAX_TRACK_SPEED = 1e4
+
+#: Smallest grid spacing an estimate accepts (m): a millimetre; bounds must be at least as
+#: wide and high.
+MIN_CELL_SIZE = 1e-3
+
+#: Range of the time between annotated frames of an ETH/UCY file (s).
+MIN_FRAME_INTERVAL = 1e-6
+MAX_FRAME_INTERVAL = 1e6
+
 #: Kernel mass below which a node has no velocity estimate of its own.
 TINY = 1e-12
 
@@ -129,6 +148,14 @@ def make_tracks(ids: Sequence[Any], t: Sequence[float], x: Sequence[float],
         if len(bad):
             raise TrackError(f"{where}: {name} of sample {bad[0]} (track {ids[bad[0]]!r}) is "
                              "not a finite number", parameter=where, sample=int(bad[0]))
+    for name, arr, most, unit in (("t", t_arr, MAX_TIME, "s"), ("x", x_arr, MAX_COORDINATE, "m"),
+                                  ("y", y_arr, MAX_COORDINATE, "m")):
+        bad = np.flatnonzero(np.abs(arr) > most)
+        if len(bad):
+            raise TrackError(f"{where}: {name} of sample {bad[0]} (track {ids[bad[0]]!r}) is "
+                             f"{arr[bad[0]]:g} {unit}, beyond ±{most:g} {unit}; give "
+                             f"{'times' if name == 't' else 'positions'} within it (shift "
+                             "the origin)", parameter=where, sample=int(bad[0]))
     unique, track = np.unique(np.asarray([str(i) for i in ids]), return_inverse=True)
     first_id = {}
     for i, key in zip(ids, [str(i) for i in ids]):
@@ -158,8 +185,11 @@ def read_frames(text: str, frame_interval: float) -> Tracks:
     UCY and ETH Hotel, 0.667 s for the resampled ETH file); frame ids may step by any
     constant (ETH/UCY files step by 10), which is detected.
     """
-    if not (math.isfinite(frame_interval) and frame_interval > 0):
-        raise InvalidParameterError("frame_interval must be a time > 0 s",
+    if not (math.isfinite(frame_interval)
+            and MIN_FRAME_INTERVAL <= frame_interval <= MAX_FRAME_INTERVAL):
+        raise InvalidParameterError(f"frame_interval must be a time between "
+                                    f"{MIN_FRAME_INTERVAL:g} and {MAX_FRAME_INTERVAL:g} s "
+                                    f"(0.4 for UCY and ETH Hotel), got {frame_interval:g}",
                                     parameter="frame_interval")
     rows = []
     for number, line in enumerate(text.splitlines(), start=1):
@@ -189,7 +219,8 @@ def read_frames(text: str, frame_interval: float) -> Tracks:
                              "grid; check the file (or resample it)", parameter="tracks")
     else:
         step = 1.0
-    t = (data[:, 0] - frames[0]) / step * frame_interval
+    with np.errstate(over="ignore"):  # frame ids too far apart: make_tracks refuses them
+        t = (data[:, 0] - frames[0]) / step * frame_interval
     ids = [int(p) if float(p).is_integer() else p for p in data[:, 1]]
     return make_tracks(ids, t, data[:, 2], data[:, 3])
 
@@ -384,6 +415,15 @@ def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
     i = np.flatnonzero(pair)
     p0 = np.column_stack([tracks.x[i], tracks.y[i]])
     p1 = np.column_stack([tracks.x[i + 1], tracks.y[i + 1]])
+    with np.errstate(over="ignore"):  # samples too close in time: refused just below
+        velocity = (p1 - p0) / dt[i, None]
+        fast = np.flatnonzero(~(np.hypot(velocity[:, 0], velocity[:, 1]) <= MAX_TRACK_SPEED))
+    if len(fast):
+        k = int(i[fast[0]])
+        raise TrackError(f"track {tracks.ids[tracks.track[k]]!r} moves faster than "
+                         f"{MAX_TRACK_SPEED:g} m/s between t = {tracks.t[k]:g} s and "
+                         f"{tracks.t[k + 1]:g} s; check its times (s) and positions (m)",
+                         parameter="tracks")
     has_next = np.zeros(tracks.count, dtype=bool)
     has_prev = np.zeros(tracks.count, dtype=bool)
     has_next[i] = True
@@ -391,7 +431,7 @@ def motion(tracks: Tracks, max_gap_steps: float = MAX_GAP_STEPS) -> Motion:
     extra = (0.5 * (~has_prev).astype(float) + 0.5 * (~has_next).astype(float)) * nominal
     keep = extra > 0
     span = float(tracks.t.max() - tracks.t.min()) + nominal
-    return Motion(0.5 * (p0 + p1), (p1 - p0) / dt[i, None], dt[i], tracks.track[i],
+    return Motion(0.5 * (p0 + p1), velocity, dt[i], tracks.track[i],
                   np.column_stack([tracks.x[keep], tracks.y[keep]]), extra[keep], span)
 
 
@@ -415,9 +455,10 @@ class Estimate:
 
 
 def fit_bounds(tracks: Tracks, margin: float = 1.0) -> tuple[float, float, float, float]:
-    """The data's extent grown by ``margin`` metres."""
-    return (float(tracks.x.min() - margin), float(tracks.y.min() - margin),
-            float(tracks.x.max() + margin), float(tracks.y.max() + margin))
+    """The data's extent grown by ``margin`` metres (within ±MAX_COORDINATE)."""
+    lo, hi = -MAX_COORDINATE, MAX_COORDINATE  # samples are within them: so are the bounds
+    return (max(float(tracks.x.min() - margin), lo), max(float(tracks.y.min() - margin), lo),
+            min(float(tracks.x.max() + margin), hi), min(float(tracks.y.max() + margin), hi))
 
 
 class _Grid:
@@ -429,8 +470,15 @@ class _Grid:
         if not (xmax > xmin and ymax > ymin):
             raise InvalidParameterError("bounds must have xmin < xmax and ymin < ymax",
                                         parameter="bounds")
-        if not (math.isfinite(cell) and cell > 0):
-            raise InvalidParameterError("cell_size must be > 0 m", parameter="cell_size")
+        if not (math.isfinite(cell) and cell >= MIN_CELL_SIZE):
+            raise InvalidParameterError(f"cell_size must be at least {MIN_CELL_SIZE:g} m, got "
+                                        f"{cell:g}", parameter="cell_size")
+        if not (xmax - xmin >= MIN_CELL_SIZE and ymax - ymin >= MIN_CELL_SIZE):
+            # Narrower grids have spacings whose inverses (kernel widths in cells) overflow.
+            raise InvalidParameterError(
+                f"bounds [{xmin:g}, {ymin:g}, {xmax:g}, {ymax:g}] must be at least "
+                f"{MIN_CELL_SIZE:g} m wide and high; give wider bounds", parameter="bounds")
+        # Both below 2e12 (extents up to 2e9 m, cells from 1e-3 m): round() cannot overflow.
         nodes = (round((xmax - xmin) / cell) + 1) * (round((ymax - ymin) / cell) + 1)
         if nodes > max_nodes:
             raise LimitExceededError(f"a {cell:g} m grid over these bounds has {nodes} grid "
@@ -627,6 +675,11 @@ def _unsupported_cells(grid: _Grid, support: np.ndarray, threshold: float) -> li
                                     parameter="block_below")
     low = support < threshold
     cells = low[:-1, :-1] & low[1:, :-1] & low[:-1, 1:] & low[1:, 1:]
+    if cells.all():
+        raise InvalidParameterError(f"block_below {threshold:g} blocks every cell (the most "
+                                    f"support of any node is {float(support.max()):.3g}), "
+                                    "leaving no free space; give a lower block_below",
+                                    parameter="block_below")
     rows, cols = np.nonzero(cells)
     if len(rows) == 0:
         return []

@@ -127,6 +127,11 @@ def _check_non_negative(name: str, grid: np.ndarray) -> None:
         )
 
 
+#: Largest |x|, |y| of bounds and obstacle vertices (m): far beyond any venue, and small
+#: enough that extents, squares and geometry operations stay finite.
+MAX_COORDINATE = 1e9
+
+
 def _check_bounds(bounds: Sequence[float]) -> Bounds:
     try:
         values = [float(v) for v in bounds]
@@ -139,9 +144,9 @@ def _check_bounds(bounds: Sequence[float]) -> Bounds:
             "bounds must be four finite numbers [xmin, ymin, xmax, ymax]", parameter="bounds"
         )
     box = Bounds(*values)
-    if any(abs(v) > 1e9 for v in values):
+    if any(abs(v) > MAX_COORDINATE for v in values):
         raise InvalidFieldError(
-            f"bounds must be within ±1e9 m, got {values}", parameter="bounds")
+            f"bounds must be within ±{MAX_COORDINATE:g} m, got {values}", parameter="bounds")
     if not (box.xmax > box.xmin and box.ymax > box.ymin):
         raise InvalidFieldError(
             f"bounds are empty or inverted: need xmin < xmax and ymin < ymax, got {values}",
@@ -161,6 +166,13 @@ def _check_obstacles(obstacles: Sequence[BaseGeometry]) -> tuple[shapely.Polygon
             )
         if geometry.is_empty:
             raise InvalidObstacleError(f"{where} is empty", parameter=where)
+        # Before any geometry operation: GEOS overflows on coordinates near 1e308.
+        coordinates = shapely.get_coordinates(geometry)
+        if not np.all(np.abs(coordinates) <= MAX_COORDINATE):
+            raise InvalidObstacleError(
+                f"{where} has a vertex beyond ±{MAX_COORDINATE:g} m (the largest bounds a "
+                "field may have); clip it to the field's bounds", parameter=where,
+                reason="coordinates out of range")
         if not geometry.is_valid:
             reason = shapely.is_valid_reason(geometry)
             raise InvalidObstacleError(

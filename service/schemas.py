@@ -12,7 +12,7 @@ from typing import Annotated, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, create_model, model_validator
 
-from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS
+from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS, MIN_CELL_SIZE
 from core.trajectory import DEFAULT_PROFILE_POINTS
 
 #: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
@@ -697,7 +697,8 @@ class EstimateRequest(Strict):
 
     tracks: list[TrackIn] = Field(min_length=1, max_length=MAX_TRACKS, description="Pedestrian "
                                   "tracks (the service may allow fewer: max_tracks)")
-    cell_size: float | None = Field(None, gt=0, le=100, description="Grid spacing, m (0.5)")
+    cell_size: float | None = Field(None, ge=MIN_CELL_SIZE, le=100,
+                                    description="Grid spacing, m (0.5)")
     bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] | None = Field(
         None, description="[xmin, ymin, xmax, ymax] m; default: the data's extent + 1 m")
     bandwidth: float | None = Field(None, gt=0, le=100, description="Kernel bandwidth, m; "

@@ -11,7 +11,10 @@ from starlette.responses import Response
 
 from core import Cancellation
 from core.estimate import (
+    MAX_FRAME_INTERVAL,
     MAX_GAP,
+    MIN_CELL_SIZE,
+    MIN_FRAME_INTERVAL,
     Estimate,
     estimate_field,
     read_csv,
@@ -24,7 +27,6 @@ from service.routes.common import JSONResponse, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
 from service.schemas import (
-    MAX_OBSERVED_INTERVALS,
     EstimatedFieldOut,
     EstimateRequest,
     TrackFileFormat,
@@ -34,6 +36,12 @@ from service.store import FieldRecord
 router = APIRouter(prefix="/v1", tags=["fields"])
 
 TEXT_TYPES = ("text/plain", "text/csv")
+
+#: Most ``observed`` query parameters: 200 of the longest (`observed=` and two 24-character
+#: floats, 60 bytes) are 12 KiB, well inside the default 32 KiB request line and headers
+#: (CROWDPATH_MAX_HEADER_BYTES), so that a request the spec allows is not refused 431 by the
+#: HTTP protocol before the app sees it. JSON bodies take up to MAX_OBSERVED_INTERVALS.
+MAX_QUERY_OBSERVED = 200
 
 
 def summary(est: Estimate) -> dict[str, Any]:
@@ -62,21 +70,23 @@ def summary(est: Estimate) -> dict[str, Any]:
 async def estimate(
     request: Request,
     rt: Runtime = Depends(writable_runtime),
-    frame_interval: Annotated[float | None, Query(gt=0, description="text/plain files: "
-                                                  "seconds between annotated frames")] = None,
+    frame_interval: Annotated[float | None, Query(
+        ge=MIN_FRAME_INTERVAL, le=MAX_FRAME_INTERVAL,
+        description="text/plain files: seconds between annotated frames")] = None,
     header: Annotated[bool, Query(description="text/csv: the first row names the columns "
                                   "(else t,id,x,y)")] = True,
-    cell_size: Annotated[float | None, Query(gt=0, le=100, description="files: grid "
+    cell_size: Annotated[float | None, Query(ge=MIN_CELL_SIZE, le=100, description="files: grid "
                                              "spacing, m")] = None,
     bandwidth: Annotated[float | None, Query(gt=0, le=100, description="files: kernel "
                                              "bandwidth, m")] = None,
     window_from: Annotated[float | None, Query(description="files: first time, s")] = None,
     window_to: Annotated[float | None, Query(description="files: end time, s")] = None,
     observed: Annotated[list[str] | None, Query(
-        max_length=MAX_OBSERVED_INTERVALS,
+        max_length=MAX_QUERY_OBSERVED,
         description="files: when the cameras ran, one `from,to` (s, the tracks' clock) per "
-                    "parameter, repeated for several intervals; default: inferred from the "
-                    "samples")] = None,
+                    "parameter, repeated for several intervals (at most "
+                    f"{MAX_QUERY_OBSERVED}, so that the request line fits the header limit; "
+                    "more in a JSON body); default: inferred from the samples")] = None,
     max_gap: Annotated[float | None, Query(gt=0, le=1e9, description="files, without "
                                            "observed: a stretch longer than this (s) with no "
                                            f"sample is not observed ({MAX_GAP:g})")] = None,

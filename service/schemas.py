@@ -8,11 +8,13 @@ describe them exactly in the OpenAPI document.
 from __future__ import annotations
 
 from enum import Enum
-from typing import Annotated, Literal, Union
+from typing import Annotated, Any, Literal, Union
 
 from pydantic import BaseModel, ConfigDict, Field, RootModel, create_model, model_validator
 
-from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS, MIN_CELL_SIZE
+from core.estimate import MAX_COORDINATE as MAX_TRACK_COORDINATE
+from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS, MAX_TIME, MIN_CELL_SIZE
+from core.field import MAX_COORDINATE, MAX_MAGNITUDE
 from core.trajectory import DEFAULT_PROFILE_POINTS
 
 #: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
@@ -45,14 +47,29 @@ MAX_TRACK_SAMPLES = 1_000_000
 #: Observed [from, to] intervals of one estimate: core's MAX_OBSERVED_INTERVALS (imported).
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+
+def core_range(limit: float) -> Any:
+    """Declare [-limit, limit] in the spec for a number core checks (so the refusal keeps
+    core's code and message, e.g. invalid_field naming the grid row and column)."""
+    return Field(allow_inf_nan=False, json_schema_extra={"minimum": -limit, "maximum": limit})
+
+
+#: Bounds and obstacle vertices, m (core.field checks them: invalid_field / invalid_obstacle).
+Coordinate = Annotated[float, core_range(MAX_COORDINATE)]
+#: Grid values: people/m^2, m/s, m^2/s^2 (core.field checks their magnitude: invalid_field).
+GridValue = Annotated[float, core_range(MAX_MAGNITUDE)]
+#: Track sample times, s, and positions, m (core.estimate checks them: invalid_tracks).
+TrackTime = Annotated[float, core_range(MAX_TIME)]
+TrackCoordinate = Annotated[float, core_range(MAX_TRACK_COORDINATE)]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,
                                            description="[x, y] in metres",
                                            examples=[[1.0, 2.0]])]
 Velocity = Annotated[list[Annotated[float, Field(ge=-100, le=100)]], Field(
     min_length=2, max_length=2, description="[vx, vy] in m/s", examples=[[0.5, 0.0]])]
-Grid = Annotated[list[Annotated[list[FiniteFloat], Field(max_length=MAX_GRID_NODES)]],
+Grid = Annotated[list[Annotated[list[GridValue], Field(max_length=MAX_GRID_NODES)]],
                  Field(min_length=2, max_length=MAX_GRID_NODES)]
-Position = Annotated[list[FiniteFloat], Field(min_length=2, max_length=3)]
+Position = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Ring = Annotated[list[Position], Field(min_length=4, max_length=MAX_RING_POSITIONS)]
 
 
@@ -100,7 +117,7 @@ class FieldUpload(Strict):
 
     name: str | None = Field(None, max_length=200, description="Label for people; not part of "
                              "the id", examples=["atrium, Monday rush"])
-    bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] = Field(
+    bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] = Field(
         description="[xmin, ymin, xmax, ymax] in metres", examples=[[0, 0, 10, 10]])
     density: Grid | None = Field(None, description="people/m^2, ny rows of nx values",
                                  examples=[[[1, 1], [1, 1]]])
@@ -668,10 +685,10 @@ class TrackIn(Strict):
     """One pedestrian's samples, in time order."""
 
     id: Annotated[Union[str, int], Field(description="Track id (unique in the request)")]
-    t: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES,
+    t: list[TrackTime] = Field(max_length=MAX_TRACK_SAMPLES,
                                  description="Times, s (increasing)")
-    x: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES, description="x, m")
-    y: list[FiniteFloat] = Field(max_length=MAX_TRACK_SAMPLES, description="y, m")
+    x: list[TrackCoordinate] = Field(max_length=MAX_TRACK_SAMPLES, description="x, m")
+    y: list[TrackCoordinate] = Field(max_length=MAX_TRACK_SAMPLES, description="y, m")
 
 
 class ObservedInterval(RootModel[list[FiniteFloat]]):
@@ -699,7 +716,7 @@ class EstimateRequest(Strict):
                                   "tracks (the service may allow fewer: max_tracks)")
     cell_size: float | None = Field(None, ge=MIN_CELL_SIZE, le=100,
                                     description="Grid spacing, m (0.5)")
-    bounds: Annotated[list[FiniteFloat], Field(min_length=4, max_length=4)] | None = Field(
+    bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] | None = Field(
         None, description="[xmin, ymin, xmax, ymax] m; default: the data's extent + 1 m")
     bandwidth: float | None = Field(None, gt=0, le=100, description="Kernel bandwidth, m; "
                                     "chosen by cross-validation if omitted")

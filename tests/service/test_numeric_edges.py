@@ -467,6 +467,9 @@ def test_declared_bounds_are_enforced(client, label, pointer, keyword, bound, ki
     a validation error (the request may still fail for another documented reason, such as a
     limit of the service, but never for this input's schema)."""
     method, path, _, body = valid_request(client, label)
+    if pointer.startswith("/components"):  # a superposition instead of the four grids
+        body = {"bounds": body["bounds"], "components": [
+            {name: body[name] for name in ("density", "velocity_x", "velocity_y", "variance")}]}
 
     def send(value):
         if in_query and path == "/v1/fields:estimate":  # file options: send a file
@@ -481,7 +484,8 @@ def test_declared_bounds_are_enforced(client, label, pointer, keyword, bound, ki
     assert outside.status_code == 422, outside.text[:400]
     problem = outside.json()
     pointers = [problem.get("pointer")] + [e["pointer"] for e in problem.get("errors") or []]
-    assert pointer in pointers, (pointers, problem["detail"])
+    # The input itself, or what holds it (core names the grid, the bounds, the track).
+    assert any(p and pointer.startswith(p) for p in pointers), (pointers, problem["detail"])
     if keyword in ("minimum", "maximum"):
         at = send(int(bound) if kind == "integer" else bound)
         assert at.status_code < 500, at.text[:400]

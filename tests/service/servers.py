@@ -35,8 +35,10 @@ def free_port() -> int:
 class CrashServer:
     """``python -m uvicorn service.main:app`` on a free local port over ``data_dir``."""
 
-    def __init__(self, data_dir: Path, log_path: Path, env: dict[str, str] | None = None) -> None:
+    def __init__(self, data_dir: Path, log_path: Path, env: dict[str, str] | None = None,
+                 args: tuple[str, ...] = ()) -> None:
         self.data_dir = data_dir
+        self.args = tuple(args)  # more uvicorn options, e.g. ("--http", PROTOCOL)
         self.log_path = log_path
         self.extra_env = dict(env or {})
         self.proc: subprocess.Popen | None = None
@@ -62,7 +64,7 @@ class CrashServer:
             with self.log_path.open("ab") as log:
                 self.proc = subprocess.Popen(
                     [sys.executable, "-m", "uvicorn", "service.main:app", "--host",
-                     "127.0.0.1", "--port", str(self.port), "--log-level", "warning"],
+                     "127.0.0.1", "--port", str(self.port), "--log-level", "warning", *self.args],
                     cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
             if self._wait_healthy():
                 return self

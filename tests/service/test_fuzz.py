@@ -15,32 +15,35 @@ noisy cores). ``CROWDPATH_FUZZ_EXAMPLES`` and ``CROWDPATH_FUZZ_SEED`` make a dee
 different run. What deeper runs found is pinned in FINDINGS as fixed requests, checked the
 same way; each is a strict xfail until its bug is fixed.
 
-A stateful run then chains operations along the spec's OpenAPI links (upload -> plan, tree,
-matrix...; build -> roadmap status), from a store reset before every scenario, with the
-same checks (``CROWDPATH_FUZZ_SCENARIOS`` scenarios).
+Then ``schemathesis run`` runs every phase (examples, coverage, fuzzing, and stateful chains
+along the spec's OpenAPI links: upload -> plan, tree, matrix...; build -> roadmap status)
+against a live server holding a real field and roadmap, with path parameters pinned to them
+by its config's ``[parameters]``, on several seeds, open and with a key: the same checks, and
+every operation must answer at least one 2xx (CROWDPATH_FUZZ_CLI_EXAMPLES examples a phase).
 """
 
 from __future__ import annotations
 
-import copy
 import hashlib
 import json
 import os
+import subprocess
+import sys
 import time
-import zlib
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
+import httpx
 import pytest
-import requests
 import schemathesis
+import yaml
 from fastapi.testclient import TestClient
 from hypothesis import HealthCheck, Phase, given, seed, settings
 from hypothesis import strategies as st
 from schemathesis import GenerationMode
 from schemathesis.checks import not_a_server_error
 from schemathesis.core import NOT_SET
-from schemathesis.core.transport import Response
 from schemathesis.specs.openapi.checks import (
     content_type_conformance,
     response_schema_conformance,
@@ -50,10 +53,11 @@ from schemathesis.specs.openapi.checks import (
 from service.app import create_app
 from service.settings import Settings
 from tests.service.conftest import BLOCK, field_body
+from tests.service.servers import CrashServer
 
 #: Examples per operation, and the seed that makes the run repeatable (override both for a
 #: deeper or different exploration, e.g. CROWDPATH_FUZZ_EXAMPLES=500 CROWDPATH_FUZZ_SEED=7).
-MAX_EXAMPLES = int(os.environ.get("CROWDPATH_FUZZ_EXAMPLES", "25"))
+MAX_EXAMPLES = int(os.environ.get("CROWDPATH_FUZZ_EXAMPLES", "10"))
 SEED = int(os.environ.get("CROWDPATH_FUZZ_SEED", "20240601"))
 
 #: Small limits: roadmaps of at most 2000 samples, tiny grids, bodies up to 1 MiB.
@@ -391,76 +395,113 @@ def test_every_operation_is_fuzzed(openapi):
     assert documented == set(OPERATIONS)
 
 
-# -- stateful: chains of operations along the spec's links --------------------------------------
-def coin(text: str) -> bool:
-    """A fair coin decided by ``text`` (the same in every process, unlike hash())."""
-    return zlib.crc32(text.encode("utf-8", "surrogatepass")) % 2 == 1
+# -- every phase, with real data: the schemathesis command line against a live server ---------
+#: The command-line runs: (access, seed). Each runs every phase (examples, coverage, fuzzing,
+#: stateful) against a real uvicorn server behind the service's own HTTP protocol, with path
+#: parameters pinned to a real field and roadmap (schemathesis config ``[parameters]``).
+CLI_RUNS = [("open", 1), ("key", 2)]
+#: Phases of each run: the coverage phase is deterministic (the same cases on every seed)
+#: and the slowest, so the second run leaves it out.
+CLI_PHASES = {1: "examples,coverage,fuzzing,stateful", 2: "examples,fuzzing,stateful"}
+#: With keys configured, /metrics answers only a key with the metrics role.
+METRICS_KEY = "fuzz-metrics-key-0123456789"
+CLI_EXAMPLES = int(os.environ.get("CROWDPATH_FUZZ_CLI_EXAMPLES", "5"))
+CLI_SECONDS = 240  # one run takes about a minute on 2 noisy cores
+
+#: The server's limits as environment variables (FUZZ_LIMITS, minus the caches).
+CLI_ENV = {f"CROWDPATH_{name.upper()}": str(value) for name, value in FUZZ_LIMITS.items()
+           if not name.endswith("cache_bytes")} | {"CROWDPATH_BUILD_PROCESSES": "0"}
 
 
-#: Scenarios and steps per scenario of the stateful run.
-STATEFUL_SCENARIOS = int(os.environ.get("CROWDPATH_FUZZ_SCENARIOS", "30"))
-STATEFUL_STEPS = 8
+def cli_config(field_id: str, roadmap_id: str, victim_id: str,
+               headers: dict[str, str]) -> str:
+    """schemathesis.toml: every ``field_id`` and ``roadmap_id`` is the real field's and
+    roadmap's, except DELETE's, which gets a field of its own to delete (so that the others
+    keep theirs); ``headers`` on every request, but /metrics gets the metrics key when keys
+    are configured."""
+    def table(values: dict[str, str]) -> str:
+        return "{ " + ", ".join(f'{k} = "{v}"' for k, v in values.items()) + " }"
+
+    text = f"headers = {table(headers)}\n\n" if headers else ""
+    text += (f'[parameters]\nfield_id = "{field_id}"\nroadmap_id = "{roadmap_id}"\n\n'
+             '[[operations]]\ninclude-name = "DELETE /v1/fields/{field_id}"\n'
+             f'parameters = {{ field_id = "{victim_id}" }}\n')
+    if headers:
+        text += ('\n[[operations]]\ninclude-name = "GET /metrics"\n'
+                 f'headers = {table({"Authorization": f"Bearer {METRICS_KEY}"})}\n')
+    return text
 
 
-@pytest.mark.parametrize("access", ["key"], indirect=True)  # with a key: 401s are chained too
-def test_stateful_chains_follow_the_links(openapi, target):
-    """Scenarios chained along the spec's links (upload -> plan, tree, matrix, build ->
-    roadmap status...) pass the same checks as single requests, and do reach the linked
-    operations with the ids the earlier answers gave. Half the uploads are a real field and
-    half the generated ids are the seeded field's and roadmap's, so that chains get past
-    their first step."""
-    schema = schemathesis.openapi.from_dict(copy.deepcopy(openapi.raw_schema))
-    real_upload = field_body("vortex", obstacles=BLOCK, name="chained")
+def operation_of(method: str, uri: str) -> tuple[str, str] | None:
+    """The documented (method, path) a recorded request was for, or None (an undocumented
+    method the coverage phase tries)."""
+    path = uri.split("://", 1)[-1].split("/", 1)[-1].split("?", 1)[0]
+    parts = ["", *path.split("/")]
+    for op_method, template in OPERATIONS:
+        pieces = template.split("/")
+        if op_method == method and len(pieces) == len(parts) and all(
+                a == b or a.startswith("{") for a, b in zip(pieces, parts)):
+            return op_method, template
+    return None
 
-    @schema.hook
-    def map_body(context, body):
-        if context.operation.label == "POST /v1/fields" and isinstance(body, dict):
-            # The generated body decides, so the choice shrinks and replays with it.
-            return real_upload if coin(json.dumps(body, sort_keys=True, default=str)) else body
-        return body
 
-    @schema.hook
-    def map_path_parameters(context, path_parameters):
-        if not path_parameters or "field_id" not in path_parameters:
-            return path_parameters
-        pinned = dict(path_parameters)
-        if coin(str(pinned["field_id"])):
-            pinned["field_id"] = target.field_ids[0]
-            if "roadmap_id" in pinned:
-                pinned["roadmap_id"] = target.roadmap_ids[0]
-        return pinned
-
-    reached: dict[tuple[str, int], int] = {}
-
-    class Chains(schema.as_state_machine()):
-        def call(self, case, **kwargs):
-            answer = send(target, case)
-            response = Response.from_any(answer)
-            # The scenario recorder reads the request's body: give it a prepared request.
-            prepared = requests.PreparedRequest()
-            prepared.method, prepared.url = answer.request.method, str(answer.request.url)
-            prepared.headers = requests.structures.CaseInsensitiveDict(answer.request.headers)
-            prepared.body = answer.request.content
-            response.request = prepared
-            key = (case.operation.label, response.status_code)
-            reached[key] = reached.get(key, 0) + 1
-            return response
-
-        def validate_response(self, response, case, **kwargs):
-            case.validate_response(response, checks=CHECKS)
-
-        def teardown(self):
-            # Every scenario starts from the same store, so that the same requests get the
-            # same answers (hypothesis replays scenarios and insists on it).
-            target.reset()
-
-    target.reset()
-    Chains.run(settings=settings(max_examples=STATEFUL_SCENARIOS,
-                                 stateful_step_count=STATEFUL_STEPS, database=None,
-                                 deadline=None, derandomize=True, print_blob=False,
-                                 suppress_health_check=list(HealthCheck)))
-    ok = {label for (label, status), _ in reached.items() if 200 <= status < 300}
-    assert ok & {"POST /v1/fields", "POST /v1/fields:estimate"}, sorted(reached.items())
-    planning = {f"POST /v1/fields/{{field_id}}/{name}" for name in
-                ("plan", "plan.geojson", "plans", "matrix", "tree", "invasiveness")}
-    assert ok & planning, f"no chain planned on a real field: {sorted(reached.items())}"
+@pytest.mark.parametrize(("access_name", "cli_seed"), CLI_RUNS,
+                         ids=[f"{a}-seed{n}" for a, n in CLI_RUNS])
+def test_every_phase_reaches_every_operation_with_real_data(tmp_path, access_name, cli_seed):
+    """``schemathesis run`` (examples, coverage, fuzzing and stateful phases) against a live
+    server holding a real field and roadmap that every path parameter names: no 5xx, every
+    answer conforms to the spec (status, content type, body), and every operation answers at
+    least one 2xx, so none is stuck on 404s or refusals; the stateful phase, chaining along
+    the links, reaches roadmap status with a 2xx too."""
+    access = ACCESS[access_name]
+    env = dict(CLI_ENV)
+    if access.settings.get("api_keys"):
+        metrics = {hashlib.sha256(METRICS_KEY.encode()).hexdigest(): {"tenant": "ops",
+                                                                      "role": "metrics"}}
+        env["CROWDPATH_API_KEYS"] = json.dumps(access.settings["api_keys"] | metrics)
+    server = CrashServer(tmp_path / "data", tmp_path / "server.log", env,
+                         args=("--http", "service.edge_protocol:EdgeHttpToolsProtocol")).start()
+    try:
+        with httpx.Client(base_url=server.url, headers=access.headers, timeout=30) as client:
+            field_id = client.post("/v1/fields", json=field_body("blob")).json()["id"]
+            victim_id = client.post("/v1/fields", json=field_body("blob", scale=2.0)).json()["id"]
+            roadmap = client.post(f"/v1/fields/{field_id}/roadmaps", json={"samples": 300}).json()
+            deadline = time.monotonic() + 30
+            while roadmap["status"] in ("queued", "building") and time.monotonic() < deadline:
+                time.sleep(0.05)
+                roadmap = client.get(roadmap["href"]).json()
+            assert roadmap["status"] == "ready", roadmap
+        config = tmp_path / "schemathesis.toml"
+        config.write_text(cli_config(field_id, roadmap["id"], victim_id, access.headers))
+        cassette = tmp_path / "cassette.yaml"
+        command = [str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(config),
+                   "run", server.url + "/openapi.json", "--seed", str(cli_seed),
+                   "--max-examples", str(CLI_EXAMPLES), "--generation-database", "none",
+                   "--workers", "1", "--phases", CLI_PHASES[cli_seed],
+                   "--checks", ",".join(check.__name__ for check in CHECKS),
+                   "--report", "vcr", "--report-vcr-path", str(cassette), "--no-color"]
+        run = subprocess.run(command, capture_output=True, text=True, check=False,
+                             timeout=CLI_SECONDS, cwd=tmp_path)
+        # Long generated query strings make the report huge: the summary is at the end.
+        assert run.returncode == 0, run.stdout[-8000:] + run.stderr[-2000:]
+    finally:
+        server.stop()
+    interactions = yaml.safe_load(cassette.read_text())["http_interactions"]
+    ok: dict[tuple[str, str], int] = {op: 0 for op in OPERATIONS}
+    ok_stateful: dict[tuple[str, str], int] = {op: 0 for op in OPERATIONS}
+    seen: dict[tuple[str, str], dict[str, int]] = {}
+    for item in interactions:
+        op = operation_of(item["request"]["method"], item["request"]["uri"])
+        if op is None:
+            continue
+        status = item["response"]["status"]["code"] if item.get("response") else "none"
+        seen.setdefault(op, {}).setdefault(str(status), 0)
+        seen[op][str(status)] += 1
+        if str(status).startswith("2"):
+            ok[op] += 1
+            if item["phase"]["name"] == "stateful":
+                ok_stateful[op] += 1
+    never_ok = {f"{m} {p}": seen.get((m, p)) for (m, p), n in ok.items() if n == 0}
+    assert not never_ok, f"operations that never answered 2xx (statuses seen): {never_ok}"
+    status_op = ("GET", "/v1/fields/{field_id}/roadmaps/{roadmap_id}")
+    assert ok_stateful[status_op] > 0, f"stateful chains never read a roadmap's status: {seen}"

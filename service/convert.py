@@ -385,8 +385,12 @@ def plan_arguments(options: PlanOptions, settings: Settings,
                                "roadmap parameters instead", "/roadmap_id")
     elif roadmap is None:
         roadmap = roadmap_params(options.roadmap, settings)
-    max_detour = (options.max_detour if "max_detour" in options.model_fields_set
-                  else settings.default_max_detour)
+    if "max_detour" not in type(options).model_fields:  # matrices and trees take no cap
+        max_detour = None
+    elif "max_detour" in options.model_fields_set:
+        max_detour = options.max_detour  # null: no cap, whatever the service's default
+    else:
+        max_detour = settings.default_max_detour
     return {"roadmap": roadmap,
             "model": cost_model(options.robot, options.time_weight),
             "objective": Objective(options.planner.value), "refine": options.refine,

@@ -229,12 +229,19 @@ class PlanOptions(Strict):
     refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
                          "cost (about a millisecond; false: the roadmap path itself, whose "
                          "figures matrices report)")
+
+
+class CappedPlanOptions(PlanOptions):
+    """Options of plans and batches: those of :class:`PlanOptions` and a length cap
+    (matrices and trees report roadmap paths of one weighting and take no cap: sending one
+    there is a 422 naming it)."""
+
     max_detour: float | None = Field(
-        None, ge=1.0, le=1e6, description="Plans and batches only: the least invasive path "
+        None, ge=1.0, le=1e6, description="The least invasive path "
         "whose length is at most max_detour times the naive path's length (the `naive` "
         "totals of the answer; a ratio, >= 1). Default: the service's default_max_detour, "
         "unset unless the operator sets one (the paper's objective alone); null opts out of "
-        "the service's default. Matrices and trees refuse it (422).", examples=[1.15])
+        "the service's default.", examples=[1.15])
 
 
 class ProfileSpec(Strict):
@@ -250,7 +257,7 @@ class ProfileSpec(Strict):
                                   "(null: max_points evenly)")
 
 
-class PlanRequest(PlanOptions):
+class PlanRequest(CappedPlanOptions):
     """Plan from start to goal."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
@@ -370,7 +377,7 @@ class PairIn(Strict):
     goal: Point = Field(description="Goal [x, y] in metres")
 
 
-class BatchRequest(PlanOptions):
+class BatchRequest(CappedPlanOptions):
     """Several start/goal pairs on one roadmap."""
 
     model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [

@@ -12,7 +12,6 @@ import orjson
 from fastapi import Depends, Request
 from pydantic import BaseModel
 from starlette.responses import JSONResponse as StarletteJSONResponse
-from starlette.responses import Response
 
 from service.auth import Principal, reader, writer
 from service.convert import parse_body

@@ -89,14 +89,6 @@ def options_of(request, rt: Runtime,
     return plan_arguments(request, rt.settings, known)
 
 
-def refuse_max_detour(request) -> None:
-    """Matrices and trees report roadmap paths of one weighting: a max_detour of the
-    request is a 422 naming it (the service's default does not apply to them)."""
-    if request.max_detour is not None:
-        raise ServiceError(422, "validation_error", "Invalid request",
-                           "max_detour applies to plans and batches (POST .../plan, "
-                           ".../plans), not to matrices or trees: leave it out",
-                           "/max_detour")
 
 
 def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
@@ -223,7 +215,6 @@ async def matrix(field_id: str, http_request: Request,
     # starts x goals <= cells bounds starts + goals by cells + 1.
     request = await read_json(http_request, rt, MatrixRequest, check_cells,
                               body_budget(rt.settings.max_matrix_cells + 1))
-    refuse_max_detour(request)
     args = options_of(request, rt)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
@@ -249,7 +240,6 @@ async def tree(field_id: str, http_request: Request,
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
     request = await read_json(http_request, rt, TreeRequest)
-    refuse_max_detour(request)
     args = options_of(request, rt)
     direction = TreeDirection(request.direction.value)
 

@@ -299,7 +299,8 @@ def follow_build(state: State, http: httpx.Client, tenant: str, fid: str, spec: 
                  op: str, started: threading.Event | None = None,
                  run_ends: float = math.inf) -> dict[str, Any]:
     """POST a build and poll its status until ready or failed (bounded). A status that is
-    gone (404: its replica was killed before the build was shared) or unreachable makes the
+    gone (404: its replica was killed before the build was shared), failed with
+    ``build_lost`` (its replica was killed and the claim lapsed) or unreachable makes the
     build be POSTed again, as a client would. Returns what happened."""
     began = time.monotonic()
     record: dict[str, Any] = {"op": op, "tenant": tenant, "field": fid, "spec": spec,
@@ -341,7 +342,12 @@ def follow_build(state: State, http: httpx.Client, tenant: str, fid: str, spec: 
             record["result"] = "ready"
             break
         if job["status"] == "failed":
-            record["result"] = f"failed {(job.get('error') or {}).get('code')}"
+            code = (job.get("error") or {}).get("code")
+            if code == "build_lost":  # its replica was killed: ask again, as it says
+                record["statuses"]["failed build_lost"] += 1
+                href = None
+                continue
+            record["result"] = f"failed {code}"
             break
     record["seconds"] = time.monotonic() - began
     record["result"] = record["result"] or "gave up"

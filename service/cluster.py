@@ -29,6 +29,8 @@ import uuid
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
 
+from service.problems import problem_body
+
 log = logging.getLogger("crowdpath")
 
 #: How long a claim lives without renewal (s): a dead builder's roadmap is taken over
@@ -59,6 +61,14 @@ class ClusterBuild:
     stage: str | None
     error: dict[str, Any] | None
     started: float
+
+
+def build_lost(owner: str) -> dict[str, Any]:
+    """The problem of a build whose replica stopped before finishing it."""
+    return problem_body(503, "build_lost", "Roadmap build lost",
+                        f"the replica building this roadmap ({owner}) stopped before it "
+                        "finished (its claim's lease lapsed); ask for it again with POST "
+                        ".../roadmaps (or plan on it), and another replica builds it")
 
 
 class Claim:
@@ -227,16 +237,23 @@ class PostgresCoordinator:
         return self._builds("field_id = %s", (tenant, field_id))
 
     def _builds(self, condition: str, args: tuple) -> list[ClusterBuild]:
+        """The claims matching ``condition``. A claim whose lease lapsed unreleased (its
+        replica was killed mid-build) is reported failed, with a ``build_lost`` problem,
+        until a new build request takes it over."""
         with self._store.transaction() as conn:
             rows = conn.execute(
-                "SELECT key, field_id, params, owner, status, progress, stage, error, started "
-                f"FROM builds WHERE tenant = %s AND {condition} AND "
-                "(status = 'failed' OR lease_until >= clock_timestamp())", args).fetchall()
-        return [ClusterBuild(args[0], key, field_id, json.loads(params), owner, status,
-                             float(progress), stage, json.loads(error) if error else None,
-                             float(started))
-                for key, field_id, params, owner, status, progress, stage, error, started
-                in rows]
+                "SELECT key, field_id, params, owner, status, progress, stage, error, started, "
+                "lease_until < clock_timestamp() "
+                f"FROM builds WHERE tenant = %s AND {condition}", args).fetchall()
+        found = []
+        for key, field_id, params, owner, status, progress, stage, error, started, lapsed \
+                in rows:
+            problem = json.loads(error) if error else None
+            if status != "failed" and lapsed:
+                status, stage, problem = "failed", "failed", build_lost(owner)
+            found.append(ClusterBuild(args[0], key, field_id, json.loads(params), owner,
+                                      status, float(progress), stage, problem, float(started)))
+        return found
 
     def wait(self, tenant: str, key: str, seconds: float) -> None:
         """Sleep until the claim on (tenant, key) is released or ``seconds`` pass."""

@@ -45,6 +45,8 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.cross_site_request: (403, "a write sent by a page of another site to an open service",
                            False),
     C.not_found: (404, "no field (or roadmap) with this id", False),
+    C.build_lost: (503, "the replica building the roadmap stopped before it finished (a "
+                   "failed build's error; POST the build again)", True),
     C.roadmap_not_ready: (409, "roadmap_id names a roadmap still queued or being built "
                            "(href: its status)", True),
     C.roadmap_failed: (409, "roadmap_id names a roadmap whose build failed (error: why)",

@@ -426,6 +426,7 @@ class ProblemCode(str, Enum):
     build_queue_full = "build_queue_full"  # 503
     building_elsewhere = "building_elsewhere"  # 503
     build_died = "build_died"  # 503
+    build_lost = "build_lost"  # 503, in a failed build's status
     roadmap_not_ready = "roadmap_not_ready"  # 409
     roadmap_failed = "roadmap_failed"  # 409
     store_unavailable = "store_unavailable"  # 503

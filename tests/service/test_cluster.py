@@ -271,3 +271,36 @@ def test_the_listener_reconnects_and_then_drops_what_it_may_have_missed(postgres
     finally:
         cluster.close()
         store.close()
+
+
+def test_a_build_whose_replica_died_is_reported_failed_once_its_lease_lapses(
+        replicas, postgres_url):
+    from core import RoadmapParams, roadmap_key
+
+    a, b = replicas(2)
+    field_id = upload(a)
+    key = roadmap_key(field_id, RoadmapParams(samples=SAMPLES))
+    href = f"/v1/fields/{field_id}/roadmaps/{key}"
+    with psycopg.connect(postgres_url, autocommit=True) as conn:  # a builder killed mid-way
+        conn.execute(
+            "INSERT INTO builds (tenant, key, field_id, params, owner, lease_until, status, "
+            "progress, stage, started) VALUES ('public', %s, %s, %s, 'gone:1:dead', "
+            "clock_timestamp() + interval '0.5 seconds', 'building', 0.3, 'neighbours', 0)",
+            (key, field_id, '{"samples": %d}' % SAMPLES))
+    assert a.get(href).json()["status"] == "building"
+    time.sleep(0.8)
+    for replica in (a, b):  # every replica says so, and the listing agrees
+        status = replica.get(href).json()
+        assert (status["status"], status["stage"]) == ("failed", "failed"), status
+        assert status["error"]["code"] == "build_lost"
+        assert "POST" in status["error"]["detail"]
+        listed = {job["id"]: job for job in replica.get(f"/v1/fields/{field_id}/roadmaps").json()}
+        assert listed[key]["status"] == "failed"
+    # Asking again takes the lapsed claim over and builds it.
+    r = b.post(f"/v1/fields/{field_id}/roadmaps", json={"samples": SAMPLES})
+    assert r.status_code in (200, 202), r.text
+    deadline = time.monotonic() + 60
+    while b.get(href).json()["status"] != "ready":
+        assert time.monotonic() < deadline, b.get(href).json()
+        time.sleep(0.1)
+    assert a.get(href).json()["status"] == "ready"

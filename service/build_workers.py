@@ -17,9 +17,11 @@ kernel to kill it before the server when memory runs out. A build whose request 
 
 from __future__ import annotations
 
+import importlib
 import logging
 import mmap
 import os
+import pickle
 import socket
 import subprocess
 import sys
@@ -160,8 +162,7 @@ class _Worker:
                 pass_fds=(theirs.fileno(),), stdin=subprocess.DEVNULL, close_fds=True)
         finally:
             theirs.close()
-        _widen(ours)
-        self.sock = ours  # the arrays arrive on it raw, straight into the server's arrays
+        self.sock = ours  # the roadmap arrives on it as a memfd descriptor (SCM_RIGHTS)
         self.conn = Connection(os.dup(ours.fileno()))  # messages, framed by multiprocessing
         self.fields: OrderedDict[str, None] = OrderedDict()  # digests the worker holds
         self.clean = True  # False while a build's answer is still in the pipe
@@ -172,14 +173,9 @@ class _Worker:
     def build(self, field_: CrowdField, params: RoadmapParams,
               progress: Progress | None) -> Roadmap:
         self.clean = False
-        if field_.digest in self.fields:
-            self.fields.move_to_end(field_.digest, last=False)
-        else:
+        if field_.digest not in self.fields:
             self._send(("field", field_.digest, field_))
-            self.fields[field_.digest] = None
-            self.fields.move_to_end(field_.digest, last=False)
-            while len(self.fields) > FIELDS_PER_WORKER:
-                self.fields.popitem()
+        _keep_recent(self.fields, field_.digest, None)
         self._send(("build", field_.digest, params))
         last: tuple[str, float] | None = None
         while True:
@@ -275,8 +271,6 @@ def _rebuilt_exception(module: str, name: str, message: str,
     """The worker's exception as an instance of its own class, made without calling its
     ``__init__`` (whose signature pickling cannot know), with the same message and
     attributes; a class that cannot be found becomes a RuntimeError with the message."""
-    import importlib
-
     try:
         cls = getattr(importlib.import_module(module), name)
     except (ImportError, AttributeError):
@@ -299,7 +293,6 @@ def serve(fd: int) -> None:
     _yield_to_the_server()
     _warm_up()
     sock = socket.socket(fileno=fd)
-    _widen(sock)
     conn = Connection(os.dup(fd))
     try:
         _serve(sock, conn)
@@ -319,10 +312,7 @@ def _serve(sock: socket.socket, conn: Connection) -> None:
             return
         if kind == "field":
             _, digest, field_ = message
-            fields[digest] = field_
-            fields.move_to_end(digest, last=False)
-            while len(fields) > FIELDS_PER_WORKER:
-                fields.popitem()
+            _keep_recent(fields, digest, field_)
             continue
         _, digest, params = message
         try:
@@ -346,8 +336,6 @@ def _serve(sock: socket.socket, conn: Connection) -> None:
 
 def _plain_attributes(exc: BaseException) -> dict[str, Any]:
     """The exception's attributes that survive pickling (core errors keep plain data)."""
-    import pickle
-
     kept = {}
     for key, value in vars(exc).items():
         try:
@@ -411,13 +399,14 @@ def _shared_copy(arrays: dict[str, np.ndarray]) -> tuple[int, list, int]:
     return fd, layout, size
 
 
-def _widen(sock: socket.socket) -> None:
-    """Socket buffers of a few MB: a 100k roadmap is about 250 MB of arrays."""
-    for option in (socket.SO_SNDBUF, socket.SO_RCVBUF):
-        try:
-            sock.setsockopt(socket.SOL_SOCKET, option, 4 << 20)
-        except OSError:
-            pass
+def _keep_recent(held: OrderedDict, digest: str, value: Any) -> None:
+    """Put ``digest`` first in ``held`` and drop all but the :data:`FIELDS_PER_WORKER` most
+    recent: the server's record of a worker's fields and the worker's own fields follow the
+    same rule, so they always agree on what the worker holds."""
+    held[digest] = value
+    held.move_to_end(digest, last=False)
+    while len(held) > FIELDS_PER_WORKER:
+        held.popitem()
 
 
 if __name__ == "__main__":

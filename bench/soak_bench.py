@@ -642,6 +642,9 @@ def render(res: dict[str, Any]) -> str:
               f"(drain {p['drain_s']:.0f} s), upload check {p['verify_s']:.0f} s.", ""]
     if res["harness_errors"]:
         lines += ["## Harness errors", "", *[f"- {e}" for e in res["harness_errors"]], ""]
+    if res.get("replica_errors"):
+        lines += ["## Errors in the replicas' logs", ""]
+        lines += [f"```\n{e}\n```\n" for e in res["replica_errors"]]
     return "\n".join(lines)
 
 
@@ -654,6 +657,29 @@ def num(v: float | None, digits: int = 0) -> str:
 
 
 # -- main -------------------------------------------------------------------------------------
+#: Characters of replica log kept around each error the soak reports.
+ERROR_EXCERPT = 3000
+
+
+def replica_errors(cluster: Cluster) -> list[str]:
+    """Every traceback and ERROR line in the replicas' logs, with the lines after it (the
+    logs are deleted with the soak's directory: a failure must carry its own evidence)."""
+    found: list[str] = []
+    for name, server in cluster.replicas.items():
+        lines = server.log().splitlines()
+        i = 0
+        while i < len(lines):
+            line = lines[i]
+            if "Traceback (most recent call last)" in line or line.startswith("ERROR"):
+                # The logged message is the line before its traceback.
+                excerpt = "\n".join(lines[max(i - 1, 0):i + 60])[:ERROR_EXCERPT]
+                found.append(f"{name}: {excerpt}")
+                i += 60
+            else:
+                i += 1
+    return found[:20]
+
+
 def run(args, database: tuple[PostgresCluster, str] | None = None) -> dict[str, Any]:
     """The soak; ``database`` (a running server and the URL of an empty database on it)
     instead of a throwaway server of its own."""
@@ -749,6 +775,7 @@ def run(args, database: tuple[PostgresCluster, str] | None = None) -> dict[str, 
             "orphan_workers": sum(len(f.detail.get("orphan_workers_after", []))
                                   for f in state.faults),
             "harness_errors": state.errors,
+            "replica_errors": replica_errors(cluster),
             "outcomes_5xx": [asdict(o) | {"began": o.began - t0, "ended": o.ended - t0}
                              for o in state.outcomes
                              if o.status is None or o.status >= 500][:200],

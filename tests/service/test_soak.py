@@ -44,12 +44,12 @@ def test_quick_soak_with_one_replica_killed(postgres_server, postgres_url, tmp_p
     assert res["faults"][0]["ended"] is not None, "the killed replica never came back"
     uploads = res["uploads"]
     assert uploads["acknowledged"] > 20 and uploads["percent"] == 100.0, uploads
-    assert res["totals"]["status_500"] == 0, res["outcomes_5xx"]
+    assert res["totals"]["status_500"] == 0, (res["outcomes_5xx"], res["replica_errors"])
     bad_5xx = [o for o in res["outcomes_5xx"] if o["status"] not in (None, 502, 503)]
     assert not bad_5xx, bad_5xx
     outside = {op: v["errors_outside"] for op, v in res["operations"].items()
                if v["errors_outside"]}
-    assert not outside, (outside, res["outcomes_5xx"], res["faults"])
+    assert not outside, (outside, res["outcomes_5xx"], res["faults"], res["replica_errors"])
     # Whatever failed near the kill: an answer cut by the SIGKILL (at most one per client)
     # or a retryable 502/503 (HAProxy's retries and redispatch hide most).
     cut = [o for o in res["outcomes_5xx"] if o["status"] is None]

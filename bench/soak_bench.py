@@ -670,8 +670,8 @@ def replica_errors(cluster: Cluster) -> list[str]:
         i = 0
         while i < len(lines):
             line = lines[i]
-            if "Traceback (most recent call last)" in line or line.startswith("ERROR"):
-                # The logged message is the line before its traceback.
+            if "Traceback (most recent call last)" in line or " ERROR " in line:
+                # A traceback's message is the line before it.
                 excerpt = "\n".join(lines[max(i - 1, 0):i + 60])[:ERROR_EXCERPT]
                 found.append(f"{name}: {excerpt}")
                 i += 60

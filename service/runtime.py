@@ -640,8 +640,11 @@ class Runtime:
                 return self.status(field_id, key) or BuildJob(key, field_id, params)
             job = self._job(field_id, key, params)
             job.explicit, job.claim = True, claim
+            # Answered as accepted (202, queued) even if a small build is done before the
+            # answer is: a new build is never "already built".
+            accepted = copy.copy(job)
             self.builds.submit(self.tenant, lambda: self._build(field_id, params, job))
-            return job
+            return accepted
 
     def _build(self, field_id: str, params: RoadmapParams, job: BuildJob) -> None:
         try:

@@ -148,3 +148,17 @@ def test_build_bounds_refuse_nonsense_settings(make_settings, name):
 
     with pytest.raises(ValidationError):
         make_settings(**{name: 0})
+
+
+def test_a_build_that_finishes_before_its_answer_is_still_answered_202(client, monkeypatch):
+    """A new build is accepted (202, queued), never "already built" (200), however fast it
+    is: here the queue runs it before the POST has answered."""
+    fid = client.post("/v1/fields", json=field_body("blob")).json()["id"]
+    runtime = client.app.state.runtime
+    monkeypatch.setattr(runtime.builds, "submit", lambda tenant, work: work())
+    first = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": SAMPLES, "seed": 5})
+    assert first.status_code == 202, first.text
+    assert first.json()["status"] == "queued"
+    assert client.get(first.headers["Location"]).json()["status"] == "ready"
+    again = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": SAMPLES, "seed": 5})
+    assert again.status_code == 200 and again.json()["status"] == "ready", again.text

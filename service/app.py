@@ -137,23 +137,25 @@ def _warm_up_once() -> None:
     threading.Thread(target=run, name="warm-up", daemon=True).start()
 
 
-def _log_to_stderr() -> None:
-    """Give the service's log records a time and a level on stderr, unless the process has
-    configured logging itself. uvicorn configures only its own loggers, so without this
-    the service's warnings reached stderr bare (Python's last-resort handler) and its
-    info records not at all."""
+def _log_to_stderr(level: str) -> None:
+    """Give the service's log records a time and a level on stderr, at ``level`` (uvicorn's
+    names; its ``trace`` is debug here), unless the process has configured logging itself.
+    uvicorn configures only its own loggers, so without this the service's warnings reached
+    stderr bare (Python's last-resort handler) and its info records not at all."""
     if log.handlers or logging.getLogger().handlers:
         return
     handler = logging.StreamHandler()
     handler.setFormatter(logging.Formatter("%(asctime)s %(levelname)s %(name)s: %(message)s"))
     log.addHandler(handler)
-    log.setLevel(logging.INFO)
+    name = level.upper()
+    value = logging.DEBUG if name == "TRACE" else logging.getLevelName(name)
+    log.setLevel(value if isinstance(value, int) else logging.INFO)
 
 
 def create_app(settings: Settings | None = None) -> FastAPI:
     """A new application with its own store, caches and metrics."""
     settings = settings or Settings()
-    _log_to_stderr()
+    _log_to_stderr(settings.log_level)
     memory.limit_arenas()
     store = open_store(settings)
     runtime = Runtime(settings, store, open_cluster(settings, store))

@@ -45,7 +45,7 @@ class Settings(BaseSettings):
         "neighbours, collision checks), so that a build neither stalls requests nor, if it "
         "is killed for memory, the server; builds beyond it wait. 0 builds in the serving "
         "process.")
-    log_level: str = Field("info", description="uvicorn log level.")
+    log_level: str = Field("info", description="Log level of uvicorn and of the service's records.")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="Largest request body.")
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")

@@ -4,6 +4,7 @@ same store, and a Python client generated from the committed OpenAPI document.""
 from __future__ import annotations
 
 import importlib
+import re
 import signal
 from pathlib import Path
 
@@ -69,6 +70,14 @@ def test_upload_and_plan_through_uvicorn(server):
         assert bad.status_code == 422
         assert bad.headers["content-type"].startswith("application/problem+json")
         assert bad.json()["pointer"] == "/goal"
+
+
+def test_service_records_reach_the_log_with_time_and_level(server):
+    """uvicorn configures only its own loggers: the service's records (here the open-mode
+    warning at startup) must still reach the log, timestamped and levelled."""
+    stamped = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} WARNING crowdpath: .*OPEN",
+                         re.MULTILINE)
+    assert stamped.search(server.log()), server.log()[-2000:]
 
 
 def test_restart_restores_fields_and_roadmaps(make_server, tmp_path):

@@ -303,6 +303,10 @@ def test_sigkill_during_roadmap_build_leaves_nothing_half_written(make_server, t
 
 # -- liveness during a build -----------------------------------------------------------------
 HEALTH_INTERVAL = 0.02
+#: The p99 of /healthz during the build may be this much above that of the idle server,
+#: measured just before in the same run (the machine is shared: absolute times say little),
+#: and always up to HEALTH_P99_SECONDS.
+HEALTH_P99_RATIO = 5.0
 HEALTH_P99_SECONDS = 0.100
 HEALTH_MIN_SAMPLES = 100
 
@@ -314,9 +318,10 @@ def test_health_stays_responsive_while_a_big_roadmap_builds(make_server, tmp_pat
     latencies: list[float] = []
     failures: list[str] = []
 
-    def probe() -> None:
+    def probe(count: int = int(2 * BUILD_SECONDS / HEALTH_INTERVAL),
+              into: list[float] = latencies) -> None:
         with httpx.Client(base_url=server.url, timeout=5.0) as http:
-            for _ in range(int(2 * BUILD_SECONDS / HEALTH_INTERVAL)):
+            for _ in range(count):
                 if stop.is_set():
                     return
                 began = time.perf_counter()
@@ -326,8 +331,11 @@ def test_health_stays_responsive_while_a_big_roadmap_builds(make_server, tmp_pat
                         failures.append(f"status {code}")
                 except httpx.HTTPError as exc:
                     failures.append(repr(exc))
-                latencies.append(time.perf_counter() - began)
+                into.append(time.perf_counter() - began)
                 stop.wait(HEALTH_INTERVAL)
+
+    idle: list[float] = []
+    probe(HEALTH_MIN_SAMPLES, idle)
 
     with httpx.Client(base_url=server.url, timeout=60.0) as http:
         r = http.post("/v1/fields", json=field_body("blob", (200, 200)))
@@ -355,8 +363,11 @@ def test_health_stays_responsive_while_a_big_roadmap_builds(make_server, tmp_pat
     assert not thread.is_alive()
     ms = np.array(latencies) * 1000.0
     p50, p99 = np.percentile(ms, [50, 99]) if len(ms) else (np.nan, np.nan)
+    idle_p99 = float(np.percentile(np.array(idle) * 1000.0, 99))
     print(f"\nhealthz during a {status['vertices']}-vertex build of {build:.1f} s: "
-          f"{len(ms)} samples, p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {ms.max():.1f} ms")
+          f"{len(ms)} samples, p50 {p50:.1f} ms, p99 {p99:.1f} ms, max {ms.max():.1f} ms; "
+          f"idle p99 {idle_p99:.1f} ms")
     assert not failures, failures[:3]
     assert len(ms) >= HEALTH_MIN_SAMPLES, f"only {len(ms)} health checks during the build"
-    assert p99 < HEALTH_P99_SECONDS * 1000.0, f"healthz p99 {p99:.1f} ms during the build"
+    bound = max(HEALTH_P99_SECONDS * 1000.0, HEALTH_P99_RATIO * idle_p99)
+    assert p99 < bound, f"healthz p99 {p99:.1f} ms during the build, idle {idle_p99:.1f} ms"

@@ -20,7 +20,7 @@ from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
 from service.openapi_problems import document_problems
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
-from service.routes import estimates, fields, ops, planning, render
+from service.routes import estimates, fields, ops, planning, render, viewer
 from service.routes.docs import install_docs
 from service.runtime import Runtime
 from service.settings import Settings
@@ -175,6 +175,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(planning.router)
     app.include_router(render.router)
     app.include_router(ops.router)
+    app.include_router(viewer.router)
     install_docs(app)
 
     # Outermost first: time everything; label every answer (refusals too); refuse untrusted

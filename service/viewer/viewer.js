@@ -320,8 +320,7 @@ function resetPlans() {
   $("tree-button").disabled = !state.start;
   const summary = $("summary");
   summary.hidden = true;
-  delete summary.dataset.socialInvasiveness;
-  delete summary.dataset.naiveInvasiveness;
+  for (const key of Object.keys(summary.dataset)) delete summary.dataset[key];
   drawCharts();
 }
 
@@ -342,6 +341,9 @@ function showSummary() {
   summary.dataset.socialInvasiveness = String(s.invasiveness);
   summary.dataset.naiveInvasiveness = String(s.naive.invasiveness);
   summary.dataset.naivePlanInvasiveness = String(n.invasiveness);
+  summary.dataset.start = state.start.join(",");
+  summary.dataset.goal = state.goal.join(",");
+  summary.dataset.roadmap = r.id;
   summary.hidden = false;
 }
 
@@ -410,6 +412,11 @@ function draw() {
   }
   const v = state.view = mapView(state.field);
   const ctx = sizeCanvas(canvas, v.width, v.height);
+  // Where the plot sits on the canvas (CSS px), for tests and tools that click at metres.
+  canvas.dataset.plot = JSON.stringify({ left: v.margin.left, top: v.margin.top, scale: v.scale,
+    xmin: v.xmin, ymax: v.ymax });
+  canvas.dataset.field = state.fieldId;
+  canvas.dataset.tree = state.tree ? String(state.tree.points.length) : "";
   ctx.fillStyle = "#fff";
   ctx.fillRect(0, 0, v.width, v.height);
   ctx.save();

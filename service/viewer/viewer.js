@@ -157,10 +157,14 @@ async function openField(fieldId) {
   $("field-select").value = fieldId;
   state.grid = displayGrid(data);
   setUpTimeSlider(data);
+  setLayersAt(departAt());
   draw();
+  if (!state.layers[state.layer]) await changeLayer();
 }
 
-// The grid as drawn: every k-th node, at most MAX_DISPLAY_NODES nodes.
+// The grid as drawn: every k-th node, at most MAX_DISPLAY_NODES nodes. A time-dependent
+// field's grids are K slices (K, ny, nx) at its `times`: each is picked, and the layers shown
+// are the field at the slider's time (linear between slices, as the service interpolates).
 function displayGrid(field) {
   const [ny, nx] = field.shape;
   const step = Math.max(1, Math.ceil(Math.sqrt((nx * ny) / MAX_DISPLAY_NODES)));
@@ -172,10 +176,39 @@ function displayGrid(field) {
     for (let r = 0; r < rows; r++) for (let c = 0; c < cols; c++) out[r * cols + c] = grid[r * step][c * step];
     return out;
   };
-  const vx = pick(field.velocity_x), vy = pick(field.velocity_y);
-  const speed = vx.map((v, i) => Math.hypot(v, vy[i]));
-  state.layers = { density: pick(field.density), variance: pick(field.variance), speed };
-  return { rows, cols, x0: xmin, y0: ymin, dx: dx * step, dy: dy * step, vx, vy };
+  const stacked = Array.isArray(field.times) && Array.isArray(field.density[0][0]);
+  const slices = {};
+  for (const name of ["density", "velocity_x", "velocity_y", "variance"]) {
+    slices[name] = stacked ? field[name].map(pick) : [pick(field[name])];
+  }
+  return { rows, cols, x0: xmin, y0: ymin, dx: dx * step, dy: dy * step, slices,
+    times: stacked ? field.times : null, period: field.period || null };
+}
+
+// The slice pair and weight of time t: (i, j, w) with the field = (1 - w) slice i + w slice j.
+function bracket(times, period, t) {
+  const k = times.length, t0 = times[0];
+  if (period) t = t0 + ((((t - t0) % period) + period) % period);
+  if (t <= t0) return [0, 0, 0];
+  for (let i = 0; i + 1 < k; i++) {
+    if (t <= times[i + 1]) return [i, i + 1, (t - times[i]) / (times[i + 1] - times[i])];
+  }
+  if (!period) return [k - 1, k - 1, 0];
+  return [k - 1, 0, (t - times[k - 1]) / (t0 + period - times[k - 1])];
+}
+
+// The layers the map shows, at time t on a time-dependent field (its first time if null).
+function setLayersAt(t) {
+  const g = state.grid;
+  let at = (name) => g.slices[name][0];
+  if (g.times) {
+    const [i, j, w] = bracket(g.times, g.period, t === null ? g.times[0] : t);
+    at = (name) => g.slices[name][i].map((v, n) => (1 - w) * v + w * g.slices[name][j][n]);
+  }
+  g.vx = at("velocity_x");
+  g.vy = at("velocity_y");
+  state.layers = { density: at("density"), variance: at("variance"),
+    speed: g.vx.map((v, i) => Math.hypot(v, g.vy[i])) };
 }
 
 // Derived layers come from the point query at the drawn nodes (a still robot).
@@ -188,6 +221,10 @@ async function derivedLayer(name) {
     for (let c = 0; c < g.cols; c++) {
       points.push([Math.min(g.x0 + c * g.dx, xmax), Math.min(g.y0 + r * g.dy, ymax)]);
     }
+  }
+  if (g.times) {
+    throw new Error(`The ${LAYER_LABELS[name]} layer is drawn for static fields only: the point `
+      + "query it comes from (POST /v1/fields/{id}/invasiveness) takes no time.");
   }
   const { data } = await api("POST", `/v1/fields/${encodeURIComponent(fieldId)}/invasiveness`, { points });
   if (state.fieldId !== fieldId) return null;
@@ -292,9 +329,10 @@ async function showTree() {
   setBusy(+1);
   try {
     const job = await readyRoadmap(fieldId);
-    const { data } = await api("POST", `/v1/fields/${encodeURIComponent(fieldId)}/tree`, {
-      root: state.start, roadmap_id: job.id, include: ["parent", "cost_per_metre"],
-    });
+    const body = { root: state.start, roadmap_id: job.id, include: ["parent", "cost_per_metre"] };
+    const when = departAt();
+    if (when !== null) body.depart_at = when;
+    const { data } = await api("POST", `/v1/fields/${encodeURIComponent(fieldId)}/tree`, body);
     if (state.fieldId !== fieldId) return;
     state.tree = data;
     state.treeShown = true;
@@ -335,7 +373,9 @@ function showSummary() {
   $("improvement").textContent = s.improvement === null ? "n/a (the naive plan disturbs nobody)"
     : `${(100 * s.improvement).toFixed(1)} % less invasive than naive`;
   const r = s.roadmap;
-  $("roadmap-info").textContent = `roadmap ${r.id}: ${r.vertices} vertices, ${r.edges} edges, seed ${r.seed}`;
+  let info = `roadmap ${r.id}: ${r.vertices} vertices, ${r.edges} edges, seed ${r.seed}`;
+  if (Number.isFinite(s.depart_at)) info += ` · departs ${fmt(s.depart_at)} s, arrives ${fmt(s.arrive_at)} s`;
+  $("roadmap-info").textContent = info;
   // The totals exactly as the API answered them: String() of a double is the shortest text
   // that reads back as the same double, so nothing is lost.
   summary.dataset.socialInvasiveness = String(s.invasiveness);
@@ -614,7 +654,7 @@ function drawCharts() {
 }
 
 function drawChart(canvas, lines, unit) {
-  const W = 420, H = 200, m = { left: 50, right: 10, top: 10, bottom: 30 };
+  const W = 420, H = 200, m = { left: 50, right: 10, top: 20, bottom: 30 };
   const ctx = sizeCanvas(canvas, W, H);
   ctx.fillStyle = "#fff"; ctx.fillRect(0, 0, W, H);
   ctx.font = "11px system-ui, sans-serif";
@@ -640,7 +680,7 @@ function drawChart(canvas, lines, unit) {
   }
   ctx.setLineDash([]);
   ctx.textAlign = "left"; ctx.textBaseline = "top";
-  lines.forEach((l, i) => { ctx.fillStyle = l.color; ctx.fillText(l.label, m.left + 6 + 50 * i, m.top + 4); });
+  lines.forEach((l, i) => { ctx.fillStyle = l.color; ctx.fillText(`${l.label} ${l.dash.length ? "- -" : "—"}`, W - m.right - 130 + 65 * i, 4); });
   if (unit) { ctx.fillStyle = "#5b6275"; ctx.fillText(unit, 4, 2); }
 }
 
@@ -740,6 +780,8 @@ async function main() {
   });
   $("depart-at").addEventListener("input", () => {
     $("depart-at-value").textContent = `${fmt(Number($("depart-at").value))} s`;
+    setLayersAt(departAt());
+    draw();
   });
   $("depart-at").addEventListener("change", () => { if (state.start && state.goal) planBoth(); });
   $("forget-key").addEventListener("click", () => { sessionStorage.removeItem(KEY_STORAGE); showKeyState(); });

@@ -173,6 +173,7 @@ def test_clicked_plans_show_the_apis_totals_tree_and_screenshot(page, open_serve
     social = assert_summary_matches_api(page, open_server, fid)
     assert social["improvement"] > 0  # the concert hall's point: going round the crowd pays
     assert page.locator("#message").is_hidden()
+    assert page.locator("#time-control").is_hidden()  # a static field has no departure time
     assert point(page.get_attribute("#summary", "data-start")) == pytest.approx(START, abs=0.05)
     assert "start=" in page.url and "goal=" in page.url  # shareable, and no key in it
     # The minimally invasive tree from the start, on request.
@@ -241,3 +242,28 @@ def test_a_keyed_service_asks_for_a_key_and_then_works(page, keyed_server):
     assert_summary_matches_api(page, keyed_server, fid, KEY)
     assert page.evaluate("sessionStorage.getItem('crowdpath.apiKey')") == KEY
     assert KEY not in page.url
+
+
+@browser_test
+def test_a_time_dependent_field_gets_a_departure_slider_sent_as_depart_at(page, open_server):
+    """Runs where the service has time-dependent fields (``--demo`` then loads the swapping
+    lanes, whose metadata carries ``time_range``)."""
+    items = httpx.get(f"{open_server.url}/v1/fields?limit=50", timeout=10).json()["items"]
+    lanes = [item for item in items if item.get("time_range")]
+    if not lanes:
+        pytest.skip("this service has no time-dependent fields (no demo field with time_range)")
+    fid, (t0, t1) = lanes[0]["id"], lanes[0]["time_range"]
+    sent: list[dict] = []
+    page.on("request", lambda r: sent.append(json.loads(r.post_data))
+            if r.method == "POST" and r.url.endswith("/plan") else None)
+    page.goto(f"{open_server.url}/viewer?field={fid}&start=1,5&goal=19,5")
+    expect(page.locator("#time-control")).to_be_visible()
+    expect(page.locator("#summary")).to_have_attribute("data-social-invasiveness",
+                                                       re.compile(r"\d"))
+    assert {body["depart_at"] for body in sent} == {t0}
+    middle = (t0 + t1) / 2
+    sent.clear()
+    page.locator("#depart-at").fill(str(middle))
+    expect(page.locator("#roadmap-info")).to_contain_text(f"departs {middle:.1f} s")
+    assert sent and {body["depart_at"] for body in sent} == {middle}
+    assert_summary_matches_api(page, open_server, fid, depart_at=middle)

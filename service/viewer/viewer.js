@@ -226,10 +226,27 @@ async function derivedLayer(name) {
     throw new Error(`The ${LAYER_LABELS[name]} layer is drawn for static fields only: the point `
       + "query it comes from (POST /v1/fields/{id}/invasiveness) takes no time.");
   }
-  const { data } = await api("POST", `/v1/fields/${encodeURIComponent(fieldId)}/invasiveness`, { points });
+  const path = `/v1/fields/${encodeURIComponent(fieldId)}/invasiveness`;
+  const speed = [], rate = [];
+  let chunk = points.length;
+  for (let i = 0; i < points.length;) {
+    let answer;
+    try {
+      answer = await api("POST", path, { points: points.slice(i, i + chunk) });
+    } catch (err) {
+      // The service takes at most max_points points at once: ask again in pieces that size.
+      const most = err.body && err.body.code === "limit_exceeded" ? err.body.maximum : null;
+      if (!(Number.isInteger(most) && most >= 1 && most < chunk)) throw err;
+      chunk = most;
+      continue;
+    }
+    speed.push(...answer.data.optimal_speed);
+    rate.push(...answer.data.invasiveness_rate);
+    i += chunk;
+  }
   if (state.fieldId !== fieldId) return null;
-  state.layers.optimal_speed = Float64Array.from(data.optimal_speed);
-  state.layers.invasiveness_rate = Float64Array.from(data.invasiveness_rate);
+  state.layers.optimal_speed = Float64Array.from(speed);
+  state.layers.invasiveness_rate = Float64Array.from(rate);
   return state.layers[name];
 }
 
@@ -457,6 +474,7 @@ function draw() {
     xmin: v.xmin, ymax: v.ymax });
   canvas.dataset.field = state.fieldId;
   canvas.dataset.tree = state.tree ? String(state.tree.points.length) : "";
+  canvas.dataset.layer = layerValues() ? state.layer : "";
   ctx.fillStyle = "#fff";
   ctx.fillRect(0, 0, v.width, v.height);
   ctx.save();

@@ -34,7 +34,10 @@ KEY = "viewer-test-key"
 GRANTS = {key_digest(KEY): {"tenant": "site", "role": "read"}}
 #: A quick roadmap for the scenarios (the page and the API both use the service default).
 ENV = {"CROWDPATH_DEMO": "true", "CROWDPATH_DEFAULT_SAMPLES": "2500",
-       "CROWDPATH_BUILD_PROCESSES": "0", "CROWDPATH_INTEGRATION_THREADS": "1"}
+       "CROWDPATH_BUILD_PROCESSES": "0", "CROWDPATH_INTEGRATION_THREADS": "1",
+       # Fewer than the concert hall's 28,341 nodes: the page asks for its derived layers in
+       # pieces of at most this many points, as the 413 it gets says.
+       "CROWDPATH_MAX_POINTS": "12000"}
 #: The concert hall's start and goal (core.scenarios) and a point inside the wall of the
 #: inner room (y 7..7.2 m at x = 10 m).
 START, GOAL, IN_WALL = (18.0, 1.5), (10.0, 11.0), (10.0, 7.1)
@@ -207,6 +210,23 @@ def test_a_link_with_start_and_goal_plans_at_once_and_a_cold_roadmap_shows_progr
                                                        re.compile(r"\d"))
     assert page.evaluate("window.progressSeen") is True
     assert_summary_matches_api(page, open_server, fid, roadmap={"samples": 1800, "seed": 7})
+
+
+@browser_test
+def test_every_layer_is_drawn_the_derived_ones_from_the_point_query(page, open_server):
+    fid = field_id(open_server, "concert_hall")
+    queries: list[int] = []
+    page.on("request", lambda r: queries.append(len(json.loads(r.post_data)["points"]))
+            if r.method == "POST" and r.url.endswith("/invasiveness") else None)
+    open_field(page, open_server, fid)
+    expect(page.locator("#map")).to_have_attribute("data-layer", "density")
+    for layer in ("speed", "variance", "optimal_speed", "invasiveness_rate"):
+        page.select_option("#layer-select", layer)
+        expect(page.locator("#map")).to_have_attribute("data-layer", layer)
+    assert page.locator("#message").is_hidden()
+    # One refused query of every node (413: max_points), then pieces of max_points at most.
+    assert queries[0] == 201 * 141 and max(queries[1:]) == 12000
+    assert sum(queries[1:]) == 201 * 141
 
 
 @browser_test

@@ -25,10 +25,16 @@ from tests.service.conftest import assert_problem
 from tests.service.servers import ROOT, CrashServer
 
 CHROMIUM = Path("/usr/bin/chromium")
-browser_test = pytest.mark.skipif(
+NO_CHROMIUM = pytest.mark.skipif(
     not CHROMIUM.exists(),
     reason="the viewer's browser tests need Debian's Chromium at /usr/bin/chromium "
            "(apt-get install chromium, or run .ci/system-packages)")
+
+
+def browser_test(test):
+    """Marks a test ``browser`` (``-m "not browser"`` leaves them out) and skips it only
+    where /usr/bin/chromium is missing."""
+    return pytest.mark.browser(NO_CHROMIUM(test))
 
 KEY = "viewer-test-key"
 GRANTS = {key_digest(KEY): {"tenant": "site", "role": "read"}}

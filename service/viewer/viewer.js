@@ -315,6 +315,7 @@ async function planBoth() {
   const token = ++state.planToken;
   const fieldId = state.fieldId, start = state.start, goal = state.goal;
   showMessage("");
+  clearSummary();  // never show the totals of other points or another roadmap meanwhile
   setBusy(+1);
   try {
     const job = await readyRoadmap(fieldId);
@@ -373,10 +374,28 @@ function resetPlans() {
   state.treeShown = false;
   $("tree-button").textContent = "Show tree";
   $("tree-button").disabled = !state.start;
+  clearSummary();
+  drawCharts();
+}
+
+function clearSummary() {
   const summary = $("summary");
   summary.hidden = true;
   for (const key of Object.keys(summary.dataset)) delete summary.dataset[key];
-  drawCharts();
+}
+
+// Apply without a start and goal: build (or find) the roadmap now, with its progress.
+async function prepareRoadmap() {
+  if (!state.fieldId) return;
+  setBusy(+1);
+  try {
+    const job = await readyRoadmap(state.fieldId);
+    showMessage(`Roadmap ${job.id} ready: ${job.vertices} vertices, ${job.edges} edges.`, true);
+  } catch (err) {
+    showError(err);
+  } finally {
+    setBusy(-1);
+  }
 }
 
 function showSummary() {
@@ -482,6 +501,10 @@ function draw() {
   ctx.rect(v.margin.left, v.margin.top, v.w, v.h);
   ctx.clip();
   drawHeat(ctx, v);
+  if (state.tree) {  // a veil over the heat map, so that the tree's dark (cheap) arcs show
+    ctx.fillStyle = "rgba(255, 255, 255, 0.6)";
+    ctx.fillRect(v.margin.left, v.margin.top, v.w, v.h);
+  }
   drawObstacles(ctx, v);
   if (state.tree) drawTree(ctx, v);
   else if ($("arrows").checked) drawArrows(ctx, v);
@@ -782,6 +805,7 @@ async function main() {
     event.preventDefault();
     if (state.start && state.goal) planBoth();
     else if (state.treeShown) showTree();
+    else prepareRoadmap();
   });
   $("tree-button").addEventListener("click", () => {
     if (state.treeShown) {

@@ -233,6 +233,10 @@ def test_every_layer_is_drawn_the_derived_ones_from_the_point_query(page, open_s
     # One refused query of every node (413: max_points), then pieces of max_points at most.
     assert queries[0] == 201 * 141 and max(queries[1:]) == 12000
     assert sum(queries[1:]) == 201 * 141
+    # Roadmap parameters without a start and goal: the roadmap is built (or found) at once.
+    page.fill("#samples", "1500")
+    page.click("#roadmap-form button[type=submit]")
+    expect(page.locator("#message")).to_contain_text("ready: 1500 vertices")
 
 
 @browser_test

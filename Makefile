@@ -18,7 +18,7 @@ install: $(STAMP)
 run: install
 	$(BIN)/crowdpath serve --demo --host $(HOST) --port $(PORT)
 
-# The tests start a throwaway PostgreSQL server and HAProxy themselves.
+# The tests start a throwaway PostgreSQL server, HAProxy and Chromium themselves.
 system-packages:
 	.ci/system-packages
 

@@ -160,6 +160,9 @@ def test_page_and_assets_are_public_and_carry_a_self_only_csp(keyed_server):
         assert directives["default-src"] == "'self'"
         assert directives["script-src"] == "'self'" and directives["connect-src"] == "'self'"
         assert "unsafe" not in csp and "http" not in csp
+    assert httpx.head(f"{url}/viewer", timeout=10).status_code == 200
+    redirect = httpx.get(f"{url}/viewer/", timeout=10)
+    assert redirect.status_code == 307 and redirect.headers["location"] == "/viewer"
     html = httpx.get(f"{url}/viewer", timeout=10).text
     scripts = re.findall(r"<script\b([^>]*)>(.*?)</script>", html, re.S)
     assert scripts and all('src="/viewer/' in attrs and not body.strip()

@@ -11,6 +11,7 @@ used (Playwright's own browser download is not reachable): the browser tests ski
 from __future__ import annotations
 
 import json
+import os
 import re
 from collections.abc import Iterator
 from pathlib import Path
@@ -47,6 +48,8 @@ ENV = {"CROWDPATH_DEMO": "true", "CROWDPATH_DEFAULT_SAMPLES": "2500",
 #: The concert hall's start and goal (core.scenarios) and a point inside the wall of the
 #: inner room (y 7..7.2 m at x = 10 m).
 START, GOAL, IN_WALL = (18.0, 1.5), (10.0, 11.0), (10.0, 7.1)
+#: The README's picture: refreshed only when asked (CROWDPATH_UPDATE_SCREENSHOT=1), so that a
+#: test run leaves the checkout as it found it.
 SCREENSHOT = ROOT / "docs" / "viewer.png"
 TIMEOUT_MS = 30_000
 
@@ -175,7 +178,7 @@ def test_page_and_assets_are_public_and_carry_a_self_only_csp(keyed_server):
 # -- in the browser ---------------------------------------------------------------------------
 
 @browser_test
-def test_clicked_plans_show_the_apis_totals_tree_and_screenshot(page, open_server):
+def test_clicked_plans_show_the_apis_totals_tree_and_screenshot(page, open_server, tmp_path):
     fid = field_id(open_server, "concert_hall")
     open_field(page, open_server, fid)
     click_at(page, *START)
@@ -191,11 +194,11 @@ def test_clicked_plans_show_the_apis_totals_tree_and_screenshot(page, open_serve
     # The minimally invasive tree from the start, on request.
     page.click("#tree-button")
     expect(page.locator("#map")).to_have_attribute("data-tree", re.compile(r"^\d{3,}$"))
-    SCREENSHOT.parent.mkdir(exist_ok=True)
     page.click("#tree-button")  # the picture for the README: paths, arrows, profiles
     expect(page.locator("#map")).to_have_attribute("data-tree", "")
-    page.screenshot(path=str(SCREENSHOT), full_page=True)
-    assert SCREENSHOT.stat().st_size > 20_000
+    shot = SCREENSHOT if os.environ.get("CROWDPATH_UPDATE_SCREENSHOT") else tmp_path / "v.png"
+    page.screenshot(path=str(shot), full_page=True)
+    assert shot.stat().st_size > 20_000
 
 
 @browser_test

@@ -32,6 +32,9 @@ from core.refine import quick_refine
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
                          grow_trees, link_point, no_connection, within_vertices)
+from core.timefield import TimeDependentField
+from core.timeplan import DEFAULT_DEPART_BUCKET, TimePlanning
+from core.timesearch import evaluate_path_at
 from core.trajectory import Profile, Totals, evaluate_path, path_totals
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
@@ -99,11 +102,22 @@ class PlanResult:
     field: CrowdField = dataclass_field(repr=False)
     model: CostModel = dataclass_field(repr=False)
     detour: DetourOutcome | None = None
+    #: Departure (s, the field's clock) of a plan on a time-dependent field, else None.
+    depart_at: float | None = None
+
+    @property
+    def arrive_at(self) -> float | None:
+        """Arrival (s, the field's clock) of a plan on a time-dependent field, else None."""
+        return None if self.depart_at is None else self.depart_at + self.totals.duration
 
     @cached_property
     def profile(self) -> Profile:
         """Where the robot is, how fast and how invasive, at every integration piece end
-        (:func:`core.trajectory.evaluate_path`); its last cumulative values are the totals."""
+        (:func:`core.trajectory.evaluate_path`); its last cumulative values are the totals.
+        On a time-dependent field the field is taken at the robot's own time (``t`` is
+        relative to the departure, :func:`core.timesearch.evaluate_path_at`)."""
+        if isinstance(self.field, TimeDependentField):
+            return evaluate_path_at(self.field, self.path, self.model, self.depart_at)[0]
         return evaluate_path(self.field, self.path, self.model)[0]
 
 
@@ -127,20 +141,32 @@ class Planner:
 
     def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
                  workers: int = 2, source: RoadmapSource | None = None,
-                 namespace: str = "", cancellation: Cancellation | None = None) -> None:
+                 namespace: str = "", cancellation: Cancellation | None = None,
+                 depart_bucket: float = DEFAULT_DEPART_BUCKET) -> None:
         """``namespace`` separates the cache entries of planners that share a cache (e.g.
         one per tenant, so that no one can time whether another computed the same).
         ``cancellation``, once cancelled, stops the planner's long work at its next check
         with :class:`core.errors.CancelledError`: between the stages of a roadmap build
         (reported through the source's progress), between ranges of an arc integration,
         before each tree's search and before each pair of a batch. The compiled kernels
-        cannot look at a flag, so each check sits between two of their calls."""
+        cannot look at a flag, so each check sits between two of their calls.
+
+        ``field`` may be a :class:`TimeDependentField`: its queries (which take
+        ``depart_at``) go to :class:`core.timeplan.TimePlanning`, whose trees are cached by
+        departure buckets of ``depart_bucket`` seconds. A static field ignores
+        ``depart_at``."""
         self.field = field
         self.cancellation = cancellation or Cancellation()
         self._scope = (field.digest, namespace)
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
         self.source = source or build_roadmap
+        self._time = (TimePlanning(self, depart_bucket)
+                      if isinstance(field, TimeDependentField) else None)
+
+    @property
+    def time_dependent(self) -> bool:
+        return self._time is not None
 
     # -- building blocks ----------------------------------------------------------------
     def roadmap(self, params: RoadmapParams = RoadmapParams(),
@@ -163,7 +189,10 @@ class Planner:
 
     def arc_costs(self, params: RoadmapParams, model: CostModel,
                   roadmap: Roadmap | None = None) -> ArcCosts:
-        """Directed arc costs of the roadmap under ``model``, integrated once and cached."""
+        """Directed arc costs of the roadmap under ``model``, integrated once and cached
+        (on a time-dependent field, once per slice: :class:`core.timesearch.SliceArcCosts`)."""
+        if self._time is not None:
+            return self._time.arc_costs(params, model, roadmap)  # type: ignore[return-value]
         roadmap = roadmap or self.roadmap(params)
         key = (*self._scope, roadmap.key, model.token())
         arcs = self.cache.arcs.get_or_compute(
@@ -199,11 +228,16 @@ class Planner:
     def tree(self, root: Sequence[float], direction: TreeDirection,
              params: RoadmapParams = RoadmapParams(), model: CostModel = CostModel(),
              objective: Objective = Objective.SOCIAL, parameter: str = "root",
-             link: PointLink | None = None) -> ShortestPathTree:
+             link: PointLink | None = None, depart_at: float | None = None
+             ) -> ShortestPathTree:
         """The shortest-path tree from (or to) a point, grown once and cached.
 
-        ``link`` is the root's link to the roadmap if the caller already has it.
+        ``link`` is the root's link to the roadmap if the caller already has it. On a
+        time-dependent field only ``from_root`` trees exist, departing at ``depart_at``.
         """
+        if self._time is not None:
+            return self._time.tree(root, direction, params, model, Objective(objective),
+                                   parameter, depart_at)
         point = np.asarray(root, dtype=np.float64)
         key = self._tree_key(params, model, objective, direction, point)
         cached = self.cache.trees.get(key)
@@ -245,6 +279,7 @@ class Planner:
         refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
         max_detour: float | None = None,
+        depart_at: float | None = None,
     ) -> PlanResult:
         """Best path from start to goal on the roadmap, refined (unless ``refine=False``), with
         its baseline.
@@ -270,7 +305,13 @@ class Planner:
         answer; if no roadmap path but the naive one does, the naive path is.
         ``result.detour`` says which (:class:`core.detour.DetourOutcome`). A value below 1
         raises InvalidParameterError naming ``max_detour``.
+
+        ``depart_at`` (s, the field's clock; default its first time) is the departure on a
+        time-dependent field (:mod:`core.timeplan`); a static field ignores it.
         """
+        if self._time is not None:
+            return self._time.plan(start, goal, roadmap, model, Objective(objective), refine,
+                                   depart_at, check_max_detour(max_detour))
         return self._plan(start, goal, roadmap, model, Objective(objective), refine, prefer,
                           cached_only=False, max_detour=check_max_detour(max_detour))
 
@@ -285,11 +326,15 @@ class Planner:
         refine: bool = True,
         prefer: TreeDirection = TreeDirection.TO_ROOT,
         max_detour: float | None = None,
+        depart_at: float | None = None,
     ) -> PlanResult | None:
         """:meth:`plan`, if it can be answered from cached roadmap, arc costs and trees alone
         (a millisecond or two, refinement included); None if it would need a build, an arc
         integration or a search. It holds what it found, so an eviction meanwhile cannot make
-        it compute: safe to call where blocking is not (an event loop)."""
+        it compute: safe to call where blocking is not (an event loop). A time-dependent
+        field's plans always answer None here (they run off the loop)."""
+        if self._time is not None:
+            return None
         try:
             return self._plan(start, goal, roadmap, model, Objective(objective), refine,
                               prefer, cached_only=True, max_detour=check_max_detour(max_detour))
@@ -457,6 +502,7 @@ class Planner:
         roadmap: RoadmapParams = RoadmapParams(),
         model: CostModel = CostModel(),
         objective: Objective = Objective.SOCIAL,
+        depart_at: float | None = None,
     ) -> CostMatrix:
         """Figures of the best roadmap path for every start x goal, NaN where none exists.
 
@@ -472,8 +518,14 @@ class Planner:
         its error in ``problems``, as a routing table's null entries; the other cells are
         computed as if it were not there. Only when every start or every goal is unusable
         does the matrix raise, the error of the first of them.
+
+        On a time-dependent field every start departs at ``depart_at`` and the matrix
+        grows one forward tree per distinct start (:meth:`TimePlanning.matrix`); a static
+        field ignores ``depart_at``.
         """
         objective = Objective(objective)
+        if self._time is not None:
+            return self._time.matrix(starts, goals, roadmap, model, objective, depart_at)
         rm = self.roadmap(roadmap)
         start_pts, start_bad = _usable_points(rm, starts, "starts")
         goal_pts, goal_bad = _usable_points(rm, goals, "goals")

@@ -175,3 +175,41 @@ def scenario(name: str) -> Scenario:
     except KeyError:
         raise InvalidParameterError(f"unknown scenario {name!r}; choose one of "
                                     f"{', '.join(SCENARIOS)}", parameter="scenario") from None
+
+
+def swapping_lanes_scenario() -> Scenario:
+    """Two lanes that swap direction: a time-dependent field (:mod:`core.timefield`).
+
+    A 20 m x 10 m corridor split by a wall (2 m to 18 m, y 4.5 m to 5.5 m) into a lower lane
+    (y < 4.5 m) and an upper lane (y > 5.5 m), each with 1 person/m^2 walking at 1 m/s
+    (variance 0.1 m^2/s^2). At times 0 s and 240 s the upper lane walks +x (east) and the
+    lower lane -x; at 120 s and 360 s they have swapped; the day repeats every 480 s
+    (``period``), linear in time in between. Start (1, 5) and goal (19, 5) sit at the two
+    ends of the wall, so a plan east rides the upper lane when departing near 0 s and the
+    lower lane when departing near 120 s. 0.25 m cells.
+    """
+    spacing = 0.25
+    nx, ny = int(20 / spacing) + 1, int(10 / spacing) + 1
+    x, y = np.meshgrid(np.linspace(0.0, 20.0, nx), np.linspace(0.0, 10.0, ny))
+    upper = 1.0 / (1.0 + np.exp(-(y - 5.0) / 0.15))  # 0 in the lower lane, 1 in the upper
+    east = upper - (1.0 - upper)  # +1 upper, -1 lower: the flow at times 0 and 240
+    rho = np.ones_like(x)
+    zero = np.zeros_like(x)
+    var = 0.1 * np.ones_like(x)
+    times = [0.0, 120.0, 240.0, 360.0]
+    signs = [1.0, -1.0, 1.0, -1.0]
+    from core.timefield import TimeDependentField  # noqa: PLC0415
+
+    field = TimeDependentField.from_grids(
+        (0, 0, 20, 10), times, [rho] * 4, [s * east for s in signs], [zero] * 4, [var] * 4,
+        obstacles=[shapely.box(2.0, 4.5, 18.0, 5.5)], period=480.0)
+    return Scenario("swapping_lanes", "Two lanes that swap direction every 120 s",
+                    swapping_lanes_scenario.__doc__ or "", field,  # type: ignore[arg-type]
+                    (1.0, 5.0), (19.0, 5.0))
+
+
+#: Scenes whose field has a time axis (kept apart: the paper's experiments and figures run
+#: over :data:`SCENARIOS`, static fields).
+TIME_SCENARIOS: dict[str, Callable[[], Scenario]] = {
+    "swapping_lanes": swapping_lanes_scenario,
+}

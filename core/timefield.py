@@ -271,6 +271,16 @@ class TimeDependentField:
     def nbytes(self) -> int:
         return int(sum(s.nbytes for s in self.slices) + self.times.nbytes)
 
+    @property
+    def stacked_cells(self) -> np.ndarray:
+        """The slices' bilinear coefficients (K, 16, cells), read-only, made on first use
+        (what compiled code evaluating the field at any time takes)."""
+        stacked = self.__dict__.get("_stacked")
+        if stacked is None:
+            stacked = _readonly(np.ascontiguousarray(np.stack([s.cells for s in self.slices])))
+            object.__setattr__(self, "_stacked", stacked)
+        return stacked
+
     # -- time -----------------------------------------------------------------------------
     def bracket(self, t: float) -> tuple[int, int, float]:
         """Slices (k0, k1) and weight w of slice k1 for instant ``t``: the value at t is

@@ -1,0 +1,278 @@
+"""Plans, matrices and trees of a :class:`Planner` over a :class:`TimeDependentField`.
+
+The planner hands a time-dependent field's queries here; a static field never comes here,
+so static plans pay nothing for time. Everything is cached in the planner's caches, keyed
+like the static entries plus a ``"time"`` marker and, for trees, the departure bucket:
+a departure ``depart_at`` is searched at ``floor(depart_at / bucket) * bucket`` (the
+planner's ``depart_bucket``, 1 s by default; 0 searches every departure exactly), so a
+warm query of the same start in the same bucket needs no search. Reported plan totals are
+always evaluated at the exact ``depart_at`` (:func:`core.timesearch.evaluate_path_at`).
+
+All trees grow forward from the start (a goal-rooted tree would need the arrival time,
+which is what is searched for): a plan costs a forward search per objective and start, a
+matrix one per distinct start.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import TYPE_CHECKING, Sequence
+
+import numpy as np
+
+from core.cost import CostModel
+from core.errors import (BlockedPointError, InvalidParameterError, NoConnectionError,
+                         OutOfBoundsError, PlanningError)
+from core.matrix import PointProblem, integrate_direct
+from core.objective import Objective, Weighting
+from core.refine import quick_refine
+from core.roadmap import RoadmapParams
+from core.search import TreeDirection, no_connection
+from core.timefield import TimeDependentField
+from core.timesearch import (SliceArcCosts, TimeLink, TimeTree, evaluate_path_at,
+                             grow_time_tree, no_path, read_time_route, slice_arc_costs,
+                             time_link)
+from core.trajectory import Totals
+
+if TYPE_CHECKING:  # pragma: no cover
+    from core.planner import CostMatrix, Planner, PlanResult
+
+#: Default width (s) of the departure buckets trees are cached by.
+DEFAULT_DEPART_BUCKET = 1.0
+
+
+class _Unlinked:
+    nbytes = 64
+
+
+def check_depart(field: TimeDependentField, depart_at: float | None) -> float:
+    """The departure (s, field clock): ``depart_at``, or times[0] if None."""
+    if depart_at is None:
+        return float(field.times[0])
+    value = float(depart_at)
+    if not math.isfinite(value) or abs(value) > 1e12:
+        raise InvalidParameterError(
+            f"depart_at must be a finite time in seconds on the field's clock, got {value}",
+            parameter="depart_at")
+    return value
+
+
+class TimePlanning:
+    """The time-dependent queries of one planner (see the module docstring)."""
+
+    def __init__(self, planner: "Planner", bucket: float = DEFAULT_DEPART_BUCKET) -> None:
+        self.planner = planner
+        self.field: TimeDependentField = planner.field  # type: ignore[assignment]
+        if not (math.isfinite(bucket) and bucket >= 0):
+            raise InvalidParameterError(f"depart_bucket must be >= 0 s, got {bucket}",
+                                        parameter="depart_bucket")
+        self.bucket = float(bucket)
+
+    # -- cached building blocks ---------------------------------------------------------
+    def search_time(self, depart: float) -> float:
+        if self.bucket <= 0:
+            return depart
+        return math.floor(depart / self.bucket) * self.bucket
+
+    def arc_costs(self, params: RoadmapParams, model: CostModel, roadmap=None) -> SliceArcCosts:
+        p = self.planner
+        rm = roadmap or p.roadmap(params)
+        key = (*p._scope, rm.key, model.token(), "time")
+        arcs = p.cache.arcs.get_or_compute(
+            key, lambda: slice_arc_costs(rm, self.field, model, p.workers, p.cancellation))
+        p._forget_if_orphaned(p.cache.arcs, key, params)
+        return arcs
+
+    def link(self, point: np.ndarray, params: RoadmapParams, model: CostModel, parameter: str,
+             roadmap) -> TimeLink:
+        p = self.planner
+        point = np.asarray(point, dtype=np.float64)
+        if point.shape != (2,) or not np.all(np.isfinite(point)):
+            return time_link(roadmap, self.field, model, point, parameter)  # raises
+        key = (*p._scope, params.token(), model.token(), "time", float(point[0]),
+               float(point[1]))
+
+        def compute():
+            try:
+                return time_link(roadmap, self.field, model, point, parameter)
+            except NoConnectionError:
+                return _Unlinked()
+
+        link = p.cache.links.get_or_compute(key, compute)
+        p._forget_if_orphaned(p.cache.links, key, params)
+        if isinstance(link, _Unlinked):
+            raise no_connection(roadmap.free.check_point(point, parameter), parameter)
+        return link
+
+    def tree_from(self, start: np.ndarray, params: RoadmapParams, model: CostModel,
+                  objective: Objective, depart: float, frozen: bool = False,
+                  parameter: str = "start", arcs: SliceArcCosts | None = None) -> TimeTree:
+        """The forward tree from ``start`` departing in ``depart``'s bucket, cached."""
+        p = self.planner
+        rm = p.roadmap(params)
+        arcs = arcs or self.arc_costs(params, model, rm)
+        when = self.search_time(depart)
+        key = (*p._scope, params.token(), model.token(), objective.value, "time",
+               "frozen" if frozen else "moving", when, float(start[0]), float(start[1]))
+        cached = p.cache.trees.get(key)
+        if cached is not None:
+            return cached
+        link = self.link(start, params, model, parameter, rm)
+        p.cancellation.check()
+        tree = p.cache.trees.get_or_compute(key, lambda: grow_time_tree(
+            arcs, self.field, link, arcs.weighting(objective), when, frozen))
+        p._forget_if_orphaned(p.cache.trees, key, params)
+        return tree
+
+    # -- queries --------------------------------------------------------------------------
+    def plan(self, start, goal, params: RoadmapParams, model: CostModel, objective: Objective,
+             refine: bool, depart_at: float | None, max_detour: float | None) -> "PlanResult":
+        from core.planner import PlanResult  # noqa: PLC0415 - planner imports this module
+
+        if max_detour is not None:
+            raise InvalidParameterError(
+                "max_detour is not supported on a time-dependent field yet; leave it out "
+                "(null)", parameter="max_detour")
+        depart = check_depart(self.field, depart_at)
+        p = self.planner
+        rm = p.roadmap(params)
+        arcs = self.arc_costs(params, model, rm)
+        start_p = rm.free.check_point(start, "start")
+        goal_p = rm.free.check_point(goal, "goal")
+        social, naive = arcs.weighting(Objective.SOCIAL), arcs.weighting(Objective.NAIVE)
+        field = self.field
+
+        def score(path: np.ndarray) -> Totals:
+            return evaluate_path_at(field, path, model, depart)[1]
+
+        if np.array_equal(start_p, goal_p):
+            path = np.vstack([start_p, goal_p])
+            zero = Totals(0.0, 0.0, 0.0, 0.0)
+            return PlanResult(objective, path, zero, path, zero, rm, refine, 0.0, field, model,
+                              None, depart)
+        goal_link = self.link(goal_p, params, model, "goal", rm)
+        direct = integrate_direct(field.at(self.search_time(depart)), rm.free, model,
+                                  start_p[None], goal_p[None])[:, 0]
+        max_segment = 0.5 * rm.radius
+
+        def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
+            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen,
+                                  arcs=arcs)
+            path, totals, weight = read_time_route(tree, field, goal_link, weighting)
+            direct_weight = float(weighting.combine(direct[0], direct[3]))
+            if not math.isnan(direct_weight) and direct_weight <= weight:
+                return np.vstack([start_p, goal_p]), float(direct[0])
+            if not math.isfinite(weight):
+                raise no_path(start_p, goal_p)
+            return path, totals.objective
+
+        def refined(path: np.ndarray, weighting: Weighting, totals: Totals) -> np.ndarray:
+            # Refined on the snapshot at the path's mid time; kept by the caller only if the
+            # time-dependent re-score is lower.
+            middle = field.at(depart + 0.5 * totals.duration)
+            return quick_refine(middle, rm.free, path, model, weighting, max_segment)
+
+        naive_raw, _ = route(naive, False)
+        naive_path, naive_totals = naive_raw, score(naive_raw)
+        if refine:
+            candidate = refined(naive_raw, naive, naive_totals)
+            candidate_totals = score(candidate)
+            if candidate_totals.length <= naive_totals.length:
+                naive_path, naive_totals = candidate, candidate_totals
+        if objective is Objective.NAIVE:
+            return PlanResult(objective, naive_path, naive_totals, naive_path, naive_totals, rm,
+                              refine, naive_totals.objective, field, model, None, depart)
+        options = []
+        moving, moving_objective = route(social, False)
+        options.append((moving, score(moving), moving_objective))
+        # The plan on the snapshot at departure (same roadmap, same rule with time frozen):
+        # a single-label search is not exact when costs change in time, so it competes.
+        frozen, frozen_objective = route(social, True)
+        if not np.array_equal(frozen, moving):
+            options.append((frozen, score(frozen), frozen_objective))
+        if refine:
+            best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
+            candidate = refined(best[0], social, best[1])
+            options.append((candidate, score(candidate), best[2]))
+        options.append((naive_path, naive_totals, naive_totals.objective))
+        path, totals, roadmap_objective = min(
+            options, key=lambda o: float(social.combine(o[1].objective, o[1].length)))
+        return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
+                          roadmap_objective, field, model, None, depart)
+
+    def matrix(self, starts, goals, params: RoadmapParams, model: CostModel,
+               objective: Objective, depart_at: float | None) -> "CostMatrix":
+        """Arc-rule figures of the best roadmap path for every start x goal departing at
+        ``depart_at`` (NaN where none), one forward search per distinct start."""
+        from core.planner import CostMatrix  # noqa: PLC0415
+
+        depart = check_depart(self.field, depart_at)
+        rm = self.planner.roadmap(params)
+        arcs = self.arc_costs(params, model, rm)
+        weighting = arcs.weighting(objective)
+        problems: dict[tuple[str, int], PlanningError] = {}
+
+        def usable(points, side: str) -> list:
+            out = []
+            for i, point in enumerate(points):
+                try:
+                    checked = rm.free.check_point(point, f"{side}[{i}]")
+                    out.append((checked, self.link(checked, params, model, f"{side}[{i}]", rm)))
+                except (OutOfBoundsError, BlockedPointError, NoConnectionError) as exc:
+                    problems[(side, i)] = exc
+                    out.append(None)
+            return out
+
+        start_links, goal_links = usable(starts, "starts"), usable(goals, "goals")
+        for side, items in (("starts", start_links), ("goals", goal_links)):
+            if items and all(item is None for item in items):
+                raise problems[(side, 0)]
+        shape = (len(start_links), len(goal_links))
+        out = np.full((4,) + shape, np.nan)
+        trees: dict[tuple[float, float], TimeTree] = {}
+        when = self.search_time(depart)
+        snapshot = self.field.at(when)
+        grown = 0
+        for i, s in enumerate(start_links):
+            if s is None:
+                continue
+            key = (float(s[0][0]), float(s[0][1]))
+            if key not in trees:
+                before = len(self.planner.cache.trees)
+                trees[key] = self.tree_from(s[0], params, model, objective, depart,
+                                            parameter=f"starts[{i}]", arcs=arcs)
+                grown += int(len(self.planner.cache.trees) != before)
+            tree = trees[key]
+            for j, g in enumerate(goal_links):
+                if g is None:
+                    continue
+                if np.array_equal(s[0], g[0]):
+                    out[:, i, j] = 0.0
+                    continue
+                _, totals, weight = read_time_route(tree, self.field, g[1], weighting)
+                d = integrate_direct(snapshot, rm.free, model, s[0][None], g[0][None])[:, 0]
+                direct_weight = float(weighting.combine(d[0], d[3]))
+                if not math.isnan(direct_weight) and direct_weight <= weight:
+                    out[:, i, j] = d
+                elif math.isfinite(weight):
+                    out[:, i, j] = (totals.objective, totals.invasiveness, totals.duration,
+                                    totals.length)
+        ordered = tuple(PointProblem(side, index, problems[(side, index)])
+                        for side in ("starts", "goals")
+                        for index in sorted(i for s_, i in problems if s_ == side))
+        out = np.ascontiguousarray(out)
+        return CostMatrix(out[0], out[1], out[2], out[3], grown, ordered)
+
+    def tree(self, root, direction: TreeDirection, params: RoadmapParams, model: CostModel,
+             objective: Objective, parameter: str, depart_at: float | None) -> TimeTree:
+        if TreeDirection(direction) is not TreeDirection.FROM_ROOT:
+            raise InvalidParameterError(
+                "a time-dependent field grows trees from their root only (direction "
+                "from_root): the cost to a goal depends on the arrival time, which is what "
+                "a search finds", parameter="direction")
+        depart = check_depart(self.field, depart_at)
+        rm = self.planner.roadmap(params)
+        point = rm.free.check_point(root, parameter)
+        return self.tree_from(point, params, model, Objective(objective), depart,
+                              parameter=parameter)
+

@@ -1,0 +1,465 @@
+"""Time-dependent search and path evaluation over a roadmap of a :class:`TimeDependentField`.
+
+The roadmap depends only on geometry, so one roadmap serves every instant. What changes with
+time is the cost of an arc. The arc rule used by the search: every arc is integrated once
+per slice (K x arcs, the static vectorised integrals, cached like static arc costs), and an
+arc entered at time t costs the slices' integrals linearly interpolated at t (its objective,
+invasiveness and duration); the robot leaves it at t + duration. Links of query points
+follow the same rule. Measured against a fine reference (the field at the robot's own time
+at every point along the arc) the rule's error is documented in the README (bench/timefield).
+
+The search is Dijkstra on the search weight (objective + tie * length for social plans)
+with one label per vertex, carrying the vertex's arrival time: label-setting in the order of
+the weight, each arc costed at the time the robot enters it. With costs that change in time
+one label per vertex is exact when the field is constant in time and a good approximation
+otherwise (waiting is not modelled; the robot always moves at the optimal speed), so the
+planner also compares the path planned on the snapshot at departure, re-scored under the
+time-dependent field, and keeps the lower (never worse than planning on the snapshot).
+
+Reported totals are not the arc rule's: :func:`evaluate_path_at` integrates along the path
+with the field at the robot's own time at every sample (a predictor step for the midpoint's
+time), so a plan's totals are the integral along its returned profile.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numba import njit
+
+from core.cost import CostModel, SegmentCosts, field_values, integrate_segments, model_arguments
+from core.cost import piece_counts, speed_at
+from core.errors import NoPathError
+from core.objective import Objective, Weighting
+from core.roadmap import ArcCosts, Roadmap, integrate_arcs
+from core.search import PointLink, ShortestPathTree, TreeDirection, link_point
+from core.timefield import TimeDependentField
+from core.trajectory import _COLUMNS, Profile, Totals
+
+__all__ = ["SliceArcCosts", "TimeLink", "TimeTree", "evaluate_path_at", "grow_time_tree",
+           "slice_arc_costs", "time_link"]
+
+
+@dataclass(frozen=True, eq=False)
+class SliceArcCosts:
+    """Arc integrals of one cost model on one roadmap for every slice of a field: objective,
+    invasiveness and duration (K, 2E), and the tie scale (mean objective per metre over the
+    slices, :mod:`core.objective`)."""
+
+    roadmap: Roadmap
+    model: CostModel
+    objective: np.ndarray
+    invasiveness: np.ndarray
+    duration: np.ndarray
+    objective_per_metre: float
+    seconds: float
+
+    @property
+    def nbytes(self) -> int:
+        arrays = {id(a): a for a in (self.objective, self.invasiveness, self.duration)}
+        return int(sum(a.nbytes for a in arrays.values()))
+
+    def weighting(self, objective: Objective) -> Weighting:
+        from core.objective import weighting  # noqa: PLC0415
+        return weighting(objective, self.objective_per_metre)
+
+
+def slice_arc_costs(roadmap: Roadmap, field: TimeDependentField, model: CostModel,
+                    workers: int = 2, cancellation=None) -> SliceArcCosts:
+    """Integrate every arc once per slice (:func:`core.roadmap.integrate_arcs`)."""
+    per: list[ArcCosts] = [integrate_arcs(roadmap, s, model, workers, cancellation)
+                           for s in field.slices]
+    objective = np.stack([a.objective for a in per])
+    invasiveness = objective if model.time_weight == 0 else np.stack(
+        [a.invasiveness for a in per])
+    duration = np.stack([a.duration for a in per])
+    for array in (objective, invasiveness, duration):
+        array.setflags(write=False)
+    per_metre = float(np.mean([a.objective_per_metre for a in per]))
+    return SliceArcCosts(roadmap, model, objective, invasiveness, duration, per_metre,
+                         float(sum(a.seconds for a in per)))
+
+
+@dataclass(frozen=True, eq=False)
+class TimeLink:
+    """A query point joined to roadmap vertices, with the link segments integrated on every
+    slice: ``costs`` (K, 6, k) rows as :class:`SegmentCosts` (length, duration, invasiveness
+    forward, backward, objective forward, backward); ``link`` the geometry (slice 0's
+    costs)."""
+
+    link: PointLink
+    costs: np.ndarray
+
+    @property
+    def point(self) -> np.ndarray:
+        return self.link.point
+
+    @property
+    def vertices(self) -> np.ndarray:
+        return self.link.vertices
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.link.nbytes + self.costs.nbytes)
+
+    def at(self, field: TimeDependentField, t: np.ndarray | float) -> SegmentCosts:
+        """The link segments' figures entered at time(s) ``t`` (scalar, or (k,) one a
+        vertex), by the arc rule."""
+        k0, k1, w = bracket_many(field.times, field.period or 0.0,
+                                 np.broadcast_to(np.asarray(t, dtype=np.float64),
+                                                 (len(self.vertices),)))
+        cols = np.arange(len(self.vertices))
+        values = (1.0 - w) * self.costs[k0, :, cols].T + w * self.costs[k1, :, cols].T
+        return SegmentCosts(*values)
+
+
+def time_link(roadmap: Roadmap, field: TimeDependentField, model: CostModel,
+              point: np.ndarray, parameter: str) -> TimeLink:
+    """Join a point to the roadmap (:func:`core.search.link_point`, raising as it does) and
+    integrate its link segments on every slice."""
+    link = link_point(roadmap, field.slices[0], model, point, parameter)
+    ends = np.take(roadmap.vertices, link.vertices, axis=0)
+    starts = np.broadcast_to(link.point, ends.shape)
+    stack = [np.stack(link.costs)]
+    for piece in field.slices[1:]:
+        stack.append(np.stack(integrate_segments(piece, starts, ends, model)))
+    costs = np.stack(stack)
+    costs.setflags(write=False)
+    return TimeLink(link, costs)
+
+
+@dataclass(frozen=True, eq=False)
+class TimeTree(ShortestPathTree):
+    """A forward tree of a time-dependent search departing its root at ``depart`` (s, field
+    clock); ``arrival`` (n + 1,) the time each vertex is reached (inf where unreachable).
+    Criteria are those of the arc rule at the robot's entry times."""
+
+    depart: float = 0.0
+    arrival: np.ndarray | None = None
+    time_root: TimeLink | None = None
+
+    @property
+    def nbytes(self) -> int:
+        return int(super().nbytes + self.arrival.nbytes)
+
+
+def grow_time_tree(arcs: SliceArcCosts, field: TimeDependentField, root: TimeLink,
+                   weighting: Weighting, depart: float, frozen: bool = False) -> TimeTree:
+    """Time-dependent Dijkstra from ``root`` departing at ``depart``. ``frozen``: every arc
+    costed at ``depart`` (the plan on the snapshot at departure, by the same rule)."""
+    rm = arcs.roadmap
+    links = root.at(field, depart)
+    values = np.stack([links.objective_forward, links.invasiveness_forward, links.duration,
+                       links.length])
+    seeds = weighting.combine(links.objective_forward, links.length)
+    best, table, parent, arc, arrival = _search_td(
+        rm.vertex_count, rm.indptr, rm.arc_target, rm.arc_length, arcs.objective,
+        arcs.invasiveness, arcs.duration, field.times, float(field.period or 0.0),
+        weighting.objective is Objective.SOCIAL, float(weighting.tie), float(depart),
+        bool(frozen), np.ascontiguousarray(root.vertices, dtype=np.int64),
+        np.ascontiguousarray(seeds, dtype=np.float64), np.ascontiguousarray(values))
+    for array in (best, table, parent, arc, arrival):
+        array.setflags(write=False)
+    return TimeTree(rm, weighting, TreeDirection.FROM_ROOT, root.link, best, parent, arc, table,
+                    float(depart), arrival, root)
+
+
+def read_time_route(tree: TimeTree, field: TimeDependentField, goal: TimeLink,
+                    weighting: Weighting) -> tuple[np.ndarray, Totals, float]:
+    """Waypoints of the best path from the tree's root through the tree to ``goal``, its
+    arc-rule totals and search weight (inf if none)."""
+    arrival = tree.arrival[goal.vertices]
+    finite = np.isfinite(arrival)
+    c = goal.at(field, np.where(finite, arrival, tree.depart))
+    weights = weighting.combine(c.objective_backward, c.length) + tree.weight[goal.vertices]
+    best = int(np.argmin(weights))
+    weight = float(weights[best])
+    if not np.isfinite(weight):
+        return np.empty((0, 2)), Totals(math.inf, math.inf, math.inf, math.inf), math.inf
+    vertex = int(goal.vertices[best])
+    totals = Totals(
+        invasiveness=float(tree.invasiveness[vertex] + c.invasiveness_backward[best]),
+        objective=float(tree.objective_value[vertex] + c.objective_backward[best]),
+        length=float(tree.length[vertex] + c.length[best]),
+        duration=float(tree.duration[vertex] + c.duration[best]))
+    chain = tree.roadmap.vertices[tree.chain(vertex)][::-1]
+    return np.vstack([tree.root.point, chain, goal.point]), totals, weight
+
+
+def no_path(start: np.ndarray, goal: np.ndarray) -> NoPathError:
+    return NoPathError(
+        f"no path from start ({start[0]:g}, {start[1]:g}) to goal ({goal[0]:g}, {goal[1]:g}): "
+        "they lie in parts of free space the roadmap does not connect (walled off from each "
+        "other, or joined only by a passage too narrow for the samples; try more samples or "
+        "a smaller clearance)", parameter="goal", start=start.tolist(), goal=goal.tolist())
+
+
+def bracket_many(times: np.ndarray, period: float, t: np.ndarray):
+    """Vectorised :meth:`TimeDependentField.bracket`: (k0, k1, w) arrays for instants t."""
+    t = np.asarray(t, dtype=np.float64)
+    count = len(times)
+    k0 = np.zeros(t.shape, dtype=np.int64)
+    k1 = np.zeros(t.shape, dtype=np.int64)
+    w = np.zeros(t.shape)
+    if period > 0:
+        t = times[0] + np.mod(t - times[0], period)
+        wrap = t > times[-1]
+        gap = times[0] + period - times[-1]
+        k0[wrap], k1[wrap] = count - 1, 0
+        w[wrap] = np.clip((t[wrap] - times[-1]) / gap, 0.0, 1.0)
+    else:
+        wrap = np.zeros(t.shape, dtype=bool)
+    late = ~wrap & (t >= times[-1])
+    k0[late] = k1[late] = count - 1
+    inside = ~wrap & ~late & (t > times[0])
+    right = np.searchsorted(times, t[inside], side="right")
+    k0[inside], k1[inside] = right - 1, right
+    w[inside] = (t[inside] - times[right - 1]) / (times[right] - times[right - 1])
+    return k0, k1, w
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _bracket(times, period, t):  # pragma: no cover - compiled
+    count = times.shape[0]
+    if period > 0:
+        t = times[0] + (t - times[0]) % period
+        if t > times[count - 1]:
+            gap = times[0] + period - times[count - 1]
+            w = (t - times[count - 1]) / gap
+            return count - 1, 0, min(max(w, 0.0), 1.0)
+    if t <= times[0]:
+        return 0, 0, 0.0
+    if t >= times[count - 1]:
+        return count - 1, count - 1, 0.0
+    lo = 0
+    hi = count - 1
+    while hi - lo > 1:  # times[lo] < t < times[hi]... kept: times[lo] <= t < times[hi]
+        mid = (lo + hi) >> 1
+        if times[mid] <= t:
+            lo = mid
+        else:
+            hi = mid
+    return lo, hi, (t - times[lo]) / (times[hi] - times[lo])
+
+
+@njit(nogil=True, cache=True)
+def _search_td(n, indptr, target, length, objective, invasiveness, duration, times, period,
+               social, tie, depart, frozen, root_vertices, root_weights,
+               root_values):  # pragma: no cover - compiled
+    size = n + 1
+    best = np.full(size, np.inf)
+    arrival = np.full(size, np.inf)
+    table = np.zeros((size, 4))
+    pending = np.zeros((size, 4))  # the tentative parent arc's figures
+    parent = np.full(size, -1, dtype=np.int64)
+    arc = np.full(size, -1, dtype=np.int64)
+    settled = np.zeros(size, dtype=np.bool_)
+    heap = np.empty(size, dtype=np.int64)
+    where = np.full(size, -1, dtype=np.int64)
+    count = 0
+    best[n] = 0.0
+    arrival[n] = depart
+    settled[n] = True
+    for j in range(len(root_vertices)):
+        v = root_vertices[j]
+        w = root_weights[j]
+        if w < best[v]:
+            best[v] = w
+            parent[v] = n
+            arc[v] = -1 - j
+            arrival[v] = depart + root_values[2, j]
+            for r in range(4):
+                pending[v, r] = root_values[r, j]
+            if where[v] < 0:
+                where[v] = count
+                heap[count] = v
+                count += 1
+    for i in range(count // 2 - 1, -1, -1):
+        _sift_down(heap, where, best, i, count)
+    k0, k1, wt = _bracket(times, period, depart)
+    while count > 0:
+        u = heap[0]
+        count -= 1
+        where[u] = -1
+        if count > 0:
+            last = heap[count]
+            heap[0] = last
+            where[last] = 0
+            _sift_down(heap, where, best, 0, count)
+        settled[u] = True
+        p = parent[u]
+        for r in range(4):
+            table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
+        base = best[u]
+        now = arrival[u]
+        if not frozen:
+            k0, k1, wt = _bracket(times, period, now)
+        for e in range(indptr[u], indptr[u + 1]):
+            v = target[e]
+            if settled[v]:
+                continue
+            obj = (1.0 - wt) * objective[k0, e] + wt * objective[k1, e]
+            if social:
+                candidate = base + obj + tie * length[e]
+            else:
+                candidate = base + length[e] + tie * obj
+            if candidate < best[v]:
+                dur = (1.0 - wt) * duration[k0, e] + wt * duration[k1, e]
+                best[v] = candidate
+                parent[v] = u
+                arc[v] = e
+                arrival[v] = now + dur
+                pending[v, 0] = obj
+                pending[v, 1] = (1.0 - wt) * invasiveness[k0, e] + wt * invasiveness[k1, e]
+                pending[v, 2] = dur
+                pending[v, 3] = length[e]
+                i = where[v]
+                if i < 0:
+                    i = count
+                    heap[i] = v
+                    where[v] = i
+                    count += 1
+                _sift_up(heap, where, best, i)
+    for v in range(size):
+        if not settled[v]:
+            arrival[v] = np.inf
+            for r in range(4):
+                table[v, r] = np.inf
+    return best, table, parent, arc, arrival
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _sift_up(heap, where, key, i):  # pragma: no cover (compiled)
+    v = heap[i]
+    k = key[v]
+    while i > 0:
+        up = (i - 1) >> 1
+        u = heap[up]
+        if key[u] <= k:
+            break
+        heap[i] = u
+        where[u] = i
+        i = up
+    heap[i] = v
+    where[v] = i
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _sift_down(heap, where, key, i, count):  # pragma: no cover (compiled)
+    v = heap[i]
+    k = key[v]
+    while True:
+        child = 2 * i + 1
+        if child >= count:
+            break
+        if child + 1 < count and key[heap[child + 1]] < key[heap[child]]:
+            child += 1
+        c = heap[child]
+        if key[c] >= k:
+            break
+        heap[i] = c
+        where[c] = i
+        i = child
+    heap[i] = v
+    where[v] = i
+
+
+# -- evaluation along a path with the field at the robot's own times ------------------------
+def evaluate_path_at(field: TimeDependentField, path: np.ndarray, model: CostModel,
+                     depart: float, step: float | None = None) -> tuple[Profile, Totals]:
+    """Profile and totals of following ``path`` (K, 2) m departing at ``depart`` (s, field
+    clock), at the optimal speed of the field at the robot's own time at every point.
+
+    Pieces as :func:`core.trajectory.evaluate_path` (half a grid cell, or ``step`` m); a
+    sample is evaluated at the time the robot reaches it, a piece's midpoint at that time plus
+    half the piece at the speed of its start (a predictor step). The profile's ``t`` is
+    relative to the departure; the totals are its last cumulative values.
+    """
+    path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    a, b = path[:-1], path[1:]
+    delta = b - a
+    length = np.hypot(delta[:, 0], delta[:, 1])
+    keep = length > 0
+    a, delta, length = a[keep], delta[keep], length[keep]
+    if len(a) == 0:
+        zero = np.zeros(1)
+        return (Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero),
+                Totals(0.0, 0.0, 0.0, 0.0))
+    first = field.slices[0]
+    pieces = piece_counts(first, delta, step)
+    columns = np.empty((_COLUMNS, int(pieces.sum() + len(pieces))))
+    ny, nx = first.shape
+    dx, dy = first.spacing
+    xmin, ymin, _, _ = first.bounds
+    _sample_path_td(field.stacked_cells, field.times, float(field.period or 0.0), nx, ny,
+                    float(xmin), float(ymin), float(dx), float(dy), np.ascontiguousarray(a),
+                    np.ascontiguousarray(delta), length, pieces, *model_arguments(model),
+                    float(depart), columns)
+    x, y, speed, rate, step_s, step_time, step_inv = columns
+    s = np.cumsum(step_s)
+    t = np.cumsum(step_time)
+    cumulative = np.cumsum(step_inv)
+    duration = float(t[-1])
+    invasiveness = float(cumulative[-1])
+    return (Profile(s, t, x, y, speed, rate, cumulative),
+            Totals(invasiveness, invasiveness + model.time_weight * duration,
+                   float(length.sum()), duration))
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _values_at(cells, times, period, nx, ny, gx, gy, t):  # pragma: no cover - compiled
+    k0, k1, w = _bracket(times, period, t)
+    r0, x0, y0, s0 = field_values(cells[k0], nx, ny, gx, gy)
+    if w == 0.0:
+        return r0, x0, y0, s0
+    r1, x1, y1, s1 = field_values(cells[k1], nx, ny, gx, gy)
+    return ((1.0 - w) * r0 + w * r1, (1.0 - w) * x0 + w * x1, (1.0 - w) * y0 + w * y1,
+            (1.0 - w) * s0 + w * s1)
+
+
+@njit(nogil=True, cache=True)
+def _sample_path_td(cells, times, period, nx, ny, xmin, ymin, dx, dy, a, delta, length, pieces,
+                    min_speed, speed_cap, time_weight, depart, out):  # pragma: no cover
+    i = 0
+    clock = depart
+    last_speed = 1.0
+    for k in range(a.shape[0]):
+        m = pieces[k]
+        ux = delta[k, 0] / length[k]
+        uy = delta[k, 1] / length[k]
+        ds = length[k] / m
+        for p in range(2 * m + 1):
+            f = p / (2.0 * m)
+            x = a[k, 0] + f * delta[k, 0]
+            y = a[k, 1] + f * delta[k, 1]
+            when = clock + 0.5 * ds / last_speed if p % 2 == 1 else clock
+            rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
+                                             (y - ymin) / dy, when)
+            rho = max(rho, 0.0)
+            s2 = max(s2, 0.0)
+            mean_square = mu_x * mu_x + mu_y * mu_y + s2
+            speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+            inverse = 1.0 / speed
+            per_metre = (rho * (mean_square * inverse + speed)
+                         - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
+            rate = max(speed * per_metre, 0.0)
+            if p % 2 == 1:
+                out[4, i + 1] = ds
+                out[5, i + 1] = ds / speed
+                out[6, i + 1] = ds / speed * rate
+                clock += ds / speed
+                continue
+            last_speed = speed
+            if p > 0:
+                i += 1
+            out[0, i] = x
+            out[1, i] = y
+            out[2, i] = speed
+            out[3, i] = rate
+            if p == 0:
+                out[4, i] = 0.0
+                out[5, i] = 0.0
+                out[6, i] = 0.0
+        i += 1

@@ -317,7 +317,8 @@ class TimeDependentField:
                 self._snapshots.move_to_end(key)
                 return hit
         a, b = self.slices[k0], self.slices[k1]
-        grids = [_readonly((1.0 - w) * getattr(a, name) + w * getattr(b, name))
+        # a + w (b - a): exactly a where the slices agree.
+        grids = [_readonly(getattr(a, name) + w * (getattr(b, name) - getattr(a, name)))
                  for name in GRID_NAMES]
         # Convex combinations of valid slices stay valid (density, variance >= 0).
         grids[0] = _readonly(np.maximum(grids[0], 0.0))

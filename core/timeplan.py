@@ -67,6 +67,7 @@ class TimePlanning:
             raise InvalidParameterError(f"depart_bucket must be >= 0 s, got {bucket}",
                                         parameter="depart_bucket")
         self.bucket = float(bucket)
+        self.grown = 0  # trees this planner's time-dependent searches grew
 
     # -- cached building blocks ---------------------------------------------------------
     def search_time(self, depart: float) -> float:
@@ -119,10 +120,24 @@ class TimePlanning:
             return cached
         link = self.link(start, params, model, parameter, rm)
         p.cancellation.check()
-        tree = p.cache.trees.get_or_compute(key, lambda: grow_time_tree(
-            arcs, self.field, link, arcs.weighting(objective), when, frozen))
+        def grow() -> TimeTree:
+            self.grown += 1
+            return grow_time_tree(arcs, self.field, link, arcs.weighting(objective), when,
+                                  frozen)
+
+        tree = p.cache.trees.get_or_compute(key, grow)
         p._forget_if_orphaned(p.cache.trees, key, params)
         return tree
+
+    def snapshot_planner(self, roadmap, depart: float) -> "Planner":
+        """A static planner over the snapshot at the current departure bucket's time, on
+        the same roadmap and caches (keyed by the snapshot's digest)."""
+        from core.planner import Planner  # noqa: PLC0415
+
+        p = self.planner
+        return Planner(self.field.at(self.search_time(depart)), p.cache, p.workers,
+                       source=lambda field, params, progress=None: roadmap,
+                       namespace=p._scope[1], cancellation=p.cancellation)
 
     # -- queries --------------------------------------------------------------------------
     def plan(self, start, goal, params: RoadmapParams, model: CostModel, objective: Objective,
@@ -185,16 +200,17 @@ class TimePlanning:
         options = []
         moving, moving_objective = route(social, False)
         options.append((moving, score(moving), moving_objective))
-        # The plan on the snapshot at departure (same roadmap, same rule with time frozen):
-        # a single-label search is not exact when costs change in time, so it competes.
-        frozen, frozen_objective = route(social, True)
-        if not np.array_equal(frozen, moving):
-            options.append((frozen, score(frozen), frozen_objective))
-        if refine:
+        # The plan on the snapshot at departure (same roadmap, a static planner sharing the
+        # caches): a single-label search with interpolated arc costs is not exact when
+        # costs change in time, so the snapshot plan, re-scored, competes.
+        snap = self.snapshot_planner(rm, depart).plan(start_p, goal_p, roadmap=params, model=model,
+                                              objective=Objective.SOCIAL, refine=refine)
+        options.append((snap.path, score(snap.path), snap.roadmap_objective))
+        if refine:  # first: a tie keeps the refined path, as a static plan does
             best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
             candidate = refined(best[0], social, best[1])
-            options.append((candidate, score(candidate), best[2]))
-        options.append((naive_path, naive_totals, naive_totals.objective))
+            options.insert(0, (candidate, score(candidate), best[2]))
+        options.append((naive_path, naive_totals, naive_totals.objective))  # if strictly lower
         path, totals, roadmap_objective = min(
             options, key=lambda o: float(social.combine(o[1].objective, o[1].length)))
         return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
@@ -238,10 +254,10 @@ class TimePlanning:
                 continue
             key = (float(s[0][0]), float(s[0][1]))
             if key not in trees:
-                before = len(self.planner.cache.trees)
+                before = self.grown
                 trees[key] = self.tree_from(s[0], params, model, objective, depart,
                                             parameter=f"starts[{i}]", arcs=arcs)
-                grown += int(len(self.planner.cache.trees) != before)
+                grown += self.grown - before
             tree = trees[key]
             for j, g in enumerate(goal_links):
                 if g is None:

@@ -111,7 +111,8 @@ class TimeLink:
                                  np.broadcast_to(np.asarray(t, dtype=np.float64),
                                                  (len(self.vertices),)))
         cols = np.arange(len(self.vertices))
-        values = (1.0 - w) * self.costs[k0, :, cols].T + w * self.costs[k1, :, cols].T
+        low = self.costs[k0, :, cols].T
+        values = low + w * (self.costs[k1, :, cols].T - low)  # exact where slices agree
         return SegmentCosts(*values)
 
 
@@ -300,19 +301,22 @@ def _search_td(n, indptr, target, length, objective, invasiveness, duration, tim
             v = target[e]
             if settled[v]:
                 continue
-            obj = (1.0 - wt) * objective[k0, e] + wt * objective[k1, e]
+            # a + w (b - a): exactly a where the slices agree (a field constant in time
+            # plans exactly as the static one).
+            obj = objective[k0, e] + wt * (objective[k1, e] - objective[k0, e])
             if social:
                 candidate = base + obj + tie * length[e]
             else:
                 candidate = base + length[e] + tie * obj
             if candidate < best[v]:
-                dur = (1.0 - wt) * duration[k0, e] + wt * duration[k1, e]
+                dur = duration[k0, e] + wt * (duration[k1, e] - duration[k0, e])
                 best[v] = candidate
                 parent[v] = u
                 arc[v] = e
                 arrival[v] = now + dur
                 pending[v, 0] = obj
-                pending[v, 1] = (1.0 - wt) * invasiveness[k0, e] + wt * invasiveness[k1, e]
+                pending[v, 1] = invasiveness[k0, e] + wt * (invasiveness[k1, e]
+                                                             - invasiveness[k0, e])
                 pending[v, 2] = dur
                 pending[v, 3] = length[e]
                 i = where[v]
@@ -415,8 +419,7 @@ def _values_at(cells, times, period, nx, ny, gx, gy, t):  # pragma: no cover - c
     if w == 0.0:
         return r0, x0, y0, s0
     r1, x1, y1, s1 = field_values(cells[k1], nx, ny, gx, gy)
-    return ((1.0 - w) * r0 + w * r1, (1.0 - w) * x0 + w * x1, (1.0 - w) * y0 + w * y1,
-            (1.0 - w) * s0 + w * s1)
+    return r0 + w * (r1 - r0), x0 + w * (x1 - x0), y0 + w * (y1 - y0), s0 + w * (s1 - s0)
 
 
 @njit(nogil=True, cache=True)

@@ -28,6 +28,7 @@ from core import (
     RoadmapParams,
 )
 from core.field import GRID_NAMES
+from core.timefield import TimeDependentField
 from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
 from service.schemas import (FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec,
                              RobotSpec)
@@ -87,7 +88,8 @@ def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list,
                              "/obstacles")
 
 
-def field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
+def field_from_upload(upload: FieldUpload, settings: Settings
+                      ) -> CrowdField | TimeDependentField:
     """Build (and so validate) the core field of a JSON upload."""
     try:
         return _field_from_upload(upload, settings)
@@ -97,26 +99,45 @@ def field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
         raise
 
 
-def _field_from_upload(upload: FieldUpload, settings: Settings) -> CrowdField:
+def _grid_shape(grid: list, timed: bool) -> tuple[int, ...]:
+    """The (ny, nx) of a nested-list grid, times K for a time axis (for the size limit)."""
+    if timed:
+        return (len(grid), *_grid_shape(grid[0], False)) if grid and isinstance(
+            grid[0], list) and grid[0] and isinstance(grid[0][0], list) else (len(grid),)
+    return (len(grid), max((len(r) if isinstance(r, list) else 1) for r in grid))
+
+
+def _field_from_upload(upload: FieldUpload, settings: Settings
+                       ) -> CrowdField | TimeDependentField:
     obstacles = geometries_to_polygons(upload.obstacles)
     grids = [getattr(upload, name) for name in GRID_NAMES]
+    timed = upload.times is not None
+    if upload.period is not None and not timed:
+        raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                           "period needs times: a static field has no clock to wrap",
+                           "/period")
     if upload.components is not None:
         if any(g is not None for g in grids):
             raise ServiceError(422, "validation_error", "Invalid request",
                                "give either the four grids or components, not both",
                                "/components")
         first = upload.components[0].density
-        check_size(settings, (len(first), max(len(r) for r in first)), obstacles,
-                   "/components/0/density")
+        check_size(settings, _grid_shape(first, timed), obstacles, "/components/0/density")
         components = [FlowComponent(c.density, c.velocity_x, c.velocity_y, c.variance)
                       for c in upload.components]
+        if timed:
+            return TimeDependentField.superpose(upload.bounds, upload.times, components,
+                                                obstacles, upload.period)
         return CrowdField.superpose(upload.bounds, components, obstacles)
     missing = [n for n, g in zip(GRID_NAMES, grids) if g is None]
     if missing:
         raise ServiceError(422, "validation_error", "Invalid request",
                            f"missing grid(s) {', '.join(missing)}: give density, velocity_x, "
                            "velocity_y and variance (or components)", f"/{missing[0]}")
-    check_size(settings, (len(grids[0]), max(len(r) for r in grids[0])), obstacles)
+    check_size(settings, _grid_shape(grids[0], timed), obstacles)
+    if timed:
+        return TimeDependentField.from_grids(upload.bounds, upload.times, *grids,
+                                             obstacles=obstacles, period=upload.period)
     return CrowdField.from_grids(upload.bounds, *grids, obstacles=obstacles)
 
 
@@ -296,9 +317,36 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
         obstacles = geometries_to_polygons(_obstacle_json(arrays["obstacles"], settings))
     check_size(settings, arrays["density"].shape, obstacles)
     name = str(arrays["name"][()]) if "name" in arrays else None
-    field = CrowdField.from_grids(arrays["bounds"].reshape(-1).tolist(),
-                                  *(arrays[n] for n in GRID_NAMES), obstacles=obstacles)
+    bounds = arrays["bounds"].reshape(-1).tolist()
+    field = _npz_field(arrays, bounds, obstacles)
     return field, name
+
+
+def _npz_field(arrays: dict[str, np.ndarray], bounds: list,
+               obstacles: list) -> CrowdField | TimeDependentField:
+    """A static field, or with an array ``times`` (K,) (and optional ``period``, one
+    number) a time-dependent one whose grids are (K, ny, nx)."""
+    for name in ("times", "period"):
+        if name in arrays and arrays[name].dtype.kind not in "fiu":
+            raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                               f"array {name} must be numeric, got dtype {arrays[name].dtype}",
+                               f"/{name}")
+    period = None
+    if "period" in arrays:
+        if arrays["period"].size != 1:
+            raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                               "period must be one number (seconds)", "/period")
+        period = float(arrays["period"].reshape(-1)[0])
+    if "times" not in arrays:
+        if period is not None:
+            raise ServiceError(422, "invalid_field", "Invalid crowd flow field",
+                               "period needs times: a static field has no clock to wrap",
+                               "/period")
+        return CrowdField.from_grids(bounds, *(arrays[n] for n in GRID_NAMES),
+                                     obstacles=obstacles)
+    return TimeDependentField.from_grids(bounds, arrays["times"],
+                                         *(arrays[n] for n in GRID_NAMES),
+                                         obstacles=obstacles, period=period)
 
 
 def _check_obstacle_header(shape: tuple[int, ...], dtype: np.dtype, text_limit: int) -> None:
@@ -335,16 +383,33 @@ def _obstacle_json(array: np.ndarray, settings: Settings) -> Any:
     return data
 
 
-def field_record(field: CrowdField, name: str | None) -> FieldRecord:
-    grids = {n: np.asarray(getattr(field, n)) for n in GRID_NAMES}
+def field_record(field: CrowdField | TimeDependentField, name: str | None) -> FieldRecord:
+    """The record to store of a field. A time-dependent field's grids are stacked (K, ny,
+    nx), with its ``times`` (K,) and ``period`` (one number, if any) as two more arrays, so
+    both stores keep it with no schema of their own."""
+    if isinstance(field, TimeDependentField):
+        grids = {n: np.stack([getattr(s, n) for s in field.slices]) for n in GRID_NAMES}
+        grids["times"] = np.asarray(field.times)
+        if field.period is not None:
+            grids["period"] = np.array([field.period])
+    else:
+        grids = {n: np.asarray(getattr(field, n)) for n in GRID_NAMES}
     obstacles = [shapely.geometry.mapping(p) for p in field.obstacles]
     return FieldRecord(field.digest, name, now(), tuple(field.bounds), grids,
                        json.loads(json.dumps(obstacles)))
 
 
-def field_from_record(record: FieldRecord) -> CrowdField:
-    field = CrowdField.from_grids(record.bounds, *(record.grids[n] for n in GRID_NAMES),
-                                  obstacles=geometries_to_polygons(record.obstacles))
+def field_from_record(record: FieldRecord) -> CrowdField | TimeDependentField:
+    obstacles = geometries_to_polygons(record.obstacles)
+    if record.times is not None:
+        period = record.grids.get("period")
+        field = TimeDependentField.from_grids(
+            record.bounds, record.times, *(record.grids[n] for n in GRID_NAMES),
+            obstacles=obstacles,
+            period=None if period is None else float(np.asarray(period).reshape(-1)[0]))
+    else:
+        field = CrowdField.from_grids(record.bounds, *(record.grids[n] for n in GRID_NAMES),
+                                      obstacles=obstacles)
     if field.digest != record.id:
         raise InvalidFieldError(f"stored field {record.id} does not match its digest")
     return field
@@ -394,7 +459,7 @@ def plan_arguments(options: PlanOptions, settings: Settings,
     return {"roadmap": roadmap,
             "model": cost_model(options.robot, options.time_weight),
             "objective": Objective(options.planner.value), "refine": options.refine,
-            "max_detour": max_detour}
+            "max_detour": max_detour, "depart_at": options.depart_at}
 
 
 def matrix_json(m: CostMatrix, annotations: list, precision: int | None) -> dict[str, Any]:
@@ -458,6 +523,7 @@ def plan_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[st
         "refined": result.refined,
         "roadmap": roadmap_info(result.roadmap),
         "detour": None if result.detour is None else detour_json(result.detour),
+        "depart_at": result.depart_at, "arrive_at": result.arrive_at,
     }
     if profile is not None:
         p = result.profile.sampled(profile.max_points, profile.spacing)

@@ -303,7 +303,7 @@ class Runtime:
                  cancellation: Cancellation | None = None) -> Planner:
         return Planner(field_, self.cache, self.settings.integration_threads,
                        source=self._source(field_id), namespace=self.tenant,
-                       cancellation=cancellation)
+                       cancellation=cancellation, depart_bucket=self.settings.depart_bucket)
 
     # -- roadmaps ----------------------------------------------------------------------------
     def _source(self, field_id: str):

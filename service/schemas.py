@@ -71,6 +71,11 @@ Grid = Annotated[list[Annotated[list[GridValue], Field(max_length=MAX_GRID_NODES
                  Field(min_length=2, max_length=MAX_GRID_NODES)]
 Position = Annotated[list[Coordinate], Field(min_length=2, max_length=3)]
 Ring = Annotated[list[Position], Field(min_length=4, max_length=MAX_RING_POSITIONS)]
+#: K grids, one per instant of a field's ``times``: (K, ny, nx) nested lists.
+GridStack = Annotated[list[Grid], Field(min_length=2, max_length=MAX_GRID_NODES)]
+#: Instants of a time-dependent field and departures, s on the field's clock (any clock:
+#: seconds since midnight, Unix time).
+FieldTime = Annotated[float, core_range(1e12)]
 
 
 class Strict(BaseModel):
@@ -104,10 +109,12 @@ Obstacles = Geometry | Annotated[list[Geometry], Field(max_length=MAX_GEOMETRIES
 class FlowComponentIn(Strict):
     """One component flow of a superposition, grids laid out as in a field upload."""
 
-    density: Grid = Field(description="people/m^2 at each grid node, ny rows of nx values")
-    velocity_x: Grid = Field(description="mean velocity, x component (m/s)")
-    velocity_y: Grid = Field(description="mean velocity, y component (m/s)")
-    variance: Grid = Field(description="scalar velocity variance E||V - mu||^2 (m^2/s^2)")
+    density: Grid | GridStack = Field(description="people/m^2 at each grid node, ny rows of "
+                                      "nx values (K such grids with times)")
+    velocity_x: Grid | GridStack = Field(description="mean velocity, x component (m/s)")
+    velocity_y: Grid | GridStack = Field(description="mean velocity, y component (m/s)")
+    variance: Grid | GridStack = Field(description="scalar velocity variance E||V - mu||^2 "
+                                       "(m^2/s^2)")
 
 
 class FieldUpload(Strict):
@@ -119,14 +126,25 @@ class FieldUpload(Strict):
                              "the id", examples=["atrium, Monday rush"])
     bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] = Field(
         description="[xmin, ymin, xmax, ymax] in metres", examples=[[0, 0, 10, 10]])
-    density: Grid | None = Field(None, description="people/m^2, ny rows of nx values",
-                                 examples=[[[1, 1], [1, 1]]])
-    velocity_x: Grid | None = Field(None, description="mean velocity x (m/s)",
-                                    examples=[[[0, 0], [0, 0]]])
-    velocity_y: Grid | None = Field(None, description="mean velocity y (m/s)",
-                                    examples=[[[0, 0], [0, 0]]])
-    variance: Grid | None = Field(None, description="velocity variance (m^2/s^2)",
-                                  examples=[[[0.25, 0.25], [0.25, 0.25]]])
+    density: Grid | GridStack | None = Field(
+        None, description="people/m^2, ny rows of nx values; with times, K such grids "
+        "(K, ny, nx)", examples=[[[1, 1], [1, 1]]])
+    velocity_x: Grid | GridStack | None = Field(None, description="mean velocity x (m/s)",
+                                                examples=[[[0, 0], [0, 0]]])
+    velocity_y: Grid | GridStack | None = Field(None, description="mean velocity y (m/s)",
+                                                examples=[[[0, 0], [0, 0]]])
+    variance: Grid | GridStack | None = Field(None, description="velocity variance (m^2/s^2)",
+                                              examples=[[[0.25, 0.25], [0.25, 0.25]]])
+    times: Annotated[list[FieldTime], Field(min_length=2, max_length=10_000)] | None = Field(
+        None, description="A time axis: K >= 2 strictly increasing instants in seconds (any "
+        "clock); the grids (and each component's grids) are then (K, ny, nx), one slice per "
+        "instant, linear in time between slices and holding the end slices outside "
+        "[times[0], times[-1]] (unless a period is given). Without times the field is "
+        "static.", examples=[[0, 600, 1200]])
+    period: float | None = Field(
+        None, gt=0.0, le=1e12, description="With times: the clock wraps every period seconds "
+        "(e.g. 86400 for a daily profile); must exceed times[-1] - times[0]. Between the last "
+        "slice and the next period's first the field is linear in time.", examples=[86400])
     components: list[FlowComponentIn] | None = Field(
         None, min_length=1, max_length=MAX_COMPONENTS,
         description="Component flows to superpose instead of the grids")
@@ -145,15 +163,21 @@ class FieldSummaryOut(BaseModel):
     obstacle_count: int
     created: str = Field(description="Upload time, ISO 8601 UTC")
     href: str
+    time_range: list[float] | None = Field(None, description="A time-dependent field's "
+                                           "[times[0], times[-1]] in seconds; null if static")
+    period: float | None = Field(None, description="A time-dependent field's period (s), "
+                                 "or null")
+    slices: int | None = Field(None, description="A time-dependent field's K slices, or null")
 
 
 class FieldOut(FieldSummaryOut):
     """A field's metadata and, with ``include=grids``, its grids and obstacles."""
 
-    density: list[list[float]] | None = None
-    velocity_x: list[list[float]] | None = None
-    velocity_y: list[list[float]] | None = None
-    variance: list[list[float]] | None = None
+    density: list[list[float]] | list[list[list[float]]] | None = None
+    velocity_x: list[list[float]] | list[list[list[float]]] | None = None
+    velocity_y: list[list[float]] | list[list[list[float]]] | None = None
+    variance: list[list[float]] | list[list[list[float]]] | None = None
+    times: list[float] | None = Field(None, description="A time-dependent field's instants")
     obstacles: list[Geometry] | None = Field(None, description="GeoJSON Polygon and "
                                              "MultiPolygon geometries, metres")
     roadmaps: list["RoadmapStatusOut"] = Field(default_factory=list)
@@ -229,6 +253,11 @@ class PlanOptions(Strict):
     refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
                          "cost (about a millisecond; false: the roadmap path itself, whose "
                          "figures matrices report)")
+    depart_at: FieldTime | None = Field(
+        None, description="Departure in seconds on the field's clock, for a time-dependent "
+        "field (default: its first time): the robot at profile time t meets the field at "
+        "depart_at + t. Trees are cached by departure buckets (CROWDPATH_DEPART_BUCKET, 1 s). "
+        "A static field accepts and ignores it.", examples=[600])
 
 
 class CappedPlanOptions(PlanOptions):
@@ -345,6 +374,10 @@ class PlanOut(BaseModel):
     roadmap: RoadmapInfoOut
     detour: DetourOut | None = Field(None, description="With a max_detour (the request's or "
                                      "the service's default): the cap and how it was met")
+    depart_at: float | None = Field(None, description="On a time-dependent field: the "
+                                    "departure (s, field clock); null on a static field")
+    arrive_at: float | None = Field(None, description="On a time-dependent field: depart_at "
+                                    "+ duration; null on a static field")
 
 
 class LineStringOut(BaseModel):

@@ -64,6 +64,10 @@ class Settings(BaseSettings):
         "is kept in memory; older ones are forgotten (a stored roadmap's status is then read "
         "from the store). Builds in progress are always kept.")
     default_samples: int = Field(5000, ge=2, description="Roadmap samples when not given.")
+    depart_bucket: float = Field(
+        1.0, ge=0.0, le=86400.0, description="Width (s) of the departure buckets trees of "
+        "time-dependent fields are cached by: a departure is searched at the start of its "
+        "bucket (totals are evaluated at the exact depart_at); 0 searches every departure.")
     default_max_detour: float | None = Field(
         None, ge=1.0, le=1e6, description="max_detour of every plan and batch that does not "
         "give one (a request's explicit null opts out): plans then stay within this many times "

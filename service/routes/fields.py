@@ -45,7 +45,9 @@ def summary_json(s: FieldSummary) -> dict[str, Any]:
     return {"id": s.id, "name": s.name, "bounds": list(s.bounds), "shape": [ny, nx],
             "spacing": [(xmax - xmin) / (nx - 1), (ymax - ymin) / (ny - 1)],
             "obstacle_count": s.obstacle_count, "created": iso(s.created),
-            "href": f"/v1/fields/{s.id}"}
+            "href": f"/v1/fields/{s.id}",
+            "time_range": None if s.time_range is None else list(s.time_range),
+            "period": s.period, "slices": s.slices}
 
 
 def field_etag(body: dict[str, Any], include: str | None = None) -> str:
@@ -212,7 +214,8 @@ def grids_json(rt: Runtime, field_id: str, body: dict[str, Any]) -> bytes:
     record = rt.store.get_field(field_id)
     if record is None:  # deleted since its summary was read
         raise not_found("field", field_id)
-    body = body | {name: np.ascontiguousarray(grid) for name, grid in record.grids.items()}
+    body = body | {name: np.ascontiguousarray(grid) for name, grid in record.grids.items()
+                   if name != "period"}  # the summary's period is the number
     body["obstacles"] = record.obstacles
     return orjson.dumps(body, option=JSON_OPTIONS)
 

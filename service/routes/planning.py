@@ -223,7 +223,8 @@ async def matrix(field_id: str, http_request: Request,
         args_ = args or resolved_options(request, rt, field_id)
         planner = rt.planner(field_id, cancellation)
         m = planner.matrix(request.starts, request.goals, roadmap=args_["roadmap"],
-                           model=args_["model"], objective=args_["objective"])
+                           model=args_["model"], objective=args_["objective"],
+                           depart_at=args_["depart_at"])
         rm = planner.roadmap(args_["roadmap"])
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
@@ -248,7 +249,8 @@ async def tree(field_id: str, http_request: Request,
     def work() -> Response:
         args_ = args or resolved_options(request, rt, field_id)
         t = rt.planner(field_id, cancellation).tree(request.root, direction, args_["roadmap"],
-                                                    args_["model"], args_["objective"], "root")
+                                                    args_["model"], args_["objective"], "root",
+                                                    depart_at=args_["depart_at"])
         return _tree_answer(t, direction, request)
 
     return await rt.heavy.run(work, cancellation=cancellation)

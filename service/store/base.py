@@ -33,7 +33,13 @@ class FieldRecord:
 
     @property
     def shape(self) -> tuple[int, int]:
-        return self.grids["density"].shape  # type: ignore[return-value]
+        """(ny, nx); a time-dependent field's grids are (K, ny, nx)."""
+        return self.grids["density"].shape[-2:]  # type: ignore[return-value]
+
+    @property
+    def times(self) -> np.ndarray | None:
+        """A time-dependent field's instants (K,), stored as the grid ``times``; else None."""
+        return self.grids.get("times")
 
 
 @dataclass(frozen=True)
@@ -46,6 +52,9 @@ class FieldSummary:
     bounds: tuple[float, float, float, float]
     shape: tuple[int, int]
     obstacle_count: int
+    time_range: tuple[float, float] | None = None
+    period: float | None = None
+    slices: int | None = None
 
 
 @dataclass(frozen=True)
@@ -118,15 +127,25 @@ PROBE_BYTES = 64 << 10
 
 def field_meta(record: FieldRecord) -> str:
     """The JSON metadata column of a field: bounds, shape, obstacles."""
-    return json.dumps({"bounds": list(record.bounds), "shape": list(record.shape),
-                       "obstacles": record.obstacles})
+    meta: dict[str, Any] = {"bounds": list(record.bounds), "shape": list(record.shape),
+                            "obstacles": record.obstacles}
+    times = record.times
+    if times is not None:  # a time-dependent field: its time axis, for summaries
+        period = record.grids.get("period")
+        meta["time_range"] = [float(times[0]), float(times[-1])]
+        meta["slices"] = int(len(times))
+        meta["period"] = None if period is None else float(np.asarray(period).reshape(-1)[0])
+    return json.dumps(meta)
 
 
 def summary_from_meta(ident: str, name: str | None, created: float, meta: str) -> FieldSummary:
     """A field's summary from its id, name, upload time and metadata column."""
     parsed = json.loads(meta)
+    time_range = parsed.get("time_range")
     return FieldSummary(ident, name, created, tuple(parsed["bounds"]), tuple(parsed["shape"]),
-                        len(parsed["obstacles"]))
+                        len(parsed["obstacles"]),
+                        None if time_range is None else tuple(time_range),
+                        parsed.get("period"), parsed.get("slices"))
 
 
 def record_from_row(ident: str, name: str | None, created: float, meta: str,

@@ -1,0 +1,194 @@
+"""Time-dependent fields over HTTP: uploads (JSON, .npz), persistence, depart_at, 422s."""
+
+from __future__ import annotations
+
+import io
+
+import numpy as np
+import pytest
+
+from tests.service.conftest import (BOUNDS, assert_problem, field_body, npz_bytes, plan_body,
+                                    rectangle, upload, upload_npz)
+
+SHAPE = (11, 21)  # ny, nx: 2 slices x 231 nodes within the test limit of 1000 values
+TIMES = [0.0, 100.0]
+WALL = rectangle(2.0, 4.6, 8.0, 5.4)
+START, GOAL = (1.0, 5.0), (9.0, 5.0)
+
+
+def lanes_body(times=TIMES, period: float | None = 200.0, **extra) -> dict:
+    """Two lanes split by a wall: at t = 0 the upper one walks east, the lower one west; at
+    t = 100 they have swapped."""
+    ny, nx = SHAPE
+    y = np.linspace(0, 10, ny)[:, None] * np.ones((1, nx))
+    east = np.where(y > 5, 1.0, -1.0)
+    signs = [1.0, -1.0, 1.0, -1.0][:len(times)]
+    body = {"bounds": list(BOUNDS), "times": list(times), "obstacles": [WALL],
+            "density": [np.ones(SHAPE).tolist()] * len(times),
+            "velocity_x": [(s * east).tolist() for s in signs],
+            "velocity_y": [np.zeros(SHAPE).tolist()] * len(times),
+            "variance": [(0.1 * np.ones(SHAPE)).tolist()] * len(times)}
+    if period is not None:
+        body["period"] = period
+    body.update(extra)
+    return body
+
+
+def lanes_npz(body: dict) -> bytes:
+    arrays = {"bounds": np.asarray(body["bounds"], dtype=float),
+              "times": np.asarray(body["times"], dtype=float),
+              "obstacles": np.array(__import__("json").dumps(body["obstacles"]))}
+    for name in ("density", "velocity_x", "velocity_y", "variance"):
+        arrays[name] = np.asarray(body[name], dtype=float)
+    if body.get("period") is not None:
+        arrays["period"] = np.array(body["period"])
+    return npz_bytes(arrays)
+
+
+def lane_of(plan: dict) -> str:
+    inner = np.asarray(plan["path"])[1:-1]
+    return "upper" if inner[:, 1].mean() > 5.0 else "lower"
+
+
+def test_json_upload_round_trips_and_says_its_time_range(client):
+    body = lanes_body()
+    r = client.post("/v1/fields", json=body)
+    assert r.status_code == 201, r.text
+    summary = r.json()
+    assert summary["time_range"] == [0.0, 100.0]
+    assert summary["period"] == 200.0 and summary["slices"] == 2
+    assert summary["shape"] == list(SHAPE)
+    again = client.post("/v1/fields", json=body)
+    assert again.status_code == 200 and again.json()["id"] == summary["id"]
+    full = client.get(f"/v1/fields/{summary['id']}", params={"include": "grids"}).json()
+    assert full["times"] == TIMES and full["period"] == 200.0
+    np.testing.assert_array_equal(full["velocity_x"], body["velocity_x"])
+    listed = client.get("/v1/fields").json()["items"]
+    assert [i["time_range"] for i in listed if i["id"] == summary["id"]] == [[0.0, 100.0]]
+
+
+def test_npz_upload_is_the_same_field_and_downloads_again(client):
+    body = lanes_body()
+    field_id = upload(client, body)
+    r = upload_npz(client, lanes_npz(body))
+    assert r.status_code == 200, r.text
+    assert r.json()["id"] == field_id
+    archive = client.get(f"/v1/fields/{field_id}/grids.npz")
+    assert archive.status_code == 200
+    with np.load(io.BytesIO(archive.content)) as data:
+        assert data["density"].shape == (2, *SHAPE)
+        np.testing.assert_array_equal(data["times"], TIMES)
+    assert upload_npz(client, archive.content).json()["id"] == field_id
+
+
+def test_static_field_unchanged_and_depart_at_ignored(client):
+    field_id = upload(client, field_body())
+    summary = client.get(f"/v1/fields/{field_id}").json()
+    assert summary["time_range"] is None and summary["period"] is None
+    plain = client.post(f"/v1/fields/{field_id}/plan", json=plan_body()).json()
+    timed = client.post(f"/v1/fields/{field_id}/plan", json=plan_body(depart_at=500.0)).json()
+    assert plain["path"] == timed["path"] and plain["invasiveness"] == timed["invasiveness"]
+    assert timed["depart_at"] is None and timed["arrive_at"] is None
+
+
+@pytest.mark.parametrize("depart, lane", [(0.0, "upper"), (100.0, "lower"), (200.0, "upper"),
+                                          (300.0, "lower")])
+def test_plans_ride_the_lane_flowing_their_way_and_period_wraps(client, depart, lane):
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, samples=800, depart_at=depart))
+    assert r.status_code == 200, r.text
+    plan = r.json()
+    assert lane_of(plan) == lane
+    assert plan["depart_at"] == depart
+    assert plan["arrive_at"] == pytest.approx(depart + plan["duration"])
+    assert plan["profile"]["t"][0] == 0.0
+    assert plan["profile"]["t"][-1] == pytest.approx(plan["duration"])
+    assert plan["profile"]["invasiveness"][-1] == pytest.approx(plan["invasiveness"])
+
+
+def test_default_departure_is_the_first_time(client):
+    field_id = upload(client, lanes_body(times=[50.0, 150.0], period=None))
+    plan = client.post(f"/v1/fields/{field_id}/plan",
+                       json=plan_body(START, GOAL, samples=800)).json()
+    assert plan["depart_at"] == 50.0 and lane_of(plan) == "upper"
+
+
+def test_batch_matrix_and_tree_take_depart_at(client):
+    field_id = upload(client, lanes_body())
+    pairs = [{"start": list(START), "goal": list(GOAL)}]
+    batch = client.post(f"/v1/fields/{field_id}/plans",
+                        json={"pairs": pairs, "roadmap": {"samples": 800}, "depart_at": 100.0})
+    assert batch.status_code == 200, batch.text
+    item = batch.json()["results"][0]
+    assert item["status"] == 200 and item["plan"]["depart_at"] == 100.0
+    assert lane_of(item["plan"]) == "lower"
+    matrix = client.post(f"/v1/fields/{field_id}/matrix", json={
+        "starts": [list(START)], "goals": [list(GOAL)], "roadmap": {"samples": 800},
+        "depart_at": 100.0})
+    assert matrix.status_code == 200, matrix.text
+    assert matrix.json()["invasiveness"][0][0] > 0
+    tree = client.post(f"/v1/fields/{field_id}/tree", json={
+        "root": list(START), "roadmap": {"samples": 800}, "depart_at": 100.0})
+    assert tree.status_code == 200, tree.text
+    assert tree.json()["reached"] > 0
+    backward = client.post(f"/v1/fields/{field_id}/tree", json={
+        "root": list(GOAL), "direction": "to_root", "roadmap": {"samples": 800}})
+    assert_problem(backward, 422, "invalid_parameter", "/direction")
+
+
+def test_time_dependent_field_survives_a_restart(make_client):
+    first = make_client()
+    field_id = upload(first, lanes_body())
+    before = first.post(f"/v1/fields/{field_id}/plan",
+                        json=plan_body(START, GOAL, samples=800, depart_at=100.0)).json()
+    second = make_client()
+    summary = second.get(f"/v1/fields/{field_id}").json()
+    assert summary["time_range"] == [0.0, 100.0] and summary["period"] == 200.0
+    after = second.post(f"/v1/fields/{field_id}/plan",
+                        json=plan_body(START, GOAL, samples=800, depart_at=100.0)).json()
+    assert after["path"] == before["path"] and after["invasiveness"] == before["invasiveness"]
+
+
+@pytest.mark.parametrize("change, pointer", [
+    ({"times": [0.0, 0.0]}, "/times"),
+    ({"times": [100.0, 0.0]}, "/times"),
+    ({"times": [0.0, 50.0, 100.0]}, "/density"),
+    ({"period": 100.0}, "/period"),
+    ({"period": 50.0}, "/period"),
+])
+def test_bad_time_axis_is_a_422_naming_the_input(client, change, pointer):
+    body = lanes_body() | change
+    r = client.post("/v1/fields", json=body)
+    assert_problem(r, 422, None, pointer)
+    if "times" in change and len(change["times"]) == 2:
+        npz = upload_npz(client, lanes_npz(body))
+        assert_problem(npz, 422, None, pointer)
+
+
+def test_period_or_stacked_grids_without_times_are_422s(client):
+    body = lanes_body()
+    body.pop("times")
+    assert_problem(client.post("/v1/fields", json=body), 422, None, "/period")
+    body.pop("period")
+    assert_problem(client.post("/v1/fields", json=body), 422, None, "/density")
+
+
+def test_bad_depart_at_is_a_422(client):
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, depart_at="soon"))
+    assert_problem(r, 422, None, "/depart_at")
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, depart_at=1e13))
+    assert_problem(r, 422, None, "/depart_at")
+
+
+def test_components_with_times(client):
+    body = lanes_body()
+    component = {name: body.pop(name) for name in ("density", "velocity_x", "velocity_y",
+                                                   "variance")}
+    body["components"] = [component]
+    r = client.post("/v1/fields", json=body)
+    assert r.status_code == 201, r.text
+    assert r.json()["id"] == upload(client, lanes_body())

@@ -230,7 +230,8 @@ def build_parser() -> argparse.ArgumentParser:
     serve.add_argument("--data-dir", type=Path, default=None, help="store directory")
     serve.add_argument("--log-level", default=None)
     serve.add_argument("--demo", action="store_true",
-                       help="preload the paper's four scenarios as fields")
+                       help="preload the paper's four scenarios and the time-dependent "
+                       "swapping_lanes demo as fields")
     serve.set_defaults(run=cmd_serve)
 
     plan = sub.add_parser("plan", help="plan on a field file (JSON as uploaded to the API)")

@@ -229,12 +229,13 @@ class Runtime:
         return sorted({g.tenant for g in grants.values()}) if grants else [OPEN_TENANT]
 
     def load_demo(self) -> list[str]:
-        """Store the paper's four scenarios as fields of every tenant (idempotent)."""
-        from core.scenarios import SCENARIOS
+        """Store the paper's four scenarios and the time-dependent demo (two lanes that swap
+        direction) as fields of every tenant (idempotent)."""
+        from core.scenarios import SCENARIOS, TIME_SCENARIOS
         from service.convert import field_record
 
         ids = []
-        for make in SCENARIOS.values():
+        for make in [*SCENARIOS.values(), *TIME_SCENARIOS.values()]:
             scene = make()
             for tenant in self.tenants():
                 self.raw_store.put_field(tenant, field_record(scene.field, scene.name))

@@ -8,6 +8,7 @@ from fastapi import APIRouter, Depends, Query
 from starlette.responses import Response
 
 from core import Cancellation, CostModel, Planner, RoadmapParams, TreeDirection
+from core.timefield import TimeDependentField
 from core.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
 from service.problems import ServiceError
@@ -49,6 +50,10 @@ async def render(
     width: Annotated[int, Query(ge=200, le=2400, description="Picture width, px (at most "
                                 "max_picture_side; a field too tall for it, or a picture of "
                                 "more than max_picture_pixels, is drawn smaller)")] = 800,
+    at: Annotated[float | None, Query(ge=-1e12, le=1e12, allow_inf_nan=False, description=(
+        "Seconds on a time-dependent field's clock: draw its slice at this time (default its "
+        "first time), and plans and tree departing then. A static field accepts and ignores "
+        "it, as it does depart_at."))] = None,
 ) -> Response:
     """The field as a heat map with velocity arrows; with ``start`` and ``goal`` the social
     (solid) and naive (dotted) plans; with ``overlay=tree`` the minimally invasive tree from
@@ -78,24 +83,32 @@ async def render(
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
     async with rt.pictures.hold(rt.tenant):
         picture = await rt.heavy.run(_draw, rt, field_id, params, start_p, goal_p, overlay,
-                                     layer, refine, width, cancellation,
+                                     layer, refine, width, cancellation, at,
                                      cancellation=cancellation)
     return Response(picture, media_type="image/png")
 
 
 def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, overlay: str,
-          layer, refine: bool, width: int, cancellation: Cancellation) -> bytes:
+          layer, refine: bool, width: int, cancellation: Cancellation,
+          at: float | None = None) -> bytes:
     planner: Planner = rt.planner(field_id, cancellation)
     model = CostModel()
     result = tree = None
+    # The slice drawn: a time-dependent field's snapshot at ``at`` (default its first time).
+    if isinstance(planner.field, TimeDependentField):
+        shown = planner.field.at(planner.field.times[0] if at is None else at)
+    else:
+        shown, at = planner.field, None
     if start_p is not None and goal_p is not None:
-        result = planner.plan(start_p, goal_p, roadmap=params, model=model, refine=refine)
+        result = planner.plan(start_p, goal_p, roadmap=params, model=model, refine=refine,
+                              depart_at=at)
     if overlay == "tree":
-        tree = planner.tree(start_p, TreeDirection.FROM_ROOT, params, model, parameter="start")
+        tree = planner.tree(start_p, TreeDirection.FROM_ROOT, params, model, parameter="start",
+                            depart_at=at)
     def compose():
-        fig, ax = new_figure(planner.field, width, max_side_px=rt.settings.max_picture_side,
+        fig, ax = new_figure(shown, width, max_side_px=rt.settings.max_picture_side,
                              max_pixels=rt.settings.max_picture_pixels)
-        draw_field(fig, ax, planner.field, layer, arrows=tree is None)
+        draw_field(fig, ax, shown, layer, arrows=tree is None)
         if tree is not None:
             draw_tree(fig, ax, tree)
         if result is not None:

@@ -50,9 +50,10 @@ def test_render_of_an_unknown_field_is_404(client):
 
 
 def test_demo_preloads_the_four_scenarios(make_client):
-    client = make_client(demo=True)
+    client = make_client(demo=True, max_page=10)  # five demo fields: one page
     items = client.get("/v1/fields").json()["items"]
-    assert sorted(i["name"] for i in items) == sorted(SCENARIOS)
+    # The paper's four, and the time-dependent demo (two lanes that swap direction).
+    assert sorted(i["name"] for i in items) == sorted([*SCENARIOS, "swapping_lanes"])
     ids = {i["name"]: i["id"] for i in items}
     assert ids["velocity"] == SCENARIOS["velocity"]().field.digest
     scene = SCENARIOS["velocity"]()

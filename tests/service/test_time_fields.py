@@ -192,3 +192,38 @@ def test_components_with_times(client):
     r = client.post("/v1/fields", json=body)
     assert r.status_code == 201, r.text
     assert r.json()["id"] == upload(client, lanes_body())
+
+
+def test_render_at_draws_the_slice_of_that_time(client):
+    field_id = upload(client, lanes_body())
+    pictures = {}
+    for at in (0.0, 100.0):
+        r = client.get(f"/v1/fields/{field_id}/render.png",
+                       params={"at": at, "layer": "speed", "start": "1,5", "goal": "9,5",
+                               "samples": 800})
+        assert r.status_code == 200 and r.headers["content-type"] == "image/png"
+        pictures[at] = r.content
+    assert pictures[0.0] != pictures[100.0]
+    same = client.get(f"/v1/fields/{field_id}/render.png", params={"at": 200.0, "layer": "speed",
+                                                                  "start": "1,5", "goal": "9,5",
+                                                                  "samples": 800})
+    assert same.content == pictures[0.0]  # the period wraps
+    static = upload(client, field_body())
+    plain = client.get(f"/v1/fields/{static}/render.png", params={"samples": 300})
+    timed = client.get(f"/v1/fields/{static}/render.png", params={"samples": 300, "at": 5})
+    assert timed.status_code == 200 and timed.content == plain.content  # ignored
+    assert_problem(client.get(f"/v1/fields/{field_id}/render.png", params={"at": "noon"}),
+                   422, None, "/at")
+
+
+def test_demo_serves_the_swapping_lanes(make_client):
+    client = make_client(demo=True)
+    from core.scenarios import swapping_lanes_scenario
+
+    lanes = client.get(f"/v1/fields/{swapping_lanes_scenario().field.digest}").json()
+    assert lanes["name"] == "swapping_lanes"
+    assert lanes["time_range"] == [0.0, 360.0] and lanes["period"] == 480.0
+    body = {"start": [1, 5], "goal": [19, 5], "roadmap": {"samples": 1500}}
+    east_early = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 0})
+    east_late = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 120})
+    assert lane_of(east_early.json()) == "upper" and lane_of(east_late.json()) == "lower"

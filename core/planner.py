@@ -33,7 +33,7 @@ from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadm
 from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
                          grow_trees, link_point, no_connection, within_vertices)
 from core.timefield import TimeDependentField
-from core.timeplan import DEFAULT_DEPART_BUCKET, TimePlanning
+from core.timeplan import DEFAULT_ARC_RULE, DEFAULT_DEPART_BUCKET, TimePlanning
 from core.timesearch import evaluate_path_at
 from core.trajectory import Profile, Totals, evaluate_path, path_totals
 
@@ -142,7 +142,8 @@ class Planner:
     def __init__(self, field: CrowdField, cache: PlannerCache | None = None,
                  workers: int = 2, source: RoadmapSource | None = None,
                  namespace: str = "", cancellation: Cancellation | None = None,
-                 depart_bucket: float = DEFAULT_DEPART_BUCKET) -> None:
+                 depart_bucket: float = DEFAULT_DEPART_BUCKET,
+                 arc_rule: str = DEFAULT_ARC_RULE) -> None:
         """``namespace`` separates the cache entries of planners that share a cache (e.g.
         one per tenant, so that no one can time whether another computed the same).
         ``cancellation``, once cancelled, stops the planner's long work at its next check
@@ -153,7 +154,8 @@ class Planner:
 
         ``field`` may be a :class:`TimeDependentField`: its queries (which take
         ``depart_at``) go to :class:`core.timeplan.TimePlanning`, whose trees are cached by
-        departure buckets of ``depart_bucket`` seconds. A static field ignores
+        departure buckets of ``depart_bucket`` seconds and whose arcs are costed by
+        ``arc_rule`` (:data:`core.timeplan.ARC_RULES`). A static field ignores
         ``depart_at``."""
         self.field = field
         self.cancellation = cancellation or Cancellation()
@@ -161,7 +163,7 @@ class Planner:
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
         self.source = source or build_roadmap
-        self._time = (TimePlanning(self, depart_bucket)
+        self._time = (TimePlanning(self, depart_bucket, arc_rule)
                       if isinstance(field, TimeDependentField) else None)
 
     @property

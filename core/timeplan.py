@@ -30,8 +30,8 @@ from core.roadmap import RoadmapParams
 from core.search import TreeDirection, no_connection
 from core.timefield import TimeDependentField
 from core.timesearch import (SliceArcCosts, TimeLink, TimeTree, evaluate_path_at,
-                             grow_time_tree, no_path, read_time_route, slice_arc_costs,
-                             time_link)
+                             grow_passage_tree, grow_time_tree, no_path, read_passage_route,
+                             read_time_route, slice_arc_costs, time_link)
 from core.trajectory import Totals
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -39,6 +39,14 @@ if TYPE_CHECKING:  # pragma: no cover
 
 #: Default width (s) of the departure buckets trees are cached by.
 DEFAULT_DEPART_BUCKET = 1.0
+
+#: How the search costs an arc entered at time t: ``passage`` integrates it with the field
+#: at the robot's own time along it (the rule of the reported totals; the default, chosen by
+#: measurement: bench/time_arc_rule.py), ``interpolated`` interpolates the slices' arc
+#: integrals at t (cheaper per search, biased where slices differ strongly, since the cost
+#: is convex in the field).
+ARC_RULES = ("passage", "interpolated")
+DEFAULT_ARC_RULE = "passage"
 
 
 class _Unlinked:
@@ -60,7 +68,8 @@ def check_depart(field: TimeDependentField, depart_at: float | None) -> float:
 class TimePlanning:
     """The time-dependent queries of one planner (see the module docstring)."""
 
-    def __init__(self, planner: "Planner", bucket: float = DEFAULT_DEPART_BUCKET) -> None:
+    def __init__(self, planner: "Planner", bucket: float = DEFAULT_DEPART_BUCKET,
+                 rule: str = DEFAULT_ARC_RULE) -> None:
         self.planner = planner
         self.field: TimeDependentField = planner.field  # type: ignore[assignment]
         if not (math.isfinite(bucket) and bucket >= 0):
@@ -68,6 +77,10 @@ class TimePlanning:
                                         parameter="depart_bucket")
         self.bucket = float(bucket)
         self.grown = 0  # trees this planner's time-dependent searches grew
+        if rule not in ARC_RULES:
+            raise InvalidParameterError(f"arc rule must be one of {ARC_RULES}, got {rule!r}",
+                                        parameter="rule")
+        self.rule = rule
 
     # -- cached building blocks ---------------------------------------------------------
     def search_time(self, depart: float) -> float:
@@ -113,7 +126,7 @@ class TimePlanning:
         rm = p.roadmap(params)
         arcs = arcs or self.arc_costs(params, model, rm)
         when = self.search_time(depart)
-        key = (*p._scope, params.token(), model.token(), objective.value, "time",
+        key = (*p._scope, params.token(), model.token(), objective.value, "time", self.rule,
                "frozen" if frozen else "moving", when, float(start[0]), float(start[1]))
         cached = p.cache.trees.get(key)
         if cached is not None:
@@ -122,12 +135,23 @@ class TimePlanning:
         p.cancellation.check()
         def grow() -> TimeTree:
             self.grown += 1
+            if self.rule == "passage" and not frozen:
+                return grow_passage_tree(rm, self.field, model, link.link,
+                                         arcs.weighting(objective), when)
             return grow_time_tree(arcs, self.field, link, arcs.weighting(objective), when,
                                   frozen)
 
         tree = p.cache.trees.get_or_compute(key, grow)
         p._forget_if_orphaned(p.cache.trees, key, params)
         return tree
+
+    def read_route(self, tree: TimeTree, model: CostModel, goal: TimeLink,
+                   weighting: Weighting):
+        """(path, arc-rule totals, search weight) of the best route through ``tree`` to
+        ``goal`` by the tree's rule."""
+        if tree.time_root is None:  # a passage tree
+            return read_passage_route(tree, self.field, model, goal.link, weighting)
+        return read_time_route(tree, self.field, goal, weighting)
 
     def snapshot_planner(self, roadmap, depart: float) -> "Planner":
         """A static planner over the snapshot at the current departure bucket's time, on
@@ -173,7 +197,7 @@ class TimePlanning:
         def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
             tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen,
                                   arcs=arcs)
-            path, totals, weight = read_time_route(tree, field, goal_link, weighting)
+            path, totals, weight = self.read_route(tree, model, goal_link, weighting)
             direct_weight = float(weighting.combine(direct[0], direct[3]))
             if not math.isnan(direct_weight) and direct_weight <= weight:
                 return np.vstack([start_p, goal_p]), float(direct[0])
@@ -265,7 +289,7 @@ class TimePlanning:
                 if np.array_equal(s[0], g[0]):
                     out[:, i, j] = 0.0
                     continue
-                _, totals, weight = read_time_route(tree, self.field, g[1], weighting)
+                _, totals, weight = self.read_route(tree, model, g[1], weighting)
                 d = integrate_direct(snapshot, rm.free, model, s[0][None], g[0][None])[:, 0]
                 direct_weight = float(weighting.combine(d[0], d[3]))
                 if not math.isnan(direct_weight) and direct_weight <= weight:

@@ -466,3 +466,217 @@ def _sample_path_td(cells, times, period, nx, ny, xmin, ymin, dx, dy, a, delta, 
                 out[5, i] = 0.0
                 out[6, i] = 0.0
         i += 1
+
+
+# -- the passage rule: arcs integrated with the field at the robot's own time ---------------
+@njit(nogil=True, cache=True)
+def _passage_integral(cells, times, period, nx, ny, xmin, ymin, dx, dy, ax, ay, bx, by,
+                      min_speed, speed_cap, time_weight, clock):  # pragma: no cover
+    """(length, duration, invasiveness) of the segment a -> b entered at ``clock``, with the
+    arithmetic of :func:`_sample_path_td` (same pieces, same predictor), so a path's arcs
+    sum to what :func:`evaluate_path_at` reports for it."""
+    delta_x = bx - ax
+    delta_y = by - ay
+    length = math.hypot(delta_x, delta_y)
+    if length == 0.0:
+        return 0.0, 0.0, 0.0
+    m = max(int(math.ceil(math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy)))), 1)
+    ux = delta_x / length
+    uy = delta_y / length
+    ds = length / m
+    now = clock
+    invasiveness = 0.0
+    for p in range(m):
+        f = (2 * p) / (2.0 * m)
+        x = ax + f * delta_x
+        y = ay + f * delta_y
+        rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
+                                         (y - ymin) / dy, now)
+        rho = max(rho, 0.0)
+        s2 = max(s2, 0.0)
+        start_speed = speed_at(rho, mu_x * mu_x + mu_y * mu_y + s2, min_speed, speed_cap,
+                               time_weight)
+        f = (2 * p + 1) / (2.0 * m)
+        x = ax + f * delta_x
+        y = ay + f * delta_y
+        rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
+                                         (y - ymin) / dy, now + 0.5 * ds / start_speed)
+        rho = max(rho, 0.0)
+        s2 = max(s2, 0.0)
+        mean_square = mu_x * mu_x + mu_y * mu_y + s2
+        speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+        inverse = 1.0 / speed
+        per_metre = (rho * (mean_square * inverse + speed)
+                     - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
+        rate = max(speed * per_metre, 0.0)
+        invasiveness += ds / speed * rate
+        now += ds / speed
+    return length, now - clock, invasiveness
+
+
+@njit(nogil=True, cache=True)
+def _passage_segments(cells, times, period, nx, ny, xmin, ymin, dx, dy, a, b, clock,
+                      min_speed, speed_cap, time_weight, out):  # pragma: no cover
+    for k in range(a.shape[0]):
+        length, duration, inv = _passage_integral(
+            cells, times, period, nx, ny, xmin, ymin, dx, dy, a[k, 0], a[k, 1], b[k, 0],
+            b[k, 1], min_speed, speed_cap, time_weight, clock[k])
+        out[0, k] = inv + time_weight * duration
+        out[1, k] = inv
+        out[2, k] = duration
+        out[3, k] = length
+
+
+def _grid(field: TimeDependentField) -> tuple:
+    first = field.slices[0]
+    ny, nx = first.shape
+    dx, dy = first.spacing
+    xmin, ymin, _, _ = first.bounds
+    return (field.stacked_cells, field.times, float(field.period or 0.0), nx, ny, float(xmin),
+            float(ymin), float(dx), float(dy))
+
+
+def passage_segments(field: TimeDependentField, a: np.ndarray, b: np.ndarray,
+                     model: CostModel, clock: np.ndarray | float) -> np.ndarray:
+    """(4, E) objective, invasiveness, duration (s), length (m) of segments a -> b (E, 2)
+    entered at ``clock`` (s, scalar or (E,)), by the passage rule."""
+    a = np.ascontiguousarray(a, dtype=np.float64).reshape(-1, 2)
+    b = np.ascontiguousarray(np.broadcast_to(b, a.shape), dtype=np.float64)
+    clock = np.ascontiguousarray(np.broadcast_to(np.asarray(clock, dtype=np.float64),
+                                                 (len(a),)))
+    out = np.empty((4, len(a)))
+    _passage_segments(*_grid(field), a, b, clock, *model_arguments(model), out)
+    return out
+
+
+def grow_passage_tree(roadmap: Roadmap, field: TimeDependentField, model: CostModel,
+                      root: PointLink, weighting: Weighting, depart: float) -> TimeTree:
+    """Time-dependent Dijkstra from ``root`` departing at ``depart`` in which every arc is
+    integrated, when the search first leaves its source, with the field at the robot's own
+    time along it (the rule of the reported totals)."""
+    ends = np.take(roadmap.vertices, root.vertices, axis=0)
+    values = passage_segments(field, np.broadcast_to(root.point, ends.shape), ends, model,
+                              depart)
+    seeds = weighting.combine(values[0], values[3])
+    best, table, parent, arc, arrival = _search_passage(
+        roadmap.vertex_count, roadmap.indptr, roadmap.arc_target, roadmap.vertices,
+        *_grid(field), *model_arguments(model), weighting.objective is Objective.SOCIAL,
+        float(weighting.tie), float(depart), np.ascontiguousarray(root.vertices, dtype=np.int64),
+        np.ascontiguousarray(seeds, dtype=np.float64), np.ascontiguousarray(values))
+    for array in (best, table, parent, arc, arrival):
+        array.setflags(write=False)
+    return TimeTree(roadmap, weighting, TreeDirection.FROM_ROOT, root, best, parent, arc, table,
+                    float(depart), arrival, None)
+
+
+def read_passage_route(tree: TimeTree, field: TimeDependentField, model: CostModel,
+                       goal: PointLink, weighting: Weighting
+                       ) -> tuple[np.ndarray, Totals, float]:
+    """:func:`read_time_route` by the passage rule: each goal link integrated from the time
+    the tree reaches its vertex."""
+    arrival = tree.arrival[goal.vertices]
+    finite = np.isfinite(arrival)
+    weights = np.full(len(goal.vertices), np.inf)
+    c = np.full((4, len(goal.vertices)), np.inf)
+    if finite.any():
+        ends = np.take(tree.roadmap.vertices, goal.vertices[finite], axis=0)
+        c[:, finite] = passage_segments(field, ends, goal.point, model, arrival[finite])
+        weights[finite] = (weighting.combine(c[0, finite], c[3, finite])
+                           + tree.weight[goal.vertices[finite]])
+    best = int(np.argmin(weights))
+    weight = float(weights[best])
+    if not np.isfinite(weight):
+        return np.empty((0, 2)), Totals(math.inf, math.inf, math.inf, math.inf), math.inf
+    vertex = int(goal.vertices[best])
+    totals = Totals(invasiveness=float(tree.invasiveness[vertex] + c[1, best]),
+                    objective=float(tree.objective_value[vertex] + c[0, best]),
+                    length=float(tree.length[vertex] + c[3, best]),
+                    duration=float(tree.duration[vertex] + c[2, best]))
+    chain = tree.roadmap.vertices[tree.chain(vertex)][::-1]
+    return np.vstack([tree.root.point, chain, goal.point]), totals, weight
+
+
+@njit(nogil=True, cache=True)
+def _search_passage(n, indptr, target, vertices, cells, times, period, nx, ny, xmin, ymin, dx,
+                    dy, min_speed, speed_cap, time_weight, social, tie, depart, root_vertices,
+                    root_weights, root_values):  # pragma: no cover - compiled
+    size = n + 1
+    best = np.full(size, np.inf)
+    arrival = np.full(size, np.inf)
+    table = np.zeros((size, 4))
+    pending = np.zeros((size, 4))
+    parent = np.full(size, -1, dtype=np.int64)
+    arc = np.full(size, -1, dtype=np.int64)
+    settled = np.zeros(size, dtype=np.bool_)
+    heap = np.empty(size, dtype=np.int64)
+    where = np.full(size, -1, dtype=np.int64)
+    count = 0
+    best[n] = 0.0
+    arrival[n] = depart
+    settled[n] = True
+    for j in range(len(root_vertices)):
+        v = root_vertices[j]
+        w = root_weights[j]
+        if w < best[v]:
+            best[v] = w
+            parent[v] = n
+            arc[v] = -1 - j
+            arrival[v] = depart + root_values[2, j]
+            for r in range(4):
+                pending[v, r] = root_values[r, j]
+            if where[v] < 0:
+                where[v] = count
+                heap[count] = v
+                count += 1
+    for i in range(count // 2 - 1, -1, -1):
+        _sift_down(heap, where, best, i, count)
+    while count > 0:
+        u = heap[0]
+        count -= 1
+        where[u] = -1
+        if count > 0:
+            last = heap[count]
+            heap[0] = last
+            where[last] = 0
+            _sift_down(heap, where, best, 0, count)
+        settled[u] = True
+        p = parent[u]
+        for r in range(4):
+            table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
+        base = best[u]
+        now = arrival[u]
+        for e in range(indptr[u], indptr[u + 1]):
+            v = target[e]
+            if settled[v]:
+                continue
+            length, dur, inv = _passage_integral(
+                cells, times, period, nx, ny, xmin, ymin, dx, dy, vertices[u, 0],
+                vertices[u, 1], vertices[v, 0], vertices[v, 1], min_speed, speed_cap,
+                time_weight, now)
+            obj = inv + time_weight * dur
+            if social:
+                candidate = base + obj + tie * length
+            else:
+                candidate = base + length + tie * obj
+            if candidate < best[v]:
+                best[v] = candidate
+                parent[v] = u
+                arc[v] = e
+                arrival[v] = now + dur
+                pending[v, 0] = obj
+                pending[v, 1] = inv
+                pending[v, 2] = dur
+                pending[v, 3] = length
+                i = where[v]
+                if i < 0:
+                    i = count
+                    heap[i] = v
+                    where[v] = i
+                    count += 1
+                _sift_up(heap, where, best, i)
+    for v in range(size):
+        if not settled[v]:
+            arrival[v] = np.inf
+            for r in range(4):
+                table[v, r] = np.inf
+    return best, table, parent, arc, arrival

@@ -206,9 +206,10 @@ class TimePlanning:
             return path, totals.objective
 
         def refined(path: np.ndarray, weighting: Weighting, totals: Totals) -> np.ndarray:
-            # Refined on the snapshot at the path's mid time; kept by the caller only if the
-            # time-dependent re-score is lower.
-            middle = field.at(depart + 0.5 * totals.duration)
+            # Refined on the snapshot at the path's mid time (its bucket's, so a warm query
+            # finds the snapshot made); kept by the caller only if the time-dependent
+            # re-score is lower.
+            middle = field.at(self.search_time(depart + 0.5 * totals.duration))
             return quick_refine(middle, rm.free, path, model, weighting, max_segment)
 
         naive_raw, _ = route(naive, False)

@@ -1,24 +1,28 @@
 """Time-dependent search and path evaluation over a roadmap of a :class:`TimeDependentField`.
 
-The roadmap depends only on geometry, so one roadmap serves every instant. What changes with
-time is the cost of an arc. The arc rule used by the search: every arc is integrated once
-per slice (K x arcs, the static vectorised integrals, cached like static arc costs), and an
-arc entered at time t costs the slices' integrals linearly interpolated at t (its objective,
-invasiveness and duration); the robot leaves it at t + duration. Links of query points
-follow the same rule. Measured against a fine reference (the field at the robot's own time
-at every point along the arc) the rule's error is documented in the README (bench/timefield).
+The roadmap depends only on geometry, so one roadmap serves every instant; what changes with
+time is the cost of an arc. Two arc rules (:data:`core.timeplan.ARC_RULES`):
+
+- ``passage`` (the default): when the search leaves a vertex at time t, each arc out of it is
+  integrated with the field at the robot's own time along it (half-cell pieces, the speed at
+  a piece's start predicting the time of its midpoint), exactly the arithmetic of
+  :func:`evaluate_path_at`, so a roadmap path's search figures are its reported totals.
+- ``interpolated``: every arc integrated once per slice (K x arcs, the static vectorised
+  integrals, cached) and an arc entered at t costs the slices' integrals interpolated at t.
+  Cheaper per search, but biased where slices differ strongly (the cost is convex in the
+  field): measured against a fine reference (bench/time_bench.py) 75 % off summed over arcs
+  on the swapping lanes demo, 3 % on a slowly changing field, where the passage rule is
+  within 0.002 %.
 
 The search is Dijkstra on the search weight (objective + tie * length for social plans)
-with one label per vertex, carrying the vertex's arrival time: label-setting in the order of
-the weight, each arc costed at the time the robot enters it. With costs that change in time
-one label per vertex is exact when the field is constant in time and a good approximation
-otherwise (waiting is not modelled; the robot always moves at the optimal speed), so the
-planner also compares the path planned on the snapshot at departure, re-scored under the
-time-dependent field, and keeps the lower (never worse than planning on the snapshot).
+with one label per vertex carrying its arrival time, each arc costed for the time the robot
+enters it. With costs that change in time one label per vertex is exact when the field is
+constant in time and an approximation otherwise (waiting is not modelled: the robot always
+moves at the optimal speed), so the planner also takes the plan on the snapshot at
+departure, re-scored under the time-dependent field, when that is lower.
 
-Reported totals are not the arc rule's: :func:`evaluate_path_at` integrates along the path
-with the field at the robot's own time at every sample (a predictor step for the midpoint's
-time), so a plan's totals are the integral along its returned profile.
+Reported totals are :func:`evaluate_path_at`'s: the integral along the path with the field at
+the robot's own time at every sample, so a plan's totals are the integral along its profile.
 """
 
 from __future__ import annotations

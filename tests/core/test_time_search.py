@@ -131,3 +131,25 @@ def test_matrix_and_tree_depart_at(lanes):
     with pytest.raises(InvalidParameterError) as err:
         planner.tree(lanes.start, "to_root", params, depart_at=0.0)
     assert err.value.parameter == "direction"
+
+
+@pytest.mark.parametrize("depart, upper", [(0.0, True), (120.0, False)])
+def test_the_time_dependent_search_itself_rides_the_right_lane(lanes, depart, upper):
+    """The search alone (no snapshot plan, no refinement): its route through the tree, and
+    its figures are the passage integral of that very path (the totals' rule)."""
+    from core.objective import Objective
+
+    planner = Planner(lanes.field, depart_bucket=0.0)
+    params = RoadmapParams(samples=1500)
+    tp = planner._time
+    model = CostModel()
+    rm = planner.roadmap(params)
+    tree = tp.tree_from(np.array(lanes.start), params, model, Objective.SOCIAL, depart)
+    goal = tp.link(np.array(lanes.goal), params, model, "goal", rm)
+    weighting = tp.arc_costs(params, model, rm).weighting(Objective.SOCIAL)
+    path, totals, _ = tp.read_route(tree, model, goal, weighting)
+    assert bool(path[1:-1, 1].mean() > 5.0) is upper
+    exact = evaluate_path_at(lanes.field, path, model, depart)[1]
+    assert totals.invasiveness == pytest.approx(exact.invasiveness, rel=1e-9)
+    assert totals.duration == pytest.approx(exact.duration, rel=1e-9)
+    assert tree.arrival[rm.query_vertex] == depart

@@ -1,0 +1,112 @@
+"""TimeDependentField: validation naming the input, linear in time, ends held, period wraps."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import shapely
+from hypothesis import given, settings, strategies as st
+
+from core import InvalidFieldError
+from core.field import CrowdField, uniform_field
+from core.timefield import TimeDependentField
+
+BOUNDS = (0, 0, 10, 10)
+
+
+def two_slices(period=None) -> TimeDependentField:
+    a = uniform_field(BOUNDS, 1.0, (1.0, 0.0), 0.1, shape=(3, 4))
+    b = uniform_field(BOUNDS, 3.0, (-1.0, 0.5), 0.3, shape=(3, 4))
+    return TimeDependentField.from_slices([10.0, 20.0], [a, b], period=period)
+
+
+def stacks(k=2, shape=(3, 4)):
+    ones = np.ones((k, *shape))
+    return ones, 0 * ones, 0 * ones, 0.1 * ones
+
+
+def test_linear_in_time_between_slices_and_ends_held():
+    f = two_slices()
+    assert f.time_range == (10.0, 20.0)
+    assert f.at(15.0).density[0, 0] == pytest.approx(2.0)
+    assert f.at(12.5).velocity_x[1, 1] == pytest.approx(0.5)
+    assert f.at(-1e6) is f.slices[0] and f.at(10.0) is f.slices[0]
+    assert f.at(20.0) is f.slices[1] and f.at(1e9) is f.slices[1]
+    assert f.bounds == f.slices[0].bounds and f.obstacles == ()
+
+
+def test_period_wraps_and_is_linear_across_the_wrap():
+    f = two_slices(period=40.0)
+    assert f.at(15.0 + 40.0).density[0, 0] == pytest.approx(2.0)
+    assert f.at(15.0 - 80.0).density[0, 0] == pytest.approx(2.0)
+    # between the last slice (20) and the next period's first (50): 3 -> 1
+    assert f.at(35.0).density[0, 0] == pytest.approx(2.0)
+    assert f.at(49.0).density[0, 0] == pytest.approx(3.0 - 2.0 * 29 / 30)
+
+
+@settings(max_examples=50, deadline=None)
+@given(t=st.floats(-1e4, 1e4))
+def test_snapshots_stay_between_their_slices(t):
+    f = two_slices(period=40.0)
+    rho = f.at(t).density
+    assert np.all(rho >= 1.0 - 1e-12) and np.all(rho <= 3.0 + 1e-12)
+
+
+def test_digest_covers_times_period_and_slices():
+    base = two_slices()
+    assert two_slices().digest == base.digest
+    assert two_slices(period=100.0).digest != base.digest
+    shifted = TimeDependentField.from_slices([10.0, 21.0], base.slices)
+    assert shifted.digest != base.digest
+    swapped = TimeDependentField.from_slices([10.0, 20.0], base.slices[::-1])
+    assert swapped.digest != base.digest
+    assert base.digest != base.slices[0].digest
+
+
+def test_from_grids_equals_from_slices():
+    rho, vx, vy, var = stacks()
+    rho[1] *= 2
+    g = TimeDependentField.from_grids(BOUNDS, [0, 5], rho, vx, vy, var,
+                                      obstacles=[shapely.box(1, 1, 2, 2)], period=60)
+    s = TimeDependentField.from_slices(
+        [0, 5], [CrowdField.from_grids(BOUNDS, rho[k], vx[k], vy[k], var[k],
+                                       obstacles=[shapely.box(1, 1, 2, 2)]) for k in range(2)],
+        period=60)
+    assert g.digest == s.digest and g.period == 60.0
+
+
+@pytest.mark.parametrize("times, period, parameter, words", [
+    ([0, 0], None, "times", "strictly increasing"),
+    ([5, 1], None, "times", "strictly increasing"),
+    ([0], None, "times", "at least 2"),
+    ([[0, 1]], None, "times", "flat list"),
+    ([0, float("nan")], None, "times", "finite"),
+    ([0, 1, 2], None, "density", "3 instants"),
+    ([0, 10], 10, "period", "too short"),
+    ([0, 10], -1, "period", "positive"),
+])
+def test_bad_time_axis_names_its_input(times, period, parameter, words):
+    with pytest.raises(InvalidFieldError) as err:
+        TimeDependentField.from_grids(BOUNDS, times, *stacks(), period=period)
+    assert err.value.parameter == parameter and words in err.value.message
+
+
+def test_bad_slice_names_the_grid_and_slice():
+    rho, vx, vy, var = stacks()
+    rho[1, 2, 3] = -1
+    with pytest.raises(InvalidFieldError) as err:
+        TimeDependentField.from_grids(BOUNDS, [0, 1], rho, vx, vy, var)
+    assert err.value.parameter == "density" and err.value.context["slice"] == 1
+    with pytest.raises(InvalidFieldError) as err:
+        TimeDependentField.from_grids(BOUNDS, [0, 1], rho[0], vx, vy, var)
+    assert err.value.parameter == "density" and "3-D" in err.value.message
+
+
+def test_from_slices_needs_one_geometry():
+    a = uniform_field(BOUNDS, 1.0, shape=(3, 4))
+    b = uniform_field(BOUNDS, 1.0, shape=(4, 4))
+    c = uniform_field(BOUNDS, 1.0, shape=(3, 4), obstacles=[shapely.box(1, 1, 2, 2)])
+    for other in (b, c):
+        with pytest.raises(InvalidFieldError) as err:
+            TimeDependentField.from_slices([0, 1], [a, other])
+        assert err.value.parameter == "slices[1]"

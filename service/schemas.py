@@ -76,6 +76,8 @@ GridStack = Annotated[list[Grid], Field(min_length=2, max_length=MAX_GRID_NODES)
 #: Instants of a time-dependent field and departures, s on the field's clock (any clock:
 #: seconds since midnight, Unix time).
 FieldTime = Annotated[float, core_range(1e12)]
+#: A departure, s on the field's clock: checked here (a static field ignores it).
+DepartTime = Annotated[float, Field(ge=-1e12, le=1e12, allow_inf_nan=False)]
 
 
 class Strict(BaseModel):
@@ -140,11 +142,11 @@ class FieldUpload(Strict):
         "clock); the grids (and each component's grids) are then (K, ny, nx), one slice per "
         "instant, linear in time between slices and holding the end slices outside "
         "[times[0], times[-1]] (unless a period is given). Without times the field is "
-        "static.", examples=[[0, 600, 1200]])
+        "static.")
     period: float | None = Field(
         None, gt=0.0, le=1e12, description="With times: the clock wraps every period seconds "
         "(e.g. 86400 for a daily profile); must exceed times[-1] - times[0]. Between the last "
-        "slice and the next period's first the field is linear in time.", examples=[86400])
+        "slice and the next period's first the field is linear in time.")
     components: list[FlowComponentIn] | None = Field(
         None, min_length=1, max_length=MAX_COMPONENTS,
         description="Component flows to superpose instead of the grids")
@@ -253,7 +255,7 @@ class PlanOptions(Strict):
     refine: bool = Field(True, description="Refine the roadmap path locally under the exact "
                          "cost (about a millisecond; false: the roadmap path itself, whose "
                          "figures matrices report)")
-    depart_at: FieldTime | None = Field(
+    depart_at: DepartTime | None = Field(
         None, description="Departure in seconds on the field's clock, for a time-dependent "
         "field (default: its first time): the robot at profile time t meets the field at "
         "depart_at + t. Trees are cached by departure buckets (CROWDPATH_DEPART_BUCKET, 1 s). "

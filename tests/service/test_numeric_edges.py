@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import time
 from typing import Any
 
@@ -452,6 +453,18 @@ def spec_document() -> dict[str, Any]:
                       .read_text())
 
 
+def _with_time_axis(body: dict[str, Any]) -> dict[str, Any]:
+    """An upload body with two equal slices at times 0 and 1 s."""
+    grids = ("density", "velocity_x", "velocity_y", "variance")
+    body = copy.deepcopy(body)
+    for holder in [body, *body.get("components", [])]:
+        for name in grids:
+            if name in holder:
+                holder[name] = [holder[name], copy.deepcopy(holder[name])]
+    body["times"] = [0.0, 1.0]
+    return body
+
+
 def just_outside(keyword: str, bound: float, kind: str) -> float:
     if kind == "integer":
         return bound - 1 if keyword in ("minimum", "exclusiveMinimum") else bound + 1
@@ -470,6 +483,8 @@ def test_declared_bounds_are_enforced(client, label, pointer, keyword, bound, ki
     if pointer.startswith("/components"):  # a superposition instead of the four grids
         body = {"bounds": body["bounds"], "components": [
             {name: body[name] for name in ("density", "velocity_x", "velocity_y", "variance")}]}
+    if re.search(r"(density|velocity_x|velocity_y|variance)/\d+/\d+/\d+$", pointer):
+        body = _with_time_axis(body)  # a grid of a time-dependent field: (K, ny, nx)
 
     def send(value):
         if in_query and path == "/v1/fields:estimate":  # file options: send a file

@@ -24,7 +24,8 @@ from core.cost import CostModel
 from core.errors import (BlockedPointError, InvalidParameterError, NoConnectionError,
                          OutOfBoundsError, PlanningError)
 from core.matrix import PointProblem, integrate_direct
-from core.objective import Objective, Weighting
+from core.objective import Objective, Weighting, weighting
+from core.roadmap import integrate_arcs
 from core.refine import quick_refine
 from core.roadmap import RoadmapParams
 from core.search import TreeDirection, no_connection
@@ -51,6 +52,15 @@ DEFAULT_ARC_RULE = "passage"
 
 class _Unlinked:
     nbytes = 64
+
+
+class _Scale:
+    """A roadmap's objective per metre under a cost model (the tie scale)."""
+
+    nbytes = 64
+
+    def __init__(self, per_metre: float) -> None:
+        self.per_metre = per_metre
 
 
 def check_depart(field: TimeDependentField, depart_at: float | None) -> float:
@@ -118,13 +128,28 @@ class TimePlanning:
             raise no_connection(roadmap.free.check_point(point, parameter), parameter)
         return link
 
+    def weighting(self, params: RoadmapParams, model: CostModel, roadmap,
+                  objective: Objective) -> Weighting:
+        """How ``objective`` weighs arcs: its tie scale is the objective per metre of the
+        roadmap's arcs, on slice 0 under the passage rule (one integration, cached: a tie
+        needs a scale, not a time), over the slices under the interpolated one."""
+        if self.rule == "interpolated":
+            return self.arc_costs(params, model, roadmap).weighting(objective)
+        p = self.planner
+        key = (*p._scope, roadmap.key, model.token(), "time-scale")
+        scale = p.cache.arcs.get_or_compute(key, lambda: _Scale(integrate_arcs(
+            roadmap, self.field.slices[0], model, p.workers, p.cancellation)
+            .objective_per_metre))
+        p._forget_if_orphaned(p.cache.arcs, key, params)
+        return weighting(objective, scale.per_metre)
+
     def tree_from(self, start: np.ndarray, params: RoadmapParams, model: CostModel,
                   objective: Objective, depart: float, frozen: bool = False,
-                  parameter: str = "start", arcs: SliceArcCosts | None = None) -> TimeTree:
+                  parameter: str = "start") -> TimeTree:
         """The forward tree from ``start`` departing in ``depart``'s bucket, cached."""
         p = self.planner
         rm = p.roadmap(params)
-        arcs = arcs or self.arc_costs(params, model, rm)
+        weigh = self.weighting(params, model, rm, objective)
         when = self.search_time(depart)
         key = (*p._scope, params.token(), model.token(), objective.value, "time", self.rule,
                "frozen" if frozen else "moving", when, float(start[0]), float(start[1]))
@@ -136,10 +161,9 @@ class TimePlanning:
         def grow() -> TimeTree:
             self.grown += 1
             if self.rule == "passage" and not frozen:
-                return grow_passage_tree(rm, self.field, model, link.link,
-                                         arcs.weighting(objective), when)
-            return grow_time_tree(arcs, self.field, link, arcs.weighting(objective), when,
-                                  frozen)
+                return grow_passage_tree(rm, self.field, model, link.link, weigh, when)
+            return grow_time_tree(self.arc_costs(params, model, rm), self.field, link, weigh,
+                                  when, frozen)
 
         tree = p.cache.trees.get_or_compute(key, grow)
         p._forget_if_orphaned(p.cache.trees, key, params)
@@ -175,10 +199,9 @@ class TimePlanning:
         depart = check_depart(self.field, depart_at)
         p = self.planner
         rm = p.roadmap(params)
-        arcs = self.arc_costs(params, model, rm)
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
-        social, naive = arcs.weighting(Objective.SOCIAL), arcs.weighting(Objective.NAIVE)
+        social = self.weighting(params, model, rm, Objective.SOCIAL)
         field = self.field
 
         def score(path: np.ndarray) -> Totals:
@@ -195,8 +218,7 @@ class TimePlanning:
         max_segment = 0.5 * rm.radius
 
         def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
-            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen,
-                                  arcs=arcs)
+            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen)
             path, totals, weight = self.read_route(tree, model, goal_link, weighting)
             direct_weight = float(weighting.combine(direct[0], direct[3]))
             if not math.isnan(direct_weight) and direct_weight <= weight:
@@ -212,24 +234,21 @@ class TimePlanning:
             middle = field.at(self.search_time(depart + 0.5 * totals.duration))
             return quick_refine(middle, rm.free, path, model, weighting, max_segment)
 
-        naive_raw, _ = route(naive, False)
-        naive_path, naive_totals = naive_raw, score(naive_raw)
-        if refine:
-            candidate = refined(naive_raw, naive, naive_totals)
-            candidate_totals = score(candidate)
-            if candidate_totals.length <= naive_totals.length:
-                naive_path, naive_totals = candidate, candidate_totals
+        # The plan on the snapshot at departure (same roadmap, a static planner sharing the
+        # caches): a single-label search is not exact when costs change in time, so the
+        # snapshot plan, re-scored, competes. Its naive path (shortest length, refined as
+        # a static baseline is) is the baseline: length does not change in time.
+        snap = self.snapshot_planner(rm, depart).plan(
+            start_p, goal_p, roadmap=params, model=model, objective=Objective.SOCIAL,
+            refine=refine)
+        naive_path = snap.baseline_path
+        naive_totals = score(naive_path)
         if objective is Objective.NAIVE:
             return PlanResult(objective, naive_path, naive_totals, naive_path, naive_totals, rm,
                               refine, naive_totals.objective, field, model, None, depart)
         options = []
         moving, moving_objective = route(social, False)
         options.append((moving, score(moving), moving_objective))
-        # The plan on the snapshot at departure (same roadmap, a static planner sharing the
-        # caches): a single-label search with interpolated arc costs is not exact when
-        # costs change in time, so the snapshot plan, re-scored, competes.
-        snap = self.snapshot_planner(rm, depart).plan(start_p, goal_p, roadmap=params, model=model,
-                                              objective=Objective.SOCIAL, refine=refine)
         options.append((snap.path, score(snap.path), snap.roadmap_objective))
         if refine:  # first: a tie keeps the refined path, as a static plan does
             best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
@@ -249,8 +268,7 @@ class TimePlanning:
 
         depart = check_depart(self.field, depart_at)
         rm = self.planner.roadmap(params)
-        arcs = self.arc_costs(params, model, rm)
-        weighting = arcs.weighting(objective)
+        weighting = self.weighting(params, model, rm, objective)
         problems: dict[tuple[str, int], PlanningError] = {}
 
         def usable(points, side: str) -> list:
@@ -281,7 +299,7 @@ class TimePlanning:
             if key not in trees:
                 before = self.grown
                 trees[key] = self.tree_from(s[0], params, model, objective, depart,
-                                            parameter=f"starts[{i}]", arcs=arcs)
+                                            parameter=f"starts[{i}]")
                 grown += self.grown - before
             tree = trees[key]
             for j, g in enumerate(goal_links):

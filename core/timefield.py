@@ -142,6 +142,11 @@ class TimeDependentField:
         object.__setattr__(self, "_lock", threading.Lock())
         object.__setattr__(self, "_snapshots", OrderedDict())
 
+    def __reduce__(self):
+        # Picklable (e.g. to a build worker process): the lock and snapshot cache are made
+        # again, the slices (which pickle as CrowdFields do) kept.
+        return (type(self), (self.times, self.slices, self.period))
+
     # -- construction -------------------------------------------------------------------
     @classmethod
     def from_grids(

@@ -110,3 +110,13 @@ def test_from_slices_needs_one_geometry():
         with pytest.raises(InvalidFieldError) as err:
             TimeDependentField.from_slices([0, 1], [a, other])
         assert err.value.parameter == "slices[1]"
+
+
+def test_pickles_for_worker_processes():
+    import pickle
+
+    f = two_slices(period=40.0)
+    f.at(15.0)  # a cached snapshot and a lock do not travel
+    back = pickle.loads(pickle.dumps(f))
+    assert back.digest == f.digest and back.period == 40.0
+    assert back.at(15.0).density[0, 0] == pytest.approx(2.0)

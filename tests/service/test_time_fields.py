@@ -227,3 +227,12 @@ def test_demo_serves_the_swapping_lanes(make_client):
     east_early = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 0})
     east_late = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 120})
     assert lane_of(east_early.json()) == "upper" and lane_of(east_late.json()) == "lower"
+
+
+def test_roadmaps_of_time_dependent_fields_build_in_worker_processes(make_client):
+    client = make_client(build_processes=1)
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, samples=800, depart_at=100.0))
+    assert r.status_code == 200, r.text
+    assert lane_of(r.json()) == "lower"

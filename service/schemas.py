@@ -691,6 +691,9 @@ class PointQuery(Strict):
     robot: RobotSpec = Field(default_factory=RobotSpec, description="Speed limits for the "
                              "optimal speed")
     time_weight: float = Field(0.0, ge=0.0, le=1e6, description="lambda for the optimal speed")
+    at: DepartTime | None = Field(None, description="Seconds on a time-dependent field's "
+                                  "clock: the values at that time (default its first time); "
+                                  "a static field accepts and ignores it")
 
 
 class PointQueryOut(BaseModel):

@@ -188,6 +188,7 @@ async def get_field(
     if include != "grids":
         return JSONResponse(body, headers={"ETag": tag})
     ny, nx = summary.shape
+    ny *= summary.slices or 1  # a time-dependent field answers every slice
     limit = rt.settings.max_json_grid_cells
     if ny * nx > limit:
         raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",

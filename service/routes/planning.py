@@ -12,6 +12,7 @@ from starlette.responses import Response
 
 from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
                   optimal_speed)
+from core.timefield import TimeDependentField
 from service.convert import (
     check_length,
     cost_model,
@@ -305,6 +306,8 @@ async def point_query(field_id: str, http_request: Request,
 def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
     """The point query's answer (blocking: the field may be decoded from the store)."""
     field_ = rt.field(field_id)
+    if isinstance(field_, TimeDependentField):  # the snapshot at the asked time
+        field_ = field_.at(field_.times[0] if request.at is None else request.at)
     points = np.asarray(request.points, dtype=float)
     b = field_.bounds
     outside = np.flatnonzero((points[:, 0] < b.xmin) | (points[:, 0] > b.xmax)

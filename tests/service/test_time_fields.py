@@ -236,3 +236,16 @@ def test_roadmaps_of_time_dependent_fields_build_in_worker_processes(make_client
                     json=plan_body(START, GOAL, samples=800, depart_at=100.0))
     assert r.status_code == 200, r.text
     assert lane_of(r.json()) == "lower"
+
+
+def test_point_query_at_a_time(client):
+    field_id = upload(client, lanes_body())
+    values = {}
+    for at in (None, 0.0, 50.0, 100.0, 300.0):
+        body = {"points": [[5.0, 8.0]]} | ({} if at is None else {"at": at})
+        r = client.post(f"/v1/fields/{field_id}/invasiveness", json=body)
+        assert r.status_code == 200, r.text
+        values[at] = r.json()["velocity"][0][0]
+    assert values[None] == values[0.0] == pytest.approx(1.0)
+    assert values[50.0] == pytest.approx(0.0, abs=1e-12)
+    assert values[100.0] == pytest.approx(-1.0) and values[300.0] == pytest.approx(-1.0)

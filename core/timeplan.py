@@ -32,7 +32,8 @@ from core.search import TreeDirection, no_connection
 from core.timefield import TimeDependentField
 from core.timesearch import (SliceArcCosts, TimeLink, TimeTree, evaluate_path_at,
                              grow_passage_tree, grow_time_tree, no_path, read_passage_route,
-                             read_time_route, slice_arc_costs, time_link)
+                             passage_segments, read_time_route, slice_arc_costs,
+                             time_link)
 from core.trajectory import Totals
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -177,6 +178,17 @@ class TimePlanning:
             return read_passage_route(tree, self.field, model, goal.link, weighting)
         return read_time_route(tree, self.field, goal, weighting)
 
+    def direct(self, roadmap, model: CostModel, a: np.ndarray, b: np.ndarray,
+               when: float) -> np.ndarray:
+        """(4,) objective, invasiveness, duration, length of the straight segment a -> b
+        entered at ``when`` by the search's rule (NaN if it is blocked)."""
+        if self.rule == "interpolated":
+            return integrate_direct(self.field.at(when), roadmap.free, model, a[None],
+                                    b[None])[:, 0]
+        if np.array_equal(a, b) or not roadmap.free.segments_free(a[None], b[None])[0]:
+            return np.full(4, np.nan)
+        return passage_segments(self.field, a[None], b[None], model, when)[:, 0]
+
     def snapshot_planner(self, roadmap, depart: float) -> "Planner":
         """A static planner over the snapshot at the current departure bucket's time, on
         the same roadmap and caches (keyed by the snapshot's digest)."""
@@ -213,8 +225,7 @@ class TimePlanning:
             return PlanResult(objective, path, zero, path, zero, rm, refine, 0.0, field, model,
                               None, depart)
         goal_link = self.link(goal_p, params, model, "goal", rm)
-        direct = integrate_direct(field.at(self.search_time(depart)), rm.free, model,
-                                  start_p[None], goal_p[None])[:, 0]
+        direct = self.direct(rm, model, start_p, goal_p, self.search_time(depart))
         max_segment = 0.5 * rm.radius
 
         def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
@@ -290,7 +301,6 @@ class TimePlanning:
         out = np.full((4,) + shape, np.nan)
         trees: dict[tuple[float, float], TimeTree] = {}
         when = self.search_time(depart)
-        snapshot = self.field.at(when)
         grown = 0
         for i, s in enumerate(start_links):
             if s is None:
@@ -309,7 +319,7 @@ class TimePlanning:
                     out[:, i, j] = 0.0
                     continue
                 _, totals, weight = self.read_route(tree, model, g[1], weighting)
-                d = integrate_direct(snapshot, rm.free, model, s[0][None], g[0][None])[:, 0]
+                d = self.direct(rm, model, s[0], g[0], when)
                 direct_weight = float(weighting.combine(d[0], d[3]))
                 if not math.isnan(direct_weight) and direct_weight <= weight:
                     out[:, i, j] = d

@@ -249,3 +249,24 @@ def test_point_query_at_a_time(client):
     assert values[None] == values[0.0] == pytest.approx(1.0)
     assert values[50.0] == pytest.approx(0.0, abs=1e-12)
     assert values[100.0] == pytest.approx(-1.0) and values[300.0] == pytest.approx(-1.0)
+
+
+def test_max_detour_is_refused_on_a_time_dependent_field(client):
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, samples=800, max_detour=1.2))
+    assert_problem(r, 422, "invalid_parameter", "/max_detour")
+
+
+def test_matrix_cells_are_the_passage_integral_of_their_paths(client):
+    """A matrix cell and the unrefined plan of the same pair departing at the same time: the
+    cell is at most the plan's re-scored figure (the plan may take the snapshot's path)."""
+    field_id = upload(client, lanes_body())
+    for depart in (0.0, 100.0):
+        m = client.post(f"/v1/fields/{field_id}/matrix", json={
+            "starts": [list(START)], "goals": [list(GOAL)], "roadmap": {"samples": 800},
+            "depart_at": depart, "annotations": ["objective", "length"]}).json()
+        plan = client.post(f"/v1/fields/{field_id}/plan", json=plan_body(
+            START, GOAL, samples=800, depart_at=depart, refine=False, profile=False)).json()
+        assert plan["objective"] <= m["objective"][0][0] * (1 + 1e-9)
+        assert m["length"][0][0] == pytest.approx(plan["length"], rel=0.05)

@@ -59,7 +59,7 @@ def _check_times(times: object) -> np.ndarray:
             "static field (without times) for a single snapshot", parameter="times")
     if values.size > MAX_SLICES:
         raise InvalidFieldError(f"times has {values.size} instants; at most {MAX_SLICES}",
-                                parameter="times", limit=MAX_SLICES)
+                                parameter="times", maximum=MAX_SLICES)
     if not np.all(np.isfinite(values)):
         index = int(np.argwhere(~np.isfinite(values))[0][0])
         raise InvalidFieldError(f"times[{index}] is not a finite number", parameter="times",
@@ -111,7 +111,7 @@ def _as_stack(name: str, values: object, count: int, shape: tuple[int, int] | No
     if stack.shape[0] != count:
         raise InvalidFieldError(
             f"{name} has {stack.shape[0]} slices but times has {count} instants: give one "
-            "grid per instant", parameter=name, slices=int(stack.shape[0]), expected=count)
+            "grid per instant", parameter=name, slices=int(stack.shape[0]), instants=count)
     for k in range(count):
         try:
             grid = _as_grid(name, stack[k], shape)
@@ -232,7 +232,7 @@ class TimeDependentField:
         if len(slices) != stamps.size:
             raise InvalidFieldError(
                 f"{len(slices)} slices but times has {stamps.size} instants: give one slice "
-                "per instant", parameter="slices", slices=len(slices), expected=int(stamps.size))
+                "per instant", parameter="slices", slices=len(slices), instants=int(stamps.size))
         first = slices[0]
         for k, piece in enumerate(slices):
             if not isinstance(piece, CrowdField):

@@ -516,6 +516,14 @@ class ProblemOut(BaseModel):
     expected: list[int] | None = Field(None, description="invalid_field: the [ny, nx] it "
                                        "must have (density's)")
     row: int | None = Field(None, description="invalid_field: grid row at fault")
+    slice: int | None = Field(None, description="invalid_field: the slice (index into times) "
+                              "of a time-dependent field's grid at fault")
+    index: int | None = Field(None, description="invalid_field: the index into times at fault")
+    slices: int | None = Field(None, description="invalid_field: how many slices a grid has")
+    instants: int | None = Field(None, description="invalid_field: how many instants times "
+                                 "has (and so slices each grid must have)")
+    span: float | None = Field(None, description="invalid_field: times[-1] - times[0], s "
+                               "(a period must exceed it)")
     column: int | None = Field(None, description="invalid_field: grid column at fault")
     line: int | None = Field(None, description="invalid_tracks: line of the file at fault")
     sample: int | None = Field(None, description="invalid_tracks: sample index at fault")

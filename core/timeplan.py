@@ -145,7 +145,7 @@ class TimePlanning:
         return weighting(objective, scale.per_metre)
 
     def tree_from(self, start: np.ndarray, params: RoadmapParams, model: CostModel,
-                  objective: Objective, depart: float, frozen: bool = False,
+                  objective: Objective, depart: float,
                   parameter: str = "start") -> TimeTree:
         """The forward tree from ``start`` departing in ``depart``'s bucket, cached."""
         p = self.planner
@@ -153,7 +153,7 @@ class TimePlanning:
         weigh = self.weighting(params, model, rm, objective)
         when = self.search_time(depart)
         key = (*p._scope, params.token(), model.token(), objective.value, "time", self.rule,
-               "frozen" if frozen else "moving", when, float(start[0]), float(start[1]))
+               when, float(start[0]), float(start[1]))
         cached = p.cache.trees.get(key)
         if cached is not None:
             return cached
@@ -161,10 +161,10 @@ class TimePlanning:
         p.cancellation.check()
         def grow() -> TimeTree:
             self.grown += 1
-            if self.rule == "passage" and not frozen:
+            if self.rule == "passage":
                 return grow_passage_tree(rm, self.field, model, link.link, weigh, when)
             return grow_time_tree(self.arc_costs(params, model, rm), self.field, link, weigh,
-                                  when, frozen)
+                                  when)
 
         tree = p.cache.trees.get_or_compute(key, grow)
         p._forget_if_orphaned(p.cache.trees, key, params)
@@ -228,8 +228,8 @@ class TimePlanning:
         direct = self.direct(rm, model, start_p, goal_p, self.search_time(depart))
         max_segment = 0.5 * rm.radius
 
-        def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
-            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen)
+        def route(weighting: Weighting) -> tuple[np.ndarray, float]:
+            tree = self.tree_from(start_p, params, model, weighting.objective, depart)
             path, totals, weight = self.read_route(tree, model, goal_link, weighting)
             direct_weight = float(weighting.combine(direct[0], direct[3]))
             if not math.isnan(direct_weight) and direct_weight <= weight:
@@ -258,7 +258,7 @@ class TimePlanning:
             return PlanResult(objective, naive_path, naive_totals, naive_path, naive_totals, rm,
                               refine, naive_totals.objective, field, model, None, depart)
         options = []
-        moving, moving_objective = route(social, False)
+        moving, moving_objective = route(social)
         options.append((moving, score(moving), moving_objective))
         options.append((snap.path, score(snap.path), snap.roadmap_objective))
         if refine:  # first: a tie keeps the refined path, as a static plan does

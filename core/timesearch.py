@@ -151,9 +151,9 @@ class TimeTree(ShortestPathTree):
 
 
 def grow_time_tree(arcs: SliceArcCosts, field: TimeDependentField, root: TimeLink,
-                   weighting: Weighting, depart: float, frozen: bool = False) -> TimeTree:
-    """Time-dependent Dijkstra from ``root`` departing at ``depart``. ``frozen``: every arc
-    costed at ``depart`` (the plan on the snapshot at departure, by the same rule)."""
+                   weighting: Weighting, depart: float) -> TimeTree:
+    """Time-dependent Dijkstra from ``root`` departing at ``depart`` by the interpolated
+    rule."""
     rm = arcs.roadmap
     links = root.at(field, depart)
     values = np.stack([links.objective_forward, links.invasiveness_forward, links.duration,
@@ -163,7 +163,7 @@ def grow_time_tree(arcs: SliceArcCosts, field: TimeDependentField, root: TimeLin
         rm.vertex_count, rm.indptr, rm.arc_target, rm.arc_length, arcs.objective,
         arcs.invasiveness, arcs.duration, field.times, float(field.period or 0.0),
         weighting.objective is Objective.SOCIAL, float(weighting.tie), float(depart),
-        bool(frozen), np.ascontiguousarray(root.vertices, dtype=np.int64),
+        np.ascontiguousarray(root.vertices, dtype=np.int64),
         np.ascontiguousarray(seeds, dtype=np.float64), np.ascontiguousarray(values))
     for array in (best, table, parent, arc, arrival):
         array.setflags(write=False)
@@ -251,7 +251,7 @@ def _bracket(times, period, t):  # pragma: no cover - compiled
 
 @njit(nogil=True, cache=True)
 def _search_td(n, indptr, target, length, objective, invasiveness, duration, times, period,
-               social, tie, depart, frozen, root_vertices, root_weights,
+               social, tie, depart, root_vertices, root_weights,
                root_values):  # pragma: no cover - compiled
     size = n + 1
     best = np.full(size, np.inf)
@@ -283,7 +283,6 @@ def _search_td(n, indptr, target, length, objective, invasiveness, duration, tim
                 count += 1
     for i in range(count // 2 - 1, -1, -1):
         _sift_down(heap, where, best, i, count)
-    k0, k1, wt = _bracket(times, period, depart)
     while count > 0:
         u = heap[0]
         count -= 1
@@ -299,8 +298,7 @@ def _search_td(n, indptr, target, length, objective, invasiveness, duration, tim
             table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
         base = best[u]
         now = arrival[u]
-        if not frozen:
-            k0, k1, wt = _bracket(times, period, now)
+        k0, k1, wt = _bracket(times, period, now)
         for e in range(indptr[u], indptr[u + 1]):
             v = target[e]
             if settled[v]:

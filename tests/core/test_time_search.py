@@ -153,3 +153,15 @@ def test_the_time_dependent_search_itself_rides_the_right_lane(lanes, depart, up
     assert totals.invasiveness == pytest.approx(exact.invasiveness, rel=1e-9)
     assert totals.duration == pytest.approx(exact.duration, rel=1e-9)
     assert tree.arrival[rm.query_vertex] == depart
+
+
+def test_interpolated_rule_still_plans_and_agrees_on_a_constant_field():
+    """The cheaper arc rule (kept for comparison, bench/time_bench.py) gives the static
+    plan on a field constant in time, like the default rule."""
+    static = blob()
+    timed = TimeDependentField.from_slices([0.0, 50.0], [static] * 2)
+    a = Planner(static).plan((1, 1), (9, 8), roadmap=PARAMS, refine=False)
+    b = Planner(timed, arc_rule="interpolated").plan((1, 1), (9, 8), roadmap=PARAMS,
+                                                     refine=False, depart_at=20.0)
+    np.testing.assert_array_equal(a.path, b.path)
+    assert b.totals.invasiveness == pytest.approx(a.totals.invasiveness, rel=1e-9)

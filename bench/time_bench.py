@@ -56,14 +56,14 @@ def arc_errors(field: TimeDependentField, samples: int, arcs: int, seed: int = 1
     t = field.times[0] + rng.uniform(0, span + (field.period - span if field.period else 0),
                                      len(a))
     step = min(field.spacing) / 20
-    reference = np.array([evaluate_path_at(field, np.vstack([p, q]), model, s, step)[1]
-                          for p, q, s in zip(a, b, t)])  # (arcs, 4) totals
-    ref_inv = np.array([r.invasiveness for r in map(lambda r: r, _totals(reference))])
-    ref_dur = np.array([r.duration for r in _totals(reference)])
+    reference = [evaluate_path_at(field, np.vstack([p, q]), model, s, step)[1]
+                 for p, q, s in zip(a, b, t)]
+    ref_inv = np.array([r.invasiveness for r in reference])
+    ref_dur = np.array([r.duration for r in reference])
     # interpolated: the slice integrals at the entry time
     per = slice_arc_costs(rm, field, model, workers=2)
     pos = rm.arc_positions(rm.edges[pick, 0], rm.edges[pick, 1])
-    from core.timesearch import bracket_many  # noqa: PLC0415
+    from core.timesearch import bracket_many
     k0, k1, w = bracket_many(field.times, field.period or 0.0, t)
     interp_inv = per.invasiveness[k0, pos] + w * (per.invasiveness[k1, pos]
                                                    - per.invasiveness[k0, pos])
@@ -84,11 +84,7 @@ def arc_errors(field: TimeDependentField, samples: int, arcs: int, seed: int = 1
                      "invasiveness_sum_rel": float(np.abs(inv - ref_inv).sum() / ref_inv.sum()),
                      "duration_p95_rel": float(np.percentile(np.abs(dur - ref_dur) / ref_dur,
                                                              95))}
-    return {"arcs": int(len(a)), "samples": samples, "rules": out}
-
-
-def _totals(rows):
-    return list(rows)
+    return {"arcs": len(a), "samples": samples, "rules": out}
 
 
 def latency(samples: int = 20_000, repeats: int = 3) -> dict:

@@ -15,8 +15,8 @@ import hashlib
 import math
 import threading
 from collections import OrderedDict
+from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Sequence
 
 import numpy as np
 import shapely
@@ -159,7 +159,7 @@ class TimeDependentField:
         variance: object,
         obstacles: Sequence[BaseGeometry] = (),
         period: float | None = None,
-    ) -> "TimeDependentField":
+    ) -> TimeDependentField:
         """Validate (K, ny, nx) grids at K instants and build a field.
 
         Raises :class:`InvalidFieldError` naming the offending input (``times``, ``period``,
@@ -197,7 +197,7 @@ class TimeDependentField:
         components: Sequence[FlowComponent],
         obstacles: Sequence[BaseGeometry] = (),
         period: float | None = None,
-    ) -> "TimeDependentField":
+    ) -> TimeDependentField:
         """Mix component flows whose grids are (K, ny, nx) stacks over the same ``times``
         (slice by slice, as :meth:`CrowdField.superpose`)."""
         stamps = _check_times(times)
@@ -224,7 +224,7 @@ class TimeDependentField:
     @classmethod
     def from_slices(
         cls, times: object, slices: Sequence[CrowdField], period: float | None = None
-    ) -> "TimeDependentField":
+    ) -> TimeDependentField:
         """A field from K static slices with the same bounds, grid shape and obstacles."""
         stamps = _check_times(times)
         checked_period = _check_period(period, stamps)

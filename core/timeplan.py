@@ -16,24 +16,38 @@ matrix one per distinct start.
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING, Sequence
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from core.cost import CostModel
-from core.errors import (BlockedPointError, InvalidParameterError, NoConnectionError,
-                         OutOfBoundsError, PlanningError)
+from core.errors import (
+    BlockedPointError,
+    InvalidParameterError,
+    NoConnectionError,
+    OutOfBoundsError,
+    PlanningError,
+)
 from core.matrix import PointProblem, integrate_direct
 from core.objective import Objective, Weighting, weighting
-from core.roadmap import integrate_arcs
 from core.refine import quick_refine
-from core.roadmap import RoadmapParams
+from core.roadmap import RoadmapParams, integrate_arcs
 from core.search import TreeDirection, no_connection
 from core.timefield import TimeDependentField
-from core.timesearch import (SliceArcCosts, TimeLink, TimeTree, evaluate_path_at,
-                             grow_passage_tree, grow_time_tree, no_path, read_passage_route,
-                             passage_segments, read_time_route, slice_arc_costs,
-                             time_link)
+from core.timesearch import (
+    SliceArcCosts,
+    TimeLink,
+    TimeTree,
+    evaluate_path_at,
+    grow_passage_tree,
+    grow_time_tree,
+    no_path,
+    passage_segments,
+    read_passage_route,
+    read_time_route,
+    slice_arc_costs,
+    time_link,
+)
 from core.trajectory import Totals
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -79,7 +93,7 @@ def check_depart(field: TimeDependentField, depart_at: float | None) -> float:
 class TimePlanning:
     """The time-dependent queries of one planner (see the module docstring)."""
 
-    def __init__(self, planner: "Planner", bucket: float = DEFAULT_DEPART_BUCKET,
+    def __init__(self, planner: Planner, bucket: float = DEFAULT_DEPART_BUCKET,
                  rule: str = DEFAULT_ARC_RULE) -> None:
         self.planner = planner
         self.field: TimeDependentField = planner.field  # type: ignore[assignment]
@@ -189,10 +203,10 @@ class TimePlanning:
             return np.full(4, np.nan)
         return passage_segments(self.field, a[None], b[None], model, when)[:, 0]
 
-    def snapshot_planner(self, roadmap, depart: float) -> "Planner":
+    def snapshot_planner(self, roadmap, depart: float) -> Planner:
         """A static planner over the snapshot at the current departure bucket's time, on
         the same roadmap and caches (keyed by the snapshot's digest)."""
-        from core.planner import Planner  # noqa: PLC0415
+        from core.planner import Planner
 
         p = self.planner
         return Planner(self.field.at(self.search_time(depart)), p.cache, p.workers,
@@ -201,8 +215,8 @@ class TimePlanning:
 
     # -- queries --------------------------------------------------------------------------
     def plan(self, start, goal, params: RoadmapParams, model: CostModel, objective: Objective,
-             refine: bool, depart_at: float | None, max_detour: float | None) -> "PlanResult":
-        from core.planner import PlanResult  # noqa: PLC0415 - planner imports this module
+             refine: bool, depart_at: float | None, max_detour: float | None) -> PlanResult:
+        from core.planner import PlanResult
 
         if max_detour is not None:
             raise InvalidParameterError(
@@ -272,10 +286,10 @@ class TimePlanning:
                           roadmap_objective, field, model, None, depart)
 
     def matrix(self, starts, goals, params: RoadmapParams, model: CostModel,
-               objective: Objective, depart_at: float | None) -> "CostMatrix":
+               objective: Objective, depart_at: float | None) -> CostMatrix:
         """Arc-rule figures of the best roadmap path for every start x goal departing at
         ``depart_at`` (NaN where none), one forward search per distinct start."""
-        from core.planner import CostMatrix  # noqa: PLC0415
+        from core.planner import CostMatrix
 
         depart = check_depart(self.field, depart_at)
         rm = self.planner.roadmap(params)

@@ -33,8 +33,15 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from core.cost import CostModel, SegmentCosts, field_values, integrate_segments, model_arguments
-from core.cost import piece_counts, speed_at
+from core.cost import (
+    CostModel,
+    SegmentCosts,
+    field_values,
+    integrate_segments,
+    model_arguments,
+    piece_counts,
+    speed_at,
+)
 from core.errors import NoPathError
 from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap, integrate_arcs
@@ -66,7 +73,7 @@ class SliceArcCosts:
         return int(sum(a.nbytes for a in arrays.values()))
 
     def weighting(self, objective: Objective) -> Weighting:
-        from core.objective import weighting  # noqa: PLC0415
+        from core.objective import weighting
         return weighting(objective, self.objective_per_metre)
 
 

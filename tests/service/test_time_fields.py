@@ -7,8 +7,16 @@ import io
 import numpy as np
 import pytest
 
-from tests.service.conftest import (BOUNDS, assert_problem, field_body, npz_bytes, plan_body,
-                                    rectangle, upload, upload_npz)
+from tests.service.conftest import (
+    BOUNDS,
+    assert_problem,
+    field_body,
+    npz_bytes,
+    plan_body,
+    rectangle,
+    upload,
+    upload_npz,
+)
 
 SHAPE = (11, 21)  # ny, nx: 2 slices x 231 nodes within the test limit of 1000 values
 TIMES = [0.0, 100.0]

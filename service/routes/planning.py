@@ -12,6 +12,7 @@ from starlette.responses import Response
 
 from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
                   optimal_speed)
+from core.timefield import TimeDependentField
 from service.convert import (
     check_length,
     cost_model,
@@ -223,7 +224,8 @@ async def matrix(field_id: str, http_request: Request,
         args_ = args or resolved_options(request, rt, field_id)
         planner = rt.planner(field_id, cancellation)
         m = planner.matrix(request.starts, request.goals, roadmap=args_["roadmap"],
-                           model=args_["model"], objective=args_["objective"])
+                           model=args_["model"], objective=args_["objective"],
+                           depart_at=args_["depart_at"])
         rm = planner.roadmap(args_["roadmap"])
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
@@ -248,7 +250,8 @@ async def tree(field_id: str, http_request: Request,
     def work() -> Response:
         args_ = args or resolved_options(request, rt, field_id)
         t = rt.planner(field_id, cancellation).tree(request.root, direction, args_["roadmap"],
-                                                    args_["model"], args_["objective"], "root")
+                                                    args_["model"], args_["objective"], "root",
+                                                    depart_at=args_["depart_at"])
         return _tree_answer(t, direction, request)
 
     return await rt.heavy.run(work, cancellation=cancellation)
@@ -303,6 +306,8 @@ async def point_query(field_id: str, http_request: Request,
 def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
     """The point query's answer (blocking: the field may be decoded from the store)."""
     field_ = rt.field(field_id)
+    if isinstance(field_, TimeDependentField):  # the snapshot at the asked time
+        field_ = field_.at(field_.times[0] if request.at is None else request.at)
     points = np.asarray(request.points, dtype=float)
     b = field_.bounds
     outside = np.flatnonzero((points[:, 0] < b.xmin) | (points[:, 0] > b.xmax)

@@ -462,6 +462,17 @@ def plan_arguments(options: PlanOptions, settings: Settings,
             "max_detour": max_detour, "depart_at": options.depart_at}
 
 
+def for_field(args: dict[str, Any], field_: object, options: PlanOptions) -> dict[str, Any]:
+    """``args`` (of :func:`plan_arguments`) for a plan on ``field_``: the service's default
+    cap (``CROWDPATH_DEFAULT_MAX_DETOUR``) is for static fields, since core refuses
+    ``max_detour`` on a time-dependent one; a cap the request gives is passed on (and
+    refused there, 422 naming ``/max_detour``)."""
+    if (isinstance(field_, TimeDependentField) and args.get("max_detour") is not None
+            and "max_detour" not in options.model_fields_set):
+        return {**args, "max_detour": None}
+    return args
+
+
 def matrix_json(m: CostMatrix, annotations: list, precision: int | None) -> dict[str, Any]:
     """The requested figures of a matrix (arrays, NaN for null), rounded to ``precision``
     decimal places if given; ``annotations`` are MatrixAnnotation values."""

@@ -16,6 +16,7 @@ from core.timefield import TimeDependentField
 from service.convert import (
     check_length,
     cost_model,
+    for_field,
     list_length,
     matrix_json,
     plan_arguments,
@@ -151,7 +152,8 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
     # answers None rather than compute, so anything that may search or build goes to the
     # thread pool, formatting included, and the loop (and health checks) never wait on it.
     warm = rt.cached_planner(field_id) if args is not None else None
-    result = None if warm is None else warm.warm_plan(request.start, request.goal, **args)
+    result = None if warm is None else warm.warm_plan(request.start, request.goal,
+                                                      **for_field(args, warm.field, request))
     if result is not None:
         return formatted(result)
 
@@ -159,7 +161,8 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
 
     def answer() -> Response:
         planner = rt.planner(field_id, cancellation)
-        plan_args = args or resolved_options(request, rt, field_id)
+        plan_args = for_field(args or resolved_options(request, rt, field_id), planner.field,
+                              request)
         return formatted(planner.plan(request.start, request.goal, **plan_args))
 
     return await rt.heavy.run(answer, cancellation=cancellation)
@@ -181,8 +184,8 @@ async def plan_batch(field_id: str, http_request: Request,
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
 
     def work() -> Response:
-        args_ = args or resolved_options(request, rt, field_id)
         planner = rt.planner(field_id, cancellation)
+        args_ = for_field(args or resolved_options(request, rt, field_id), planner.field, request)
         planner.roadmap(args_["roadmap"])  # a bad roadmap fails the whole request, once
         results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args_)
         items = []

@@ -266,6 +266,22 @@ def test_max_detour_is_refused_on_a_time_dependent_field(client):
     assert_problem(r, 422, "invalid_parameter", "/max_detour")
 
 
+def test_the_services_default_cap_leaves_time_dependent_plans_alone(make_client):
+    """CROWDPATH_DEFAULT_MAX_DETOUR caps static plans; a time-dependent field, which takes
+    no cap, still plans (and batches) without one, while an explicit cap is refused."""
+    client = make_client(default_max_detour=1.2)
+    fid = client.post("/v1/fields", json=lanes_body()).json()["id"]
+    r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(START, GOAL, samples=800))
+    assert r.status_code == 200, r.text
+    assert r.json()["detour"] is None
+    r = client.post(f"/v1/fields/{fid}/plans",
+                    json={"pairs": [{"start": START, "goal": GOAL}], "roadmap": {"samples": 800}})
+    assert r.status_code == 200 and r.json()["results"][0]["status"] == 200, r.text
+    r = client.post(f"/v1/fields/{fid}/plan",
+                    json=plan_body(START, GOAL, samples=800, max_detour=1.2))
+    assert_problem(r, 422, "invalid_parameter", "/max_detour")
+
+
 def test_matrix_cells_are_the_passage_integral_of_their_paths(client):
     """A matrix cell and the unrefined plan of the same pair departing at the same time: the
     cell is at most the plan's re-scored figure (the plan may take the snapshot's path)."""

@@ -40,8 +40,9 @@ CELL_ROWS = 5
 
 
 #: Cells below which a matrix is read on one thread: starting threads costs more than the
-#: reads of a small table.
-PARALLEL_CELLS = 20_000
+#: reads of a small table. A 100 x 100 matrix is read on both: 12.5-14.5 ms in-process
+#: against 14.6-17.0 on one thread, one after the other on an idle machine.
+PARALLEL_CELLS = 5_000
 
 
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],

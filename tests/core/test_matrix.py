@@ -104,6 +104,20 @@ def test_vectorised_cells_equal_the_per_cell_reference_on_random_scenes(seed):
     np.testing.assert_array_equal(got, ref)  # NaN in the same cells too
 
 
+@pytest.mark.parametrize("seed", range(2))
+def test_cells_read_on_two_threads_equal_the_per_cell_reference(seed, monkeypatch):
+    """Large matrices spread their trees over the worker threads: the same cells."""
+    monkeypatch.setattr(core.matrix, "PARALLEL_CELLS", 1)
+    rng = np.random.default_rng(100 + seed)
+    field = vortex_field(obstacles=[WALL])
+    planner = Planner(field, workers=2)
+    starts, goals = free_points(rng, planner, 7), free_points(rng, planner, 5)
+    m = planner.matrix(starts, goals, roadmap=PARAMS)
+    ref = reference_matrix(Planner(field), starts, goals, PARAMS, CostModel(), Objective.SOCIAL)
+    np.testing.assert_array_equal(np.stack([m.objective, m.invasiveness, m.duration,
+                                            m.length]), ref)
+
+
 def test_several_trees_in_one_dijkstra_equal_one_tree_at_a_time():
     planner = Planner(vortex_field(obstacles=[WALL]))
     arcs = planner.arc_costs(PARAMS, CostModel())

@@ -7,8 +7,9 @@ all on the grid, bounds and obstacles of the static estimate of all the tracks
 
 Choices (and why):
 
-- **Windows.** Slice ``k`` holds the samples with ``times[k] - slice/2 <= t < times[k] +
-  slice/2``: the windows tile the span without overlap, so every sample is used once and
+- **Windows.** Slice ``k`` holds the samples with ``times[k] - w/2 <= t < times[k] + w/2``,
+  ``w`` the slice width (``slice`` adjusted so that a whole number of windows tiles the
+  observed span, or the period): the windows tile it without overlap, so every sample is used once and
   the slices are independent estimates; the field interpolates linearly between their
   centres. Finite differences are taken within a window (a track crossing a boundary loses
   the one velocity that straddles it). Densities are per second observed *in the window*
@@ -133,11 +134,12 @@ def estimate_over_time(
 ) -> TimeEstimate:
     """Estimate a time-dependent field: one slice per ``slice`` seconds of the tracks.
 
-    ``slice`` (s, > 0) is the window width and the spacing of the slice times; without a
-    period the windows tile the observed span (first to last observed instant, after
-    ``window`` and ``observed``) from its start, ``K = ceil(span / slice)`` of them, which
-    must be at least 2. With ``period`` (s, > 0, at least 2 slices) times are taken modulo
-    the period and ``K = round(period / slice)`` windows tile [0, period).
+    ``slice`` (s, > 0) is the window width and the spacing of the slice times. Without a
+    period ``K = round(span / slice)`` windows (at least 2) of width ``span / K`` tile the
+    observed span exactly (first to last observed instant, after ``window`` and
+    ``observed``), so that no window is a sliver; with ``period`` (s, > 0) times are taken
+    modulo the period and ``K = round(period / slice)`` windows tile [0, period). The width
+    used, within a factor (K +- 1/2) / K of ``slice``, is :attr:`TimeEstimate.slice`.
 
     The other options are those of :func:`core.estimate.estimate_field` (``cell_size`` and
     ``bounds`` m fix the one grid, ``bandwidth`` m is the common kernel, cross-validated on
@@ -174,13 +176,13 @@ def estimate_over_time(
     if period is None:
         start, stop = float(observed_all[0, 0]), float(observed_all[-1, 1])
         span = stop - start
-        count = math.ceil(span / slice * (1 - 1e-12))
+        count = round(span / slice)
         if count < 2:
             raise InvalidParameterError(
                 f"the tracks span {span:g} s: slices of {slice:g} s give {max(count, 1)} "
                 f"slice, a time-dependent field needs at least 2; give slice <= {span / 2:g} s",
                 parameter="slice")
-        width = slice
+        width = span / count
         times = start + (np.arange(count) + 0.5) * width
     else:
         count = round(period / slice)

@@ -118,15 +118,18 @@ def test_a_window_without_data_falls_back_to_the_static_field():
 
 def test_a_window_with_too_few_tracks_keeps_the_static_velocity():
     a = simulate([(1.0, 4.0, 1.0)], present=8, seconds=100.0, noise=0.1, seed=7)
-    lone = make_tracks(["lone"] * 20, 100.0 + np.arange(20) * 4.0, 1.0 + np.arange(20) * 0.5,
+    lone = make_tracks(["lone"] * 20, 200.0 + np.arange(20) * 4.0, 1.0 + np.arange(20) * 0.5,
                        np.full(20, 2.5))
-    tracks = joined(shifted(a, 0.0, "a"),
-                    ([str(i) for i in lone.ids] * 20, lone.t, lone.x, lone.y))
+    tracks = joined(shifted(a, 0.0, "a"), (["lone"] * 20, lone.t, lone.x, lone.y))
     est = estimate_over_time(tracks, slice=100.0, cell_size=0.5, bounds=BOX, bandwidth=1.0,
-                             min_tracks=2)
-    assert est.info[1].tracks == 1 and est.info[1].fallback == "velocity"
-    np.testing.assert_array_equal(est.slices[1].velocity_x, est.static.field.velocity_x)
-    assert est.slices[1].density.max() > 0  # its own density (someone was there)
+                             observed=[[0.0, 300.0]], min_tracks=2)
+    assert [i.fallback for i in est.info] == [None, "velocity", "velocity"]
+    assert est.info[0].tracks > 2 and est.info[1].tracks == 0 and est.info[2].tracks == 1
+    for k in (1, 2):
+        np.testing.assert_array_equal(est.slices[k].velocity_x, est.static.field.velocity_x)
+        np.testing.assert_array_equal(est.slices[k].variance, est.static.field.variance)
+    assert est.slices[1].density.max() == 0.0  # observed, and nobody there
+    assert est.slices[2].density.max() > 0  # its own density (someone was there)
 
 
 @pytest.mark.parametrize("bad", [0.0, -5.0, float("nan"), float("inf"), True, "60"])

@@ -157,10 +157,12 @@ def cmd_figures(args: argparse.Namespace) -> int:
 
 
 def cmd_estimate(args: argparse.Namespace) -> int:
+    import numpy as np
     import shapely.geometry
 
     from core import PlanningError
     from core.estimate import estimate_field, read_csv, read_frames, tracks_from_records
+    from core.estimate_time import estimate_over_time
 
     path = Path(args.tracks)
     layout = args.format or {".csv": "csv", ".json": "json"}.get(path.suffix.lower(), "frames")
@@ -177,21 +179,43 @@ def cmd_estimate(args: argparse.Namespace) -> int:
         else:
             data = json.loads(text)
             tracks = tracks_from_records(data["tracks"] if isinstance(data, dict) else data)
-        est = estimate_field(tracks, cell_size=args.cell_size, bandwidth=args.bandwidth,
-                             window=(args.window_from, args.window_to),
-                             block_below=args.block_below)
+        options = dict(cell_size=args.cell_size, bandwidth=args.bandwidth,
+                       window=(args.window_from, args.window_to), block_below=args.block_below)
+        if args.period is not None and args.slice is None:
+            print("crowdpath: --period needs --slice (seconds per slice)", file=sys.stderr)
+            return 2
+        if args.slice is not None:
+            timed = estimate_over_time(tracks, args.slice, args.period, **options)
+            est = timed.static
+        else:
+            timed, est = None, estimate_field(tracks, **options)
     except (PlanningError, OSError, ValueError, KeyError) as exc:
         print(f"crowdpath: {getattr(exc, 'message', exc)}", file=sys.stderr)
         return 2
     f = est.field
-    body = {"name": args.name or path.stem, "bounds": list(f.bounds),
-            "density": f.density, "velocity_x": f.velocity_x, "velocity_y": f.velocity_y,
-            "variance": f.variance,
-            "obstacles": [shapely.geometry.mapping(p) for p in f.obstacles]}
+    body: dict = {"name": args.name or path.stem, "bounds": list(f.bounds)}
+    if timed is None:
+        body |= {name: getattr(f, name) for name in
+                 ("density", "velocity_x", "velocity_y", "variance")}
+    else:
+        body["times"] = timed.times
+        if timed.period is not None:
+            body["period"] = timed.period
+        body |= {name: np.stack([getattr(s, name) for s in timed.slices]) for name in
+                 ("density", "velocity_x", "velocity_y", "variance")}
+    body["obstacles"] = [shapely.geometry.mapping(p) for p in f.obstacles]
     Path(args.out).write_bytes(orjson.dumps(body, option=orjson.OPT_SERIALIZE_NUMPY))
-    print(f"wrote {args.out}: {f.shape[1]} x {f.shape[0]} nodes, bandwidth "
-          f"{est.bandwidth:.2f} m, {est.tracks} tracks, {est.velocity_samples} velocities, "
-          f"max density {f.density.max():.3f} people/m^2", file=sys.stderr)
+    if timed is None:
+        print(f"wrote {args.out}: {f.shape[1]} x {f.shape[0]} nodes, bandwidth "
+              f"{est.bandwidth:.2f} m, {est.tracks} tracks, {est.velocity_samples} velocities, "
+              f"max density {f.density.max():.3f} people/m^2", file=sys.stderr)
+    else:
+        print(f"wrote {args.out}: {len(timed.slices)} slices of {timed.slice:g} s "
+              f"(times {timed.times[0]:g} .. {timed.times[-1]:g} s"
+              + (f", period {timed.period:g} s" if timed.period is not None else "")
+              + f"), {f.shape[1]} x {f.shape[0]} nodes, bandwidth {timed.bandwidth:.2f} m, "
+              f"{est.tracks} tracks, {len(timed.fallback)} slices falling back to the static "
+              "estimate", file=sys.stderr)
     return 0
 
 
@@ -278,6 +302,10 @@ def build_parser() -> argparse.ArgumentParser:
     est.add_argument("--name", default=None)
     est.add_argument("--block-below", type=float, default=None,
                      help="make cells with less support (samples) into obstacles")
+    est.add_argument("--slice", type=float, default=None,
+                     help="a time-dependent field: seconds per slice (window width)")
+    est.add_argument("--period", type=float, default=None,
+                     help="with --slice: times wrap around this period, s (86400: daily)")
     est.set_defaults(run=cmd_estimate)
 
     hashing = sub.add_parser("hash-key", help="print the CROWDPATH_API_KEYS entry for a key")

@@ -770,6 +770,17 @@ class EstimateRequest(Strict):
                                       "support (kernel-weighted samples) is below this into "
                                       "obstacles, where unobserved means walls or out of "
                                       "view; by default they stay free with zero density")
+    slice: float | None = Field(None, gt=0, le=1e9, allow_inf_nan=False, description=(
+        "Estimate a time-dependent field: slices this many seconds apart, each from the "
+        "tracks in a window this wide centred on its time (adjusted so that a whole number "
+        "of windows tiles the observed span, or the period: the answer's estimate.slice). "
+        "One bandwidth for all slices, cross-validated on the time-dependent model unless "
+        "given; where a window has few samples its velocities shrink toward the static "
+        "estimate of all the tracks, and a window nobody observed is that static estimate. "
+        "Default: a static field"))
+    period: float | None = Field(None, gt=0, le=1e9, allow_inf_nan=False, description=(
+        "With slice: times wrap around this period (s, e.g. 86400 for a daily profile); the "
+        "tracks' times are taken modulo it, so every period's samples pool by phase"))
 
 
 class TrackFileFormat(str, Enum):
@@ -777,6 +788,21 @@ class TrackFileFormat(str, Enum):
 
     frames = "frames"
     csv = "csv"
+
+
+class EstimateSliceOut(BaseModel):
+    """What one window of a time-dependent estimate held."""
+
+    time: float = Field(description="The slice's time, s (the window's centre)")
+    start: float = Field(description="The window's start, s (phase in [0, period) with one)")
+    stop: float = Field(description="The window's end, s (exclusive)")
+    tracks: int = Field(description="Tracks giving a velocity in the window")
+    velocity_samples: int
+    duration: float = Field(description="Observed time in the window, s")
+    fallback: Literal["velocity", "all"] | None = Field(description=(
+        "None: the window's own estimate; velocity: fewer tracks than needed, so velocity "
+        "and variance are the static estimate's (density is the window's); all: nothing "
+        "observed in the window, so the slice is the static estimate"))
 
 
 class EstimateSummaryOut(BaseModel):
@@ -793,6 +819,14 @@ class EstimateSummaryOut(BaseModel):
                                         "max_gap left out), intersected with the window")
     prior_variance: float = Field(description="Pooled variance sparse nodes shrink to, m^2/s^2")
     cell_size: list[float] = Field(description="[dx, dy] m")
+    slice: float | None = Field(None, description="Time-dependent estimates: the slice width "
+                                "used, s (the requested slice adjusted to tile the span)")
+    period: float | None = Field(None, description="Time-dependent estimates: the period, s")
+    static_bandwidth: float | None = Field(None, description="Time-dependent estimates: the "
+                                           "bandwidth (m) of the static estimate of all the "
+                                           "tracks, which sparse windows shrink toward")
+    slices: list[EstimateSliceOut] | None = Field(None, description="Time-dependent "
+                                                  "estimates: what each slice's window held")
 
 
 class EstimatedFieldOut(FieldSummaryOut):

@@ -21,6 +21,7 @@ from core.estimate import (
     read_frames,
     tracks_from_records,
 )
+from core.estimate_time import TimeEstimate, estimate_over_time
 from service.convert import check_length, field_record, parse_body
 from service.problems import ServiceError, limit_exceeded
 from service.routes.common import JSONResponse, writable_runtime
@@ -44,7 +45,15 @@ TEXT_TYPES = ("text/plain", "text/csv")
 MAX_QUERY_OBSERVED = 200
 
 
-def summary(est: Estimate) -> dict[str, Any]:
+def summary(est: Estimate | TimeEstimate) -> dict[str, Any]:
+    if isinstance(est, TimeEstimate):
+        return summary(est.static) | {
+            "bandwidth": est.bandwidth, "slice": est.slice, "period": est.period,
+            "static_bandwidth": est.static.bandwidth,
+            "slices": [{"time": float(t), "start": i.start, "stop": i.stop,
+                        "tracks": i.tracks, "velocity_samples": i.velocity_samples,
+                        "duration": i.duration, "fallback": i.fallback}
+                       for t, i in zip(est.times, est.info)]}
     return {"bandwidth": est.bandwidth, "tracks": est.tracks, "samples": est.samples,
             "velocity_samples": est.velocity_samples, "duration": est.duration,
             "observed": est.observed.tolist(),
@@ -96,10 +105,17 @@ async def estimate(
     format: Annotated[TrackFileFormat | None, Query(
         description="files: the layout, overriding the one the content type implies "
                     "(text/plain: frames, text/csv: csv)")] = None,
+    slice: Annotated[float | None, Query(gt=0, le=1e9, allow_inf_nan=False, description=(
+        "files: a time-dependent field with slices this many seconds apart (see "
+        "EstimateRequest.slice)"))] = None,
+    period: Annotated[float | None, Query(gt=0, le=1e9, allow_inf_nan=False, description=(
+        "files, with slice: times wrap around this period, s"))] = None,
 ) -> Response:
     """Estimate density, mean velocity and variance on a grid (kernel smoothing, bandwidth
     by cross-validation unless given) and store the field like an upload (201, or 200 if
-    the same field exists). The answer says how it was estimated."""
+    the same field exists). With `slice` (s) the field is time-dependent: one slice per
+    window of that width over the tracks' span (or `period`). The answer says how it was
+    estimated."""
     kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
     body = await request.body()
     if kind == "application/json" or kind.endswith("+json"):
@@ -118,7 +134,7 @@ async def estimate(
         options = {"read": read, "cell_size": cell_size, "bounds": None,
                    "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
                    "block_below": block_below, "observed": _observed_query(observed),
-                   "max_gap": max_gap}
+                   "max_gap": max_gap, "slice": slice, "period": period}
     else:
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            "send tracks as application/json, text/plain (ETH/UCY frames) or "
@@ -141,7 +157,7 @@ def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
             "window": tuple(req.window) if req.window else (None, None), "name": req.name,
             "block_below": req.block_below,
             "observed": [i.root for i in req.observed] if req.observed else None,
-            "max_gap": req.max_gap}
+            "max_gap": req.max_gap, "slice": req.slice, "period": req.period}
 
 
 def _observed_query(values: list[str] | None) -> list[list[float]] | None:
@@ -163,8 +179,8 @@ def _observed_query(values: list[str] | None) -> list[list[float]] | None:
     return pairs
 
 
-def _estimate_record(options: dict[str, Any], rt: Runtime,
-                     cancellation: Cancellation) -> tuple[Estimate, FieldRecord]:
+def _estimate_record(options: dict[str, Any], rt: Runtime, cancellation: Cancellation
+                     ) -> tuple[Estimate | TimeEstimate, FieldRecord]:
     """The estimate and the record to store (blocking)."""
     est = _estimate(options, rt, cancellation)
     record = field_record(est.field, options["name"])
@@ -172,15 +188,20 @@ def _estimate_record(options: dict[str, Any], rt: Runtime,
     return est, record
 
 
-def _estimate(options: dict[str, Any], rt: Runtime, cancellation: Cancellation) -> Estimate:
+def _estimate(options: dict[str, Any], rt: Runtime,
+              cancellation: Cancellation) -> Estimate | TimeEstimate:
+    if options["period"] is not None and options["slice"] is None:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "period applies to a time-dependent estimate: give slice (s) too, "
+                           "or drop period", "/period")
     tracks = options["read"]()
     if len(tracks.ids) > rt.settings.max_tracks:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
-    return estimate_field(tracks, cell_size=options["cell_size"] or 0.5,
-                          bounds=options["bounds"], bandwidth=options["bandwidth"],
-                          window=options["window"], observed=options["observed"],
-                          max_gap=options["max_gap"] or MAX_GAP,
-                          block_below=options["block_below"],
-                          max_nodes=rt.settings.max_grid_cells,
-                          max_kernel_work=rt.settings.max_kernel_work,
-                          cancellation=cancellation)
+    common = dict(cell_size=options["cell_size"] or 0.5, bounds=options["bounds"],
+                  bandwidth=options["bandwidth"], window=options["window"],
+                  observed=options["observed"], max_gap=options["max_gap"] or MAX_GAP,
+                  block_below=options["block_below"], max_nodes=rt.settings.max_grid_cells,
+                  max_kernel_work=rt.settings.max_kernel_work, cancellation=cancellation)
+    if options["slice"] is not None:
+        return estimate_over_time(tracks, options["slice"], options["period"], **common)
+    return estimate_field(tracks, **common)

@@ -223,8 +223,6 @@ def replay_hour(static_field: CrowdField, fields: dict[str, TimeDependentField],
                                                                  depart)[1].invasiveness
                 out["predicted_static"] = evaluate_path(static_field, result.path,
                                                         MODEL)[1].invasiveness
-                out["same_as_static"] = bool(np.array_equal(result.path,
-                                                            plans["static"].path))
                 rec[name] = out
             records.append(rec)
     finally:
@@ -255,11 +253,9 @@ def summarise(records: list[dict], names: list[str]) -> dict:
         st = np.array([r["static"]["invasiveness"] for r in records])
         diff = td - st
         nonzero = diff[diff != 0]
-        same = int(sum(r[name]["same_as_static"] for r in records))
         pred = np.array([r[name][f"predicted_{name}"] for r in records])
         pred_st = np.array([r["static"][f"predicted_{name}"] for r in records])
         out[f"{name}_vs_static"] = {
-            "same_path": same,
             "realised_diff": _stats(diff) | {
                 "se": float(diff.std(ddof=1) / math.sqrt(len(diff))) if len(diff) > 1
                 else math.nan},
@@ -298,8 +294,8 @@ def ll_table(result: dict) -> str:
 def replay_table(result: dict) -> str:
     lines = ["| hour | field | pairs | realised invasiveness (test persons): mean (sd) | "
              "met someone | paired diff vs static: mean (se) | lower / higher / tied | "
-             "Wilcoxon p | same path as static | predicted under the TD field: TD / static "
-             "plan |", "|---|---|---|---|---|---|---|---|---|---|"]
+             "Wilcoxon p | length (m) / duration (s) | predicted under the TD field: TD / "
+             "static plan |", "|---|---|---|---|---|---|---|---|---|---|"]
     for hour, h in result["hours"].items():
         rep = h.get("replay")
         if not rep:
@@ -308,7 +304,9 @@ def replay_table(result: dict) -> str:
         lines.append(f"| {hour}:00 | static | {s['pairs']} | "
                      f"{fmt(s['static']['invasiveness']['mean'], 4)} "
                      f"({fmt(s['static']['invasiveness']['sd'], 4)}) | "
-                     f"{s['static']['met_someone']} | - | - | - | - | - |")
+                     f"{s['static']['met_someone']} | - | - | - | "
+                     f"{fmt(s['static']['length']['mean'], 1)} / "
+                     f"{fmt(s['static']['duration']['mean'], 1)} | - |")
         for name in h["time_fields"]:
             c = s[f"{name}_vs_static"]
             d = c["realised_diff"]
@@ -317,7 +315,8 @@ def replay_table(result: dict) -> str:
                 f" ({fmt(s[name]['invasiveness']['sd'], 4)}) | {s[name]['met_someone']} | "
                 f"{d['mean']:+.4f} ({fmt(d['se'], 4)}) | {c['realised_lower']} / "
                 f"{c['realised_higher']} / {c['realised_ties']} | {fmt(c['wilcoxon_p'], 2)} | "
-                f"{c['same_path']} | {fmt(s[name][f'predicted_{name}']['mean'], 3)} / "
+                f"{fmt(s[name]['length']['mean'], 1)} / {fmt(s[name]['duration']['mean'], 1)} | "
+                f"{fmt(s[name][f'predicted_{name}']['mean'], 3)} / "
                 f"{fmt(s['static'][f'predicted_{name}']['mean'], 3)} |")
     return "\n".join(lines)
 

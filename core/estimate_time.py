@@ -176,7 +176,7 @@ def estimate_over_time(
     if period is None:
         start, stop = float(observed_all[0, 0]), float(observed_all[-1, 1])
         span = stop - start
-        count = round(span / slice)
+        count = _slice_count(span / slice, slice, max_slices)
         if count < 2:
             raise InvalidParameterError(
                 f"the tracks span {span:g} s: slices of {slice:g} s give {max(count, 1)} "
@@ -185,7 +185,7 @@ def estimate_over_time(
         width = span / count
         times = start + (np.arange(count) + 0.5) * width
     else:
-        count = round(period / slice)
+        count = _slice_count(period / slice, slice, max_slices)
         if count < 2:
             raise InvalidParameterError(
                 f"a period of {period:g} s holds {period / slice:.3g} slices of {slice:g} s; "
@@ -193,11 +193,6 @@ def estimate_over_time(
                 parameter="slice")
         width = period / count
         times = (np.arange(count) + 0.5) * width
-    if count > max_slices:
-        raise LimitExceededError(f"slices of {slice:g} s make {count} slices, more than the "
-                                 f"{max_slices} allowed; give a longer slice",
-                                 parameter="slice", limit="slices", maximum=max_slices,
-                                 actual=count)
     grid = _Grid(static.field.bounds, cell_size, max_nodes)
     nodes = grid.nx * grid.ny
     if count * nodes > max_nodes:
@@ -259,6 +254,19 @@ def estimate_over_time(
     times.setflags(write=False)
     return TimeEstimate(times, tuple(slices), width, period, float(bandwidth), scores, static,
                         tuple(info), support_all)
+
+
+def _slice_count(ratio: float, slice: float, max_slices: int) -> int:
+    """round(ratio): the number of windows, or LimitExceededError (``slice``) past
+    ``max_slices`` (also when a tiny slice overflows the ratio to infinity)."""
+    if not ratio < max_slices + 0.5:
+        actual = int(ratio) if math.isfinite(ratio) else None
+        raise LimitExceededError(f"slices of {slice:g} s make "
+                                 f"{'about %d' % actual if actual else 'too many'} slices, "
+                                 f"more than the {max_slices} allowed; give a longer slice",
+                                 parameter="slice", limit="slices", maximum=max_slices,
+                                 actual=actual)
+    return round(ratio)
 
 
 def _window_intervals(lo: float, hi: float, period: float | None,

@@ -172,3 +172,11 @@ def test_the_slices_make_a_time_dependent_field():
     halfway = field.at(float(est.times[0] + est.times[1]) / 2)
     np.testing.assert_allclose(halfway.density,
                                (est.slices[0].density + est.slices[1].density) / 2)
+
+
+@pytest.mark.parametrize("period", [None, 100.0])
+def test_a_vanishing_slice_is_a_limit_not_an_overflow(period):
+    tracks = simulate([(0.0, 10.0, 1.0)], present=4, seconds=100.0)
+    with pytest.raises(LimitExceededError) as err:
+        estimate_over_time(tracks, slice=5e-324, period=period, bandwidth=1.0)
+    assert err.value.parameter == "slice"

@@ -102,6 +102,7 @@ def test_lanes_that_swap_halfway_are_recovered_with_their_direction_in_each_half
     ("ten", 422, "validation_error"), (1e12, 422, "validation_error"),
     (150, 422, "invalid_parameter"),  # more than half of the 208 s span: one slice
     (0.001, 413, "limit_exceeded"),  # 200,000 slices
+    (5e-324, 413, "limit_exceeded"),  # span / slice overflows
 ])
 def test_bad_slice_values_are_refused_naming_slice(client, value, status, code):
     body = {"tracks": crossing_tracks(seconds=200, every=4.0), "cell_size": 0.5,

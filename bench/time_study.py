@@ -1,6 +1,6 @@
 """Does a time axis help on real crowds? ATC shopping centre, 10:00 and 14:00 hours.
 
-Run from the repository root (about 5 minutes on 2 cores; not part of ``make test``)::
+Run from the repository root (3-7 minutes on 2 shared cores; not part of ``make test``)::
 
     .venv/bin/python bench/time_study.py            # full run
     .venv/bin/python bench/time_study.py --quick    # fewer pairs, a smaller roadmap

@@ -10,6 +10,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import Cancellation
+from core.errors import InvalidParameterError
 from core.estimate import (
     MAX_FRAME_INTERVAL,
     MAX_GAP,
@@ -191,9 +192,9 @@ def _estimate_record(options: dict[str, Any], rt: Runtime, cancellation: Cancell
 def _estimate(options: dict[str, Any], rt: Runtime,
               cancellation: Cancellation) -> Estimate | TimeEstimate:
     if options["period"] is not None and options["slice"] is None:
-        raise ServiceError(422, "validation_error", "Invalid request",
-                           "period applies to a time-dependent estimate: give slice (s) too, "
-                           "or drop period", "/period")
+        # A valid period on its own: the combination is refused, not the value's schema.
+        raise InvalidParameterError("period applies to a time-dependent estimate: give "
+                                    "slice (s) too, or drop period", parameter="period")
     tracks = options["read"]()
     if len(tracks.ids) > rt.settings.max_tracks:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))

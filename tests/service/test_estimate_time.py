@@ -126,7 +126,7 @@ def test_period_needs_a_slice_and_wraps_the_phase(client):
     base = {"cell_size": 0.5, "bounds": BOUNDS, "bandwidth": 0.75}
     p = assert_problem(client.post("/v1/fields:estimate",
                                    json=base | {"tracks": tracks, "period": 400}),
-                       422, "validation_error", "/period")
+                       422, "invalid_parameter", "/period")
     assert "slice" in p["detail"]
     # The same recording a "day" (400 s) later pools with it by phase.
     later = [t | {"id": t["id"] + "-next", "t": [v + 400 for v in t["t"]]} for t in tracks]

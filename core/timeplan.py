@@ -24,14 +24,16 @@ from core.cost import CostModel
 from core.errors import (BlockedPointError, InvalidParameterError, NoConnectionError,
                          OutOfBoundsError, PlanningError)
 from core.matrix import PointProblem, integrate_direct
-from core.objective import Objective, Weighting
+from core.objective import Objective, Weighting, weighting
+from core.roadmap import integrate_arcs
 from core.refine import quick_refine
 from core.roadmap import RoadmapParams
 from core.search import TreeDirection, no_connection
 from core.timefield import TimeDependentField
 from core.timesearch import (SliceArcCosts, TimeLink, TimeTree, evaluate_path_at,
                              grow_passage_tree, grow_time_tree, no_path, read_passage_route,
-                             read_time_route, slice_arc_costs, time_link)
+                             passage_segments, read_time_route, slice_arc_costs,
+                             time_link)
 from core.trajectory import Totals
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -51,6 +53,15 @@ DEFAULT_ARC_RULE = "passage"
 
 class _Unlinked:
     nbytes = 64
+
+
+class _Scale:
+    """A roadmap's objective per metre under a cost model (the tie scale)."""
+
+    nbytes = 64
+
+    def __init__(self, per_metre: float) -> None:
+        self.per_metre = per_metre
 
 
 def check_depart(field: TimeDependentField, depart_at: float | None) -> float:
@@ -118,13 +129,28 @@ class TimePlanning:
             raise no_connection(roadmap.free.check_point(point, parameter), parameter)
         return link
 
+    def weighting(self, params: RoadmapParams, model: CostModel, roadmap,
+                  objective: Objective) -> Weighting:
+        """How ``objective`` weighs arcs: its tie scale is the objective per metre of the
+        roadmap's arcs, on slice 0 under the passage rule (one integration, cached: a tie
+        needs a scale, not a time), over the slices under the interpolated one."""
+        if self.rule == "interpolated":
+            return self.arc_costs(params, model, roadmap).weighting(objective)
+        p = self.planner
+        key = (*p._scope, roadmap.key, model.token(), "time-scale")
+        scale = p.cache.arcs.get_or_compute(key, lambda: _Scale(integrate_arcs(
+            roadmap, self.field.slices[0], model, p.workers, p.cancellation)
+            .objective_per_metre))
+        p._forget_if_orphaned(p.cache.arcs, key, params)
+        return weighting(objective, scale.per_metre)
+
     def tree_from(self, start: np.ndarray, params: RoadmapParams, model: CostModel,
                   objective: Objective, depart: float, frozen: bool = False,
-                  parameter: str = "start", arcs: SliceArcCosts | None = None) -> TimeTree:
+                  parameter: str = "start") -> TimeTree:
         """The forward tree from ``start`` departing in ``depart``'s bucket, cached."""
         p = self.planner
         rm = p.roadmap(params)
-        arcs = arcs or self.arc_costs(params, model, rm)
+        weigh = self.weighting(params, model, rm, objective)
         when = self.search_time(depart)
         key = (*p._scope, params.token(), model.token(), objective.value, "time", self.rule,
                "frozen" if frozen else "moving", when, float(start[0]), float(start[1]))
@@ -136,10 +162,9 @@ class TimePlanning:
         def grow() -> TimeTree:
             self.grown += 1
             if self.rule == "passage" and not frozen:
-                return grow_passage_tree(rm, self.field, model, link.link,
-                                         arcs.weighting(objective), when)
-            return grow_time_tree(arcs, self.field, link, arcs.weighting(objective), when,
-                                  frozen)
+                return grow_passage_tree(rm, self.field, model, link.link, weigh, when)
+            return grow_time_tree(self.arc_costs(params, model, rm), self.field, link, weigh,
+                                  when, frozen)
 
         tree = p.cache.trees.get_or_compute(key, grow)
         p._forget_if_orphaned(p.cache.trees, key, params)
@@ -152,6 +177,17 @@ class TimePlanning:
         if tree.time_root is None:  # a passage tree
             return read_passage_route(tree, self.field, model, goal.link, weighting)
         return read_time_route(tree, self.field, goal, weighting)
+
+    def direct(self, roadmap, model: CostModel, a: np.ndarray, b: np.ndarray,
+               when: float) -> np.ndarray:
+        """(4,) objective, invasiveness, duration, length of the straight segment a -> b
+        entered at ``when`` by the search's rule (NaN if it is blocked)."""
+        if self.rule == "interpolated":
+            return integrate_direct(self.field.at(when), roadmap.free, model, a[None],
+                                    b[None])[:, 0]
+        if np.array_equal(a, b) or not roadmap.free.segments_free(a[None], b[None])[0]:
+            return np.full(4, np.nan)
+        return passage_segments(self.field, a[None], b[None], model, when)[:, 0]
 
     def snapshot_planner(self, roadmap, depart: float) -> "Planner":
         """A static planner over the snapshot at the current departure bucket's time, on
@@ -175,10 +211,9 @@ class TimePlanning:
         depart = check_depart(self.field, depart_at)
         p = self.planner
         rm = p.roadmap(params)
-        arcs = self.arc_costs(params, model, rm)
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
-        social, naive = arcs.weighting(Objective.SOCIAL), arcs.weighting(Objective.NAIVE)
+        social = self.weighting(params, model, rm, Objective.SOCIAL)
         field = self.field
 
         def score(path: np.ndarray) -> Totals:
@@ -190,13 +225,11 @@ class TimePlanning:
             return PlanResult(objective, path, zero, path, zero, rm, refine, 0.0, field, model,
                               None, depart)
         goal_link = self.link(goal_p, params, model, "goal", rm)
-        direct = integrate_direct(field.at(self.search_time(depart)), rm.free, model,
-                                  start_p[None], goal_p[None])[:, 0]
+        direct = self.direct(rm, model, start_p, goal_p, self.search_time(depart))
         max_segment = 0.5 * rm.radius
 
         def route(weighting: Weighting, frozen: bool) -> tuple[np.ndarray, float]:
-            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen,
-                                  arcs=arcs)
+            tree = self.tree_from(start_p, params, model, weighting.objective, depart, frozen)
             path, totals, weight = self.read_route(tree, model, goal_link, weighting)
             direct_weight = float(weighting.combine(direct[0], direct[3]))
             if not math.isnan(direct_weight) and direct_weight <= weight:
@@ -212,24 +245,21 @@ class TimePlanning:
             middle = field.at(self.search_time(depart + 0.5 * totals.duration))
             return quick_refine(middle, rm.free, path, model, weighting, max_segment)
 
-        naive_raw, _ = route(naive, False)
-        naive_path, naive_totals = naive_raw, score(naive_raw)
-        if refine:
-            candidate = refined(naive_raw, naive, naive_totals)
-            candidate_totals = score(candidate)
-            if candidate_totals.length <= naive_totals.length:
-                naive_path, naive_totals = candidate, candidate_totals
+        # The plan on the snapshot at departure (same roadmap, a static planner sharing the
+        # caches): a single-label search is not exact when costs change in time, so the
+        # snapshot plan, re-scored, competes. Its naive path (shortest length, refined as
+        # a static baseline is) is the baseline: length does not change in time.
+        snap = self.snapshot_planner(rm, depart).plan(
+            start_p, goal_p, roadmap=params, model=model, objective=Objective.SOCIAL,
+            refine=refine)
+        naive_path = snap.baseline_path
+        naive_totals = score(naive_path)
         if objective is Objective.NAIVE:
             return PlanResult(objective, naive_path, naive_totals, naive_path, naive_totals, rm,
                               refine, naive_totals.objective, field, model, None, depart)
         options = []
         moving, moving_objective = route(social, False)
         options.append((moving, score(moving), moving_objective))
-        # The plan on the snapshot at departure (same roadmap, a static planner sharing the
-        # caches): a single-label search with interpolated arc costs is not exact when
-        # costs change in time, so the snapshot plan, re-scored, competes.
-        snap = self.snapshot_planner(rm, depart).plan(start_p, goal_p, roadmap=params, model=model,
-                                              objective=Objective.SOCIAL, refine=refine)
         options.append((snap.path, score(snap.path), snap.roadmap_objective))
         if refine:  # first: a tie keeps the refined path, as a static plan does
             best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
@@ -249,8 +279,7 @@ class TimePlanning:
 
         depart = check_depart(self.field, depart_at)
         rm = self.planner.roadmap(params)
-        arcs = self.arc_costs(params, model, rm)
-        weighting = arcs.weighting(objective)
+        weighting = self.weighting(params, model, rm, objective)
         problems: dict[tuple[str, int], PlanningError] = {}
 
         def usable(points, side: str) -> list:
@@ -272,7 +301,6 @@ class TimePlanning:
         out = np.full((4,) + shape, np.nan)
         trees: dict[tuple[float, float], TimeTree] = {}
         when = self.search_time(depart)
-        snapshot = self.field.at(when)
         grown = 0
         for i, s in enumerate(start_links):
             if s is None:
@@ -281,7 +309,7 @@ class TimePlanning:
             if key not in trees:
                 before = self.grown
                 trees[key] = self.tree_from(s[0], params, model, objective, depart,
-                                            parameter=f"starts[{i}]", arcs=arcs)
+                                            parameter=f"starts[{i}]")
                 grown += self.grown - before
             tree = trees[key]
             for j, g in enumerate(goal_links):
@@ -291,7 +319,7 @@ class TimePlanning:
                     out[:, i, j] = 0.0
                     continue
                 _, totals, weight = self.read_route(tree, model, g[1], weighting)
-                d = integrate_direct(snapshot, rm.free, model, s[0][None], g[0][None])[:, 0]
+                d = self.direct(rm, model, s[0], g[0], when)
                 direct_weight = float(weighting.combine(d[0], d[3]))
                 if not math.isnan(direct_weight) and direct_weight <= weight:
                     out[:, i, j] = d

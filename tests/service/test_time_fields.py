@@ -227,3 +227,46 @@ def test_demo_serves_the_swapping_lanes(make_client):
     east_early = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 0})
     east_late = client.post(f"/v1/fields/{lanes['id']}/plan", json=body | {"depart_at": 120})
     assert lane_of(east_early.json()) == "upper" and lane_of(east_late.json()) == "lower"
+
+
+def test_roadmaps_of_time_dependent_fields_build_in_worker_processes(make_client):
+    client = make_client(build_processes=1)
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, samples=800, depart_at=100.0))
+    assert r.status_code == 200, r.text
+    assert lane_of(r.json()) == "lower"
+
+
+def test_point_query_at_a_time(client):
+    field_id = upload(client, lanes_body())
+    values = {}
+    for at in (None, 0.0, 50.0, 100.0, 300.0):
+        body = {"points": [[5.0, 8.0]]} | ({} if at is None else {"at": at})
+        r = client.post(f"/v1/fields/{field_id}/invasiveness", json=body)
+        assert r.status_code == 200, r.text
+        values[at] = r.json()["velocity"][0][0]
+    assert values[None] == values[0.0] == pytest.approx(1.0)
+    assert values[50.0] == pytest.approx(0.0, abs=1e-12)
+    assert values[100.0] == pytest.approx(-1.0) and values[300.0] == pytest.approx(-1.0)
+
+
+def test_max_detour_is_refused_on_a_time_dependent_field(client):
+    field_id = upload(client, lanes_body())
+    r = client.post(f"/v1/fields/{field_id}/plan",
+                    json=plan_body(START, GOAL, samples=800, max_detour=1.2))
+    assert_problem(r, 422, "invalid_parameter", "/max_detour")
+
+
+def test_matrix_cells_are_the_passage_integral_of_their_paths(client):
+    """A matrix cell and the unrefined plan of the same pair departing at the same time: the
+    cell is at most the plan's re-scored figure (the plan may take the snapshot's path)."""
+    field_id = upload(client, lanes_body())
+    for depart in (0.0, 100.0):
+        m = client.post(f"/v1/fields/{field_id}/matrix", json={
+            "starts": [list(START)], "goals": [list(GOAL)], "roadmap": {"samples": 800},
+            "depart_at": depart, "annotations": ["objective", "length"]}).json()
+        plan = client.post(f"/v1/fields/{field_id}/plan", json=plan_body(
+            START, GOAL, samples=800, depart_at=depart, refine=False, profile=False)).json()
+        assert plan["objective"] <= m["objective"][0][0] * (1 + 1e-9)
+        assert m["length"][0][0] == pytest.approx(plan["length"], rel=0.05)

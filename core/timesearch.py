@@ -42,6 +42,7 @@ from core.cost import (
     piece_counts,
     speed_at,
 )
+from core.dijkstra import _sift_down, _sift_up
 from core.errors import NoPathError
 from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap, integrate_arcs
@@ -260,6 +261,37 @@ def _bracket(times, period, t):  # pragma: no cover - compiled
 def _search_td(n, indptr, target, length, objective, invasiveness, duration, times, period,
                social, tie, depart, root_vertices, root_weights,
                root_values):  # pragma: no cover - compiled
+    s = _start_search(n, depart, root_vertices, root_weights, root_values)
+    best, arrival, settled = s[0], s[1], s[6]
+    count = s[9]
+    while count > 0:
+        u, count = _settle_next(n, s, count)
+        base = best[u]
+        now = arrival[u]
+        k0, k1, wt = _bracket(times, period, now)
+        for e in range(indptr[u], indptr[u + 1]):
+            v = target[e]
+            if settled[v]:
+                continue
+            # a + w (b - a): exactly a where the slices agree (a field constant in time
+            # plans exactly as the static one).
+            obj = objective[k0, e] + wt * (objective[k1, e] - objective[k0, e])
+            if social:
+                candidate = base + obj + tie * length[e]
+            else:
+                candidate = base + length[e] + tie * obj
+            if candidate < best[v]:
+                dur = duration[k0, e] + wt * (duration[k1, e] - duration[k0, e])
+                inv = invasiveness[k0, e] + wt * (invasiveness[k1, e] - invasiveness[k0, e])
+                count = _relax(s, count, u, v, e, candidate, now, obj, inv, dur, length[e])
+    return _finish(s)
+
+
+@njit(nogil=True, cache=True)
+def _start_search(n, depart, root_vertices, root_weights, root_values):  # pragma: no cover
+    """A forward search's state seeded with the root's links (vertex n is the root): best
+    weight, arrival time, figures table (4 columns), tentative parent-arc figures, parent,
+    arc (-1 - j for the root's link j), settled, heap, heap positions, heap size."""
     size = n + 1
     best = np.full(size, np.inf)
     arrival = np.full(size, np.inf)
@@ -290,94 +322,60 @@ def _search_td(n, indptr, target, length, objective, invasiveness, duration, tim
                 count += 1
     for i in range(count // 2 - 1, -1, -1):
         _sift_down(heap, where, best, i, count)
-    while count > 0:
-        u = heap[0]
-        count -= 1
-        where[u] = -1
-        if count > 0:
-            last = heap[count]
-            heap[0] = last
-            where[last] = 0
-            _sift_down(heap, where, best, 0, count)
-        settled[u] = True
-        p = parent[u]
-        for r in range(4):
-            table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
-        base = best[u]
-        now = arrival[u]
-        k0, k1, wt = _bracket(times, period, now)
-        for e in range(indptr[u], indptr[u + 1]):
-            v = target[e]
-            if settled[v]:
-                continue
-            # a + w (b - a): exactly a where the slices agree (a field constant in time
-            # plans exactly as the static one).
-            obj = objective[k0, e] + wt * (objective[k1, e] - objective[k0, e])
-            if social:
-                candidate = base + obj + tie * length[e]
-            else:
-                candidate = base + length[e] + tie * obj
-            if candidate < best[v]:
-                dur = duration[k0, e] + wt * (duration[k1, e] - duration[k0, e])
-                best[v] = candidate
-                parent[v] = u
-                arc[v] = e
-                arrival[v] = now + dur
-                pending[v, 0] = obj
-                pending[v, 1] = invasiveness[k0, e] + wt * (invasiveness[k1, e]
-                                                             - invasiveness[k0, e])
-                pending[v, 2] = dur
-                pending[v, 3] = length[e]
-                i = where[v]
-                if i < 0:
-                    i = count
-                    heap[i] = v
-                    where[v] = i
-                    count += 1
-                _sift_up(heap, where, best, i)
-    for v in range(size):
+    return best, arrival, table, pending, parent, arc, settled, heap, where, count
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _settle_next(n, s, count):  # pragma: no cover - compiled
+    """Pop the least vertex off the heap, settle it and lay out its figures; (it, heap size)."""
+    best, table, pending, parent, settled, heap, where = s[0], s[2], s[3], s[4], s[6], s[7], s[8]
+    u = heap[0]
+    count -= 1
+    where[u] = -1
+    if count > 0:
+        last = heap[count]
+        heap[0] = last
+        where[last] = 0
+        _sift_down(heap, where, best, 0, count)
+    settled[u] = True
+    p = parent[u]
+    for r in range(4):
+        table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
+    return u, count
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _relax(s, count, u, v, e, candidate, now, obj, inv, dur, length):  # pragma: no cover
+    """Arc e (u -> v) improves v to ``candidate``: record it and queue v; the heap size."""
+    best, arrival, pending, parent, arc, heap, where = s[0], s[1], s[3], s[4], s[5], s[7], s[8]
+    best[v] = candidate
+    parent[v] = u
+    arc[v] = e
+    arrival[v] = now + dur
+    pending[v, 0] = obj
+    pending[v, 1] = inv
+    pending[v, 2] = dur
+    pending[v, 3] = length
+    i = where[v]
+    if i < 0:
+        i = count
+        heap[i] = v
+        where[v] = i
+        count += 1
+    _sift_up(heap, where, best, i)
+    return count
+
+
+@njit(nogil=True, cache=True)
+def _finish(s):  # pragma: no cover - compiled
+    """(best, table, parent, arc, arrival); vertices never reached inf throughout."""
+    best, arrival, table, parent, arc, settled = s[0], s[1], s[2], s[4], s[5], s[6]
+    for v in range(len(best)):
         if not settled[v]:
             arrival[v] = np.inf
             for r in range(4):
                 table[v, r] = np.inf
     return best, table, parent, arc, arrival
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _sift_up(heap, where, key, i):  # pragma: no cover (compiled)
-    v = heap[i]
-    k = key[v]
-    while i > 0:
-        up = (i - 1) >> 1
-        u = heap[up]
-        if key[u] <= k:
-            break
-        heap[i] = u
-        where[u] = i
-        i = up
-    heap[i] = v
-    where[v] = i
-
-
-@njit(nogil=True, cache=True, inline="always")
-def _sift_down(heap, where, key, i, count):  # pragma: no cover (compiled)
-    v = heap[i]
-    k = key[v]
-    while True:
-        child = 2 * i + 1
-        if child >= count:
-            break
-        if child + 1 < count and key[heap[child + 1]] < key[heap[child]]:
-            child += 1
-        c = heap[child]
-        if key[c] >= k:
-            break
-        heap[i] = c
-        where[c] = i
-        i = child
-    heap[i] = v
-    where[v] = i
-
 
 # -- evaluation along a path with the field at the robot's own times ------------------------
 def evaluate_path_at(field: TimeDependentField, path: np.ndarray, model: CostModel,
@@ -609,49 +607,11 @@ def read_passage_route(tree: TimeTree, field: TimeDependentField, model: CostMod
 def _search_passage(n, indptr, target, vertices, cells, times, period, nx, ny, xmin, ymin, dx,
                     dy, min_speed, speed_cap, time_weight, social, tie, depart, root_vertices,
                     root_weights, root_values):  # pragma: no cover - compiled
-    size = n + 1
-    best = np.full(size, np.inf)
-    arrival = np.full(size, np.inf)
-    table = np.zeros((size, 4))
-    pending = np.zeros((size, 4))
-    parent = np.full(size, -1, dtype=np.int64)
-    arc = np.full(size, -1, dtype=np.int64)
-    settled = np.zeros(size, dtype=np.bool_)
-    heap = np.empty(size, dtype=np.int64)
-    where = np.full(size, -1, dtype=np.int64)
-    count = 0
-    best[n] = 0.0
-    arrival[n] = depart
-    settled[n] = True
-    for j in range(len(root_vertices)):
-        v = root_vertices[j]
-        w = root_weights[j]
-        if w < best[v]:
-            best[v] = w
-            parent[v] = n
-            arc[v] = -1 - j
-            arrival[v] = depart + root_values[2, j]
-            for r in range(4):
-                pending[v, r] = root_values[r, j]
-            if where[v] < 0:
-                where[v] = count
-                heap[count] = v
-                count += 1
-    for i in range(count // 2 - 1, -1, -1):
-        _sift_down(heap, where, best, i, count)
+    s = _start_search(n, depart, root_vertices, root_weights, root_values)
+    best, arrival, settled = s[0], s[1], s[6]
+    count = s[9]
     while count > 0:
-        u = heap[0]
-        count -= 1
-        where[u] = -1
-        if count > 0:
-            last = heap[count]
-            heap[0] = last
-            where[last] = 0
-            _sift_down(heap, where, best, 0, count)
-        settled[u] = True
-        p = parent[u]
-        for r in range(4):
-            table[u, r] = pending[u, r] + (0.0 if p == n else table[p, r])
+        u, count = _settle_next(n, s, count)
         base = best[u]
         now = arrival[u]
         for e in range(indptr[u], indptr[u + 1]):
@@ -668,24 +628,5 @@ def _search_passage(n, indptr, target, vertices, cells, times, period, nx, ny, x
             else:
                 candidate = base + length + tie * obj
             if candidate < best[v]:
-                best[v] = candidate
-                parent[v] = u
-                arc[v] = e
-                arrival[v] = now + dur
-                pending[v, 0] = obj
-                pending[v, 1] = inv
-                pending[v, 2] = dur
-                pending[v, 3] = length
-                i = where[v]
-                if i < 0:
-                    i = count
-                    heap[i] = v
-                    where[v] = i
-                    count += 1
-                _sift_up(heap, where, best, i)
-    for v in range(size):
-        if not settled[v]:
-            arrival[v] = np.inf
-            for r in range(4):
-                table[v, r] = np.inf
-    return best, table, parent, arc, arrival
+                count = _relax(s, count, u, v, e, candidate, now, obj, inv, dur, length)
+    return _finish(s)

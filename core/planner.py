@@ -168,6 +168,7 @@ class Planner:
 
     @property
     def time_dependent(self) -> bool:
+        """Whether the field has a time axis (its queries take ``depart_at``)."""
         return self._time is not None
 
     # -- building blocks ----------------------------------------------------------------

@@ -85,7 +85,8 @@ def cmd_plan(args: argparse.Namespace) -> int:
         field, _ = parse_json_field(Path(args.field).read_bytes(), settings)
         request = PlanRequest(start=args.start, goal=args.goal,
                               planner=args.planner, refine=args.refine,
-                              roadmap={"samples": args.samples, "seed": args.seed})
+                              roadmap={"samples": args.samples, "seed": args.seed},
+                              depart_at=args.depart_at)
         options = plan_arguments(request, settings)
         planner = Planner(field)
         began = time.perf_counter()
@@ -270,6 +271,9 @@ def build_parser() -> argparse.ArgumentParser:
     plan.add_argument("--profile", action="store_true",
                       help="include the speed profile (at most 200 samples)")
     plan.add_argument("--progress", action="store_true", help="progress bar even if not a tty")
+    plan.add_argument("--depart-at", type=float, default=None,
+                      help="departure (s, the field's clock) on a field with a time axis; "
+                           "default its first time")
     plan.set_defaults(run=cmd_plan)
 
     from core.scenarios import SCENARIOS

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import io
+import json
 
 import numpy as np
 import pytest
 
+from service.cli import main as cli_main
 from tests.service.conftest import (
     BOUNDS,
     assert_problem,
@@ -294,3 +296,15 @@ def test_matrix_cells_are_the_passage_integral_of_their_paths(client):
             START, GOAL, samples=800, depart_at=depart, refine=False, profile=False)).json()
         assert plan["objective"] <= m["objective"][0][0] * (1 + 1e-9)
         assert m["length"][0][0] == pytest.approx(plan["length"], rel=0.05)
+
+
+@pytest.mark.parametrize("depart, lane", [(0.0, "upper"), (100.0, "lower")])
+def test_the_command_line_plans_for_a_departure(tmp_path, capsys, depart, lane):
+    """``crowdpath plan FIELD.json --depart-at S`` rides the lane of that departure."""
+    path = tmp_path / "lanes.json"
+    path.write_text(json.dumps(lanes_body()))
+    code = cli_main(["plan", str(path), "--start", "1,5", "--goal", "9,5", "--samples", "800",
+                     "--depart-at", str(depart)])
+    assert code == 0
+    plan = json.loads(capsys.readouterr().out)
+    assert plan["depart_at"] == depart and lane_of(plan) == lane

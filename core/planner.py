@@ -292,7 +292,8 @@ class Planner:
         unrefined plans are the roadmap paths, whose figures the matrix reports. The
         baseline is the naive (shortest-length) path on the same roadmap, refined the same
         way and scored under the same cost model, so the answer can say how much less
-        invasive the plan is. The social
+        invasive the plan is (where the refined social path came out shorter than the
+        refined naive one, the baseline is that path: refinement is local). The social
         plan is never worse than the baseline under its own objective: if the baseline path
         scores better, it is taken. Ties in the objective (an empty crowd costs nothing) go to
         the shorter path, in the search and in every comparison. ``prefer`` chooses which
@@ -378,11 +379,18 @@ class Planner:
             if refine:
                 path = quick_refine(self.field, rm.free, social_raw, model, social, max_segment)
                 totals = path_totals(self.field, path, model)
+            refined_social = path, totals
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
             if (social.combine(naive_totals.objective, naive_totals.length)
                     < social.combine(totals.objective, totals.length)):
                 path, totals = naive_path, naive_totals
+            # Refinement is local: the social path may end shorter than the refined naive
+            # one. The baseline is then that path, by the naive weight, so that it stays
+            # the shortest path of the two (and the plan no more invasive than it).
+            if refine and (naive.combine(refined_social[1].objective, refined_social[1].length)
+                           < naive.combine(naive_totals.objective, naive_totals.length)):
+                naive_path, naive_totals = refined_social
         detour = None
         if max_detour is not None:
             capped = _Capped(self, links, arcs, prefer, cached_only, refine, max_segment)

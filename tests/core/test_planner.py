@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 import shapely
-from hypothesis import assume, given, settings
+from hypothesis import assume, example, given, settings
 from hypothesis import strategies as st
 
 from core import (
@@ -91,6 +91,7 @@ def test_prm_star_cost_decreases_toward_a_dense_lattice_reference(blob_reference
 
 @settings(max_examples=12, deadline=None)
 @given(seed=st.integers(0, 10_000), refine=st.booleans())
+@example(seed=397, refine=True)  # the refined social path came out shorter than the naive one
 def test_social_plan_never_worse_than_naive_and_never_crosses_obstacles(seed, refine):
     obstacles = [WALL, shapely.Point(2.5, 7.0).buffer(0.7)]
     f = vortex_field(obstacles=obstacles)

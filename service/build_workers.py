@@ -315,6 +315,9 @@ def _serve(sock: socket.socket, conn: Connection) -> None:
             _keep_recent(fields, digest, field_)
             continue
         _, digest, params = message
+        # A build uses its field as recently as the server counts it (_Worker.build): both
+        # sides must drop the same one when a third field arrives.
+        _keep_recent(fields, digest, fields[digest])
         try:
             rm = build_roadmap(fields[digest], params,
                                lambda stage, done: conn.send(("progress", stage, done)))

@@ -60,6 +60,22 @@ def test_a_worker_builds_the_same_roadmap_and_reports_its_stages(workers):
         assert [d for _, d in stages] == sorted(d for _, d in stages)
 
 
+def test_a_field_built_again_is_still_held_after_two_others_arrive():
+    """The server and its worker keep the same two most recent fields: building A, B, A
+    and then C must drop B on both sides, so that A builds again without being sent (the
+    worker once dropped A instead and failed the build with a KeyError)."""
+    pool = BuildWorkers(1)
+    try:
+        a = blob_field()
+        b, c = (CrowdField.from_grids(a.bounds, k * a.density, a.velocity_x, a.velocity_y,
+                                      a.variance, a.obstacles) for k in (2.0, 3.0))
+        params = RoadmapParams(samples=300, seed=1)
+        for f in (a, b, a, c, a):
+            assert pool.build(f, params).vertex_count > 0
+    finally:
+        pool.close()
+
+
 def test_a_build_error_arrives_as_its_own_class_with_its_parameter(workers):
     params = RoadmapParams(samples=500, clearance=20.0)  # wider than the 10 m field
     with pytest.raises(InvalidParameterError) as here:

@@ -429,6 +429,24 @@ def _values_at(cells, times, period, nx, ny, gx, gy, t):  # pragma: no cover - c
     return r0 + w * (r1 - r0), x0 + w * (x1 - x0), y0 + w * (y1 - y0), s0 + w * (s1 - s0)
 
 
+@njit(nogil=True, cache=True, inline="always")
+def _speed_and_rate(cells, times, period, nx, ny, xmin, ymin, dx, dy, x, y, t, ux, uy,
+                    min_speed, speed_cap, time_weight):  # pragma: no cover - compiled
+    """Optimal speed (m/s) and invasiveness rate (per second) moving along the unit vector
+    (ux, uy) at point (x, y) m and time t s: the one arithmetic of the path samples and of
+    the passage integral, so that the two agree to the last bit."""
+    rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
+                                     (y - ymin) / dy, t)
+    rho = max(rho, 0.0)
+    s2 = max(s2, 0.0)
+    mean_square = mu_x * mu_x + mu_y * mu_y + s2
+    speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+    inverse = 1.0 / speed
+    per_metre = (rho * (mean_square * inverse + speed)
+                 - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
+    return speed, max(speed * per_metre, 0.0)
+
+
 @njit(nogil=True, cache=True)
 def _sample_path_td(cells, times, period, nx, ny, xmin, ymin, dx, dy, a, delta, length, pieces,
                     min_speed, speed_cap, time_weight, depart, out):  # pragma: no cover
@@ -445,16 +463,8 @@ def _sample_path_td(cells, times, period, nx, ny, xmin, ymin, dx, dy, a, delta, 
             x = a[k, 0] + f * delta[k, 0]
             y = a[k, 1] + f * delta[k, 1]
             when = clock + 0.5 * ds / last_speed if p % 2 == 1 else clock
-            rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
-                                             (y - ymin) / dy, when)
-            rho = max(rho, 0.0)
-            s2 = max(s2, 0.0)
-            mean_square = mu_x * mu_x + mu_y * mu_y + s2
-            speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
-            inverse = 1.0 / speed
-            per_metre = (rho * (mean_square * inverse + speed)
-                         - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
-            rate = max(speed * per_metre, 0.0)
+            speed, rate = _speed_and_rate(cells, times, period, nx, ny, xmin, ymin, dx, dy, x,
+                                          y, when, ux, uy, min_speed, speed_cap, time_weight)
             if p % 2 == 1:
                 out[4, i + 1] = ds
                 out[5, i + 1] = ds / speed
@@ -497,25 +507,14 @@ def _passage_integral(cells, times, period, nx, ny, xmin, ymin, dx, dy, ax, ay, 
         f = (2 * p) / (2.0 * m)
         x = ax + f * delta_x
         y = ay + f * delta_y
-        rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
-                                         (y - ymin) / dy, now)
-        rho = max(rho, 0.0)
-        s2 = max(s2, 0.0)
-        start_speed = speed_at(rho, mu_x * mu_x + mu_y * mu_y + s2, min_speed, speed_cap,
-                               time_weight)
+        start_speed, _ = _speed_and_rate(cells, times, period, nx, ny, xmin, ymin, dx, dy, x,
+                                         y, now, ux, uy, min_speed, speed_cap, time_weight)
         f = (2 * p + 1) / (2.0 * m)
         x = ax + f * delta_x
         y = ay + f * delta_y
-        rho, mu_x, mu_y, s2 = _values_at(cells, times, period, nx, ny, (x - xmin) / dx,
-                                         (y - ymin) / dy, now + 0.5 * ds / start_speed)
-        rho = max(rho, 0.0)
-        s2 = max(s2, 0.0)
-        mean_square = mu_x * mu_x + mu_y * mu_y + s2
-        speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
-        inverse = 1.0 / speed
-        per_metre = (rho * (mean_square * inverse + speed)
-                     - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
-        rate = max(speed * per_metre, 0.0)
+        speed, rate = _speed_and_rate(cells, times, period, nx, ny, xmin, ymin, dx, dy, x, y,
+                                      now + 0.5 * ds / start_speed, ux, uy, min_speed,
+                                      speed_cap, time_weight)
         invasiveness += ds / speed * rate
         now += ds / speed
     return length, now - clock, invasiveness

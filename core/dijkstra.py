@@ -10,7 +10,9 @@ length to or from the root. Compiled with ``nogil=True``, so trees grown on seve
 run on several cores.
 
 Measured on a 20,000-vertex roadmap (689k arcs), per tree: scipy plus the numpy layout 61-81
-ms on this project's (slow) machine, this search 51 ms on one thread and 26 ms a tree on two.
+ms on this project's (slow) machine, this search 51 ms on one thread and 26 ms a tree on two
+(later, with the settled test out of the relaxation: 19-20 ms on one thread, against 22-26).
+Weights must be >= 0 (they are: invasiveness, durations and lengths).
 """
 
 from __future__ import annotations
@@ -113,10 +115,11 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
             table[u, 2] = table[p, 2] + duration[t]
             table[u, 3] = table[p, 3] + length[t]
         base = best[u]
+        # No test of settled[v]: weights are >= 0, so a settled v has best[v] <= base <=
+        # base + weight[e] and fails the strict test below anyway. Dropping the test (an
+        # unpredictable branch and a random load per arc) made a 20k tree 15-20 % faster.
         for e in range(indptr[u], indptr[u + 1]):
             v = target[e]
-            if settled[v]:
-                continue
             candidate = base + weight[e]
             if candidate < best[v]:
                 best[v] = candidate

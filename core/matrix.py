@@ -11,6 +11,8 @@ so a repeated or overlapping matrix does no geometry or integration for pairs it
 
 from __future__ import annotations
 
+import os
+import threading
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from typing import Sequence
@@ -39,10 +41,26 @@ class PointProblem:
 CELL_ROWS = 5
 
 
-#: Cells below which a matrix is read on one thread: starting threads costs more than the
-#: reads of a small table. A 100 x 100 matrix is read on both: 12.5-14.5 ms in-process
-#: against 14.6-17.0 on one thread, one after the other on an idle machine.
+#: Cells below which a matrix is read on one thread: handing work to another thread costs
+#: more than the reads of a small table. A 100 x 100 matrix is read on both: 12.5-14.5 ms
+#: in-process against 14.6-17.0 on one thread, one after the other on an idle machine.
 PARALLEL_CELLS = 5_000
+
+_readers: ThreadPoolExecutor | None = None
+_readers_lock = threading.Lock()
+
+
+def _reader_pool() -> ThreadPoolExecutor:
+    """The process's threads that help read matrices (one per CPU but the caller's), started
+    once: starting two threads per matrix and joining them cost about 3 ms of a warm
+    100 x 100 over HTTP. Its tasks never submit to it, so it cannot deadlock; concurrent
+    matrices share it."""
+    global _readers
+    with _readers_lock:
+        if _readers is None:
+            _readers = ThreadPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) - 1),
+                                          thread_name_prefix="matrix-reader")
+        return _readers
 
 
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],
@@ -93,15 +111,15 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
             tree = trees[grown[i]]
             _read_tree(tree.weight, tree.criteria, vertex, link_weight, link_values, cells[i])
 
-    # One task per thread, each a run of trees: a task per tree cost more in hand-offs than
-    # the compiled reads save.
+    # One task per thread, each a run of trees (a task per tree cost more in hand-offs than
+    # the compiled reads save); the calling thread reads the first run itself.
     tasks = min(workers, len(grown)) if len(grown) * len(chosen) >= PARALLEL_CELLS else 1
     bounds = np.linspace(0, len(grown), tasks + 1).astype(int)
-    if tasks > 1:
-        with ThreadPoolExecutor(max_workers=tasks) as pool:
-            list(pool.map(read, bounds[:-1], bounds[1:]))
-    else:
-        read(0, len(grown))
+    helped = ([_reader_pool().submit(read, first, end)
+               for first, end in zip(bounds[1:-1], bounds[2:])] if tasks > 1 else [])
+    read(bounds[0], bounds[1])
+    for future in helped:
+        future.result()
     out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells.transpose(1, 0, 2)
     return out
 

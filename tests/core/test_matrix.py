@@ -4,6 +4,8 @@ one Dijkstra equal to one tree at a time."""
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
+
 import numpy as np
 import pytest
 import shapely
@@ -116,6 +118,22 @@ def test_cells_read_on_two_threads_equal_the_per_cell_reference(seed, monkeypatc
     ref = reference_matrix(Planner(field), starts, goals, PARAMS, CostModel(), Objective.SOCIAL)
     np.testing.assert_array_equal(np.stack([m.objective, m.invasiveness, m.duration,
                                             m.length]), ref)
+
+
+def test_matrices_read_at_once_from_several_threads_share_the_reader_threads(monkeypatch):
+    """Concurrent matrices (the service's pool threads) hand their reads to the same
+    process-wide helper threads: each still gets its own cells, and none waits forever."""
+    monkeypatch.setattr(core.matrix, "PARALLEL_CELLS", 1)
+    rng = np.random.default_rng(7)
+    field = vortex_field(obstacles=[WALL])
+    planner = Planner(field, workers=4)  # more tasks than helper threads: they queue
+    requests = [(free_points(rng, planner, 4), free_points(rng, planner, 6)) for _ in range(6)]
+    alone = [planner.matrix(s, g, roadmap=PARAMS).invasiveness for s, g in requests]
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        together = list(pool.map(lambda sg: planner.matrix(*sg, roadmap=PARAMS).invasiveness,
+                                 requests * 2, timeout=120))
+    for got, want in zip(together, alone * 2):
+        np.testing.assert_array_equal(got, want)
 
 
 def test_several_trees_in_one_dijkstra_equal_one_tree_at_a_time():

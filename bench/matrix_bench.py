@@ -10,7 +10,11 @@ Run from the repository root::
 It starts one ``crowdpath serve`` worker (the harness of bench/http_bench.py: own process
 group, temporary data dir, loopback only, always killed), uploads the http benchmark's
 field (10 m x 10 m, 200 x 200 grid, three obstacles), builds the 20k roadmap and measures,
-sequentially over one kept-alive connection (client-side wall time, response read):
+sequentially over kept-alive connections (client-side wall time, response read). Warm
+requests are timed twice over, alternately: by a lean client (the standard library's
+http.client, the body sent as ready bytes: the target figures) and by httpx (whose own
+reading of a 750 kB answer adds 5-7 ms here); the server's own time per answer comes from
+its /metrics. Cold requests are timed by httpx alone:
 
 * cold 100 x 100: new random starts and goals, so 100 new trees (and 200 new links);
 * warm 100 x 100: the same request repeated (every tree, link and direct segment cached);
@@ -28,6 +32,7 @@ Writes ``bench/results/matrix[-LABEL].json`` and ``.md`` (also printed).
 from __future__ import annotations
 
 import argparse
+import http.client
 import json
 import os
 import platform
@@ -36,6 +41,7 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
+from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
@@ -65,22 +71,71 @@ def body(starts, goals, **extra) -> dict[str, Any]:
     return {"starts": starts, "goals": goals, "roadmap": ROADMAP, **extra}
 
 
-def repeat(c: httpx.Client, path: str, request: dict, n: int) -> tuple[dict, int]:
-    """Time ``n`` repeats of a request that must grow no tree; (summary, answer bytes)."""
-    times, size = [], 0
+class LeanClient:
+    """One kept-alive connection through the standard library's http.client, the body sent
+    as ready bytes: what the server takes plus the socket, without httpx's own work (which,
+    measured interleaved on this machine, adds 5-7 ms to reading a 750 kB answer)."""
+
+    def __init__(self, base: str) -> None:
+        parsed = urlsplit(base)
+        self.conn = http.client.HTTPConnection(parsed.hostname, parsed.port, timeout=300)
+
+    def post(self, path: str, payload: bytes) -> tuple[float, int, bytes]:
+        began = time.perf_counter()
+        self.conn.request("POST", path, body=payload,
+                          headers={"content-type": "application/json"})
+        r = self.conn.getresponse()
+        data = r.read()
+        return time.perf_counter() - began, r.status, data
+
+    def close(self) -> None:
+        self.conn.close()
+
+
+def server_seconds(c: httpx.Client) -> tuple[float, float]:
+    """(sum of seconds, count) of the matrix route's answers so far, from /metrics."""
+    total = count = 0.0
+    for line in c.get("/metrics").text.splitlines():
+        if '/matrix"' not in line:
+            continue
+        if line.startswith("crowdpath_request_seconds_sum"):
+            total += float(line.rsplit(" ", 1)[1])
+        elif line.startswith("crowdpath_request_seconds_count"):
+            count += float(line.rsplit(" ", 1)[1])
+    return total, count
+
+
+def repeat(c: httpx.Client, lean: LeanClient, path: str, request: dict,
+           n: int) -> tuple[dict, int]:
+    """Time ``n`` repeats of a request that must grow no tree, sent alternately by httpx
+    and by the lean client (so both see the same moments of a noisy machine); the summary
+    is the lean client's, with ``httpx`` (httpx's summary) and ``server_mean_ms`` (the
+    server's own time per answer, from /metrics, both clients) added; answer bytes."""
+    lean_times, httpx_times, size = [], [], 0
+    payload = json.dumps(request, separators=(",", ":")).encode()
+    before = server_seconds(c)
     for _ in range(n):
         t, r = timed_post(c, path, request)
         if check(r, "warm matrix")["trees_grown"] != 0:
             raise RuntimeError("a repeated matrix grew trees")
-        times.append(t)
-        size = len(r.content)
-    return summary_ms(times), size
+        httpx_times.append(t)
+        t, status, data = lean.post(path, payload)
+        if status != 200 or json.loads(data)["trees_grown"] != 0:
+            raise RuntimeError(f"a repeated matrix answered {status} or grew trees")
+        lean_times.append(t)
+        size = len(data)
+    after = server_seconds(c)
+    out = summary_ms(lean_times)
+    out["httpx"] = summary_ms(httpx_times)
+    out["server_mean_ms"] = 1e3 * (after[0] - before[0]) / max(1.0, after[1] - before[1])
+    return out, size
 
 
 def measure(base: str, field_id: str, quick: bool, options: bool) -> dict[str, Any]:
     rng = np.random.default_rng(15)
     path = f"/v1/fields/{field_id}/matrix"
     out: dict[str, Any] = {}
+    lean = LeanClient(base)
     with httpx.Client(base_url=base, timeout=300.0) as c:
         cold = []
         for _ in range(2 if quick else 3):
@@ -90,9 +145,10 @@ def measure(base: str, field_id: str, quick: bool, options: bool) -> dict[str, A
         out["cold_100"] = cold
         print("  cold 100x100: " + ", ".join(f"{x['s']:.2f} s" for x in cold), flush=True)
         request = body(starts, goals)
-        out["warm_100"], out["bytes_100"] = repeat(c, path, request, 10 if quick else 40)
+        out["warm_100"], out["bytes_100"] = repeat(c, lean, path, request, 10 if quick else 40)
         # The floor: what a 1 x 1 matrix of cached points costs over this connection.
-        out["warm_1"], _ = repeat(c, path, body(starts[:1], goals[:1]), 10 if quick else 40)
+        out["warm_1"], _ = repeat(c, lean, path, body(starts[:1], goals[:1]),
+                                  10 if quick else 40)
         print(f"  warm 100x100: p50 {out['warm_100']['p50_ms']:.1f} ms, "
               f"{out['bytes_100']} bytes", flush=True)
         # Overlapping: goals reordered, half the starts from an earlier request's points.
@@ -100,27 +156,41 @@ def measure(base: str, field_id: str, quick: bool, options: bool) -> dict[str, A
         other_starts, other_goals = free_points(rng, 50), goals[::-1]
         c.post(path, json=body(other_starts, other_goals))  # grows nothing new: goals seen
         overlap = body(seen + other_starts, other_goals)
-        out["overlap_100"], _ = repeat(c, path, overlap, 1)
-        out["overlap_100_then_warm"], _ = repeat(c, path, overlap, 10 if quick else 20)
+        t, r = timed_post(c, path, overlap)
+        check(r, "overlapping matrix")
+        out["overlap_100"] = summary_ms([t])
+        out["overlap_100_then_warm"], _ = repeat(c, lean, path, overlap, 10 if quick else 20)
         print(f"  overlapping 100x100 first {out['overlap_100']['p50_ms']:.1f} ms", flush=True)
         if options:
             out["warm_100_compact"], out["bytes_100_compact"] = repeat(
-                c, path, body(starts, goals, **COMPACT), 10 if quick else 40)
+                c, lean, path, body(starts, goals, **COMPACT), 10 if quick else 40)
         big_starts, big_goals = free_points(rng, 1000), free_points(rng, 100)
         t, r = timed_post(c, path, body(big_starts, big_goals))
         out["cold_1000"] = {"s": t, "trees_grown": check(r, "cold 1000")["trees_grown"]}
         big = body(big_starts, big_goals)
-        out["warm_1000"], out["bytes_1000"] = repeat(c, path, big, 5 if quick else 15)
+        out["warm_1000"], out["bytes_1000"] = repeat(c, lean, path, big, 5 if quick else 15)
         print(f"  1000x100: cold {t:.2f} s, warm p50 {out['warm_1000']['p50_ms']:.1f} ms, "
               f"{out['bytes_1000']} bytes", flush=True)
         if options:
             out["warm_1000_compact"], out["bytes_1000_compact"] = repeat(
-                c, path, body(big_starts, big_goals, **COMPACT), 5 if quick else 15)
+                c, lean, path, body(big_starts, big_goals, **COMPACT), 5 if quick else 15)
+    lean.close()
     return out
 
 
 def met(value: float, target: float) -> str:
     return "met" if value <= target else "MISSED"
+
+
+def side_rows(m: dict[str, Any], key: str, what: str) -> list[tuple[str, str, str, str]]:
+    """The same requests as httpx timed them, and as the server did (older results have
+    neither)."""
+    if "httpx" not in m[key]:
+        return []
+    return [(f"{what}, the same requests by httpx, p50", f"{m[key]['httpx']['p50_ms']:.1f} ms",
+             "", ""),
+            (f"{what}, the server's own time (/metrics), mean",
+             f"{m[key]['server_mean_ms']:.1f} ms", "", "")]
 
 
 def render(results: dict[str, Any]) -> str:
@@ -130,18 +200,21 @@ def render(results: dict[str, Any]) -> str:
         ("cold 100 x 100 (100 new trees), median of runs",
          f"{np.median(cold):.2f} s ({', '.join(f'{x:.2f}' for x in cold)})",
          f"<= {TARGETS['cold_100_s']:g} s", met(float(np.median(cold)), TARGETS["cold_100_s"])),
-        ("warm 100 x 100, p50 / p90", f"{m['warm_100']['p50_ms']:.1f} / "
+        ("warm 100 x 100, p50 / p90 (lean client)", f"{m['warm_100']['p50_ms']:.1f} / "
          f"{m['warm_100']['p90_ms']:.1f} ms", f"<= {TARGETS['warm_100_p50_ms']:g} ms",
          met(m["warm_100"]["p50_ms"], TARGETS["warm_100_p50_ms"])),
-        ("warm 1 x 1 (the floor: HTTP, parsing, auth), p50", f"{m['warm_1']['p50_ms']:.1f} ms",
-         "", ""),
+        *side_rows(m, "warm_100", "warm 100 x 100"),
+        ("warm 1 x 1 (the floor: HTTP, parsing, auth), p50 (lean client)",
+         f"{m['warm_1']['p50_ms']:.1f} ms", "", ""),
+        *side_rows(m, "warm_1", "warm 1 x 1"),
         ("overlapping 100 x 100, first / then p50",
          f"{m['overlap_100']['p50_ms']:.1f} / {m['overlap_100_then_warm']['p50_ms']:.1f} ms",
          "", ""),
         ("cold 1,000 x 100 (100 new trees)", f"{m['cold_1000']['s']:.2f} s", "", ""),
-        ("warm 1,000 x 100, p50 / p90", f"{m['warm_1000']['p50_ms']:.1f} / "
+        ("warm 1,000 x 100, p50 / p90 (lean client)", f"{m['warm_1000']['p50_ms']:.1f} / "
          f"{m['warm_1000']['p90_ms']:.1f} ms", f"<= {TARGETS['warm_1000_p50_ms']:g} ms",
          met(m["warm_1000"]["p50_ms"], TARGETS["warm_1000_p50_ms"])),
+        *side_rows(m, "warm_1000", "warm 1,000 x 100"),
         ("answer 100 x 100, all four, full precision", f"{m['bytes_100'] / 1e3:.0f} kB", "", ""),
         ("answer 1,000 x 100, all four, full precision", f"{m['bytes_1000'] / 1e3:.0f} kB",
          "", ""),

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
+from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
 import shapely
@@ -192,14 +193,32 @@ class FreeSpace:
         return p
 
 
-@njit(nogil=True, cache=True)
-def _discs_leave_uncovered(points, pairs, clearance):  # pragma: no cover - compiled
+def _discs_leave_uncovered(points: np.ndarray, pairs: np.ndarray,
+                           clearance: np.ndarray) -> np.ndarray:
     """(E,) bool: segments that the endpoints' obstacle-free discs do not cover (their radii
-    add up to no more than the length), the test of :meth:`FreeSpace.segments_free`."""
+    add up to no more than the length), the test of :meth:`FreeSpace.segments_free`; a
+    roadmap's many pairs on two threads, half each."""
     out = np.empty(pairs.shape[0], dtype=np.bool_)
-    for k in range(pairs.shape[0]):
+    half = len(pairs) // 2
+    if half < PARALLEL_PAIRS:
+        _cover_test(points, pairs, clearance, 0, len(pairs), out)
+        return out
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        other = pool.submit(_cover_test, points, pairs, clearance, half, len(pairs), out)
+        _cover_test(points, pairs, clearance, 0, half, out)
+        other.result()
+    return out
+
+
+#: Pairs per thread below which the disc test runs on one thread (starting one costs more).
+PARALLEL_PAIRS = 50_000
+
+
+@njit(nogil=True, cache=True)
+def _cover_test(points, pairs, clearance, lo, hi, out):  # pragma: no cover - compiled
+    """:func:`_discs_leave_uncovered` for pairs lo <= k < hi, into ``out``."""
+    for k in range(lo, hi):
         i = pairs[k, 0]
         j = pairs[k, 1]
         length = math.hypot(points[j, 0] - points[i, 0], points[j, 1] - points[i, 1])
         out[k] = clearance[i] + clearance[j] <= length
-    return out

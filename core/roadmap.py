@@ -335,11 +335,35 @@ def _morton(x, y):  # pragma: no cover - compiled
     return code
 
 
-@njit(nogil=True, cache=True)
-def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared):  # pragma: no cover
+def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared) -> np.ndarray:
     """Pairs i < j with squared distance <= radius_squared, sorted; see radius_pairs.
     Points must be in spatial_order: each bucket's points are one index range, and a
-    bucket later in Z order holds only larger indices."""
+    bucket later in Z order holds only larger indices. Two threads scan half the points
+    each, once to count each point's later neighbours and once to write them (a 20k
+    roadmap: about half the 32 ms of one thread)."""
+    n = points.shape[0]
+    bucket, first, last = _bucket_ranges(points, x0, y0, cell, nx, ny)
+    offsets = np.zeros(n + 1, dtype=np.int64)
+    halves = ((0, n // 2), (n // 2, n))
+
+    def scan(pairs: np.ndarray, fill: bool) -> None:
+        with ThreadPoolExecutor(max_workers=2) as pool:
+            other = pool.submit(_scan_pairs, points, nx, ny, bucket, first, last,
+                                radius_squared, *halves[1], offsets, pairs, fill)
+            _scan_pairs(points, nx, ny, bucket, first, last, radius_squared, *halves[0],
+                        offsets, pairs, fill)
+            other.result()
+
+    scan(np.empty((0, 2), dtype=np.int32), False)
+    np.cumsum(offsets, out=offsets)
+    pairs = np.empty((offsets[n], 2), dtype=np.int32)
+    scan(pairs, True)
+    return pairs
+
+
+@njit(nogil=True, cache=True)
+def _bucket_ranges(points, x0, y0, cell, nx, ny):  # pragma: no cover - compiled
+    """Each point's bucket, and each bucket's first and end index (-1 if empty)."""
     n = points.shape[0]
     bucket = np.empty(n, dtype=np.int64)
     first = np.full(nx * ny, -1, dtype=np.int64)
@@ -353,52 +377,52 @@ def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared):  # pragma: no cov
         if first[b] < 0:
             first[b] = i
         last[b] = i + 1
-    offsets = np.zeros(n + 1, dtype=np.int64)
-    pairs = np.empty((0, 2), dtype=np.int32)
+    return bucket, first, last
+
+
+@njit(nogil=True, cache=True)
+def _scan_pairs(points, nx, ny, bucket, first, last, radius_squared, lo, hi, offsets, pairs,
+                fill):  # pragma: no cover - compiled
+    """For points lo <= i < hi: count their later neighbours into offsets[i + 1], or (with
+    ``fill``) write them from offsets[i] on."""
     later = np.empty(8, dtype=np.int64)
-    for fill in range(2):  # first count each point's later neighbours, then write them
-        if fill:
-            for i in range(n):
-                offsets[i + 1] += offsets[i]
-            pairs = np.empty((offsets[n], 2), dtype=np.int32)
-        for i in range(n):
-            xi = points[i, 0]
-            yi = points[i, 1]
-            b = bucket[i]
-            cx = b % nx
-            cy = b // nx
-            own = _morton(cx, cy)
-            # Neighbouring buckets after this one in Z order, in that order (insertion sort
-            # of at most 8 by code), so that their index ranges come out increasing.
-            found = 0
-            for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
-                for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
-                    other = gy * nx + gx
-                    code = _morton(gx, gy)
-                    if code <= own or first[other] < 0:
-                        continue
-                    w = found
-                    while w > 0 and _morton(later[w - 1] % nx, later[w - 1] // nx) > code:
-                        later[w] = later[w - 1]
-                        w -= 1
-                    later[w] = other
-                    found += 1
-            at = offsets[i]
-            count = 0
-            for r in range(found + 1):
-                lo = i + 1 if r == 0 else first[later[r - 1]]
-                hi = last[b] if r == 0 else last[later[r - 1]]
-                for j in range(lo, hi):
-                    dx = xi - points[j, 0]
-                    dy = yi - points[j, 1]
-                    if dx * dx + dy * dy <= radius_squared:
-                        if fill:
-                            pairs[at + count, 0] = i
-                            pairs[at + count, 1] = j
-                        count += 1
-            if not fill:
-                offsets[i + 1] = count
-    return pairs
+    for i in range(lo, hi):
+        xi = points[i, 0]
+        yi = points[i, 1]
+        b = bucket[i]
+        cx = b % nx
+        cy = b // nx
+        own = _morton(cx, cy)
+        # Neighbouring buckets after this one in Z order, in that order (insertion sort
+        # of at most 8 by code), so that their index ranges come out increasing.
+        found = 0
+        for gy in range(max(cy - 1, 0), min(cy + 2, ny)):
+            for gx in range(max(cx - 1, 0), min(cx + 2, nx)):
+                other = gy * nx + gx
+                code = _morton(gx, gy)
+                if code <= own or first[other] < 0:
+                    continue
+                w = found
+                while w > 0 and _morton(later[w - 1] % nx, later[w - 1] // nx) > code:
+                    later[w] = later[w - 1]
+                    w -= 1
+                later[w] = other
+                found += 1
+        at = offsets[i]
+        count = 0
+        for r in range(found + 1):
+            start = i + 1 if r == 0 else first[later[r - 1]]
+            end = last[b] if r == 0 else last[later[r - 1]]
+            for j in range(start, end):
+                dx = xi - points[j, 0]
+                dy = yi - points[j, 1]
+                if dx * dx + dy * dy <= radius_squared:
+                    if fill:
+                        pairs[at + count, 0] = i
+                        pairs[at + count, 1] = j
+                    count += 1
+        if not fill:
+            offsets[i + 1] = count
 
 
 def restore_roadmap(
@@ -515,24 +539,49 @@ def _lexicographic(edges):  # pragma: no cover - compiled
     return True
 
 
-@njit(nogil=True, cache=True)
 def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, reversed_,
-                   reverse, length):  # pragma: no cover - compiled
+                   reverse, length) -> None:
     """:func:`_counting_layout` for lexicographic edges (i < j), in one pass and without
     temporaries: row v holds first the arcs v -> i of edges (i, v), i < v, met in increasing
     i, then the arcs v -> j of edges (v, j) in increasing j, so each arc's place is a
-    running cursor of its row."""
-    count = edges.shape[0]
+    running cursor of its row. The places of the arcs j -> i are scattered, so the pass is
+    bound by memory: two threads make it, each walking all edges and writing three of the
+    six arrays (a 20k roadmap: 34 against 66 ms)."""
+    incoming = _row_counts(edges, size, indptr)
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        ends = pool.submit(_place_ends, edges, vertices, size, indptr, incoming, key,
+                           targets, length)
+        _place_links(edges, indptr, incoming, edge_of_arc, reversed_, reverse)
+        ends.result()
+
+
+@njit(nogil=True, cache=True)
+def _row_counts(edges, size, indptr):  # pragma: no cover - compiled
+    """Fill ``indptr`` (size + 1,) with the row starts of lexicographic ``edges``; return
+    each row's count of arcs v -> i from edges (i, v)."""
     incoming = np.zeros(size, dtype=np.int64)
-    for e in range(count):
+    for e in range(edges.shape[0]):
         indptr[edges[e, 0] + 1] += 1
         indptr[edges[e, 1] + 1] += 1
         incoming[edges[e, 1]] += 1
     for v in range(size):
         indptr[v + 1] += indptr[v]
+    return incoming
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _cursors(indptr, incoming):  # pragma: no cover - compiled
+    """Where each row's next arc v -> i (backward) and v -> j (forward) goes."""
     backward = indptr[:-1].copy()
-    forward = indptr[:-1] + incoming
-    for e in range(count):
+    return backward, backward + incoming
+
+
+@njit(nogil=True, cache=True)
+def _place_ends(edges, vertices, size, indptr, incoming, key, targets,
+                length):  # pragma: no cover - compiled
+    """The keys, targets and lengths of :func:`_sorted_layout`'s arcs."""
+    backward, forward = _cursors(indptr, incoming)
+    for e in range(edges.shape[0]):
         i = edges[e, 0]
         j = edges[e, 1]
         here = forward[i]
@@ -544,14 +593,28 @@ def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, rev
         key[there] = j * np.int64(size) + i
         targets[here] = j
         targets[there] = i
+        length[here] = metres
+        length[there] = metres
+
+
+@njit(nogil=True, cache=True)
+def _place_links(edges, indptr, incoming, edge_of_arc, reversed_,
+                 reverse):  # pragma: no cover - compiled
+    """The edges, directions and reverses of :func:`_sorted_layout`'s arcs."""
+    backward, forward = _cursors(indptr, incoming)
+    for e in range(edges.shape[0]):
+        i = edges[e, 0]
+        j = edges[e, 1]
+        here = forward[i]
+        forward[i] += 1
+        there = backward[j]
+        backward[j] += 1
         edge_of_arc[here] = e
         edge_of_arc[there] = e
         reversed_[here] = False
         reversed_[there] = True
         reverse[here] = there
         reverse[there] = here
-        length[here] = metres
-        length[there] = metres
 
 
 @njit(nogil=True, cache=True)

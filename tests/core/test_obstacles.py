@@ -8,6 +8,7 @@ import shapely
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+import core.obstacles
 from core import BlockedPointError, FreeSpace, InvalidParameterError, OutOfBoundsError
 from core.field import uniform_field
 
@@ -102,6 +103,11 @@ def test_index_pair_checks_agree_with_a_plain_shapely_check(seed, clearance, sca
     np.testing.assert_array_equal(free.pairs_free(points, pairs), expected)
     clearance_known = free.distance_to_obstacles(points)
     np.testing.assert_array_equal(free.pairs_free(points, pairs, clearance_known), expected)
+    # A roadmap's many pairs take the disc test on two threads, half each: the same answers.
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(core.obstacles, "PARALLEL_PAIRS", 1)
+        np.testing.assert_array_equal(free.pairs_free(points, pairs, clearance_known),
+                                      expected)
 
 
 def test_index_pair_checks_without_obstacles_or_pairs():

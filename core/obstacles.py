@@ -184,7 +184,9 @@ class FreeSpace:
                 f"[{b.xmin:g}, {b.ymin:g}, {b.xmax:g}, {b.ymax:g}]; move it inside",
                 parameter=parameter, point=p.tolist(), bounds=list(b),
             )
-        if not self.contains(p)[0]:
+        # Inside the bounds already: only the obstacles can block it (one scalar test, no
+        # arrays: a plan checks three or four points).
+        if self.has_obstacles and shapely.intersects_xy(self.blocked, p[0], p[1]):
             raise BlockedPointError(
                 f"{parameter} ({p[0]:g}, {p[1]:g}) lies inside an obstacle (inflated by the "
                 f"clearance {self.clearance:g} m); move it into free space",

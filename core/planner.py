@@ -862,7 +862,7 @@ class _Capped:
         from_start, to_goal = ((opposite, tree) if self.prefer is TreeDirection.TO_ROOT
                                else (tree, opposite))
         rm = self.arcs.roadmap
-        chain = from_start.chain(v)[::-1] + to_goal.chain(v)[1:]
+        chain = np.concatenate([from_start.chain(v)[::-1], to_goal.chain(v)[1:]])
         path = np.vstack([self.links.start_point, rm.vertices[chain], self.links.goal_point])
         c = from_start.criteria[v] + to_goal.criteria[v]
         totals = Totals(invasiveness=float(c[1]), objective=float(c[0]), length=float(c[3]),

@@ -15,6 +15,7 @@ from enum import Enum
 from typing import NamedTuple, Sequence
 
 import numpy as np
+from numba import njit
 
 from core.cancel import Cancellation
 from core.cost import CostModel, SegmentCosts, integrate_segments
@@ -196,17 +197,32 @@ class ShortestPathTree:
             mask[frontier] = True
         return np.flatnonzero(mask)
 
-    def chain(self, vertex: int) -> list[int]:
-        """Roadmap vertices from ``vertex`` along the tree to (not including) the root."""
-        root = self.roadmap.query_vertex
-        out = []
-        parent = self.parent
-        while vertex != root:
-            out.append(int(vertex))
-            vertex = int(parent[vertex])
-            if vertex < 0:
-                raise NoPathError("vertex is not connected to the tree's root")
+    def chain(self, vertex: int) -> np.ndarray:
+        """Roadmap vertices (int64) from ``vertex`` along the tree to (not including) the
+        root; compiled, since a plan walks two chains of about fifty vertices."""
+        out = _walk_to_root(self.parent, int(vertex), self.roadmap.query_vertex)
+        if len(out) and out[-1] < 0:
+            raise NoPathError("vertex is not connected to the tree's root")
         return out
+
+
+@njit(nogil=True, cache=True)
+def _walk_to_root(parent, vertex, root):  # pragma: no cover - compiled
+    """``vertex`` and its ancestors up to (not including) ``root``; ends with -1 if the
+    walk fell off the tree first."""
+    count = 0
+    v = vertex
+    while v != root and v >= 0:
+        count += 1
+        v = parent[v]
+    out = np.empty(count + (1 if v < 0 else 0), dtype=np.int64)
+    v = vertex
+    for k in range(count):
+        out[k] = v
+        v = parent[v]
+    if v < 0:
+        out[count] = -1
+    return out
 
 
 def grow_tree(

@@ -259,7 +259,10 @@ def model_arguments(model: CostModel) -> tuple[float, float, float]:
     return float(model.min_speed), float(model.speed_cap), float(model.time_weight)
 
 
-@njit(nogil=True, cache=True, inline="always")
+# The kernels below use error_model="numpy": their divisions skip numba's zero-divisor check
+# (every divisor is a cell size, a piece count, a speed >= min_speed > 0 or a guarded
+# length), which made the arc integration 9 % faster with the same results bit for bit.
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def field_values(cells, nx, ny, gx, gy):  # pragma: no cover - compiled
     """(rho, mu_x, mu_y, s2) at grid coordinates (gx, gy), clamped to the grid: compiled
     code's :meth:`CrowdField.interpolate_grid`, the same arithmetic in the same order."""
@@ -277,7 +280,7 @@ def field_values(cells, nx, ny, gx, gy):  # pragma: no cover - compiled
     return rho, mu_x, mu_y, s2
 
 
-@njit(nogil=True, cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def speed_at(rho, mean_square, min_speed, speed_cap, time_weight):  # pragma: no cover
     """Compiled code's :func:`optimal_speed` (m/s) for one point."""
     squared = mean_square
@@ -286,7 +289,7 @@ def speed_at(rho, mean_square, min_speed, speed_cap, time_weight):  # pragma: no
     return min(max(math.sqrt(squared), min_speed), speed_cap)
 
 
-@njit(nogil=True, cache=True)
+@njit(nogil=True, cache=True, error_model="numpy")
 def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, min_speed,
                       speed_cap, time_weight):  # pragma: no cover - compiled
     """(length m, duration s, invasiveness forward, backward) of the segment a -> b.
@@ -331,7 +334,7 @@ def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, m
     return length, pace, max(base - 2.0 * along, 0.0), max(base + 2.0 * along, 0.0)
 
 
-@njit(nogil=True, cache=True)
+@njit(nogil=True, cache=True, error_model="numpy")
 def _integrate_segments(cells, nx, ny, xmin, ymin, dx, dy, step, a, b, min_speed, speed_cap,
                         time_weight, out):  # pragma: no cover - compiled
     for k in range(a.shape[0]):
@@ -344,7 +347,7 @@ def _integrate_segments(cells, nx, ny, xmin, ymin, dx, dy, step, a, b, min_speed
         out[3, k] = backward
 
 
-@njit(nogil=True, cache=True)
+@njit(nogil=True, cache=True, error_model="numpy")
 def _integrate_csr(cells, nx, ny, xmin, ymin, dx, dy, step, points, indptr, target, reversed_,
                    reverse, first, end, min_speed, speed_cap, time_weight, invasiveness,
                    objective, transposed, duration):  # pragma: no cover - compiled

@@ -261,7 +261,7 @@ def model_arguments(model: CostModel) -> tuple[float, float, float]:
 
 # The kernels below use error_model="numpy": their divisions skip numba's zero-divisor check
 # (every divisor is a cell size, a piece count, a speed >= min_speed > 0 or a guarded
-# length), which made the arc integration 9 % faster with the same results bit for bit.
+# length), which made the arc integration 6-9 % faster with the same results bit for bit.
 @njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def field_values(cells, nx, ny, gx, gy):  # pragma: no cover - compiled
     """(rho, mu_x, mu_y, s2) at grid coordinates (gx, gy), clamped to the grid: compiled

@@ -52,8 +52,8 @@ _readers_lock = threading.Lock()
 
 def _reader_pool() -> ThreadPoolExecutor:
     """The process's threads that help read matrices (one per CPU but the caller's), started
-    once: starting two threads per matrix and joining them cost about 3 ms of a warm
-    100 x 100 over HTTP. Its tasks never submit to it, so it cannot deadlock; concurrent
+    once: starting and joining two threads per matrix made a warm 100 x 100 in-process
+    20.5 against 17.0 ms, interleaved. Its tasks never submit to it, so it cannot deadlock; concurrent
     matrices share it."""
     global _readers
     with _readers_lock:

@@ -340,7 +340,7 @@ def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared) -> np.ndarray:
     Points must be in spatial_order: each bucket's points are one index range, and a
     bucket later in Z order holds only larger indices. Two threads scan half the points
     each, once to count each point's later neighbours and once to write them (a 20k
-    roadmap: about half the 32 ms of one thread)."""
+    roadmap: 15-17 against 19-27 ms on one thread)."""
     n = points.shape[0]
     bucket, first, last = _bucket_ranges(points, x0, y0, cell, nx, ny)
     offsets = np.zeros(n + 1, dtype=np.int64)
@@ -546,7 +546,7 @@ def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, rev
     i, then the arcs v -> j of edges (v, j) in increasing j, so each arc's place is a
     running cursor of its row. The places of the arcs j -> i are scattered, so the pass is
     bound by memory: two threads make it, each walking all edges and writing three of the
-    six arrays (a 20k roadmap: 34 against 66 ms)."""
+    six arrays (a 20k roadmap: 42 against 51 ms on average, and noisy)."""
     incoming = _row_counts(edges, size, indptr)
     with ThreadPoolExecutor(max_workers=2) as pool:
         ends = pool.submit(_place_ends, edges, vertices, size, indptr, incoming, key,

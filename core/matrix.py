@@ -46,21 +46,23 @@ CELL_ROWS = 5
 #: in-process against 14.6-17.0 on one thread, one after the other on an idle machine.
 PARALLEL_CELLS = 5_000
 
-_readers: ThreadPoolExecutor | None = None
+_readers: tuple[int, ThreadPoolExecutor] | None = None  # (the pid that started it, pool)
 _readers_lock = threading.Lock()
 
 
 def _reader_pool() -> ThreadPoolExecutor:
     """The process's threads that help read matrices (one per CPU but the caller's), started
     once: starting and joining two threads per matrix made a warm 100 x 100 in-process
-    20.5 against 17.0 ms, interleaved. Its tasks never submit to it, so it cannot deadlock; concurrent
-    matrices share it."""
+    20.5 against 17.0 ms, interleaved. Its tasks never submit to it, so it cannot deadlock;
+    concurrent matrices share it. A forked child starts its own (threads do not survive a
+    fork, and tasks queued to the parent's pool would wait forever)."""
     global _readers
     with _readers_lock:
-        if _readers is None:
-            _readers = ThreadPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) - 1),
-                                          thread_name_prefix="matrix-reader")
-        return _readers
+        if _readers is None or _readers[0] != os.getpid():
+            _readers = (os.getpid(), ThreadPoolExecutor(
+                max_workers=max(1, (os.cpu_count() or 2) - 1),
+                thread_name_prefix="matrix-reader"))
+        return _readers[1]
 
 
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],

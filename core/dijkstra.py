@@ -84,22 +84,11 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
             best[v] = w
             parent[v] = n
             arc[v] = -1 - j
-            if where[v] < 0:
-                where[v] = count
-                heap[count] = v
-                count += 1
+            count = _queue(heap, where, v, count)
     # The linked vertices, queued in any order above, made a heap at once.
-    for i in range(count // 2 - 1, -1, -1):
-        _sift_down(heap, where, best, i, count)
+    _heapify(heap, where, best, count)
     while count > 0:
-        u = heap[0]
-        count -= 1
-        where[u] = -1
-        if count > 0:
-            last = heap[count]
-            heap[0] = last
-            where[last] = 0
-            _sift_down(heap, where, best, 0, count)
+        u, count = _pop(heap, where, best, count)
         settled[u] = True
         p = parent[u]
         a = arc[u]
@@ -125,18 +114,55 @@ def _search(n, indptr, target, weight, transposed, travel, objective, invasivene
                 best[v] = candidate
                 parent[v] = u
                 arc[v] = e
-                i = where[v]
-                if i < 0:
-                    i = count
-                    heap[i] = v
-                    where[v] = i
-                    count += 1
-                _sift_up(heap, where, best, i)
+                count = _decrease(heap, where, best, v, count)
     for v in range(size):
         if not settled[v]:  # never queued: weight inf, parent and arc -1 already
             for r in range(4):
                 table[v, r] = np.inf
     return best, table, parent, arc
+
+
+# The indexed binary heap of vertices by key, shared with core.timesearch: ``heap`` holds
+# the queued vertices, ``where`` each vertex's place in it (-1 if not queued).
+
+@njit(nogil=True, cache=True, inline="always")
+def _queue(heap, where, v, count):  # pragma: no cover (compiled)
+    """Put ``v`` at the heap's end unless it is queued, without restoring the order (for
+    seeding before :func:`_heapify`); the heap size."""
+    if where[v] < 0:
+        where[v] = count
+        heap[count] = v
+        count += 1
+    return count
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _heapify(heap, where, key, count):  # pragma: no cover (compiled)
+    """Order the first ``count`` queued vertices into a heap at once."""
+    for i in range(count // 2 - 1, -1, -1):
+        _sift_down(heap, where, key, i, count)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _decrease(heap, where, key, v, count):  # pragma: no cover (compiled)
+    """``v``'s key fell: queue it if it is not and move it up; the heap size."""
+    count = _queue(heap, where, v, count)
+    _sift_up(heap, where, key, where[v])
+    return count
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _pop(heap, where, key, count):  # pragma: no cover (compiled)
+    """Take the vertex of least key off the heap; (it, the heap size)."""
+    u = heap[0]
+    count -= 1
+    where[u] = -1
+    if count > 0:
+        last = heap[count]
+        heap[0] = last
+        where[last] = 0
+        _sift_down(heap, where, key, 0, count)
+    return u, count
 
 
 @njit(nogil=True, cache=True, inline="always")

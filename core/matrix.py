@@ -11,10 +11,8 @@ so a repeated or overlapping matrix does no geometry or integration for pairs it
 
 from __future__ import annotations
 
-import os
-import threading
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
+from functools import partial
 from typing import Sequence
 
 import numpy as np
@@ -26,6 +24,7 @@ from core.field import CrowdField
 from core.objective import Weighting
 from core.obstacles import FreeSpace
 from core.search import PointLink, ShortestPathTree
+from core.threads import in_parallel
 
 @dataclass(frozen=True)
 class PointProblem:
@@ -45,25 +44,6 @@ CELL_ROWS = 5
 #: more than the reads of a small table. A 100 x 100 matrix is read on both: 12.5-14.5 ms
 #: in-process against 14.6-17.0 on one thread, one after the other on an idle machine.
 PARALLEL_CELLS = 5_000
-
-_readers: tuple[int, ThreadPoolExecutor] | None = None  # (the pid that started it, pool)
-_readers_lock = threading.Lock()
-
-
-def _reader_pool() -> ThreadPoolExecutor:
-    """The process's threads that help read matrices (one per CPU but the caller's), started
-    once: starting and joining two threads per matrix made a warm 100 x 100 in-process
-    20.5 against 17.0 ms, interleaved. Its tasks never submit to it, so it cannot deadlock;
-    concurrent matrices share it. A forked child starts its own (threads do not survive a
-    fork, and tasks queued to the parent's pool would wait forever)."""
-    global _readers
-    with _readers_lock:
-        if _readers is None or _readers[0] != os.getpid():
-            _readers = (os.getpid(), ThreadPoolExecutor(
-                max_workers=max(1, (os.cpu_count() or 2) - 1),
-                thread_name_prefix="matrix-reader"))
-        return _readers[1]
-
 
 def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLink | None],
                weighting: Weighting, leaving: bool, workers: int = 1) -> np.ndarray:
@@ -114,14 +94,10 @@ def read_cells(trees: Sequence[ShortestPathTree | None], links: Sequence[PointLi
             _read_tree(tree.weight, tree.criteria, vertex, link_weight, link_values, cells[i])
 
     # One task per thread, each a run of trees (a task per tree cost more in hand-offs than
-    # the compiled reads save); the calling thread reads the first run itself.
+    # the compiled reads save).
     tasks = min(workers, len(grown)) if len(grown) * len(chosen) >= PARALLEL_CELLS else 1
     bounds = np.linspace(0, len(grown), tasks + 1).astype(int)
-    helped = ([_reader_pool().submit(read, first, end)
-               for first, end in zip(bounds[1:-1], bounds[2:])] if tasks > 1 else [])
-    read(bounds[0], bounds[1])
-    for future in helped:
-        future.result()
+    in_parallel(*[partial(read, first, end) for first, end in zip(bounds[:-1], bounds[1:])])
     out[:, np.asarray(grown)[:, None], np.asarray(present)[None, :]] = cells.transpose(1, 0, 2)
     return out
 

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
-from concurrent.futures import ThreadPoolExecutor
+from functools import partial
 
 import numpy as np
 import shapely
@@ -18,6 +18,7 @@ from numba import njit
 
 from core.errors import BlockedPointError, InvalidParameterError, OutOfBoundsError
 from core.field import Bounds, CrowdField
+from core.threads import in_parallel
 
 
 #: Memory of one GEOS copy of the obstacles, prepared (measured: 36 B per coordinate for a
@@ -205,10 +206,8 @@ def _discs_leave_uncovered(points: np.ndarray, pairs: np.ndarray,
     if half < PARALLEL_PAIRS:
         _cover_test(points, pairs, clearance, 0, len(pairs), out)
         return out
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        other = pool.submit(_cover_test, points, pairs, clearance, half, len(pairs), out)
-        _cover_test(points, pairs, clearance, 0, half, out)
-        other.result()
+    in_parallel(partial(_cover_test, points, pairs, clearance, 0, half, out),
+                partial(_cover_test, points, pairs, clearance, half, len(pairs), out))
     return out
 
 

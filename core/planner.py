@@ -14,7 +14,7 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from dataclasses import field as dataclass_field
 from functools import cached_property
-from typing import Callable, Optional, Sequence
+from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
@@ -214,18 +214,26 @@ class Planner:
         if p.shape != (2,) or not np.all(np.isfinite(p)):
             return link_point(rm, self.field, model, p, parameter)  # raises, naming it
         key = (*self._scope, params.token(), model.token(), float(p[0]), float(p[1]))
+        return self.cached_link(key, lambda: link_point(rm, self.field, model, p, parameter),
+                                p, parameter, params)
+
+    def cached_link(self, key: tuple, make: Callable[[], Any], point: np.ndarray,
+                    parameter: str, params: RoadmapParams) -> Any:
+        """The link under ``key`` in the links cache, made by ``make()`` the first time; a
+        point that sees no vertex is remembered as such and raises NoConnectionError naming
+        ``parameter`` every time. (Static and time-dependent links share the cache.)"""
         link = self.cache.links.get(key)
         if link is None:
-            def compute() -> PointLink | _Unlinked:
+            def compute() -> Any:
                 try:
-                    return link_point(rm, self.field, model, p, parameter)
+                    return make()
                 except NoConnectionError:
                     return _Unlinked()
 
             link = self.cache.links.get_or_compute(key, compute)
             self._forget_if_orphaned(self.cache.links, key, params)
         if isinstance(link, _Unlinked):
-            raise no_connection(p, parameter)
+            raise no_connection(point, parameter)
         return link
 
     def tree(self, root: Sequence[float], direction: TreeDirection,

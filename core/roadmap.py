@@ -18,7 +18,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from enum import Enum
-from functools import cached_property
+from functools import cached_property, partial
 from typing import Callable, NamedTuple
 
 import numpy as np
@@ -32,6 +32,7 @@ from core.field import CrowdField
 from core.objective import Objective, Weighting, weighting
 from core.obstacles import FreeSpace
 from core.sampling import Sampler, sample_free
+from core.threads import in_parallel
 
 DIMENSION = 2
 
@@ -347,12 +348,8 @@ def _grid_pairs(points, x0, y0, cell, nx, ny, radius_squared) -> np.ndarray:
     halves = ((0, n // 2), (n // 2, n))
 
     def scan(pairs: np.ndarray, fill: bool) -> None:
-        with ThreadPoolExecutor(max_workers=2) as pool:
-            other = pool.submit(_scan_pairs, points, nx, ny, bucket, first, last,
-                                radius_squared, *halves[1], offsets, pairs, fill)
-            _scan_pairs(points, nx, ny, bucket, first, last, radius_squared, *halves[0],
-                        offsets, pairs, fill)
-            other.result()
+        in_parallel(*[partial(_scan_pairs, points, nx, ny, bucket, first, last, radius_squared,
+                              lo, hi, offsets, pairs, fill) for lo, hi in halves])
 
     scan(np.empty((0, 2), dtype=np.int32), False)
     np.cumsum(offsets, out=offsets)
@@ -548,11 +545,9 @@ def _sorted_layout(edges, vertices, size, indptr, key, targets, edge_of_arc, rev
     bound by memory: two threads make it, each walking all edges and writing three of the
     six arrays (a 20k roadmap: 42 against 51 ms on average, and noisy)."""
     incoming = _row_counts(edges, size, indptr)
-    with ThreadPoolExecutor(max_workers=2) as pool:
-        ends = pool.submit(_place_ends, edges, vertices, size, indptr, incoming, key,
-                           targets, length)
-        _place_links(edges, indptr, incoming, edge_of_arc, reversed_, reverse)
-        ends.result()
+    arrays = (edges, vertices, size, indptr, incoming, key, targets, length, edge_of_arc,
+              reversed_, reverse)
+    in_parallel(partial(_place_arcs, *arrays, False), partial(_place_arcs, *arrays, True))
 
 
 @njit(nogil=True, cache=True)
@@ -569,18 +564,14 @@ def _row_counts(edges, size, indptr):  # pragma: no cover - compiled
     return incoming
 
 
-@njit(nogil=True, cache=True, inline="always")
-def _cursors(indptr, incoming):  # pragma: no cover - compiled
-    """Where each row's next arc v -> i (backward) and v -> j (forward) goes."""
+@njit(nogil=True, cache=True)
+def _place_arcs(edges, vertices, size, indptr, incoming, key, targets, length, edge_of_arc,
+                reversed_, reverse, ends):  # pragma: no cover - compiled
+    """One half of :func:`_sorted_layout`'s pass: the keys, targets and lengths of the arcs
+    (``ends``), or their edges, directions and reverses. Row v's arcs v -> i (from edges
+    (i, v)) come first, then its arcs v -> j, each in edge order."""
     backward = indptr[:-1].copy()
-    return backward, backward + incoming
-
-
-@njit(nogil=True, cache=True)
-def _place_ends(edges, vertices, size, indptr, incoming, key, targets,
-                length):  # pragma: no cover - compiled
-    """The keys, targets and lengths of :func:`_sorted_layout`'s arcs."""
-    backward, forward = _cursors(indptr, incoming)
+    forward = backward + incoming
     for e in range(edges.shape[0]):
         i = edges[e, 0]
         j = edges[e, 1]
@@ -588,33 +579,22 @@ def _place_ends(edges, vertices, size, indptr, incoming, key, targets,
         forward[i] += 1
         there = backward[j]
         backward[j] += 1
-        metres = math.hypot(vertices[j, 0] - vertices[i, 0], vertices[j, 1] - vertices[i, 1])
-        key[here] = i * np.int64(size) + j
-        key[there] = j * np.int64(size) + i
-        targets[here] = j
-        targets[there] = i
-        length[here] = metres
-        length[there] = metres
-
-
-@njit(nogil=True, cache=True)
-def _place_links(edges, indptr, incoming, edge_of_arc, reversed_,
-                 reverse):  # pragma: no cover - compiled
-    """The edges, directions and reverses of :func:`_sorted_layout`'s arcs."""
-    backward, forward = _cursors(indptr, incoming)
-    for e in range(edges.shape[0]):
-        i = edges[e, 0]
-        j = edges[e, 1]
-        here = forward[i]
-        forward[i] += 1
-        there = backward[j]
-        backward[j] += 1
-        edge_of_arc[here] = e
-        edge_of_arc[there] = e
-        reversed_[here] = False
-        reversed_[there] = True
-        reverse[here] = there
-        reverse[there] = here
+        if ends:
+            metres = math.hypot(vertices[j, 0] - vertices[i, 0],
+                                vertices[j, 1] - vertices[i, 1])
+            key[here] = i * np.int64(size) + j
+            key[there] = j * np.int64(size) + i
+            targets[here] = j
+            targets[there] = i
+            length[here] = metres
+            length[there] = metres
+        else:
+            edge_of_arc[here] = e
+            edge_of_arc[there] = e
+            reversed_[here] = False
+            reversed_[there] = True
+            reverse[here] = there
+            reverse[there] = here
 
 
 @njit(nogil=True, cache=True)

@@ -32,7 +32,7 @@ from core.matrix import PointProblem, integrate_direct
 from core.objective import Objective, Weighting, weighting
 from core.refine import quick_refine
 from core.roadmap import RoadmapParams, integrate_arcs
-from core.search import TreeDirection, no_connection
+from core.search import TreeDirection
 from core.timefield import TimeDependentField
 from core.timesearch import (
     SliceArcCosts,
@@ -63,10 +63,6 @@ DEFAULT_DEPART_BUCKET = 1.0
 #: is convex in the field).
 ARC_RULES = ("passage", "interpolated")
 DEFAULT_ARC_RULE = "passage"
-
-
-class _Unlinked:
-    nbytes = 64
 
 
 class _Scale:
@@ -130,18 +126,8 @@ class TimePlanning:
             return time_link(roadmap, self.field, model, point, parameter)  # raises
         key = (*p._scope, params.token(), model.token(), "time", float(point[0]),
                float(point[1]))
-
-        def compute():
-            try:
-                return time_link(roadmap, self.field, model, point, parameter)
-            except NoConnectionError:
-                return _Unlinked()
-
-        link = p.cache.links.get_or_compute(key, compute)
-        p._forget_if_orphaned(p.cache.links, key, params)
-        if isinstance(link, _Unlinked):
-            raise no_connection(roadmap.free.check_point(point, parameter), parameter)
-        return link
+        return p.cached_link(key, lambda: time_link(roadmap, self.field, model, point,
+                                                    parameter), point, parameter, params)
 
     def weighting(self, params: RoadmapParams, model: CostModel, roadmap,
                   objective: Objective) -> Weighting:

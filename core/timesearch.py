@@ -42,7 +42,7 @@ from core.cost import (
     piece_counts,
     speed_at,
 )
-from core.dijkstra import _sift_down, _sift_up
+from core.dijkstra import _decrease, _heapify, _pop, _queue
 from core.errors import NoPathError
 from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap, integrate_arcs
@@ -316,12 +316,8 @@ def _start_search(n, depart, root_vertices, root_weights, root_values):  # pragm
             arrival[v] = depart + root_values[2, j]
             for r in range(4):
                 pending[v, r] = root_values[r, j]
-            if where[v] < 0:
-                where[v] = count
-                heap[count] = v
-                count += 1
-    for i in range(count // 2 - 1, -1, -1):
-        _sift_down(heap, where, best, i, count)
+            count = _queue(heap, where, v, count)
+    _heapify(heap, where, best, count)
     return best, arrival, table, pending, parent, arc, settled, heap, where, count
 
 
@@ -329,14 +325,7 @@ def _start_search(n, depart, root_vertices, root_weights, root_values):  # pragm
 def _settle_next(n, s, count):  # pragma: no cover - compiled
     """Pop the least vertex off the heap, settle it and lay out its figures; (it, heap size)."""
     best, table, pending, parent, settled, heap, where = s[0], s[2], s[3], s[4], s[6], s[7], s[8]
-    u = heap[0]
-    count -= 1
-    where[u] = -1
-    if count > 0:
-        last = heap[count]
-        heap[0] = last
-        where[last] = 0
-        _sift_down(heap, where, best, 0, count)
+    u, count = _pop(heap, where, best, count)
     settled[u] = True
     p = parent[u]
     for r in range(4):
@@ -356,14 +345,7 @@ def _relax(s, count, u, v, e, candidate, now, obj, inv, dur, length):  # pragma:
     pending[v, 1] = inv
     pending[v, 2] = dur
     pending[v, 3] = length
-    i = where[v]
-    if i < 0:
-        i = count
-        heap[i] = v
-        where[v] = i
-        count += 1
-    _sift_up(heap, where, best, i)
-    return count
+    return _decrease(heap, where, best, v, count)
 
 
 @njit(nogil=True, cache=True)

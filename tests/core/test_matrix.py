@@ -4,8 +4,6 @@ one Dijkstra equal to one tree at a time."""
 
 from __future__ import annotations
 
-import os
-import signal
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -136,32 +134,6 @@ def test_matrices_read_at_once_from_several_threads_share_the_reader_threads(mon
                                  requests * 2, timeout=120))
     for got, want in zip(together, alone * 2):
         np.testing.assert_array_equal(got, want)
-
-
-@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs fork")
-def test_a_forked_child_reads_matrices_on_threads_of_its_own(monkeypatch):
-    """The helper threads are the process's: a child forked after a matrix was read (whose
-    copy of the parent's pool has no threads) starts its own instead of waiting forever."""
-    monkeypatch.setattr(core.matrix, "PARALLEL_CELLS", 1)
-    rng = np.random.default_rng(8)
-    field = vortex_field(obstacles=[WALL])
-    planner = Planner(field, workers=2)
-    starts, goals = free_points(rng, planner, 3), free_points(rng, planner, 4)
-    want = planner.matrix(starts, goals, roadmap=PARAMS).invasiveness  # starts the pool
-    read, write = os.pipe()
-    pid = os.fork()
-    if pid == 0:  # the child: answers 1 if its matrix equals the parent's, within 60 s
-        try:
-            signal.alarm(60)
-            got = planner.matrix(starts, goals, roadmap=PARAMS).invasiveness
-            os.write(write, b"1" if np.array_equal(got, want, equal_nan=True) else b"0")
-        finally:
-            os._exit(0)
-    os.close(write)
-    answer = os.read(read, 1)
-    os.close(read)
-    os.waitpid(pid, 0)
-    assert answer == b"1"
 
 
 def test_several_trees_in_one_dijkstra_equal_one_tree_at_a_time():

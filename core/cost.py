@@ -213,6 +213,17 @@ def integrate_segments(
     return SegmentCosts(length, duration, inv_fwd, inv_bwd, inv_fwd + lam_time, inv_bwd + lam_time)
 
 
+def segment_figures(field: CrowdField, a: np.ndarray, b: np.ndarray,
+                    model: CostModel) -> tuple[float, float, float, float]:
+    """(objective, invasiveness, duration s, length m) of the one segment a -> b (2,) m,
+    forward: :func:`integrate_segments`' figures for a single segment, in one compiled
+    call."""
+    length, duration, forward, _ = _segment_integral(
+        *grid_arguments(field, None), float(a[0]), float(a[1]), float(b[0]), float(b[1]),
+        *model_arguments(model))
+    return forward + model.time_weight * duration, forward, duration, length
+
+
 def integrate_arcs_into(
     field: CrowdField,
     points: np.ndarray,

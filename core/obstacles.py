@@ -148,6 +148,14 @@ class FreeSpace:
             free[unsure] = ~shapely.intersects(self.blocked, lines)
         return free
 
+    def segment_free(self, a: np.ndarray, b: np.ndarray) -> bool:
+        """Whether the one segment a -> b (2,) m avoids every inflated obstacle: the answer of
+        :meth:`segments_free`, by one prepared-geometry test (what a single query's straight
+        segment needs, without the batch's array work)."""
+        if not self.has_obstacles:
+            return True
+        return not shapely.intersects(self.blocked, shapely.linestrings(np.stack([a, b])))
+
     def pairs_free(
         self, points: np.ndarray, pairs: np.ndarray, clearance: np.ndarray | None = None
     ) -> np.ndarray:

@@ -20,7 +20,7 @@ import numpy as np
 
 from core.cache import ByteLRUCache
 from core.cancel import Cancellation
-from core.cost import CostModel
+from core.cost import CostModel, segment_figures
 from core.detour import Candidate, DetourOutcome, check_max_detour, search_multiplier
 from core.errors import (BlockedPointError, CancelledError, NoConnectionError, NoPathError,
                          OutOfBoundsError, PlanningError)
@@ -28,14 +28,14 @@ from core.field import CrowdField
 from core.matrix import (CELL_ROWS, EMPTY_DIRECT, DirectSegments, PointProblem,
                          integrate_direct, point_keys, read_cells)
 from core.objective import Objective, Weighting
-from core.refine import quick_refine
+from core.refine import quick_refine_scored
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
                          grow_trees, link_point, no_connection, within_vertices)
 from core.timefield import TimeDependentField
 from core.timeplan import DEFAULT_ARC_RULE, DEFAULT_DEPART_BUCKET, TimePlanning
 from core.timesearch import evaluate_path_at
-from core.trajectory import Profile, Totals, evaluate_path, path_totals
+from core.trajectory import Profile, Totals, evaluate_path
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
 #: service passes one that loads persisted roadmaps first.
@@ -378,15 +378,15 @@ class Planner:
         naive_roadmap = naive_totals
         max_segment = 0.5 * rm.radius
         if refine:
-            naive_path = quick_refine(self.field, rm.free, naive_raw, model, naive, max_segment)
-            naive_totals = path_totals(self.field, naive_path, model)
+            naive_path, naive_totals = quick_refine_scored(self.field, rm.free, naive_raw, model,
+                                                           naive, max_segment)
         if objective is Objective.NAIVE:
             path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
         else:
             path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
-                path = quick_refine(self.field, rm.free, social_raw, model, social, max_segment)
-                totals = path_totals(self.field, path, model)
+                path, totals = quick_refine_scored(self.field, rm.free, social_raw, model,
+                                                   social, max_segment)
             refined_social = path, totals
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
@@ -746,8 +746,11 @@ class _QueryLinks:
         """(4,) objective, invasiveness, duration and length of the straight segment start ->
         goal (NaN if it is blocked), integrated once."""
         if self._direct is None:
-            self._direct = integrate_direct(self.planner.field, self.roadmap.free, self.model,
-                                            self.start_point[None], self.goal_point[None])[:, 0]
+            a, b = self.start_point, self.goal_point
+            if np.array_equal(a, b) or not self.roadmap.free.segment_free(a, b):
+                self._direct = np.full(4, np.nan)
+            else:
+                self._direct = np.array(segment_figures(self.planner.field, a, b, self.model))
         return self._direct
 
     def _get(self, name: str, point: np.ndarray) -> PointLink:
@@ -828,9 +831,8 @@ class _Capped:
             # Refined under the relaxed cost (which the capped path minimises, so it stays
             # about as long) and under the social cost alone; kept only within the cap.
             for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
-                refined = quick_refine(planner.field, rm.free, raw, self.links.model, w,
-                                       self.max_segment)
-                refined_totals = path_totals(planner.field, refined, self.links.model)
+                refined, refined_totals = quick_refine_scored(
+                    planner.field, rm.free, raw, self.links.model, w, self.max_segment)
                 if refined_totals.length <= budget:
                     options.append((refined, refined_totals))
         options.append((naive_path, naive_totals))

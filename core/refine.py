@@ -34,6 +34,7 @@ from core.cost import CostModel, default_step, integrate_segments, speed_at
 from core.field import CrowdField
 from core.objective import Objective, Weighting
 from core.obstacles import FreeSpace
+from core.trajectory import Totals, path_totals
 
 SegmentCost = Callable[[np.ndarray, np.ndarray], np.ndarray]
 
@@ -65,14 +66,31 @@ def length_cost(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 def subdivide(path: np.ndarray, max_segment: float) -> np.ndarray:
     """Insert evenly spaced waypoints so that no segment is longer than ``max_segment`` m."""
-    path = np.asarray(path, dtype=np.float64)
-    delta = np.diff(path, axis=0)
-    pieces = np.maximum(np.ceil(np.hypot(*delta.T) / max_segment), 1).astype(np.int64)
-    segment = np.repeat(np.arange(len(delta)), pieces)
-    first = np.cumsum(pieces) - pieces
-    fraction = (np.arange(int(pieces.sum())) - first[segment]) / pieces[segment]
-    points = path[:-1][segment] + fraction[:, None] * delta[segment]
-    return np.vstack([points, path[-1:]])
+    path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
+    return path.copy() if len(path) < 2 else _subdivide(path, float(max_segment))
+
+
+@numba.njit(nogil=True, cache=True)
+def _subdivide(path, max_segment):
+    """Each segment of ``path`` (K, 2) cut into ceil(length / max_segment) (>= 1) equal
+    pieces; the waypoints a + (j / pieces) (b - a) and the last point."""
+    k = path.shape[0]
+    pieces = np.empty(max(k - 1, 0), dtype=np.int64)
+    for i in range(k - 1):
+        length = np.hypot(path[i + 1, 0] - path[i, 0], path[i + 1, 1] - path[i, 1])
+        pieces[i] = max(int(np.ceil(length / max_segment)), 1)
+    out = np.empty((pieces.sum() + 1, 2))
+    row = 0
+    for i in range(k - 1):
+        dx = path[i + 1, 0] - path[i, 0]
+        dy = path[i + 1, 1] - path[i, 1]
+        for j in range(pieces[i]):
+            fraction = j / pieces[i]
+            out[row, 0] = path[i, 0] + fraction * dx
+            out[row, 1] = path[i, 1] + fraction * dy
+            row += 1
+    out[row] = path[k - 1]
+    return out
 
 
 def refine_path(
@@ -308,24 +326,36 @@ def quick_refine(
     search with exact segment checks, and the descent repeats. All of it runs compiled
     (numba, no GIL). If nothing improves, ``path`` itself is returned.
     """
+    return quick_refine_scored(field, free, path, model, weighting, max_segment)[0]
+
+
+def quick_refine_scored(
+    field: CrowdField,
+    free: FreeSpace,
+    path: np.ndarray,
+    model: CostModel,
+    weighting: Weighting,
+    max_segment: float,
+) -> tuple[np.ndarray, Totals]:
+    """:func:`quick_refine`'s path and its totals (:func:`core.trajectory.path_totals`),
+    which the comparison with ``path`` needed anyway: a caller that reports the refined
+    path's figures integrates nothing more."""
     path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
+    start = path_totals(field, path, model)
     if len(path) <= 2:
-        return path.copy()
+        return path.copy(), start
     if weighting.objective is Objective.SOCIAL:
         w_objective, w_length = 1.0, weighting.tie
     else:
         w_objective, w_length = 0.0, 1.0
     xmin, ymin, xmax, ymax = field.bounds
     dx, dy = field.spacing
-    par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
-                    w_objective, w_length, 1.0])
-    coarse = par.copy()
-    coarse[9] = QUICK_PIECE_SCALE
+    coarse = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
+                       w_objective, w_length, QUICK_PIECE_SCALE])
     grids = (field.density, field.velocity_x, field.velocity_y, field.variance)
     edges, rings, ring_boxes = _boundaries(free)
     fb = free.bounds
     box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
-    start_value = _path_value(path, *grids, par, np.zeros((0, 2)))
     if weighting.objective is Objective.SOCIAL:
         points = subdivide(path, max_segment)
     else:
@@ -336,8 +366,12 @@ def quick_refine(
     _refine_kernel(points, *grids, coarse, edges, rings, ring_boxes, box, trust,
                    QUICK_ITERATIONS, QUICK_POLISH_ITERATIONS, QUICK_ROUNDS, QUICK_SWEEPS,
                    default_step(field) / 8, QUICK_HALVINGS)
-    value = _path_value(points, *grids, par, np.zeros((0, 2)))
-    return points if value < start_value else path.copy()
+    end = path_totals(field, points, model)
+
+    def weight(t: Totals) -> float:
+        return w_objective * t.objective + w_length * t.length
+
+    return (points, end) if weight(end) < weight(start) else (path.copy(), start)
 
 
 def _boundaries(free: FreeSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -10,14 +10,15 @@ cumulative values.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
 
 from numba import njit
 
-from core.cost import (CostModel, field_values, grid_arguments, integrate_segments,
-                       model_arguments, piece_counts, speed_at)
+from core.cost import (CostModel, _segment_integral, field_values, grid_arguments,
+                       model_arguments, speed_at)
 from core.errors import InvalidParameterError
 from core.field import CrowdField
 
@@ -70,17 +71,41 @@ class Profile:
         length = float(self.s[-1])
         if count <= 2 or length <= 0:
             return self
-        if spacing is not None and length / spacing <= max_points - 1:
-            wanted = np.append(np.arange(0.0, length, spacing), length)
-        else:
-            wanted = np.linspace(0.0, length, max_points)
-        # The sample nearest each wanted arc length.
-        right = np.clip(np.searchsorted(self.s, wanted), 1, count - 1)
-        nearer_left = (wanted - self.s[right - 1]) <= (self.s[right] - wanted)
-        keep = np.unique(np.concatenate([[0], right - nearer_left, [count - 1]]))
-        return Profile(*(np.take(column, keep) for column in (
-            self.s, self.t, self.x, self.y, self.speed, self.invasiveness_rate,
-            self.invasiveness)))
+        keep = _nearest_samples(self.s, max_points, 0.0 if spacing is None else float(spacing))
+        columns = np.stack([self.s, self.t, self.x, self.y, self.speed,
+                            self.invasiveness_rate, self.invasiveness])
+        return Profile(*np.take(columns, keep, axis=1))
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _nearest_samples(s, max_points, spacing):  # pragma: no cover - compiled
+    """Indices, increasing and distinct, of the sample of arc lengths ``s`` (non-decreasing)
+    nearest each wanted arc length: every ``spacing`` m and the end, if that needs no more
+    than ``max_points``, else ``max_points`` evenly spread; the first and last always."""
+    count = s.shape[0]
+    length = s[count - 1]
+    if spacing > 0 and length / spacing <= max_points - 1:
+        wanted = int(math.ceil(length / spacing))  # 0, spacing, ... below length, then length
+        gap = spacing
+    else:
+        wanted = max_points - 1
+        gap = length / wanted
+    keep = np.empty(wanted + 2, dtype=np.int64)
+    keep[0] = 0
+    kept = 1
+    right = 1
+    for w in range(1, wanted + 1):
+        target = length if w == wanted else w * gap
+        while right < count - 1 and s[right] < target:  # first sample at or past target
+            right += 1
+        index = right - 1 if target - s[right - 1] <= s[right] - target else right
+        if index > keep[kept - 1]:
+            keep[kept] = index
+            kept += 1
+    if keep[kept - 1] != count - 1:
+        keep[kept] = count - 1
+        kept += 1
+    return keep[:kept]
 
 
 #: Profile samples a plan answer carries unless asked otherwise: enough for a robot's
@@ -89,16 +114,15 @@ DEFAULT_PROFILE_POINTS = 200
 
 def path_totals(field: CrowdField, path: np.ndarray, model: CostModel) -> Totals:
     """The totals of following ``path`` (K, 2) m at the model's optimal speed, without its
-    profile: the sums of its segments' integrals (one compiled pass), the same figures
-    :func:`evaluate_path` reports up to the order of summation."""
-    path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
+    profile: the sums of its segments' integrals as arcs are integrated
+    (:func:`core.cost.integrate_segments`), in one compiled pass; the figures
+    :func:`evaluate_path` reports, up to the order of summation."""
+    path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
     if len(path) < 2:
         return Totals(0.0, 0.0, 0.0, 0.0)
-    c = integrate_segments(field, path[:-1], path[1:], model)
-    invasiveness = float(c.invasiveness_forward.sum())
-    duration = float(c.duration.sum())
-    return Totals(invasiveness, invasiveness + model.time_weight * duration,
-                  float(c.length.sum()), duration)
+    invasiveness, duration, length = _path_sums(*grid_arguments(field, None), path,
+                                                *model_arguments(model))
+    return Totals(invasiveness, invasiveness + model.time_weight * duration, length, duration)
 
 
 def evaluate_path(
@@ -107,58 +131,75 @@ def evaluate_path(
     """Profile and totals of following ``path`` (K, 2) m at the model's optimal speed.
 
     Segments are cut into pieces as arcs are (:func:`core.cost.piece_counts`, ``step`` m if
-    given); one compiled pass fills every sample's columns, so the cost is a few
-    nanoseconds per sample however many segments the path has.
+    given); one compiled pass fills every sample's columns and their running integrals, so
+    the cost is a few nanoseconds per sample however many segments the path has.
     """
-    path = np.asarray(path, dtype=np.float64).reshape(-1, 2)
-    a, b = path[:-1], path[1:]
-    delta = b - a
-    length = np.hypot(delta[:, 0], delta[:, 1])
-    keep = length > 0
-    a, delta, length = a[keep], delta[keep], length[keep]
-    if len(a) == 0:  # start == goal
+    path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
+    rows, length = _profile_rows(*grid_arguments(field, step), path, *model_arguments(model))
+    if rows.shape[1] == 0:  # start == goal
         zero = np.zeros(1)
         profile = Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero)
         return profile, Totals(0.0, 0.0, 0.0, 0.0)
-    pieces = piece_counts(field, delta, step)
-    columns = np.empty((_COLUMNS, int(pieces.sum() + len(pieces))))
-    cells, nx, ny, xmin, ymin, dx, dy, _ = grid_arguments(field, step)
-    _sample_path(cells, nx, ny, xmin, ymin, dx, dy, np.ascontiguousarray(a),
-                 np.ascontiguousarray(delta), length, pieces, *model_arguments(model), columns)
-    x, y, speed, rate, step_s, step_time, step_inv = columns
-    s = np.cumsum(step_s)
-    t = np.cumsum(step_time)
-    cumulative = np.cumsum(step_inv)
-    profile = Profile(s, t, x, y, speed, rate, cumulative)
+    s, t, x, y, speed, rate, cumulative = rows
     duration = float(t[-1])
     invasiveness = float(cumulative[-1])
-    totals = Totals(invasiveness, invasiveness + model.time_weight * duration,
-                    float(length.sum()), duration)
-    return profile, totals
+    return (Profile(s, t, x, y, speed, rate, cumulative),
+            Totals(invasiveness, invasiveness + model.time_weight * duration, length, duration))
 
 
-#: Rows _sample_path fills: x, y, speed, rate at each sample, and the arc length, time and
-#: invasiveness that accrue just before it.
+#: Rows of a profile's samples in compiled code: x, y, speed, rate at each sample, and the
+#: arc length, time and invasiveness that accrue just before it (the time-dependent
+#: sampler's layout).
 _COLUMNS = 7
 
 
-@njit(nogil=True, cache=True)
-def _sample_path(cells, nx, ny, xmin, ymin, dx, dy, a, delta, length, pieces, min_speed,
-                 speed_cap, time_weight, out):  # pragma: no cover - compiled
-    """Fill ``out`` (7, samples) for consecutive segments a[k] -> a[k] + delta[k], each cut
-    into pieces[k] equal pieces sampled at their ends (so pieces[k] + 1 samples, the
-    waypoints twice). A piece accrues by the midpoint rule, as in arc costs; nothing
-    accrues at a waypoint."""
+@njit(nogil=True, cache=True, error_model="numpy")
+def _pieces(delta_x, delta_y, length, dx, dy, step):  # pragma: no cover - compiled
+    """:func:`core.cost.piece_counts` of one segment."""
+    if step > 0:
+        halves = length / step
+    else:
+        halves = math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy))
+    return max(int(math.ceil(halves)), 1)
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, speed_cap,
+                  time_weight):  # pragma: no cover - compiled
+    """(7, samples) rows s, t, x, y, speed, rate, cumulative invasiveness of the polyline
+    ``path``, and its length (m). Each segment of positive length is cut into m pieces
+    sampled at their ends (m + 1 samples, the waypoints twice); a piece accrues by the
+    midpoint rule, as arcs do, on the sample that ends it; nothing accrues at a waypoint."""
+    total = 0
+    for k in range(path.shape[0] - 1):
+        delta_x = path[k + 1, 0] - path[k, 0]
+        delta_y = path[k + 1, 1] - path[k, 1]
+        length = math.hypot(delta_x, delta_y)
+        if length > 0:
+            total += _pieces(delta_x, delta_y, length, dx, dy, step) + 1
+    out = np.empty((7, total))
     i = 0
-    for k in range(a.shape[0]):
-        m = pieces[k]
-        ux = delta[k, 0] / length[k]
-        uy = delta[k, 1] / length[k]
-        ds = length[k] / m
+    s = 0.0
+    t = 0.0
+    cumulative = 0.0
+    path_length = 0.0
+    for k in range(path.shape[0] - 1):
+        ax = path[k, 0]
+        ay = path[k, 1]
+        delta_x = path[k + 1, 0] - ax
+        delta_y = path[k + 1, 1] - ay
+        length = math.hypot(delta_x, delta_y)
+        if not length > 0:
+            continue
+        path_length += length
+        m = _pieces(delta_x, delta_y, length, dx, dy, step)
+        ux = delta_x / length
+        uy = delta_y / length
+        ds = length / m
         for p in range(2 * m + 1):  # even p: a sample at p / 2m; odd p: a piece's midpoint
             f = p / (2.0 * m)
-            x = a[k, 0] + f * delta[k, 0]
-            y = a[k, 1] + f * delta[k, 1]
+            x = ax + f * delta_x
+            y = ay + f * delta_y
             rho, mu_x, mu_y, s2 = field_values(cells, nx, ny, (x - xmin) / dx, (y - ymin) / dy)
             mean_square = mu_x * mu_x + mu_y * mu_y + s2
             speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
@@ -167,18 +208,36 @@ def _sample_path(cells, nx, ny, xmin, ymin, dx, dy, a, delta, length, pieces, mi
                          - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
             rate = max(speed * per_metre, 0.0)
             if p % 2 == 1:  # the piece's figures accrue on the sample that ends it
-                out[4, i + 1] = ds
-                out[5, i + 1] = ds / speed
-                out[6, i + 1] = ds / speed * rate
+                s += ds
+                t += ds / speed
+                cumulative += ds / speed * rate
                 continue
             if p > 0:
                 i += 1
-            out[0, i] = x
-            out[1, i] = y
-            out[2, i] = speed
-            out[3, i] = rate
-            if p == 0:
-                out[4, i] = 0.0
-                out[5, i] = 0.0
-                out[6, i] = 0.0
+            out[0, i] = s
+            out[1, i] = t
+            out[2, i] = x
+            out[3, i] = y
+            out[4, i] = speed
+            out[5, i] = rate
+            out[6, i] = cumulative
         i += 1
+    return out, path_length
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _path_sums(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, speed_cap,
+               time_weight):  # pragma: no cover - compiled
+    """(invasiveness, duration s, length m) of the polyline ``path``: its segments' arc
+    integrals (:func:`core.cost._segment_integral`), summed in order."""
+    invasiveness = 0.0
+    duration = 0.0
+    length = 0.0
+    for k in range(path.shape[0] - 1):
+        segment, time, forward, _ = _segment_integral(
+            cells, nx, ny, xmin, ymin, dx, dy, step, path[k, 0], path[k, 1], path[k + 1, 0],
+            path[k + 1, 1], min_speed, speed_cap, time_weight)
+        invasiveness += forward
+        duration += time
+        length += segment
+    return invasiveness, duration, length

@@ -10,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from core import CostModel, InvalidParameterError, integrate_segments, optimal_speed
-from core.cost import invasiveness_rate, piece_counts
+from core.cost import invasiveness_rate, piece_counts, segment_figures
 from core.field import uniform_field
 
 from tests.core.conftest import blob_field, vortex_field
@@ -164,6 +164,19 @@ def test_degenerate_segment_costs_zero():
     p = np.array([[3.0, 3.0]])
     seg = integrate_segments(f, p, p, CostModel())
     assert all(float(x[0]) == 0.0 for x in seg)
+
+
+@given(seed=st.integers(0, 10_000), lam=st.sampled_from([0.0, 0.7]))
+@settings(max_examples=30, deadline=None)
+def test_one_segments_figures_are_its_batch_figures(seed, lam):
+    f = vortex_field()
+    model = CostModel(time_weight=lam, max_speed=1.5 if lam else None)
+    a, b = random_segments(np.random.default_rng(seed), 20, max_length=3.0)
+    batch = integrate_segments(f, a, b, model)
+    for k in range(len(a)):
+        assert segment_figures(f, a[k], b[k], model) == (
+            batch.objective_forward[k], batch.invasiveness_forward[k], batch.duration[k],
+            batch.length[k])
 
 
 def test_batching_does_not_change_a_segments_cost():

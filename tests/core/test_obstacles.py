@@ -47,6 +47,8 @@ def test_segment_checks_agree_with_a_plain_shapely_check(seed, clearance):
     lines = shapely.linestrings(np.stack([a, b], axis=1))
     expected = ~shapely.intersects(free.blocked, lines)
     np.testing.assert_array_equal(free.segments_free(a, b), expected)
+    # The one-segment test a single query uses answers the same, segment by segment.
+    assert [free.segment_free(a[k], b[k]) for k in range(100)] == list(expected[:100])
 
 
 def test_no_obstacles_everything_is_free():

@@ -6,11 +6,11 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings, strategies as st
+from hypothesis import example, given, settings, strategies as st
 
 from core import CostModel, evaluate_path, integrate_segments
 from core.cost import point_rates
-from core.trajectory import path_totals
+from core.trajectory import _nearest_samples, path_totals
 from core.errors import InvalidParameterError
 from core.field import uniform_field
 
@@ -129,6 +129,34 @@ def test_a_sampled_profile_is_a_subset_that_keeps_the_ends_and_the_bound(points,
         # About ``spacing`` apart: within one integration piece of it.
         piece = np.diff(dense.s).max()
         assert np.all(gaps[:-1] <= spacing + 2 * piece + 1e-12)
+
+
+def _nearest_by_searchsorted(s: np.ndarray, points: int, spacing: float | None) -> np.ndarray:
+    """The selection rule of Profile.sampled written with numpy: the sample nearest each
+    wanted arc length (ties to the earlier one), the ends always, no repeats."""
+    length = float(s[-1])
+    if spacing is not None and length / spacing <= points - 1:
+        wanted = np.append(np.arange(0.0, length, spacing), length)
+    else:
+        wanted = np.linspace(0.0, length, points)
+    right = np.clip(np.searchsorted(s, wanted), 1, len(s) - 1)
+    nearer_left = (wanted - s[right - 1]) <= (s[right] - wanted)
+    return np.unique(np.concatenate([[0], right - nearer_left, [len(s) - 1]]))
+
+
+@given(gaps=st.lists(st.sampled_from([0.0, 0.01, 0.05, 0.1, 0.37, 1.0]), min_size=2,
+                     max_size=300),
+       points=st.integers(2, 400), spacing=st.one_of(st.none(), st.floats(0.001, 20.0)))
+@example(gaps=[0.5, 1.0, 0.5], points=3, spacing=None)  # 1.0 is as near 0.5 as 1.5
+@example(gaps=[0.25, 0.5, 0.0, 0.25], points=5, spacing=0.5)
+@settings(max_examples=200, deadline=None)
+def test_the_compiled_selection_is_the_nearest_sample_rule(gaps, points, spacing):
+    # Repeated arc lengths (a waypoint's two samples) and exact ties included.
+    s = np.concatenate([[0.0], np.cumsum(gaps)])
+    if s[-1] <= 0:
+        return
+    assert np.array_equal(_nearest_samples(s, points, 0.0 if spacing is None else spacing),
+                          _nearest_by_searchsorted(s, points, spacing))
 
 
 def test_sampling_asks_for_the_first_and_last_points():

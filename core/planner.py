@@ -379,14 +379,14 @@ class Planner:
         max_segment = 0.5 * rm.radius
         if refine:
             naive_path, naive_totals = quick_refine_scored(self.field, rm.free, naive_raw, model,
-                                                           naive, max_segment)
+                                                           naive, max_segment, naive_totals)
         if objective is Objective.NAIVE:
             path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
         else:
             path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
                 path, totals = quick_refine_scored(self.field, rm.free, social_raw, model,
-                                                   social, max_segment)
+                                                   social, max_segment, social_totals)
             refined_social = path, totals
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
@@ -832,7 +832,8 @@ class _Capped:
             # about as long) and under the social cost alone; kept only within the cap.
             for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
                 refined, refined_totals = quick_refine_scored(
-                    planner.field, rm.free, raw, self.links.model, w, self.max_segment)
+                    planner.field, rm.free, raw, self.links.model, w, self.max_segment,
+                    raw_totals)
                 if refined_totals.length <= budget:
                     options.append((refined, refined_totals))
         options.append((naive_path, naive_totals))

@@ -336,12 +336,14 @@ def quick_refine_scored(
     model: CostModel,
     weighting: Weighting,
     max_segment: float,
+    totals: Totals | None = None,
 ) -> tuple[np.ndarray, Totals]:
     """:func:`quick_refine`'s path and its totals (:func:`core.trajectory.path_totals`),
     which the comparison with ``path`` needed anyway: a caller that reports the refined
-    path's figures integrates nothing more."""
+    path's figures integrates nothing more. ``totals`` are ``path``'s if known (a roadmap
+    path's sums of arc integrals), else they are integrated."""
     path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
-    start = path_totals(field, path, model)
+    start = path_totals(field, path, model) if totals is None else totals
     if len(path) <= 2:
         return path.copy(), start
     if weighting.objective is Objective.SOCIAL:

@@ -284,10 +284,10 @@ def field_values(cells, nx, ny, gx, gy):  # pragma: no cover - compiled
     tx = gx - col
     ty = gy - row
     c = row * (nx - 1) + col
-    rho = cells[0, c] + cells[4, c] * tx + (cells[8, c] + cells[12, c] * tx) * ty
-    mu_x = cells[1, c] + cells[5, c] * tx + (cells[9, c] + cells[13, c] * tx) * ty
-    mu_y = cells[2, c] + cells[6, c] * tx + (cells[10, c] + cells[14, c] * tx) * ty
-    s2 = cells[3, c] + cells[7, c] * tx + (cells[11, c] + cells[15, c] * tx) * ty
+    rho = cells[c, 0, 0] + cells[c, 1, 0] * tx + (cells[c, 2, 0] + cells[c, 3, 0] * tx) * ty
+    mu_x = cells[c, 0, 1] + cells[c, 1, 1] * tx + (cells[c, 2, 1] + cells[c, 3, 1] * tx) * ty
+    mu_y = cells[c, 0, 2] + cells[c, 1, 2] * tx + (cells[c, 2, 2] + cells[c, 3, 2] * tx) * ty
+    s2 = cells[c, 0, 3] + cells[c, 1, 3] * tx + (cells[c, 2, 3] + cells[c, 3, 3] * tx) * ty
     return rho, mu_x, mu_y, s2
 
 

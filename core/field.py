@@ -228,7 +228,10 @@ class CrowdField:
         g00, g01 = grids[:, :-1, :-1], grids[:, :-1, 1:]
         g10, g11 = grids[:, 1:, :-1], grids[:, 1:, 1:]
         cells = np.concatenate([g00, g01 - g00, g10 - g00, g11 - g01 - g10 + g00])
-        object.__setattr__(self, "_cells", _readonly(cells.reshape(16, -1).copy()))
+        # Cell-major (cell, term, quantity): a cell's 16 coefficients are adjacent (two cache
+        # lines), so compiled code reads a sample's values from one place.
+        by_cell = np.ascontiguousarray(cells.reshape(4, 4, -1).transpose(2, 0, 1))
+        object.__setattr__(self, "_cells", _readonly(by_cell))
         object.__setattr__(self, "digest", self._compute_digest())
 
     @classmethod
@@ -311,10 +314,10 @@ class CrowdField:
 
     @property
     def cells(self) -> np.ndarray:
-        """Bilinear coefficients (16, (ny - 1) (nx - 1)) of every cell, read-only: rows 0-3
-        the values (rho, mu_x, mu_y, s2) at the cell's lower-left node, 4-7 their x slopes,
-        8-11 their y slopes, 12-15 the cross terms, all per grid unit (see
-        :meth:`interpolate_grid`); cell (row, col) is column row * (nx - 1) + col."""
+        """Bilinear coefficients ((ny - 1) (nx - 1), 4, 4) of every cell, read-only:
+        [cell, term, quantity], quantities (rho, mu_x, mu_y, s2), terms their values at the
+        cell's lower-left node, their x slopes, y slopes and cross terms, all per grid unit
+        (see :meth:`interpolate_grid`); cell (row, col) is row * (nx - 1) + col."""
         return self._cells
 
     @property
@@ -344,10 +347,9 @@ class CrowdField:
         ty = gy - row
         # One gather of the cell's 16 bilinear coefficients (4 values x 4 terms) per point;
         # np.take is much faster than fancy indexing for this.
-        c = np.take(self._cells, row * (nx - 1) + col, axis=1)
-        values = c[0:4]
-        values += c[4:8] * tx
-        values += (c[8:12] + c[12:16] * tx) * ty
+        c = np.take(self._cells, row * (nx - 1) + col, axis=0).transpose(1, 2, 0)
+        values = c[0] + c[1] * tx
+        values += (c[2] + c[3] * tx) * ty
         return values
 
     def _compute_digest(self) -> str:

@@ -354,7 +354,8 @@ def quick_refine_scored(
     dx, dy = field.spacing
     coarse = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
                        w_objective, w_length, QUICK_PIECE_SCALE])
-    grids = (field.density, field.velocity_x, field.velocity_y, field.variance)
+    ny, nx = field.shape
+    grids = (field.cells, nx, ny)
     edges, rings, ring_boxes = _boundaries(free)
     fb = free.bounds
     box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
@@ -400,21 +401,17 @@ def _boundaries(free: FreeSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
-def _bilinear(grid, row, col, tx, ty):
-    """Value and grid-unit derivatives of one grid's bilinear patch, as the field computes
-    it (same coefficients, same order of operations)."""
-    g00 = grid[row, col]
-    g01 = grid[row, col + 1]
-    g10 = grid[row + 1, col]
-    g11 = grid[row + 1, col + 1]
-    c1 = g01 - g00
-    c2 = g10 - g00
-    c3 = g11 - g01 - g10 + g00
-    return g00 + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
+def _bilinear(cells, c, q, tx, ty):
+    """Value and grid-unit derivatives of quantity ``q`` in cell ``c``'s bilinear patch
+    (:attr:`CrowdField.cells`), as the field computes it (same order of operations)."""
+    c1 = cells[c, 1, q]
+    c2 = cells[c, 2, q]
+    c3 = cells[c, 3, q]
+    return cells[c, 0, q] + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
 
 
 @numba.njit(nogil=True, cache=True)
-def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
+def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
 
@@ -424,7 +421,6 @@ def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
     """
     xmin, ymin, dx, dy = par[0], par[1], par[2], par[3]
     vmin, vcap, lam, w_obj, w_len = par[4], par[5], par[6], par[7], par[8]
-    ny, nx = rho_g.shape
     ddx = bx - ax
     ddy = by - ay
     length = np.hypot(ddx, ddy)
@@ -466,10 +462,11 @@ def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
         row = min(int(gy), ny - 2)
         tx = gx - col
         ty = gy - row
-        rho, rho_x, rho_y = _bilinear(rho_g, row, col, tx, ty)
-        mux, mux_x, mux_y = _bilinear(mux_g, row, col, tx, ty)
-        muy, muy_x, muy_y = _bilinear(muy_g, row, col, tx, ty)
-        s2, s2_x, s2_y = _bilinear(s2_g, row, col, tx, ty)
+        c = row * (nx - 1) + col
+        rho, rho_x, rho_y = _bilinear(cells, c, 0, tx, ty)
+        mux, mux_x, mux_y = _bilinear(cells, c, 1, tx, ty)
+        muy, muy_x, muy_y = _bilinear(cells, c, 2, tx, ty)
+        s2, s2_x, s2_y = _bilinear(cells, c, 3, tx, ty)
         mean_square = mux * mux + muy * muy + s2
         speed = speed_at(rho, mean_square, vmin, vcap, lam)
         pace = 1.0 / speed
@@ -509,7 +506,7 @@ def _segment_cost(rho_g, mux_g, muy_g, s2_g, par, ax, ay, bx, by, gradient):
 
 
 @numba.njit(nogil=True, cache=True)
-def _path_value(points, rho_g, mux_g, muy_g, s2_g, par, gradient):
+def _path_value(points, cells, nx, ny, par, gradient):
     """Weighted cost of the polyline ``points`` (K, 2); its gradient in ``gradient`` (K, 2)
     (endpoints included) unless that is empty."""
     want = gradient.shape[0] > 0
@@ -518,7 +515,7 @@ def _path_value(points, rho_g, mux_g, muy_g, s2_g, par, gradient):
     one = np.zeros(4 if want else 0)
     total = 0.0
     for i in range(points.shape[0] - 1):
-        total += _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[i, 0], points[i, 1],
+        total += _segment_cost(cells, nx, ny, par, points[i, 0], points[i, 1],
                                points[i + 1, 0], points[i + 1, 1], one)
         if want:
             gradient[i, 0] += one[0]
@@ -575,7 +572,7 @@ def _clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
 
 
 @numba.njit(nogil=True, cache=True)
-def _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box, trust,
+def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
              iterations, halvings):
     """Move the interior waypoints of ``points`` (K, 2) in place by projected L-BFGS; every
     accepted step lowers the cost. Before each step every waypoint gets a box of half-width
@@ -589,7 +586,7 @@ def _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, b
     n = 2 * (k - 2)
     cap = trust * np.sqrt(2.0) / 0.99
     full_grad = np.empty_like(points)
-    value = _path_value(points, rho_g, mux_g, muy_g, s2_g, par, full_grad)
+    value = _path_value(points, cells, nx, ny, par, full_grad)
     x = points[1:-1].copy().ravel()
     grad = full_grad[1:-1].copy().ravel()
     steps = np.zeros((memory, n))
@@ -657,7 +654,7 @@ def _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, b
             for j in range(n):
                 candidate[j] = min(max(x[j] + t * q[j], lo[j]), hi[j])
             trial[1:-1] = candidate.reshape(-1, 2)
-            new_value = _path_value(trial, rho_g, mux_g, muy_g, s2_g, par, full_grad)
+            new_value = _path_value(trial, cells, nx, ny, par, full_grad)
             if new_value < value:
                 accepted = True
                 break
@@ -686,7 +683,7 @@ def _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, b
 
 
 @numba.njit(nogil=True, cache=True)
-def _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box, near,
+def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
             first_step, min_step, sweeps):
     """Pattern search, Gauss-Seidel order, over the waypoints within ``near`` m of an
     obstacle: each tries eight moves of its step with its neighbours fixed and takes the
@@ -696,7 +693,7 @@ def _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, bo
     none = np.zeros(0)
     cost = np.empty(k - 1)
     for j in range(k - 1):
-        cost[j] = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[j, 0], points[j, 1],
+        cost[j] = _segment_cost(cells, nx, ny, par, points[j, 0], points[j, 1],
                                 points[j + 1, 0], points[j + 1, 1], none)
     step = np.zeros(k)
     for i in range(1, k - 1):
@@ -727,9 +724,9 @@ def _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, bo
                 cy = points[i, 1] + step[i] * angle_y
                 if not (box[0] <= cx <= box[2] and box[1] <= cy <= box[3]):
                     continue
-                c_in = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, points[i - 1, 0],
+                c_in = _segment_cost(cells, nx, ny, par, points[i - 1, 0],
                                      points[i - 1, 1], cx, cy, none)
-                c_out = _segment_cost(rho_g, mux_g, muy_g, s2_g, par, cx, cy,
+                c_out = _segment_cost(cells, nx, ny, par, cx, cy,
                                       points[i + 1, 0], points[i + 1, 1], none)
                 if c_in + c_out >= best:
                     continue
@@ -757,19 +754,19 @@ def _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, bo
 
 
 @numba.njit(nogil=True, cache=True)
-def _refine_kernel(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+def _refine_kernel(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
                    trust, iterations, polish_iterations, rounds, sweeps, min_step, halvings):
     """Descend, then up to ``rounds`` times polish near obstacles and descend again, in
     place on ``points``; returns the final cost."""
-    value = _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+    value = _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
                      trust, iterations, halvings)
     if edges.shape[0] == 0:
         return value
     for _ in range(rounds):
-        if not _polish(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes, box,
+        if not _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
                        4.0 * trust, 0.5 * trust, min_step, sweeps):
             break
-        value = _descend(points, rho_g, mux_g, muy_g, s2_g, par, edges, rings, ring_boxes,
+        value = _descend(points, cells, nx, ny, par, edges, rings, ring_boxes,
                          box, trust, polish_iterations, halvings)
     return value
 

@@ -278,7 +278,7 @@ class TimeDependentField:
 
     @property
     def stacked_cells(self) -> np.ndarray:
-        """The slices' bilinear coefficients (K, 16, cells), read-only, made on first use
+        """The slices' bilinear coefficients (K, cells, 4, 4), read-only, made on first use
         (what compiled code evaluating the field at any time takes)."""
         stacked = self.__dict__.get("_stacked")
         if stacked is None:

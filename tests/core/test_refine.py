@@ -96,7 +96,8 @@ def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
     dx, dy = field.spacing
     par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
                     w_objective, w_length, 1.0])
-    return (field.density, field.velocity_x, field.velocity_y, field.variance), par
+    ny, nx = field.shape
+    return (field.cells, nx, ny), par
 
 
 def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):

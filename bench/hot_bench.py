@@ -24,9 +24,13 @@ process group, temporary data dir, 127.0.0.1 only, always killed), uploads http_
    each in a child process with a timeout (bench/ompl_prm.py's adapter: Python validity and
    the same invasiveness objective). Reported as OMPL build time / our cold plan time.
 3. **Warm plans** on a new 1-worker server on the same store, every goal's trees cached
-   (checked through /metrics): 500 sequential plans (200 with --quick) over one kept-alive
-   connection, random free starts, 4 fixed goals, with the default answer and with
-   ``"profile": false`` (sent only if the server's OpenAPI PlanRequest has ``profile``); then
+   (checked through /metrics): 500 sequential plans (200 with --quick), random free starts,
+   4 fixed goals, sent alternately by a lean client (http.client, one kept-alive connection,
+   ready bytes: the target figures) and by httpx (reported beside them: on this shared
+   2-core machine its own JSON work between requests adds to the wall time and leaves the
+   server idle, and a server woken from idle answers more slowly), with the default answer
+   and with ``"profile": false`` (sent only if the server's OpenAPI PlanRequest has
+   ``profile``); then
    wrk (16 connections, 10 s, 5 s with --quick, 2 runs, 64 bodies in rotation) on plans and
    on GET /healthz of that server, alternately, and on plans of a 2-worker server (both
    workers warmed and checked first).
@@ -59,6 +63,7 @@ import shapely.geometry
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from http_bench import (
     SAMPLES,
+    LeanClient,
     Server,
     check,
     field_body,
@@ -333,24 +338,35 @@ def ompl_ratios(ompl: Row, cold: Row) -> dict[str, dict[str, float]]:
 
 def sequential(server: Server, field_id: str, goals: list[Point], starts: list[Point],
                extra: Row) -> Row:
-    """Plans one after another over one kept-alive connection (20 untimed first), with the
-    trees cache's misses before and after (a warm plan grows no tree)."""
+    """Plans one after another (20 untimed first), each from a new start, sent alternately
+    by a lean client (http.client over one kept-alive connection, the body as ready bytes:
+    the target figures) and by httpx (``httpx``: its summary, which adds the client's own
+    encoding and reading), so both see the same moments of a noisy machine; with the trees
+    cache's misses before and after (a warm plan grows no tree)."""
     base, path = server.base, plan_path(field_id)
-    times, sizes, statuses = [], [], {}
+    lean_times, httpx_times, sizes, statuses = [], [], [], {}
     misses_before = cache_counter(metrics_text(base), "misses", "trees")
+    lean = LeanClient(base)
     with httpx.Client(base_url=base, timeout=60.0) as c:
         for i, start in enumerate(starts[:20]):
             c.post(path, json={**plan_body(start, goals[i % len(goals)]), **extra})
         cpu = server_cpu(server)
         for i, start in enumerate(starts[20:]):
-            seconds, r = timed_post(c, path, {**plan_body(start, goals[i % len(goals)]), **extra})
-            statuses[r.status_code] = statuses.get(r.status_code, 0) + 1
-            if r.status_code == 200:
+            body = {**plan_body(start, goals[i % len(goals)]), **extra}
+            if i % 2 == 0:
+                seconds, status, content = lean.post(path, json.dumps(body).encode())
+                times = lean_times
+            else:
+                seconds, r = timed_post(c, path, body)
+                status, content, times = r.status_code, r.content, httpx_times
+            statuses[status] = statuses.get(status, 0) + 1
+            if status == 200:
                 times.append(seconds)
-                sizes.append(len(r.content))
+                sizes.append(len(content))
         cpu = server_cpu(server) - cpu
+    lean.close()
     misses_after = cache_counter(metrics_text(base), "misses", "trees")
-    return {**summary_ms(times), "statuses": statuses,
+    return {**summary_ms(lean_times), "httpx": summary_ms(httpx_times), "statuses": statuses,
             "errors": sum(n for code, n in statuses.items() if code != 200),
             "bytes_median": float(np.median(sizes)) if sizes else math.nan,
             "bytes_max": max(sizes, default=0), "options": extra,
@@ -472,9 +488,10 @@ def verdict(value: float, target: float, higher_is_better: bool = False) -> str:
 
 
 def latency_text(s: Row) -> str:
+    by_httpx = (f"; by httpx p50 {s['httpx']['p50_ms']:.2f} ms" if "httpx" in s else "")
     return (f"p50 {s['p50_ms']:.2f} / p90 {s['p90_ms']:.2f} / p99 {s['p99_ms']:.2f} ms "
-            f"(n={s['n']}, errors {s['errors']}), {s['bytes_median'] / 1e3:.1f} kB, server CPU "
-            f"{s['server_cpu_ms_per_plan']:.1f} ms/plan")
+            f"(n={s['n']}, errors {s['errors']}){by_httpx}, {s['bytes_median'] / 1e3:.1f} kB, "
+            f"server CPU {s['server_cpu_ms_per_plan']:.1f} ms/plan")
 
 
 def runs_text(values: list[float]) -> str:

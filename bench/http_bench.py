@@ -47,6 +47,7 @@ import argparse
 import asyncio
 import collections
 import hashlib
+import http.client
 import json
 import math
 import os
@@ -62,6 +63,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from urllib.parse import urlsplit
 from typing import Any
 
 import httpx
@@ -351,6 +353,27 @@ class Server:
 
 
 # -- sequential requests ----------------------------------------------------------------------
+
+class LeanClient:
+    """One kept-alive connection through the standard library's http.client, the body sent
+    as ready bytes: what the server takes plus the socket, without httpx's own work (which,
+    measured interleaved on this machine, adds 5-7 ms to reading a 750 kB answer)."""
+
+    def __init__(self, base: str) -> None:
+        parsed = urlsplit(base)
+        self.conn = http.client.HTTPConnection(parsed.hostname, parsed.port, timeout=300)
+
+    def post(self, path: str, payload: bytes) -> tuple[float, int, bytes]:
+        began = time.perf_counter()
+        self.conn.request("POST", path, body=payload,
+                          headers={"content-type": "application/json"})
+        r = self.conn.getresponse()
+        data = r.read()
+        return time.perf_counter() - began, r.status, data
+
+    def close(self) -> None:
+        self.conn.close()
+
 
 def timed_post(client: httpx.Client, path: str, body: Any) -> tuple[float, httpx.Response]:
     began = time.perf_counter()

@@ -32,7 +32,6 @@ Writes ``bench/results/matrix[-LABEL].json`` and ``.md`` (also printed).
 from __future__ import annotations
 
 import argparse
-import http.client
 import json
 import os
 import platform
@@ -41,13 +40,13 @@ import tempfile
 import time
 from pathlib import Path
 from typing import Any
-from urllib.parse import urlsplit
 
 import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from http_bench import (  # noqa: E402
+    LeanClient,
     ROADMAP,
     Server,
     check,
@@ -69,27 +68,6 @@ COMPACT = {"annotations": ["duration", "invasiveness"], "precision": 3}
 
 def body(starts, goals, **extra) -> dict[str, Any]:
     return {"starts": starts, "goals": goals, "roadmap": ROADMAP, **extra}
-
-
-class LeanClient:
-    """One kept-alive connection through the standard library's http.client, the body sent
-    as ready bytes: what the server takes plus the socket, without httpx's own work (which,
-    measured interleaved on this machine, adds 5-7 ms to reading a 750 kB answer)."""
-
-    def __init__(self, base: str) -> None:
-        parsed = urlsplit(base)
-        self.conn = http.client.HTTPConnection(parsed.hostname, parsed.port, timeout=300)
-
-    def post(self, path: str, payload: bytes) -> tuple[float, int, bytes]:
-        began = time.perf_counter()
-        self.conn.request("POST", path, body=payload,
-                          headers={"content-type": "application/json"})
-        r = self.conn.getresponse()
-        data = r.read()
-        return time.perf_counter() - began, r.status, data
-
-    def close(self) -> None:
-        self.conn.close()
 
 
 def server_seconds(c: httpx.Client) -> tuple[float, float]:

@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import math
 import threading
-from functools import partial
+from functools import cached_property, partial
 
 import numpy as np
 import shapely
@@ -31,6 +31,18 @@ BUDGETED_COPIES = 4
 #: the true offset by r (1 - cos(pi / 32)) < 0.5 % of r, and GEOS may simplify the input by
 #: up to 1 % of r; 5 % more covers both.
 ZONE_MARGIN = 1.05
+
+
+#: Most obstacle boundary edges for which :meth:`FreeSpace.segment_free` scans the edges
+#: near a segment in compiled code rather than asking GEOS (whose prepared index wins on
+#: large boundaries).
+COMPILED_EDGES = 4096
+
+#: A segment tested in compiled code must stay this far (m) from every inflated obstacle:
+#: far above the rounding of the distance arithmetic (a segment through two obstacle
+#: corners computes a distance of about 1e-17, not 0), far below anything a robot could
+#: measure.
+CLEARANCE_MARGIN = 1e-9
 
 
 class FreeSpace:
@@ -148,12 +160,36 @@ class FreeSpace:
             free[unsure] = ~shapely.intersects(self.blocked, lines)
         return free
 
+    @cached_property
+    def boundary(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The inflated obstacles' boundary as compiled segment tests take it
+        (:func:`segment_clearance`): edges (E, 4) [x0, y0, x1, y1] in metres, each ring's
+        edge range (R, 2) and bounding box (R, 4); computed once."""
+        if not self.has_obstacles:
+            return np.zeros((0, 4)), np.zeros((0, 2), np.int64), np.zeros((0, 4))
+        rings = shapely.get_rings(shapely.get_parts(self.blocked))
+        coords, which = shapely.get_coordinates(rings, return_index=True)
+        same = which[1:] == which[:-1]  # consecutive vertices of one ring make an edge
+        edges = np.column_stack([coords[:-1][same], coords[1:][same]])
+        counts = np.bincount(which[:-1][same], minlength=len(rings))
+        stop = np.cumsum(counts)
+        ranges = np.column_stack([stop - counts, stop]).astype(np.int64)
+        return (np.ascontiguousarray(edges), ranges,
+                np.ascontiguousarray(shapely.bounds(rings)))
+
     def segment_free(self, a: np.ndarray, b: np.ndarray) -> bool:
-        """Whether the one segment a -> b (2,) m avoids every inflated obstacle: the answer of
-        :meth:`segments_free`, by one prepared-geometry test (what a single query's straight
-        segment needs, without the batch's array work)."""
+        """Whether the one segment a -> b (2,) m between free points avoids every inflated
+        obstacle: the answer of :meth:`segments_free` for a single query's straight
+        segment, without the batch's array work. Up to :data:`COMPILED_EDGES` boundary
+        edges it is one compiled pass over the edges near the segment (a segment between
+        free points is blocked where it comes within :data:`CLEARANCE_MARGIN` of the
+        boundary, so it errs only on the side of safety), else one prepared-geometry test."""
         if not self.has_obstacles:
             return True
+        edges, rings, boxes = self.boundary
+        if len(edges) <= COMPILED_EDGES:
+            return segment_clearance(float(a[0]), float(a[1]), float(b[0]), float(b[1]), edges,
+                                     rings, boxes, 2.0 * CLEARANCE_MARGIN) > CLEARANCE_MARGIN
         return not shapely.intersects(self.blocked, shapely.linestrings(np.stack([a, b])))
 
     def pairs_free(
@@ -231,3 +267,49 @@ def _cover_test(points, pairs, clearance, lo, hi, out):  # pragma: no cover - co
         j = pairs[k, 1]
         length = math.hypot(points[j, 0] - points[i, 0], points[j, 1] - points[i, 1])
         out[k] = clearance[i] + clearance[j] <= length
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _point_segment_distance(px, py, ax, ay, bx, by):
+    dx = bx - ax
+    dy = by - ay
+    norm = dx * dx + dy * dy
+    t = 0.0 if norm == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / norm, 0.0), 1.0)
+    return np.hypot(px - ax - t * dx, py - ay - t * dy)
+
+
+@njit(nogil=True, cache=True)
+def segment_clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
+    """Distance (m) from segment a -> b to the nearest obstacle edge, or ``cap`` if that is
+    smaller; 0 if they cross. Rings whose box is ``cap`` away or more are skipped."""
+    best = cap
+    lox = min(ax, bx)
+    hix = max(ax, bx)
+    loy = min(ay, by)
+    hiy = max(ay, by)
+    for r in range(rings.shape[0]):
+        gap_x = max(ring_boxes[r, 0] - hix, lox - ring_boxes[r, 2], 0.0)
+        gap_y = max(ring_boxes[r, 1] - hiy, loy - ring_boxes[r, 3], 0.0)
+        if np.hypot(gap_x, gap_y) >= best:
+            continue
+        for e in range(rings[r, 0], rings[r, 1]):
+            cx, cy, ex, ey = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            gap_x = max(min(cx, ex) - hix, lox - max(cx, ex), 0.0)
+            gap_y = max(min(cy, ey) - hiy, loy - max(cy, ey), 0.0)
+            if gap_x >= best or gap_y >= best:  # the boxes are already too far apart
+                continue
+            # Proper crossing: each segment's ends on strictly opposite sides of the other.
+            o1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
+            o2 = (bx - ax) * (ey - ay) - (by - ay) * (ex - ax)
+            o3 = (ex - cx) * (ay - cy) - (ey - cy) * (ax - cx)
+            o4 = (ex - cx) * (by - cy) - (ey - cy) * (bx - cx)
+            if o1 * o2 < 0.0 and o3 * o4 < 0.0:
+                return 0.0
+            # Otherwise the nearest pair of points includes an end of one of them.
+            d = min(_point_segment_distance(ax, ay, cx, cy, ex, ey),
+                    _point_segment_distance(bx, by, cx, cy, ex, ey),
+                    _point_segment_distance(cx, cy, ax, ay, bx, by),
+                    _point_segment_distance(ex, ey, ax, ay, bx, by))
+            if d < best:
+                best = d
+    return best

@@ -23,7 +23,6 @@ path back.
 
 from __future__ import annotations
 
-import weakref
 from typing import Callable
 
 import numba
@@ -33,7 +32,7 @@ import shapely
 from core.cost import CostModel, default_step, integrate_segments, speed_at
 from core.field import CrowdField
 from core.objective import Objective, Weighting
-from core.obstacles import FreeSpace
+from core.obstacles import CLEARANCE_MARGIN, FreeSpace, segment_clearance
 from core.trajectory import Totals, path_totals
 
 SegmentCost = Callable[[np.ndarray, np.ndarray], np.ndarray]
@@ -299,14 +298,6 @@ QUICK_PIECE_SCALE = 2.0
 #: Pattern-search sweeps of one polish.
 QUICK_SWEEPS = 8
 
-#: A new segment must stay this far (m) from every inflated obstacle: far above the rounding
-#: of the distance arithmetic, far below anything a robot could measure.
-CLEARANCE_MARGIN = 1e-9
-
-#: Obstacle boundaries of free spaces already seen (edges, ring ranges, ring boxes).
-_BOUNDARIES: "weakref.WeakKeyDictionary[FreeSpace, tuple]" = weakref.WeakKeyDictionary()
-
-
 def quick_refine(
     field: CrowdField,
     free: FreeSpace,
@@ -356,7 +347,7 @@ def quick_refine_scored(
                        w_objective, w_length, QUICK_PIECE_SCALE])
     ny, nx = field.shape
     grids = (field.cells, nx, ny)
-    edges, rings, ring_boxes = _boundaries(free)
+    edges, rings, ring_boxes = free.boundary
     fb = free.bounds
     box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
     if weighting.objective is Objective.SOCIAL:
@@ -375,29 +366,6 @@ def quick_refine_scored(
         return w_objective * t.objective + w_length * t.length
 
     return (points, end) if weight(end) < weight(start) else (path.copy(), start)
-
-
-def _boundaries(free: FreeSpace) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The inflated obstacles' boundary as edges (E, 4) [x0, y0, x1, y1], the edge range of
-    each ring (R, 2) and each ring's bounding box (R, 4); cached per free space."""
-    known = _BOUNDARIES.get(free)
-    if known is not None:
-        return known
-    if free.has_obstacles:
-        rings = shapely.get_rings(shapely.get_parts(free.blocked))
-        coords, which = shapely.get_coordinates(rings, return_index=True)
-        same = which[1:] == which[:-1]  # consecutive vertices of one ring make an edge
-        edges = np.column_stack([coords[:-1][same], coords[1:][same]])
-        ring_of_edge = which[:-1][same]
-        counts = np.bincount(ring_of_edge, minlength=len(rings))
-        stop = np.cumsum(counts)
-        ranges = np.column_stack([stop - counts, stop]).astype(np.int64)
-        ring_boxes = shapely.bounds(rings)
-    else:
-        edges, ranges, ring_boxes = np.zeros((0, 4)), np.zeros((0, 2), np.int64), np.zeros((0, 4))
-    known = (np.ascontiguousarray(edges), ranges, np.ascontiguousarray(ring_boxes))
-    _BOUNDARIES[free] = known
-    return known
 
 
 @numba.njit(nogil=True, cache=True, inline="always")
@@ -525,52 +493,6 @@ def _path_value(points, cells, nx, ny, par, gradient):
     return total
 
 
-@numba.njit(nogil=True, cache=True, inline="always")
-def _point_segment_distance(px, py, ax, ay, bx, by):
-    dx = bx - ax
-    dy = by - ay
-    norm = dx * dx + dy * dy
-    t = 0.0 if norm == 0.0 else min(max(((px - ax) * dx + (py - ay) * dy) / norm, 0.0), 1.0)
-    return np.hypot(px - ax - t * dx, py - ay - t * dy)
-
-
-@numba.njit(nogil=True, cache=True)
-def _clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
-    """Distance (m) from segment a -> b to the nearest obstacle edge, or ``cap`` if that is
-    smaller; 0 if they cross. Rings whose box is ``cap`` away or more are skipped."""
-    best = cap
-    lox = min(ax, bx)
-    hix = max(ax, bx)
-    loy = min(ay, by)
-    hiy = max(ay, by)
-    for r in range(rings.shape[0]):
-        gap_x = max(ring_boxes[r, 0] - hix, lox - ring_boxes[r, 2], 0.0)
-        gap_y = max(ring_boxes[r, 1] - hiy, loy - ring_boxes[r, 3], 0.0)
-        if np.hypot(gap_x, gap_y) >= best:
-            continue
-        for e in range(rings[r, 0], rings[r, 1]):
-            cx, cy, ex, ey = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
-            gap_x = max(min(cx, ex) - hix, lox - max(cx, ex), 0.0)
-            gap_y = max(min(cy, ey) - hiy, loy - max(cy, ey), 0.0)
-            if gap_x >= best or gap_y >= best:  # the boxes are already too far apart
-                continue
-            # Proper crossing: each segment's ends on strictly opposite sides of the other.
-            o1 = (bx - ax) * (cy - ay) - (by - ay) * (cx - ax)
-            o2 = (bx - ax) * (ey - ay) - (by - ay) * (ex - ax)
-            o3 = (ex - cx) * (ay - cy) - (ey - cy) * (ax - cx)
-            o4 = (ex - cx) * (by - cy) - (ey - cy) * (bx - cx)
-            if o1 * o2 < 0.0 and o3 * o4 < 0.0:
-                return 0.0
-            # Otherwise the nearest pair of points includes an end of one of them.
-            d = min(_point_segment_distance(ax, ay, cx, cy, ex, ey),
-                    _point_segment_distance(bx, by, cx, cy, ex, ey),
-                    _point_segment_distance(cx, cy, ax, ay, bx, by),
-                    _point_segment_distance(ex, ey, ax, ay, bx, by))
-            if d < best:
-                best = d
-    return best
-
-
 @numba.njit(nogil=True, cache=True)
 def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
              iterations, halvings):
@@ -610,8 +532,8 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
                                  < QUICK_PROGRESS * abs(value)):
             break
         for j in range(k - 1):
-            clear[j] = _clearance(trial[j, 0], trial[j, 1], trial[j + 1, 0], trial[j + 1, 1],
-                                  edges, rings, ring_boxes, cap)
+            clear[j] = segment_clearance(trial[j, 0], trial[j, 1], trial[j + 1, 0],
+                                         trial[j + 1, 1], edges, rings, ring_boxes, cap)
         for i in range(k - 2):
             limit = 0.99 / np.sqrt(2.0) * (min(clear[i], clear[i + 1]) - CLEARANCE_MARGIN)
             limit = max(limit, 0.0)
@@ -697,10 +619,10 @@ def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
                                 points[j + 1, 0], points[j + 1, 1], none)
     step = np.zeros(k)
     for i in range(1, k - 1):
-        close = min(_clearance(points[i - 1, 0], points[i - 1, 1], points[i, 0], points[i, 1],
-                               edges, rings, ring_boxes, near),
-                    _clearance(points[i, 0], points[i, 1], points[i + 1, 0], points[i + 1, 1],
-                               edges, rings, ring_boxes, near))
+        close = min(segment_clearance(points[i - 1, 0], points[i - 1, 1], points[i, 0],
+                                      points[i, 1], edges, rings, ring_boxes, near),
+                    segment_clearance(points[i, 0], points[i, 1], points[i + 1, 0],
+                                      points[i + 1, 1], edges, rings, ring_boxes, near))
         if close < near:
             step[i] = first_step
     diagonal = np.sqrt(0.5)
@@ -731,11 +653,11 @@ def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
                 if c_in + c_out >= best:
                     continue
                 # Only a cheaper move pays for the exact segment tests.
-                if _clearance(points[i - 1, 0], points[i - 1, 1], cx, cy, edges, rings,
-                              ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+                if segment_clearance(points[i - 1, 0], points[i - 1, 1], cx, cy, edges, rings,
+                                     ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
                     continue
-                if _clearance(cx, cy, points[i + 1, 0], points[i + 1, 1], edges, rings,
-                              ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+                if segment_clearance(cx, cy, points[i + 1, 0], points[i + 1, 1], edges, rings,
+                                     ring_boxes, 2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
                     continue
                 best = c_in + c_out
                 best_x, best_y, best_in, best_out = cx, cy, c_in, c_out
@@ -781,9 +703,9 @@ def _shortcut(points, edges, rings, ring_boxes):
     i = 0
     while i < k - 1:
         j = k - 1
-        while j > i + 1 and _clearance(points[i, 0], points[i, 1], points[j, 0], points[j, 1],
-                                       edges, rings, ring_boxes,
-                                       2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
+        while j > i + 1 and segment_clearance(points[i, 0], points[i, 1], points[j, 0],
+                                              points[j, 1], edges, rings, ring_boxes,
+                                              2.0 * CLEARANCE_MARGIN) <= CLEARANCE_MARGIN:
             j -= 1
         keep[j] = True
         i = j

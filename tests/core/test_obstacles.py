@@ -9,8 +9,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import core.obstacles
+from core.obstacles import segment_clearance
 from core import BlockedPointError, FreeSpace, InvalidParameterError, OutOfBoundsError
 from core.field import uniform_field
+from tests.core.conftest import blob_field
 
 OBSTACLES = [shapely.box(2, 2, 4, 3), shapely.Point(7, 7).buffer(1.0),
              shapely.Polygon([(6, 1), (9, 1), (9, 4), (8.5, 4), (8.5, 1.5), (6, 1.5)])]
@@ -47,8 +49,26 @@ def test_segment_checks_agree_with_a_plain_shapely_check(seed, clearance):
     lines = shapely.linestrings(np.stack([a, b], axis=1))
     expected = ~shapely.intersects(free.blocked, lines)
     np.testing.assert_array_equal(free.segments_free(a, b), expected)
-    # The one-segment test a single query uses answers the same, segment by segment.
-    assert [free.segment_free(a[k], b[k]) for k in range(100)] == list(expected[:100])
+    # The one-segment test a single query uses answers the same for segments between free
+    # points, segment by segment.
+    ends_free = free.contains(a) & free.contains(b)
+    assert [free.segment_free(a[k], b[k]) for k in np.flatnonzero(ends_free)[:100]] == list(
+        expected[ends_free][:100])
+
+
+def test_a_segment_through_two_obstacle_corners_is_blocked():
+    # The diagonal of box(3.2, 4.5, 5.0, 5.7), extended: its corners lie on the segment, but
+    # the computed distances to them are rounding, not 0.
+    free = FreeSpace(uniform_field((0, 0, 10, 10), 0.5,
+                                   obstacles=[shapely.box(3.2, 4.5, 5.0, 5.7)]))
+    corner, diagonal = np.array([3.2, 4.5]), np.array([5.0 - 3.2, 5.7 - 4.5])
+    a, b = corner - 0.5 * diagonal, corner + 1.5 * diagonal
+    edges, rings, boxes = free.boundary
+    assert 0 < segment_clearance(*a, *b, edges, rings, boxes, 1.0) < 1e-12
+    assert not free.segment_free(a, b)
+    assert not free.segments_free(a[None], b[None])[0]
+    # Passing 7 cm outside a corner (5.0, 4.5) is free.
+    assert free.segment_free(np.array([2.0, 1.4]), np.array([8.0, 7.4]))
 
 
 def test_no_obstacles_everything_is_free():
@@ -137,3 +157,20 @@ def test_capped_distances_are_the_exact_distances_capped(seed, clearance, limit)
     np.testing.assert_array_equal(free.distance_up_to(points, limit), expected)
     bare = FreeSpace(uniform_field((0, 0, 10, 10), 1.0))
     assert np.all(bare.distance_up_to(points, limit) == limit)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31))
+def test_compiled_clearance_equals_shapely_distance(seed):
+    rng = np.random.default_rng(seed)
+    obstacles = [shapely.box(2.0, 1.0, 3.0, 4.0), shapely.Point(7.0, 3.0).buffer(1.0)]
+    free = FreeSpace(blob_field(obstacles=obstacles), clearance=float(rng.uniform(0, 0.3)))
+    edges, rings, ring_boxes = free.boundary
+    a = rng.uniform(0, 10, (30, 2))
+    b = np.clip(a + rng.normal(0, 1.5, (30, 2)), 0, 10)
+    lines = shapely.linestrings(np.stack([a, b], axis=1))
+    expected = np.minimum(shapely.distance(free.blocked, lines), 0.8)
+    # A segment inside an obstacle is 0 away from it by shapely and crosses no edge here.
+    inside = shapely.within(lines, free.blocked)
+    got = np.array([segment_clearance(*p, *q, edges, rings, ring_boxes, 0.8) for p, q in zip(a, b)])
+    assert got[~inside] == pytest.approx(expected[~inside], abs=1e-12)

@@ -73,7 +73,7 @@ from hypothesis import strategies as st  # noqa: E402
 from core.cost import integrate_segments  # noqa: E402
 from core.field import CrowdField  # noqa: E402
 from core.objective import Objective, Weighting  # noqa: E402
-from core.refine import _clearance, _boundaries, _segment_cost, quick_refine  # noqa: E402
+from core.refine import _segment_cost, quick_refine  # noqa: E402
 
 from tests.core.conftest import blob_field  # noqa: E402
 
@@ -143,23 +143,6 @@ def test_compiled_gradient_matches_central_differences(seed, model):
         numeric = (_segment_cost(*grids, par, *up, np.zeros(0))
                    - _segment_cost(*grids, par, *down, np.zeros(0))) / (2 * h)
         assert gradient[c] == pytest.approx(numeric, rel=1e-4, abs=1e-6)
-
-
-@settings(max_examples=40, deadline=None)
-@given(seed=st.integers(0, 2**31))
-def test_compiled_clearance_equals_shapely_distance(seed):
-    rng = np.random.default_rng(seed)
-    obstacles = [shapely.box(2.0, 1.0, 3.0, 4.0), shapely.Point(7.0, 3.0).buffer(1.0)]
-    free = FreeSpace(blob_field(obstacles=obstacles), clearance=float(rng.uniform(0, 0.3)))
-    edges, rings, ring_boxes = _boundaries(free)
-    a = rng.uniform(0, 10, (30, 2))
-    b = np.clip(a + rng.normal(0, 1.5, (30, 2)), 0, 10)
-    lines = shapely.linestrings(np.stack([a, b], axis=1))
-    expected = np.minimum(shapely.distance(free.blocked, lines), 0.8)
-    # A segment inside an obstacle is 0 away from it by shapely and crosses no edge here.
-    inside = shapely.within(lines, free.blocked)
-    got = np.array([_clearance(*p, *q, edges, rings, ring_boxes, 0.8) for p, q in zip(a, b)])
-    assert got[~inside] == pytest.approx(expected[~inside], abs=1e-12)
 
 
 def random_free_path(free: FreeSpace, rng: np.random.Generator, count: int) -> np.ndarray:

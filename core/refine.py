@@ -685,8 +685,11 @@ def _refine_kernel(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
     if edges.shape[0] == 0:
         return value
     for _ in range(rounds):
+        # Polished: the waypoints whose boxes an obstacle may have shrunk (a box is below
+        # ``trust`` only where a segment's clearance is below trust * sqrt(2) / 0.99), with
+        # a margin; the others were free to move as far as the descent wanted.
         if not _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
-                       4.0 * trust, 0.5 * trust, min_step, sweeps):
+                       2.0 * trust, 0.5 * trust, min_step, sweeps):
             break
         value = _descend(points, cells, nx, ny, par, edges, rings, ring_boxes,
                          box, trust, polish_iterations, halvings)

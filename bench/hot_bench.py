@@ -25,8 +25,8 @@ process group, temporary data dir, 127.0.0.1 only, always killed), uploads http_
    the same invasiveness objective). Reported as OMPL build time / our cold plan time.
 3. **Warm plans** on a new 1-worker server on the same store, every goal's trees cached
    (checked through /metrics): 500 sequential plans (200 with --quick), random free starts,
-   4 fixed goals, sent alternately by a lean client (http.client, one kept-alive connection,
-   ready bytes: the target figures) and by httpx (reported beside them: on this shared
+   4 fixed goals, sent in alternate blocks of 25 by a lean client (http.client, one kept-alive
+   connection, ready bytes: the target figures) and by httpx (reported beside them: on this shared
    2-core machine its own JSON work between requests adds to the wall time and leaves the
    server idle, and a server woken from idle answers more slowly), with the default answer
    and with ``"profile": false`` (sent only if the server's OpenAPI PlanRequest has
@@ -336,13 +336,22 @@ def ompl_ratios(ompl: Row, cold: Row) -> dict[str, dict[str, float]]:
 
 # -- 3. warm plans ----------------------------------------------------------------------------
 
+#: Sequential plans per block of one client. Blocks rather than single alternate requests:
+#: a server left idle while httpx reads an answer answers the next request more slowly
+#: (measured back-to-back against 5 ms apart on one server: 2.3 against 3.8 ms of CPU a
+#: plan), which is the client's doing, not the service's.
+BLOCK = 25
+
+
 def sequential(server: Server, field_id: str, goals: list[Point], starts: list[Point],
                extra: Row) -> Row:
-    """Plans one after another (20 untimed first), each from a new start, sent alternately
-    by a lean client (http.client over one kept-alive connection, the body as ready bytes:
-    the target figures) and by httpx (``httpx``: its summary, which adds the client's own
-    encoding and reading), so both see the same moments of a noisy machine; with the trees
-    cache's misses before and after (a warm plan grows no tree)."""
+    """Plans one after another (20 untimed first), each from a new start, sent in
+    alternate blocks of :data:`BLOCK` by a lean client (http.client over one kept-alive
+    connection, the body as ready bytes: the target figures) and by httpx (``httpx``: its
+    summary, which adds the client's own encoding and reading), so both see the same
+    stretches of a noisy machine and the lean client's requests follow each other as
+    closely as the server answers them; with the trees cache's misses before and after (a
+    warm plan grows no tree)."""
     base, path = server.base, plan_path(field_id)
     lean_times, httpx_times, sizes, statuses = [], [], [], {}
     misses_before = cache_counter(metrics_text(base), "misses", "trees")
@@ -353,7 +362,7 @@ def sequential(server: Server, field_id: str, goals: list[Point], starts: list[P
         cpu = server_cpu(server)
         for i, start in enumerate(starts[20:]):
             body = {**plan_body(start, goals[i % len(goals)]), **extra}
-            if i % 2 == 0:
+            if (i // BLOCK) % 2 == 0:
                 seconds, status, content = lean.post(path, json.dumps(body).encode())
                 times = lean_times
             else:

@@ -46,8 +46,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from http_bench import (  # noqa: E402
-    LeanClient,
     ROADMAP,
+    LeanClient,
     Server,
     check,
     field_body,

@@ -310,6 +310,5 @@ def segment_clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
                     _point_segment_distance(bx, by, cx, cy, ex, ey),
                     _point_segment_distance(cx, cy, ax, ay, bx, by),
                     _point_segment_distance(ex, ey, ax, ay, bx, by))
-            if d < best:
-                best = d
+            best = min(best, d)
     return best

@@ -298,6 +298,7 @@ QUICK_PIECE_SCALE = 2.0
 #: Pattern-search sweeps of one polish.
 QUICK_SWEEPS = 8
 
+
 def quick_refine(
     field: CrowdField,
     free: FreeSpace,

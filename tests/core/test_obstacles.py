@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import core.obstacles
-from core.obstacles import segment_clearance
 from core import BlockedPointError, FreeSpace, InvalidParameterError, OutOfBoundsError
 from core.field import uniform_field
+from core.obstacles import segment_clearance
 from tests.core.conftest import blob_field
 
 OBSTACLES = [shapely.box(2, 2, 4, 3), shapely.Point(7, 7).buffer(1.0),

@@ -9,7 +9,6 @@ import shapely
 from core import CostModel, FreeSpace, evaluate_path
 from core.field import uniform_field
 from core.refine import length_cost, refine_path, social_cost, subdivide
-
 from tests.core.conftest import vortex_field
 
 
@@ -74,8 +73,6 @@ from core.cost import integrate_segments  # noqa: E402
 from core.field import CrowdField  # noqa: E402
 from core.objective import Objective, Weighting  # noqa: E402
 from core.refine import _segment_cost, quick_refine  # noqa: E402
-
-from tests.core.conftest import blob_field  # noqa: E402
 
 
 def random_field(seed: int, obstacles=()) -> CrowdField:

@@ -290,7 +290,11 @@ def segment_clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
     for r in range(rings.shape[0]):
         gap_x = max(ring_boxes[r, 0] - hix, lox - ring_boxes[r, 2], 0.0)
         gap_y = max(ring_boxes[r, 1] - hiy, loy - ring_boxes[r, 3], 0.0)
-        if np.hypot(gap_x, gap_y) >= best:
+        # The boxes' distance is at least either gap: most far rings are skipped without
+        # the square root (hypot(g, 0) is g exactly, so the test is the same).
+        if gap_x >= best or gap_y >= best:
+            continue
+        if gap_x > 0.0 and gap_y > 0.0 and np.hypot(gap_x, gap_y) >= best:
             continue
         for e in range(rings[r, 0], rings[r, 1]):
             cx, cy, ex, ey = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]

@@ -300,6 +300,17 @@ def speed_at(rho, mean_square, min_speed, speed_cap, time_weight):  # pragma: no
     return min(max(math.sqrt(squared), min_speed), speed_cap)
 
 
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
+def segment_pieces(delta_x, delta_y, length, dx, dy, step):  # pragma: no cover
+    """:func:`piece_counts` of one segment (delta m, its length m) in compiled code: pieces
+    of at most ``step`` m if it is > 0, else of half a (dx, dy) cell along each axis."""
+    if step > 0:
+        halves = length / step
+    else:
+        halves = math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy))
+    return max(int(math.ceil(halves)), 1)
+
+
 @njit(nogil=True, cache=True, error_model="numpy")
 def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, min_speed,
                       speed_cap, time_weight):  # pragma: no cover - compiled
@@ -313,11 +324,7 @@ def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, m
     delta_x = bx - ax
     delta_y = by - ay
     length = math.hypot(delta_x, delta_y)
-    if step > 0:
-        halves = length / step
-    else:
-        halves = math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy))
-    m = max(int(math.ceil(halves)), 1)
+    m = segment_pieces(delta_x, delta_y, length, dx, dy, step)
     # Grid units: x_grid = (a_x - xmin) / dx + t * delta_x / dx.
     ox = (ax - xmin) / dx
     oy = (ay - ymin) / dy

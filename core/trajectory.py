@@ -18,7 +18,7 @@ import numpy as np
 from numba import njit
 
 from core.cost import (CostModel, _segment_integral, field_values, grid_arguments,
-                       model_arguments, speed_at)
+                       model_arguments, segment_pieces, speed_at)
 from core.errors import InvalidParameterError
 from core.field import CrowdField
 
@@ -154,16 +154,6 @@ _COLUMNS = 7
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
-def _pieces(delta_x, delta_y, length, dx, dy, step):  # pragma: no cover - compiled
-    """:func:`core.cost.piece_counts` of one segment."""
-    if step > 0:
-        halves = length / step
-    else:
-        halves = math.hypot(delta_x / (0.5 * dx), delta_y / (0.5 * dy))
-    return max(int(math.ceil(halves)), 1)
-
-
-@njit(nogil=True, cache=True, error_model="numpy")
 def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, speed_cap,
                   time_weight):  # pragma: no cover - compiled
     """(7, samples) rows s, t, x, y, speed, rate, cumulative invasiveness of the polyline
@@ -176,7 +166,7 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
         delta_y = path[k + 1, 1] - path[k, 1]
         length = math.hypot(delta_x, delta_y)
         if length > 0:
-            total += _pieces(delta_x, delta_y, length, dx, dy, step) + 1
+            total += segment_pieces(delta_x, delta_y, length, dx, dy, step) + 1
     out = np.empty((7, total))
     i = 0
     s = 0.0
@@ -192,7 +182,7 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
         if not length > 0:
             continue
         path_length += length
-        m = _pieces(delta_x, delta_y, length, dx, dy, step)
+        m = segment_pieces(delta_x, delta_y, length, dx, dy, step)
         ux = delta_x / length
         uy = delta_y / length
         ds = length / m

@@ -269,7 +269,7 @@ def _cover_test(points, pairs, clearance, lo, hi, out):  # pragma: no cover - co
         out[k] = clearance[i] + clearance[j] <= length
 
 
-@njit(nogil=True, cache=True, inline="always")
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _point_segment_distance(px, py, ax, ay, bx, by):
     dx = bx - ax
     dy = by - ay
@@ -278,7 +278,7 @@ def _point_segment_distance(px, py, ax, ay, bx, by):
     return np.hypot(px - ax - t * dx, py - ay - t * dy)
 
 
-@njit(nogil=True, cache=True)
+@njit(nogil=True, cache=True, error_model="numpy")
 def segment_clearance(ax, ay, bx, by, edges, rings, ring_boxes, cap):
     """Distance (m) from segment a -> b to the nearest obstacle edge, or ``cap`` if that is
     smaller; 0 if they cross. Rings whose box is ``cap`` away or more are skipped."""

@@ -369,7 +369,7 @@ def quick_refine_scored(
     return (points, end) if weight(end) < weight(start) else (path.copy(), start)
 
 
-@numba.njit(nogil=True, cache=True, inline="always")
+@numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _bilinear(cells, c, q, tx, ty):
     """Value and grid-unit derivatives of quantity ``q`` in cell ``c``'s bilinear patch
     (:attr:`CrowdField.cells`), as the field computes it (same order of operations)."""
@@ -379,7 +379,7 @@ def _bilinear(cells, c, q, tx, ty):
     return cells[c, 0, q] + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
@@ -474,7 +474,7 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     return cost
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _path_value(points, cells, nx, ny, par, gradient):
     """Weighted cost of the polyline ``points`` (K, 2); its gradient in ``gradient`` (K, 2)
     (endpoints included) unless that is empty."""
@@ -494,7 +494,7 @@ def _path_value(points, cells, nx, ny, par, gradient):
     return total
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
              iterations, halvings):
     """Move the interior waypoints of ``points`` (K, 2) in place by projected L-BFGS; every
@@ -605,7 +605,7 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
     return value
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
             first_step, min_step, sweeps):
     """Pattern search, Gauss-Seidel order, over the waypoints within ``near`` m of an
@@ -676,7 +676,7 @@ def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
     return moved
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _refine_kernel(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
                    trust, iterations, polish_iterations, rounds, sweeps, min_step, halvings):
     """Descend, then up to ``rounds`` times polish near obstacles and descend again, in
@@ -697,7 +697,7 @@ def _refine_kernel(points, cells, nx, ny, par, edges, rings, ring_boxes, box,
     return value
 
 
-@numba.njit(nogil=True, cache=True)
+@numba.njit(nogil=True, cache=True, error_model="numpy")
 def _shortcut(points, edges, rings, ring_boxes):
     """The waypoints kept by greedy string pulling: from each kept waypoint, jump to the
     farthest later one whose straight segment is free. Never longer than ``points``."""

@@ -15,7 +15,7 @@ from starlette.responses import JSONResponse as StarletteJSONResponse
 
 from service.auth import Principal, reader, writer
 from service.convert import parse_body
-from service.problems import limit_exceeded
+from service.problems import ServiceError, limit_exceeded
 from service.runtime import BuildJob, Runtime
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
@@ -46,14 +46,20 @@ M = TypeVar("M", bound=BaseModel)
 async def read_json(request: Request, rt: Runtime, model: type[M],
                     precheck: Callable[[Any], None] | None = None,
                     max_bytes: int = BODY_OVERHEAD) -> M:
-    """The request's JSON body validated as ``model`` (400 / 413 / 422 problems otherwise),
+    """The request's JSON body validated as ``model`` (400 / 413 / 415 / 422 problems otherwise),
     parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`.
 
     A body over ``max_bytes`` (the route's :func:`body_budget`) is refused with 413 as soon
     as it is seen to be, before any of it is parsed. Routes read their bodies through this
     rather than declaring a body parameter, because FastAPI parses and validates body
     parameters on the event loop. Document the body with
-    ``openapi_extra=json_request_body(model)``."""
+    ``openapi_extra=json_request_body(model)``. A body that is not declared JSON is refused
+    with 415 before it is read (checked here rather than by a dependency: each dependency
+    costs every planning request its resolution)."""
+    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    if kind != "application/json" and not kind.endswith("+json"):
+        raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
+                           f"send the body as application/json, not {kind!r}")
     chunks, size = [], 0
     async for chunk in request.stream():
         size += len(chunk)

@@ -58,18 +58,7 @@ from service.schemas import (
     TreeRequest,
 )
 
-async def require_json(request: Request) -> None:
-    """Bodies of these routes are JSON: say so instead of failing validation obscurely."""
-    if request.method != "POST":
-        return
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
-    if kind != "application/json" and not kind.endswith("+json"):
-        raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
-                           f"send the body as application/json, not {kind!r}")
-
-
-router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"],
-                   dependencies=[Depends(require_json)])
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"])
 
 #: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.
 GEOJSON_REDIRECT = {307: {

@@ -369,6 +369,8 @@ def quick_refine_scored(
     return (points, end) if weight(end) < weight(start) else (path.copy(), start)
 
 
+# The kernels below skip numba's zero-divisor checks (error_model="numpy", as core.cost's):
+# every divisor is a cell size, a piece count, a speed >= min_speed > 0 or guarded.
 @numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _bilinear(cells, c, q, tx, ty):
     """Value and grid-unit derivatives of quantity ``q`` in cell ``c``'s bilinear patch

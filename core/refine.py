@@ -342,7 +342,7 @@ def quick_refine_scored(
         w_objective, w_length = 1.0, weighting.tie
     else:
         w_objective, w_length = 0.0, 1.0
-    xmin, ymin, xmax, ymax = field.bounds
+    xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
     coarse = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
                        w_objective, w_length, QUICK_PIECE_SCALE])

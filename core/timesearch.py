@@ -48,10 +48,14 @@ from core.objective import Objective, Weighting
 from core.roadmap import ArcCosts, Roadmap, integrate_arcs
 from core.search import PointLink, ShortestPathTree, TreeDirection, link_point
 from core.timefield import TimeDependentField
-from core.trajectory import _COLUMNS, Profile, Totals
+from core.trajectory import Profile, Totals
 
 __all__ = ["SliceArcCosts", "TimeLink", "TimeTree", "evaluate_path_at", "grow_time_tree",
            "slice_arc_costs", "time_link"]
+
+#: Rows _sample_path_td fills: x, y, speed, rate at each sample, and the arc length, time
+#: and invasiveness that accrue just before it.
+_COLUMNS = 7
 
 
 @dataclass(frozen=True, eq=False)

@@ -147,12 +147,6 @@ def evaluate_path(
             Totals(invasiveness, invasiveness + model.time_weight * duration, length, duration))
 
 
-#: Rows of a profile's samples in compiled code: x, y, speed, rate at each sample, and the
-#: arc length, time and invasiveness that accrue just before it (the time-dependent
-#: sampler's layout).
-_COLUMNS = 7
-
-
 @njit(nogil=True, cache=True, error_model="numpy")
 def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, speed_cap,
                   time_weight):  # pragma: no cover - compiled

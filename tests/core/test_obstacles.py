@@ -52,6 +52,7 @@ def test_segment_checks_agree_with_a_plain_shapely_check(seed, clearance):
     # The one-segment test a single query uses answers the same for segments between free
     # points, segment by segment.
     ends_free = free.contains(a) & free.contains(b)
+    assert ends_free.any()
     assert [free.segment_free(a[k], b[k]) for k in np.flatnonzero(ends_free)[:100]] == list(
         expected[ends_free][:100])
 

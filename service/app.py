@@ -186,9 +186,11 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
+    # The router tries routes in this order and no two of them match one path: planning
+    # first, because plans are most of the traffic and each router passed costs a request.
+    app.include_router(planning.router)
     app.include_router(estimates.router)
     app.include_router(fields.router)
-    app.include_router(planning.router)
     app.include_router(render.router)
     app.include_router(ops.router)
     app.include_router(viewer.router)

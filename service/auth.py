@@ -107,7 +107,7 @@ def authorize(grants: dict[str, Any], authorization: str, needed: Role) -> Princ
     raise ServiceError(403, "forbidden", "Forbidden", detail)
 
 
-def _principal(request: Request, needed: Role) -> Principal:
+def principal_of(request: Request, needed: Role) -> Principal:
     """The principal :class:`AuthGate` found for this request (checking the key here only
     if the gate did not run, e.g. for an app assembled without it)."""
     found = request.scope.get("state", {}).get(PRINCIPAL_KEY)
@@ -120,19 +120,19 @@ def _principal(request: Request, needed: Role) -> Principal:
 async def reader(request: Request,
            _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """Dependency for routes that read or compute."""
-    return _principal(request, Role.read)
+    return principal_of(request, Role.read)
 
 
 async def writer(request: Request,
            _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """Dependency for routes that store or delete: needs the read-write role."""
-    return _principal(request, Role.read_write)
+    return principal_of(request, Role.read_write)
 
 
 async def metrics_reader(request: Request,
                          _: HTTPAuthorizationCredentials | None = Depends(BEARER)) -> Principal:
     """Dependency for /metrics: needs a key with the metrics role when keys are configured."""
-    return _principal(request, Role.metrics)
+    return principal_of(request, Role.metrics)
 
 
 #: Where the gate leaves the principal in the ASGI scope's request state.

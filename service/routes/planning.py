@@ -2,11 +2,12 @@
 
 from __future__ import annotations
 
-from typing import Annotated, Any, Literal
+from typing import Any
 from urllib.parse import urlencode
 
 import numpy as np
-from fastapi import APIRouter, Depends, Query, Request
+from fastapi import APIRouter, Depends, Request
+from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
@@ -41,6 +42,7 @@ from service.routes.common import (
     read_json,
     runtime,
 )
+from service.routes.direct import DirectRoute
 from service.runtime import Runtime
 from service.schemas import (
     BatchOut,
@@ -58,7 +60,9 @@ from service.schemas import (
     TreeRequest,
 )
 
-router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"])
+# Direct routes: a warm plan is answered in about 2 ms, of which FastAPI resolving the
+# route's signature took a fifth.
+router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"], route_class=DirectRoute)
 
 #: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.
 GEOJSON_REDIRECT = {307: {
@@ -67,6 +71,16 @@ GEOJSON_REDIRECT = {307: {
     "headers": {"Location": {"description": "The plan.geojson operation of the field, "
                                              "with the request's other query parameters",
                              "schema": {"type": "string"}}}}}
+
+#: The plan route's deprecated ``format`` query parameter, as the spec documents it (the
+#: route reads it itself: :class:`DirectRoute`).
+FORMATS = ("json", "geojson")
+_FORMAT_HELP = ("Deprecated: `geojson` answers 307 to `plan.geojson`, which answers the plan "
+                "as a GeoJSON Feature")
+FORMAT_QUERY = {"in": "query", "name": "format", "required": False, "deprecated": True,
+                "description": _FORMAT_HELP,
+                "schema": {"type": "string", "enum": list(FORMATS), "default": "json",
+                           "title": "Format", "deprecated": True, "description": _FORMAT_HELP}}
 
 
 def options_of(request, rt: Runtime,
@@ -90,20 +104,18 @@ def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
 
 
 @router.post("/plan", response_model=PlanOut, responses=GEOJSON_REDIRECT,
-             openapi_extra=json_request_body(PlanRequest),
+             openapi_extra={**json_request_body(PlanRequest), "parameters": [FORMAT_QUERY]},
              summary="Plan a minimally invasive path")
-async def plan(
-    field_id: str,
-    http_request: Request,
-    rt: Runtime = Depends(runtime),
-    format: Annotated[Literal["json", "geojson"], Query(
-        deprecated=True,
-        description="Deprecated: `geojson` answers 307 to `plan.geojson`, which answers the "
-                    "plan as a GeoJSON Feature")] = "json",
-) -> Response:
+async def plan(field_id: str, http_request: Request,
+               rt: Runtime = Depends(runtime)) -> Response:
     """Plan from start to goal: waypoints, speed profile, totals, and the naive plan's totals
     on the same roadmap. Builds the roadmap on first use (then cached and persisted). The
     same plan as a GeoJSON Feature: ``POST .../plan.geojson``."""
+    format = http_request.query_params.get("format", "json")
+    if format not in FORMATS:  # the 422 FastAPI gives a query parameter out of its enum
+        raise RequestValidationError([{
+            "type": "literal_error", "loc": ("query", "format"), "input": format,
+            "msg": "Input should be " + " or ".join(repr(f) for f in FORMATS)}])
     if format == "geojson":
         query = [(k, v) for k, v in http_request.query_params.multi_items() if k != "format"]
         target = "plan.geojson"  # relative to .../plan: no Host, prefix or id to echo

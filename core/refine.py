@@ -417,12 +417,13 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     s_pace = 0.0
     s_fx = 0.0
     s_fy = 0.0
-    all_x = 0.0  # sums over the samples of grad g and of t * grad g (world units)
+    all_x = 0.0  # sums over the samples of grad g and of t * grad g
     all_y = 0.0
     late_x = 0.0
     late_y = 0.0
+    inverse_m = 1.0 / m  # divisions cost this loop more than its multiplications
     for k in range(m):
-        t = (k + 0.5) / m
+        t = (k + 0.5) * inverse_m
         gx = ox + sx * t
         gy = oy + sy * t
         inside_x = 0.0 <= gx <= nx - 1.0
@@ -451,8 +452,8 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
             d_mux = 2.0 * rho * (length * mux * pace - ddx)
             d_muy = 2.0 * rho * (length * muy * pace - ddy)
             d_s2 = length * rho * pace
-            gxw = (d_rho * rho_x + d_mux * mux_x + d_muy * muy_x + d_s2 * s2_x) / dx
-            gyw = (d_rho * rho_y + d_mux * mux_y + d_muy * muy_y + d_s2 * s2_y) / dy
+            gxw = d_rho * rho_x + d_mux * mux_x + d_muy * muy_x + d_s2 * s2_x
+            gyw = d_rho * rho_y + d_mux * mux_y + d_muy * muy_y + d_s2 * s2_y
             if not inside_x:  # clamped to the grid's edge: flat outside
                 gxw = 0.0
             if not inside_y:
@@ -467,6 +468,10 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     along = (s_fx * scale * ddx + s_fy * scale * ddy) / length if length > 0 else 0.0
     cost += w_obj * (max(base - 2.0 * along, 0.0) + lam * time)
     if want:
+        all_x /= dx  # the sums were in grid units: one division, not one per sample
+        late_x /= dx
+        all_y /= dy
+        late_y /= dy
         per_metre = s_base + lam * s_pace
         w = w_obj / pieces
         gradient[0] += w * (-per_metre * ux + 2.0 * s_fx + all_x - late_x)

@@ -219,7 +219,7 @@ class FreeSpace:
     def check_point(self, point: np.ndarray, parameter: str) -> np.ndarray:
         """Return the point as a (2,) array, or raise OutOfBounds/BlockedPoint naming it."""
         p = np.asarray(point, dtype=np.float64).reshape(-1)
-        if p.shape != (2,) or not np.all(np.isfinite(p)):
+        if p.shape != (2,) or not (math.isfinite(p[0]) and math.isfinite(p[1])):
             raise InvalidParameterError(f"{parameter} must be a finite point [x, y] in metres",
                                         parameter=parameter)
         b = self.bounds

@@ -439,7 +439,7 @@ class Planner:
         start's tree of an objective), side by side on the worker threads: the search
         releases the GIL, so a cold plan's social and naive trees take the time of one."""
         start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
-        if np.array_equal(start, goal):
+        if _same_point(start, goal):
             return
         missing = [o for o in objectives
                    if self._tree_key(params, model, o, TreeDirection.TO_ROOT, goal)
@@ -462,7 +462,7 @@ class Planner:
         """Waypoints (K, 2) of the best roadmap path (or the direct segment) start -> goal,
         and its totals: the sums of its links' and arcs' integrals, as the tree holds them."""
         start, goal, params, model = links.start_point, links.goal_point, links.params, links.model
-        if np.array_equal(start, goal):
+        if _same_point(start, goal):
             return np.vstack([start, goal]), Totals(0.0, 0.0, 0.0, 0.0)
         objective = weighting.objective
         to_goal = self._tree_key(params, model, objective, TreeDirection.TO_ROOT, goal)
@@ -719,6 +719,12 @@ def _unless_unconnected(make, *args):
         return None
 
 
+def _same_point(a: np.ndarray, b: np.ndarray) -> bool:
+    """Whether two (2,) points are equal (a plan asks it several times: np.array_equal costs
+    microseconds each)."""
+    return bool(a[0] == b[0] and a[1] == b[1])
+
+
 class _QueryLinks:
     """A query's start and goal links, made at most once each and shared by both objectives."""
 
@@ -747,7 +753,7 @@ class _QueryLinks:
         goal (NaN if it is blocked), integrated once."""
         if self._direct is None:
             a, b = self.start_point, self.goal_point
-            if np.array_equal(a, b) or not self.roadmap.free.segment_free(a, b):
+            if _same_point(a, b) or not self.roadmap.free.segment_free(a, b):
                 self._direct = np.full(4, np.nan)
             else:
                 self._direct = np.array(segment_figures(self.planner.field, a, b, self.model))

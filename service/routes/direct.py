@@ -47,8 +47,13 @@ class DirectRoute(APIRoute):
         async def handler(request: Request) -> Response:
             kwargs = call(request)
             if blocking:
-                return await run_in_threadpool(endpoint, **kwargs)
-            return await endpoint(**kwargs)
+                response = await run_in_threadpool(endpoint, **kwargs)
+            else:
+                response = await endpoint(**kwargs)
+            if not isinstance(response, Response):  # FastAPI would have serialised it
+                raise TypeError(f"{endpoint.__name__} answered {type(response).__name__}, "
+                                "not a Response: a direct route does not serialise answers")
+            return response
 
         return handler
 

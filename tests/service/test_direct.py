@@ -117,6 +117,20 @@ def test_a_signature_a_direct_route_cannot_fill_is_refused_when_made(endpoint, m
         router.add_api_route("/x/{field_id}", endpoint, methods=["POST"])
 
 
+def test_an_answer_that_is_not_a_response_is_a_server_error(make_settings):
+    router = APIRouter(route_class=DirectRoute)
+
+    @router.get("/dict/{field_id}")
+    async def answers_a_dict(field_id: str, rt: Runtime = Depends(runtime)):
+        return {"field_id": field_id}
+
+    app = create_app(make_settings())
+    app.include_router(router)
+    with TestClient(app, raise_server_exceptions=True) as client:
+        with pytest.raises(TypeError, match="answers_a_dict answered dict, not a Response"):
+            client.get("/dict/f")
+
+
 def test_route_dependencies_are_refused_rather_than_skipped():
     router = APIRouter(route_class=DirectRoute, dependencies=[Depends(service_runtime)])
     with pytest.raises(TypeError, match="route dependencies"):

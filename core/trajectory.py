@@ -71,10 +71,28 @@ class Profile:
         length = float(self.s[-1])
         if count <= 2 or length <= 0:
             return self
-        keep = _nearest_samples(self.s, max_points, 0.0 if spacing is None else float(spacing))
-        columns = np.stack([self.s, self.t, self.x, self.y, self.speed,
-                            self.invasiveness_rate, self.invasiveness])
-        return Profile(*np.take(columns, keep, axis=1))
+        return Profile(*_sampled_rows(self.s, self.t, self.x, self.y, self.speed,
+                                      self.invasiveness_rate, self.invasiveness, max_points,
+                                      0.0 if spacing is None else float(spacing)))
+
+
+@njit(nogil=True, cache=True)
+def _sampled_rows(s, t, x, y, speed, rate, cumulative, max_points,
+                  spacing):  # pragma: no cover - compiled
+    """(7, kept) rows of the profile columns at :func:`_nearest_samples`' indices, gathered
+    in one compiled call (stacking and taking in numpy cost a plan answer 20 us)."""
+    keep = _nearest_samples(s, max_points, spacing)
+    out = np.empty((7, keep.shape[0]))
+    for j in range(keep.shape[0]):
+        i = keep[j]
+        out[0, j] = s[i]
+        out[1, j] = t[i]
+        out[2, j] = x[i]
+        out[3, j] = y[i]
+        out[4, j] = speed[i]
+        out[5, j] = rate[i]
+        out[6, j] = cumulative[i]
+    return out
 
 
 @njit(nogil=True, cache=True, error_model="numpy")

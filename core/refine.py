@@ -381,7 +381,9 @@ def _bilinear(cells, c, q, tx, ty):
     return cells[c, 0, q] + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
 
 
-@numba.njit(nogil=True, cache=True, error_model="numpy")
+# Inlined: a call per segment cost the descent's evaluations and the polish's trials 11-13 %
+# of the refinement (the same arithmetic, plans identical bit for bit).
+@numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.

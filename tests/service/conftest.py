@@ -8,6 +8,7 @@ samples) so that the suite stays fast. Helpers are plain functions (import them 
 
 from __future__ import annotations
 
+import asyncio
 import contextlib
 import importlib
 import io
@@ -177,6 +178,15 @@ def listed_ids(client) -> list[str]:
         if after is None:
             return ids
     raise AssertionError("the listing never ended")
+
+
+def on_event_loop() -> bool:
+    """Whether the caller runs on an event loop's thread (not in the thread pool)."""
+    try:
+        asyncio.get_running_loop()
+    except RuntimeError:
+        return False
+    return True
 
 
 def assert_problem(response, status: int, code: str | None = None,

@@ -3,8 +3,6 @@ it cannot fill is refused when the route is made."""
 
 from __future__ import annotations
 
-import asyncio
-
 import pytest
 from fastapi import APIRouter, Depends, FastAPI, Request
 from fastapi.testclient import TestClient
@@ -15,7 +13,7 @@ from service.routes import planning
 from service.routes.common import JSONResponse, runtime, service_runtime, writable_runtime
 from service.routes.direct import DirectRoute
 from service.runtime import Runtime
-from tests.service.conftest import assert_problem
+from tests.service.conftest import assert_problem, on_event_loop
 
 KEYS = {"alpha-ro": ("alpha", "read"), "beta-rw": ("beta", "read-write")}
 GRANTS = {key_digest(k): {"tenant": t, "role": r} for k, (t, r) in KEYS.items()}
@@ -31,22 +29,14 @@ def direct_router() -> APIRouter:
     @router.post("/read")
     async def read(field_id: str, request: Request, rt: Runtime = Depends(runtime)):
         return JSONResponse({"field_id": field_id, "tenant": rt.tenant,
-                             "path": request.url.path, "on_loop": _on_event_loop()})
+                             "path": request.url.path, "on_loop": on_event_loop()})
 
     @router.get("/write/{item}")
     def write(item: str, field_id: str, rt: Runtime = Depends(writable_runtime)):
         return JSONResponse({"field_id": field_id, "item": item, "tenant": rt.tenant,
-                             "on_loop": _on_event_loop()})
+                             "on_loop": on_event_loop()})
 
     return router
-
-
-def _on_event_loop() -> bool:
-    try:
-        asyncio.get_running_loop()
-    except RuntimeError:
-        return False
-    return True
 
 
 @pytest.fixture
@@ -126,9 +116,9 @@ def test_an_answer_that_is_not_a_response_is_a_server_error(make_settings):
 
     app = create_app(make_settings())
     app.include_router(router)
-    with TestClient(app, raise_server_exceptions=True) as client:
-        with pytest.raises(TypeError, match="answers_a_dict answered dict, not a Response"):
-            client.get("/dict/f")
+    with (TestClient(app, raise_server_exceptions=True) as client,
+          pytest.raises(TypeError, match="answers_a_dict answered dict, not a Response")):
+        client.get("/dict/f")
 
 
 def test_route_dependencies_are_refused_rather_than_skipped():

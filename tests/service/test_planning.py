@@ -22,6 +22,7 @@ from tests.service.conftest import (
     field_body,
     grids,
     metric,
+    on_event_loop,
     plan_body,
     upload,
 )
@@ -862,15 +863,6 @@ def test_small_bodies_are_parsed_inline(client, blob_id, monkeypatch):
 
 
 # -- CPU work of the routes runs off the event loop -------------------------------------------
-def _on_loop() -> bool:
-    import asyncio
-    try:
-        asyncio.get_running_loop()
-    except RuntimeError:
-        return False
-    return True
-
-
 @pytest.fixture
 def rendered_on_loop(monkeypatch) -> list[str]:
     """The paths whose JSON answers were serialised on the event loop."""
@@ -879,7 +871,7 @@ def rendered_on_loop(monkeypatch) -> list[str]:
     real_render = common.JSONResponse.render
 
     def recording_render(self, content):
-        if _on_loop():
+        if on_event_loop():
             seen.append("on the loop")
         return real_render(self, content)
 
@@ -908,7 +900,7 @@ def test_an_uploaded_field_is_recorded_off_the_loop(client, monkeypatch):
     real_record = fields.field_record
 
     def recording_record(*args):
-        on_loop.append(_on_loop())
+        on_loop.append(on_event_loop())
         return real_record(*args)
 
     monkeypatch.setattr(fields, "field_record", recording_record)

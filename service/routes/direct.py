@@ -26,8 +26,9 @@ class DirectRoute(APIRoute):
     tenant's runtime, without FastAPI resolving its signature on every request.
 
     That resolution (parameters, the runtime -> key -> bearer dependency chain, their
-    cache) cost a warm plan about 0.4 ms of its 2.8 ms, measured in-process; this route
-    does the same work in a few microseconds. The endpoint's signature still says
+    cache) cost a warm plan about 0.3 ms of its 2.1 ms, measured in-process against the
+    same handler on a bare Starlette route; this route does the same work in a few
+    microseconds. The endpoint's signature still says
     everything FastAPI derives from it: the spec (path parameters, the bearer key of the
     runtime dependency) and the role :class:`service.auth.AuthGate` checks. So a direct
     endpoint may take only path parameters (strings), the Request, and one runtime

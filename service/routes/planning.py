@@ -61,7 +61,7 @@ from service.schemas import (
 )
 
 # Direct routes: a warm plan is answered in about 2 ms, of which FastAPI resolving the
-# route's signature took a fifth.
+# route's signature took a seventh (service.routes.direct).
 router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"], route_class=DirectRoute)
 
 #: Where ``/plan?format=geojson`` (the older way to ask for GeoJSON) now points.

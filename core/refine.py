@@ -381,8 +381,8 @@ def _bilinear(cells, c, q, tx, ty):
     return cells[c, 0, q] + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
 
 
-# Inlined: a call per segment cost the descent's evaluations and the polish's trials 11-13 %
-# of the refinement (the same arithmetic, plans identical bit for bit).
+# Inlined: a call per segment cost the descent's evaluations and the polish's trials about
+# 6 % of the refinement (the same arithmetic, plans identical bit for bit).
 @numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
@@ -423,7 +423,7 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     all_y = 0.0
     late_x = 0.0
     late_y = 0.0
-    inverse_m = 1.0 / m  # divisions cost this loop more than its multiplications
+    inverse_m = 1.0 / m  # one reciprocal per segment, not a division per sample
     for k in range(m):
         t = (k + 0.5) * inverse_m
         gx = ox + sx * t

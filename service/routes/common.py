@@ -56,8 +56,8 @@ async def read_json(request: Request, rt: Runtime, model: type[M],
     ``openapi_extra=json_request_body(model)``. A body that is not declared JSON is refused
     with 415 before it is read (checked here rather than by a dependency: each dependency
     costs every planning request its resolution)."""
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
-    if kind != "application/json" and not kind.endswith("+json"):
+    kind = media_type(request)
+    if not is_json(kind):
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            f"send the body as application/json, not {kind!r}")
     chunks, size = [], 0
@@ -70,6 +70,16 @@ async def read_json(request: Request, rt: Runtime, model: type[M],
     if len(body) <= INLINE_BODY_BYTES:
         return parse_body(body, model, precheck)
     return await rt.heavy.run(parse_body, body, model, precheck)
+
+
+def media_type(request: Request) -> str:
+    """The request body's media type, without parameters (JSON if it does not say)."""
+    return request.headers.get("content-type", "application/json").split(";")[0].strip()
+
+
+def is_json(kind: str) -> bool:
+    """Whether a media type (of :func:`media_type`) is JSON: application/json or +json."""
+    return kind == "application/json" or kind.endswith("+json")
 
 
 def json_request_body(model: type[BaseModel]) -> dict[str, Any]:
@@ -108,12 +118,17 @@ def _fallback(value: Any) -> Any:
 # function dependency in the thread pool, a thread hop per dependency per request.
 async def runtime(principal: Principal = Depends(reader), request: Request = None) -> Runtime:
     """The runtime as the request's tenant sees it (any valid key)."""
-    return request.app.state.runtime.view(principal.tenant)
+    return tenant_runtime(request, principal)
 
 
 async def writable_runtime(principal: Principal = Depends(writer),
                      request: Request = None) -> Runtime:
     """The runtime as the tenant sees it, for routes that store or delete (read-write key)."""
+    return tenant_runtime(request, principal)
+
+
+def tenant_runtime(request: Request, principal: Principal) -> Runtime:
+    """The app's runtime as ``principal``'s tenant sees it."""
     return request.app.state.runtime.view(principal.tenant)
 
 

@@ -7,18 +7,23 @@ import inspect
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi import params
+from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import Response
 
-from service.auth import Role, principal_of
-from service.routes.common import runtime, writable_runtime
+from service.auth import principal_of, required_role
+from service.routes.common import runtime, tenant_runtime, writable_runtime
 
-#: The runtime dependencies a direct endpoint may declare, and the role each needs.
-RUNTIME_ROLES: dict[Callable[..., Any], Role] = {runtime: Role.read,
-                                                 writable_runtime: Role.read_write}
+#: The runtime dependencies a direct endpoint may declare (one of them).
+RUNTIME_DEPENDENCIES = (runtime, writable_runtime)
+
+#: What FastAPI could give an endpoint and a direct route does not (Dependant attributes).
+_UNSUPPORTED = ("query_params", "header_params", "cookie_params", "body_params")
+_UNSUPPORTED_NAMES = ("websocket_param_name", "http_connection_param_name",
+                      "response_param_name", "background_tasks_param_name",
+                      "security_scopes_param_name")
 
 
 class DirectRoute(APIRoute):
@@ -40,8 +45,7 @@ class DirectRoute(APIRoute):
     def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         if self.dependencies:
             raise TypeError(f"{self.path}: a direct route cannot have route dependencies")
-        path_names = {field.name for field in self.dependant.path_params}
-        call = _direct_call(self.endpoint, path_names)
+        call = _direct_call(self.endpoint.__name__, self.dependant)
         endpoint = self.endpoint
         blocking = not inspect.iscoroutinefunction(endpoint)
 
@@ -59,38 +63,40 @@ class DirectRoute(APIRoute):
         return handler
 
 
-def _direct_call(endpoint: Callable[..., Any],
-                 path_names: set[str]) -> Callable[[Request], dict[str, Any]]:
-    """The function giving an endpoint's keyword arguments for a request (TypeError for an
-    endpoint a direct route cannot call)."""
-    paths: list[str] = []
-    request_name: str | None = None
-    runtime_name: str | None = None
-    role: Role | None = None
-    for name, parameter in inspect.signature(endpoint).parameters.items():
-        default = parameter.default
-        if name in path_names:
-            if parameter.annotation not in (str, "str"):
-                raise TypeError(f"{endpoint.__name__}: path parameter {name!r} of a direct "
-                                "route must be a str")
-            paths.append(name)
-        elif isinstance(default, params.Depends) and default.dependency in RUNTIME_ROLES:
-            if runtime_name is not None:
-                raise TypeError(f"{endpoint.__name__}: a direct route takes one runtime")
-            runtime_name, role = name, RUNTIME_ROLES[default.dependency]
-        elif parameter.annotation in (Request, "Request"):
-            request_name = name
-        else:
-            raise TypeError(f"{endpoint.__name__}: parameter {name!r} cannot be given by a "
-                            "direct route (only path parameters, the Request and a runtime)")
-    if runtime_name is None:
-        raise TypeError(f"{endpoint.__name__}: a direct route needs a runtime dependency")
+def _direct_call(name: str, dependant: Dependant) -> Callable[[Request], dict[str, Any]]:
+    """The function giving an endpoint's keyword arguments for a request, read off the
+    signature as FastAPI resolved it (TypeError for an endpoint a direct route cannot
+    call). The runtime's role is the one :class:`service.auth.AuthGate` finds."""
+    for kind in _UNSUPPORTED:
+        for field in getattr(dependant, kind):
+            raise TypeError(f"{name}: parameter {field.name!r} cannot be given by a direct "
+                            "route (only path parameters, the Request and a runtime)")
+    for kind in _UNSUPPORTED_NAMES:
+        if getattr(dependant, kind) is not None:
+            raise TypeError(f"{name}: parameter {getattr(dependant, kind)!r} cannot be given "
+                            "by a direct route (only path parameters, the Request and a "
+                            "runtime)")
+    paths = [field.name for field in dependant.path_params]
+    for field in dependant.path_params:
+        if field.field_info.annotation is not str:
+            raise TypeError(f"{name}: path parameter {field.name!r} of a direct route must "
+                            "be a str")
+    for sub in dependant.dependencies:
+        if sub.call not in RUNTIME_DEPENDENCIES:
+            raise TypeError(f"{name}: parameter {sub.name!r} cannot be given by a direct "
+                            "route (only path parameters, the Request and a runtime)")
+    if len(dependant.dependencies) > 1:
+        raise TypeError(f"{name}: a direct route takes one runtime")
+    if not dependant.dependencies:
+        raise TypeError(f"{name}: a direct route needs a runtime dependency")
+    runtime_name = dependant.dependencies[0].name
+    role = required_role(dependant.dependencies[0])
+    request_name = dependant.request_param_name
 
     def arguments(request: Request) -> dict[str, Any]:
         path_params = request.path_params
-        kwargs = {name: path_params[name] for name in paths}
-        kwargs[runtime_name] = request.app.state.runtime.view(
-            principal_of(request, role).tenant)
+        kwargs = {key: path_params[key] for key in paths}
+        kwargs[runtime_name] = tenant_runtime(request, principal_of(request, role))
         if request_name is not None:
             kwargs[request_name] = request
         return kwargs

@@ -25,7 +25,7 @@ from core.estimate import (
 from core.estimate_time import TimeEstimate, estimate_over_time
 from service.convert import check_length, field_record, parse_body
 from service.problems import ServiceError, limit_exceeded
-from service.routes.common import JSONResponse, writable_runtime
+from service.routes.common import JSONResponse, is_json, media_type, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
 from service.schemas import (
@@ -117,9 +117,9 @@ async def estimate(
     the same field exists). With `slice` (s) the field is time-dependent: one slice per
     window of that width over the tracks' span (or `period`). The answer says how it was
     estimated."""
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    kind = media_type(request)
     body = await request.body()
-    if kind == "application/json" or kind.endswith("+json"):
+    if is_json(kind):
         options = await run_in_threadpool(_parse_json, body, rt)
     elif kind in TEXT_TYPES:
         layout = format.value if format else ("csv" if kind == "text/csv" else "frames")

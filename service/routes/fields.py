@@ -24,8 +24,10 @@ from service.problems import ServiceError, not_found
 from service.routes.common import (
     JSON_OPTIONS,
     JSONResponse,
+    is_json,
     iso,
     job_json,
+    media_type,
     runtime,
     writable_runtime,
 )
@@ -88,9 +90,9 @@ def field_answer(s: FieldSummary, rt: Runtime) -> dict[str, Any]:
 async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)) -> Response:
     """Store a field; its id is a digest of its content, so uploading it again is idempotent
     (201 the first time, 200 after). JSON or a compressed .npz archive."""
-    kind = request.headers.get("content-type", "application/json").split(";")[0].strip()
+    kind = media_type(request)
     body = await request.body()
-    if kind == "application/json" or kind.endswith("+json"):
+    if is_json(kind):
         parse = parse_json_field
     elif kind in NPZ_TYPES:
         parse = parse_npz_field

@@ -219,25 +219,67 @@ class FreeSpace:
     def check_point(self, point: np.ndarray, parameter: str) -> np.ndarray:
         """Return the point as a (2,) array, or raise OutOfBounds/BlockedPoint naming it."""
         p = np.asarray(point, dtype=np.float64).reshape(-1)
-        if p.shape != (2,) or not (math.isfinite(p[0]) and math.isfinite(p[1])):
+        # Python floats from here: numpy scalars compare slowly.
+        x, y = (float(p[0]), float(p[1])) if p.shape == (2,) else (math.nan, math.nan)
+        if not (math.isfinite(x) and math.isfinite(y)):
             raise InvalidParameterError(f"{parameter} must be a finite point [x, y] in metres",
                                         parameter=parameter)
         b = self.bounds
-        if not (b.xmin <= p[0] <= b.xmax and b.ymin <= p[1] <= b.ymax):
+        if not (b.xmin <= x <= b.xmax and b.ymin <= y <= b.ymax):
             raise OutOfBoundsError(
-                f"{parameter} ({p[0]:g}, {p[1]:g}) is outside the field's bounds "
+                f"{parameter} ({x:g}, {y:g}) is outside the field's bounds "
                 f"[{b.xmin:g}, {b.ymin:g}, {b.xmax:g}, {b.ymax:g}]; move it inside",
                 parameter=parameter, point=p.tolist(), bounds=list(b),
             )
-        # Inside the bounds already: only the obstacles can block it (one scalar test, no
-        # arrays: a plan checks three or four points).
-        if self.has_obstacles and shapely.intersects_xy(self.blocked, p[0], p[1]):
+        # Inside the bounds already: only the obstacles can block it.
+        if self.has_obstacles and self._point_blocked(x, y):
             raise BlockedPointError(
-                f"{parameter} ({p[0]:g}, {p[1]:g}) lies inside an obstacle (inflated by the "
+                f"{parameter} ({x:g}, {y:g}) lies inside an obstacle (inflated by the "
                 f"clearance {self.clearance:g} m); move it into free space",
                 parameter=parameter, point=p.tolist(), clearance=self.clearance,
             )
         return p
+
+    @cached_property
+    def _polygonal(self) -> bool:
+        """Whether the inflated obstacles are polygons only (what the compiled point test's
+        ring parity assumes), not a collection that kept a line or a point."""
+        return shapely.get_type_id(self._shape) in (3, 6)  # Polygon, MultiPolygon
+
+    def _point_blocked(self, x: float, y: float) -> bool:
+        """Whether the point (x, y) m touches an inflated obstacle (inside it or on its
+        boundary), as GEOS's intersects answers. Up to :data:`COMPILED_EDGES` boundary edges
+        and away from the boundary it is decided by a compiled ring-parity scan (1-2 us,
+        against 25-30 us for the GEOS call amid a plan's other work); within
+        :data:`CLEARANCE_MARGIN` of an edge, where rounding could decide, GEOS decides."""
+        edges, rings, boxes = self.boundary
+        if self._polygonal and len(edges) <= COMPILED_EDGES:
+            side = point_side(x, y, edges, rings, boxes, CLEARANCE_MARGIN)
+            if side >= 0:
+                return side == 1
+        return bool(shapely.intersects_xy(self.blocked, x, y))
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def point_side(px, py, edges, rings, ring_boxes, margin):  # pragma: no cover - compiled
+    """1 if the point lies inside the rings (an odd number of them encloses it: inside a
+    polygon and not in one of its holes), 0 if outside, -1 if it is within ``margin`` m of
+    an edge. Rings whose box, grown by ``margin``, does not hold the point are skipped: they
+    neither enclose it nor come near it."""
+    inside = False
+    for r in range(rings.shape[0]):
+        if not (ring_boxes[r, 0] - margin <= px <= ring_boxes[r, 2] + margin
+                and ring_boxes[r, 1] - margin <= py <= ring_boxes[r, 3] + margin):
+            continue
+        for e in range(rings[r, 0], rings[r, 1]):
+            cx, cy, ex, ey = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            if _point_segment_distance(px, py, cx, cy, ex, ey) <= margin:
+                return -1
+            # A horizontal ray to the right crosses this edge (half-open in y, so a vertex
+            # on the ray's line counts once).
+            if (cy > py) != (ey > py) and px < cx + (py - cy) * (ex - cx) / (ey - cy):
+                inside = not inside
+    return 1 if inside else 0
 
 
 def _discs_leave_uncovered(points: np.ndarray, pairs: np.ndarray,

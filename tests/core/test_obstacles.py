@@ -93,6 +93,40 @@ def test_check_point_errors_name_the_parameter():
         FreeSpace(uniform_field((0, 0, 1, 1), 1.0), clearance=-1)
 
 
+#: A square with a square hole and an island in the hole: ring parity must say inside for
+#: the frame and the island, outside in the hole's water.
+FRAME_AND_ISLAND = [shapely.box(1, 1, 9, 9).difference(shapely.box(3, 3, 7, 7)),
+                    shapely.box(4, 4, 6, 6), shapely.Point(8.5, 1.5).buffer(0.4)]
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.2]))
+def test_point_check_agrees_with_shapely_intersects(seed, clearance):
+    """The compiled point test blocks exactly the points GEOS says touch an obstacle: random
+    points, the boundary's own vertices, points on its edges, and points a hair inside and
+    outside them (where the test hands over to GEOS)."""
+    free = FreeSpace(uniform_field((0, 0, 10, 10), 1.0, obstacles=FRAME_AND_ISLAND), clearance)
+    rng = np.random.default_rng(seed)
+    edges, _, _ = free.boundary
+    along = rng.uniform(0, 1, (len(edges), 1))
+    on_edges = edges[:, :2] + along * (edges[:, 2:] - edges[:, :2])
+    normal = np.column_stack([edges[:, 1] - edges[:, 3], edges[:, 2] - edges[:, 0]])
+    normal /= np.hypot(*normal.T)[:, None]
+    hair = rng.choice([1e-12, 1e-9, 1e-6], (len(edges), 1))
+    points = np.vstack([rng.uniform(0, 10, (300, 2)), edges[:, :2], on_edges,
+                        on_edges + hair * normal, on_edges - hair * normal])
+    expected = shapely.intersects_xy(free.blocked, *points.T)
+    got = np.array([free._point_blocked(float(x), float(y)) for x, y in points])
+    np.testing.assert_array_equal(got, expected)
+    assert expected.any() and not expected.all()
+    for point, blocked in zip(points[:300], expected[:300]):
+        if blocked:
+            with pytest.raises(BlockedPointError):
+                free.check_point(point, "start")
+        else:
+            assert free.check_point(point, "start").tolist() == point.tolist()
+
+
 def test_concurrent_segment_checks_from_many_threads_agree():
     """One FreeSpace shared by threads (as a cached roadmap is): no crash, same answers."""
     from concurrent.futures import ThreadPoolExecutor

@@ -249,9 +249,10 @@ class FreeSpace:
     def _point_blocked(self, x: float, y: float) -> bool:
         """Whether the point (x, y) m touches an inflated obstacle (inside it or on its
         boundary), as GEOS's intersects answers. Up to :data:`COMPILED_EDGES` boundary edges
-        and away from the boundary it is decided by a compiled ring-parity scan (1-2 us,
-        against 25-30 us for the GEOS call amid a plan's other work); within
-        :data:`CLEARANCE_MARGIN` of an edge, where rounding could decide, GEOS decides."""
+        and away from the boundary it is decided by a compiled ring-parity scan (amid a warm
+        plan's other work the whole point check took 15 against 27 us with the GEOS call);
+        within :data:`CLEARANCE_MARGIN` of an edge, where rounding could decide, GEOS
+        decides."""
         edges, rings, boxes = self.boundary
         if self._polygonal and len(edges) <= COMPILED_EDGES:
             side = point_side(x, y, edges, rings, boxes, CLEARANCE_MARGIN)

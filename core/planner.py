@@ -35,7 +35,7 @@ from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, gro
 from core.timefield import TimeDependentField
 from core.timeplan import DEFAULT_ARC_RULE, DEFAULT_DEPART_BUCKET, TimePlanning
 from core.timesearch import evaluate_path_at
-from core.trajectory import Profile, Totals, evaluate_path
+from core.trajectory import Profile, Totals, evaluate_path, sampled_path_profile
 
 #: Where a planner gets a roadmap it has not cached: ``build_roadmap`` by default; a
 #: service passes one that loads persisted roadmaps first.
@@ -119,6 +119,15 @@ class PlanResult:
         if isinstance(self.field, TimeDependentField):
             return evaluate_path_at(self.field, self.path, self.model, self.depart_at)[0]
         return evaluate_path(self.field, self.path, self.model)[0]
+
+    def sampled_profile(self, max_points: int | None = None,
+                        spacing: float | None = None) -> Profile:
+        """``profile.sampled(max_points, spacing)`` (:meth:`core.trajectory.Profile.sampled`):
+        on a static field whose dense profile nobody asked for, integrated straight to the
+        kept samples (:func:`core.trajectory.sampled_path_profile`, the same samples)."""
+        if "profile" in self.__dict__ or isinstance(self.field, TimeDependentField):
+            return self.profile.sampled(max_points, spacing)
+        return sampled_path_profile(self.field, self.path, self.model, max_points, spacing)
 
 
 @dataclass(frozen=True, eq=False)
@@ -211,7 +220,7 @@ class Planner:
         fact that the point sees no vertex (NoConnectionError, naming ``parameter``)."""
         rm = roadmap or self.roadmap(params)
         p = np.asarray(point, dtype=np.float64)
-        if p.shape != (2,) or not np.all(np.isfinite(p)):
+        if p.shape != (2,) or not (math.isfinite(p[0]) and math.isfinite(p[1])):
             return link_point(rm, self.field, model, p, parameter)  # raises, naming it
         key = (*self._scope, params.token(), model.token(), float(p[0]), float(p[1]))
         return self.cached_link(key, lambda: link_point(rm, self.field, model, p, parameter),
@@ -492,7 +501,7 @@ class Planner:
         if direct is not None and direct <= best_weight:
             objective_, invasiveness, duration, length = map(float, links.direct_figures())
             return np.vstack([start, goal]), Totals(invasiveness, objective_, length, duration)
-        if not np.isfinite(best_weight):
+        if not math.isfinite(best_weight):
             raise NoPathError(
                 f"no path from start ({start[0]:g}, {start[1]:g}) to goal ({goal[0]:g}, "
                 f"{goal[1]:g}): they lie in parts of free space the roadmap does not connect "

@@ -62,11 +62,7 @@ class Profile:
         kept: the last still carries the path's totals. Never finer than the integration
         pieces (half a grid cell).
         """
-        max_points = DEFAULT_PROFILE_POINTS if max_points is None else int(max_points)
-        if max_points < 2:
-            raise InvalidParameterError(
-                f"a profile needs at least 2 points (its first and last), got {max_points}",
-                parameter="profile.max_points")
+        max_points = _points_wanted(max_points)
         count = len(self.s)
         length = float(self.s[-1])
         if count <= 2 or length <= 0:
@@ -130,6 +126,18 @@ def _nearest_samples(s, max_points, spacing):  # pragma: no cover - compiled
 #: controller to follow speed and position along a room-sized path.
 DEFAULT_PROFILE_POINTS = 200
 
+
+def _points_wanted(max_points: int | None) -> int:
+    """The number of profile points asked for (default :data:`DEFAULT_PROFILE_POINTS`);
+    InvalidParameterError naming ``profile.max_points`` below 2."""
+    max_points = DEFAULT_PROFILE_POINTS if max_points is None else int(max_points)
+    if max_points < 2:
+        raise InvalidParameterError(
+            f"a profile needs at least 2 points (its first and last), got {max_points}",
+            parameter="profile.max_points")
+    return max_points
+
+
 def path_totals(field: CrowdField, path: np.ndarray, model: CostModel) -> Totals:
     """The totals of following ``path`` (K, 2) m at the model's optimal speed, without its
     profile: the sums of its segments' integrals as arcs are integrated
@@ -153,25 +161,49 @@ def evaluate_path(
     the cost is a few nanoseconds per sample however many segments the path has.
     """
     path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
-    rows, length = _profile_rows(*grid_arguments(field, step), path, *model_arguments(model))
-    if rows.shape[1] == 0:  # start == goal
-        zero = np.zeros(1)
-        profile = Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero)
+    rows, length = _profile_rows(*grid_arguments(field, step), path, *model_arguments(model),
+                                 0, 0.0)
+    profile = _profile_of(rows, path)
+    if len(profile.s) == 1:  # start == goal
         return profile, Totals(0.0, 0.0, 0.0, 0.0)
-    s, t, x, y, speed, rate, cumulative = rows
-    duration = float(t[-1])
-    invasiveness = float(cumulative[-1])
-    return (Profile(s, t, x, y, speed, rate, cumulative),
-            Totals(invasiveness, invasiveness + model.time_weight * duration, length, duration))
+    duration = float(profile.t[-1])
+    invasiveness = float(profile.invasiveness[-1])
+    return profile, Totals(invasiveness, invasiveness + model.time_weight * duration, length,
+                           duration)
+
+
+def sampled_path_profile(field: CrowdField, path: np.ndarray, model: CostModel,
+                         max_points: int | None = None, spacing: float | None = None) -> Profile:
+    """``evaluate_path(field, path, model)[0].sampled(max_points, spacing)``, the same
+    samples bit for bit, without the dense profile: the field is read at every piece's
+    midpoint (the integrals need them all) but only at the kept piece ends, and only the kept
+    samples are stored (200 points of a 614-sample path: 76-82 against 106-110 us)."""
+    path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
+    rows, _ = _profile_rows(*grid_arguments(field, None), path, *model_arguments(model),
+                            _points_wanted(max_points), 0.0 if spacing is None else float(spacing))
+    return _profile_of(rows, path)
+
+
+def _profile_of(rows: np.ndarray, path: np.ndarray) -> Profile:
+    """The Profile of :func:`_profile_rows`' rows; one zero sample at the start if there are
+    none (a path that never leaves its start)."""
+    if rows.shape[1] == 0:
+        zero = np.zeros(1)
+        return Profile(zero, zero, path[:1, 0].copy(), path[:1, 1].copy(), zero, zero, zero)
+    return Profile(*rows)
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
 def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, speed_cap,
-                  time_weight):  # pragma: no cover - compiled
+                  time_weight, max_points, spacing):  # pragma: no cover - compiled
     """(7, samples) rows s, t, x, y, speed, rate, cumulative invasiveness of the polyline
     ``path``, and its length (m). Each segment of positive length is cut into m pieces
     sampled at their ends (m + 1 samples, the waypoints twice); a piece accrues by the
-    midpoint rule, as arcs do, on the sample that ends it; nothing accrues at a waypoint."""
+    midpoint rule, as arcs do, on the sample that ends it; nothing accrues at a waypoint.
+
+    ``max_points`` > 0 keeps only the samples :meth:`Profile.sampled` would keep (chosen by
+    :func:`_nearest_samples` from the arc lengths, which need no field values), and reads
+    the field at no other piece end."""
     total = 0
     for k in range(path.shape[0] - 1):
         delta_x = path[k + 1, 0] - path[k, 0]
@@ -179,8 +211,13 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
         length = math.hypot(delta_x, delta_y)
         if length > 0:
             total += segment_pieces(delta_x, delta_y, length, dx, dy, step) + 1
-    out = np.empty((7, total))
-    i = 0
+    if max_points > 0 and total > 2:
+        keep = _nearest_samples(_arc_lengths(path, dx, dy, step, total), max_points, spacing)
+    else:
+        keep = np.arange(total)
+    out = np.empty((7, keep.shape[0]))
+    i = 0  # the sample
+    j = 0  # the next kept sample
     s = 0.0
     t = 0.0
     cumulative = 0.0
@@ -199,6 +236,11 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
         uy = delta_y / length
         ds = length / m
         for p in range(2 * m + 1):  # even p: a sample at p / 2m; odd p: a piece's midpoint
+            if p % 2 == 0:
+                if p > 0:
+                    i += 1
+                if j >= keep.shape[0] or keep[j] != i:
+                    continue
             f = p / (2.0 * m)
             x = ax + f * delta_x
             y = ay + f * delta_y
@@ -214,17 +256,39 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
                 t += ds / speed
                 cumulative += ds / speed * rate
                 continue
-            if p > 0:
-                i += 1
-            out[0, i] = s
-            out[1, i] = t
-            out[2, i] = x
-            out[3, i] = y
-            out[4, i] = speed
-            out[5, i] = rate
-            out[6, i] = cumulative
+            out[0, j] = s
+            out[1, j] = t
+            out[2, j] = x
+            out[3, j] = y
+            out[4, j] = speed
+            out[5, j] = rate
+            out[6, j] = cumulative
+            j += 1
         i += 1
     return out, path_length
+
+
+@njit(nogil=True, cache=True, error_model="numpy")
+def _arc_lengths(path, dx, dy, step, total):  # pragma: no cover - compiled
+    """(total,) arc length s of every sample of :func:`_profile_rows`, by the same sums."""
+    out = np.empty(total)
+    i = 0
+    s = 0.0
+    for k in range(path.shape[0] - 1):
+        delta_x = path[k + 1, 0] - path[k, 0]
+        delta_y = path[k + 1, 1] - path[k, 1]
+        length = math.hypot(delta_x, delta_y)
+        if not length > 0:
+            continue
+        m = segment_pieces(delta_x, delta_y, length, dx, dy, step)
+        ds = length / m
+        out[i] = s
+        for _ in range(m):
+            s += ds
+            i += 1
+            out[i] = s
+        i += 1
+    return out
 
 
 @njit(nogil=True, cache=True, error_model="numpy")

@@ -537,7 +537,7 @@ def plan_json(result: PlanResult, profile: ProfileSpec | None = None) -> dict[st
         "depart_at": result.depart_at, "arrive_at": result.arrive_at,
     }
     if profile is not None:
-        p = result.profile.sampled(profile.max_points, profile.spacing)
+        p = result.sampled_profile(profile.max_points, profile.spacing)
         body["profile"] = {"s": p.s, "t": p.t, "x": p.x, "y": p.y, "speed": p.speed,
                            "invasiveness_rate": p.invasiveness_rate,
                            "invasiveness": p.invasiveness}

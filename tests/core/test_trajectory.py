@@ -10,7 +10,7 @@ from hypothesis import example, given, settings, strategies as st
 
 from core import CostModel, evaluate_path, integrate_segments
 from core.cost import point_rates
-from core.trajectory import _nearest_samples, path_totals
+from core.trajectory import _nearest_samples, path_totals, sampled_path_profile
 from core.errors import InvalidParameterError
 from core.field import uniform_field
 
@@ -159,10 +159,32 @@ def test_the_compiled_selection_is_the_nearest_sample_rule(gaps, points, spacing
                           _nearest_by_searchsorted(s, points, spacing))
 
 
+@given(points=st.integers(2, 400), spacing=st.one_of(st.none(), st.floats(0.001, 20.0)),
+       seed=st.integers(0, 1000), repeat=st.booleans(),
+       model=st.sampled_from([CostModel(), CostModel(max_speed=1.2, time_weight=0.7)]))
+@settings(max_examples=60, deadline=None)
+def test_a_profile_sampled_on_the_way_is_the_dense_one_sampled(points, spacing, seed, repeat,
+                                                               model):
+    """Integrating straight to the kept samples gives the dense profile's samples, bit for
+    bit, paths with a repeated waypoint (a zero-length segment) and one point included."""
+    f = vortex_field()
+    rng = np.random.default_rng(seed)
+    path = rng.uniform(0.5, 9.5, (int(rng.integers(1, 8)), 2))
+    if repeat:
+        path = np.insert(path, 0, path[0], axis=0)
+    expected = evaluate_path(f, path, model)[0].sampled(points, spacing)
+    got = sampled_path_profile(f, path, model, points, spacing)
+    for name in ("s", "t", "x", "y", "speed", "invasiveness_rate", "invasiveness"):
+        assert np.array_equal(getattr(got, name), getattr(expected, name)), name
+
+
 def test_sampling_asks_for_the_first_and_last_points():
     profile, _ = evaluate_path(vortex_field(), np.array([[1.0, 1.0], [9.0, 9.0]]), CostModel())
     with pytest.raises(InvalidParameterError) as info:
         profile.sampled(1)
+    assert info.value.parameter == "profile.max_points"
+    with pytest.raises(InvalidParameterError) as info:
+        sampled_path_profile(vortex_field(), np.array([[1.0, 1.0], [9.0, 9.0]]), CostModel(), 1)
     assert info.value.parameter == "profile.max_points"
 
 

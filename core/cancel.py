@@ -9,29 +9,34 @@ that nobody waits for any more stops spending CPU.
 
 from __future__ import annotations
 
-import threading
-
 from core.errors import CancelledError
 
 
 class Cancellation:
-    """A thread-safe flag set once by whoever gave up on a computation, polled by it."""
+    """A flag set once by whoever gave up on a computation, polled by it from any thread.
+
+    A plain attribute, not a ``threading.Event``: nobody waits on it, a bool's store and
+    load are each atomic, and a warm plan makes one per request (an Event, with its
+    Condition and lock, cost it about 10 us).
+    """
+
+    __slots__ = ("_cancelled",)
 
     def __init__(self) -> None:
-        self._event = threading.Event()
+        self._cancelled = False
 
     def cancel(self) -> None:
         """Ask the computation to stop at its next :meth:`check` (idempotent)."""
-        self._event.set()
+        self._cancelled = True
 
     @property
     def cancelled(self) -> bool:
         """Whether :meth:`cancel` was called."""
-        return self._event.is_set()
+        return self._cancelled
 
     def check(self) -> None:
         """Raise :class:`CancelledError` if the computation was cancelled; else nothing (a
         few hundred nanoseconds, cheap enough between steps of milliseconds)."""
-        if self._event.is_set():
+        if self._cancelled:
             raise CancelledError("the computation was cancelled: whoever asked for it "
                                  "stopped waiting (e.g. the request timed out)")

@@ -103,6 +103,24 @@ def test_caches_are_per_tenant(secured, alpha_field):
     assert trees.stats().misses > before  # beta grew its own trees
 
 
+def test_a_tenant_view_is_made_once_and_past_the_bound_made_per_call(secured, monkeypatch):
+    """Views are reused per tenant, each bound to its own tenant's store and pool lane; past
+    CACHED_VIEWS tenants a view is still right, only not kept."""
+    import service.runtime
+
+    runtime = secured.app.state.runtime
+    alpha, beta = runtime.view("alpha"), runtime.view("beta")
+    assert runtime.view("alpha") is alpha and alpha is not beta
+    for view, tenant in ((alpha, "alpha"), (beta, "beta")):
+        assert view.tenant == view.store.tenant == view.heavy.tenant == tenant
+        assert view.cache is runtime.cache  # shared, keyed by tenant
+    monkeypatch.setattr(service.runtime, "CACHED_VIEWS", 2)
+    gamma = runtime.view("gamma")
+    assert gamma.tenant == gamma.store.tenant == "gamma"
+    assert runtime.view("gamma") is not gamma
+    assert runtime.view("alpha") is alpha
+
+
 def test_open_mode_warns_and_require_auth_refuses(make_client, make_settings, caplog):
     with caplog.at_level(logging.WARNING, logger="crowdpath"):
         client = make_client()

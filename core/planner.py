@@ -491,12 +491,9 @@ class Planner:
         """The best path start -> goal through ``tree`` (or the direct segment, if it weighs
         no more under ``weighting``) and its totals."""
         start, goal = links.start_point, links.goal_point
-        rm = tree.roadmap
         leaving = tree.direction is TreeDirection.TO_ROOT  # the other point's links leave it
         other = links.start() if leaving else links.goal()
-        totals = other.weights(weighting, leaving) + tree.weight[other.vertices]
-        best = int(np.argmin(totals))
-        best_weight = float(totals[best])
+        best, best_weight = tree.best_link(other, weighting)
         direct = links.direct(weighting)
         if direct is not None and direct <= best_weight:
             objective_, invasiveness, duration, length = map(float, links.direct_figures())
@@ -510,17 +507,17 @@ class Planner:
                 parameter="goal", start=start.tolist(), goal=goal.tolist())
         vertex = int(other.vertices[best])
         c = other.costs
-        link = (c.objective_forward, c.invasiveness_forward) if leaving else \
-            (c.objective_backward, c.invasiveness_backward)
+        link_objective, link_invasiveness = ((c.objective_forward, c.invasiveness_forward)
+                                             if leaving else
+                                             (c.objective_backward, c.invasiveness_backward))
+        # One row of the tree's criteria, as Python floats: the same sums as array reads.
+        objective_, invasiveness, duration, length = tree.criteria[vertex].tolist()
         route_totals = Totals(
-            invasiveness=float(tree.invasiveness[vertex] + link[1][best]),
-            objective=float(tree.objective_value[vertex] + link[0][best]),
-            length=float(tree.length[vertex] + c.length[best]),
-            duration=float(tree.duration[vertex] + c.duration[best]))
-        chain = rm.vertices[tree.chain(vertex)]
-        if tree.direction is TreeDirection.FROM_ROOT:
-            chain = chain[::-1]
-        return np.vstack([start, chain, goal]), route_totals
+            invasiveness=invasiveness + float(link_invasiveness[best]),
+            objective=objective_ + float(link_objective[best]),
+            length=length + float(c.length[best]),
+            duration=duration + float(c.duration[best]))
+        return tree.route_points(vertex, start, goal), route_totals
 
     def matrix(
         self,

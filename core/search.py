@@ -197,6 +197,35 @@ class ShortestPathTree:
             mask[frontier] = True
         return np.flatnonzero(mask)
 
+    def best_link(self, link: PointLink, weighting: Weighting) -> tuple[int, float]:
+        """The index in ``link`` of the vertex through which the link's point reaches the
+        root at least search weight, and that weight (inf if none is reached): the link's
+        arcs (leaving the point in a tree to a goal, entering it in a tree from a start)
+        plus the tree's weight beyond them, ties to the first; NaN wins, as in np.argmin.
+        One compiled pass instead of five array operations."""
+        c = link.costs
+        forward = self.direction is TreeDirection.TO_ROOT
+        objective = c.objective_forward if forward else c.objective_backward
+        if weighting.objective is Objective.SOCIAL:
+            primary, secondary = objective, c.length
+        else:
+            primary, secondary = c.length, objective
+        best, weight = _best_link(primary, secondary, weighting.tie, link.vertices,
+                                  self.weight)
+        return int(best), float(weight)
+
+    def route_points(self, vertex: int, start: np.ndarray, goal: np.ndarray) -> np.ndarray:
+        """Waypoints (K, 2) m start, the roadmap vertices of the tree path through
+        ``vertex``, goal: the chain from ``vertex`` to the root, reversed in a tree from a
+        start, in one compiled call. NoPathError if ``vertex`` is not connected to the
+        root."""
+        points = _route_points(self.parent, int(vertex), self.roadmap.query_vertex,
+                               self.roadmap.vertices, start, goal,
+                               self.direction is TreeDirection.FROM_ROOT)
+        if points.shape[0] == 0:
+            raise NoPathError("vertex is not connected to the tree's root")
+        return points
+
     def chain(self, vertex: int) -> np.ndarray:
         """Roadmap vertices (int64) from ``vertex`` along the tree to (not including) the
         root; compiled, since a plan walks two chains of about fifty vertices."""
@@ -204,6 +233,46 @@ class ShortestPathTree:
         if len(out) and out[-1] < 0:
             raise NoPathError("vertex is not connected to the tree's root")
         return out
+
+
+@njit(nogil=True, cache=True)
+def _best_link(primary, secondary, tie, vertices, tree_weight):  # pragma: no cover - compiled
+    """argmin over k of primary[k] + tie * secondary[k] + tree_weight[vertices[k]] (the
+    first minimum, or the first NaN), and its value; (-1, inf) for no vertex."""
+    best = -1
+    best_weight = np.inf
+    for k in range(vertices.shape[0]):
+        weight = (primary[k] + tie * secondary[k]) + tree_weight[vertices[k]]
+        if weight != weight:  # NaN
+            return k, weight
+        if best < 0 or weight < best_weight:
+            best = k
+            best_weight = weight
+    return best, best_weight
+
+
+@njit(nogil=True, cache=True)
+def _route_points(parent, vertex, root, vertices, start, goal,
+                  reverse):  # pragma: no cover - compiled
+    """(K, 2) start, the vertices of ``vertex``'s chain to ``root`` (reversed if
+    ``reverse``), goal; (0, 2) if the walk falls off the tree."""
+    count = 0
+    v = vertex
+    while v != root and v >= 0:
+        count += 1
+        v = parent[v]
+    if v < 0:
+        return np.empty((0, 2))
+    out = np.empty((count + 2, 2))
+    out[0] = start
+    out[count + 1] = goal
+    v = vertex
+    for k in range(count):
+        row = count - k if reverse else k + 1
+        out[row, 0] = vertices[v, 0]
+        out[row, 1] = vertices[v, 1]
+        v = parent[v]
+    return out
 
 
 @njit(nogil=True, cache=True)

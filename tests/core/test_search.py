@@ -97,6 +97,33 @@ def test_every_tree_arc_satisfies_the_bellman_equation_and_totals_add_up(setting
     assert tree.length[far] == pytest.approx(np.hypot(*np.diff(pts, axis=0).T).sum())
 
 
+@pytest.mark.parametrize("objective", list(Objective))
+@pytest.mark.parametrize("direction", list(TreeDirection))
+def test_the_best_link_and_its_route_are_the_array_rule(setting, objective, direction):
+    """best_link is argmin(link weights + tree weights beyond them), and route_points the
+    point, the chain (reversed in a tree from a start) and the other point: for every free
+    query point of a grid, exactly."""
+    field, rm, arcs = setting
+    root = link_point(rm, field, MODEL, np.array([8.0, 5.0]), "root")
+    tree = grow_tree(rm, arcs, root, objective, direction)
+    leaving = direction is TreeDirection.TO_ROOT
+    grid = np.stack(np.meshgrid(np.linspace(0.3, 9.7, 9), np.linspace(0.3, 9.7, 9)), -1)
+    points = [p for p in grid.reshape(-1, 2) if rm.free.contains(p[None])[0]]
+    assert len(points) > 40
+    for p in points:
+        other = link_point(rm, field, MODEL, p, "point")
+        weights = other.weights(tree.weighting, leaving) + tree.weight[other.vertices]
+        best, weight = tree.best_link(other, tree.weighting)
+        assert best == int(np.argmin(weights)) and weight == float(weights.min())
+        vertex = int(other.vertices[best])
+        chain = rm.vertices[tree.chain(vertex)]
+        if not leaving:
+            chain = chain[::-1]
+        ends = (p, root.point) if leaving else (root.point, p)
+        assert np.array_equal(tree.route_points(vertex, *ends), np.vstack([ends[0], chain,
+                                                                           ends[1]]))
+
+
 def test_arc_direction_is_respected_in_each_tree(setting):
     field, rm, arcs = setting
     root = link_point(rm, field, MODEL, np.array([2.0, 5.0]), "root")

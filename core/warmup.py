@@ -34,7 +34,9 @@ def warm_up() -> float:
     params = RoadmapParams(samples=200)
     for objective in Objective:
         for prefer in TreeDirection:
-            planner.plan((1.0, 5.0), (9.0, 5.5), roadmap=params, objective=objective,
-                         prefer=prefer, model=CostModel(max_speed=1.5))
+            result = planner.plan((1.0, 5.0), (9.0, 5.5), roadmap=params,
+                                  objective=objective, prefer=prefer,
+                                  model=CostModel(max_speed=1.5))
+    result.sampled_profile()  # what a plan answer carries
     planner.matrix([(1.0, 1.0), (2.0, 9.0)], [(9.0, 9.0)], roadmap=params)
     return time.perf_counter() - began

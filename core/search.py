@@ -9,6 +9,7 @@ query from any other point costs one link and a vectorised minimum, not a new Di
 
 from __future__ import annotations
 
+import math
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from enum import Enum
@@ -243,7 +244,7 @@ def _best_link(primary, secondary, tie, vertices, tree_weight):  # pragma: no co
     best_weight = np.inf
     for k in range(vertices.shape[0]):
         weight = (primary[k] + tie * secondary[k]) + tree_weight[vertices[k]]
-        if weight != weight:  # NaN
+        if math.isnan(weight):
             return k, weight
         if best < 0 or weight < best_weight:
             best = k

@@ -5,6 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from scipy.sparse import csr_array
 from scipy.sparse.csgraph import bellman_ford
 
@@ -17,7 +19,7 @@ from core import (
     build_roadmap,
     integrate_arcs,
 )
-from core.search import grow_tree, link_point
+from core.search import _best_link, grow_tree, link_point
 
 from tests.core.conftest import vortex_field
 
@@ -122,6 +124,22 @@ def test_the_best_link_and_its_route_are_the_array_rule(setting, objective, dire
         ends = (p, root.point) if leaving else (root.point, p)
         assert np.array_equal(tree.route_points(vertex, *ends), np.vstack([ends[0], chain,
                                                                            ends[1]]))
+
+
+@given(values=st.lists(st.sampled_from([0.0, 1.0, 2.5, np.inf, np.nan]), min_size=1,
+                       max_size=12), tie=st.sampled_from([0.0, 1e-9, 0.5]))
+@settings(max_examples=200, deadline=None)
+def test_the_compiled_best_link_is_np_argmin(values, tie):
+    """Ties to the first minimum, infinities, and the first NaN winning, as np.argmin."""
+    primary = np.array(values)
+    secondary = primary[::-1].copy()
+    vertices = np.arange(len(values))[::-1].copy()
+    tree_weight = np.linspace(0.0, 1.0, len(values))
+    with np.errstate(invalid="ignore"):  # 0 * inf
+        weights = (primary + tie * secondary) + tree_weight[vertices]
+    best, weight = _best_link(primary, secondary, tie, vertices, tree_weight)
+    assert best == int(np.argmin(weights))
+    assert weight == weights[best] or (np.isnan(weight) and np.isnan(weights[best]))
 
 
 def test_arc_direction_is_respected_in_each_tree(setting):

@@ -17,7 +17,7 @@ class Cancellation:
 
     A plain attribute, not a ``threading.Event``: nobody waits on it, a bool's store and
     load are each atomic, and a warm plan makes one per request (an Event, with its
-    Condition and lock, cost it about 10 us).
+    Condition and lock, takes 4.8 us to make alone, against 0.27 us).
     """
 
     __slots__ = ("_cancelled",)

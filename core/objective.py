@@ -52,13 +52,19 @@ class Weighting:
 
     def combine(self, objective: np.ndarray | float, length: np.ndarray | float):
         """Search weights from objective integrals and lengths (m) of the same shape."""
+        primary, secondary = self.terms(objective, length)
+        return primary + self.tie * secondary
+
+    def terms(self, objective: np.ndarray | float, length: np.ndarray | float):
+        """(primary, secondary): the criterion the weight counts in full and the one it
+        counts ``tie`` times, of the objective integrals and lengths (m) given."""
         if self.objective is Objective.SOCIAL:
-            return objective + self.tie * length
-        return length + self.tie * objective
+            return objective, length
+        return length, objective
 
     def primary(self, objective: np.ndarray | float, length: np.ndarray | float):
         """The objective's own criterion: the objective integral, or the length (m)."""
-        return objective if self.objective is Objective.SOCIAL else length
+        return self.terms(objective, length)[0]
 
 
 def weighting(objective: Objective, objective_per_metre: float) -> Weighting:

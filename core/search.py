@@ -206,11 +206,8 @@ class ShortestPathTree:
         One compiled pass instead of five array operations."""
         c = link.costs
         forward = self.direction is TreeDirection.TO_ROOT
-        objective = c.objective_forward if forward else c.objective_backward
-        if weighting.objective is Objective.SOCIAL:
-            primary, secondary = objective, c.length
-        else:
-            primary, secondary = c.length, objective
+        primary, secondary = weighting.terms(
+            c.objective_forward if forward else c.objective_backward, c.length)
         best, weight = _best_link(primary, secondary, weighting.tie, link.vertices,
                                   self.weight)
         return int(best), float(weight)

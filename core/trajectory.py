@@ -164,7 +164,7 @@ def evaluate_path(
     rows, length = _profile_rows(*grid_arguments(field, step), path, *model_arguments(model),
                                  0, 0.0)
     profile = _profile_of(rows, path)
-    if len(profile.s) == 1:  # start == goal
+    if rows.shape[1] == 0:  # start == goal
         return profile, Totals(0.0, 0.0, 0.0, 0.0)
     duration = float(profile.t[-1])
     invasiveness = float(profile.invasiveness[-1])
@@ -204,21 +204,15 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
     ``max_points`` > 0 keeps only the samples :meth:`Profile.sampled` would keep (chosen by
     :func:`_nearest_samples` from the arc lengths, which need no field values), and reads
     the field at no other piece end."""
-    total = 0
-    for k in range(path.shape[0] - 1):
-        delta_x = path[k + 1, 0] - path[k, 0]
-        delta_y = path[k + 1, 1] - path[k, 1]
-        length = math.hypot(delta_x, delta_y)
-        if length > 0:
-            total += segment_pieces(delta_x, delta_y, length, dx, dy, step) + 1
+    s = _arc_lengths(path, dx, dy, step)
+    total = s.shape[0]
     if max_points > 0 and total > 2:
-        keep = _nearest_samples(_arc_lengths(path, dx, dy, step, total), max_points, spacing)
+        keep = _nearest_samples(s, max_points, spacing)
     else:
         keep = np.arange(total)
     out = np.empty((7, keep.shape[0]))
     i = 0  # the sample
     j = 0  # the next kept sample
-    s = 0.0
     t = 0.0
     cumulative = 0.0
     path_length = 0.0
@@ -252,11 +246,10 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
                          - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
             rate = max(speed * per_metre, 0.0)
             if p % 2 == 1:  # the piece's figures accrue on the sample that ends it
-                s += ds
                 t += ds / speed
                 cumulative += ds / speed * rate
                 continue
-            out[0, j] = s
+            out[0, j] = s[i]
             out[1, j] = t
             out[2, j] = x
             out[3, j] = y
@@ -269,8 +262,16 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
 
 
 @njit(nogil=True, cache=True, error_model="numpy")
-def _arc_lengths(path, dx, dy, step, total):  # pragma: no cover - compiled
-    """(total,) arc length s of every sample of :func:`_profile_rows`, by the same sums."""
+def _arc_lengths(path, dx, dy, step):  # pragma: no cover - compiled
+    """Arc length s (m) of every sample of :func:`_profile_rows`: m + 1 samples for each
+    segment of positive length cut into m pieces, s growing by a piece's length at each."""
+    total = 0
+    for k in range(path.shape[0] - 1):
+        delta_x = path[k + 1, 0] - path[k, 0]
+        delta_y = path[k + 1, 1] - path[k, 1]
+        length = math.hypot(delta_x, delta_y)
+        if length > 0:
+            total += segment_pieces(delta_x, delta_y, length, dx, dy, step) + 1
     out = np.empty(total)
     i = 0
     s = 0.0

@@ -223,7 +223,7 @@ class Runtime:
     def view(self, tenant: str) -> "Runtime":
         """This runtime as seen by ``tenant``: made once per tenant (up to
         :data:`CACHED_VIEWS` of them) and reused, since a view only rebinds the tenant's
-        store and pool lane, both stateless wrappers (a copy per request was 2.6 % of a warm
+        store and pool lane, both stateless wrappers (a copy per request was 2.5 % of a warm
         plan's samples in an in-process profile)."""
         bound = self._views.get(tenant)
         if bound is None:

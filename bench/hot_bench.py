@@ -9,6 +9,9 @@ Run from the repository root::
     git worktree add --detach /tmp/old COMMIT            # another tree's code:
     .venv/bin/python bench/hot_bench.py --src /tmp/old --label before --no-ompl
 
+Two runs minutes apart do not compare code on this machine; bench/ab_bench.py serves two
+trees side by side and alternates its measurements between them.
+
 It starts its own ``crowdpath serve`` servers through bench/http_bench.py's harness (own
 process group, temporary data dir, 127.0.0.1 only, always killed), uploads http_bench's field
 (10 m x 10 m, 200 x 200 grid, a density blob, a vortex, three obstacles) and builds its

@@ -66,7 +66,7 @@ COLD_SEED = 50_000
 
 
 @dataclass(frozen=True)
-class Plan:
+class Schedule:
     """How much of each measurement one run makes."""
 
     rounds: int
@@ -75,11 +75,11 @@ class Plan:
     cold: int
 
 
-def plan_of(args: argparse.Namespace) -> Plan:
-    quick = Plan(rounds=4, burst_s=4.0, sequential=400, cold=4)
-    full = Plan(rounds=6, burst_s=5.0, sequential=2000, cold=8)
+def schedule_of(args: argparse.Namespace) -> Schedule:
+    quick = Schedule(rounds=4, burst_s=4.0, sequential=400, cold=4)
+    full = Schedule(rounds=6, burst_s=5.0, sequential=2000, cold=8)
     base = quick if args.quick else full
-    return Plan(args.rounds or base.rounds, args.seconds or base.burst_s,
+    return Schedule(args.rounds or base.rounds, args.seconds or base.burst_s,
                 args.sequential if args.sequential is not None else base.sequential,
                 args.cold if args.cold is not None else base.cold)
 
@@ -121,7 +121,7 @@ def in_turn(sides: list[Side], round_: int) -> list[Side]:
     return sides if round_ % 2 == 0 else sides[::-1]
 
 
-def bursts(sides: list[Side], plan: Plan, bodies: list[Row], scratch: Path) -> dict[str, list]:
+def bursts(sides: list[Side], plan: Schedule, bodies: list[Row], scratch: Path) -> dict[str, list]:
     """wrk on plans, then on /healthz, per side per round."""
     out: dict[str, list] = {s.name: [] for s in sides}
     for r in range(plan.rounds):
@@ -140,7 +140,7 @@ def bursts(sides: list[Side], plan: Plan, bodies: list[Row], scratch: Path) -> d
     return out
 
 
-def sequential(sides: list[Side], plan: Plan, goals: list[list[float]]) -> Row:
+def sequential(sides: list[Side], plan: Schedule, goals: list[list[float]]) -> Row:
     """Warm plans from new starts, each to both sides in turn over kept-alive connections."""
     starts = free_points(np.random.default_rng(11), plan.sequential)
     clients = {s.name: LeanClient(s.server.base) for s in sides}
@@ -168,7 +168,7 @@ def sequential(sides: list[Side], plan: Plan, goals: list[list[float]]) -> Row:
             "paired_difference_ms": 1e3 * float(np.median(b - a)) if len(a) else float("nan")}
 
 
-def cold(sides: list[Side], plan: Plan, goals: list[list[float]]) -> Row:
+def cold(sides: list[Side], plan: Schedule, goals: list[list[float]]) -> Row:
     """Cold plans from nothing: a roadmap of a new seed each, the same seeds on both sides."""
     start = free_points(np.random.default_rng(13), 1)[0]
     times: dict[str, list[float]] = {s.name: [] for s in sides}
@@ -267,7 +267,7 @@ def main() -> int:
     for tree in trees:
         if not (tree / "service").is_dir() or not (tree / "core").is_dir():
             parser.error(f"{tree} has no core/ and service/ folders")
-    plan = plan_of(args)
+    plan = schedule_of(args)
     names = ["A", "B"]
     began, started = time.perf_counter(), time.strftime("%Y-%m-%d %H:%M")
     goals = free_points(np.random.default_rng(1), GOALS)

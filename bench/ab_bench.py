@@ -40,7 +40,16 @@ from typing import Any
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from hot_bench import BODIES, CONNECTIONS, GOALS, git_revision, machine, wrk_healthz
+from hot_bench import (
+    BODIES,
+    CONNECTIONS,
+    GOALS,
+    git_revision,
+    log,
+    machine,
+    server_cpu,
+    wrk_healthz,
+)
 from http_bench import (
     SAMPLES,
     LeanClient,
@@ -53,7 +62,6 @@ from http_bench import (
     upload_and_build,
     warm_every_worker,
 )
-from procfs import cpu_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -82,14 +90,6 @@ def schedule_of(args: argparse.Namespace) -> Schedule:
     return Schedule(args.rounds or base.rounds, args.seconds or base.burst_s,
                 args.sequential if args.sequential is not None else base.sequential,
                 args.cold if args.cold is not None else base.cold)
-
-
-def log(message: str) -> None:
-    print(message, flush=True)
-
-
-def server_cpu(server: Server) -> float:
-    return sum(cpu_seconds(p) for p in server.pids())
 
 
 @dataclass

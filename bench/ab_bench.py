@@ -88,8 +88,8 @@ def schedule_of(args: argparse.Namespace) -> Schedule:
     full = Schedule(rounds=6, burst_s=5.0, sequential=2000, cold=8)
     base = quick if args.quick else full
     return Schedule(args.rounds or base.rounds, args.seconds or base.burst_s,
-                args.sequential if args.sequential is not None else base.sequential,
-                args.cold if args.cold is not None else base.cold)
+                    args.sequential if args.sequential is not None else base.sequential,
+                    args.cold if args.cold is not None else base.cold)
 
 
 @dataclass
@@ -121,28 +121,28 @@ def in_turn(sides: list[Side], round_: int) -> list[Side]:
     return sides if round_ % 2 == 0 else sides[::-1]
 
 
-def bursts(sides: list[Side], plan: Schedule, bodies: list[Row], scratch: Path) -> dict[str, list]:
+def bursts(sides: list[Side], schedule: Schedule, bodies: list[Row], scratch: Path) -> dict[str, list]:
     """wrk on plans, then on /healthz, per side per round."""
     out: dict[str, list] = {s.name: [] for s in sides}
-    for r in range(plan.rounds):
+    for r in range(schedule.rounds):
         for side in in_turn(sides, r):
             load = run_load("wrk", side.server, plan_path(side.field_id), bodies, CONNECTIONS,
-                            plan.burst_s, scratch)
-            health = wrk_healthz(side.server, plan.burst_s)
+                            schedule.burst_s, scratch)
+            health = wrk_healthz(side.server, schedule.burst_s)
             out[side.name].append({
                 "plans_rps": load["ok_rps"], "plan_errors": load["errors"],
                 "plan_cpu_ms": 1e3 * load["cpu_s"]["workers"] / max(1, load["requests"]),
                 "healthz_rps": health["rps"], "healthz_errors": health["non_2xx"],
                 "healthz_cpu_ms": 1e3 * health["cpu_s"]["workers"]
                 / max(1, health["requests"])})
-        log(f"  bursts round {r + 1}/{plan.rounds}: " + ", ".join(
+        log(f"  bursts round {r + 1}/{schedule.rounds}: " + ", ".join(
             f"{name} {rows[-1]['plans_rps']:.0f} plans/s" for name, rows in out.items()))
     return out
 
 
-def sequential(sides: list[Side], plan: Schedule, goals: list[list[float]]) -> Row:
+def sequential(sides: list[Side], schedule: Schedule, goals: list[list[float]]) -> Row:
     """Warm plans from new starts, each to both sides in turn over kept-alive connections."""
-    starts = free_points(np.random.default_rng(11), plan.sequential)
+    starts = free_points(np.random.default_rng(11), schedule.sequential)
     clients = {s.name: LeanClient(s.server.base) for s in sides}
     times: dict[str, list[float]] = {s.name: [] for s in sides}
     same = errors = 0
@@ -168,11 +168,11 @@ def sequential(sides: list[Side], plan: Schedule, goals: list[list[float]]) -> R
             "paired_difference_ms": 1e3 * float(np.median(b - a)) if len(a) else float("nan")}
 
 
-def cold(sides: list[Side], plan: Schedule, goals: list[list[float]]) -> Row:
+def cold(sides: list[Side], schedule: Schedule, goals: list[list[float]]) -> Row:
     """Cold plans from nothing: a roadmap of a new seed each, the same seeds on both sides."""
     start = free_points(np.random.default_rng(13), 1)[0]
     times: dict[str, list[float]] = {s.name: [] for s in sides}
-    for i in range(plan.cold):
+    for i in range(schedule.cold):
         body = json.dumps({**plan_body(start, goals[0]),
                            "roadmap": {"samples": SAMPLES, "seed": COLD_SEED + i}}).encode()
         for side in in_turn(sides, i):
@@ -220,7 +220,7 @@ def render(results: Row) -> str:
         lines.append(f"| {label} | {x:{fmt}} | {y:{fmt}} | {y / x:.3f} |")
 
     if burst:
-        p = results["plan"]
+        p = results["schedule"]
         tail = f" (wrk, {p['rounds']} rounds of {p['burst_s']:g} s, medians)"
         row("warm plans/s" + tail, burst[a]["plans_rps"], burst[b]["plans_rps"], ".0f")
         row("worker CPU a plan, ms", burst[a]["plan_cpu_ms"], burst[b]["plan_cpu_ms"], ".3f")
@@ -267,14 +267,14 @@ def main() -> int:
     for tree in trees:
         if not (tree / "service").is_dir() or not (tree / "core").is_dir():
             parser.error(f"{tree} has no core/ and service/ folders")
-    plan = schedule_of(args)
+    schedule = schedule_of(args)
     names = ["A", "B"]
     began, started = time.perf_counter(), time.strftime("%Y-%m-%d %H:%M")
     goals = free_points(np.random.default_rng(1), GOALS)
     bodies = [plan_body(s, goals[i % GOALS])
               for i, s in enumerate(free_points(np.random.default_rng(3), BODIES))]
     results: Row = {"command": "python bench/ab_bench.py " + " ".join(sys.argv[1:]),
-                    "started": started, "plan": plan.__dict__, "sides": names,
+                    "started": started, "schedule": schedule.__dict__, "sides": names,
                     "revisions": {n: git_revision(t) for n, t in zip(names, trees)},
                     "machine": machine()}
     sides: list[Side] = []
@@ -283,14 +283,14 @@ def main() -> int:
         try:
             for name, tree in zip(names, trees):
                 sides.append(start_side(name, tree, scratch, goals))
-            if plan.rounds:
-                results["bursts"] = bursts(sides, plan, bodies, scratch)
+            if schedule.rounds:
+                results["bursts"] = bursts(sides, schedule, bodies, scratch)
                 results["bursts_median"] = summarise(results["bursts"])
-            if plan.sequential:
-                results["sequential"] = sequential(sides, plan, goals)
+            if schedule.sequential:
+                results["sequential"] = sequential(sides, schedule, goals)
                 log("  sequential done")
-            if plan.cold:
-                results["cold"] = cold(sides, plan, goals)
+            if schedule.cold:
+                results["cold"] = cold(sides, schedule, goals)
                 log("  cold done")
         finally:
             for side in sides:

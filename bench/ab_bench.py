@@ -94,12 +94,11 @@ def schedule_of(args: argparse.Namespace) -> Schedule:
 
 @dataclass
 class Side:
-    """One tree's server and what it was asked."""
+    """One tree's server and the field it plans on."""
 
     name: str
-    tree: Path
     server: Server
-    field_id: str = ""
+    field_id: str
 
 
 def start_side(name: str, tree: Path, scratch: Path, goals: list[list[float]]) -> Side:
@@ -110,7 +109,7 @@ def start_side(name: str, tree: Path, scratch: Path, goals: list[list[float]]) -
     server = Server(1, data, scratch, str(tree))
     server.start(timeout=600.0)  # a new worktree compiles its kernels on the first start
     info = upload_and_build(server.base, json.dumps(field_body()).encode(), 600)
-    side = Side(name, tree, server, info["field_id"])
+    side = Side(name, server, info["field_id"])
     warm_every_worker(server, plan_path(side.field_id), goals, np.random.default_rng(7), 300)
     log(f"{name}: {tree} on :{server.port}, warm")
     return side
@@ -141,7 +140,8 @@ def bursts(sides: list[Side], schedule: Schedule, bodies: list[Row], scratch: Pa
 
 
 def sequential(sides: list[Side], schedule: Schedule, goals: list[list[float]]) -> Row:
-    """Warm plans from new starts, each to both sides in turn over kept-alive connections."""
+    """Warm plans from new starts (``schedule.sequential`` > 0 of them), each to both sides
+    in turn over kept-alive connections."""
     starts = free_points(np.random.default_rng(11), schedule.sequential)
     clients = {s.name: LeanClient(s.server.base) for s in sides}
     times: dict[str, list[float]] = {s.name: [] for s in sides}
@@ -160,12 +160,12 @@ def sequential(sides: list[Side], schedule: Schedule, goals: list[list[float]]) 
     for c in clients.values():
         c.close()
     a, b = (np.array(times[s.name]) for s in sides)
-    n = max(1, len(starts))
+    n = len(starts)
     return {"plans": len(starts), "errors": errors, "identical_answers": same,
             **{s.name: {"p50_ms": 1e3 * float(np.median(times[s.name])),
                         "p90_ms": 1e3 * float(np.percentile(times[s.name], 90)),
                         "server_cpu_ms": 1e3 * cpu[s.name] / n} for s in sides},
-            "paired_difference_ms": 1e3 * float(np.median(b - a)) if len(a) else float("nan")}
+            "paired_difference_ms": 1e3 * float(np.median(b - a))}
 
 
 def cold(sides: list[Side], schedule: Schedule, goals: list[list[float]]) -> Row:
@@ -230,7 +230,7 @@ def render(results: Row) -> str:
         row("plans as % of /healthz's rate", burst[a]["plans_pct_of_healthz"],
             burst[b]["plans_pct_of_healthz"], ".1f")
     seq = results.get("sequential")
-    if seq and seq["plans"]:
+    if seq:
         row(f"sequential warm plan p50, ms ({seq['plans']} each, in turn)",
             seq[a]["p50_ms"], seq[b]["p50_ms"], ".3f")
         row("sequential server CPU a plan, ms", seq[a]["server_cpu_ms"],
@@ -239,7 +239,7 @@ def render(results: Row) -> str:
     if cold_:
         row(f"cold 20k plan, median s ({len(cold_[a]['runs_s'])} each, in turn)",
             cold_[a]["median_s"], cold_[b]["median_s"], ".3f")
-    if seq and seq["plans"]:
+    if seq:
         lines += ["", (f"Paired sequential difference ({b} - {a}), median: "
                        f"{seq['paired_difference_ms'] * 1e3:.0f} us. Identical answers: "
                        f"{seq['identical_answers']} of {seq['plans']}. "

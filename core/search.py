@@ -254,22 +254,17 @@ def _route_points(parent, vertex, root, vertices, start, goal,
                   reverse):  # pragma: no cover - compiled
     """(K, 2) start, the vertices of ``vertex``'s chain to ``root`` (reversed if
     ``reverse``), goal; (0, 2) if the walk falls off the tree."""
-    count = 0
-    v = vertex
-    while v != root and v >= 0:
-        count += 1
-        v = parent[v]
-    if v < 0:
+    chain = _walk_to_root(parent, vertex, root)
+    count = chain.shape[0]
+    if count and chain[count - 1] < 0:
         return np.empty((0, 2))
     out = np.empty((count + 2, 2))
     out[0] = start
     out[count + 1] = goal
-    v = vertex
     for k in range(count):
         row = count - k if reverse else k + 1
-        out[row, 0] = vertices[v, 0]
-        out[row, 1] = vertices[v, 1]
-        v = parent[v]
+        out[row, 0] = vertices[chain[k], 0]
+        out[row, 1] = vertices[chain[k], 1]
     return out
 
 

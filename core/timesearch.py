@@ -201,8 +201,7 @@ def read_time_route(tree: TimeTree, field: TimeDependentField, goal: TimeLink,
         objective=float(tree.objective_value[vertex] + c.objective_backward[best]),
         length=float(tree.length[vertex] + c.length[best]),
         duration=float(tree.duration[vertex] + c.duration[best]))
-    chain = tree.roadmap.vertices[tree.chain(vertex)][::-1]
-    return np.vstack([tree.root.point, chain, goal.point]), totals, weight
+    return tree.route_points(vertex, tree.root.point, goal.point), totals, weight
 
 
 def no_path(start: np.ndarray, goal: np.ndarray) -> NoPathError:
@@ -584,8 +583,7 @@ def read_passage_route(tree: TimeTree, field: TimeDependentField, model: CostMod
                     objective=float(tree.objective_value[vertex] + c[0, best]),
                     length=float(tree.length[vertex] + c[3, best]),
                     duration=float(tree.duration[vertex] + c[2, best]))
-    chain = tree.roadmap.vertices[tree.chain(vertex)][::-1]
-    return np.vstack([tree.root.point, chain, goal.point]), totals, weight
+    return tree.route_points(vertex, tree.root.point, goal.point), totals, weight
 
 
 @njit(nogil=True, cache=True)

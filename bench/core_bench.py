@@ -64,7 +64,7 @@ from core import (
     prm_radius,
 )
 from core.objective import Objective
-from core.refine import length_cost, quick_refine, refine_path, social_cost
+from core.refine import length_cost, quick_refine, quick_refine_scored, refine_path, social_cost
 
 T = TypeVar("T")
 Point = tuple[float, float]
@@ -848,8 +848,10 @@ def refine_plan_pair(
     arcs = planner.arc_costs(params, MODEL)
     social = arcs.weighting(Objective.SOCIAL)
     naive = arcs.weighting(Objective.NAIVE)
-    if quick:
-        return (quick_refine(planner.field, rm.free, raw.path, MODEL, social, max_segment),
+    if quick:  # with the planner's cached refinement table, as its plans are refined
+        table = planner.refinement_table(MODEL)
+        return (quick_refine_scored(planner.field, rm.free, raw.path, MODEL, social,
+                                    max_segment, table=table)[0],
                 quick_refine(planner.field, rm.free, raw.baseline_path, MODEL, naive,
                              max_segment))
     return (refine_path(planner.field, rm.free, raw.path,

@@ -28,7 +28,7 @@ from core.field import CrowdField
 from core.matrix import (CELL_ROWS, EMPTY_DIRECT, DirectSegments, PointProblem,
                          integrate_direct, point_keys, read_cells)
 from core.objective import Objective, Weighting
-from core.refine import quick_refine_scored
+from core.refine import cost_table, quick_refine_scored
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
                          grow_trees, link_point, no_connection, within_vertices)
@@ -46,13 +46,15 @@ DEFAULT_CACHE_BYTES = 1 << 30
 
 
 class PlannerCache:
-    """Byte-bounded LRU caches of roadmaps, arc costs, trees, point links and direct
-    segments, shared between planners.
+    """Byte-bounded LRU caches of roadmaps, arc costs, trees, point links, direct segments
+    and refinement tables, shared between planners.
 
     Links (a point joined to a roadmap under a cost model) are keyed like trees, by point,
     roadmap and cost model, so a repeated or overlapping matrix or plan does no geometry or
     integration for points it has seen; ``directs`` holds the straight segments from a start
-    to the goals it has met in matrices. Both are a few kilobytes an entry.
+    to the goals it has met in matrices. Both are a few kilobytes an entry. ``tables`` holds
+    the refinement's integrand of a field under a cost model
+    (:func:`core.refine.cost_table`, 96 bytes a grid cell), keyed by field and model.
     """
 
     def __init__(self, max_bytes: int = DEFAULT_CACHE_BYTES) -> None:
@@ -60,10 +62,11 @@ class PlannerCache:
         # evicted they go too, or they would keep it alive outside the budget.
         self.roadmaps: ByteLRUCache[Roadmap] = ByteLRUCache(int(max_bytes * 0.45),
                                                             self._roadmap_evicted)
-        self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.35))
+        self.arcs: ByteLRUCache[ArcCosts] = ByteLRUCache(int(max_bytes * 0.30))
         self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.16))
         self.links: ByteLRUCache[PointLink | _Unlinked] = ByteLRUCache(int(max_bytes * 0.02))
         self.directs: ByteLRUCache[DirectSegments] = ByteLRUCache(int(max_bytes * 0.02))
+        self.tables: ByteLRUCache[np.ndarray] = ByteLRUCache(int(max_bytes * 0.05))
 
     def _roadmap_evicted(self, key: tuple, roadmap: Roadmap) -> None:
         digest, namespace, token = key
@@ -74,7 +77,8 @@ class PlannerCache:
     def forget_field(self, digest: str, namespace: str | None = None) -> None:
         """Drop everything derived from the field with this digest (in one namespace, or
         in all), e.g. after a delete."""
-        for cache in (self.roadmaps, self.arcs, self.trees, self.links, self.directs):
+        for cache in (self.roadmaps, self.arcs, self.trees, self.links, self.directs,
+                      self.tables):
             cache.discard_where(lambda key: key[0] == digest
                                 and (namespace is None or key[1] == namespace))
 
@@ -212,6 +216,18 @@ class Planner:
                                         self.cancellation))
         self._forget_if_orphaned(self.cache.arcs, key, params)
         return arcs
+
+    def refinement_table(self, model: CostModel, cached_only: bool = False) -> np.ndarray:
+        """The refinement's integrand of the field under ``model``
+        (:func:`core.refine.cost_table`), made once and cached; with ``cached_only``, raises
+        :class:`_NotCached` rather than make it."""
+        key = (*self._scope, model.token())
+        if cached_only:
+            table = self.cache.tables.get(key)
+            if table is None:
+                raise _NotCached
+            return table
+        return self.cache.tables.get_or_compute(key, lambda: cost_table(self.field, model))
 
     def link(self, point: Sequence[float], params: RoadmapParams, model: CostModel,
              parameter: str = "point", roadmap: Roadmap | None = None) -> PointLink:
@@ -374,6 +390,9 @@ class Planner:
         else:
             rm = self.roadmap(params)
             arcs = self.arc_costs(params, model, rm)
+        # Looked up first: a warm plan missing it stops before doing any work.
+        table = (self.refinement_table(model, cached_only)
+                 if refine and objective is Objective.SOCIAL else None)
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
         links = _QueryLinks(self, params, model, start_p, goal_p, rm)
@@ -394,8 +413,9 @@ class Planner:
         else:
             path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
             if refine:
-                path, totals = quick_refine_scored(self.field, rm.free, social_raw, model,
-                                                   social, max_segment, social_totals)
+                path, totals = quick_refine_scored(
+                    self.field, rm.free, social_raw, model, social, max_segment,
+                    social_totals, table)
             refined_social = path, totals
             # Compared by search weight, so that an equally invasive baseline wins when it is
             # shorter.
@@ -845,7 +865,7 @@ class _Capped:
             for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
                 refined, refined_totals = quick_refine_scored(
                     planner.field, rm.free, raw, self.links.model, w, self.max_segment,
-                    raw_totals)
+                    raw_totals, planner.refinement_table(self.links.model, self.cached_only))
                 if refined_totals.length <= budget:
                     options.append((refined, refined_totals))
         options.append((naive_path, naive_totals))

@@ -13,12 +13,13 @@ its interior waypoints in two stages:
 
 The cost never increases and the endpoints never move.
 
-:func:`quick_refine` is the fast variant meant to run on every plan (about a millisecond):
-the same cost, integrated by a compiled kernel term for term as
-:func:`core.cost.integrate_segments` does, with its analytic gradient; a few projected
-L-BFGS iterations inside clearance boxes re-centred every iteration; and a pattern search,
-with exact segment tests, only for the waypoints near obstacles, where the boxes hold the
-path back.
+:func:`quick_refine` is the fast variant meant to run on every plan (under a millisecond):
+a compiled kernel integrates the model's per-metre cost interpolated from the grid nodes
+(:func:`cost_table`, the exact rule's integrand up to its interpolation), with its analytic
+gradient; a few projected L-BFGS iterations inside clearance boxes re-centred every
+iteration; and a pattern search, with exact segment tests, only for the waypoints near
+obstacles, where the boxes hold the path back. The refined path is judged by the exact
+rule (:func:`core.trajectory.path_totals`) and kept only if that is lower.
 """
 
 from __future__ import annotations
@@ -29,7 +30,7 @@ import numba
 import numpy as np
 import shapely
 
-from core.cost import CostModel, default_step, integrate_segments, speed_at
+from core.cost import CostModel, default_step, integrate_segments, model_arguments, speed_at
 from core.field import CrowdField
 from core.objective import Objective, Weighting
 from core.obstacles import CLEARANCE_MARGIN, FreeSpace, segment_clearance
@@ -295,8 +296,67 @@ QUICK_ROUNDS = 1
 #: still judged by the exact rule (it is kept only if its exact cost is lower).
 QUICK_PIECE_SCALE = 2.0
 
+#: Quantities of a :func:`cost_table` cell: the per-metre cost before the flux term, and
+#: the flux rho mu (x, y).
+TABLE_QUANTITIES = 3
+
 #: Pattern-search sweeps of one polish.
 QUICK_SWEEPS = 8
+
+
+def cost_table(field: CrowdField, model: CostModel) -> np.ndarray:
+    """The refinement's integrand on ``field`` under ``model``: bilinear cells
+    ((ny - 1) (nx - 1), 4, 3), read-only, laid out as :attr:`CrowdField.cells` ([cell, term,
+    quantity]; terms: the value at the cell's lower-left node, the x and y slopes and the
+    cross term, per grid unit) for three quantities made at the grid nodes:
+
+    - ``c = (rho (||mu||^2 + s2) + lambda) / v* + rho v*``, the objective per metre at the
+      optimal speed v* before the flux term (its time weight's share included);
+    - the flux ``rho mu`` (x, y), in the same units (people / (m s)).
+
+    Moving along unit direction u costs ``c - 2 rho mu . u`` per metre, as in
+    :mod:`core.cost`. The exact rule interpolates rho, mu and s2 and costs the result; this
+    interpolates the node costs, so the two agree exactly where the cost is bilinear in
+    position (e.g. any density over a uniform flow) and within the interpolation's error
+    elsewhere (3e-4 relative at most, 2e-4 on average, over the paths of the hot bench's
+    field). A kernel reads 12 numbers a sample instead of 16 and takes no square root. One
+    compiled pass over the nodes: 0.2 ms for a 200 x 200 grid.
+    """
+    table = _cost_table(field.density, field.velocity_x, field.velocity_y, field.variance,
+                        *model_arguments(model))
+    table.flags.writeable = False
+    return table
+
+
+@numba.njit(nogil=True, cache=True, error_model="numpy")
+def _cost_table(density, velocity_x, velocity_y, variance, min_speed, speed_cap,
+                time_weight):
+    """:func:`cost_table`'s cells from the (ny, nx) grids; speeds as :func:`speed_at`."""
+    ny, nx = density.shape
+    nodes = np.empty((TABLE_QUANTITIES, ny, nx))
+    for row in range(ny):
+        for col in range(nx):
+            rho = density[row, col]
+            mux = velocity_x[row, col]
+            muy = velocity_y[row, col]
+            mean_square = mux * mux + muy * muy + variance[row, col]
+            speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+            nodes[0, row, col] = (rho * mean_square + time_weight) / speed + rho * speed
+            nodes[1, row, col] = rho * mux
+            nodes[2, row, col] = rho * muy
+    cells = np.empty(((ny - 1) * (nx - 1), 4, TABLE_QUANTITIES))
+    for row in range(ny - 1):
+        for col in range(nx - 1):
+            c = row * (nx - 1) + col
+            for q in range(TABLE_QUANTITIES):
+                g00 = nodes[q, row, col]
+                g01 = nodes[q, row, col + 1]
+                g10 = nodes[q, row + 1, col]
+                cells[c, 0, q] = g00
+                cells[c, 1, q] = g01 - g00
+                cells[c, 2, q] = g10 - g00
+                cells[c, 3, q] = nodes[q, row + 1, col + 1] - g01 - g10 + g00
+    return cells
 
 
 def quick_refine(
@@ -312,11 +372,12 @@ def quick_refine(
     The weight is ``weighting``'s (social: objective integral + tie * length; naive: length,
     its 1e-9 tie term dropped since it cannot move a continuous optimum). ``path`` (K, 2) m
     must be collision-free. It is subdivided into segments of at most ``max_segment`` m, and
-    the interior waypoints move by projected L-BFGS on the exact midpoint-rule cost of
-    :func:`core.cost.integrate_segments` and its analytic gradient, inside boxes smaller
-    than each segment's clearance; then waypoints near obstacles are polished by a pattern
-    search with exact segment checks, and the descent repeats. All of it runs compiled
-    (numba, no GIL). If nothing improves, ``path`` itself is returned.
+    the interior waypoints move by projected L-BFGS on the midpoint rule of the model's
+    per-metre cost (:func:`cost_table`) and its analytic gradient, inside boxes smaller than
+    each segment's clearance; then waypoints near obstacles are polished by a pattern search
+    with exact segment checks, and the descent repeats. All of it runs compiled (numba, no
+    GIL). The result is judged by the exact rule: if it does not improve, ``path`` itself is
+    returned.
     """
     return quick_refine_scored(field, free, path, model, weighting, max_segment)[0]
 
@@ -329,36 +390,42 @@ def quick_refine_scored(
     weighting: Weighting,
     max_segment: float,
     totals: Totals | None = None,
+    table: np.ndarray | None = None,
 ) -> tuple[np.ndarray, Totals]:
     """:func:`quick_refine`'s path and its totals (:func:`core.trajectory.path_totals`),
     which the comparison with ``path`` needed anyway: a caller that reports the refined
     path's figures integrates nothing more. ``totals`` are ``path``'s if known (a roadmap
-    path's sums of arc integrals), else they are integrated."""
+    path's sums of arc integrals), else they are integrated. ``table`` is
+    ``cost_table(field, model)`` if the caller keeps one (a planner caches it), else it is
+    made (social plans only: naive ones do not read the field)."""
     path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
     start = path_totals(field, path, model) if totals is None else totals
     if len(path) <= 2:
         return path.copy(), start
-    if weighting.objective is Objective.SOCIAL:
+    social = weighting.objective is Objective.SOCIAL
+    if social:
         w_objective, w_length = 1.0, weighting.tie
+        if table is None:
+            table = cost_table(field, model)
     else:
         w_objective, w_length = 0.0, 1.0
+        table = _NO_TABLE
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
-    coarse = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
-                       w_objective, w_length, QUICK_PIECE_SCALE])
+    par = np.array([xmin, ymin, dx, dy, w_objective, w_length, QUICK_PIECE_SCALE])
     ny, nx = field.shape
-    grids = (field.cells, nx, ny)
+    grids = (table, nx, ny)
     edges, rings, ring_boxes = free.boundary
     fb = free.bounds
     box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
-    if weighting.objective is Objective.SOCIAL:
+    if social:
         points = subdivide(path, max_segment)
     else:
         # The shortest path is straight between obstacle corners: cut every corner the
         # obstacles allow, then let the remaining waypoints slide towards the corners.
         points = _shortcut(path, edges, rings, ring_boxes)
     trust = 0.5 * max_segment
-    _refine_kernel(points, *grids, coarse, edges, rings, ring_boxes, box, trust,
+    _refine_kernel(points, *grids, par, edges, rings, ring_boxes, box, trust,
                    QUICK_ITERATIONS, QUICK_POLISH_ITERATIONS, QUICK_ROUNDS, QUICK_SWEEPS,
                    default_step(field) / 8, QUICK_HALVINGS)
     end = path_totals(field, points, model)
@@ -369,12 +436,16 @@ def quick_refine_scored(
     return (points, end) if weight(end) < weight(start) else (path.copy(), start)
 
 
+#: The table a naive refinement passes: its kernels never read the field.
+_NO_TABLE = np.zeros((1, 4, TABLE_QUANTITIES))
+
+
 # The kernels below skip numba's zero-divisor checks (error_model="numpy", as core.cost's):
 # every divisor is a cell size, a piece count, a speed >= min_speed > 0 or guarded.
 @numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def _bilinear(cells, c, q, tx, ty):
-    """Value and grid-unit derivatives of quantity ``q`` in cell ``c``'s bilinear patch
-    (:attr:`CrowdField.cells`), as the field computes it (same order of operations)."""
+    """Value and grid-unit derivatives of quantity ``q`` in cell ``c``'s bilinear patch of a
+    :func:`cost_table` (the order of operations of :meth:`CrowdField.interpolate_grid`)."""
     c1 = cells[c, 1, q]
     c2 = cells[c, 2, q]
     c3 = cells[c, 3, q]
@@ -388,12 +459,16 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
 
-    The objective is integrate_segments' midpoint rule term by term. Its derivative uses the
-    envelope theorem: the speed minimises the per-metre cost, so the cost's derivative in the
-    field values is taken at fixed speed.
+    ``cells`` is a :func:`cost_table`; ``par`` is (xmin, ymin, dx, dy, objective weight,
+    length weight, piece scale). The objective is the midpoint rule over pieces of at most
+    half the piece scale in cells along each axis: with the table's per-metre cost c and
+    flux f at the piece midpoints, (length c_k - 2 f_k . (b - a)) / pieces summed over the
+    pieces. Its gradient is exact for that sum: with G_k = length grad c - 2 (grad f)^T
+    (b - a) at sample k (at t_k along the segment), d/da = (-u sum c + 2 sum f + sum (1 - t_k)
+    G_k) / pieces and d/db = (u sum c - 2 sum f + sum t_k G_k) / pieces.
     """
     xmin, ymin, dx, dy = par[0], par[1], par[2], par[3]
-    vmin, vcap, lam, w_obj, w_len = par[4], par[5], par[6], par[7], par[8]
+    w_obj, w_len = par[4], par[5]
     ddx = bx - ax
     ddy = by - ay
     length = np.hypot(ddx, ddy)
@@ -408,18 +483,17 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     cost = w_len * length
     if w_obj == 0.0:
         return cost
-    scale = 0.5 * par[9]  # pieces of at most scale cells along each axis
+    scale = 0.5 * par[6]  # pieces of at most scale cells along each axis
     pieces = max(np.ceil(np.hypot(ddx / (scale * dx), ddy / (scale * dy))), 1.0)
     m = int(pieces)
     ox = (ax - xmin) / dx
     oy = (ay - ymin) / dy
     sx = ddx / dx
     sy = ddy / dy
-    s_base = 0.0
-    s_pace = 0.0
+    s_c = 0.0
     s_fx = 0.0
     s_fy = 0.0
-    all_x = 0.0  # sums over the samples of grad g and of t * grad g
+    all_x = 0.0  # sums over the samples of G and of t * G, in grid units
     all_y = 0.0
     late_x = 0.0
     late_y = 0.0
@@ -437,25 +511,15 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
         tx = gx - col
         ty = gy - row
         c = row * (nx - 1) + col
-        rho, rho_x, rho_y = _bilinear(cells, c, 0, tx, ty)
-        mux, mux_x, mux_y = _bilinear(cells, c, 1, tx, ty)
-        muy, muy_x, muy_y = _bilinear(cells, c, 2, tx, ty)
-        s2, s2_x, s2_y = _bilinear(cells, c, 3, tx, ty)
-        mean_square = mux * mux + muy * muy + s2
-        speed = speed_at(rho, mean_square, vmin, vcap, lam)
-        pace = 1.0 / speed
-        s_base += rho * (mean_square * pace + speed)
-        s_pace += pace
-        s_fx += rho * mux
-        s_fy += rho * muy
+        per_metre, per_metre_x, per_metre_y = _bilinear(cells, c, 0, tx, ty)
+        fx, fx_x, fx_y = _bilinear(cells, c, 1, tx, ty)
+        fy, fy_x, fy_y = _bilinear(cells, c, 2, tx, ty)
+        s_c += per_metre
+        s_fx += fx
+        s_fy += fy
         if want:
-            # Per sample g = length * c - 2 f . delta, c the per-metre cost, f = rho mu.
-            d_rho = length * (mean_square * pace + speed) - 2.0 * (mux * ddx + muy * ddy)
-            d_mux = 2.0 * rho * (length * mux * pace - ddx)
-            d_muy = 2.0 * rho * (length * muy * pace - ddy)
-            d_s2 = length * rho * pace
-            gxw = d_rho * rho_x + d_mux * mux_x + d_muy * muy_x + d_s2 * s2_x
-            gyw = d_rho * rho_y + d_mux * mux_y + d_muy * muy_y + d_s2 * s2_y
+            gxw = length * per_metre_x - 2.0 * (fx_x * ddx + fy_x * ddy)
+            gyw = length * per_metre_y - 2.0 * (fx_y * ddx + fy_y * ddy)
             if not inside_x:  # clamped to the grid's edge: flat outside
                 gxw = 0.0
             if not inside_y:
@@ -464,22 +528,20 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
             all_y += gyw
             late_x += t * gxw
             late_y += t * gyw
-    scale = length / pieces
-    base = s_base * scale
-    time = s_pace * scale
-    along = (s_fx * scale * ddx + s_fy * scale * ddy) / length if length > 0 else 0.0
-    cost += w_obj * (max(base - 2.0 * along, 0.0) + lam * time)
+    piece = length / pieces
+    along = (s_fx * ddx + s_fy * ddy) * piece / length if length > 0 else 0.0
+    # Never below 0 at a node (c >= 2 |f| there, so also between), but rounding may be.
+    cost += w_obj * max(s_c * piece - 2.0 * along, 0.0)
     if want:
         all_x /= dx  # the sums were in grid units: one division, not one per sample
         late_x /= dx
         all_y /= dy
         late_y /= dy
-        per_metre = s_base + lam * s_pace
         w = w_obj / pieces
-        gradient[0] += w * (-per_metre * ux + 2.0 * s_fx + all_x - late_x)
-        gradient[1] += w * (-per_metre * uy + 2.0 * s_fy + all_y - late_y)
-        gradient[2] += w * (per_metre * ux - 2.0 * s_fx + late_x)
-        gradient[3] += w * (per_metre * uy - 2.0 * s_fy + late_y)
+        gradient[0] += w * (-s_c * ux + 2.0 * s_fx + all_x - late_x)
+        gradient[1] += w * (-s_c * uy + 2.0 * s_fy + all_y - late_y)
+        gradient[2] += w * (s_c * ux - 2.0 * s_fx + late_x)
+        gradient[3] += w * (s_c * uy - 2.0 * s_fy + late_y)
     return cost
 
 

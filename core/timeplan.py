@@ -30,7 +30,7 @@ from core.errors import (
 )
 from core.matrix import PointProblem, integrate_direct
 from core.objective import Objective, Weighting, weighting
-from core.refine import quick_refine
+from core.refine import quick_refine_scored
 from core.roadmap import RoadmapParams, integrate_arcs
 from core.search import TreeDirection
 from core.timefield import TimeDependentField
@@ -240,10 +240,11 @@ class TimePlanning:
 
         def refined(path: np.ndarray, weighting: Weighting, totals: Totals) -> np.ndarray:
             # Refined on the snapshot at the path's mid time (its bucket's, so a warm query
-            # finds the snapshot made); kept by the caller only if the time-dependent
-            # re-score is lower.
-            middle = field.at(self.search_time(depart + 0.5 * totals.duration))
-            return quick_refine(middle, rm.free, path, model, weighting, max_segment)
+            # finds the snapshot and its refinement table made); kept by the caller only if
+            # the time-dependent re-score is lower.
+            middle = self.snapshot_planner(rm, depart + 0.5 * totals.duration)
+            return quick_refine_scored(middle.field, rm.free, path, model, weighting,
+                                       max_segment, table=middle.refinement_table(model))[0]
 
         # The plan on the snapshot at departure (same roadmap, a static planner sharing the
         # caches): a single-label search is not exact when costs change in time, so the

@@ -69,10 +69,10 @@ def test_refined_profile_is_cheaper_under_the_exact_evaluation():
 from hypothesis import assume, given, settings  # noqa: E402
 from hypothesis import strategies as st  # noqa: E402
 
-from core.cost import integrate_segments  # noqa: E402
+from core.cost import integrate_segments, optimal_speed  # noqa: E402
 from core.field import CrowdField  # noqa: E402
 from core.objective import Objective, Weighting  # noqa: E402
-from core.refine import _segment_cost, quick_refine  # noqa: E402
+from core.refine import _segment_cost, cost_table, quick_refine  # noqa: E402
 
 
 def random_field(seed: int, obstacles=()) -> CrowdField:
@@ -89,12 +89,12 @@ MODELS = (CostModel(), CostModel(max_speed=1.2), CostModel(min_speed=0.3, max_sp
 
 
 def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
+    """The kernels' grids and parameters, with pieces of the exact rule (half a cell)."""
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
-    par = np.array([xmin, ymin, dx, dy, model.min_speed, model.speed_cap, model.time_weight,
-                    w_objective, w_length, 1.0])
+    par = np.array([xmin, ymin, dx, dy, w_objective, w_length, 1.0])
     ny, nx = field.shape
-    return (field.cells, nx, ny), par
+    return (cost_table(field, model), nx, ny), par
 
 
 def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):
@@ -103,19 +103,98 @@ def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):
     return np.array([_segment_cost(*grids, par, *p, *q, none) for p, q in zip(a, b)])
 
 
+def random_segments(seed: int, count: int = 50) -> tuple[np.ndarray, np.ndarray]:
+    """Segments inside [0, 10]^2, short to long, the first one degenerate."""
+    rng = np.random.default_rng(seed + 1)
+    a = rng.uniform(0, 10, (count, 2))
+    b = np.clip(a + rng.normal(0.0, rng.choice([0.05, 0.5, 3.0]), (count, 2)), 0, 10)
+    b[0] = a[0]  # a degenerate segment costs 0
+    return a, b
+
+
+def node_interpolated_costs(field: CrowdField, model: CostModel, a, b) -> np.ndarray:
+    """The midpoint rule, at integrate_segments' pieces, of the per-metre cost made at the
+    grid nodes with core.cost's optimal speed and interpolated bilinearly (numpy)."""
+    rho, mux, muy = field.density, field.velocity_x, field.velocity_y
+    mean_square = mux**2 + muy**2 + field.variance
+    v = optimal_speed(rho, mean_square, model)
+    nodes = np.stack([(rho * mean_square + model.time_weight) / v + rho * v, rho * mux,
+                      rho * muy], axis=-1)
+    ny, nx = field.shape
+    dx, dy = field.spacing
+    out = []
+    for p, q in zip(a, b):
+        delta = q - p
+        length = float(np.hypot(*delta))
+        pieces = max(int(np.ceil(np.hypot(delta[0] / (0.5 * dx), delta[1] / (0.5 * dy)))), 1)
+        t = (np.arange(pieces) + 0.5) / pieces
+        g = (p + t[:, None] * delta - (field.bounds.xmin, field.bounds.ymin)) / (dx, dy)
+        gx, gy = np.clip(g[:, 0], 0, nx - 1), np.clip(g[:, 1], 0, ny - 1)
+        col, row = np.minimum(gx.astype(int), nx - 2), np.minimum(gy.astype(int), ny - 2)
+        tx, ty = (gx - col)[:, None], (gy - row)[:, None]
+        value = (nodes[row, col] * (1 - tx) * (1 - ty) + nodes[row, col + 1] * tx * (1 - ty)
+                 + nodes[row + 1, col] * (1 - tx) * ty + nodes[row + 1, col + 1] * tx * ty)
+        per_metre = value[:, 0] - 2.0 * (value[:, 1:] @ delta) / length if length else 0.0
+        out.append(float(np.sum(per_metre)) * length / pieces)
+    return np.array(out)
+
+
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
-def test_compiled_segment_cost_equals_integrate_segments(seed, model):
+def test_compiled_segment_cost_is_the_midpoint_rule_of_the_node_costs(seed, model):
     f = random_field(seed)
-    rng = np.random.default_rng(seed + 1)
-    a = rng.uniform(0, 10, (50, 2))
-    b = np.clip(a + rng.normal(0.0, rng.choice([0.05, 0.5, 3.0]), (50, 2)), 0, 10)
-    b[0] = a[0]  # a degenerate segment costs 0
-    expected = integrate_segments(f, a, b, model).objective_forward
-    assert kernel_costs(f, model, a, b) == pytest.approx(expected, rel=1e-12, abs=1e-12)
+    a, b = random_segments(seed)
+    expected = node_interpolated_costs(f, model, a, b)
+    assert kernel_costs(f, model, a, b) == pytest.approx(expected, rel=1e-10, abs=1e-12)
     with_length = kernel_costs(f, model, a, b, 1.0, 0.25)
-    assert with_length == pytest.approx(expected + 0.25 * np.hypot(*(b - a).T), rel=1e-12,
+    assert with_length == pytest.approx(expected + 0.25 * np.hypot(*(b - a).T), rel=1e-10,
                                         abs=1e-12)
+
+
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS[:2]),
+       flow=st.tuples(st.floats(-1.5, 1.5), st.floats(-1.5, 1.5), st.floats(0.0, 1.0)))
+def test_compiled_segment_cost_equals_integrate_segments_over_a_uniform_flow(seed, model,
+                                                                            flow):
+    # Without a time weight and with mu, s2 uniform, the per-metre cost is linear in rho:
+    # interpolating the node costs is then interpolating the field, and the rules agree.
+    rng = np.random.default_rng(seed)
+    shape = (int(rng.integers(3, 30)), int(rng.integers(3, 30)))
+    f = CrowdField.from_grids((0.0, 0.0, 10.0, 10.0), rng.uniform(0.0, 2.0, shape),
+                              np.full(shape, flow[0]), np.full(shape, flow[1]),
+                              np.full(shape, flow[2]))
+    a, b = random_segments(seed)
+    expected = integrate_segments(f, a, b, model).objective_forward
+    assert kernel_costs(f, model, a, b) == pytest.approx(expected, rel=1e-10, abs=1e-12)
+
+
+def smooth_field(nodes: int) -> CrowdField:
+    """One smooth flow sampled on a nodes x nodes grid over [0, 10]^2."""
+    x = np.linspace(0.0, 10.0, nodes)
+    gx, gy = np.meshgrid(x, x)
+    return CrowdField.from_grids((0.0, 0.0, 10.0, 10.0), 1.0 + 0.6 * np.sin(gx) * np.cos(gy),
+                                 0.8 * np.cos(0.7 * gy), 0.5 * np.sin(0.6 * gx),
+                                 0.3 + 0.2 * np.sin(gx + gy))
+
+
+@pytest.mark.parametrize("model", MODELS)
+def test_compiled_segment_cost_converges_to_integrate_segments_as_the_grid_refines(model):
+    # The two rules differ by interpolation at the same samples: O(h^2) on a smooth field.
+    a, b = random_segments(7, 200)
+    errors = []
+    for nodes in (21, 41, 81):
+        f = smooth_field(nodes)
+        exact = integrate_segments(f, a, b, model).objective_forward
+        errors.append(np.abs(kernel_costs(f, model, a, b) - exact).sum() / exact.sum())
+    assert errors[0] < 0.01
+    assert errors[1] < errors[0] / 3 and errors[2] < errors[1] / 3
+
+
+def test_cost_table_is_read_only_and_sized_by_the_grid():
+    f = random_field(3)
+    table = cost_table(f, CostModel())
+    ny, nx = f.shape
+    assert table.shape == ((ny - 1) * (nx - 1), 4, 3) and not table.flags.writeable
 
 
 @settings(max_examples=30, deadline=None)

@@ -410,9 +410,7 @@ def quick_refine_scored(
     else:
         w_objective, w_length = 0.0, 1.0
         table = _NO_TABLE
-    xmin, ymin, _, _ = field.bounds
-    dx, dy = field.spacing
-    par = np.array([xmin, ymin, dx, dy, w_objective, w_length, QUICK_PIECE_SCALE])
+    par = kernel_parameters(field, w_objective, w_length, QUICK_PIECE_SCALE)
     ny, nx = field.shape
     grids = (table, nx, ny)
     edges, rings, ring_boxes = free.boundary
@@ -440,6 +438,20 @@ def quick_refine_scored(
 _NO_TABLE = np.zeros((1, 4, TABLE_QUANTITIES))
 
 
+def kernel_parameters(field: CrowdField, w_objective: float, w_length: float,
+                      piece_scale: float) -> np.ndarray:
+    """The ``par`` array of :func:`_segment_cost`: the grid's origin (m), the reciprocals of
+    its spacing (1/m), the objective and length weights, and the reciprocals of the largest
+    piece along each axis (1/m; pieces of ``piece_scale`` times the exact rule's half cell).
+    Reciprocals, because the kernels multiply by them in every segment (a division costs
+    several multiplications' time)."""
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    half = 0.5 * piece_scale
+    return np.array([xmin, ymin, 1.0 / dx, 1.0 / dy, w_objective, w_length,
+                     1.0 / (half * dx), 1.0 / (half * dy)])
+
+
 # The kernels below skip numba's zero-divisor checks (error_model="numpy", as core.cost's):
 # every divisor is a cell size, a piece count, a speed >= min_speed > 0 or guarded.
 @numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
@@ -459,21 +471,24 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
 
-    ``cells`` is a :func:`cost_table`; ``par`` is (xmin, ymin, dx, dy, objective weight,
-    length weight, piece scale). The objective is the midpoint rule over pieces of at most
-    half the piece scale in cells along each axis: with the table's per-metre cost c and
-    flux f at the piece midpoints, (length c_k - 2 f_k . (b - a)) / pieces summed over the
-    pieces. Its gradient is exact for that sum: with G_k = length grad c - 2 (grad f)^T
-    (b - a) at sample k (at t_k along the segment), d/da = (-u sum c + 2 sum f + sum (1 - t_k)
-    G_k) / pieces and d/db = (u sum c - 2 sum f + sum t_k G_k) / pieces.
+    ``cells`` is a :func:`cost_table`; ``par`` is :func:`kernel_parameters`' array. The
+    objective is the midpoint rule over pieces no longer than its piece size along each
+    axis: with the table's per-metre cost c and flux f at the piece midpoints,
+    (length c_k - 2 f_k . (b - a)) / pieces summed over the pieces. Its gradient is exact
+    for that sum: with G_k = length grad c - 2 (grad f)^T (b - a) at sample k (at t_k along
+    the segment), d/da = (-u sum c + 2 sum f + sum (1 - t_k) G_k) / pieces and
+    d/db = (u sum c - 2 sum f + sum t_k G_k) / pieces. No division but one, and a square
+    root instead of hypot (which guards against overflow these lengths cannot reach): the
+    two were a third of an evaluation's time.
     """
-    xmin, ymin, dx, dy = par[0], par[1], par[2], par[3]
+    xmin, ymin, inv_dx, inv_dy = par[0], par[1], par[2], par[3]
     w_obj, w_len = par[4], par[5]
     ddx = bx - ax
     ddy = by - ay
-    length = np.hypot(ddx, ddy)
-    ux = ddx / length if length > 0 else 0.0
-    uy = ddy / length if length > 0 else 0.0
+    length = np.sqrt(ddx * ddx + ddy * ddy)
+    inv_length = 1.0 / length if length > 0 else 0.0
+    ux = ddx * inv_length
+    uy = ddy * inv_length
     want = gradient.shape[0] == 4
     if want:
         gradient[0] = -w_len * ux
@@ -483,13 +498,13 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     cost = w_len * length
     if w_obj == 0.0:
         return cost
-    scale = 0.5 * par[6]  # pieces of at most scale cells along each axis
-    pieces = max(np.ceil(np.hypot(ddx / (scale * dx), ddy / (scale * dy))), 1.0)
-    m = int(pieces)
-    ox = (ax - xmin) / dx
-    oy = (ay - ymin) / dy
-    sx = ddx / dx
-    sy = ddy / dy
+    px = ddx * par[6]
+    py = ddy * par[7]
+    m = max(int(np.ceil(np.sqrt(px * px + py * py))), 1)
+    ox = (ax - xmin) * inv_dx
+    oy = (ay - ymin) * inv_dy
+    sx = ddx * inv_dx
+    sy = ddy * inv_dy
     s_c = 0.0
     s_fx = 0.0
     s_fy = 0.0
@@ -497,7 +512,7 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     all_y = 0.0
     late_x = 0.0
     late_y = 0.0
-    inverse_m = 1.0 / m  # one reciprocal per segment, not a division per sample
+    inverse_m = 1.0 / m
     for k in range(m):
         t = (k + 0.5) * inverse_m
         gx = ox + sx * t
@@ -528,16 +543,16 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
             all_y += gyw
             late_x += t * gxw
             late_y += t * gyw
-    piece = length / pieces
-    along = (s_fx * ddx + s_fy * ddy) * piece / length if length > 0 else 0.0
+    piece = length * inverse_m
+    along = (s_fx * ddx + s_fy * ddy) * piece * inv_length
     # Never below 0 at a node (c >= 2 |f| there, so also between), but rounding may be.
     cost += w_obj * max(s_c * piece - 2.0 * along, 0.0)
     if want:
-        all_x /= dx  # the sums were in grid units: one division, not one per sample
-        late_x /= dx
-        all_y /= dy
-        late_y /= dy
-        w = w_obj / pieces
+        all_x *= inv_dx  # the sums were in grid units: once per segment, not per sample
+        late_x *= inv_dx
+        all_y *= inv_dy
+        late_y *= inv_dy
+        w = w_obj * inverse_m
         gradient[0] += w * (-s_c * ux + 2.0 * s_fx + all_x - late_x)
         gradient[1] += w * (-s_c * uy + 2.0 * s_fy + all_y - late_y)
         gradient[2] += w * (s_c * ux - 2.0 * s_fx + late_x)

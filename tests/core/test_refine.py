@@ -73,6 +73,7 @@ from core.cost import integrate_segments, optimal_speed  # noqa: E402
 from core.field import CrowdField  # noqa: E402
 from core.objective import Objective, Weighting  # noqa: E402
 from core.refine import _segment_cost, cost_table, quick_refine  # noqa: E402
+from core.refine import kernel_parameters as refine_parameters  # noqa: E402
 
 
 def random_field(seed: int, obstacles=()) -> CrowdField:
@@ -90,11 +91,9 @@ MODELS = (CostModel(), CostModel(max_speed=1.2), CostModel(min_speed=0.3, max_sp
 
 def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
     """The kernels' grids and parameters, with pieces of the exact rule (half a cell)."""
-    xmin, ymin, _, _ = field.bounds
-    dx, dy = field.spacing
-    par = np.array([xmin, ymin, dx, dy, w_objective, w_length, 1.0])
     ny, nx = field.shape
-    return (cost_table(field, model), nx, ny), par
+    return ((cost_table(field, model), nx, ny),
+            refine_parameters(field, w_objective, w_length, piece_scale=1.0))
 
 
 def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):

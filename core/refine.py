@@ -609,7 +609,16 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
     lo = np.empty(n)
     hi = np.empty(n)
     clear = np.empty(k - 1)
+    # A lower bound of each segment's clearance: measured out to ``reach``, then lowered by
+    # how far its ends have moved since (a segment moves no farther than its farther end).
+    # Far from obstacles it stays above cap for several steps, and the segment's clearance
+    # is then cap without a look at the obstacles: the same boxes, fewer tests.
+    reach = cap + 4.0 * trust
+    lower = np.full(k - 1, -np.inf)
     candidate = np.empty(n)
+    new_grad = np.empty(n)
+    step_now = np.empty(n)
+    change_now = np.empty(n)
     stalled = 0
     slots = QUICK_WINDOW + 1
     history = np.full(slots, np.inf)  # costs before the last QUICK_WINDOW steps, cyclic
@@ -619,8 +628,13 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
                                  < QUICK_PROGRESS * abs(value)):
             break
         for j in range(k - 1):
-            clear[j] = segment_clearance(trial[j, 0], trial[j, 1], trial[j + 1, 0],
-                                         trial[j + 1, 1], edges, rings, ring_boxes, cap)
+            if lower[j] >= cap:  # segment_clearance would answer cap: skip it
+                clear[j] = cap
+                continue
+            found = segment_clearance(trial[j, 0], trial[j, 1], trial[j + 1, 0],
+                                      trial[j + 1, 1], edges, rings, ring_boxes, reach)
+            lower[j] = found
+            clear[j] = min(found, cap)
         for i in range(k - 2):
             limit = 0.99 / np.sqrt(2.0) * (min(clear[i], clear[i + 1]) - CLEARANCE_MARGIN)
             limit = max(limit, 0.0)
@@ -633,14 +647,18 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
             q[j] = 0.0 if pinned else grad[j]
         for back in range(stored):
             slot = (newest - back) % memory
-            alphas[slot] = rhos[slot] * np.dot(steps[slot], q)
-            q -= alphas[slot] * changes[slot]
+            alpha = rhos[slot] * np.dot(steps[slot], q)
+            alphas[slot] = alpha
+            for j in range(n):
+                q[j] -= alpha * changes[slot, j]
         if stored:
             q *= np.dot(steps[newest], changes[newest]) / np.dot(changes[newest], changes[newest])
         for fwd in range(stored):
             slot = (newest - stored + 1 + fwd) % memory
             beta = rhos[slot] * np.dot(changes[slot], q)
-            q += (alphas[slot] - beta) * steps[slot]
+            weight = alphas[slot] - beta
+            for j in range(n):
+                q[j] += weight * steps[slot, j]
         slope = 0.0
         for j in range(n):
             pinned = (x[j] <= lo[j] and grad[j] > 0) or (x[j] >= hi[j] and grad[j] < 0)
@@ -671,19 +689,28 @@ def _descend(points, cells, nx, ny, par, edges, rings, ring_boxes, box, trust,
         if not accepted:
             trial[1:-1] = x.reshape(-1, 2)
             break
-        new_grad = full_grad[1:-1].copy().ravel()
-        s = candidate - x
-        y = new_grad - grad
-        sy = np.dot(s, y)
+        for i in range(k - 2):
+            new_grad[2 * i] = full_grad[i + 1, 0]
+            new_grad[2 * i + 1] = full_grad[i + 1, 1]
+        for j in range(n):
+            step_now[j] = candidate[j] - x[j]
+            change_now[j] = new_grad[j] - grad[j]
+        sy = np.dot(step_now, change_now)
         if sy > 1e-16:
             newest = (newest + 1) % memory
-            steps[newest] = s
-            changes[newest] = y
+            steps[newest] = step_now
+            changes[newest] = change_now
             rhos[newest] = 1.0 / sy
             stored = min(stored + 1, memory)
         stalled = stalled + 1 if value - new_value < 1e-9 * abs(value) else 0
+        before = 0.0  # how far waypoint i moved (|dx| + |dy| >= the distance)
+        for i in range(k - 2):
+            moved = abs(step_now[2 * i]) + abs(step_now[2 * i + 1])
+            lower[i] -= max(before, moved)
+            before = moved
+        lower[k - 2] -= before
         x[:] = candidate
-        grad = new_grad
+        grad, new_grad = new_grad, grad
         value = new_value
         if stalled >= 3:
             break
@@ -700,18 +727,20 @@ def _polish(points, cells, nx, ny, par, edges, rings, ring_boxes, box, near,
     whether anything moved."""
     k = points.shape[0]
     none = np.zeros(0)
-    cost = np.empty(k - 1)
+    clear = np.empty(k - 1)
     for j in range(k - 1):
-        cost[j] = _segment_cost(cells, nx, ny, par, points[j, 0], points[j, 1],
-                                points[j + 1, 0], points[j + 1, 1], none)
+        clear[j] = segment_clearance(points[j, 0], points[j, 1], points[j + 1, 0],
+                                     points[j + 1, 1], edges, rings, ring_boxes, near)
     step = np.zeros(k)
     for i in range(1, k - 1):
-        close = min(segment_clearance(points[i - 1, 0], points[i - 1, 1], points[i, 0],
-                                      points[i, 1], edges, rings, ring_boxes, near),
-                    segment_clearance(points[i, 0], points[i, 1], points[i + 1, 0],
-                                      points[i + 1, 1], edges, rings, ring_boxes, near))
-        if close < near:
+        if min(clear[i - 1], clear[i]) < near:
             step[i] = first_step
+    # Only the segments of the waypoints that move are costed (and only theirs are read).
+    cost = np.zeros(k - 1)
+    for j in range(k - 1):
+        if step[j] > 0.0 or step[j + 1] > 0.0:
+            cost[j] = _segment_cost(cells, nx, ny, par, points[j, 0], points[j, 1],
+                                    points[j + 1, 0], points[j + 1, 1], none)
     diagonal = np.sqrt(0.5)
     moved = False
     for _ in range(sweeps):

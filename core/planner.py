@@ -28,7 +28,7 @@ from core.field import CrowdField
 from core.matrix import (CELL_ROWS, EMPTY_DIRECT, DirectSegments, PointProblem,
                          integrate_direct, point_keys, read_cells)
 from core.objective import Objective, Weighting
-from core.refine import cost_table, quick_refine_scored
+from core.refine import TABLE_CELL_BYTES, CostTable, cost_table, quick_refine_scored
 from core.roadmap import ArcCosts, Progress, Roadmap, RoadmapParams, build_roadmap, integrate_arcs
 from core.search import (PointLink, ShortestPathTree, TreeDirection, Within, grow_tree,
                          grow_trees, link_point, no_connection, within_vertices)
@@ -66,7 +66,7 @@ class PlannerCache:
         self.trees: ByteLRUCache[ShortestPathTree] = ByteLRUCache(int(max_bytes * 0.16))
         self.links: ByteLRUCache[PointLink | _Unlinked] = ByteLRUCache(int(max_bytes * 0.02))
         self.directs: ByteLRUCache[DirectSegments] = ByteLRUCache(int(max_bytes * 0.02))
-        self.tables: ByteLRUCache[np.ndarray] = ByteLRUCache(int(max_bytes * 0.05))
+        self.tables: ByteLRUCache[CostTable] = ByteLRUCache(int(max_bytes * 0.05))
 
     def _roadmap_evicted(self, key: tuple, roadmap: Roadmap) -> None:
         digest, namespace, token = key
@@ -217,10 +217,16 @@ class Planner:
         self._forget_if_orphaned(self.cache.arcs, key, params)
         return arcs
 
-    def refinement_table(self, model: CostModel, cached_only: bool = False) -> np.ndarray:
+    def refinement_table(self, model: CostModel,
+                         cached_only: bool = False) -> CostTable | None:
         """The refinement's integrand of the field under ``model``
         (:func:`core.refine.cost_table`), made once and cached; with ``cached_only``, raises
-        :class:`_NotCached` rather than make it."""
+        :class:`_NotCached` rather than make it. None if the grid's table would not fit in
+        the tables' budget: each refinement then makes a table of the cells around its
+        path (a large grid's paths cover a small part of it)."""
+        ny, nx = self.field.shape
+        if (ny - 1) * (nx - 1) * TABLE_CELL_BYTES > self.cache.tables.max_bytes:
+            return None
         key = (*self._scope, model.token())
         if cached_only:
             table = self.cache.tables.get(key)

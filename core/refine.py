@@ -24,6 +24,7 @@ rule (:func:`core.trajectory.path_totals`) and kept only if that is lower.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Callable
 
 import numba
@@ -297,18 +298,36 @@ QUICK_ROUNDS = 1
 QUICK_PIECE_SCALE = 2.0
 
 #: Quantities of a :func:`cost_table` cell: the per-metre cost before the flux term, and
-#: the flux rho mu (x, y).
+#: the flux rho mu (x, y); and the bytes of a cell (four terms of each, float64).
 TABLE_QUANTITIES = 3
+TABLE_CELL_BYTES = 4 * TABLE_QUANTITIES * 8
 
 #: Pattern-search sweeps of one polish.
 QUICK_SWEEPS = 8
 
 
-def cost_table(field: CrowdField, model: CostModel) -> np.ndarray:
-    """The refinement's integrand on ``field`` under ``model``: bilinear cells
-    ((ny - 1) (nx - 1), 4, 3), read-only, laid out as :attr:`CrowdField.cells` ([cell, term,
-    quantity]; terms: the value at the cell's lower-left node, the x and y slopes and the
-    cross term, per grid unit) for three quantities made at the grid nodes:
+@dataclass(frozen=True, eq=False)
+class CostTable:
+    """The refinement's integrand over a window of a field's grid (:func:`cost_table`):
+    ``cells`` (rows * width, 4, 3), read-only, the window's cells from the grid's cell
+    (``col0``, ``row0``), ``width`` cells a row."""
+
+    cells: np.ndarray
+    col0: int
+    row0: int
+    width: int
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.cells.nbytes)
+
+
+def cost_table(field: CrowdField, model: CostModel,
+               window: tuple[int, int, int, int] | None = None) -> CostTable:
+    """The refinement's integrand on ``field`` under ``model``: bilinear cells laid out as
+    :attr:`CrowdField.cells` ([cell, term, quantity]; terms: the value at the cell's
+    lower-left node, the x and y slopes and the cross term, per grid unit) for three
+    quantities made at the grid nodes:
 
     - ``c = (rho (||mu||^2 + s2) + lambda) / v* + rho v*``, the objective per metre at the
       optimal speed v* before the flux term (its time weight's share included);
@@ -319,13 +338,38 @@ def cost_table(field: CrowdField, model: CostModel) -> np.ndarray:
     interpolates the node costs, so the two agree exactly where the cost is bilinear in
     position (e.g. any density over a uniform flow) and within the interpolation's error
     elsewhere (3e-4 relative at most, 2e-4 on average, over the paths of the hot bench's
-    field). A kernel reads 12 numbers a sample instead of 16 and takes no square root. One
-    compiled pass over the nodes: 0.2 ms for a 200 x 200 grid.
+    field). A kernel reads 12 numbers a sample instead of 16 and takes no square root.
+
+    ``window`` (first column, first row, last column, last row of grid nodes) limits the
+    table to the cells between them; the whole grid by default (96 bytes a cell; one
+    compiled pass over the nodes: 0.2 ms for a 200 x 200 grid).
     """
-    table = _cost_table(field.density, field.velocity_x, field.velocity_y, field.variance,
+    ny, nx = field.shape
+    col0, row0, col1, row1 = (0, 0, nx - 1, ny - 1) if window is None else window
+    if not (0 <= col0 < col1 <= nx - 1 and 0 <= row0 < row1 <= ny - 1):
+        raise ValueError(f"window {window} is not a range of the grid's {nx} x {ny} nodes")
+    rows, cols = slice(row0, row1 + 1), slice(col0, col1 + 1)
+    cells = _cost_table(field.density[rows, cols], field.velocity_x[rows, cols],
+                        field.velocity_y[rows, cols], field.variance[rows, cols],
                         *model_arguments(model))
-    table.flags.writeable = False
-    return table
+    cells.flags.writeable = False
+    return CostTable(cells, col0, row0, col1 - col0)
+
+
+def window_around(field: CrowdField, path: np.ndarray,
+                  margin: float) -> tuple[int, int, int, int]:
+    """The grid nodes (first column, first row, last column, last row) of the cells within
+    ``margin`` m of the box around ``path`` (K, 2), clipped to the grid."""
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    ny, nx = field.shape
+    lo = path.min(axis=0) - margin
+    hi = path.max(axis=0) + margin
+    col0 = int(min(max(np.floor((lo[0] - xmin) / dx), 0), nx - 2))
+    row0 = int(min(max(np.floor((lo[1] - ymin) / dy), 0), ny - 2))
+    col1 = int(max(min(np.ceil((hi[0] - xmin) / dx), nx - 1), col0 + 1))
+    row1 = int(max(min(np.ceil((hi[1] - ymin) / dy), ny - 1), row0 + 1))
+    return col0, row0, col1, row1
 
 
 @numba.njit(nogil=True, cache=True, error_model="numpy")
@@ -396,26 +440,30 @@ def quick_refine_scored(
     which the comparison with ``path`` needed anyway: a caller that reports the refined
     path's figures integrates nothing more. ``totals`` are ``path``'s if known (a roadmap
     path's sums of arc integrals), else they are integrated. ``table`` is
-    ``cost_table(field, model)`` if the caller keeps one (a planner caches it), else it is
-    made (social plans only: naive ones do not read the field)."""
+    ``cost_table(field, model)`` if the caller keeps one (a planner caches it); else a table
+    of the cells around the path is made (:data:`WINDOW_MARGIN`; social plans only: naive
+    ones do not read the field), and the waypoints stay inside it."""
     path = np.ascontiguousarray(path, dtype=np.float64).reshape(-1, 2)
     start = path_totals(field, path, model) if totals is None else totals
     if len(path) <= 2:
         return path.copy(), start
+    fb = free.bounds
+    box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
     social = weighting.objective is Objective.SOCIAL
     if social:
         w_objective, w_length = 1.0, weighting.tie
         if table is None:
-            table = cost_table(field, model)
+            extent = float(np.max(path.max(axis=0) - path.min(axis=0)))
+            table = cost_table(field, model, window_around(
+                field, path, WINDOW_MARGIN * extent + 4.0 * max_segment))
+            _keep_inside(box, field, table)
     else:
         w_objective, w_length = 0.0, 1.0
         table = _NO_TABLE
-    par = kernel_parameters(field, w_objective, w_length, QUICK_PIECE_SCALE)
+    par = kernel_parameters(field, table, w_objective, w_length, QUICK_PIECE_SCALE)
     ny, nx = field.shape
-    grids = (table, nx, ny)
+    grids = (table.cells, nx, ny)
     edges, rings, ring_boxes = free.boundary
-    fb = free.bounds
-    box = np.array([fb.xmin, fb.ymin, fb.xmax, fb.ymax])
     if social:
         points = subdivide(path, max_segment)
     else:
@@ -434,22 +482,39 @@ def quick_refine_scored(
     return (points, end) if weight(end) < weight(start) else (path.copy(), start)
 
 
+#: A table made for one refinement covers the path's box widened by this fraction of its
+#: larger side (plus four segments): waypoints move a few segments' length at most.
+WINDOW_MARGIN = 0.25
+
 #: The table a naive refinement passes: its kernels never read the field.
-_NO_TABLE = np.zeros((1, 4, TABLE_QUANTITIES))
+_NO_TABLE = CostTable(np.zeros((1, 4, TABLE_QUANTITIES)), 0, 0, 1)
 
 
-def kernel_parameters(field: CrowdField, w_objective: float, w_length: float,
-                      piece_scale: float) -> np.ndarray:
+def _keep_inside(box: np.ndarray, field: CrowdField, table: CostTable) -> None:
+    """Shrink ``box`` (xmin, ymin, xmax, ymax) m in place to the nodes ``table`` covers."""
+    xmin, ymin, _, _ = field.bounds
+    dx, dy = field.spacing
+    rows = table.cells.shape[0] // table.width
+    box[0] = max(box[0], xmin + table.col0 * dx)
+    box[1] = max(box[1], ymin + table.row0 * dy)
+    box[2] = min(box[2], xmin + (table.col0 + table.width) * dx)
+    box[3] = min(box[3], ymin + (table.row0 + rows) * dy)
+
+
+def kernel_parameters(field: CrowdField, table: CostTable, w_objective: float,
+                      w_length: float, piece_scale: float) -> np.ndarray:
     """The ``par`` array of :func:`_segment_cost`: the grid's origin (m), the reciprocals of
-    its spacing (1/m), the objective and length weights, and the reciprocals of the largest
-    piece along each axis (1/m; pieces of ``piece_scale`` times the exact rule's half cell).
-    Reciprocals, because the kernels multiply by them in every segment (a division costs
-    several multiplications' time)."""
+    its spacing (1/m), the objective and length weights, the reciprocals of the largest
+    piece along each axis (1/m; pieces of ``piece_scale`` times the exact rule's half cell),
+    and the table's first column, first row and width (cells). Reciprocals, because the
+    kernels multiply by them in every segment (a division costs several multiplications'
+    time)."""
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
     half = 0.5 * piece_scale
     return np.array([xmin, ymin, 1.0 / dx, 1.0 / dy, w_objective, w_length,
-                     1.0 / (half * dx), 1.0 / (half * dy)])
+                     1.0 / (half * dx), 1.0 / (half * dy), table.col0, table.row0,
+                     table.width])
 
 
 # The kernels below skip numba's zero-divisor checks (error_model="numpy", as core.cost's):
@@ -471,7 +536,8 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     """Weighted cost of segment a -> b and, if ``gradient`` has 4 entries, its derivatives
     (d/dax, d/day, d/dbx, d/dby) written there, piece counts held fixed.
 
-    ``cells`` is a :func:`cost_table`; ``par`` is :func:`kernel_parameters`' array. The
+    ``cells`` are a :class:`CostTable`'s; ``par`` is :func:`kernel_parameters`' array (the
+    samples must fall inside the table's window). The
     objective is the midpoint rule over pieces no longer than its piece size along each
     axis: with the table's per-metre cost c and flux f at the piece midpoints,
     (length c_k - 2 f_k . (b - a)) / pieces summed over the pieces. Its gradient is exact
@@ -501,6 +567,9 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     px = ddx * par[6]
     py = ddy * par[7]
     m = max(int(np.ceil(np.sqrt(px * px + py * py))), 1)
+    col0 = int(par[8])  # the table's window of the grid
+    row0 = int(par[9])
+    width = int(par[10])
     ox = (ax - xmin) * inv_dx
     oy = (ay - ymin) * inv_dy
     sx = ddx * inv_dx
@@ -525,7 +594,7 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
         row = min(int(gy), ny - 2)
         tx = gx - col
         ty = gy - row
-        c = row * (nx - 1) + col
+        c = (row - row0) * width + (col - col0)
         per_metre, per_metre_x, per_metre_y = _bilinear(cells, c, 0, tx, ty)
         fx, fx_x, fx_y = _bilinear(cells, c, 1, tx, ty)
         fy, fy_x, fy_y = _bilinear(cells, c, 2, tx, ty)

@@ -22,8 +22,10 @@ from core import (
     Sampler,
     TreeDirection,
 )
+from core.cache import ByteLRUCache
 from core.field import CrowdField, uniform_field
-from core.refine import refine_path, social_cost
+from core.planner import PlannerCache
+from core.refine import TABLE_CELL_BYTES, refine_path, social_cost
 
 from tests.core.conftest import blob_field, vortex_field
 
@@ -262,6 +264,36 @@ def test_warm_plan_after_an_eviction_computes_nothing():
     assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS) is None
     assert [c.stats().misses for c in (planner.cache.roadmaps, planner.cache.arcs,
                                        planner.cache.trees)] == stats
+
+
+def test_a_refined_plan_makes_its_cost_table_once_and_a_warm_plan_needs_it():
+    planner = Planner(vortex_field(obstacles=[WALL]))
+    planner.plan((1, 1), (9, 9), roadmap=PARAMS)
+    tables = planner.cache.tables.stats()
+    assert (tables.misses, tables.entries) == (1, 1)
+    planner.plan((2, 1), (9, 9), roadmap=PARAMS)
+    assert planner.cache.tables.stats().misses == 1
+    planner.cache.tables.discard_where(lambda key: True)
+    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS) is None  # no table: not warm
+    assert planner.warm_plan((3, 2), (9, 9), roadmap=PARAMS, refine=False) is not None
+    planner.cache.forget_field(planner.field.digest)
+    assert planner.cache.tables.stats().entries == 0
+
+
+def test_a_grid_too_large_for_the_tables_budget_refines_on_tables_of_its_paths():
+    field = vortex_field(obstacles=[WALL])
+    ny, nx = field.shape
+    small = PlannerCache(64 << 20)
+    small.tables = ByteLRUCache((ny - 1) * (nx - 1) * TABLE_CELL_BYTES - 1)
+    planner, reference = Planner(field, small), Planner(field)
+    for start in [(1, 1), (2, 8), (3, 2)]:
+        plan = planner.plan(start, (9, 9), roadmap=PARAMS)
+        assert plan.refined
+        assert plan.totals.objective == pytest.approx(
+            reference.plan(start, (9, 9), roadmap=PARAMS).totals.objective, rel=1e-9)
+        warm = planner.warm_plan(start, (9, 9), roadmap=PARAMS)
+        assert warm is not None and warm.totals == plan.totals
+    assert small.tables.stats().entries == 0
 
 
 DENSE_STILL = uniform_field((0, 0, 10, 10), density=2.0, velocity=(0.0, 0.0), variance=0.5)

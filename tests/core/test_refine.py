@@ -72,7 +72,13 @@ from hypothesis import strategies as st  # noqa: E402
 from core.cost import integrate_segments, optimal_speed  # noqa: E402
 from core.field import CrowdField  # noqa: E402
 from core.objective import Objective, Weighting  # noqa: E402
-from core.refine import _segment_cost, cost_table, quick_refine  # noqa: E402
+from core.refine import (  # noqa: E402
+    TABLE_CELL_BYTES,
+    _segment_cost,
+    cost_table,
+    quick_refine,
+    quick_refine_scored,
+)
 from core.refine import kernel_parameters as refine_parameters  # noqa: E402
 
 
@@ -92,8 +98,9 @@ MODELS = (CostModel(), CostModel(max_speed=1.2), CostModel(min_speed=0.3, max_sp
 def kernel_parameters(field, model, w_objective=1.0, w_length=0.0):
     """The kernels' grids and parameters, with pieces of the exact rule (half a cell)."""
     ny, nx = field.shape
-    return ((cost_table(field, model), nx, ny),
-            refine_parameters(field, w_objective, w_length, piece_scale=1.0))
+    table = cost_table(field, model)
+    return ((table.cells, nx, ny),
+            refine_parameters(field, table, w_objective, w_length, piece_scale=1.0))
 
 
 def kernel_costs(field, model, a, b, w_objective=1.0, w_length=0.0):
@@ -193,7 +200,46 @@ def test_cost_table_is_read_only_and_sized_by_the_grid():
     f = random_field(3)
     table = cost_table(f, CostModel())
     ny, nx = f.shape
-    assert table.shape == ((ny - 1) * (nx - 1), 4, 3) and not table.flags.writeable
+    assert table.cells.shape == ((ny - 1) * (nx - 1), 4, 3) and not table.cells.flags.writeable
+    assert (table.col0, table.row0, table.width) == (0, 0, nx - 1)
+    assert table.nbytes == (ny - 1) * (nx - 1) * TABLE_CELL_BYTES
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
+def test_a_table_window_holds_the_whole_tables_cells(seed, model):
+    f = random_field(seed)
+    ny, nx = f.shape
+    rng = np.random.default_rng(seed)
+    col0, row0 = int(rng.integers(0, nx - 1)), int(rng.integers(0, ny - 1))
+    col1, row1 = int(rng.integers(col0 + 1, nx)), int(rng.integers(row0 + 1, ny))
+    whole, part = cost_table(f, model), cost_table(f, model, (col0, row0, col1, row1))
+    cells = whole.cells.reshape(ny - 1, nx - 1, 4, 3)[row0:row1, col0:col1]
+    assert part.width == col1 - col0 and (part.col0, part.row0) == (col0, row0)
+    assert np.array_equal(part.cells, cells.reshape(-1, 4, 3))
+
+
+def test_a_window_outside_the_grid_is_refused():
+    f = random_field(4)
+    ny, nx = f.shape
+    with pytest.raises(ValueError):
+        cost_table(f, CostModel(), (0, 0, nx, ny - 1))
+
+
+@settings(max_examples=20, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
+def test_refining_on_a_window_around_the_path_matches_the_whole_table(seed, model):
+    # The window's cells are the whole table's, and its waypoints stay well inside it.
+    obstacles = [shapely.box(3.0, 0.0, 3.4, 6.0), shapely.Point(6.5, 6.0).buffer(0.8)]
+    f = random_field(seed, obstacles)
+    free = FreeSpace(f)
+    rng = np.random.default_rng(seed)
+    path = random_free_path(free, rng, int(rng.integers(3, 12)))
+    weighting = Weighting(Objective.SOCIAL, 1e-9)
+    whole = quick_refine_scored(f, free, path, model, weighting, 0.3,
+                                table=cost_table(f, model))
+    windowed = quick_refine_scored(f, free, path, model, weighting, 0.3)
+    assert whole[1].objective == pytest.approx(windowed[1].objective, rel=1e-9)
 
 
 @settings(max_examples=30, deadline=None)

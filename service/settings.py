@@ -33,7 +33,8 @@ class Settings(BaseSettings):
                                     "per process.")
     database_wait_seconds: float = Field(5.0, gt=0, le=120, description="Longest wait for "
                                          "a database connection before answering 503.")
-    cache_bytes: int = Field(1 << 30, ge=0, description="Memory for roadmaps, arc costs, trees.")
+    cache_bytes: int = Field(1 << 30, ge=0,
+                             description="Memory for roadmaps, arc costs, trees, cost tables.")
     field_cache_bytes: int = Field(256 << 20, ge=0, description="Memory for decoded fields.")
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes (each has "
                          "its own caches).")

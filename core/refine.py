@@ -318,6 +318,10 @@ class CostTable:
     width: int
 
     @property
+    def rows(self) -> int:
+        return self.cells.shape[0] // self.width
+
+    @property
     def nbytes(self) -> int:
         return int(self.cells.nbytes)
 
@@ -434,7 +438,7 @@ def quick_refine_scored(
     weighting: Weighting,
     max_segment: float,
     totals: Totals | None = None,
-    table: np.ndarray | None = None,
+    table: CostTable | None = None,
 ) -> tuple[np.ndarray, Totals]:
     """:func:`quick_refine`'s path and its totals (:func:`core.trajectory.path_totals`),
     which the comparison with ``path`` needed anyway: a caller that reports the refined
@@ -494,11 +498,10 @@ def _keep_inside(box: np.ndarray, field: CrowdField, table: CostTable) -> None:
     """Shrink ``box`` (xmin, ymin, xmax, ymax) m in place to the nodes ``table`` covers."""
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
-    rows = table.cells.shape[0] // table.width
     box[0] = max(box[0], xmin + table.col0 * dx)
     box[1] = max(box[1], ymin + table.row0 * dy)
     box[2] = min(box[2], xmin + (table.col0 + table.width) * dx)
-    box[3] = min(box[3], ymin + (table.row0 + rows) * dy)
+    box[3] = min(box[3], ymin + (table.row0 + table.rows) * dy)
 
 
 def kernel_parameters(field: CrowdField, table: CostTable, w_objective: float,
@@ -506,15 +509,15 @@ def kernel_parameters(field: CrowdField, table: CostTable, w_objective: float,
     """The ``par`` array of :func:`_segment_cost`: the grid's origin (m), the reciprocals of
     its spacing (1/m), the objective and length weights, the reciprocals of the largest
     piece along each axis (1/m; pieces of ``piece_scale`` times the exact rule's half cell),
-    and the table's first column, first row and width (cells). Reciprocals, because the
-    kernels multiply by them in every segment (a division costs several multiplications'
-    time)."""
+    and the table's first column, first row, width and height (cells). Reciprocals,
+    because the kernels multiply by them in every segment (a division costs several
+    multiplications' time)."""
     xmin, ymin, _, _ = field.bounds
     dx, dy = field.spacing
     half = 0.5 * piece_scale
     return np.array([xmin, ymin, 1.0 / dx, 1.0 / dy, w_objective, w_length,
                      1.0 / (half * dx), 1.0 / (half * dy), table.col0, table.row0,
-                     table.width])
+                     table.width, table.rows])
 
 
 # The kernels below skip numba's zero-divisor checks (error_model="numpy", as core.cost's):
@@ -567,9 +570,11 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     px = ddx * par[6]
     py = ddy * par[7]
     m = max(int(np.ceil(np.sqrt(px * px + py * py))), 1)
-    col0 = int(par[8])  # the table's window of the grid
+    col0 = int(par[8])  # the table's window of the grid: its first and last cells
     row0 = int(par[9])
     width = int(par[10])
+    col1 = col0 + width - 1
+    row1 = row0 + int(par[11]) - 1
     ox = (ax - xmin) * inv_dx
     oy = (ay - ymin) * inv_dy
     sx = ddx * inv_dx
@@ -590,8 +595,10 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
         inside_y = 0.0 <= gy <= ny - 1.0
         gx = min(max(gx, 0.0), nx - 1.0)
         gy = min(max(gy, 0.0), ny - 1.0)
-        col = min(int(gx), nx - 2)
-        row = min(int(gy), ny - 2)
+        # The window's cells (the grid's last, as the field's own, for a whole table): a
+        # sample on a window's edge, or a rounding outside it, reads the cell inside.
+        col = min(max(int(gx), col0), col1)
+        row = min(max(int(gy), row0), row1)
         tx = gx - col
         ty = gy - row
         c = (row - row0) * width + (col - col0)

@@ -219,6 +219,30 @@ def test_a_table_window_holds_the_whole_tables_cells(seed, model):
     assert np.array_equal(part.cells, cells.reshape(-1, 4, 3))
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
+def test_a_windowed_table_costs_segments_on_its_edges_as_the_whole_table(seed, model):
+    # Samples on a window's edge (or a rounding outside it) read the cell inside.
+    f = random_field(seed)
+    ny, nx = f.shape
+    rng = np.random.default_rng(seed)
+    col0, row0 = int(rng.integers(0, nx - 1)), int(rng.integers(0, ny - 1))
+    col1, row1 = int(rng.integers(col0 + 1, nx)), int(rng.integers(row0 + 1, ny))
+    dx, dy = f.spacing
+    x0, x1 = col0 * dx, col1 * dx
+    y0, y1 = row0 * dy, row1 * dy
+    corners = np.array([[x0, y0], [x1, y0], [x1, y1], [x0, y1]])
+    a = np.vstack([corners, rng.uniform((x0, y0), (x1, y1), (20, 2))])
+    b = np.vstack([np.roll(corners, -1, axis=0), corners[rng.integers(0, 4, 20)]])
+    none = np.zeros(0)
+    costs = []
+    for table in (cost_table(f, model), cost_table(f, model, (col0, row0, col1, row1))):
+        par = refine_parameters(f, table, 1.0, 0.0, piece_scale=1.0)
+        costs.append([_segment_cost(table.cells, nx, ny, par, *p, *q, none)
+                      for p, q in zip(a, b)])
+    assert costs[1] == pytest.approx(costs[0], rel=1e-12, abs=1e-12)
+
+
 def test_a_window_outside_the_grid_is_refused():
     f = random_field(4)
     ny, nx = f.shape

@@ -205,14 +205,19 @@ def test_cost_table_is_read_only_and_sized_by_the_grid():
     assert table.nbytes == (ny - 1) * (nx - 1) * TABLE_CELL_BYTES
 
 
+def random_window(field: CrowdField, rng: np.random.Generator) -> tuple[int, int, int, int]:
+    """A random window of the grid's nodes: first column, first row, last column, last row."""
+    ny, nx = field.shape
+    col0, row0 = int(rng.integers(0, nx - 1)), int(rng.integers(0, ny - 1))
+    return col0, row0, int(rng.integers(col0 + 1, nx)), int(rng.integers(row0 + 1, ny))
+
+
 @settings(max_examples=20, deadline=None)
 @given(seed=st.integers(0, 2**31), model=st.sampled_from(MODELS))
 def test_a_table_window_holds_the_whole_tables_cells(seed, model):
     f = random_field(seed)
     ny, nx = f.shape
-    rng = np.random.default_rng(seed)
-    col0, row0 = int(rng.integers(0, nx - 1)), int(rng.integers(0, ny - 1))
-    col1, row1 = int(rng.integers(col0 + 1, nx)), int(rng.integers(row0 + 1, ny))
+    col0, row0, col1, row1 = random_window(f, np.random.default_rng(seed))
     whole, part = cost_table(f, model), cost_table(f, model, (col0, row0, col1, row1))
     cells = whole.cells.reshape(ny - 1, nx - 1, 4, 3)[row0:row1, col0:col1]
     assert part.width == col1 - col0 and (part.col0, part.row0) == (col0, row0)
@@ -226,8 +231,7 @@ def test_a_windowed_table_costs_segments_on_its_edges_as_the_whole_table(seed, m
     f = random_field(seed)
     ny, nx = f.shape
     rng = np.random.default_rng(seed)
-    col0, row0 = int(rng.integers(0, nx - 1)), int(rng.integers(0, ny - 1))
-    col1, row1 = int(rng.integers(col0 + 1, nx)), int(rng.integers(row0 + 1, ny))
+    col0, row0, col1, row1 = random_window(f, rng)
     dx, dy = f.spacing
     x0, x1 = col0 * dx, col1 * dx
     y0, y1 = row0 * dy, row1 * dy

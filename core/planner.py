@@ -866,12 +866,13 @@ class _Capped:
         options = [(raw, raw_totals)]
         if self.refine:
             planner, rm = self.planner, self.links.roadmap
+            table = planner.refinement_table(self.links.model, self.cached_only)
             # Refined under the relaxed cost (which the capped path minimises, so it stays
             # about as long) and under the social cost alone; kept only within the cap.
             for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
                 refined, refined_totals = quick_refine_scored(
                     planner.field, rm.free, raw, self.links.model, w, self.max_segment,
-                    raw_totals, planner.refinement_table(self.links.model, self.cached_only))
+                    raw_totals, table)
                 if refined_totals.length <= budget:
                     options.append((refined, refined_totals))
         options.append((naive_path, naive_totals))

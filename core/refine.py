@@ -294,8 +294,10 @@ QUICK_ROUNDS = 1
 
 #: Pieces of the integration while the waypoints move, in units of the exact rule's
 #: (half a cell): coarser pieces make each cost and gradient cheaper, and the result is
-#: still judged by the exact rule (it is kept only if its exact cost is lower).
-QUICK_PIECE_SCALE = 2.0
+#: still judged by the exact rule (it is kept only if its exact cost is lower). 3 (pieces
+#: of 1.5 cells) took 11-13 % less time than 2 on 128 plans of the hot bench's field, the
+#: refined plans 0.0002 % costlier on average (at most 0.1 %).
+QUICK_PIECE_SCALE = 3.0
 
 #: Quantities of a :func:`cost_table` cell: the per-metre cost before the flux term, and
 #: the flux rho mu (x, y); and the bytes of a cell (four terms of each, float64).

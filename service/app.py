@@ -179,7 +179,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
     app = FastAPI(title="crowdpath", version=API_VERSION, description=DESCRIPTION,
                   lifespan=lifespan, generate_unique_id_function=lambda route: route.name,
-                  docs_url=None, redoc_url=None)
+                  docs_url=None, redoc_url=None, telemetry=_telemetry(settings))
     # The key gate redirects trailing slashes itself, relatively and after the key check
     # (the router's own redirect is absolute, built from the request's Host).
     app.router.redirect_slashes = False
@@ -207,6 +207,13 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
     _document_body_schemas(app)
     return app
+
+
+def _telemetry(settings: Settings) -> dict[str, bool]:
+    """FastAPI's OpenTelemetry switches: all off unless asked for, since with them on every
+    request looks up three global providers (about 10-20 us of a warm plan's millisecond)."""
+    on = settings.opentelemetry
+    return {"tracing": on, "metrics": on, "logs": on}
 
 
 def _document_body_schemas(app: FastAPI) -> None:

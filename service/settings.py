@@ -47,6 +47,11 @@ class Settings(BaseSettings):
         "is killed for memory, the server; builds beyond it wait. 0 builds in the serving "
         "process.")
     log_level: str = Field("info", description="Log level of uvicorn and of the service's records.")
+    opentelemetry: bool = Field(
+        False, description="FastAPI's native OpenTelemetry traces, metrics and logs, sent "
+        "through the providers the deployment configures globally (the opentelemetry SDK). "
+        "Off, a request does not look the providers up (the service's own metrics are "
+        "Prometheus, GET /metrics).")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="Largest request body.")
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")

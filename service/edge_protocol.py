@@ -13,6 +13,10 @@ ever. :class:`EdgeHttpToolsProtocol` adds:
   ``CROWDPATH_HEADER_TIMEOUT`` seconds after it opened (or after its first byte following
   a kept-alive answer) is answered 408 and closed; one that sent nothing is just closed.
 
+It also writes an answer's status line and headers together with its first body bytes
+(:class:`OneWriteAnswers`): one write, one segment and one wake-up of the client for a
+plan's answer, instead of two.
+
 ``crowdpath serve`` runs uvicorn with it (``http="service.edge_protocol:EdgeHttpToolsProtocol"``);
 ``python -m uvicorn --http service.edge_protocol:EdgeHttpToolsProtocol ...`` does the same.
 Bodies are bounded by the app (``CROWDPATH_MAX_BODY_BYTES``), their pace by the proxy in front.
@@ -36,6 +40,9 @@ from service.problems import MEDIA_TYPE, problem_body
 LINGER_SECONDS = 1.0
 
 END_OF_HEADERS = b"\r\n\r\n"
+
+#: Largest first body part joined to its answer's head in one write (bytes).
+JOIN_BYTES = 1 << 16
 
 
 @cache
@@ -93,6 +100,8 @@ class EdgeHttpToolsProtocol(HttpToolsProtocol):
         self._awaiting_headers = False
         self._disarm_header_deadline()
         super().on_headers_complete()
+        if self.cycle is not None and self.cycle.transport is self.transport:
+            self.cycle.transport = OneWriteAnswers(self.transport, self.loop)
 
     def on_message_complete(self) -> None:
         super().on_message_complete()
@@ -147,3 +156,49 @@ class EdgeHttpToolsProtocol(HttpToolsProtocol):
             self.loop.call_later(LINGER_SECONDS, self.transport.close)
         else:
             self.transport.close()
+
+
+class OneWriteAnswers:
+    """The transport as a response cycle writes to it, its status line and headers held
+    back until the first body bytes so that a whole small answer leaves in one write.
+
+    uvicorn writes an answer's head and body with separate writes: two segments, and a
+    client woken twice, the first time for headers it cannot use yet (two paired runs of
+    sequential warm plans, the sides swapped: about 75 us, 2 %, less a plan). The head
+    waits at most until the event loop's next turn (a streamed body may come later), and
+    goes out before the connection is closed; a first body part over :data:`JOIN_BYTES`
+    is many segments anyway and is not copied to join it."""
+
+    __slots__ = ("_held", "_loop", "_transport")
+
+    def __init__(self, transport: asyncio.Transport, loop: asyncio.AbstractEventLoop) -> None:
+        self._transport, self._loop = transport, loop
+        self._held: bytes | None = None
+
+    def write(self, data: bytes) -> None:
+        if self._held is None:
+            if self._transport.is_closing():
+                return
+            self._held = data
+            self._loop.call_soon(self.flush)
+            return
+        head, self._held = self._held, b""
+        if head and len(data) <= JOIN_BYTES:
+            self._transport.write(head + data)
+            return
+        if head:
+            self._transport.write(head)
+        self._transport.write(data)
+
+    def flush(self) -> None:
+        """Write what is held (nothing once the body has gone out)."""
+        if self._held:
+            self._transport.write(self._held)
+            self._held = b""
+
+    def close(self) -> None:
+        self.flush()
+        self._transport.close()
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._transport, name)

@@ -47,7 +47,6 @@ from hot_bench import (
     git_revision,
     log,
     machine,
-    server_cpu,
     wrk_healthz,
 )
 from http_bench import (
@@ -59,6 +58,7 @@ from http_bench import (
     plan_body,
     plan_path,
     run_load,
+    server_cpu,
     upload_and_build,
     warm_every_worker,
 )

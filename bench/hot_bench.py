@@ -27,16 +27,16 @@ process group, temporary data dir, 127.0.0.1 only, always killed), uploads http_
    each in a child process with a timeout (bench/ompl_prm.py's adapter: Python validity and
    the same invasiveness objective). Reported as OMPL build time / our cold plan time.
 3. **Warm plans** on a new 1-worker server on the same store, every goal's trees cached
-   (checked through /metrics): 500 sequential plans (200 with --quick), random free starts,
-   4 fixed goals, sent in alternate blocks of 25 by a lean client (http.client, one kept-alive
-   connection, ready bytes: the target figures) and by httpx (reported beside them: on this shared
-   2-core machine its own JSON work between requests adds to the wall time and leaves the
-   server idle, and a server woken from idle answers more slowly), with the default answer
-   and with ``"profile": false`` (sent only if the server's OpenAPI PlanRequest has
-   ``profile``); then
-   wrk (16 connections, 10 s, 5 s with --quick, 2 runs, 64 bodies in rotation) on plans and
-   on GET /healthz of that server, alternately, and on plans of a 2-worker server (both
-   workers warmed and checked first).
+   (checked through /metrics) and the server quiet (its build workers' start-up done):
+   500 sequential plans (200 with --quick), random free starts, 4 fixed goals, sent in
+   alternate blocks of 25 by a lean client (http.client, one kept-alive connection, ready
+   bytes: the target figures) and by httpx (reported beside them: on this shared 2-core
+   machine its own JSON work between requests adds to the wall time and leaves the server
+   idle, and a server woken from idle answers more slowly), with the default answer and
+   with ``"profile": false`` (sent only if the server's OpenAPI PlanRequest has
+   ``profile``); then wrk (16 connections, 10 s, 5 s with --quick, 2 runs, 64 bodies in
+   rotation) on plans and on GET /healthz of that server, alternately, and on plans of a
+   2-worker server (both workers warmed and checked first, and quiet).
 
 Writes ``bench/results/hot[-LABEL].json`` (every number, the machine, the revisions) and
 ``hot[-LABEL].md`` (the table, also printed).
@@ -76,6 +76,8 @@ from http_bench import (
     plan_body,
     plan_path,
     run_load,
+    server_cpu,
+    settle,
     source_revision,
     summary_ms,
     timed_post,
@@ -83,7 +85,6 @@ from http_bench import (
     warm_every_worker,
     with_cpu,
 )
-from procfs import cpu_seconds
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -164,25 +165,6 @@ def has_profile_option(base: str) -> bool:
     schema = httpx.get(base + "/openapi.json", timeout=30.0).json()
     plan_request = schema.get("components", {}).get("schemas", {}).get("PlanRequest", {})
     return "profile" in plan_request.get("properties", {})
-
-
-def server_cpu(server: Server) -> float:
-    return sum(v for v in map(cpu_seconds, server.pids()) if math.isfinite(v))
-
-
-def settle(server: Server, quiet_s: float = 0.5, cap_s: float = 60.0) -> float:
-    """Wait until the server's processes use (almost) no CPU for ``quiet_s``: work done after
-    an answer, such as persisting a roadmap, must not overlap the next measurement. Returns
-    the seconds waited beyond the first quiet interval."""
-    began = time.perf_counter()
-    last = server_cpu(server)
-    while time.perf_counter() - began < cap_s:
-        time.sleep(quiet_s)
-        now = server_cpu(server)
-        if now - last <= 0.04:
-            return max(0.0, time.perf_counter() - began - quiet_s)
-        last = now
-    return math.inf
 
 
 def cache_counter(text: str, family: str, cache: str) -> float:
@@ -421,7 +403,8 @@ def start_warm_server(workers: int, ctx: Row, servers: list[Server]) -> Server:
     warm = warm_every_worker(server, plan_path(ctx["field_id"]), ctx["goals"], ctx["rng"],
                              ctx["cfg"].warm_budget_s)
     log(f"server {workers}w on :{server.port}: every worker warm after "
-        f"{time.perf_counter() - began:.1f} s ({warm['rounds']} round(s))")
+        f"{time.perf_counter() - began:.1f} s ({warm['rounds']} round(s)), quiet "
+        f"{warm['settled_s']:.1f} s later")
     ctx.setdefault("warmups", {})[f"{workers}w"] = warm
     return server
 

@@ -723,12 +723,35 @@ def worker_id(text: str) -> str:
     return m.group(1) if m else "?"
 
 
+def server_cpu(server: Server) -> float:
+    """CPU seconds of all the server's processes (main, workers, build workers) so far."""
+    return sum(v for v in map(cpu_seconds, server.pids()) if math.isfinite(v))
+
+
+def settle(server: Server, quiet_s: float = 0.5, cap_s: float = 60.0) -> float:
+    """Wait until the server's processes use (almost) no CPU for ``quiet_s``: work done after
+    an answer, such as persisting a roadmap, or at start-up, such as the build workers'
+    imports and compiled kernels, must not overlap the next measurement. Returns the seconds
+    waited beyond the first quiet interval."""
+    began = time.perf_counter()
+    last = server_cpu(server)
+    while time.perf_counter() - began < cap_s:
+        time.sleep(quiet_s)
+        now = server_cpu(server)
+        if now - last <= 0.04:
+            return max(0.0, time.perf_counter() - began - quiet_s)
+        last = now
+    return math.inf
+
+
 def warm_every_worker(server: Server, path: str, goals: list[list[float]],
                       rng: np.random.Generator, budget_s: float) -> dict[str, Any]:
     """Plans for each fixed goal, one at a time, each over a fresh connection so that any
     worker may take it, until /metrics (asked over fresh connections too) has answered from
     ``workers`` distinct workers and each holds the arc costs and the social and naive tree
-    of every goal."""
+    of every goal; then until the server goes quiet (:func:`settle`: its build workers
+    load their imports and compiled kernels for about 2 s of CPU each after start-up, which
+    measurements right after a warm-up would share the CPUs with)."""
     began = time.perf_counter()
     rounds = errors = 0
     last_error = ""
@@ -759,8 +782,9 @@ def warm_every_worker(server: Server, path: str, goals: list[list[float]],
             ids[worker_id(text)] = (cache_entries(text, "arcs") >= 1
                                     and cache_entries(text, "trees") >= 2 * len(goals))
             if len(ids) >= server.workers and all(ids.values()):
-                return {"rounds": rounds, "seconds": time.perf_counter() - began,
-                        "workers_seen": len(ids), "errors": errors}
+                seconds = time.perf_counter() - began
+                return {"rounds": rounds, "seconds": seconds, "workers_seen": len(ids),
+                        "errors": errors, "settled_s": settle(server)}
     raise RuntimeError(f"workers not warm after {budget_s:g} s (warm by metrics id: {ids}; "
                        f"{errors} errors, last: {last_error})")
 

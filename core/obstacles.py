@@ -216,6 +216,44 @@ class FreeSpace:
             free[unsure] = ~shapely.intersects(self.blocked, shapely.linestrings(ends))
         return free
 
+    def star_free(self, point: np.ndarray, clear_point: float, points: np.ndarray,
+                  indices: np.ndarray, clearance: np.ndarray) -> np.ndarray:
+        """(K,) bool: whether each segment point -> points[indices[k]] avoids every inflated
+        obstacle; the answers of :meth:`segments_free` for one point's segments to many.
+
+        ``point`` (2,) m and ``points`` (n, 2) m in the bounds, ``clear_point`` a lower bound
+        of the point's distance to the obstacles (:meth:`point_clearance`) and ``clearance``
+        (n,) the points' distances. The disc filter runs compiled over the indices, so only
+        the few segments it cannot accept are gathered and tested by shapely."""
+        indices = np.asarray(indices, dtype=np.int64)
+        free = np.ones(len(indices), dtype=bool)
+        if not self.has_obstacles or len(indices) == 0:
+            return free
+        px, py = float(point[0]), float(point[1])
+        unsure = np.flatnonzero(_star_leaves_uncovered(px, py, float(clear_point), points,
+                                                       indices, clearance))
+        if len(unsure):
+            ends = np.take(points, np.take(indices, unsure), axis=0)
+            starts = np.broadcast_to(np.array([px, py]), ends.shape)
+            free[unsure] = ~shapely.intersects(
+                self.blocked, shapely.linestrings(np.stack([starts, ends], axis=1)))
+        return free
+
+    def point_clearance(self, point: np.ndarray) -> float:
+        """A lower bound (m) of the free ``point``'s (2,) distance to the nearest inflated
+        obstacle, within :data:`CLEARANCE_MARGIN` of it (inf if there are none): up to
+        :data:`COMPILED_EDGES` boundary edges, one compiled pass over the edges, less the
+        margin for the rounding of its arithmetic; else GEOS's distance. What a disc filter
+        (:meth:`star_free`) needs, without GEOS's call for one point."""
+        if not self.has_obstacles:
+            return math.inf
+        edges, rings, boxes = self.boundary
+        if self._polygonal and len(edges) <= COMPILED_EDGES:
+            x, y = float(point[0]), float(point[1])
+            found = segment_clearance(x, y, x, y, edges, rings, boxes, math.inf)
+            return max(found - CLEARANCE_MARGIN, 0.0)
+        return float(self.distance_to_obstacles(np.asarray(point)[None])[0])
+
     def check_point(self, point: np.ndarray, parameter: str) -> np.ndarray:
         """Return the point as a (2,) array, or raise OutOfBounds/BlockedPoint naming it."""
         p = np.asarray(point, dtype=np.float64).reshape(-1)
@@ -310,6 +348,19 @@ def _cover_test(points, pairs, clearance, lo, hi, out):  # pragma: no cover - co
         j = pairs[k, 1]
         length = math.hypot(points[j, 0] - points[i, 0], points[j, 1] - points[i, 1])
         out[k] = clearance[i] + clearance[j] <= length
+
+
+@njit(nogil=True, cache=True)
+def _star_leaves_uncovered(px, py, clear_point, points, indices,
+                           clearance):  # pragma: no cover - compiled
+    """(K,) bool: segments (px, py) -> points[indices[k]] that the two ends' obstacle-free
+    discs do not cover (:func:`_cover_test`'s test, for one point's segments)."""
+    out = np.empty(indices.shape[0], dtype=np.bool_)
+    for k in range(indices.shape[0]):
+        j = indices[k]
+        length = math.hypot(points[j, 0] - px, points[j, 1] - py)
+        out[k] = clear_point + clearance[j] <= length
+    return out
 
 
 @njit(nogil=True, cache=True, inline="always", error_model="numpy")

@@ -75,10 +75,10 @@ def link_point(
     NoConnectionError when no vertex is visible.
     """
     p = roadmap.free.check_point(point, parameter)
-    free = roadmap.free
-    clear_p = free.distance_to_obstacles(p[None])
-    candidates = np.asarray(roadmap.kdtree.query_ball_point(p, roadmap.radius), dtype=np.int64)
-    visible = _visible(roadmap, p, clear_p, np.sort(candidates))
+    clear_p = roadmap.free.point_clearance(p)
+    candidates = np.asarray(roadmap.kdtree.query_ball_point(p, roadmap.radius,
+                                                            return_sorted=True), dtype=np.int64)
+    visible = _visible(roadmap, p, clear_p, candidates)
     wanted = max(roadmap.neighbours, 8)
     while len(visible) == 0 and wanted <= min(FALLBACK_NEIGHBOURS, roadmap.vertex_count) * 2:
         k = min(wanted, roadmap.vertex_count)
@@ -103,13 +103,12 @@ def no_connection(point: np.ndarray, parameter: str) -> NoConnectionError:
         parameter=parameter, point=p.tolist())
 
 
-def _visible(roadmap: Roadmap, p: np.ndarray, clear_p: np.ndarray, candidates: np.ndarray):
+def _visible(roadmap: Roadmap, p: np.ndarray, clear_p: float, candidates: np.ndarray):
+    """The candidate vertices (sorted indices) whose segment from ``p`` is free."""
     if len(candidates) == 0:
         return candidates
-    ends = np.take(roadmap.vertices, candidates, axis=0)
-    ok = roadmap.free.segments_free(np.broadcast_to(p, ends.shape), ends,
-                                    np.broadcast_to(clear_p, len(ends)),
-                                    np.take(roadmap.vertex_clearance, candidates))
+    ok = roadmap.free.star_free(p, clear_p, roadmap.vertices, candidates,
+                                roadmap.vertex_clearance)
     return candidates[ok]
 
 

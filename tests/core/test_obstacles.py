@@ -167,6 +167,55 @@ def test_index_pair_checks_agree_with_a_plain_shapely_check(seed, clearance, sca
                                       expected)
 
 
+@settings(max_examples=30, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.25]),
+       scale=st.sampled_from([0.3, 1.5, 4.0]))
+def test_one_points_segments_agree_with_a_plain_shapely_check(seed, clearance, scale):
+    """star_free (compiled disc filter from one point, shapely for the rest) gives exactly
+    the answers of a full shapely test, with the point's clearance from point_clearance."""
+    free = make_free(clearance)
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, size=(3000, 2))
+    points = points[free.contains(points)][:600]
+    for point in points[:5]:
+        near = np.clip(point + rng.normal(scale=scale, size=(300, 2)), 0, 10)
+        others = np.concatenate([points, near[free.contains(near)]])
+        indices = rng.permutation(len(others))[:250]
+        lines = shapely.linestrings(np.stack(
+            [np.broadcast_to(point, (len(indices), 2)), others[indices]], axis=1))
+        expected = ~shapely.intersects(free.blocked, lines)
+        known = free.distance_to_obstacles(others)
+        got = free.star_free(point, free.point_clearance(point), others, indices, known)
+        np.testing.assert_array_equal(got, expected)
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), clearance=st.sampled_from([0.0, 0.25]))
+def test_point_clearance_is_the_distance_less_at_most_the_margin(seed, clearance):
+    """The compiled point clearance is a lower bound of GEOS's distance, and within
+    CLEARANCE_MARGIN (plus rounding) of it: what a disc filter may rely on."""
+    free = make_free(clearance)
+    rng = np.random.default_rng(seed)
+    points = rng.uniform(0, 10, size=(500, 2))
+    points = points[free.contains(points)]
+    exact = free.distance_to_obstacles(points)
+    got = np.array([free.point_clearance(p) for p in points])
+    assert np.all(got <= exact)
+    assert np.all(exact - got <= core.obstacles.CLEARANCE_MARGIN + 1e-12)
+    bare = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
+    assert bare.point_clearance(np.array([0.5, 0.5])) == np.inf
+
+
+def test_one_points_segments_without_obstacles_or_segments():
+    bare = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
+    points = np.array([[0.1, 0.1], [0.9, 0.9]])
+    assert bare.star_free(np.array([0.5, 0.5]), np.inf, points, np.array([0, 1]),
+                          np.full(2, np.inf)).all()
+    free = make_free()
+    assert free.star_free(np.array([5.0, 5.0]), 1.0, points, np.zeros(0, np.int64),
+                          np.ones(2)).shape == (0,)
+
+
 def test_index_pair_checks_without_obstacles_or_pairs():
     free = FreeSpace(uniform_field((0, 0, 1, 1), 1.0))
     assert free.pairs_free(np.zeros((3, 2)), np.array([[0, 1], [1, 2]])).all()

@@ -424,7 +424,10 @@ def one_worker_phase(ctx: Row, servers: list[Server]) -> Row:
     log(f"  warm default: p50 {out['default']['p50_ms']:.2f} ms, "
         f"{out['default']['bytes_median']:.0f} bytes")
     if out["profile_option"]:
-        out["no_profile"] = sequential(server, ctx["field_id"], ctx["goals"], starts,
+        # New starts: the first phase's links are cached, and a plan from a cached start
+        # skips linking it (about 0.2 ms here), which is not what "profile": false saves.
+        fresh = free_points(ctx["rng"], cfg.warm_requests + 20)
+        out["no_profile"] = sequential(server, ctx["field_id"], ctx["goals"], fresh,
                                        {"profile": False})
         log(f"  warm profile=false: p50 {out['no_profile']['p50_ms']:.2f} ms, "
             f"{out['no_profile']['bytes_median']:.0f} bytes")

@@ -211,7 +211,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
 
 def _telemetry(settings: Settings) -> dict[str, bool]:
     """FastAPI's OpenTelemetry switches: all off unless asked for, since with them on every
-    request looks up three global providers (about 10-20 us of a warm plan's millisecond)."""
+    request looks up three global providers (about 2 % of a warm plan in-process, under the
+    profiler)."""
     on = settings.opentelemetry
     return {"tracing": on, "metrics": on, "logs": on}
 

@@ -73,14 +73,13 @@ def test_a_head_without_a_body_yet_leaves_on_the_next_loop_turn() -> None:
         transport = RecordingTransport()
         out = OneWriteAnswers(transport, asyncio.get_running_loop())
         out.write(HEAD)
-        before = list(transport.writes)
+        held = list(transport.writes)
         await asyncio.sleep(0)
-        after_turn = list(transport.writes)
         out.write(b"hel")
         out.write(b"lo")
-        return before, after_turn + transport.writes[len(after_turn):]
-    before, writes = asyncio.run(answer())
-    assert before == []
+        return held, transport.writes
+    held, writes = asyncio.run(answer())
+    assert held == []
     assert writes == [HEAD, b"hel", b"lo"]
 
 

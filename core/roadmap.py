@@ -26,6 +26,7 @@ from numba import njit
 from scipy.spatial import cKDTree
 
 from core.cancel import Cancellation
+from core.cells import PointCells, point_cells
 from core.cost import CostModel, integrate_arcs_into, integrate_segments
 from core.errors import InvalidParameterError, LimitExceededError
 from core.field import CrowdField
@@ -206,14 +207,21 @@ class Roadmap:
         source.setflags(write=False)
         return source
 
+    @cached_property
+    def cells(self) -> PointCells:
+        """The vertices bucketed by cells of r_n (made on first use): the vertices near one
+        point (a start or goal to link) in one compiled call."""
+        return point_cells(self.vertices, self.radius)
+
     @property
     def nbytes(self) -> int:
         arrays = (self.vertices, self.vertex_clearance, self.edges, self.indptr, self.arc_target,
                   self.arc_edge, self.arc_reversed, self.arc_reverse, self.arc_key,
                   self.arc_length)
-        # cKDTree keeps a copy of the data plus an index and nodes: about 3x the points.
+        # cKDTree keeps a copy of the data plus an index and nodes: about 3x the points; the
+        # cells (made on first use) at most 12 bytes a vertex.
         return int(sum(a.nbytes for a in arrays) + 3 * self.vertices.nbytes
-                   + self.free.nbytes)
+                   + 12 * (self.vertex_count + 1) + self.free.nbytes)
 
     def arc_positions(self, source: np.ndarray, target: np.ndarray) -> np.ndarray:
         """CSR positions of the arcs source[k] -> target[k], which must exist."""

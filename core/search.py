@@ -76,8 +76,7 @@ def link_point(
     """
     p = roadmap.free.check_point(point, parameter)
     clear_p = roadmap.free.point_clearance(p)
-    candidates = np.asarray(roadmap.kdtree.query_ball_point(p, roadmap.radius,
-                                                            return_sorted=True), dtype=np.int64)
+    candidates = roadmap.cells.within(p, roadmap.radius)
     visible = _visible(roadmap, p, clear_p, candidates)
     wanted = max(roadmap.neighbours, 8)
     while len(visible) == 0 and wanted <= min(FALLBACK_NEIGHBOURS, roadmap.vertex_count) * 2:

@@ -100,6 +100,7 @@ class EdgeHttpToolsProtocol(HttpToolsProtocol):
         self._awaiting_headers = False
         self._disarm_header_deadline()
         super().on_headers_complete()
+        # A request that made no new cycle (an upgrade) leaves the last one, wrapped already.
         if self.cycle is not None and self.cycle.transport is self.transport:
             self.cycle.transport = OneWriteAnswers(self.transport, self.loop)
 

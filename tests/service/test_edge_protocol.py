@@ -97,7 +97,9 @@ def test_close_sends_the_held_head_first() -> None:
 
 def test_other_transport_calls_reach_the_transport() -> None:
     transport = RecordingTransport()
-    out = OneWriteAnswers(transport, asyncio.new_event_loop())
+    loop = asyncio.new_event_loop()
+    loop.close()  # the wrapper keeps the loop only to schedule a flush; these calls do not
+    out = OneWriteAnswers(transport, loop)
     assert out.get_extra_info("peername") == ("127.0.0.1", 1)
     assert out.is_closing() is False
 

@@ -22,6 +22,7 @@ from service.openapi_problems import document_problems
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render, viewer
 from service.routes.docs import install_docs
+from service.routes.direct import FastLane
 from service.runtime import Runtime
 from service.settings import Settings
 from service.cluster import open_cluster
@@ -186,8 +187,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.state.runtime = runtime
     app.state.settings = settings
     install_handlers(app)
-    # The router tries routes in this order and no two of them match one path: planning
-    # first, because plans are most of the traffic and each router passed costs a request.
+    # The router tries routes in this order and no two of them match one path. Planning
+    # requests go past it (FastLane, below), but its 404s and 405s do not: planning first.
     app.include_router(planning.router)
     app.include_router(estimates.router)
     app.include_router(fields.router)
@@ -205,6 +206,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(TrustedHosts, patterns=settings.trusted_hosts)
     app.add_middleware(EdgeHeaders, authenticated=bool(settings.api_keys))
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
+    # Innermost, inside the exception handlers: direct routes skip the router's walk.
+    app.router.middleware_stack = FastLane(app.router.middleware_stack, app.router)
     _document_body_schemas(app)
     return app
 

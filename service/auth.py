@@ -19,7 +19,7 @@ import hmac
 from dataclasses import dataclass
 from enum import Enum
 
-from typing import Any, Callable
+from typing import Any, Callable, NamedTuple
 
 from fastapi import Depends, Request
 from fastapi.dependencies.models import Dependant
@@ -161,6 +161,22 @@ def required_role(dependant: Dependant) -> Role | None:
 #: Paths whose route AuthGate remembers before it starts over.
 MATCH_MEMO_SIZE = 4096
 
+#: Where the gate leaves the :class:`MatchedRoute` of a request it lets through, so that the
+#: router's front (:class:`service.routes.direct.FastLane`) need not match it again.
+MATCHED_KEY = "crowdpath.matched"
+
+
+class MatchedRoute(NamedTuple):
+    """The route the router will pick for a request, as the gate found it: the route, the
+    role its dependencies ask for, its path parameters (the path's own, so remembered with
+    it), and whether the route runs with its own dependencies alone (no including router
+    adds any)."""
+
+    route: BaseRoute
+    role: Role | None
+    path_params: dict[str, Any]
+    own_dependencies_only: bool
+
 
 class AuthGate:
     """Check the API key (401) and role (403) of requests to routes that need one, before
@@ -176,20 +192,21 @@ class AuthGate:
 
     def __init__(self, app: ASGIApp, routes: list) -> None:
         self.app, self.routes = app, routes
-        self._table: list[tuple[Any, BaseRoute, Role | None]] | None = None
-        self._memo: dict[tuple, tuple[BaseRoute | None, Role | None]] = {}
+        self._table: list[tuple[Any, BaseRoute, Role | None, bool]] | None = None
+        self._memo: dict[tuple, MatchedRoute | None] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
-        route, needed = self._match(scope)
+        matched = self._match(scope)
         redirect = None
-        if route is None:
+        if matched is None:
             redirect = _without_trailing_slash(scope)
             if redirect is not None:
-                route, needed = self._match({**scope, "path": redirect})
-                if route is None:
+                matched = self._match({**scope, "path": redirect})
+                if matched is None:
                     redirect = None
+        route, needed = (None, None) if matched is None else matched[:2]
         if needed is not None:
             grants = scope["app"].state.settings.api_keys
             try:
@@ -204,26 +221,28 @@ class AuthGate:
             scope.setdefault("state", {})[PRINCIPAL_KEY] = principal
         if redirect is not None:
             return await _redirect(scope, receive, send)
+        if matched is not None:
+            scope[MATCHED_KEY] = matched
         await self.app(scope, receive, send)
 
-    def _match(self, scope: Scope) -> tuple[BaseRoute | None, Role | None]:
-        """The route the router will pick for this request, and the role it needs.
+    def _match(self, scope: Scope) -> MatchedRoute | None:
+        """The route the router will pick for this request (None if none fully matches).
 
         Remembered per (type, method, root path, path): a fleet sends the same few paths
         over and over, and trying every route's pattern on each request cost more than a
         warm plan's search. The memo is cleared when full, so odd paths cannot grow it."""
         key = (scope["type"], scope.get("method"), scope.get("root_path", ""), scope["path"])
-        known = self._memo.get(key)
-        if known is not None:
-            return known
+        if key in self._memo:
+            return self._memo[key]
         if self._table is None:  # routes are complete by the first request
-            self._table = [(context, context.original_route, _role_of(context))
+            self._table = [(context, context.original_route, _role_of(context),
+                            _own_dependencies_only(context))
                            for context in iter_route_contexts(self.routes)]
-        found: tuple[BaseRoute | None, Role | None] = (None, None)
-        for context, route, role in self._table:
-            match, _ = context.matches(scope)
+        found = None
+        for context, route, role, own_only in self._table:
+            match, child_scope = context.matches(scope)
             if match is Match.FULL:
-                found = (route, role)
+                found = MatchedRoute(route, role, child_scope.get("path_params", {}), own_only)
                 break
         if len(self._memo) >= MATCH_MEMO_SIZE:
             self._memo.clear()
@@ -249,6 +268,14 @@ async def _redirect(scope: Scope, receive: Receive, send: Send) -> None:
     await send({"type": "http.response.start", "status": 307,
                 "headers": [(b"location", target), (b"content-length", b"0")]})
     await send({"type": "http.response.body", "body": b""})
+
+
+def _own_dependencies_only(context: Any) -> bool:
+    """Whether a route context runs its route's own dependencies alone (an including
+    router's ``dependencies`` are added to the context's)."""
+    route = context.original_route
+    return list(getattr(context, "dependencies", None) or []) == list(
+        getattr(route, "dependencies", None) or [])
 
 
 def _role_of(context: Any) -> Role | None:

@@ -12,8 +12,9 @@ from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import Response
+from starlette.types import ASGIApp, Receive, Scope, Send
 
-from service.auth import principal_of, required_role
+from service.auth import MATCHED_KEY, principal_of, required_role
 from service.routes.common import runtime, tenant_runtime, writable_runtime
 
 #: The runtime dependencies a direct endpoint may declare (one of them).
@@ -60,7 +61,42 @@ class DirectRoute(APIRoute):
                                 "not a Response: a direct route does not serialise answers")
             return response
 
+        self.direct_handler = handler  # what FastLane calls
         return handler
+
+
+class FastLane:
+    """The front of the app's router: a request that :class:`service.auth.AuthGate` matched
+    to a :class:`DirectRoute` goes straight to that route's handler, with the scope the
+    router would have given it; any other request takes the router's own walk.
+
+    FastAPI's router matches a request twice through each included router it tries (once
+    to find the router, once inside it) and wraps the endpoint in exit stacks that a direct
+    route never fills: 40-90 us of a warm plan's 1 ms in-process, measured against the
+    router's walk on the same app. The gate has matched the route already, as the router
+    would (the first full match), so nothing is matched twice. Errors still reach the
+    app's exception handlers, which wrap the router. A direct route included with
+    dependencies of the including router's is refused (TypeError) rather than answered
+    without them, as route dependencies are when the route is made."""
+
+    def __init__(self, app: ASGIApp, router: Any) -> None:
+        self.app, self.router = app, router
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        matched = scope.get(MATCHED_KEY)
+        handler = None if matched is None else getattr(matched.route, "direct_handler", None)
+        if handler is None or scope["type"] != "http":
+            return await self.app(scope, receive, send)
+        route = matched.route
+        if not matched.own_dependencies_only:
+            raise TypeError(f"{route.path}: a direct route cannot be included with "
+                            "dependencies (it would answer without them)")
+        scope.setdefault("router", self.router)
+        scope["endpoint"] = route.endpoint
+        scope["path_params"] = {**scope.get("path_params", {}), **matched.path_params}
+        scope["route"] = route
+        response = await handler(Request(scope, receive, send))
+        await response(scope, receive, send)
 
 
 def _direct_call(name: str, dependant: Dependant) -> Callable[[Request], dict[str, Any]]:

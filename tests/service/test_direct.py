@@ -1,7 +1,10 @@
-"""Direct routes: the endpoint gets exactly what FastAPI would have given it, and a signature
-it cannot fill is refused when the route is made."""
+"""Direct routes: the endpoint gets exactly what FastAPI would have given it, a signature it
+cannot fill is refused when the route is made, and their requests go past the router's walk
+(FastLane) with the answers the walk would give."""
 
 from __future__ import annotations
+
+from typing import Self
 
 import pytest
 from fastapi import APIRouter, Depends, FastAPI, Request
@@ -11,9 +14,9 @@ from service.app import create_app
 from service.auth import key_digest
 from service.routes import planning
 from service.routes.common import JSONResponse, runtime, service_runtime, writable_runtime
-from service.routes.direct import DirectRoute
+from service.routes.direct import DirectRoute, FastLane
 from service.runtime import Runtime
-from tests.service.conftest import assert_problem, on_event_loop
+from tests.service.conftest import assert_problem, on_event_loop, plan_body
 
 KEYS = {"alpha-ro": ("alpha", "read"), "beta-rw": ("beta", "read-write")}
 GRANTS = {key_digest(k): {"tenant": t, "role": r} for k, (t, r) in KEYS.items()}
@@ -130,3 +133,87 @@ def test_route_dependencies_are_refused_rather_than_skipped():
 def test_every_planning_route_is_direct():
     assert planning.router.routes
     assert all(isinstance(route, DirectRoute) for route in planning.router.routes)
+
+
+class WalkRecorder:
+    """Stands in for the router's walk behind the fast lane, noting each path it takes."""
+
+    def __init__(self, lane: FastLane) -> None:
+        self.lane, self.walk, self.paths = lane, lane.app, []
+
+    async def __call__(self, scope, receive, send) -> None:
+        self.paths.append(scope["path"])
+        await self.walk(scope, receive, send)
+
+    def __enter__(self) -> Self:
+        self.lane.app = self
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.lane.app = self.walk
+
+
+def test_a_direct_request_goes_past_the_routers_walk_and_others_take_it(probe):
+    lane = probe.app.router.middleware_stack
+    assert isinstance(lane, FastLane)
+    with WalkRecorder(lane) as walk:
+        r = probe.post("/probe/f%20one/read", headers=auth("alpha-ro"))
+        assert r.status_code == 200, r.text
+        assert r.json()["field_id"] == "f one"
+        assert r.json()["path"] == "/probe/f one/read"
+        assert walk.paths == []
+        assert probe.get("/healthz").status_code == 200
+        # A direct path with a method it does not take is the router's 405.
+        assert probe.get("/probe/f/read", headers=auth("alpha-ro")).status_code == 405
+        assert walk.paths == ["/healthz", "/probe/f/read"]
+
+
+def test_a_direct_route_included_with_dependencies_is_refused_rather_than_answered(
+        make_settings):
+    async def never() -> None:
+        raise AssertionError("never called")
+
+    app = create_app(make_settings())
+    app.include_router(direct_router(), dependencies=[Depends(never)])
+    with (TestClient(app, raise_server_exceptions=True) as client,
+          pytest.raises(TypeError, match="cannot be included with dependencies")):
+        client.post("/probe/f/read")
+
+
+#: Headers that differ between two answers to one request whatever route they took.
+PER_ANSWER = {"date", "server-timing"}
+
+
+def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blob_id):
+    """Each planning request (answers, refusals and errors) gets the same status, headers
+    and body with the lane as through the router's own walk."""
+    base = f"/v1/fields/{blob_id}"
+    requests = [
+        ("POST", f"{base}/plan", plan_body()),
+        ("POST", f"{base}/plan.geojson", plan_body(profile=False)),
+        ("POST", f"{base}/plans", {"pairs": [{"start": [1, 1], "goal": [9, 9]}],
+                                   "roadmap": {"samples": 300}}),
+        ("POST", f"{base}/plan?format=geojson", plan_body()),
+        ("POST", f"{base}/plan", {**plan_body(), "start": [1, 1, 1]}),
+        ("POST", f"{base}/plan", plan_body(start=(-5.0, 1.0))),
+        ("POST", "/v1/fields/no-such-field/plan", plan_body()),
+        ("GET", f"{base}/plan", None),
+        ("POST", f"{base}/plan/", plan_body()),
+    ]
+    client.post(f"{base}/plan", json=plan_body())  # build the roadmap and trees first
+    lane = client.app.router.middleware_stack
+    answers = {}
+    for way in ("lane", "walk"):
+        client.app.router.middleware_stack = lane if way == "lane" else lane.app
+        try:
+            answers[way] = [client.request(method, path, json=body, follow_redirects=False)
+                            for method, path, body in requests]
+        finally:
+            client.app.router.middleware_stack = lane
+    statuses = [r.status_code for r in answers["lane"]]
+    assert statuses == [200, 200, 200, 307, 422, 422, 404, 405, 307]
+    for (method, path, _), a, b in zip(requests, answers["lane"], answers["walk"]):
+        assert a.status_code == b.status_code, (method, path)
+        assert a.content == b.content, (method, path)
+        assert ({k: v for k, v in a.headers.items() if k not in PER_ANSWER}
+                == {k: v for k, v in b.headers.items() if k not in PER_ANSWER}), (method, path)

@@ -206,7 +206,8 @@ class AuthGate:
                 matched = self._match({**scope, "path": redirect})
                 if matched is None:
                     redirect = None
-        route, needed = (None, None) if matched is None else matched[:2]
+        route = None if matched is None else matched.route
+        needed = None if matched is None else matched.role
         if needed is not None:
             grants = scope["app"].state.settings.api_keys
             try:

@@ -294,13 +294,10 @@ QUICK_ROUNDS = 1
 
 #: Pieces of the integration while the waypoints move, in units of the exact rule's
 #: (half a cell): coarser pieces make each cost and gradient cheaper, and the result is
-#: still judged by the exact rule (it is kept only if its exact cost is lower). 6 (pieces
-#: of 3 cells: about one a segment on a 20,000-sample roadmap over a 5 cm grid) refined
-#: 200 plans of the hot bench's field in 9 % less time than 3, paired in-process, their
-#: objectives 0.0003 % lower on average (0.04 % higher at most); the quality bench's gaps
-#: to the reference stayed 0.127 % mean and 0.412 % at most. 3 had taken 11-13 % less
-#: time than 2.
-QUICK_PIECE_SCALE = 6.0
+#: still judged by the exact rule (it is kept only if its exact cost is lower). 3 (pieces
+#: of 1.5 cells) took 11-13 % less time than 2 on 128 plans of the hot bench's field, the
+#: refined plans 0.0002 % costlier on average (at most 0.1 %).
+QUICK_PIECE_SCALE = 3.0
 
 #: Quantities of a :func:`cost_table` cell: the per-metre cost before the flux term, and
 #: the flux rho mu (x, y); and the bytes of a cell (four terms of each, float64).

@@ -202,14 +202,21 @@ def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blo
     ]
     client.post(f"{base}/plan", json=plan_body())  # build the roadmap and trees first
     lane = client.app.router.middleware_stack
+
+    def send_all() -> list:
+        return [client.request(method, path, json=body, follow_redirects=False)
+                for method, path, body in requests]
+
     answers = {}
-    for way in ("lane", "walk"):
-        client.app.router.middleware_stack = lane if way == "lane" else lane.app
-        try:
-            answers[way] = [client.request(method, path, json=body, follow_redirects=False)
-                            for method, path, body in requests]
-        finally:
-            client.app.router.middleware_stack = lane
+    with WalkRecorder(lane) as walk:
+        answers["lane"] = send_all()
+    # Only the 405 took the walk (the trailing slash is redirected before the router).
+    assert walk.paths == [f"{base}/plan"]
+    client.app.router.middleware_stack = lane.app
+    try:
+        answers["walk"] = send_all()
+    finally:
+        client.app.router.middleware_stack = lane
     statuses = [r.status_code for r in answers["lane"]]
     assert statuses == [200, 200, 200, 307, 422, 422, 404, 405, 307]
     for (method, path, _), a, b in zip(requests, answers["lane"], answers["walk"]):

@@ -161,6 +161,9 @@ def required_role(dependant: Dependant) -> Role | None:
 #: Paths whose route AuthGate remembers before it starts over.
 MATCH_MEMO_SIZE = 4096
 
+#: What the gate's memo answers for a path it has not matched yet (None: no route matches).
+_NOT_MATCHED_YET = object()
+
 #: Where the gate leaves the :class:`MatchedRoute` of a request it lets through, so that the
 #: router's front (:class:`service.routes.direct.FastLane`) need not match it again.
 MATCHED_KEY = "crowdpath.matched"
@@ -233,8 +236,9 @@ class AuthGate:
         over and over, and trying every route's pattern on each request cost more than a
         warm plan's search. The memo is cleared when full, so odd paths cannot grow it."""
         key = (scope["type"], scope.get("method"), scope.get("root_path", ""), scope["path"])
-        if key in self._memo:
-            return self._memo[key]
+        known = self._memo.get(key, _NOT_MATCHED_YET)
+        if known is not _NOT_MATCHED_YET:
+            return known
         if self._table is None:  # routes are complete by the first request
             self._table = [(context, context.original_route, _role_of(context),
                             _own_dependencies_only(context))

@@ -85,7 +85,7 @@ class FastLane:
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
         matched = scope.get(MATCHED_KEY)
         handler = None if matched is None else getattr(matched.route, "direct_handler", None)
-        if handler is None or scope["type"] != "http":
+        if handler is None:  # (the gate matches HTTP requests only)
             return await self.app(scope, receive, send)
         route = matched.route
         if not matched.own_dependencies_only:

@@ -180,10 +180,6 @@ def test_a_direct_route_included_with_dependencies_is_refused_rather_than_answer
         client.post("/probe/f/read")
 
 
-#: Headers that differ between two answers to one request whatever route they took.
-PER_ANSWER = {"date", "server-timing"}
-
-
 def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blob_id):
     """Each planning request (answers, refusals and errors) gets the same status, headers
     and body with the lane as through the router's own walk."""
@@ -222,5 +218,4 @@ def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blo
     for (method, path, _), a, b in zip(requests, answers["lane"], answers["walk"]):
         assert a.status_code == b.status_code, (method, path)
         assert a.content == b.content, (method, path)
-        assert ({k: v for k, v in a.headers.items() if k not in PER_ANSWER}
-                == {k: v for k, v in b.headers.items() if k not in PER_ANSWER}), (method, path)
+        assert a.headers.multi_items() == b.headers.multi_items(), (method, path)

@@ -296,11 +296,11 @@ QUICK_ROUNDS = 1
 #: (half a cell): coarser pieces make each cost and gradient cheaper, and the result is
 #: still judged by the exact rule (it is kept only if its exact cost is lower). 3 (pieces
 #: of 1.5 cells) took 11-13 % less time than 2 on 128 plans of the hot bench's field, the
-#: refined plans 0.0002 % costlier on average (at most 0.1 %). 6 took 9 % less again, but
-#: a refined path refined once more then came out cheaper, and the time-dependent planner,
-#: which refines its best candidate (possibly a refined plan) once more, no longer planned
-#: a field constant in time exactly as the static field (tests/core/test_time_search.py).
-QUICK_PIECE_SCALE = 3.0
+#: refined plans 0.0002 % costlier on average (at most 0.1 %); 6 took 9-12 % less again,
+#: the refined plans 0.0003 % cheaper on average (at most 0.04 % costlier). A refined path
+#: refined once more can then come out a little cheaper, so no caller refines a path twice
+#: on one field (the time-dependent planner's snapshot plan, :mod:`core.timeplan`).
+QUICK_PIECE_SCALE = 6.0
 
 #: Quantities of a :func:`cost_table` cell: the per-metre cost before the flux term, and
 #: the flux rho mu (x, y); and the bytes of a cell (four terms of each, float64).

@@ -238,11 +238,17 @@ class TimePlanning:
                 raise no_path(start_p, goal_p)
             return path, totals.objective
 
-        def refined(path: np.ndarray, weighting: Weighting, totals: Totals) -> np.ndarray:
+        def refined(path: np.ndarray, weighting: Weighting,
+                    totals: Totals) -> np.ndarray | None:
             # Refined on the snapshot at the path's mid time (its bucket's, so a warm query
             # finds the snapshot and its refinement table made); kept by the caller only if
-            # the time-dependent re-score is lower.
+            # the time-dependent re-score is lower. None for the snapshot's own plan when
+            # that snapshot is the one it was refined on: refining a refined path again
+            # would only repeat the work (or, with coarse pieces, move it a little), and a
+            # field constant in time must plan exactly as the static field.
             middle = self.snapshot_planner(rm, depart + 0.5 * totals.duration)
+            if path is snap.path and middle.field.digest == snap.field.digest:
+                return None
             return quick_refine_scored(middle.field, rm.free, path, model, weighting,
                                        max_segment, table=middle.refinement_table(model))[0]
 
@@ -265,7 +271,8 @@ class TimePlanning:
         if refine:  # first: a tie keeps the refined path, as a static plan does
             best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
             candidate = refined(best[0], social, best[1])
-            options.insert(0, (candidate, score(candidate), best[2]))
+            if candidate is not None:
+                options.insert(0, (candidate, score(candidate), best[2]))
         options.append((naive_path, naive_totals, naive_totals.objective))  # if strictly lower
         path, totals, roadmap_objective = min(
             options, key=lambda o: float(social.combine(o[1].objective, o[1].length)))

@@ -8,7 +8,7 @@ import shapely
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from core import CostModel, Planner, RoadmapParams
+from core import CostModel, Planner, RoadmapParams, timeplan
 from core.field import CrowdField
 from core.scenarios import swapping_lanes_scenario
 from core.timefield import TimeDependentField
@@ -46,6 +46,33 @@ def test_field_constant_in_time_plans_exactly_as_the_static_field(refine):
             assert getattr(b.baseline, name) == pytest.approx(getattr(a.baseline, name),
                                                               rel=1e-9)
         assert b.depart_at == depart and b.arrive_at == pytest.approx(depart + a.totals.duration)
+
+
+def test_the_snapshot_plan_is_refined_again_only_on_another_snapshot(monkeypatch, lanes):
+    # The time planner refines its best candidate on the snapshot at the path's mid time.
+    # The snapshot's plan is already refined on its own snapshot: refining it there again
+    # would only repeat the work (or move it, which breaks the law above), but on another
+    # snapshot it is the refinement the changing field calls for.
+    refined_on = []
+    real = timeplan.quick_refine_scored
+
+    def recording(field, free, path, *args, **kwargs):
+        refined_on.append((field.digest, np.array(path)))
+        return real(field, free, path, *args, **kwargs)
+
+    monkeypatch.setattr(timeplan, "quick_refine_scored", recording)
+    static = blob()
+    timed = TimeDependentField.from_slices([0.0, 50.0, 100.0], [static] * 3)
+    model = CostModel(max_speed=1.5)
+    static_plan = Planner(static).plan((1, 1), (9, 8), roadmap=PARAMS, model=model)
+    Planner(timed).plan((1, 1), (9, 8), roadmap=PARAMS, model=model, depart_at=0.0)
+    assert all(not np.array_equal(path, static_plan.path) for _, path in refined_on)
+    refined_on.clear()
+    moving = Planner(lanes.field).plan(lanes.start, lanes.goal,
+                                       roadmap=RoadmapParams(samples=1500), depart_at=70.0)
+    assert len(refined_on) == 1  # the field moves: its mid-time snapshot is another one
+    assert refined_on[0][0] != lanes.field.at(70.0).digest
+    assert moving.refined
 
 
 @pytest.mark.parametrize("depart, upper", [(0.0, True), (120.0, False), (240.0, True),

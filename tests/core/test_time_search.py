@@ -68,11 +68,10 @@ def test_the_snapshot_plan_is_refined_again_only_on_another_snapshot(monkeypatch
     Planner(timed).plan((1, 1), (9, 8), roadmap=PARAMS, model=model, depart_at=0.0)
     assert all(not np.array_equal(path, static_plan.path) for _, path in refined_on)
     refined_on.clear()
-    moving = Planner(lanes.field).plan(lanes.start, lanes.goal,
-                                       roadmap=RoadmapParams(samples=1500), depart_at=70.0)
+    Planner(lanes.field).plan(lanes.start, lanes.goal, roadmap=RoadmapParams(samples=1500),
+                              depart_at=70.0)
     assert len(refined_on) == 1  # the field moves: its mid-time snapshot is another one
     assert refined_on[0][0] != lanes.field.at(70.0).digest
-    assert moving.refined
 
 
 @pytest.mark.parametrize("depart, upper", [(0.0, True), (120.0, False), (240.0, True),

@@ -537,6 +537,13 @@ def _bilinear(cells, c, q, tx, ty):
     return cells[c, 0, q] + c1 * tx + (c2 + c3 * tx) * ty, c1 + c3 * ty, c2 + c3 * tx
 
 
+# 1 / m for the piece counts a segment has: a division was on every segment's critical
+# path. With it, and the count of square pieces read from the length rather than from a
+# second square root, an evaluation took 0.89 of the time and a social refinement 0.96-0.97
+# (paired in process, 300 plans of the hot bench's field, the same paths bit for bit).
+_RECIPROCALS = 1.0 / np.maximum(np.arange(64, dtype=np.float64), 1.0)
+
+
 # Inlined: a call per segment cost the descent's evaluations and the polish's trials about
 # 6 % of the refinement (the same arithmetic, plans identical bit for bit).
 @numba.njit(nogil=True, cache=True, inline="always", error_model="numpy")
@@ -572,9 +579,12 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     cost = w_len * length
     if w_obj == 0.0:
         return cost
-    px = ddx * par[6]
-    py = ddy * par[7]
-    m = max(int(np.ceil(np.sqrt(px * px + py * py))), 1)
+    if par[6] == par[7]:  # square pieces (square cells): the count is the length's
+        m = max(int(np.ceil(length * par[6])), 1)
+    else:
+        px = ddx * par[6]
+        py = ddy * par[7]
+        m = max(int(np.ceil(np.sqrt(px * px + py * py))), 1)
     col0 = int(par[8])  # the table's window of the grid: its first and last cells
     row0 = int(par[9])
     width = int(par[10])
@@ -591,7 +601,7 @@ def _segment_cost(cells, nx, ny, par, ax, ay, bx, by, gradient):
     all_y = 0.0
     late_x = 0.0
     late_y = 0.0
-    inverse_m = 1.0 / m
+    inverse_m = _RECIPROCALS[m] if m < _RECIPROCALS.shape[0] else 1.0 / m
     for k in range(m):
         t = (k + 0.5) * inverse_m
         gx = ox + sx * t

@@ -10,6 +10,9 @@ A plain library (numpy, scipy, shapely): build a :class:`CrowdField`, make a
 True
 """
 
+# First: where numba caches the kernels the next imports define (a read-only install with no
+# writable cache anywhere would otherwise fail to define them).
+from core.numba_cache import KernelCache, kernel_cache
 from core.cache import ByteLRUCache, CacheStats
 from core.cancel import Cancellation
 from core.cost import (
@@ -53,18 +56,19 @@ from core.sampling import Sampler
 from core.objective import Objective, Weighting
 from core.search import PointLink, ShortestPathTree, TreeDirection
 from core.trajectory import Profile, Totals, evaluate_path
-from core.warmup import warm_up
+from core.warmup import KernelWarmUp, kernels, warm_up
 
 __all__ = [
     "ArcCosts", "BlockedPointError", "Bounds", "ByteLRUCache", "CacheStats", "Cancellation",
     "CancelledError", "Connection",
     "CostMatrix", "CostModel", "CrowdField", "FlowComponent", "FlowSample", "FreeSpace",
-    "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError",
+    "InvalidFieldError", "InvalidObstacleError", "InvalidParameterError", "KernelCache",
+    "KernelWarmUp",
     "LimitExceededError", "NoConnectionError", "NoPathError", "Objective", "OutOfBoundsError",
     "PlanResult", "Planner", "PlannerCache", "Progress", "RoadmapSource", "PlanningError", "PointLink", "Profile",
     "Roadmap", "RoadmapParams", "Sampler", "SegmentCosts", "ShortestPathTree", "Totals",
     "TreeDirection", "Weighting", "build_roadmap", "check_edge_budget", "evaluate_path",
-    "expected_edges", "integrate_arcs", "integrate_segments",
+    "expected_edges", "integrate_arcs", "integrate_segments", "kernel_cache", "kernels",
     "invasiveness_rate", "optimal_speed", "prm_neighbours", "prm_radius", "restore_roadmap",
     "roadmap_key", "uniform_field", "warm_up",
 ]

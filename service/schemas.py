@@ -10,7 +10,15 @@ from __future__ import annotations
 from enum import Enum
 from typing import Annotated, Any, Literal, Union
 
-from pydantic import BaseModel, ConfigDict, Field, RootModel, create_model, model_validator
+from pydantic import (
+    AfterValidator,
+    BaseModel,
+    ConfigDict,
+    Field,
+    RootModel,
+    create_model,
+    model_validator,
+)
 
 from core.estimate import MAX_COORDINATE as MAX_TRACK_COORDINATE
 from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS, MAX_TIME, MIN_CELL_SIZE
@@ -47,6 +55,34 @@ MAX_TRACK_SAMPLES = 1_000_000
 #: Observed [from, to] intervals of one estimate: core's MAX_OBSERVED_INTERVALS (imported).
 
 FiniteFloat = Annotated[float, Field(allow_inf_nan=False)]
+
+#: Longest label (a field's name) a request may give, characters.
+MAX_NAME_LENGTH = 200
+
+
+def storable_text_problem(text: str) -> str | None:
+    """Why ``text`` cannot be stored as it is, or None. PostgreSQL's ``text`` cannot hold
+    U+0000 (NUL), and neither store can encode a lone surrogate (which a .npz string can
+    carry): both stores refuse them alike, where the request is read."""
+    if "\x00" in text:
+        return ("must not contain the NUL character (U+0000, \\u0000), which cannot be "
+                "stored; remove it")
+    try:
+        text.encode("utf-8")
+    except UnicodeEncodeError:
+        return "must be valid Unicode text (it holds a lone surrogate); send it as UTF-8"
+    return None
+
+
+def _storable(text: str) -> str:
+    problem = storable_text_problem(text)
+    if problem is not None:
+        raise ValueError(problem)
+    return text
+
+
+#: A label for people (a field's name): at most MAX_NAME_LENGTH characters, storable.
+Label = Annotated[str, Field(max_length=MAX_NAME_LENGTH), AfterValidator(_storable)]
 
 
 def core_range(limit: float) -> Any:
@@ -124,8 +160,8 @@ class FieldUpload(Strict):
     column 0 at xmin (node (i, j) at x = xmin + j (xmax - xmin) / (nx - 1), y = ymin + i
     (ymax - ymin) / (ny - 1)). Give the four grids, or ``components`` to superpose."""
 
-    name: str | None = Field(None, max_length=200, description="Label for people; not part of "
-                             "the id", examples=["atrium, Monday rush"])
+    name: Label | None = Field(None, description="Label for people; not part of the id",
+                               examples=["atrium, Monday rush"])
     bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] = Field(
         description="[xmin, ymin, xmax, ymax] in metres", examples=[[0, 0, 10, 10]])
     density: Grid | GridStack | None = Field(
@@ -811,7 +847,7 @@ class EstimateRequest(Strict):
                                   "not observed, so sessions hours or days apart pool "
                                   "without their gaps "
                                   f"({MAX_GAP:g})")
-    name: str | None = Field(None, max_length=200, description="Label of the stored field")
+    name: Label | None = Field(None, description="Label of the stored field")
     block_below: float | None = Field(None, ge=0, le=1e6, description="Turn cells whose "
                                       "support (kernel-weighted samples) is below this into "
                                       "obstacles, where unobserved means walls or out of "

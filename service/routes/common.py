@@ -17,6 +17,7 @@ from service.auth import Principal, reader, writer
 from service.convert import parse_body
 from service.problems import ServiceError, limit_exceeded
 from service.runtime import BuildJob, Runtime
+from service.schemas import storable_text_problem
 
 JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 
@@ -128,8 +129,33 @@ async def writable_runtime(principal: Principal = Depends(writer),
 
 
 def tenant_runtime(request: Request, principal: Principal) -> Runtime:
-    """The app's runtime as ``principal``'s tenant sees it."""
+    """The app's runtime as ``principal``'s tenant sees it, once the request's path and
+    query hold only text a store can take (:func:`check_storable_url`)."""
+    check_storable_url(request)
     return request.app.state.runtime.view(principal.tenant)
+
+
+def check_storable_url(request: Request) -> None:
+    """Refuse (422 naming it) a path parameter (an id) or query parameter (a name) holding
+    a NUL character: the PostgreSQL store cannot take one in a query and SQLite can, so it
+    is refused here, alike for both. Every route with a runtime passes here, direct ones
+    too; a request without NUL pays one substring test of its path and query string."""
+    if "\x00" in request.scope.get("path", ""):
+        for key, value in request.path_params.items():
+            refuse_unstorable(value, f"/{key}", key)
+    if b"%00" in request.scope.get("query_string", b""):
+        for key, value in request.query_params.multi_items():
+            refuse_unstorable(value, f"/{key}", key)
+
+
+def refuse_unstorable(text: str | None, pointer: str, name: str) -> None:
+    """A 422 naming ``pointer`` for text no store can hold (see
+    :func:`service.schemas.storable_text_problem`); None passes."""
+    problem = None if text is None else storable_text_problem(text)
+    if problem is not None:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           f"{pointer}: {name} {problem}", pointer,
+                           errors=[{"pointer": pointer, "detail": f"{name} {problem}"}])
 
 
 async def service_runtime(request: Request) -> Runtime:

@@ -28,6 +28,7 @@ from service.routes.common import (
     iso,
     job_json,
     media_type,
+    refuse_unstorable,
     runtime,
     writable_runtime,
 )
@@ -111,6 +112,7 @@ def parse_record(parse, body: bytes, settings) -> FieldRecord:
     """The record to store of an upload body (blocking: parsing, validation, and the
     obstacles' GeoJSON, which takes ~0.5 s for 200 000 vertices)."""
     field, name = parse(body, settings)
+    refuse_unstorable(name, "/name", "name")  # (a JSON name is checked by its schema)
     return field_record(field, name)
 
 

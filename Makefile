@@ -15,7 +15,9 @@ $(STAMP): pyproject.toml constraints.txt
 
 install: $(STAMP)
 
-run: install
+# Compiles the kernels first (warm-up, below), so that the first plans are not held while
+# the server compiles them (tens of seconds on a fresh checkout, a second after).
+run: install warm-up
 	$(BIN)/crowdpath serve --demo --host $(HOST) --port $(PORT)
 
 # The tests start a throwaway PostgreSQL server, HAProxy and Chromium themselves.
@@ -23,10 +25,10 @@ system-packages:
 	.ci/system-packages
 
 # Compiles core's numba kernels into their cache first (tens of seconds on a fresh checkout,
-# a second after): otherwise the first requests of the tests would compile them, and a
-# plan that waits longer than the request timeout for that is answered 504.
+# a second after): otherwise the server would compile them after it starts (/readyz 503
+# and plans held meanwhile), and the tests' in-process apps while they run.
 warm-up: install
-	$(BIN)/python -c "from core import warm_up; warm_up()"
+	$(BIN)/python -c "import core; print(f'crowdpath: compiled kernels ready in {core.warm_up():.1f} s, cached: {core.kernel_cache().describe()}')"
 
 test: install system-packages warm-up
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q

@@ -62,8 +62,13 @@ def cmd_serve(args: argparse.Namespace) -> int:
         print(f"crowdpath: invalid configuration: {exc}", file=sys.stderr)
         return 2
     workers = args.workers or settings.workers
+    from core import kernel_cache
+
     print(f"crowdpath: serving on http://{args.host}:{args.port} (store {settings.data_dir}, "
           f"{workers} worker(s)); docs at /docs", file=sys.stderr)
+    # Where the compiled kernels are cached (a read-only install without NUMBA_CACHE_DIR has
+    # none, and compiles them in every process); /readyz is 503 while they load.
+    print(f"crowdpath: compiled kernels cached: {kernel_cache().describe()}", file=sys.stderr)
     # The edge protocol bounds header bytes and time (slowloris); limit_concurrency answers
     # 503 beyond CROWDPATH_MAX_CONNECTIONS connections or running requests per worker.
     uvicorn.run("service.main:app", host=args.host, port=args.port, workers=workers,

@@ -242,20 +242,30 @@ async def get_field_npz(
 ) -> Response:
     """A field's grids and obstacles as a compressed .npz archive, built in the heavy pool:
     the form to read any field's data, however large (include=grids is for small ones)."""
-    tag = f'"{field_id}-npz"'  # the id is a digest of the content (a name is fixed at upload)
-    if if_none_match is not None and _matches(if_none_match, tag):
-        if await run_in_threadpool(rt.store.get_summary, field_id) is not None:
-            return Response(status_code=304, headers={"ETag": tag})
-    content = await rt.heavy.run(field_npz, rt, field_id)
+    if if_none_match is not None:
+        summary = await run_in_threadpool(rt.store.get_summary, field_id)
+        if summary is not None and _matches(if_none_match, npz_etag(summary)):
+            return Response(status_code=304, headers={"ETag": npz_etag(summary)})
+    content, tag = await rt.heavy.run(field_npz, rt, field_id)
     return Response(content, media_type=NPZ_MEDIA_TYPE, headers={
         "ETag": tag, "Content-Disposition": f'attachment; filename="{field_id}.npz"'})
 
 
-def field_npz(rt: Runtime, field_id: str) -> bytes:
-    """A stored field as the .npz archive an upload takes (blocking). The grids are stored
-    as a compressed .npz already: the other arrays are appended to that archive, which
-    leaves the grids' compressed entries as they are (compressing a 4M-cell field again
-    took 13 s; appending takes a copy)."""
+def npz_etag(stored: FieldSummary | FieldRecord) -> str:
+    """The entity tag of a stored field's .npz archive. The id fixes the grids and
+    obstacles (it is their digest) but not the rest of the archive: the name, and which
+    other grids (an estimate's support) the record holds, can change when the field is
+    deleted and uploaded again. Every upload has a new ``created`` time, so the tag hashes
+    it with the name; the same record always gives the same tag, on every replica."""
+    digest = hashlib.sha256(orjson.dumps([stored.name, stored.created])).hexdigest()[:16]
+    return f'"{stored.id}-npz-{digest}"'
+
+
+def field_npz(rt: Runtime, field_id: str) -> tuple[bytes, str]:
+    """A stored field as the .npz archive an upload takes, and its tag (blocking). The grids
+    are stored as a compressed .npz already: the other arrays are appended to that archive,
+    which leaves the grids' compressed entries as they are (compressing a 4M-cell field
+    again took 13 s; appending takes a copy)."""
     stored = rt.store.get_field_archive(field_id)
     if stored is None:
         raise not_found("field", field_id)
@@ -271,7 +281,7 @@ def field_npz(rt: Runtime, field_id: str) -> bytes:
         for name, array in arrays.items():
             with archive.open(f"{name}.npy", "w") as member:
                 np.lib.format.write_array(member, array, allow_pickle=False)
-    return buffer.getvalue()
+    return buffer.getvalue(), npz_etag(record)
 
 
 def _matches(header: str, tag: str) -> bool:

@@ -319,6 +319,58 @@ def test_reuploading_a_deleted_field_starts_afresh(client):
     assert client.post(f"/v1/fields/{fid}/plan", json=plan_body()).status_code == 200
 
 
+@pytest.mark.parametrize("suffix, params", [
+    pytest.param("/grids.npz", {}, id="npz"),
+    pytest.param("", {}, id="metadata"),
+    pytest.param("", {"include": "grids"}, id="grids"),
+])
+def test_a_tag_names_one_body_across_deletes_and_reuploads(client, suffix, params):
+    """An entity tag stands for one body: a field deleted and uploaded again (the same
+    grids, so the same id) under another name, or none, answers other bytes, so its tag
+    must differ and revalidating with the old tag must give the new body (a 304 would keep
+    the stale archive, whose name is part of it)."""
+    body = field_body("blob", obstacles=BLOCK)
+    seen: dict[str, bytes] = {}
+    old_tag = None
+    for name in ("atrium, Monday", "atrium, Tuesday", None, "atrium, Monday"):
+        fid = upload(client, body | ({"name": name} if name is not None else {}))
+        url = f"/v1/fields/{fid}{suffix}"
+        if old_tag is not None:
+            r = client.get(url, params=params, headers={"If-None-Match": old_tag})
+            assert r.status_code == 200, "the old tag matched a body that changed"
+        r = client.get(url, params=params)
+        assert r.status_code == 200, r.text
+        tag = r.headers["etag"]
+        assert seen.setdefault(tag, r.content) == r.content, "one tag, two bodies"
+        assert client.get(url, params=params, headers={"If-None-Match": tag}).status_code \
+            == 304
+        old_tag = tag
+        assert client.delete(f"/v1/fields/{fid}").status_code == 204
+
+
+def test_an_estimates_archive_uploaded_again_under_its_name_has_a_tag_of_its_own(client):
+    """Same id, same name: an estimated field's archive carries its support grid, and the
+    field uploaded again from that archive may not. Whatever the bytes, one tag never
+    stands for two of them."""
+    tracks = [{"id": k, "t": [0.0, 0.4, 0.8, 1.2], "x": [1.0, 1.5, 2.0, 2.5],
+               "y": [1.0 + k] * 4} for k in range(4)]
+    r = client.post("/v1/fields:estimate", json={"tracks": tracks, "name": "lanes",
+                                                 "bounds": [0, 0, 5, 5], "cell_size": 0.5})
+    assert r.status_code == 201, r.text
+    url = f"/v1/fields/{r.json()['id']}/grids.npz"
+    first = client.get(url)
+    assert client.delete(r.headers["location"]).status_code == 204
+    again = upload_npz(client, first.content)
+    assert again.status_code == 201 and again.json()["name"] == "lanes", again.text
+    revalidated = client.get(url, headers={"If-None-Match": first.headers["etag"]})
+    second = client.get(url)
+    if second.content != first.content:
+        assert second.headers["etag"] != first.headers["etag"]
+        assert revalidated.status_code == 200
+    else:
+        assert revalidated.status_code == 304
+
+
 def test_a_field_deleted_while_it_is_being_decoded_stays_deleted(client, monkeypatch):
     """A plan whose field decode is still running when DELETE lands may finish, but the
     decoded field must not be cached back: later plans are 404."""

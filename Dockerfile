@@ -46,7 +46,10 @@ ARG PIP_CERT=
 # constraints.txt pins every dependency: all replicas run the same code.
 # The warm-up compiles core's numba kernels into NUMBA_CACHE_DIR, so a container's first
 # plans load machine code instead of compiling it (tens of seconds). numba uses a cache
-# directory only if it may write there, so the runtime stage hands it to the service user.
+# directory only if it may write there (a read-only one is not even read), so the runtime
+# stage hands it to the service user. The machine code is for the build host's CPU: on
+# another CPU model numba compiles again at start, and /readyz answers 503 (reason
+# warming_up) until it is done, heavy requests waiting meanwhile.
 ENV NUMBA_CACHE_DIR=/var/cache/crowdpath-numba
 RUN /opt/crowdpath/bin/pip install --no-cache-dir -c constraints.txt . \
     && /opt/crowdpath/bin/python -I -c "import core, service; core.warm_up()"

@@ -26,6 +26,7 @@ from core.objective import Objective
 from core.planner import Planner
 from core.roadmap import RoadmapParams, warm_up_kernels
 from core.search import TreeDirection
+from core.timefield import TimeDependentField
 
 __all__ = ["KernelWarmUp", "kernels", "warm_up"]
 
@@ -112,4 +113,9 @@ def _warm_up() -> float:
                                   model=CostModel(max_speed=1.5))
     result.sampled_profile()  # what a plan answer carries
     planner.matrix([(1.0, 1.0), (2.0, 9.0)], [(9.0, 9.0)], roadmap=params)
+    # A field with a time axis plans (depart_at) and grows trees with kernels of its own.
+    timed = Planner(TimeDependentField.from_slices([0.0, 50.0, 100.0], [toy] * 3), workers=1)
+    timed.plan((1.0, 5.0), (9.0, 5.5), roadmap=params, depart_at=0.0,
+               model=CostModel(max_speed=1.5)).sampled_profile()
+    timed.tree((1.0, 5.0), TreeDirection.FROM_ROOT, params, depart_at=10.0)
     return time.perf_counter() - began

@@ -5,6 +5,10 @@ few at a time per tenant, a bounded number waiting their turn).
 
 Both refuse at once, with a problem that names the limit and a Retry-After, rather than
 queueing without end: a refused request costs nothing and the client knows when to retry.
+
+While the process loads (on a cold cache: compiles, about a minute) its compiled kernels, heavy
+requests and pictures first wait for them (:class:`KernelGate`), holding no thread, and their
+time limit starts only then: otherwise the compilation ate it and they were answered 504.
 """
 
 from __future__ import annotations
@@ -20,7 +24,7 @@ from contextlib import asynccontextmanager
 from dataclasses import dataclass, field
 from typing import Any
 
-from core import Cancellation
+from core import Cancellation, KernelWarmUp, kernels
 from service import memory
 from service.auth import OPEN_TENANT
 from service.problems import ServiceError
@@ -32,6 +36,69 @@ BUILD_RETRY_AFTER = 5
 
 #: Seconds a client is asked to wait after a refused picture.
 PICTURE_RETRY_AFTER = 1
+
+#: Longest wait of a request for the compiled kernels to load, before it is answered 503
+#: (compiling them takes about a minute on two idle cores, several on a loaded machine).
+KERNEL_WAIT_SECONDS = 300.0
+
+#: Seconds a client is asked to wait after a request refused while the kernels load.
+KERNEL_RETRY_AFTER = 10
+
+
+class KernelGate:
+    """Holds requests while the process's compiled kernels load (``kernels.loading()``), at
+    most ``most`` at once (None: no bound) and for at most ``seconds`` each; beyond either, a
+    503 problem (``overloaded``, reason ``warming_up``) with Retry-After. Once the kernels
+    are loaded it costs one attribute read."""
+
+    def __init__(self, warm_up: KernelWarmUp | None = None, most: int | None = None,
+                 seconds: float = KERNEL_WAIT_SECONDS) -> None:
+        self.kernels = warm_up if warm_up is not None else kernels
+        self.most, self.seconds = most, seconds
+        self._waiting = 0
+        self._lock = threading.Lock()
+
+    def waiting(self) -> int:
+        """Requests waiting for the kernels now."""
+        return self._waiting
+
+    async def wait(self) -> None:
+        """Return once the kernels are loaded (at once if no warm-up runs), or raise the 503."""
+        if not self.kernels.loading():
+            return
+        loop = asyncio.get_running_loop()
+        loaded = loop.create_future()
+
+        def wake() -> None:  # on the warm-up's thread
+            try:
+                loop.call_soon_threadsafe(_wake, loaded)
+            except RuntimeError:  # its event loop has closed: nobody waits there
+                pass
+
+        with self._lock:
+            if self.most is not None and self._waiting >= self.most:
+                raise warming_up(f"{self._waiting} requests already wait for them, the most "
+                                 f"that may ({self.most})")
+            self._waiting += 1
+        try:
+            if not self.kernels.call_when_loaded(wake):
+                return  # loaded meanwhile
+            try:
+                await asyncio.wait_for(asyncio.shield(loaded), self.seconds)
+            except asyncio.TimeoutError:
+                raise warming_up(f"they did not load within {self.seconds:g} s") from None
+        finally:
+            with self._lock:
+                self._waiting -= 1
+
+
+def warming_up(why: str) -> ServiceError:
+    """The 503 of a request that cannot wait for the compiled kernels to load."""
+    return ServiceError(503, "overloaded", "Service warming up",
+                        f"the service is still loading its compiled kernels (compiling them, "
+                        f"after an install, takes a minute or so) and {why}; retry after the "
+                        "time in Retry-After", headers={"Retry-After": str(KERNEL_RETRY_AFTER)},
+                        reason="warming_up")
 
 
 class BuildQueue:
@@ -167,16 +234,21 @@ class TenantSlots:
     tenant's work cannot take every thread of a pool that others share."""
 
     def __init__(self, running: int, waiting: int, what: str, setting: str,
-                 timeout: float) -> None:
+                 timeout: float, gate: KernelGate | None = None) -> None:
         self.running, self.waiting, self.what, self.setting = running, waiting, what, setting
         self.timeout = timeout
+        self.gate = gate if gate is not None else KernelGate()
         self._tenants: dict[str, _Turns] = {}
         self._lock = threading.Lock()
 
     @asynccontextmanager
     async def hold(self, tenant: str) -> AsyncIterator[None]:
         """A turn of ``tenant`` for the duration of the block: at once, after the tenant's
-        earlier work (a 504 problem if that takes longer than ``timeout``), or the 429."""
+        earlier work (a 504 problem if that takes longer than ``timeout``), or the 429. While
+        the compiled kernels load, it first waits for them (:class:`KernelGate`): the
+        tenant's earlier work waits for them too, and that must not count as its time."""
+        if self.gate.kernels.loading():
+            await self.gate.wait()
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future | None = None
         with self._lock:
@@ -266,10 +338,14 @@ class HeavyPool:
     A request that takes longer than ``timeout`` seconds is answered 504: its work, if not
     started, is dropped, and if running, its ``cancellation`` (when it was given one) is
     cancelled so that it stops at its next check instead of holding a thread for nobody.
+    While the compiled kernels load, requests wait for them before they are admitted, at
+    most ``threads + queue`` of them (:class:`KernelGate`), and their timeout starts then.
     """
 
-    def __init__(self, threads: int, queue: int, timeout: float) -> None:
+    def __init__(self, threads: int, queue: int, timeout: float,
+                 warm_up: KernelWarmUp | None = None) -> None:
         self._capacity = threads + queue
+        self.gate = KernelGate(warm_up, most=self._capacity)
         self._timeout = timeout
         self._lanes: dict[str, deque[_HeavyTask]] = {}  # the non-empty ones
         self._running: Counter[str] = Counter()
@@ -298,8 +374,11 @@ class HeavyPool:
     async def run(self, work: Callable[..., Any], *args: Any,
                   cancellation: Cancellation | None = None, tenant: str = OPEN_TENANT) -> Any:
         """``work(*args)`` on a pool thread, for ``tenant``: its result, or a 503 (pool
-        full, or this request's place given to a tenant under its share) or 504 (took
-        longer than the timeout) :class:`ServiceError`."""
+        full, or this request's place given to a tenant under its share, or the kernels
+        still loading) or 504 (took longer than the timeout, once admitted)
+        :class:`ServiceError`."""
+        if self.gate.kernels.loading():
+            await self.gate.wait()
         task = _HeavyTask(tenant, work, args, cancellation)
         self._admit(task)
         try:

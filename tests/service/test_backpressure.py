@@ -105,3 +105,100 @@ def test_the_pool_cancels_the_work_it_answered_504_for():
     finally:
         pool.close()
     assert len(outcome) == 1
+
+
+# -- while the compiled kernels load (issue 43, item 12) -------------------------------------
+def _loading_kernels():
+    """A warm-up that runs until the returned event is set: (state, event, thread)."""
+    from core import KernelWarmUp
+
+    state, release, entered = KernelWarmUp(), threading.Event(), threading.Event()
+
+    def warm() -> None:
+        entered.set()
+        assert release.wait(30)
+
+    thread = threading.Thread(target=state.run, args=(warm,), daemon=True)
+    thread.start()
+    assert entered.wait(10) and state.loading()
+    return state, release, thread
+
+
+def test_work_waits_for_the_kernels_without_its_timeout_running():
+    state, release, thread = _loading_kernels()
+    pool = HeavyPool(threads=1, queue=1, timeout=0.2, warm_up=state)
+
+    async def scenario():
+        held = asyncio.create_task(pool.run(lambda: 7))
+        await asyncio.sleep(0.5)  # longer than the timeout: the wait is not counted
+        assert not held.done() and pool.gate.waiting() == 1
+        release.set()
+        assert await held == 7
+        assert pool.gate.waiting() == 0
+        assert await pool.run(lambda: 8) == 8  # loaded: straight through
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        release.set()
+        thread.join(10)
+        pool.close()
+
+
+def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry_after():
+    state, release, thread = _loading_kernels()
+    pool = HeavyPool(threads=1, queue=1, timeout=5.0, warm_up=state)
+
+    async def scenario():
+        held = [asyncio.create_task(pool.run(lambda: 1)) for _ in range(2)]
+        await asyncio.sleep(0.05)
+        with pytest.raises(ServiceError) as refused:
+            await pool.run(lambda: 2)
+        err = refused.value
+        assert err.status == 503 and err.extra["reason"] == "warming_up"
+        assert int(err.headers["Retry-After"]) > 0
+        release.set()
+        assert await asyncio.gather(*held) == [1, 1]
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        release.set()
+        thread.join(10)
+        pool.close()
+
+
+def test_a_wait_for_the_kernels_past_its_bound_is_503_not_504():
+    from service.admission import KernelGate
+
+    state, release, thread = _loading_kernels()
+    gate = KernelGate(state, seconds=0.1)
+    try:
+        with pytest.raises(ServiceError) as refused:
+            asyncio.run(gate.wait())
+        assert refused.value.status == 503 and "Retry-After" in refused.value.headers
+    finally:
+        release.set()
+        thread.join(10)
+
+
+def test_readyz_is_503_warming_up_while_the_kernels_load(client, monkeypatch, allow_5xx):
+    from core import KernelWarmUp
+    from service.routes import ops
+
+    state, release, thread = _loading_kernels()
+    monkeypatch.setattr(ops, "kernels", state)
+    monkeypatch.setattr(ops, "READY_GRACE_SECONDS", 0.1)
+    try:
+        r = client.get("/readyz")
+        p = assert_problem(r, 503, "not_ready")
+        assert p["reason"] == "warming_up" and int(r.headers["retry-after"]) > 0
+        # A load that ends within the grace is waited for: ready at the first check.
+        monkeypatch.setattr(ops, "READY_GRACE_SECONDS", 10.0)
+        threading.Timer(0.3, release.set).start()
+        assert client.get("/readyz").json() == {"status": "ready"}
+    finally:
+        release.set()
+        thread.join(10)
+    monkeypatch.setattr(ops, "kernels", KernelWarmUp())  # nobody warming up: ready
+    assert client.get("/readyz").json() == {"status": "ready"}

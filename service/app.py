@@ -9,15 +9,17 @@ from contextlib import asynccontextmanager
 from typing import Any
 
 from fastapi import FastAPI
-from fastapi.routing import iter_route_contexts
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
+from starlette.exceptions import HTTPException
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
+from service.fastapi_internals import (RouteInfo, install_router_front, methods_on_path,
+                                       openapi_extras, route_list)
 from service.openapi_problems import document_problems
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render, viewer
@@ -86,6 +88,46 @@ class BodyLimit:
         body = problem_body(413, err.code, err.title, err.detail, None, scope.get("path"),
                             **err.extra)
         await problem_response(413, body)(scope, receive, send)
+
+
+#: The order Allow lists methods in (others after these, alphabetically).
+METHOD_ORDER = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS")
+
+
+class EveryMethodAllowed:
+    """Make every 405 list every method its path serves (RFC 9110: Allow names the
+    resource's methods), not just those of the first route whose path matched.
+
+    The router answers a method a path lacks with the methods of the first route whose
+    path matches; a path served by several routes (``GET`` and ``DELETE
+    /v1/fields/{id}``) said ``Allow: GET``. Here, around the router's walk, a 405 gets the
+    methods of every route whose path matches, with those it named itself (a mount's app
+    names its own). Only 405s pay for it: other answers pass untouched."""
+
+    def __init__(self, app: ASGIApp, router: Any) -> None:
+        self.app, self.router = app, router
+        self._routes: list[RouteInfo] | None = None
+
+    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
+        path, root_path = scope.get("path"), scope.get("root_path", "")
+        try:
+            await self.app(scope, receive, send)
+        except HTTPException as exc:
+            if exc.status_code != 405 or scope["type"] != "http":
+                raise
+            if self._routes is None:  # routes are complete by the first request
+                self._routes = route_list(self.router.routes)
+            headers = dict(exc.headers or {})
+            named = {m.strip() for m in headers.pop("Allow", "").split(",") if m.strip()}
+            allowed = named | methods_on_path(self._routes, {
+                **scope, "path": path, "root_path": root_path})
+            headers["Allow"] = ", ".join(sorted(allowed, key=_method_rank))
+            raise HTTPException(405, exc.detail, headers) from None
+
+
+def _method_rank(method: str) -> tuple[int, str]:
+    return (METHOD_ORDER.index(method) if method in METHOD_ORDER else len(METHOD_ORDER),
+            method)
 
 
 class RequestTimer:
@@ -206,8 +248,10 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.add_middleware(TrustedHosts, patterns=settings.trusted_hosts)
     app.add_middleware(EdgeHeaders, authenticated=bool(settings.api_keys))
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
-    # Innermost, inside the exception handlers: direct routes skip the router's walk.
-    app.router.middleware_stack = FastLane(app.router.middleware_stack, app.router)
+    # Innermost, inside the exception handlers: direct routes skip the router's walk, and
+    # the walk's 405s name every method of their path.
+    install_router_front(app, lambda walk, router: FastLane(EveryMethodAllowed(walk, router),
+                                                            router))
     _document_body_schemas(app)
     return app
 
@@ -275,8 +319,7 @@ def _add_links(schema: dict[str, Any]) -> None:
 def _body_models(app: FastAPI) -> list[type[BaseModel]]:
     """The models the routes' documented request bodies refer to, in route order."""
     models: dict[str, type[BaseModel]] = {}
-    for context in iter_route_contexts(app.routes):
-        extra = getattr(context.original_route, "openapi_extra", None) or {}
+    for extra in openapi_extras(app):
         for media in extra.get("requestBody", {}).get("content", {}).values():
             ref = media.get("schema", {}).get("$ref", "")
             if ref.startswith("#/components/schemas/"):

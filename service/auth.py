@@ -22,13 +22,12 @@ from enum import Enum
 from typing import Any, Callable, NamedTuple
 
 from fastapi import Depends, Request
-from fastapi.dependencies.models import Dependant
-from fastapi.routing import APIRoute, iter_route_contexts
 from fastapi.security import HTTPAuthorizationCredentials, HTTPBearer
 from starlette.datastructures import Headers
 from starlette.routing import BaseRoute, Match
 from starlette.types import ASGIApp, Receive, Scope, Send
 
+from service.fastapi_internals import RouteInfo, dependency_calls, match, route_list
 from service.problems import ServiceError, problem_body, problem_response
 
 OPEN_TENANT = "public"
@@ -146,15 +145,14 @@ ROLE_DEPENDENCIES: dict[Callable[..., Principal], Role] = {
 ROLE_RANK = {Role.read: 0, Role.read_write: 1, Role.metrics: 2}
 
 
-def required_role(dependant: Dependant) -> Role | None:
-    """The highest role a route's dependencies (at any depth) ask for; None if none."""
-    needed, stack = None, [dependant]
-    while stack:
-        item = stack.pop()
-        role = ROLE_DEPENDENCIES.get(item.call)
+def required_role(dependant: Any) -> Role | None:
+    """The highest role a route's dependencies (at any depth; FastAPI's resolved
+    signature) ask for; None if none."""
+    needed = None
+    for call in dependency_calls(dependant):
+        role = ROLE_DEPENDENCIES.get(call)
         if role is not None and (needed is None or ROLE_RANK[role] > ROLE_RANK[needed]):
             needed = role
-        stack.extend(item.dependencies)
     return needed
 
 
@@ -189,13 +187,13 @@ class AuthGate:
     check of the route it leads to), so that no redirect is built from the request's
     ``Host`` and none is given to a client without a valid key. The route is found as the
     router finds it (the first full match among the app's routes, through included
-    routers, by ``fastapi.routing.iter_route_contexts``); routes without a role dependency
+    routers, by :func:`service.fastapi_internals.route_list`); routes without a role dependency
     (:func:`reader`, :func:`writer`, :func:`metrics_reader`; e.g. health and docs) and
     requests that match no route (404, 405) pass untouched."""
 
     def __init__(self, app: ASGIApp, routes: list) -> None:
         self.app, self.routes = app, routes
-        self._table: list[tuple[Any, BaseRoute, Role | None, bool]] | None = None
+        self._table: list[tuple[RouteInfo, Role | None]] | None = None
         self._memo: dict[tuple, MatchedRoute | None] = {}
 
     async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
@@ -240,14 +238,15 @@ class AuthGate:
         if known is not _NOT_MATCHED_YET:
             return known
         if self._table is None:  # routes are complete by the first request
-            self._table = [(context, context.original_route, _role_of(context),
-                            _own_dependencies_only(context))
-                           for context in iter_route_contexts(self.routes)]
+            self._table = [(info, None if info.resolved is None
+                            else required_role(info.resolved))
+                           for info in route_list(self.routes)]
         found = None
-        for context, route, role, own_only in self._table:
-            match, child_scope = context.matches(scope)
-            if match is Match.FULL:
-                found = MatchedRoute(route, role, child_scope.get("path_params", {}), own_only)
+        for info, role in self._table:
+            matched, child_scope = match(info, scope)
+            if matched is Match.FULL:
+                found = MatchedRoute(info.route, role, child_scope.get("path_params", {}),
+                                     info.own_dependencies_only)
                 break
         if len(self._memo) >= MATCH_MEMO_SIZE:
             self._memo.clear()
@@ -274,18 +273,3 @@ async def _redirect(scope: Scope, receive: Receive, send: Send) -> None:
                 "headers": [(b"location", target), (b"content-length", b"0")]})
     await send({"type": "http.response.body", "body": b""})
 
-
-def _own_dependencies_only(context: Any) -> bool:
-    """Whether a route context runs its route's own dependencies alone (an including
-    router's ``dependencies`` are added to the context's)."""
-    route = context.original_route
-    return list(getattr(context, "dependencies", None) or []) == list(
-        getattr(route, "dependencies", None) or [])
-
-
-def _role_of(context: Any) -> Role | None:
-    route = context.original_route
-    if not isinstance(route, APIRoute):
-        return None
-    dependant = getattr(context, "dependant", None) or route.dependant
-    return required_role(dependant)

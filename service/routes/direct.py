@@ -7,27 +7,20 @@ import inspect
 from collections.abc import Callable, Coroutine
 from typing import Any
 
-from fastapi.dependencies.models import Dependant
-from fastapi.routing import APIRoute
 from starlette.concurrency import run_in_threadpool
 from starlette.requests import Request
 from starlette.responses import Response
 from starlette.types import ASGIApp, Receive, Scope, Send
 
 from service.auth import MATCHED_KEY, principal_of, required_role
+from service.fastapi_internals import HandlerRoute, Signature
 from service.routes.common import runtime, tenant_runtime, writable_runtime
 
 #: The runtime dependencies a direct endpoint may declare (one of them).
 RUNTIME_DEPENDENCIES = (runtime, writable_runtime)
 
-#: What FastAPI could give an endpoint and a direct route does not (Dependant attributes).
-_UNSUPPORTED = ("query_params", "header_params", "cookie_params", "body_params")
-_UNSUPPORTED_NAMES = ("websocket_param_name", "http_connection_param_name",
-                      "response_param_name", "background_tasks_param_name",
-                      "security_scopes_param_name")
 
-
-class DirectRoute(APIRoute):
+class DirectRoute(HandlerRoute):
     """An APIRoute whose endpoint is called with its path parameters, the request and the
     tenant's runtime, without FastAPI resolving its signature on every request.
 
@@ -43,10 +36,11 @@ class DirectRoute(APIRoute):
     and answers a Response. Anything else in the signature is refused when the route is
     made, rather than silently left unresolved."""
 
-    def get_route_handler(self) -> Callable[[Request], Coroutine[Any, Any, Response]]:
+    def make_handler(self, resolved: Signature
+                     ) -> Callable[[Request], Coroutine[Any, Any, Response]]:
         if self.dependencies:
             raise TypeError(f"{self.path}: a direct route cannot have route dependencies")
-        call = _direct_call(self.endpoint.__name__, self.dependant)
+        call = _direct_call(self.endpoint.__name__, resolved)
         endpoint = self.endpoint
         blocking = not inspect.iscoroutinefunction(endpoint)
 
@@ -99,35 +93,29 @@ class FastLane:
         await response(scope, receive, send)
 
 
-def _direct_call(name: str, dependant: Dependant) -> Callable[[Request], dict[str, Any]]:
+def _direct_call(name: str, resolved: Signature) -> Callable[[Request], dict[str, Any]]:
     """The function giving an endpoint's keyword arguments for a request, read off the
     signature as FastAPI resolved it (TypeError for an endpoint a direct route cannot
     call). The runtime's role is the one :class:`service.auth.AuthGate` finds."""
-    for kind in _UNSUPPORTED:
-        for field in getattr(dependant, kind):
-            raise TypeError(f"{name}: parameter {field.name!r} cannot be given by a direct "
-                            "route (only path parameters, the Request and a runtime)")
-    for kind in _UNSUPPORTED_NAMES:
-        if getattr(dependant, kind) is not None:
-            raise TypeError(f"{name}: parameter {getattr(dependant, kind)!r} cannot be given "
-                            "by a direct route (only path parameters, the Request and a "
-                            "runtime)")
-    paths = [field.name for field in dependant.path_params]
-    for field in dependant.path_params:
-        if field.field_info.annotation is not str:
-            raise TypeError(f"{name}: path parameter {field.name!r} of a direct route must "
+    for other in resolved.others:
+        raise TypeError(f"{name}: parameter {other!r} cannot be given by a direct "
+                        "route (only path parameters, the Request and a runtime)")
+    paths = [param for param, _ in resolved.path_params]
+    for param, annotation in resolved.path_params:
+        if annotation is not str:
+            raise TypeError(f"{name}: path parameter {param!r} of a direct route must "
                             "be a str")
-    for sub in dependant.dependencies:
-        if sub.call not in RUNTIME_DEPENDENCIES:
-            raise TypeError(f"{name}: parameter {sub.name!r} cannot be given by a direct "
+    for sub_name, call, _ in resolved.dependencies:
+        if call not in RUNTIME_DEPENDENCIES:
+            raise TypeError(f"{name}: parameter {sub_name!r} cannot be given by a direct "
                             "route (only path parameters, the Request and a runtime)")
-    if len(dependant.dependencies) > 1:
+    if len(resolved.dependencies) > 1:
         raise TypeError(f"{name}: a direct route takes one runtime")
-    if not dependant.dependencies:
+    if not resolved.dependencies:
         raise TypeError(f"{name}: a direct route needs a runtime dependency")
-    runtime_name = dependant.dependencies[0].name
-    role = required_role(dependant.dependencies[0])
-    request_name = dependant.request_param_name
+    runtime_name, _, runtime_dependant = resolved.dependencies[0]
+    role = required_role(runtime_dependant)
+    request_name = resolved.request_name
 
     def arguments(request: Request) -> dict[str, Any]:
         path_params = request.path_params

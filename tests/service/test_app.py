@@ -1,9 +1,16 @@
-"""The application's own switches (service/app.py): FastAPI's native OpenTelemetry."""
+"""The application as a whole (service/app.py): FastAPI's native OpenTelemetry, and what
+every 405 says."""
 
 from __future__ import annotations
 
+import re
+
 import pytest
 from opentelemetry import trace
+
+from service.auth import key_digest
+from service.fastapi_internals import route_list
+from tests.service.conftest import assert_problem
 
 
 class RecordingTracerProvider(trace.TracerProvider):
@@ -37,3 +44,44 @@ def test_opentelemetry_setting_traces_requests_through_the_global_provider(
     client = make_client(opentelemetry=True)
     assert client.get("/healthz").status_code == 200
     assert provider.tracers, "a request was answered without asking the provider for a tracer"
+
+
+# -- 405s: Allow names every method of the resource (issue 43, item 10) ------------------------
+#: Methods the law probes: every standard one a client may send.
+PROBED_METHODS = ("GET", "HEAD", "POST", "PUT", "PATCH", "DELETE", "OPTIONS", "TRACE")
+
+
+def concrete_paths(app) -> list[str]:
+    """A request path for every route (and mount) of the app: parameters filled in, a
+    mount's path given a file name."""
+    paths = []
+    for route in route_list(app):
+        path = re.sub(r"\{[^}]*\}", "x", route.path)
+        if route.methods is None:  # a mount: its own app answers what lies under it
+            path += "/x"
+        if path not in paths:
+            paths.append(path)
+    return paths
+
+
+@pytest.mark.parametrize("keyed", [False, True], ids=["open", "keyed"])
+def test_every_405_lists_every_method_its_path_serves(make_client, keyed) -> None:
+    """The law: for every route path of the app, each method it lacks answers 405 whose
+    Allow is exactly the set of methods the app serves on that path (found by asking: a
+    method is served when it answers anything but 405), HEAD and OPTIONS included as the
+    app really answers them. Planning paths (direct routes) included."""
+    grants = {key_digest("k"): {"tenant": "t", "role": "read-write"}} if keyed else {}
+    client = make_client(api_keys=grants)
+    paths = concrete_paths(client.app)
+    assert "/v1/fields/x" in paths and "/v1/fields/x/roadmaps" in paths  # a direct route
+    for path in paths:
+        answers = {method: client.request(method, path, follow_redirects=False)
+                   for method in PROBED_METHODS}
+        served = {m for m, r in answers.items() if r.status_code != 405}
+        refused = {m: r for m, r in answers.items() if r.status_code == 405}
+        assert served and refused, (path, {m: r.status_code for m, r in answers.items()})
+        for method, answer in refused.items():
+            allow = {m.strip() for m in answer.headers.get("allow", "").split(",")}
+            assert allow == served, (method, path, answer.headers.get("allow"))
+            if method != "HEAD":  # (no body)
+                assert_problem(answer, 405, "method_not_allowed")

@@ -178,12 +178,22 @@ def make_tracks(ids: Sequence[Any], t: Sequence[float], x: Sequence[float],
                   t_arr[order], x_arr[order], y_arr[order])
 
 
+#: The byte-order mark U+FEFF, which spreadsheets and Windows editors write before UTF-8
+#: text: a mark of the encoding, no part of the first column's name or number.
+BYTE_ORDER_MARK = "\ufeff"
+
+
+def _without_bom(text: str) -> str:
+    return text[1:] if text.startswith(BYTE_ORDER_MARK) else text
+
+
 def read_frames(text: str, frame_interval: float) -> Tracks:
     """ETH/UCY text: rows ``frame ped_id x y`` (whitespace separated), positions in metres.
 
     ``frame_interval`` is the time (s) between consecutive annotated frames (0.4 s for
     UCY and ETH Hotel, 0.667 s for the resampled ETH file); frame ids may step by any
-    constant (ETH/UCY files step by 10), which is detected.
+    constant (ETH/UCY files step by 10), which is detected. A leading byte-order mark is
+    ignored.
     """
     if not (math.isfinite(frame_interval)
             and MIN_FRAME_INTERVAL <= frame_interval <= MAX_FRAME_INTERVAL):
@@ -192,7 +202,7 @@ def read_frames(text: str, frame_interval: float) -> Tracks:
                                     f"(0.4 for UCY and ETH Hotel), got {frame_interval:g}",
                                     parameter="frame_interval")
     rows = []
-    for number, line in enumerate(text.splitlines(), start=1):
+    for number, line in enumerate(_without_bom(text).splitlines(), start=1):
         parts = line.split()
         if not parts or parts[0].startswith("#"):
             continue
@@ -233,9 +243,10 @@ COLUMN_NAMES = {"id": ("id", "track", "track_id", "ped", "ped_id", "person", "pe
 def read_csv(text: str, header: bool = True) -> Tracks:
     """CSV with a header naming (case-insensitively) id, t, x, y columns (aliases like
     ``track``, ``time_s``, ``x_m`` are understood; other columns are ignored). Without a
-    header the first four columns are t, id, x, y (the ATC layout)."""
+    header the first four columns are t, id, x, y (the ATC layout). A leading byte-order
+    mark (as spreadsheets write) is ignored."""
     try:
-        rows = [r for r in csv.reader(io.StringIO(text, newline=""))
+        rows = [r for r in csv.reader(io.StringIO(_without_bom(text), newline=""))
                 if r and not r[0].startswith("#")]
     except csv.Error as exc:
         raise TrackError(f"the CSV cannot be read: {exc}", parameter="tracks") from None

@@ -145,6 +145,23 @@ def test_file_readers_and_their_errors():
     assert headerless.ids == ("7",)
 
 
+BOM = "\ufeff"
+
+
+@pytest.mark.parametrize(("read", "text"), [
+    (lambda text: read_csv(text), "id,t,x,y\na,0,0,0\na,1,1,0\nb,0,5,5\nb,1,5,6\n"),
+    (lambda text: read_csv(text, header=False), "0,a,0,0\n1,a,1,0\n0,b,5,5\n1,b,5,6\n"),
+    (lambda text: read_frames(text, 0.4), "0 1 0 0\n10 1 1 0\n0 2 5 5\n10 2 5 6\n"),
+])
+def test_a_byte_order_mark_does_not_change_what_a_file_reads_as(read, text):
+    """Spreadsheets and Windows editors save UTF-8 text with a byte-order mark (U+FEFF)
+    first: it marks the encoding and is no part of the first column's name or number."""
+    plain, marked = read(text), read(BOM + text)
+    assert marked.ids == plain.ids
+    for name in ("t", "x", "y"):
+        np.testing.assert_array_equal(getattr(marked, name), getattr(plain, name))
+
+
 def test_log_likelihood_is_the_isotropic_gaussian():
     v = np.array([[1.0, 0.0]])
     got = log_likelihood(np.zeros((1, 2)), np.array([2.0]), v)[0]

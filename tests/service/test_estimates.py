@@ -2,13 +2,14 @@
 
 from __future__ import annotations
 
+import json
 import threading
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from tests.service.conftest import assert_problem
+from tests.service.conftest import assert_problem, field_body
 
 DATA = Path(__file__).resolve().parents[3] / "shared" / "data" / "pedestrians"
 
@@ -81,6 +82,52 @@ def test_files_csv_and_frames(client):
     assert ok.status_code == 201, ok.text
     assert_problem(client.post("/v1/fields:estimate", content=b"\x00",
                                headers={"content-type": "image/png"}), 415)
+
+
+BOM = "\ufeff".encode()  # EF BB BF: how spreadsheets and Windows editors start UTF-8 text
+
+#: The same four tracks in every text form an estimate takes: (content type, query, body).
+TEXT_FORMS = {
+    "csv": ("text/csv", {}, "id,t,x,y\n" + "".join(
+        f"{k},{0.4 * i:g},{1 + 0.5 * i:g},{1 + k:g}\n" for k in range(4) for i in range(6))),
+    "csv-headerless": ("text/csv", {"header": "false"}, "".join(
+        f"{0.4 * i:g},{k},{1 + 0.5 * i:g},{1 + k:g}\n" for k in range(4) for i in range(6))),
+    "frames": ("text/plain", {"frame_interval": 0.4}, "".join(
+        f"{10 * i} {k} {1 + 0.5 * i:g} {1 + k:g}\n" for k in range(4) for i in range(6))),
+    "json": ("application/json", {}, json.dumps({"tracks": [
+        {"id": k, "t": [0.4 * i for i in range(6)], "x": [1 + 0.5 * i for i in range(6)],
+         "y": [1.0 + k] * 6} for k in range(4)]})),
+}
+
+
+@pytest.mark.parametrize("form", TEXT_FORMS)
+def test_text_starting_with_a_byte_order_mark_estimates_the_same_field(client, form):
+    """A UTF-8 byte-order mark before the text is an encoding mark, not data: the upload
+    is accepted and gives the field the same text without it gives (same id)."""
+    kind, query, text = TEXT_FORMS[form]
+    query = {"cell_size": 0.5} | query
+    headers = {"content-type": kind}
+    marked = client.post("/v1/fields:estimate", params=query, content=BOM + text.encode(),
+                         headers=headers)
+    assert marked.status_code == 201, marked.text
+    plain = client.post("/v1/fields:estimate", params=query, content=text.encode(),
+                        headers=headers)
+    assert plain.status_code == 200, plain.text
+    assert plain.json()["id"] == marked.json()["id"]
+
+
+def test_a_field_upload_starting_with_a_byte_order_mark_is_the_same_field(client):
+    """JSON text may start with a byte-order mark (RFC 8259 8.1 lets a parser ignore it)."""
+    body = json.dumps(field_body("blob", name="marked")).encode()
+    marked = client.post("/v1/fields", content=BOM + body,
+                         headers={"content-type": "application/json"})
+    assert marked.status_code == 201, marked.text
+    plain = client.post("/v1/fields", content=body, headers={"content-type": "application/json"})
+    assert plain.status_code == 200 and plain.json()["id"] == marked.json()["id"]
+    plan = json.dumps({"start": [1, 1], "goal": [9, 9], "roadmap": {"samples": 300}}).encode()
+    r = client.post(f"/v1/fields/{marked.json()['id']}/plan", content=BOM + plan,
+                    headers={"content-type": "application/json"})
+    assert r.status_code == 200, r.text
 
 
 @pytest.mark.skipif(not DATA.exists(), reason=f"pedestrian data not found at {DATA}")

@@ -116,6 +116,10 @@ def _choose() -> KernelCache:
 _chosen = _choose()
 if _chosen.kind not in ("not cached", "none"):
     log.info("compiled kernels cached: %s", _chosen.describe())
+if config.CACHE_DIR and _chosen.kind != "NUMBA_CACHE_DIR":
+    # numba skips a cache directory it may not write (it does not even read it).
+    log.warning("NUMBA_CACHE_DIR %s is not writable, so numba ignores it (the kernels it "
+                "holds too)", config.CACHE_DIR)
 
 
 def kernel_cache() -> KernelCache:

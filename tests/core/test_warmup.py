@@ -92,6 +92,20 @@ def test_import_core_read_only_caches_in_the_users_cache_directory_and_says_so(t
     assert list((home / ".cache").rglob("*.nbi")), "nothing was cached"
 
 
+def test_an_unwritable_numba_cache_dir_is_named_in_a_warning():
+    """numba skips a NUMBA_CACHE_DIR it may not write, silently (and so recompiles what
+    that directory holds): core says so. /proc refuses even root."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith("NUMBA_")}
+    env["NUMBA_CACHE_DIR"] = "/proc/crowdpath-no-such-cache"
+    done = subprocess.run(
+        [sys.executable, "-c", "import logging; logging.basicConfig(level=logging.INFO, "
+         "format='%(levelname)s %(name)s: %(message)s'); import core"],
+        capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
+    assert done.returncode == 0, done.stderr[-3000:]
+    assert "WARNING core.numba_cache: NUMBA_CACHE_DIR /proc/crowdpath-no-such-cache is not " \
+           "writable" in done.stderr, done.stderr[-3000:]
+
+
 def test_the_cache_in_use_is_described():
     from core.numba_cache import kernel_cache
 

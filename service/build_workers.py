@@ -393,6 +393,8 @@ def _shared_copy(arrays: dict[str, np.ndarray]) -> tuple[int, list, int]:
     fd = os.memfd_create("crowdpath-roadmap", os.MFD_CLOEXEC)
     os.ftruncate(fd, size)
     for (_, _, _, offset), array in zip(layout, arrays.values()):
+        if not array.nbytes:
+            continue  # nothing to write, and a view with a zero in its shape cannot be cast
         # pwrite fills the file's pages three times faster than faulting them in by a copy
         # through a mapping.
         view = memoryview(np.ascontiguousarray(array)).cast("B")

@@ -12,12 +12,14 @@ from fastapi import FastAPI
 from pydantic import BaseModel
 from starlette.concurrency import run_in_threadpool
 from starlette.exceptions import HTTPException
+from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
 from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
+from service.metrics import CLIENT_CLOSED_REQUEST
 from service.fastapi_internals import (RouteInfo, install_router_front, methods_on_path,
                                        openapi_extras, route_list)
 from service.openapi_problems import document_problems
@@ -132,7 +134,14 @@ def _method_rank(method: str) -> tuple[int, str]:
 
 class RequestTimer:
     """Observe each request's latency by method, route template and status (pure ASGI: the
-    decorator-style middleware cost more than a warm plan's own work)."""
+    decorator-style middleware cost more than a warm plan's own work).
+
+    A client that leaves before its request has been answered (it closed the connection
+    while sending its body) is a client abort, not a server error: it is counted under
+    status :data:`service.metrics.CLIENT_CLOSED_REQUEST` (499, as nginx counts it) and
+    logged once at INFO. Reading the rest of such a body raises starlette's
+    ``ClientDisconnect``, which would otherwise reach the server's error handler: a 500 in
+    the metrics and two ERROR records with a traceback (the handler's and uvicorn's)."""
 
     def __init__(self, app: ASGIApp, histogram) -> None:
         self.app, self.histogram = app, histogram
@@ -141,7 +150,8 @@ class RequestTimer:
         if scope["type"] != "http":
             return await self.app(scope, receive, send)
         began = time.perf_counter()
-        status = 500
+        status = None
+        left = False
 
         async def recording_send(message: Message) -> None:
             nonlocal status
@@ -149,9 +159,28 @@ class RequestTimer:
                 status = message["status"]
             await send(message)
 
+        async def watching_receive() -> Message:
+            nonlocal left
+            message = await receive()
+            if message["type"] == "http.disconnect":
+                left = True
+            return message
+
+        failed = False
         try:
-            await self.app(scope, receive, recording_send)
+            await self.app(scope, watching_receive, recording_send)
+        except ClientDisconnect:
+            left = True
+        except BaseException:
+            failed = True  # the server's error handler answers (500) and logs it
+            raise
         finally:
+            if status is None:  # nothing answered: the client left, or the app failed
+                status = CLIENT_CLOSED_REQUEST if left and not failed else 500
+                if status == CLIENT_CLOSED_REQUEST:
+                    log.info("client closed the connection before its request was answered: "
+                             "%s %s (counted as %d)", scope["method"], scope.get("path"),
+                             CLIENT_CLOSED_REQUEST)
             route = scope.get("route")
             self.histogram.labels(scope["method"], getattr(route, "path", "unmatched"),
                                   str(status)).observe(time.perf_counter() - began)

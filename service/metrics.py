@@ -10,6 +10,10 @@ from prometheus_client.registry import Collector
 
 from core import ByteLRUCache
 
+#: The status label of requests whose client left before they were answered (nginx's 499
+#: "client closed request"; no answer was sent).
+CLIENT_CLOSED_REQUEST = 499
+
 LATENCY_BUCKETS = (0.001, 0.0025, 0.005, 0.01, 0.025, 0.05, 0.1, 0.25, 0.5, 1, 2.5, 5, 10, 30)
 
 

@@ -4,15 +4,17 @@ same store, and a Python client generated from the committed OpenAPI document.""
 from __future__ import annotations
 
 import importlib
+import json
 import re
 import signal
+import socket
 from pathlib import Path
 
 import httpx
 import pytest
 
 from tests.service.conftest import BLOCK, field_body, metric, plan_body
-from tests.service.servers import CrashServer
+from tests.service.servers import CrashServer, wait_for
 
 SAMPLES = 600
 
@@ -78,6 +80,45 @@ def test_service_records_reach_the_log_with_time_and_level(server):
     stamped = re.compile(r"^\d{4}-\d\d-\d\d \d\d:\d\d:\d\d,\d{3} WARNING crowdpath: .*OPEN",
                          re.MULTILINE)
     assert stamped.search(server.log()), server.log()[-2000:]
+
+
+def send_half_a_body(server, path: str, body: bytes) -> None:
+    """POST ``body``'s length as Content-Length, send half of it, and close the socket."""
+    head = (f"POST {path} HTTP/1.1\r\nHost: 127.0.0.1:{server.port}\r\n"
+            f"Content-Type: application/json\r\nContent-Length: {len(body)}\r\n\r\n")
+    with socket.create_connection(("127.0.0.1", server.port), timeout=10) as sock:
+        sock.sendall(head.encode() + body[:len(body) // 2])
+    # (closed: the server sees the connection end with the body half read)
+
+
+def test_a_client_that_leaves_mid_body_is_one_info_line_and_a_499(server):
+    """A client abort is no server error: one INFO line in the log (no ERROR, no
+    traceback) and its own status label in /metrics, 499 as nginx counts it, never 500.
+    Through a direct route (plan) and a FastAPI route (upload)."""
+    with httpx.Client(base_url=server.url, timeout=60.0) as http:
+        upload = http.post("/v1/fields", json=field_body("blob", name="abort"))
+        assert upload.status_code in (200, 201), upload.text
+        fid = upload.json()["id"]
+        cases = [(f"/v1/fields/{fid}/plan", "/v1/fields/{field_id}/plan", plan_body()),
+                 ("/v1/fields", "/v1/fields", field_body("vortex", name="left"))]
+        for path, route, body in cases:
+            before = len(server.log())
+            send_half_a_body(server, path, json.dumps(body).encode())
+
+            def counted() -> float | None:
+                text = http.get("/metrics").text
+                return metric(text, "crowdpath_request_seconds_count", method="POST",
+                              route=route, status="499") or None
+
+            assert wait_for(counted, 30, what=f"a 499 for {path}") == 1
+            text = http.get("/metrics").text
+            assert metric(text, "crowdpath_request_seconds_count", route=route,
+                          status="500") == 0
+            # The log line is written before the request is counted.
+            log = server.log()[before:]
+            assert "ERROR" not in log and "Traceback" not in log, log
+            lines = [line for line in log.splitlines() if path in line]
+            assert len(lines) == 1 and " INFO " in lines[0], log
 
 
 def test_restart_restores_fields_and_roadmaps(make_server, tmp_path):

@@ -68,6 +68,12 @@ class FlowComponent:
     variance: np.ndarray
 
 
+def _has_negative_zero(values: np.ndarray) -> bool:
+    """Whether an array holds -0.0 (one comparison and, where it has zeros, a sign test)."""
+    zeros = values == 0
+    return bool(zeros.any() and np.signbit(values[zeros]).any())
+
+
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
@@ -224,6 +230,17 @@ class CrowdField:
     _cells: np.ndarray = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        # -0.0 and 0.0 are one value: kept as 0.0, so that the digest (a field's id) cannot
+        # tell them apart and a snapshot a + w (b - a) of a field constant in time (which
+        # makes 0.0 of -0.0) is its slices' field, digest included.
+        for name in GRID_NAMES:
+            grid = getattr(self, name)
+            if _has_negative_zero(grid):
+                object.__setattr__(self, name, _readonly(grid + 0.0))
+        object.__setattr__(self, "bounds", Bounds(*(float(v) + 0.0 for v in self.bounds)))
+        if self.obstacles and _has_negative_zero(shapely.get_coordinates(self.obstacles)):
+            object.__setattr__(self, "obstacles", tuple(shapely.transform(
+                np.asarray(self.obstacles, dtype=object), lambda xy: xy + 0.0)))
         grids = np.stack([self.density, self.velocity_x, self.velocity_y, self.variance])
         g00, g01 = grids[:, :-1, :-1], grids[:, :-1, 1:]
         g10, g11 = grids[:, 1:, :-1], grids[:, 1:, 1:]

@@ -33,6 +33,7 @@ from core.field import (
     _check_free_space,
     _check_non_negative,
     _check_obstacles,
+    _has_negative_zero,
     _readonly,
 )
 
@@ -138,6 +139,8 @@ class TimeDependentField:
     _snapshots: OrderedDict = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
+        if _has_negative_zero(np.asarray(self.times)):  # one instant, one digest
+            object.__setattr__(self, "times", _readonly(np.asarray(self.times) + 0.0))
         object.__setattr__(self, "digest", self._compute_digest())
         object.__setattr__(self, "_lock", threading.Lock())
         object.__setattr__(self, "_snapshots", OrderedDict())

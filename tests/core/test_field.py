@@ -108,6 +108,31 @@ def test_digest_depends_on_content_only():
         != a.digest
 
 
+@settings(max_examples=40, deadline=None)
+@given(signs=st.lists(st.booleans(), min_size=60, max_size=60),
+       flipped_bounds=st.booleans(), flipped_obstacle=st.booleans())
+def test_signed_zeros_are_one_value_and_one_digest(signs, flipped_bounds, flipped_obstacle):
+    # -0.0 == 0.0, so a field whose zeros carry either sign is one field: one digest (the
+    # service's field id), and its grids hold 0.0 only.
+    g = grids(value=0.0)
+    signed = [grid.copy() for grid in g]
+    flip = np.array(signs).reshape(4, 3, 5)
+    for grid, mask in zip(signed, flip):
+        grid[mask] = -0.0
+    g[0][:], signed[0][:] = 1.0, 1.0  # a crowd to carry the flow; variance 0 (signed) stays
+    box = shapely.box(0.0, 0.0, 1.0, 1.0)
+    plain = CrowdField.from_grids(BOUNDS, *g, obstacles=[box])
+    bounds = (-0.0 if flipped_bounds else 0.0, 0.0, 4.0, 2.0)
+    obstacle = shapely.box(-0.0, 0.0, 1.0, 1.0) if flipped_obstacle else box
+    other = CrowdField.from_grids(bounds, *signed, obstacles=[obstacle])
+    assert other.digest == plain.digest
+    for name in ("density", "velocity_x", "velocity_y", "variance"):
+        assert not np.signbit(getattr(other, name)).any()
+        assert not getattr(other, name).flags.writeable
+    assert not np.signbit(np.asarray(other.bounds)).any()
+    assert not np.signbit(shapely.get_coordinates(list(other.obstacles))).any()
+
+
 def test_superposition_of_one_component_is_that_component():
     rng = np.random.default_rng(0)
     rho, vx, vy, s2 = rng.random((4, 3, 5))

@@ -14,6 +14,8 @@ from core.scenarios import swapping_lanes_scenario
 from core.timefield import TimeDependentField
 from core.timesearch import evaluate_path_at
 
+from tests.core.conftest import vortex_field
+
 PARAMS = RoadmapParams(samples=600, seed=3)
 
 
@@ -192,3 +194,19 @@ def test_interpolated_rule_still_plans_and_agrees_on_a_constant_field():
                                                      refine=False, depart_at=20.0)
     np.testing.assert_array_equal(a.path, b.path)
     assert b.totals.invasiveness == pytest.approx(a.totals.invasiveness, rel=1e-9)
+
+
+def test_a_field_constant_in_time_with_signed_zeros_plans_as_the_static_field():
+    # The review's case (issue 43): vortex grids hold -0.0, the snapshot a + w (b - a) made
+    # 0.0 of it, so the mid-time snapshot had another digest and the snapshot's plan was
+    # refined a second time (objective 5.066 against the static 5.218).
+    static = vortex_field(shape=(11, 11))
+    timed = TimeDependentField.from_slices([0.0, 100.0], [static, static])
+    model = CostModel(max_speed=1.0, time_weight=0.3)
+    params = RoadmapParams(samples=600, seed=1)
+    start, goal = (6.7441, 6.4143), (6.7714, 3.9559)
+    a = Planner(static).plan(start, goal, roadmap=params, model=model)
+    b = Planner(timed).plan(start, goal, roadmap=params, model=model)
+    np.testing.assert_array_equal(a.path, b.path)
+    assert b.totals.objective == pytest.approx(a.totals.objective, rel=1e-9)
+    assert timed.at(37.5).digest == static.digest

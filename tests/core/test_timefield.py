@@ -64,6 +64,19 @@ def test_digest_covers_times_period_and_slices():
     assert base.digest != base.slices[0].digest
 
 
+def test_a_field_constant_in_time_with_signed_zeros_has_its_slices_snapshots():
+    # The snapshot a + w (b - a) makes 0.0 of -0.0: a field constant in time must still give
+    # its slices' field (digest included) at every instant, or its plans differ from the
+    # static field's.
+    zeros = np.zeros((3, 4))
+    static = CrowdField.from_grids(BOUNDS, zeros + 1.0, -zeros, zeros, zeros + 0.1)
+    timed = TimeDependentField.from_slices([-0.0, 50.0], [static, static])
+    for t in (0.0, 12.5, 37.0, 50.0):
+        assert timed.at(t).digest == static.digest
+    assert timed.digest == TimeDependentField.from_slices([0.0, 50.0], [static] * 2).digest
+    assert not np.signbit(timed.times).any()
+
+
 def test_from_grids_equals_from_slices():
     rho, vx, vy, var = stacks()
     rho[1] *= 2

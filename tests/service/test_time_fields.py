@@ -308,3 +308,46 @@ def test_the_command_line_plans_for_a_departure(tmp_path, capsys, depart, lane):
     assert code == 0
     plan = json.loads(capsys.readouterr().out)
     assert plan["depart_at"] == depart and lane_of(plan) == lane
+
+
+def _with_signed_zeros(grid: list) -> list:
+    """The grid with every zero written as -0.0 (JSON "-0.0")."""
+    return [[(-0.0 if v == 0 else v) for v in row] for row in grid]
+
+
+def test_signed_zeros_give_one_field_id(client):
+    # -0.0 == 0.0: an upload writing its zeros either way is the same field, static or
+    # time-dependent, JSON or .npz.
+    static = field_body("vortex")
+    flipped = {**static, **{n: _with_signed_zeros(static[n])
+                            for n in ("velocity_x", "velocity_y")}}
+    assert '-0.0' in json.dumps(flipped["velocity_x"])
+    assert upload(client, flipped) == upload(client, static)
+    body = lanes_body()
+    timed_flipped = {**body, "times": [-0.0, 100.0],
+                     "velocity_y": [_with_signed_zeros(g) for g in body["velocity_y"]]}
+    timed_id = upload(client, body)
+    assert upload(client, timed_flipped) == timed_id
+    r = upload_npz(client, lanes_npz(timed_flipped))
+    assert r.status_code in (200, 201), r.text
+    assert r.json()["id"] == timed_id
+
+
+def test_a_field_constant_in_time_plans_as_the_static_field(client):
+    # The review's case (issue 43): vortex grids hold -0.0; the mid-time snapshot of the
+    # same field twice over time made 0.0 of it and was taken for another field, so the
+    # plan was refined a second time (objective 5.066 against the static 5.218).
+    static = field_body("vortex")
+    timed = {**static, "times": [0.0, 100.0],
+             **{n: [static[n]] * 2 for n in ("density", "velocity_x", "velocity_y",
+                                             "variance")}}
+    body = plan_body(start=(6.7441, 6.4143), goal=(6.7714, 3.9559), samples=600,
+                     roadmap={"seed": 1}, robot={"max_speed": 1.0}, time_weight=0.3,
+                     profile=False)
+    a = client.post(f"/v1/fields/{upload(client, static)}/plan", json=body)
+    b = client.post(f"/v1/fields/{upload(client, timed)}/plan", json=body)
+    assert a.status_code == b.status_code == 200, (a.text, b.text)
+    a, b = a.json(), b.json()
+    assert b["path"] == a["path"]
+    assert b["objective"] == pytest.approx(a["objective"], rel=1e-9)
+    assert b["naive"]["length"] == pytest.approx(a["naive"]["length"], rel=1e-9)

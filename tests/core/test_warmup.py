@@ -155,3 +155,14 @@ def test_a_failed_warm_up_ends_the_wait():
     with pytest.raises(RuntimeError):
         state.run(broken)
     assert called == [1] and not state.loading() and not state.loaded
+
+
+def test_warm_up_loads_the_kernels_of_static_and_time_dependent_plans():
+    """Every kernel a plan answer runs, static or with a time axis (depart_at), is loaded by
+    the warm-up, so none compiles on a request's time."""
+    from core import timesearch, trajectory, warm_up
+
+    assert warm_up() >= 0.0
+    for kernel in (timesearch._search_passage, timesearch._sample_path_td,
+                   trajectory._sampled_rows, trajectory._profile_rows):
+        assert kernel.signatures, kernel

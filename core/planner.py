@@ -70,17 +70,25 @@ class PlannerCache:
 
     def _roadmap_evicted(self, key: tuple, roadmap: Roadmap) -> None:
         digest, namespace, token = key
-        self.arcs.discard_where(lambda k: k[:3] == (digest, namespace, roadmap.key))
+        self.arcs.discard_where(lambda k: _on(k[0], digest) and k[1:3] == (namespace,
+                                                                            roadmap.key))
         for cache in (self.trees, self.links, self.directs):
-            cache.discard_where(lambda k: k[:3] == (digest, namespace, token))
+            cache.discard_where(lambda k: _on(k[0], digest) and k[1:3] == (namespace, token))
 
     def forget_field(self, digest: str, namespace: str | None = None) -> None:
         """Drop everything derived from the field with this digest (in one namespace, or
-        in all), e.g. after a delete."""
+        in all), e.g. after a delete: its snapshots' entries on its roadmaps too."""
         for cache in (self.roadmaps, self.arcs, self.trees, self.links, self.directs,
                       self.tables):
-            cache.discard_where(lambda key: key[0] == digest
+            cache.discard_where(lambda key: _on(key[0], digest)
                                 and (namespace is None or key[1] == namespace))
+
+
+def _on(scope: str, digest: str) -> bool:
+    """Whether an entry's scope (a field digest, or ``field@owner`` for a snapshot planning
+    on its time-dependent field's roadmap: :class:`Planner`'s ``roadmap_field``) derives
+    from the roadmaps of ``digest``."""
+    return scope == digest or scope.endswith("@" + digest)
 
 
 @dataclass(frozen=True, eq=False)
@@ -156,7 +164,8 @@ class Planner:
                  workers: int = 2, source: RoadmapSource | None = None,
                  namespace: str = "", cancellation: Cancellation | None = None,
                  depart_bucket: float = DEFAULT_DEPART_BUCKET,
-                 arc_rule: str = DEFAULT_ARC_RULE) -> None:
+                 arc_rule: str = DEFAULT_ARC_RULE,
+                 roadmap_field: CrowdField | None = None) -> None:
         """``namespace`` separates the cache entries of planners that share a cache (e.g.
         one per tenant, so that no one can time whether another computed the same).
         ``cancellation``, once cancelled, stops the planner's long work at its next check
@@ -169,10 +178,22 @@ class Planner:
         ``depart_at``) go to :class:`core.timeplan.TimePlanning`, whose trees are cached by
         departure buckets of ``depart_bucket`` seconds and whose arcs are costed by
         ``arc_rule`` (:data:`core.timeplan.ARC_RULES`). A static field ignores
-        ``depart_at``."""
+        ``depart_at``.
+
+        ``roadmap_field``: the field whose roadmaps this planner plans on, if not its own
+        (a snapshot of a time-dependent field plans on that field's roadmaps: geometry
+        depends only on bounds, obstacles and parameters, and a roadmap's id on the field
+        it belongs to). Its roadmaps are then got from ``source`` for, and cached under,
+        that field, so every snapshot shares the one entry and a static field equal to a
+        snapshot never gets it; what is derived from them (costs, trees, links) is keyed
+        by this field and that one (``digest@owner``)."""
         self.field = field
         self.cancellation = cancellation or Cancellation()
-        self._scope = (field.digest, namespace)
+        self.roadmap_field = roadmap_field or field
+        self._roadmap_scope = (self.roadmap_field.digest, namespace)
+        self._scope = (self._roadmap_scope if roadmap_field is None or
+                       roadmap_field.digest == field.digest else
+                       (f"{field.digest}@{roadmap_field.digest}", namespace))
         self.cache = cache if cache is not None else PlannerCache()
         self.workers = workers
         self.source = source or build_roadmap
@@ -188,7 +209,7 @@ class Planner:
     def roadmap(self, params: RoadmapParams = RoadmapParams(),
                 progress: Progress | None = None) -> Roadmap:
         """The PRM* roadmap for these parameters, built once and cached."""
-        key = (*self._scope, params.token())
+        key = (*self._roadmap_scope, params.token())
 
         def checked(stage: str, done: float) -> None:
             if done < 1.0:  # a finished build is kept: it cost its time already
@@ -197,11 +218,11 @@ class Planner:
                 progress(stage, done)
 
         return self.cache.roadmaps.get_or_compute(
-            key, lambda: self.source(self.field, params, checked))
+            key, lambda: self.source(self.roadmap_field, params, checked))
 
     def cached_roadmap(self, params: RoadmapParams = RoadmapParams()) -> Roadmap | None:
         """The roadmap if it is cached, without building it."""
-        return self.cache.roadmaps.get((*self._scope, params.token()))
+        return self.cache.roadmaps.get((*self._roadmap_scope, params.token()))
 
     def arc_costs(self, params: RoadmapParams, model: CostModel,
                   roadmap: Roadmap | None = None) -> ArcCosts:
@@ -301,7 +322,7 @@ class Planner:
         eviction's clean-up ran before the entry existed, and the entry would keep the
         roadmap alive outside the budget. (Checked after storing, so an eviction racing
         with the check still finds the entry and drops it.)"""
-        if (*self._scope, params.token()) not in self.cache.roadmaps:
+        if (*self._roadmap_scope, params.token()) not in self.cache.roadmaps:
             cache.discard(key)
 
     def _tree_key(self, params, model, objective, direction, point) -> tuple:

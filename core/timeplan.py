@@ -191,13 +191,14 @@ class TimePlanning:
 
     def snapshot_planner(self, roadmap, depart: float) -> Planner:
         """A static planner over the snapshot at the current departure bucket's time, on
-        the same roadmap and caches (keyed by the snapshot's digest)."""
+        this field's roadmaps (from this planner's source, cached once for every
+        snapshot) and caches (what it derives keyed by the snapshot and this field)."""
         from core.planner import Planner
 
         p = self.planner
         return Planner(self.field.at(self.search_time(depart)), p.cache, p.workers,
-                       source=lambda field, params, progress=None: roadmap,
-                       namespace=p._scope[1], cancellation=p.cancellation)
+                       source=p.source, namespace=p._scope[1], cancellation=p.cancellation,
+                       roadmap_field=self.field)
 
     # -- queries --------------------------------------------------------------------------
     def plan(self, start, goal, params: RoadmapParams, model: CostModel, objective: Objective,

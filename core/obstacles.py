@@ -16,7 +16,12 @@ import numpy as np
 import shapely
 from numba import njit
 
-from core.errors import BlockedPointError, InvalidParameterError, OutOfBoundsError
+from core.errors import (
+    BlockedPointError,
+    InvalidFieldError,
+    InvalidParameterError,
+    OutOfBoundsError,
+)
 from core.field import Bounds, CrowdField
 from core.threads import in_parallel
 
@@ -45,6 +50,27 @@ COMPILED_EDGES = 4096
 CLEARANCE_MARGIN = 1e-9
 
 
+#: Least area (m^2) of a field's bounds. Far below any venue (bounds 1e-9 m a side enclose
+#: 1e-18 m^2, and plan as well as any), far above where floating point loses an area: the
+#: product of two sides 1e-160 m long is subnormal and 1e-300 m ones give 0.0, so the free
+#: area, the share of the bounds that is free and r_n come out zero or wrong.
+MIN_AREA = 1e-200
+
+
+def check_area(bounds: Bounds) -> None:
+    """Refuse (``InvalidFieldError`` naming ``bounds``) bounds whose area is below
+    :data:`MIN_AREA`: nothing can be sampled or planned in them (every build used to blame
+    the clearance for the missing free space)."""
+    width, height = bounds.xmax - bounds.xmin, bounds.ymax - bounds.ymin
+    area = width * height
+    if not area >= MIN_AREA:
+        raise InvalidFieldError(
+            f"the bounds {list(bounds)} are {width:.3g} m x {height:.3g} m, an area of "
+            f"{area:.3g} m^2, below the {MIN_AREA:g} m^2 a field needs (smaller areas are "
+            "lost to floating point rounding); give bounds that enclose the venue, in metres",
+            parameter="bounds", bounds=list(bounds))
+
+
 class FreeSpace:
     """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
 
@@ -53,6 +79,7 @@ class FreeSpace:
             raise InvalidParameterError(
                 f"clearance must be a finite radius >= 0 m, got {clearance}", parameter="clearance"
             )
+        check_area(field.bounds)
         self.bounds: Bounds = field.bounds
         self.clearance = float(clearance)
         box = shapely.box(*field.bounds)

@@ -241,7 +241,10 @@ def build_roadmap(
     """Sample free space, connect PRM* neighbours by collision-free edges, lay out the arcs.
 
     Deterministic: the same field and parameters give bit-identical arrays. ``progress`` is
-    called with (stage, fraction done) for long builds.
+    called with (stage, fraction done) for long builds. A roadmap with fewer than two
+    vertices or no edge (parameters that do not suit the field, e.g. too few samples along
+    a long corridor) is refused with an InvalidParameterError naming ``samples`` and saying
+    what to change: it could plan nothing.
     """
     began = time.perf_counter()
     report = progress or (lambda stage, done: None)
@@ -250,6 +253,11 @@ def build_roadmap(
     rng = np.random.default_rng(params.seed)
     samples = sample_free(free, params.samples, params.sampler, rng)
     count = len(samples)
+    if count < 2:  # only a lattice places fewer points than asked
+        raise InvalidParameterError(
+            f"the {params.sampler.value} sampler placed {count} of its {params.samples} "
+            "samples in free space, and a roadmap needs at least 2 vertices: ask for more "
+            "samples, or the halton sampler", parameter="samples")
     radius = prm_radius(max(count, 2), free.area, params.radius_factor)
     grid = neighbour_grid(samples, radius)
     vertices = np.ascontiguousarray(samples[spatial_order(samples, grid)])
@@ -270,10 +278,35 @@ def build_roadmap(
     keep = free.pairs_free(vertices, pairs, clearance)
     report("graph", 0.5)
     edges = pairs if keep.all() else pairs[keep]
+    if len(edges) == 0:
+        raise _no_edges(field_, params, free, count, len(pairs), radius)
     del pairs
     roadmap = _assemble(field_, params, free, vertices, clearance, edges, tree, began)
     report("done", 1.0)
     return roadmap
+
+
+def _no_edges(field_: CrowdField, params: RoadmapParams, free: FreeSpace, count: int,
+              candidates: int, radius: float) -> InvalidParameterError:
+    """The refusal of a roadmap that came out with vertices and no edges, a normal outcome
+    of parameters that do not suit the field, saying why and what to change."""
+    b = field_.bounds
+    where = (f"(the free space is {free.area:.3g} m^2 in bounds {b.width:.3g} m x "
+             f"{b.height:.3g} m)")
+    if candidates:
+        why = (f"every one of the {candidates} candidate edges between its {count} vertices "
+               f"crosses an obstacle {where}")
+        advice = "ask for more samples" + (", or a smaller clearance"
+                                           if params.clearance > 0 else "")
+    else:
+        why = (f"no two of its {count} vertices are within the connection radius r_n = "
+               f"{radius:.3g} m of each other {where}")
+        advice = ("ask for more samples, a larger radius_factor (r_n grows with it), or "
+                  "connection k_nearest (which links each vertex to its nearest ones however "
+                  "far they are)")
+    return InvalidParameterError(
+        f"a roadmap of {params.samples} samples has no edges: {why}; {advice}",
+        parameter="samples")
 
 
 class NeighbourGrid(NamedTuple):

@@ -19,6 +19,7 @@ from fastapi import APIRouter, Depends, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
+from core.obstacles import check_area
 from service.convert import field_record, parse_json_field, parse_npz_field
 from service.problems import ServiceError, not_found
 from service.routes.common import (
@@ -113,6 +114,7 @@ def parse_record(parse, body: bytes, settings) -> FieldRecord:
     obstacles' GeoJSON, which takes ~0.5 s for 200 000 vertices)."""
     field, name = parse(body, settings)
     refuse_unstorable(name, "/name", "name")  # (a JSON name is checked by its schema)
+    check_area(field.bounds)  # else accepted, and every plan would blame the clearance
     return field_record(field, name)
 
 

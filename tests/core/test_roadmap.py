@@ -13,6 +13,7 @@ from hypothesis import strategies as st
 from core import (
     Connection,
     CostModel,
+    InvalidFieldError,
     InvalidParameterError,
     RoadmapParams,
     build_roadmap,
@@ -20,7 +21,9 @@ from core import (
     integrate_segments,
     prm_neighbours,
     prm_radius,
+    uniform_field,
 )
+from core.obstacles import check_area
 
 from tests.core.conftest import vortex_field
 
@@ -124,6 +127,69 @@ def test_k_nearest_connection(field):
 def test_invalid_roadmap_parameters(kwargs):
     with pytest.raises(InvalidParameterError):
         RoadmapParams(**kwargs)
+
+
+# -- roadmaps that cannot be built: a domain error saying what to change -------------------
+#: A corridor a million metres long and one metre wide: 500 samples lie about 2 km apart
+#: along it, while r_n (which grows with the square root of the free area) is 169 m.
+STRIP = uniform_field((0.0, 0.0, 1e6, 1.0), 1.0, (0.5, 0.0), 0.25)
+#: Walls along x = 5 and y = 5 that leave four closed rooms, one per corner.
+CROSS = [shapely.box(4.9, -1, 5.1, 11), shapely.box(-1, 4.9, 11, 5.1)]
+
+
+def test_a_roadmap_without_edges_is_refused_naming_samples_and_what_to_change():
+    with pytest.raises(InvalidParameterError) as caught:
+        build_roadmap(STRIP, RoadmapParams(samples=500))
+    error = caught.value
+    assert error.parameter == "samples"
+    assert "no edges" in error.message
+    for remedy in ("samples", "radius_factor", "k_nearest"):
+        assert remedy in error.message, error.message
+
+
+def test_the_remedy_the_refusal_names_gives_edges():
+    rm = build_roadmap(STRIP, RoadmapParams(samples=500, connection=Connection.K_NEAREST))
+    assert rm.edge_count > 0
+
+
+def test_vertices_whose_every_candidate_edge_is_blocked_are_refused():
+    """Four vertices (a lattice's corners), one in each closed room: every pair k-nearest
+    proposes crosses a wall, so there are vertices and no edges."""
+    rooms = uniform_field((0.0, 0.0, 10.0, 10.0), 1.0, obstacles=CROSS)
+    params = RoadmapParams(samples=2, sampler="lattice", connection=Connection.K_NEAREST)
+    with pytest.raises(InvalidParameterError) as caught:
+        build_roadmap(rooms, params)
+    assert caught.value.parameter == "samples"
+    assert "no edges" in caught.value.message and "obstacle" in caught.value.message
+
+
+def test_a_lattice_with_no_free_node_is_refused_not_crashed():
+    """A 2-sample lattice puts its nodes on the corners: with every corner blocked there is
+    no vertex at all (the neighbour search used to fail on the empty array)."""
+    corners = [shapely.box(x - 1, y - 1, x + 1, y + 1) for x in (0, 10) for y in (0, 10)]
+    blocked = uniform_field((0.0, 0.0, 10.0, 10.0), 1.0, obstacles=corners)
+    with pytest.raises(InvalidParameterError) as caught:
+        build_roadmap(blocked, RoadmapParams(samples=2, sampler="lattice"))
+    assert caught.value.parameter == "samples" and "samples" in caught.value.message
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 0.0, 1e-300, 1e-300), (0.0, 0.0, 1.0, 1e-300),
+                                    (0.0, 0.0, 5e-324, 1.0)])
+def test_bounds_of_no_area_are_refused_naming_the_bounds(bounds):
+    """An area that underflows (1e-300 m x 1e-300 m is 0.0 m^2) used to pass, and every
+    build then blamed the clearance (no free space)."""
+    field_ = uniform_field(bounds, 1.0)
+    with pytest.raises(InvalidFieldError) as caught:
+        build_roadmap(field_, RoadmapParams(samples=200))
+    assert caught.value.parameter == "bounds" and "area" in caught.value.message
+    with pytest.raises(InvalidFieldError):
+        check_area(field_.bounds)
+
+
+@pytest.mark.parametrize("bounds", [(0.0, 0.0, 1e-9, 1e-9), (0.0, 0.0, 1e9, 1e9),
+                                    (0.0, 0.0, 1e9, 1e-9), (1e9 - 10, -1e9, 1e9, -1e9 + 10)])
+def test_bounds_of_any_real_area_pass_the_area_check(bounds):
+    check_area(uniform_field(bounds, 1.0).bounds)
 
 
 def test_clearance_keeps_edges_away_from_walls(field):

@@ -9,7 +9,7 @@ from concurrent.futures import ThreadPoolExecutor
 
 import pytest
 
-import service.runtime as runtime_module
+import service.roadmaps as roadmaps_module
 from service.auth import key_digest
 from tests.service.conftest import SAMPLES, assert_problem, field_body
 
@@ -26,7 +26,7 @@ class HeldBuilds:
         self.started: list[int] = []
         self.gate = threading.Event()
         self.one_started = threading.Semaphore(0)
-        real = runtime_module.build_roadmap
+        real = roadmaps_module.build_roadmap
 
         def held(field_, params, progress=None):
             self.started.append(params.seed)
@@ -34,7 +34,7 @@ class HeldBuilds:
             assert self.gate.wait(60)
             return real(field_, params, progress)
 
-        monkeypatch.setattr(runtime_module, "build_roadmap", held)
+        monkeypatch.setattr(roadmaps_module, "build_roadmap", held)
 
     def wait_started(self, count: int = 1) -> None:
         for _ in range(count):

@@ -15,7 +15,7 @@ import psycopg
 import pytest
 from fastapi.testclient import TestClient
 
-import service.runtime as runtime_module
+import service.roadmaps as roadmaps_module
 from service.cluster import PostgresCoordinator
 from service.settings import Settings
 from tests.service.conftest import LIMITS, SAMPLES, assert_problem, field_body, metric, plan_body
@@ -76,7 +76,7 @@ def test_concurrent_cold_plans_on_two_replicas_build_once(replicas, monkeypatch)
     a, b = replicas(2)
     field_id = upload(a)
     calls, started = [], threading.Event()
-    real_build = runtime_module.build_roadmap
+    real_build = roadmaps_module.build_roadmap
 
     def slow_build(*args, **kwargs):
         calls.append(threading.current_thread().name)
@@ -84,7 +84,7 @@ def test_concurrent_cold_plans_on_two_replicas_build_once(replicas, monkeypatch)
         time.sleep(1.0)  # long enough for the other replica to find the claim
         return real_build(*args, **kwargs)
 
-    monkeypatch.setattr(runtime_module, "build_roadmap", slow_build)
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", slow_build)
     answers = {}
 
     def ask(name, client):
@@ -138,7 +138,7 @@ def test_every_replica_reports_the_same_build_status(replicas, monkeypatch):
     a, b = replicas(2)
     field_id = upload(a)
     release, building = threading.Event(), threading.Event()
-    real_build = runtime_module.build_roadmap
+    real_build = roadmaps_module.build_roadmap
 
     def held_build(field_, params, progress=None):
         progress("sampling", 0.0)
@@ -146,7 +146,7 @@ def test_every_replica_reports_the_same_build_status(replicas, monkeypatch):
         assert release.wait(30)
         return real_build(field_, params, progress)
 
-    monkeypatch.setattr(runtime_module, "build_roadmap", held_build)
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", held_build)
     spec = {"samples": SAMPLES, "seed": 7}
     started = a.post(f"/v1/fields/{field_id}/roadmaps", json=spec)
     assert started.status_code == 202
@@ -177,8 +177,8 @@ def test_a_failed_build_is_reported_by_every_replica_and_can_be_retried(replicas
 
     a, b = replicas(2)
     field_id = upload(a)
-    real_build = runtime_module.build_roadmap
-    monkeypatch.setattr(runtime_module, "build_roadmap", lambda *args: (_ for _ in ()).throw(
+    real_build = roadmaps_module.build_roadmap
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", lambda *args: (_ for _ in ()).throw(
         InvalidParameterError("no room for samples", parameter="samples")))
     spec = {"samples": SAMPLES, "seed": 3}
     href = a.post(f"/v1/fields/{field_id}/roadmaps", json=spec).json()["href"]
@@ -188,7 +188,7 @@ def test_a_failed_build_is_reported_by_every_replica_and_can_be_retried(replicas
         time.sleep(0.05)
     failed = b.get(href).json()
     assert failed["status"] == "failed" and failed["error"]["code"] == "invalid_parameter"
-    monkeypatch.setattr(runtime_module, "build_roadmap", real_build)
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", real_build)
     plan = dict(PLAN, roadmap=spec)
     assert b.post(f"/v1/fields/{field_id}/plan", json=plan).status_code == 200  # retried
     assert b.get(href).json()["status"] == "ready" and builds(b) == 1

@@ -12,9 +12,13 @@ from matplotlib.image import imread
 
 import service.routes.render as render_module
 from service.auth import key_digest
-from tests.service.conftest import (CANCELLED_SAMPLES, assert_cancelled_build_left_nothing,
-                                    assert_problem,
+from tests.service.conftest import (assert_cancelled_build_left_nothing, assert_problem,
                                     field_body, upload)
+from tests.service.test_roadmap_registry import HeldBuild
+
+#: Samples of the roadmap a picture builds while held (small: the hold, not its size, makes
+#: the request time out).
+HELD_SAMPLES = 600
 
 KEYS = {"alpha-key": "alpha", "beta-key": "beta"}
 GRANTS = {key_digest(k): {"tenant": t, "role": "read-write"} for k, t in KEYS.items()}
@@ -154,12 +158,22 @@ def upload_as(client, body: dict, headers: dict) -> str:
     return r.json()["id"]
 
 
-def test_a_picture_answered_504_stops_its_planning_work(make_client, allow_5xx):
+@pytest.mark.parametrize("stage", ["neighbours", "done"])
+def test_a_picture_answered_504_stops_its_planning_work(make_client, allow_5xx, monkeypatch,
+                                                        stage):
     """A picture with plans on a cold roadmap that times out cancels its build: no roadmap
-    is finished or reported failed, and the heavy threads are free again."""
-    client = make_client(request_timeout=0.2, max_samples=CANCELLED_SAMPLES)
+    is finished or reported failed, and the heavy threads are free again. The build is held
+    at a stage until the 504 is answered (events, not the machine's speed, decide when the
+    request gives up), at its first stage after sampling and at its last: a build that
+    reaches its end after its request gave up is not kept either."""
+    held = HeldBuild(monkeypatch, stage)
+    client = make_client(request_timeout=0.2)
     fid = upload(client, field_body("blob"))
-    r = client.get(f"/v1/fields/{fid}/render.png",
-                   params={"start": "1,1", "goal": "9,9", "samples": CANCELLED_SAMPLES})
-    assert_problem(r, 504, "timeout")
-    assert_cancelled_build_left_nothing(client, fid, CANCELLED_SAMPLES)
+    with ThreadPoolExecutor(1) as pool:
+        picture = pool.submit(client.get, f"/v1/fields/{fid}/render.png",
+                              params={"start": "1,1", "goal": "9,9",
+                                      "samples": HELD_SAMPLES})
+        held.wait_entered()  # the picture's plan is building its roadmap, and stays so
+        assert_problem(picture.result(timeout=60), 504, "timeout")
+    held.release()
+    assert_cancelled_build_left_nothing(client, fid, HELD_SAMPLES)

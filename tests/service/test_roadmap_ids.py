@@ -15,7 +15,7 @@ import time
 import pytest
 from fastapi.testclient import TestClient
 
-import service.runtime as runtime_module
+import service.roadmaps as roadmaps_module
 from service.app import create_app
 from service.schemas import BuildStageName
 from service.settings import Settings
@@ -143,7 +143,7 @@ def test_a_roadmap_id_on_an_unknown_field_is_a_404_about_the_field(client):
 def held_build(monkeypatch):
     """Builds wait in their sampling stage until ``release`` is set."""
     release, building = threading.Event(), threading.Event()
-    real_build = runtime_module.build_roadmap
+    real_build = roadmaps_module.build_roadmap
 
     def held(field_, params, progress=None):
         progress("sampling", 0.0)
@@ -151,7 +151,7 @@ def held_build(monkeypatch):
         assert release.wait(30)
         return real_build(field_, params, progress)
 
-    monkeypatch.setattr(runtime_module, "build_roadmap", held)
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", held)
     yield building, release
     release.set()
 
@@ -184,7 +184,7 @@ def test_a_roadmap_id_whose_build_failed_is_a_409_carrying_the_builds_problem(
     def failing(*args, **kwargs):
         raise InvalidParameterError("no room for samples", parameter="samples")
 
-    monkeypatch.setattr(runtime_module, "build_roadmap", failing)
+    monkeypatch.setattr(roadmaps_module, "build_roadmap", failing)
     started = client.post(f"/v1/fields/{vortex_id}/roadmaps", json=SPEC)
     status = wait_ready(client, started.json()["href"])
     assert (status["status"], status["stage"]) == ("failed", "failed"), status
@@ -225,7 +225,7 @@ def test_build_seconds_cover_the_arc_costs_and_the_store_write(client, vortex_id
                                                                monkeypatch):
     from core import Planner
 
-    real_arcs, real_put = Planner.arc_costs, runtime_module.Runtime._put_roadmap
+    real_arcs, real_put = Planner.arc_costs, roadmaps_module.RoadmapRegistry._put_roadmap
     pause = 0.4
 
     def slow_arcs(self, *args, **kwargs):
@@ -237,7 +237,7 @@ def test_build_seconds_cover_the_arc_costs_and_the_store_write(client, vortex_id
         return real_put(self, *args, **kwargs)
 
     monkeypatch.setattr(Planner, "arc_costs", slow_arcs)
-    monkeypatch.setattr(runtime_module.Runtime, "_put_roadmap", slow_put)
+    monkeypatch.setattr(roadmaps_module.RoadmapRegistry, "_put_roadmap", slow_put)
     started = client.post(f"/v1/fields/{vortex_id}/roadmaps", json=SPEC)
     seen = []
     deadline = time.monotonic() + 60

@@ -24,7 +24,7 @@ answer can be (zero when the optimum is a hull vertex, usually small otherwise).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Callable, Generic, TypeVar
 
 from core.errors import InvalidParameterError
@@ -74,6 +74,19 @@ class DetourOutcome:
     naive_only: bool
     searches: int
     lower_bound: float
+
+    def measured(self, length: float, baseline_length: float,
+                 naive: bool = False) -> DetourOutcome:
+        """This outcome with ``detour`` = ``length`` / ``baseline_length`` (m / m; 1 for a
+        zero-length baseline), the plan's and the final baseline's
+        (:mod:`core.baseline`). ``naive``: the outcome of a naive request, which answers the
+        baseline itself (ratio 1, no multiplier, no bound; the searches are the ones its
+        baseline needed)."""
+        if naive:
+            return replace(self, detour=1.0, multiplier=None, binding=False, naive_only=True,
+                           lower_bound=-math.inf)
+        ratio = length / baseline_length if baseline_length > 0 else 1.0
+        return replace(self, detour=ratio)
 
 
 def check_max_detour(max_detour: float | None) -> float | None:

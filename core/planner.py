@@ -18,6 +18,7 @@ from typing import Any, Callable, Optional, Sequence
 
 import numpy as np
 
+from core.baseline import Route, best, settle, shortest
 from core.cache import ByteLRUCache
 from core.cancel import Cancellation
 from core.cost import CostModel, segment_figures
@@ -96,11 +97,12 @@ class PlanResult:
     """A plan and the naive baseline on the same roadmap, both scored under the same model.
 
     ``path`` (K, 2) m from start to goal and ``totals`` of following it;
-    ``baseline_path`` / ``baseline`` the shortest-length path's; ``roadmap_objective`` the
-    objective of the roadmap path before refinement; ``detour`` how a plan with a
-    ``max_detour`` met it (None without one). ``profile``, the dense profile of the
-    path, is evaluated on first use: the totals of a roadmap path are sums of its arcs'
-    integrals, known from the trees, so an answer without a profile integrates nothing.
+    ``baseline_path`` / ``baseline`` the shortest path the plan met (:mod:`core.baseline`);
+    ``roadmap_objective`` the objective of the roadmap path before refinement; ``detour``
+    how a plan with a ``max_detour`` met it (None without one). ``profile``, the dense
+    profile of the path, is evaluated on first use: the totals of a roadmap path are sums
+    of its arcs' integrals, known from the trees, so an answer without a profile
+    integrates nothing.
     """
 
     objective: Objective
@@ -350,14 +352,15 @@ class Planner:
         Refinement (:func:`core.refine.quick_refine`, about a millisecond) moves the roadmap
         path's waypoints off the sampled vertices under the exact cost, never raising it;
         unrefined plans are the roadmap paths, whose figures the matrix reports. The
-        baseline is the naive (shortest-length) path on the same roadmap, refined the same
-        way and scored under the same cost model, so the answer can say how much less
-        invasive the plan is (where the refined social path came out shorter than the
-        refined naive one, the baseline is that path: refinement is local). The social
-        plan is never worse than the baseline under its own objective: if the baseline path
-        scores better, it is taken. Ties in the objective (an empty crowd costs nothing) go to
-        the shorter path, in the search and in every comparison. ``prefer`` chooses which
-        tree to grow when none is cached.
+        baseline is the shortest of the paths the plan met (:mod:`core.baseline`): the naive
+        (shortest-length) roadmap path and the social one, each refined the same way, and
+        the capped plan, all scored under the same cost model, so the answer can say how
+        much less invasive the plan is. A ``naive`` request answers that baseline, so it is
+        never longer than the ``social`` answer of the same request and both report the
+        same baseline. The social plan is never worse than the baseline under its own
+        objective: if the baseline path scores better, it is taken. Ties in the objective
+        (an empty crowd costs nothing) go to the shorter path, in the search and in every
+        comparison. ``prefer`` chooses which tree to grow when none is cached.
 
         ``max_detour`` (a ratio >= 1, or None for the paper's objective alone) caps the
         plan's length at ``max_detour`` times the naive path's length (metres over metres;
@@ -417,9 +420,9 @@ class Planner:
         else:
             rm = self.roadmap(params)
             arcs = self.arc_costs(params, model, rm)
-        # Looked up first: a warm plan missing it stops before doing any work.
-        table = (self.refinement_table(model, cached_only)
-                 if refine and objective is Objective.SOCIAL else None)
+        # Looked up first: a warm plan missing it stops before doing any work. (A naive
+        # request refines the social path too: its answer is the social request's baseline.)
+        table = self.refinement_table(model, cached_only) if refine else None
         start_p = rm.free.check_point(start, "start")
         goal_p = rm.free.check_point(goal, "goal")
         links = _QueryLinks(self, params, model, start_p, goal_p, rm)
@@ -427,43 +430,33 @@ class Planner:
         naive = arcs.weighting(Objective.NAIVE)
         if not cached_only:
             self._grow_missing(links, (Objective.SOCIAL, Objective.NAIVE), prefer)
-        social_raw, social_totals = self._route(links, social, prefer, cached_only)
-        naive_raw, naive_totals = self._route(links, naive, prefer, cached_only)
-        naive_path, naive_roadmap_objective = naive_raw, naive_totals.objective
-        naive_roadmap = naive_totals
+        social_path, social_totals = self._route(links, social, prefer, cached_only)
+        naive_path, naive_totals = self._route(links, naive, prefer, cached_only)
+        social_route = Route(social_path, social_totals, social_totals.objective)
+        naive_route = Route(naive_path, naive_totals, naive_totals.objective)
+        naive_plan, social_plan = naive_route, social_route
         max_segment = 0.5 * rm.radius
         if refine:
-            naive_path, naive_totals = quick_refine_scored(self.field, rm.free, naive_raw, model,
-                                                           naive, max_segment, naive_totals)
-        if objective is Objective.NAIVE:
-            path, totals, roadmap_objective = naive_path, naive_totals, naive_roadmap_objective
-        else:
-            path, totals, roadmap_objective = social_raw, social_totals, social_totals.objective
-            if refine:
-                path, totals = quick_refine_scored(
-                    self.field, rm.free, social_raw, model, social, max_segment,
-                    social_totals, table)
-            refined_social = path, totals
-            # Compared by search weight, so that an equally invasive baseline wins when it is
-            # shorter.
-            if (social.combine(naive_totals.objective, naive_totals.length)
-                    < social.combine(totals.objective, totals.length)):
-                path, totals = naive_path, naive_totals
-            # Refinement is local: the social path may end shorter than the refined naive
-            # one. The baseline is then that path, by the naive weight, so that it stays
-            # the shortest path of the two (and the plan no more invasive than it).
-            if refine and (naive.combine(refined_social[1].objective, refined_social[1].length)
-                           < naive.combine(naive_totals.objective, naive_totals.length)):
-                naive_path, naive_totals = refined_social
+            naive_plan = Route(*quick_refine_scored(
+                self.field, rm.free, naive_route.path, model, naive, max_segment,
+                naive_route.totals), naive_route.roadmap_objective)
+            social_plan = Route(*quick_refine_scored(
+                self.field, rm.free, social_route.path, model, social, max_segment,
+                social_route.totals, table), social_route.roadmap_objective)
+        baseline = shortest([naive_plan, social_plan])
+        answer = best([social_plan, baseline], social)
         detour = None
         if max_detour is not None:
             capped = _Capped(self, links, arcs, prefer, cached_only, refine, max_segment)
-            path, totals, roadmap_objective, detour = capped.plan(
-                max_detour, objective, (path, totals, roadmap_objective),
-                (social_raw, social_totals), (naive_raw, naive_roadmap),
-                (naive_path, naive_totals))
-        return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
-                          roadmap_objective, self.field, model, detour)
+            answer, detour = capped.plan(max_detour, answer, social_route, naive_route,
+                                         baseline)
+        answer, baseline = settle(objective, answer, baseline)
+        if detour is not None:
+            detour = detour.measured(answer.totals.length, baseline.totals.length,
+                                     objective is Objective.NAIVE)
+        return PlanResult(objective, answer.path, answer.totals, baseline.path,
+                          baseline.totals, rm, refine, answer.roadmap_objective, self.field,
+                          model, detour)
 
     def plan_many(
         self,
@@ -835,56 +828,51 @@ class _Capped:
         self.budget = math.inf  # set by plan; the searches keep to its ellipse
         self._within: Within | None = None
 
-    def plan(self, max_detour: float, objective: Objective,
-             uncapped: tuple[np.ndarray, Totals, float],
-             social_route: tuple[np.ndarray, Totals], naive_route: tuple[np.ndarray, Totals],
-             naive_plan: tuple[np.ndarray, Totals]
-             ) -> tuple[np.ndarray, Totals, float, DetourOutcome]:
-        """(path, totals, roadmap objective, outcome) of the capped plan, given the uncapped
-        plan, the social and naive roadmap routes and the (refined) naive plan."""
-        path, totals, roadmap_objective = uncapped
-        naive_path, naive_totals = naive_plan
-        reference = naive_totals.length
+    def plan(self, max_detour: float, uncapped: Route, social_route: Route,
+             naive_route: Route, baseline: Route) -> tuple[Route, DetourOutcome]:
+        """The capped social plan and how it met the cap, given the uncapped social plan,
+        the social and naive roadmap routes and the baseline so far (whose length the cap
+        multiplies). The outcome's ``detour`` is against that baseline: the caller measures
+        it again against the final one (:meth:`DetourOutcome.measured`)."""
+        reference = baseline.totals.length
         budget = max_detour * reference
         self.budget = budget
 
         def ratio(t: Totals) -> float:
             return t.length / reference if reference > 0 else 1.0
 
-        social_weight = float(self.social.combine(social_route[1].objective,
-                                                  social_route[1].length))
-        if objective is Objective.NAIVE:
-            return path, totals, roadmap_objective, DetourOutcome(
-                max_detour, ratio(totals), None, False, True, 0, -math.inf)
+        totals = uncapped.totals
         if totals.length <= budget:
-            return path, totals, roadmap_objective, DetourOutcome(
-                max_detour, ratio(totals), 0.0, False, path is naive_path, 0, social_weight)
+            social_weight = float(self.social.combine(social_route.totals.objective,
+                                                      social_route.totals.length))
+            return uncapped, DetourOutcome(max_detour, ratio(totals), 0.0, False,
+                                           uncapped is baseline, 0, social_weight)
         if max_detour == 1.0:  # nothing is shorter than the naive path: no search needed
-            return naive_path, naive_totals, naive_route[1].objective, DetourOutcome(
-                max_detour, ratio(naive_totals), None, True, True, 0, -math.inf)
+            return baseline, DetourOutcome(max_detour, 1.0, None, True, True, 0, -math.inf)
 
-        def candidate(route: tuple[np.ndarray, Totals]) -> Candidate:
-            t = route[1]
+        def candidate(route: Route) -> Candidate:
+            t = route.totals
             return Candidate(float(self.social.combine(t.objective, t.length)), t.length, route)
 
         def solve(mu: float) -> Candidate:
             relaxed = Weighting(Objective.SOCIAL, self.social.tie + mu)
-            return candidate(self.planner._read_route(self.links, self._tree(mu, relaxed),
-                                                      relaxed))
+            path, totals = self.planner._read_route(self.links, self._tree(mu, relaxed),
+                                                    relaxed)
+            return candidate(Route(path, totals, totals.objective))
 
         naive_candidate = candidate(naive_route)
-        best, mu, searches, lower = search_multiplier(solve, candidate(social_route),
-                                                      naive_candidate, budget)
-        if best is not None and mu is not None and searches:
+        found, mu, searches, lower = search_multiplier(solve, candidate(social_route),
+                                                       naive_candidate, budget)
+        if found is not None and mu is not None and searches:
             via = self._via(mu, budget)
-            if via is not None and via.weight < best.weight:
-                best = via
+            if via is not None and via.weight < found.weight:
+                found = via
                 searches += 1
-        if best is None or best is naive_candidate:
-            return naive_path, naive_totals, naive_route[1].objective, DetourOutcome(
-                max_detour, ratio(naive_totals), mu, True, True, searches, lower)
-        raw, raw_totals = best.path
-        options = [(raw, raw_totals)]
+        if found is None or found is naive_candidate:
+            return baseline, DetourOutcome(max_detour, ratio(baseline.totals), mu, True, True,
+                                           searches, lower)
+        raw: Route = found.path
+        options = [raw]
         if self.refine:
             planner, rm = self.planner, self.links.roadmap
             table = planner.refinement_table(self.links.model, self.cached_only)
@@ -892,16 +880,14 @@ class _Capped:
             # about as long) and under the social cost alone; kept only within the cap.
             for w in (Weighting(Objective.SOCIAL, self.social.tie + mu), self.social):
                 refined, refined_totals = quick_refine_scored(
-                    planner.field, rm.free, raw, self.links.model, w, self.max_segment,
-                    raw_totals, table)
+                    planner.field, rm.free, raw.path, self.links.model, w, self.max_segment,
+                    raw.totals, table)
                 if refined_totals.length <= budget:
-                    options.append((refined, refined_totals))
-        options.append((naive_path, naive_totals))
-        chosen, chosen_totals = min(options, key=lambda o: float(
-            self.social.combine(o[1].objective, o[1].length)))
-        is_naive = chosen is naive_path
-        return chosen, chosen_totals, (naive_route[1] if is_naive else raw_totals).objective, \
-            DetourOutcome(max_detour, ratio(chosen_totals), mu, True, is_naive, searches, lower)
+                    options.append(Route(refined, refined_totals, raw.roadmap_objective))
+        options.append(baseline)
+        chosen = best(options, self.social)
+        return chosen, DetourOutcome(max_detour, ratio(chosen.totals), mu, True,
+                                     chosen is baseline, searches, lower)
 
     def _via(self, mu: float, budget: float) -> Candidate | None:
         """Closing the duality gap: the best path within ``budget`` that runs along a tree
@@ -939,7 +925,7 @@ class _Capped:
         totals = Totals(invasiveness=float(c[1]), objective=float(c[0]), length=float(c[3]),
                         duration=float(c[2]))
         return Candidate(float(self.social.combine(totals.objective, totals.length)),
-                         totals.length, (path, totals))
+                         totals.length, Route(path, totals, totals.objective))
 
     def _tree(self, mu: float, weighting: Weighting,
               direction: TreeDirection | None = None) -> ShortestPathTree:

@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from core.baseline import Route, best, settle
 from core.cost import CostModel
 from core.errors import (
     BlockedPointError,
@@ -255,30 +256,27 @@ class TimePlanning:
 
         # The plan on the snapshot at departure (same roadmap, a static planner sharing the
         # caches): a single-label search is not exact when costs change in time, so the
-        # snapshot plan, re-scored, competes. Its naive path (shortest length, refined as
-        # a static baseline is) is the baseline: length does not change in time.
+        # snapshot plan, re-scored, competes. Its baseline (the shortest of its refined paths)
+        # is where this plan's baseline starts: length does not change in time.
         snap = self.snapshot_planner(rm, depart).plan(
             start_p, goal_p, roadmap=params, model=model, objective=Objective.SOCIAL,
             refine=refine)
-        naive_path = snap.baseline_path
-        naive_totals = score(naive_path)
-        if objective is Objective.NAIVE:
-            return PlanResult(objective, naive_path, naive_totals, naive_path, naive_totals, rm,
-                              refine, naive_totals.objective, field, model, None, depart)
+        baseline_totals = score(snap.baseline_path)
+        baseline = Route(snap.baseline_path, baseline_totals, baseline_totals.objective)
         options = []
         moving, moving_objective = route(social)
-        options.append((moving, score(moving), moving_objective))
-        options.append((snap.path, score(snap.path), snap.roadmap_objective))
+        options.append(Route(moving, score(moving), moving_objective))
+        options.append(Route(snap.path, score(snap.path), snap.roadmap_objective))
         if refine:  # first: a tie keeps the refined path, as a static plan does
-            best = min(options, key=lambda o: social.combine(o[1].objective, o[1].length))
-            candidate = refined(best[0], social, best[1])
+            chosen = best(options, social)
+            candidate = refined(chosen.path, social, chosen.totals)
             if candidate is not None:
-                options.insert(0, (candidate, score(candidate), best[2]))
-        options.append((naive_path, naive_totals, naive_totals.objective))  # if strictly lower
-        path, totals, roadmap_objective = min(
-            options, key=lambda o: float(social.combine(o[1].objective, o[1].length)))
-        return PlanResult(objective, path, totals, naive_path, naive_totals, rm, refine,
-                          roadmap_objective, field, model, None, depart)
+                options.insert(0, Route(candidate, score(candidate), chosen.roadmap_objective))
+        options.append(baseline)  # taken only if strictly lower
+        answer, baseline = settle(objective, best(options, social), baseline)
+        return PlanResult(objective, answer.path, answer.totals, baseline.path,
+                          baseline.totals, rm, refine, answer.roadmap_objective, field, model,
+                          None, depart)
 
     def matrix(self, starts, goals, params: RoadmapParams, model: CostModel,
                objective: Objective, depart_at: float | None) -> CostMatrix:

@@ -54,3 +54,29 @@ def walled_blob() -> CrowdField:
     """The blob with a wall across x = 5 that leaves a gap at the top."""
     wall = shapely.box(4.8, 0.0, 5.2, 7.5)
     return blob_field(obstacles=[wall])
+
+
+#: The obstacle of :func:`east_flow_field`.
+EAST_BOX = shapely.box(4.0, 2.0, 6.0, 8.0)
+
+
+def east_flow_field(obstacles=(EAST_BOX,)) -> CrowdField:
+    """A uniform crowd walking east (density 1, velocity (1, 0) m/s, variance 0.25) on an
+    11 x 11 grid over 10 m x 10 m, with a box (4, 2)-(6, 8) in the middle: plans against
+    the flow swing round the box, and refinement (local) often leaves the social path
+    shorter than the naive one."""
+    ones = np.ones((11, 11))
+    return CrowdField.from_grids((0, 0, 10, 10), ones, ones, 0 * ones, 0.25 * ones,
+                                 list(obstacles))
+
+
+def assert_one_baseline(social, naive) -> None:
+    """The baseline laws between the social and the naive answer of the same request: the
+    naive answer is the social answer's baseline (path and totals), it is no longer than the
+    social answer, and both report it as their baseline."""
+    assert naive.totals.length <= social.totals.length
+    assert social.baseline.length <= social.totals.length
+    np.testing.assert_array_equal(naive.path, social.baseline_path)
+    assert naive.totals == social.baseline
+    np.testing.assert_array_equal(naive.baseline_path, social.baseline_path)
+    assert naive.baseline == social.baseline

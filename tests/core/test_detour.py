@@ -6,10 +6,13 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings, strategies as st
+import shapely
+from hypothesis import HealthCheck, example, given, settings
+from hypothesis import strategies as st
 
 from core import CostModel, CrowdField, InvalidParameterError, Planner, RoadmapParams
 from core.detour import Candidate, search_multiplier
+from tests.core.conftest import EAST_BOX, assert_one_baseline, vortex_field
 
 PARAMS = RoadmapParams(samples=1500, seed=3)
 START, GOAL = (0.5, 5.0), (9.5, 5.0)
@@ -145,3 +148,30 @@ def test_the_search_answers_a_path_within_the_budget(points, budget):
     optimum = min(c.weight for c in fitting)
     assert lower <= optimum + 1e-9 * max(1.0, abs(optimum))
     assert best.weight >= optimum
+
+
+_BOXED_VORTEX: list[Planner] = []
+
+free_points = st.tuples(st.floats(0.2, 9.8), st.floats(0.2, 9.8)).filter(
+    lambda p: not EAST_BOX.buffer(0.05).contains(shapely.Point(p)))
+
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(start=free_points, goal=free_points, cap=st.sampled_from([1.0, 1.01, 1.03, 1.1]))
+# Before the baseline rule the capped plan came out shorter than its baseline (detour 0.980):
+# its refinement under the relaxed cost beat the refined naive path.
+@example(start=(7.288, 3.32), goal=(2.048, 3.533), cap=1.01)
+def test_a_capped_plan_is_never_shorter_than_its_baseline(start, goal, cap):
+    if not _BOXED_VORTEX:
+        _BOXED_VORTEX.append(Planner(vortex_field(obstacles=[EAST_BOX])))
+    planner = _BOXED_VORTEX[0]
+    options = {"roadmap": RoadmapParams(samples=800, seed=3), "max_detour": cap}
+    social = planner.plan(start, goal, **options)
+    naive = planner.plan(start, goal, objective="naive", **options)
+    assert 1.0 <= social.detour.detour <= cap * (1 + 1e-12)
+    assert social.totals.length <= cap * social.baseline.length * (1 + 1e-12)
+    if social.baseline.length > 0:  # (start == goal: both paths have length 0, detour 1)
+        assert math.isclose(social.detour.detour,
+                            social.totals.length / social.baseline.length)
+    assert_one_baseline(social, naive)
+    assert naive.detour.detour == 1.0 and naive.detour.naive_only

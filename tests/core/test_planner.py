@@ -26,8 +26,13 @@ from core.cache import ByteLRUCache
 from core.field import CrowdField, uniform_field
 from core.planner import PlannerCache
 from core.refine import TABLE_CELL_BYTES, refine_path, social_cost
-
-from tests.core.conftest import blob_field, vortex_field
+from tests.core.conftest import (
+    EAST_BOX,
+    assert_one_baseline,
+    blob_field,
+    east_flow_field,
+    vortex_field,
+)
 
 WALL = shapely.box(4.8, 0.0, 5.2, 7.5)
 
@@ -394,3 +399,52 @@ def test_nothing_outlives_an_evicted_roadmap(monkeypatch):
     tree = planner.tree((9, 9), TreeDirection.TO_ROOT, PARAMS)
     assert tree.roadmap is arcs.roadmap
     assert planner.cache.trees.stats().entries == 0
+
+
+EAST_PARAMS = RoadmapParams(samples=800, seed=3)
+EAST_MODEL = CostModel(max_speed=1.2, time_weight=0.5)
+_EAST_PLANNER: list[Planner] = []
+
+
+def east_planner() -> Planner:
+    if not _EAST_PLANNER:
+        _EAST_PLANNER.append(Planner(east_flow_field()))
+    return _EAST_PLANNER[0]
+
+
+free_points = st.tuples(st.floats(0.2, 9.8), st.floats(0.2, 9.8)).filter(
+    lambda p: not EAST_BOX.buffer(0.05).contains(shapely.Point(p)))
+
+
+@settings(max_examples=30, deadline=None)
+@given(start=free_points, goal=free_points, refine=st.booleans())
+# The review's case (issue 43): the naive answer was 7.155 m, the social one 6.957 m.
+@example(start=(8.013, 4.68), goal=(2.823, 2.95), refine=True)
+def test_a_naive_plan_is_the_social_plans_baseline_and_never_longer(start, goal, refine):
+    planner = east_planner()
+    options = {"roadmap": EAST_PARAMS, "model": EAST_MODEL, "refine": refine}
+    social = planner.plan(start, goal, **options)
+    naive = planner.plan(start, goal, objective=Objective.NAIVE, **options)
+    assert_one_baseline(social, naive)
+    # Under its own objective the social answer never loses to its baseline.
+    def weight(t):
+        return t.objective + 1e-9 * t.length
+
+    assert weight(social.totals) <= weight(social.baseline) * (1 + 1e-9)
+
+
+def test_a_naive_matrix_is_never_longer_than_the_social_matrix():
+    # Unrefined answers are roadmap paths: the naive roadmap path is the shortest one, so
+    # the naive matrix (and the naive plan its cells equal) is no longer in any cell.
+    planner = east_planner()
+    rng = np.random.default_rng(43)
+    points = rng.uniform(0.2, 9.8, size=(40, 2))
+    points = points[~shapely.contains_xy(EAST_BOX.buffer(0.05), *points.T)]
+    starts, goals = points[:6], points[6:12]
+    naive = planner.matrix(starts, goals, roadmap=EAST_PARAMS, model=EAST_MODEL,
+                           objective=Objective.NAIVE)
+    social = planner.matrix(starts, goals, roadmap=EAST_PARAMS, model=EAST_MODEL)
+    assert np.all(naive.length <= social.length * (1 + 1e-12))
+    plan = planner.plan(starts[0], goals[0], roadmap=EAST_PARAMS, model=EAST_MODEL,
+                        objective=Objective.NAIVE, refine=False)
+    assert naive.length[0, 0] == pytest.approx(plan.totals.length, rel=1e-12)

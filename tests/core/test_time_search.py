@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import shapely
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, example, given, settings
 from hypothesis import strategies as st
 
 from core import CostModel, Planner, RoadmapParams, timeplan
@@ -13,8 +13,7 @@ from core.field import CrowdField
 from core.scenarios import swapping_lanes_scenario
 from core.timefield import TimeDependentField
 from core.timesearch import evaluate_path_at
-
-from tests.core.conftest import vortex_field
+from tests.core.conftest import EAST_BOX, assert_one_baseline, east_flow_field, vortex_field
 
 PARAMS = RoadmapParams(samples=600, seed=3)
 
@@ -194,6 +193,36 @@ def test_interpolated_rule_still_plans_and_agrees_on_a_constant_field():
                                                      refine=False, depart_at=20.0)
     np.testing.assert_array_equal(a.path, b.path)
     assert b.totals.invasiveness == pytest.approx(a.totals.invasiveness, rel=1e-9)
+
+
+def _turning_flow() -> TimeDependentField:
+    """The east flow of :func:`east_flow_field` turning to a west flow over 30 s."""
+    east = east_flow_field()
+    ones = np.ones(east.shape)
+    west = CrowdField.from_grids(east.bounds, ones, -ones, 0 * ones, 0.25 * ones,
+                                 [EAST_BOX])
+    return TimeDependentField.from_slices([0.0, 30.0], [east, west])
+
+
+_TURNING: list[Planner] = []
+
+free_points = st.tuples(st.floats(0.2, 9.8), st.floats(0.2, 9.8)).filter(
+    lambda p: not EAST_BOX.buffer(0.05).contains(shapely.Point(p)))
+
+
+@settings(max_examples=12, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(start=free_points, goal=free_points, depart=st.floats(0.0, 30.0))
+# Before the baseline rule: the naive answer 9.4821 m, the social one 9.4725 m.
+@example(start=(2.29, 5.97), goal=(8.71, 3.56), depart=11.0)
+def test_a_naive_time_dependent_plan_is_the_social_plans_baseline(start, goal, depart):
+    if not _TURNING:
+        _TURNING.append(Planner(_turning_flow()))
+    options = {"roadmap": RoadmapParams(samples=800, seed=3),
+               "model": CostModel(max_speed=1.2, time_weight=0.5), "depart_at": depart}
+    social = _TURNING[0].plan(start, goal, **options)
+    naive = _TURNING[0].plan(start, goal, objective="naive", **options)
+    assert_one_baseline(social, naive)
+    assert naive.depart_at == social.depart_at == depart
 
 
 def test_a_field_constant_in_time_with_signed_zeros_plans_as_the_static_field():

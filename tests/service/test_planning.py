@@ -957,3 +957,24 @@ def test_a_roadmap_the_store_cannot_write_still_answers_its_plan(make_client, ca
     again = client.post(f"/v1/fields/{fid}/plan", json=plan_body(start=(2.0, 1.0)))
     assert again.status_code == 200, again.text
     assert metric(client.get("/metrics").text, "crowdpath_roadmap_build_seconds_count") == 1
+
+
+@pytest.mark.parametrize("cap", [None, 1.01])
+def test_a_naive_answer_is_the_social_answers_baseline_and_never_longer(client, cap):
+    # The review's case (issue 43): a crowd walking east round a box; the naive answer was
+    # 7.155 m against the social 6.957 m, and the two answers' naive members disagreed.
+    from tests.service.conftest import rectangle
+
+    field_id = upload(client, field_body("uniform", obstacles=rectangle(4, 2, 6, 8)))
+    options = {"start": (8.013, 4.68), "goal": (2.823, 2.95), "samples": 800,
+               "roadmap": {"seed": 3}, "robot": {"max_speed": 1.2}, "time_weight": 0.5}
+    if cap is not None:
+        options["max_detour"] = cap
+    social = plan(client, field_id, planner="social", **options)
+    naive = plan(client, field_id, planner="naive", **options)
+    assert naive["length"] <= social["length"]
+    assert naive["naive"] == social["naive"]
+    assert naive["length"] == social["naive"]["length"]
+    assert social["naive"]["length"] <= social["length"]
+    if cap is not None:
+        assert 1.0 <= social["detour"]["detour"] <= cap

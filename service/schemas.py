@@ -564,7 +564,8 @@ class ProblemOut(BaseModel):
     line: int | None = Field(None, description="invalid_tracks: line of the file at fault")
     sample: int | None = Field(None, description="invalid_tracks: sample index at fault")
     reason: str | None = Field(None, description="invalid_obstacle: why the geometry is "
-                               "invalid; not_ready: store_full")
+                               "invalid; not_ready: store_full or warming_up; overloaded: "
+                               "warming_up")
     free_fraction: float | None = Field(None, description="invalid_parameter (samples): the "
                                         "free share of the field's bounds")
     npz: str | None = Field(None, description="limit_exceeded of include=grids: where the "

@@ -74,6 +74,19 @@ def _has_negative_zero(values: np.ndarray) -> bool:
     return bool(zeros.any() and np.signbit(values[zeros]).any())
 
 
+def _digest_of(bounds: Sequence[float], grids: Sequence[np.ndarray],
+               obstacles: Sequence[BaseGeometry]) -> str:
+    """The v1 content digest of a field's values exactly as given (signed zeros included)."""
+    hasher = hashlib.sha256(b"crowdpath-field-v1")
+    hasher.update(np.asarray(bounds, dtype="<f8").tobytes())
+    hasher.update(np.asarray(grids[0].shape, dtype="<i8").tobytes())
+    for grid in grids:
+        hasher.update(np.ascontiguousarray(grid, dtype="<f8").tobytes())
+    for polygon in obstacles:
+        hasher.update(shapely.to_wkb(polygon, byte_order=1))
+    return hasher.hexdigest()[:32]
+
+
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
@@ -370,14 +383,36 @@ class CrowdField:
         return values
 
     def _compute_digest(self) -> str:
-        hasher = hashlib.sha256(b"crowdpath-field-v1")
-        hasher.update(np.asarray(self.bounds, dtype="<f8").tobytes())
-        hasher.update(np.asarray(self.shape, dtype="<i8").tobytes())
-        for grid in (self.density, self.velocity_x, self.velocity_y, self.variance):
-            hasher.update(np.ascontiguousarray(grid, dtype="<f8").tobytes())
-        for polygon in self.obstacles:
-            hasher.update(shapely.to_wkb(polygon, byte_order=1))
-        return hasher.hexdigest()[:32]
+        return _digest_of(self.bounds, (self.density, self.velocity_x, self.velocity_y,
+                                        self.variance), self.obstacles)
+
+    @classmethod
+    def restore(
+        cls,
+        digest: str,
+        bounds: Sequence[float],
+        density: object,
+        velocity_x: object,
+        velocity_y: object,
+        variance: object,
+        obstacles: Sequence[BaseGeometry] = (),
+    ) -> "CrowdField":
+        """Build a stored field again under the digest it was stored with (its id).
+
+        Fields stored before signed zeros were kept as 0.0 may hold -0.0, and their digest is
+        that of the values as written: such a field is rebuilt as any field (0.0 for -0.0)
+        but keeps its digest, so its id, its roadmaps' ids and the caches keyed by it stay
+        what they were. Raises :class:`InvalidFieldError` when neither the field's digest nor
+        that of the values as written is ``digest`` (the record is not what was stored).
+        """
+        field_ = cls.from_grids(bounds, density, velocity_x, velocity_y, variance, obstacles)
+        if field_.digest != digest:
+            grids = [_as_grid(name, values, None) for name, values in
+                     zip(GRID_NAMES, (density, velocity_x, velocity_y, variance))]
+            if _digest_of(_check_bounds(bounds), grids, _check_obstacles(obstacles)) != digest:
+                raise InvalidFieldError(f"stored field {digest} does not match its digest")
+            object.__setattr__(field_, "digest", digest)
+        return field_
 
 
 def uniform_field(

@@ -33,6 +33,7 @@ from core.field import (
     _check_free_space,
     _check_non_negative,
     _check_obstacles,
+    _digest_of,
     _has_negative_zero,
     _readonly,
 )
@@ -94,6 +95,18 @@ def _check_period(period: object, times: np.ndarray) -> float | None:
             "one period; drop the last slice if it repeats the first", parameter="period",
             span=span)
     return value
+
+
+def _time_digest_of(times: np.ndarray, period: float | None, slice_digests: Sequence[str]
+                    ) -> str:
+    """The v1 digest of a time-dependent field from its instants (as given), period and
+    slices' digests."""
+    hasher = hashlib.sha256(b"crowdpath-timefield-v1")
+    hasher.update(np.asarray(times, dtype="<f8").tobytes())
+    hasher.update(np.asarray([-1.0 if period is None else period], dtype="<f8").tobytes())
+    for slice_digest in slice_digests:
+        hasher.update(slice_digest.encode())
+    return hasher.hexdigest()[:32]
 
 
 def _as_stack(name: str, values: object, count: int, shape: tuple[int, int] | None
@@ -339,13 +352,38 @@ class TimeDependentField:
         return snapshot
 
     def _compute_digest(self) -> str:
-        hasher = hashlib.sha256(b"crowdpath-timefield-v1")
-        hasher.update(np.asarray(self.times, dtype="<f8").tobytes())
-        hasher.update(np.asarray([-1.0 if self.period is None else self.period],
-                                 dtype="<f8").tobytes())
-        for piece in self.slices:
-            hasher.update(piece.digest.encode())
-        return hasher.hexdigest()[:32]
+        return _time_digest_of(self.times, self.period, [piece.digest for piece in self.slices])
+
+    @classmethod
+    def restore(
+        cls,
+        digest: str,
+        bounds: Sequence[float],
+        times: object,
+        density: object,
+        velocity_x: object,
+        velocity_y: object,
+        variance: object,
+        obstacles: Sequence[BaseGeometry] = (),
+        period: float | None = None,
+    ) -> TimeDependentField:
+        """Build a stored field again under the digest it was stored with (its id), as
+        :meth:`CrowdField.restore` does: a field stored with -0.0 in its times or grids keeps
+        the digest of the values as written. Raises :class:`InvalidFieldError` when neither
+        digest is ``digest``."""
+        field_ = cls.from_grids(bounds, times, density, velocity_x, velocity_y, variance,
+                                obstacles, period)
+        if field_.digest != digest:
+            box, polygons = _check_bounds(bounds), _check_obstacles(obstacles)
+            stamps = np.asarray(times, dtype=np.float64).reshape(-1)
+            stacks = [np.asarray(values, dtype=np.float64)
+                      for values in (density, velocity_x, velocity_y, variance)]
+            written = [_digest_of(box, [stack[k] for stack in stacks], polygons)
+                       for k in range(stamps.size)]
+            if _time_digest_of(stamps, field_.period, written) != digest:
+                raise InvalidFieldError(f"stored field {digest} does not match its digest")
+            object.__setattr__(field_, "digest", digest)
+        return field_
 
 
 def is_time_dependent(value: object) -> bool:

@@ -20,7 +20,6 @@ from core import (
     CostModel,
     CrowdField,
     FlowComponent,
-    InvalidFieldError,
     InvalidObstacleError,
     Objective,
     PlanResult,
@@ -403,16 +402,12 @@ def field_from_record(record: FieldRecord) -> CrowdField | TimeDependentField:
     obstacles = geometries_to_polygons(record.obstacles)
     if record.times is not None:
         period = record.grids.get("period")
-        field = TimeDependentField.from_grids(
-            record.bounds, record.times, *(record.grids[n] for n in GRID_NAMES),
+        return TimeDependentField.restore(
+            record.id, record.bounds, record.times, *(record.grids[n] for n in GRID_NAMES),
             obstacles=obstacles,
             period=None if period is None else float(np.asarray(period).reshape(-1)[0]))
-    else:
-        field = CrowdField.from_grids(record.bounds, *(record.grids[n] for n in GRID_NAMES),
-                                      obstacles=obstacles)
-    if field.digest != record.id:
-        raise InvalidFieldError(f"stored field {record.id} does not match its digest")
-    return field
+    return CrowdField.restore(record.id, record.bounds, *(record.grids[n] for n in GRID_NAMES),
+                              obstacles=obstacles)
 
 
 def roadmap_params(spec: RoadmapSpec, settings: Settings,

@@ -178,3 +178,50 @@ def test_uniform_field_helper():
     s = f.sample(np.array([[1.3, 0.4]]))
     assert s.density[0] == pytest.approx(0.7)
     np.testing.assert_allclose(s.velocity[0], [0.1, -0.2])
+
+
+def written_digest(bounds, grids, obstacles) -> str:
+    """The v1 field digest of values exactly as written, spelled out from its format: the
+    digest fields stored before signed zeros were kept as 0.0 carry as their id."""
+    import hashlib
+
+    hasher = hashlib.sha256(b"crowdpath-field-v1")
+    hasher.update(np.asarray(bounds, dtype="<f8").tobytes())
+    hasher.update(np.asarray(grids[0].shape, dtype="<i8").tobytes())
+    for grid in grids:
+        hasher.update(np.ascontiguousarray(grid, dtype="<f8").tobytes())
+    for polygon in obstacles:
+        hasher.update(shapely.to_wkb(polygon, byte_order=1))
+    return hasher.hexdigest()[:32]
+
+
+def signed_zero_grids():
+    g = grids(value=0.0)
+    g[0][:] = 1.0
+    g[1][0, :] = -0.0  # velocity_x: a row of -0.0, as the vortex scene's grids hold
+    return g
+
+
+def test_a_field_stored_with_signed_zeros_is_restored_under_the_digest_it_was_stored_with():
+    # A store written before -0.0 was kept as 0.0 holds such a field under the digest of its
+    # values as written; it must load again under that id (an acknowledged upload is never
+    # lost), with the values any field of that content has.
+    # The obstacle as a store holds it: normalised, as fields keep their obstacles.
+    g, box = signed_zero_grids(), shapely.normalize(shapely.box(-0.0, 0.0, 1.0, 1.0))
+    stored_id = written_digest(BOUNDS, g, [box])
+    fresh = CrowdField.from_grids(BOUNDS, *g, obstacles=[box])
+    assert fresh.digest != stored_id  # so a plain rebuild would not find it
+    restored = CrowdField.restore(stored_id, BOUNDS, *g, obstacles=[box])
+    assert restored.digest == stored_id
+    for name in ("density", "velocity_x", "velocity_y", "variance"):
+        np.testing.assert_array_equal(getattr(restored, name), getattr(fresh, name))
+        assert not np.signbit(getattr(restored, name)).any()
+    assert CrowdField.restore(fresh.digest, BOUNDS, *g, obstacles=[box]).digest == fresh.digest
+
+
+def test_a_stored_field_whose_values_match_neither_digest_is_refused():
+    g = signed_zero_grids()
+    stored_id = written_digest(BOUNDS, g, [])
+    g[3][1, 1] = 0.25  # a value changed since it was stored
+    with pytest.raises(InvalidFieldError, match="does not match its digest"):
+        CrowdField.restore(stored_id, BOUNDS, *g)

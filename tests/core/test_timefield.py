@@ -134,3 +134,31 @@ def test_pickles_for_worker_processes():
     back = pickle.loads(pickle.dumps(f))
     assert back.digest == f.digest and back.period == 40.0
     assert back.at(15.0).density[0, 0] == pytest.approx(2.0)
+
+
+def test_a_time_field_stored_with_signed_zeros_is_restored_under_the_digest_it_was_stored_with():
+    # As for static fields: the digest of the values as written (times and slices with
+    # their -0.0) is the id such a field was stored under before -0.0 was kept as 0.0.
+    import hashlib
+
+    from tests.core.test_field import BOUNDS, signed_zero_grids, written_digest
+
+    g = signed_zero_grids()
+    stacks = [np.stack([grid, grid + 0.5 * (k == 0)]) for k, grid in enumerate(g)]
+    times = np.array([-0.0, 60.0])
+    hasher = hashlib.sha256(b"crowdpath-timefield-v1")
+    hasher.update(times.astype("<f8").tobytes())
+    hasher.update(np.asarray([-1.0], dtype="<f8").tobytes())
+    for k in range(2):
+        hasher.update(written_digest(BOUNDS, [s[k] for s in stacks], []).encode())
+    stored_id = hasher.hexdigest()[:32]
+    fresh = TimeDependentField.from_grids(BOUNDS, times, *stacks)
+    assert fresh.digest != stored_id
+    restored = TimeDependentField.restore(stored_id, BOUNDS, times, *stacks)
+    assert restored.digest == stored_id
+    assert not np.signbit(restored.times).any()
+    assert [s.digest for s in restored.slices] == [s.digest for s in fresh.slices]
+    assert TimeDependentField.restore(fresh.digest, BOUNDS, times, *stacks).digest == fresh.digest
+    stacks[2][1, 0, 0] = 0.5  # changed since it was stored
+    with pytest.raises(InvalidFieldError, match="does not match its digest"):
+        TimeDependentField.restore(stored_id, BOUNDS, times, *stacks)

@@ -89,7 +89,9 @@ class BuildJob:
     seconds: float | None = None
     error: dict[str, Any] | None = None
     started: float = field(default_factory=time.time)
-    explicit: bool = False  # an explicit build is ready only once its arc costs are too
+    # An explicit build was accepted for it: it completes even if the plan that began it
+    # gives up, and it is ready only once stored and its arc costs integrated.
+    explicit: bool = False
     claim: Claim | None = None  # this replica's claim while it builds
     began: float | None = None  # time.perf_counter() when this replica began building
     stored: bool = False  # whether the roadmap is known to be in the store

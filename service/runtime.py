@@ -22,14 +22,13 @@ from core import (
     PlannerCache,
     RoadmapParams,
 )
+from service.admission import BuildQueue, HeavyPool, TenantSlots
+from service.auth import OPEN_TENANT
+from service.build_workers import BuildWorkers
+from service.cluster import Coordinator, LocalCoordinator
 from service.convert import field_from_record
 from service.metrics import Metrics, PoolCollector
 from service.problems import not_found
-from service.settings import Settings
-from service.admission import BuildQueue, HeavyPool, TenantSlots
-from service.build_workers import BuildWorkers
-from service.auth import OPEN_TENANT
-from service.cluster import Coordinator, LocalCoordinator
 from service.roadmaps import (  # noqa: F401 - the routes' names for builds and statuses
     BUILD_FAILED,
     FINISHED,
@@ -39,6 +38,7 @@ from service.roadmaps import (  # noqa: F401 - the routes' names for builds and 
     roadmap_unusable,
     stored_job,
 )
+from service.settings import Settings
 from service.store import FieldStore, StoreFull, TenantStore
 from service.store.watch import WatchedStore, WriteHealth
 

@@ -14,7 +14,6 @@ Builds are held at a stage by events (``HeldBuild``), never by how fast the mach
 from __future__ import annotations
 
 import threading
-import time
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -42,7 +41,7 @@ class HeldBuild:
         self.held = False
         real = core_roadmap.build_roadmap
 
-        def build(field, params=RoadmapParams(), progress=None):
+        def build(field, params=None, progress=None):
             def report(stage_: str, done: float) -> None:
                 if stage_ == self.stage and not self.held:
                     self.held = True
@@ -50,7 +49,7 @@ class HeldBuild:
                     assert self.gate.wait(60)
                 if progress is not None:
                     progress(stage_, done)
-            return real(field, params, report)
+            return real(field, params or RoadmapParams(), report)
 
         monkeypatch.setattr(roadmaps_module, "build_roadmap", build)
 

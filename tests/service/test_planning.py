@@ -739,13 +739,13 @@ WIDE = {"samples": 3000, "radius_factor": 10.0}  # ~4.5 M expected edges (the co
 def test_a_roadmap_over_the_edge_budget_is_refused_before_any_work(make_client, monkeypatch):
     """Any key may ask for a plan: a huge radius_factor must not start a build that runs
     the machine out of memory. The 413 names the limit and the parameter to lower."""
-    import service.runtime
+    import service.roadmaps
 
     client = make_client(max_roadmap_edges=1_000_000)
     field_id = upload(client, field_body("blob"))
     builds = []
-    real_build = service.runtime.build_roadmap
-    monkeypatch.setattr(service.runtime, "build_roadmap",
+    real_build = service.roadmaps.build_roadmap
+    monkeypatch.setattr(service.roadmaps, "build_roadmap",
                         lambda *args, **kw: builds.append(args) or real_build(*args, **kw))
     for path, body in ((f"/v1/fields/{field_id}/plan", plan_body(roadmap=WIDE)),
                        (f"/v1/fields/{field_id}/plans",
@@ -762,6 +762,7 @@ def test_a_roadmap_over_the_edge_budget_is_refused_before_any_work(make_client, 
     assert builds == []
     assert client.get(f"/v1/fields/{field_id}/roadmaps").json() == []  # no job, nothing stored
     assert plan(client, field_id)["roadmap"]["edges"] > 0  # a roadmap within budget builds
+    assert len(builds) == 1  # through the function watched, so the empty list above means it
 
 
 def test_the_default_edge_budget_fits_the_default_and_benchmark_roadmaps():

@@ -25,7 +25,8 @@ from fastapi.dependencies.models import Dependant
 from fastapi.routing import APIRoute, iter_route_contexts
 from starlette.requests import Request
 from starlette.responses import Response
-from starlette.routing import BaseRoute, Match
+from starlette.routing import BaseRoute, Match, Mount
+from starlette.staticfiles import StaticFiles
 from starlette.types import ASGIApp, Scope
 
 #: The FastAPI releases this module is known to work with (a pip requirement specifier):
@@ -37,10 +38,14 @@ __all__ = ["FASTAPI_VERSIONS", "HandlerRoute", "RouteInfo", "Signature", "depend
            "route_list", "router_front", "signature"]
 
 
+#: The methods starlette's StaticFiles answers.
+STATIC_FILE_METHODS = frozenset({"GET", "HEAD"})
+
+
 class RouteInfo(NamedTuple):
     """One route as the router sees it (an included router's routes with their prefix and
-    the including router's dependencies). ``methods`` is None for a mount, whose own app
-    answers every method. ``context`` is FastAPI's own object, to hand back to
+    the including router's dependencies). ``methods`` is None for a mount whose app's
+    methods are not known (it names its own in its 405s). ``context`` is FastAPI's own object, to hand back to
     :func:`match`; ``resolved`` is to hand to :func:`dependency_calls`."""
 
     path: str
@@ -53,13 +58,16 @@ class RouteInfo(NamedTuple):
 
 def route_list(routes: FastAPI | list) -> list[RouteInfo]:
     """The routes a request is matched against, in the router's order (an app's, or a
-    list such as ``app.router.routes``)."""
+    list such as ``app.router.routes``). A mount of static files takes GET and HEAD
+    (starlette names them in its 405 only from 1.x on)."""
     if isinstance(routes, FastAPI):
         routes = routes.router.routes
     out = []
     for context in iter_route_contexts(routes):
         route = context.original_route
         methods = getattr(context, "methods", None)
+        if isinstance(route, Mount) and isinstance(route.app, StaticFiles):
+            methods = STATIC_FILE_METHODS
         dependant = None
         if isinstance(route, APIRoute):
             dependant = getattr(context, "dependant", None) or route.dependant
@@ -78,8 +86,8 @@ def match(info: RouteInfo, scope: Scope) -> tuple[Match, dict[str, Any]]:
 
 
 def methods_on_path(routes: list[RouteInfo], scope: Scope) -> set[str]:
-    """Every method the routes whose path matches ``scope`` take (mounts left out: they
-    name their own)."""
+    """Every method the routes whose path matches ``scope`` take (mounts of unknown apps
+    left out: they name their own)."""
     allowed: set[str] = set()
     for info in routes:
         if info.methods is not None and match(info, scope)[0] is not Match.NONE:

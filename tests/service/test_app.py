@@ -7,6 +7,7 @@ import re
 
 import pytest
 from opentelemetry import trace
+from starlette.routing import Mount
 
 from service.auth import key_digest
 from service.fastapi_internals import route_list
@@ -57,7 +58,7 @@ def concrete_paths(app) -> list[str]:
     paths = []
     for route in route_list(app):
         path = re.sub(r"\{[^}]*\}", "x", route.path)
-        if route.methods is None:  # a mount: its own app answers what lies under it
+        if isinstance(route.route, Mount):  # its own app answers what lies under it
             path += "/x"
         if path not in paths:
             paths.append(path)

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install system-packages warm-up run test bench experiments figures openapi constraints clean
+.PHONY: install system-packages warm-up run test test-lowest bench experiments figures openapi constraints clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -32,6 +32,24 @@ warm-up: install
 
 test: install system-packages warm-up
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
+
+# The same tests on the lowest versions pyproject.toml's bounds allow (uv's lowest-direct:
+# every declared dependency at its lower bound, the rest as they resolve), in a venv of their
+# own; its kernels get a cache of their own too (numba's cache is per numba version).
+LOWEST ?= .venv-lowest
+LOWEST_ENV := NUMBA_CACHE_DIR=$(abspath $(LOWEST))/numba-cache
+
+$(LOWEST)/.installed: pyproject.toml
+	rm -rf $(LOWEST)
+	$(PYTHON) -m venv $(LOWEST)
+	$(LOWEST)/bin/pip install --quiet --disable-pip-version-check uv
+	$(LOWEST)/bin/uv pip install --quiet --python $(LOWEST)/bin/python \
+		--resolution lowest-direct -e '.[test]'
+	touch $@
+
+test-lowest: $(LOWEST)/.installed system-packages
+	$(LOWEST_ENV) $(LOWEST)/bin/python -c "from core import warm_up; warm_up()"
+	$(LOWEST_ENV) $(LOWEST)/bin/python -m pytest -n 2 --dist loadfile -q
 
 bench: install
 	$(BIN)/python bench/core_bench.py

@@ -17,6 +17,7 @@ import os
 import shutil
 import subprocess
 import sys
+import threading
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
@@ -310,9 +311,36 @@ def block_id(client) -> str:
     return upload(client, field_body("blob", obstacles=BLOCK))
 
 
-#: A roadmap whose build takes seconds in-process, far beyond a 0.2 s request timeout even
-#: when a busy machine delays the timeout: a 40,000-sample one sometimes finished first.
-CANCELLED_SAMPLES = 120_000
+class HeldBuild:
+    """Holds the first in-process build that reports ``stage`` until :meth:`release`
+    (tests build in-process: ``build_processes`` 0), telling when it got there."""
+
+    def __init__(self, monkeypatch, stage: str) -> None:
+        import service.roadmaps as roadmaps_module
+        from core import RoadmapParams
+        from core import roadmap as core_roadmap
+
+        self.stage, self.entered, self.gate = stage, threading.Event(), threading.Event()
+        self.held = False
+        real = core_roadmap.build_roadmap
+
+        def build(field, params=None, progress=None):
+            def report(stage_: str, done: float) -> None:
+                if stage_ == self.stage and not self.held:
+                    self.held = True
+                    self.entered.set()
+                    assert self.gate.wait(60)
+                if progress is not None:
+                    progress(stage_, done)
+            return real(field, params or RoadmapParams(), report)
+
+        monkeypatch.setattr(roadmaps_module, "build_roadmap", build)
+
+    def wait_entered(self) -> None:
+        assert self.entered.wait(60), "the build never reached its held stage"
+
+    def release(self) -> None:
+        self.gate.set()
 
 
 def assert_cancelled_build_left_nothing(client, field_id: str, samples: int) -> None:

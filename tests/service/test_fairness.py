@@ -16,6 +16,7 @@ import json
 import threading
 import time
 from collections import Counter
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import httpx
@@ -24,7 +25,7 @@ import pytest
 
 from service.problems import ServiceError
 from service.admission import HeavyPool
-from tests.service.conftest import (CANCELLED_SAMPLES, assert_cancelled_build_left_nothing,
+from tests.service.conftest import (HeldBuild, assert_cancelled_build_left_nothing,
                                     assert_problem,
                                     field_body, plan_body, upload)
 from tests.service.servers import CrashServer, wait_for
@@ -304,16 +305,29 @@ def test_work_answered_504_stops_and_frees_its_thread(tmp_path, allow_5xx):
 
 
 # -- a cold plan's build, in process ----------------------------------------------------------
-def test_a_cold_plan_answered_504_stops_its_build_without_failing_it(make_client, allow_5xx):
-    client = make_client(request_timeout=0.2, max_samples=CANCELLED_SAMPLES)
+#: Samples of the roadmap a cold plan builds while held (small: the hold, not its size, makes
+#: the request time out).
+HELD_SAMPLES = 600
+
+
+def test_a_cold_plan_answered_504_stops_its_build_without_failing_it(make_client, monkeypatch,
+                                                                       allow_5xx):
+    # The build is held at its neighbour search until the 504 has been answered, so the
+    # request gives up mid-build however fast the machine is.
+    held = HeldBuild(monkeypatch, "neighbours")
+    client = make_client(request_timeout=0.3)
     fid = upload(client, field_body("blob"))
-    r = client.post(f"/v1/fields/{fid}/plan", json=plan_body(samples=CANCELLED_SAMPLES))
-    assert_problem(r, 504, "timeout")
+    with ThreadPoolExecutor(1) as pool:
+        answer = pool.submit(client.post, f"/v1/fields/{fid}/plan",
+                             json=plan_body(samples=HELD_SAMPLES))
+        held.wait_entered()
+        assert_problem(answer.result(timeout=60), 504, "timeout")
+    held.release()
     # Nothing failed (the request gave up), so no build is reported failed; the roadmap
     # was not finished, so none is cached or stored.
-    assert_cancelled_build_left_nothing(client, fid, CANCELLED_SAMPLES)
+    assert_cancelled_build_left_nothing(client, fid, HELD_SAMPLES)
     # Its claim was given up: an explicit build of the same roadmap runs and is ready.
-    r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": CANCELLED_SAMPLES})
+    r = client.post(f"/v1/fields/{fid}/roadmaps", json={"samples": HELD_SAMPLES})
     assert r.status_code == 202, r.text
     href = r.json()["href"]
     assert wait_for(lambda: client.get(href).json()["status"] in ("ready", "failed") or None,

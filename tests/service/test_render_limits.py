@@ -13,12 +13,13 @@ from matplotlib.image import imread
 import service.routes.render as render_module
 from service.auth import key_digest
 from tests.service.conftest import (
+    HeldBuild,
     assert_cancelled_build_left_nothing,
     assert_problem,
     field_body,
     upload,
 )
-from tests.service.test_roadmap_registry import HeldBuild
+
 
 #: Samples of the roadmap a picture builds while held (small: the hold, not its size, makes
 #: the request time out).

@@ -13,7 +13,6 @@ Builds are held at a stage by events (``HeldBuild``), never by how fast the mach
 
 from __future__ import annotations
 
-import threading
 from concurrent.futures import ThreadPoolExecutor
 
 import numpy as np
@@ -21,43 +20,12 @@ import pytest
 from fastapi.testclient import TestClient
 
 from core import RoadmapParams, roadmap_key
-from core import roadmap as core_roadmap
 from service.app import create_app
 from service.settings import Settings
-from tests.service.conftest import LIMITS, assert_problem, field_body, upload
+from tests.service.conftest import LIMITS, HeldBuild, assert_problem, field_body, upload
 from tests.service.servers import wait_for
 
 SPEC = {"samples": 600, "seed": 5, "sampler": "uniform"}
-
-
-class HeldBuild:
-    """Holds the first in-process build that reports ``stage`` until :meth:`release`
-    (tests build in-process: ``build_processes`` 0), telling when it got there."""
-
-    def __init__(self, monkeypatch, stage: str) -> None:
-        import service.roadmaps as roadmaps_module
-
-        self.stage, self.entered, self.gate = stage, threading.Event(), threading.Event()
-        self.held = False
-        real = core_roadmap.build_roadmap
-
-        def build(field, params=None, progress=None):
-            def report(stage_: str, done: float) -> None:
-                if stage_ == self.stage and not self.held:
-                    self.held = True
-                    self.entered.set()
-                    assert self.gate.wait(60)
-                if progress is not None:
-                    progress(stage_, done)
-            return real(field, params or RoadmapParams(), report)
-
-        monkeypatch.setattr(roadmaps_module, "build_roadmap", build)
-
-    def wait_entered(self) -> None:
-        assert self.entered.wait(60), "the build never reached its held stage"
-
-    def release(self) -> None:
-        self.gate.set()
 
 
 @pytest.fixture(params=["sqlite", "postgres"])

@@ -276,6 +276,13 @@ def test_work_answered_504_stops_and_frees_its_thread(tmp_path, allow_5xx):
                    request_timeout=str(timeout))
     try:
         fid, quiet_fid = flood_field(server), quiet_field(server)
+        # What a pair costs on this machine now, so that "promptly" below is a share of the
+        # batch's own uncancelled length, not seconds that a busy machine may exceed.
+        with httpx.Client(base_url=server.url, headers=auth("flood-key"), timeout=120) as c:
+            began = time.monotonic()
+            assert c.post(f"/v1/fields/{fid}/plans",
+                          json=batch(np.random.default_rng(99), 4)).status_code == 200
+            pair_seconds = (time.monotonic() - began) / 4
         answers: list[tuple[int, float]] = []
 
         def flood(seed: int) -> None:
@@ -293,12 +300,15 @@ def test_work_answered_504_stops_and_frees_its_thread(tmp_path, allow_5xx):
             thread.join(120)
         assert [status for status, _ in answers] == [504, 504], answers
         last_504 = max(at for _, at in answers)
-        # A cancelled batch stops at its next pair: the threads are free well within one
-        # more timeout (uncancelled, each would run for many timeouts more).
-        wait_for(lambda: True if heavy_running(server) == 0 else None, 60, 0.05,
+        # A cancelled batch stops at its next pair: the threads are free within a small
+        # share of the time the batch would still have run uncancelled (1,000 pairs).
+        uncancelled = 1000 * pair_seconds - timeout
+        wait_for(lambda: True if heavy_running(server) == 0 else None, 300, 0.05,
                  "the heavy threads to become free")
         freed_after = time.monotonic() - last_504
-        assert freed_after < timeout, f"threads busy {freed_after:.1f} s after the 504s"
+        assert freed_after < uncancelled / 4, (
+            f"threads busy {freed_after:.1f} s after the 504s, of {uncancelled:.1f} s the "
+            "batches had left")
         assert quiet_plans(server, quiet_fid, 2) == [200, 200]
     finally:
         server.stop()

@@ -19,9 +19,9 @@ from core import warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
-from service.metrics import CLIENT_CLOSED_REQUEST
 from service.fastapi_internals import (RouteInfo, install_router_front, methods_on_path,
                                        openapi_extras, route_list)
+from service.metrics import CLIENT_CLOSED_REQUEST
 from service.openapi_problems import document_problems
 from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
 from service.routes import estimates, fields, ops, planning, render, viewer

@@ -33,9 +33,9 @@ from starlette.types import ASGIApp, Scope
 #: the lowest is ``make test-lowest``'s, the highest ``constraints.txt``'s.
 FASTAPI_VERSIONS = ">=0.142,<0.169"
 
-__all__ = ["FASTAPI_VERSIONS", "HandlerRoute", "RouteInfo", "Signature", "dependency_calls",
-           "install_router_front", "match", "methods_on_path", "openapi_extras",
-           "route_list", "router_front", "signature"]
+__all__ = ["FASTAPI_VERSIONS", "STATIC_FILE_METHODS", "HandlerRoute", "RouteInfo", "Signature",
+           "dependency_calls", "install_router_front", "match", "methods_on_path",
+           "openapi_extras", "route_list", "router_front", "set_router_front", "signature"]
 
 
 #: The methods starlette's StaticFiles answers.

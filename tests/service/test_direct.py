@@ -12,6 +12,7 @@ from fastapi.testclient import TestClient
 
 from service.app import create_app
 from service.auth import key_digest
+from service.fastapi_internals import router_front, set_router_front
 from service.routes import planning
 from service.routes.common import JSONResponse, runtime, service_runtime, writable_runtime
 from service.routes.direct import DirectRoute, FastLane
@@ -154,7 +155,7 @@ class WalkRecorder:
 
 
 def test_a_direct_request_goes_past_the_routers_walk_and_others_take_it(probe):
-    lane = probe.app.router.middleware_stack
+    lane = router_front(probe.app)
     assert isinstance(lane, FastLane)
     with WalkRecorder(lane) as walk:
         r = probe.post("/probe/f%20one/read", headers=auth("alpha-ro"))
@@ -197,7 +198,7 @@ def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blo
         ("POST", f"{base}/plan/", plan_body()),
     ]
     client.post(f"{base}/plan", json=plan_body())  # build the roadmap and trees first
-    lane = client.app.router.middleware_stack
+    lane = router_front(client.app)
 
     def send_all() -> list:
         return [client.request(method, path, json=body, follow_redirects=False)
@@ -208,11 +209,11 @@ def test_planning_answers_are_the_same_through_the_lane_and_the_walk(client, blo
         answers["lane"] = send_all()
     # Only the 405 took the walk (the trailing slash is redirected before the router).
     assert walk.paths == [f"{base}/plan"]
-    client.app.router.middleware_stack = lane.app
+    set_router_front(client.app, lane.app)
     try:
         answers["walk"] = send_all()
     finally:
-        client.app.router.middleware_stack = lane
+        set_router_front(client.app, lane)
     statuses = [r.status_code for r in answers["lane"]]
     assert statuses == [200, 200, 200, 307, 422, 422, 404, 405, 307]
     for (method, path, _), a, b in zip(requests, answers["lane"], answers["walk"]):

@@ -52,6 +52,7 @@ class KernelCache:
     path: str | None
 
     def describe(self) -> str:
+        """Where the kernels are cached, in a few words for a log line or the CLI."""
         if self.kind == "not cached":
             return (f"not cached: compiled in every process into {self.path} (removed at "
                     "exit)")

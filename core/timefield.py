@@ -97,6 +97,12 @@ def _check_period(period: object, times: np.ndarray) -> float | None:
     return value
 
 
+def _unpickled(cls: type, args: tuple, digest: str) -> "TimeDependentField":
+    field_ = cls(*args)
+    object.__setattr__(field_, "digest", digest)
+    return field_
+
+
 def _time_digest_of(times: np.ndarray, period: float | None, slice_digests: Sequence[str]
                     ) -> str:
     """The v1 digest of a time-dependent field from its instants (as given), period and
@@ -160,8 +166,9 @@ class TimeDependentField:
 
     def __reduce__(self):
         # Picklable (e.g. to a build worker process): the lock and snapshot cache are made
-        # again, the slices (which pickle as CrowdFields do) kept.
-        return (type(self), (self.times, self.slices, self.period))
+        # again, the slices (which pickle as CrowdFields do) kept, and so is the digest (a
+        # restored field's may be the one it was stored under, not its content's today).
+        return (_unpickled, (type(self), (self.times, self.slices, self.period), self.digest))
 
     # -- construction -------------------------------------------------------------------
     @classmethod

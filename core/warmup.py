@@ -67,25 +67,53 @@ class KernelWarmUp:
 
     def run(self, warm: Callable[[], object]) -> object:
         """Call ``warm`` as this process's warm-up: :meth:`loading` meanwhile."""
-        with self._lock:
-            self._running += 1
+        self._begin()
         ok = False
         try:
             result = warm()
             ok = True
             return result
         finally:
-            with self._lock:
-                self._running -= 1
-                self._loaded = self._loaded or ok
-                waiters = self._waiters if not self.loading() else []
-                if waiters:
-                    self._waiters = []
-            for callback in waiters:
-                try:
-                    callback()
-                except Exception:  # one waiter's failure must not keep the others waiting
-                    log.exception("a callback waiting for the compiled kernels raised")
+            self._end(ok)
+
+    def start(self, warm: Callable[[], object], name: str = "warm-up") -> threading.Thread:
+        """Call ``warm`` as this process's warm-up on a new daemon thread, and return it.
+        :meth:`loading` is true from before this returns: a request that arrives while the
+        thread is still starting waits for the kernels like any other."""
+        self._begin()
+
+        def body() -> None:
+            ok = False
+            try:
+                warm()
+                ok = True
+            finally:
+                self._end(ok)
+
+        thread = threading.Thread(target=body, name=name, daemon=True)
+        try:
+            thread.start()
+        except BaseException:
+            self._end(False)
+            raise
+        return thread
+
+    def _begin(self) -> None:
+        with self._lock:
+            self._running += 1
+
+    def _end(self, ok: bool) -> None:
+        with self._lock:
+            self._running -= 1
+            self._loaded = self._loaded or ok
+            waiters = self._waiters if not self.loading() else []
+            if waiters:
+                self._waiters = []
+        for callback in waiters:
+            try:
+                callback()
+            except Exception:  # one waiter's failure must not keep the others waiting
+                log.exception("a callback waiting for the compiled kernels raised")
 
 
 #: This process's kernels (:func:`warm_up` loads them).

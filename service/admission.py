@@ -47,23 +47,25 @@ KERNEL_RETRY_AFTER = 10
 
 class KernelGate:
     """Holds requests while the process's compiled kernels load (``kernels.loading()``), at
-    most ``most`` at once (None: no bound) and for at most ``seconds`` each; beyond either, a
-    503 problem (``overloaded``, reason ``warming_up``) with Retry-After. Once the kernels
-    are loaded it costs one attribute read."""
+    most ``most`` at once of each group (None: no bound; a group is a tenant for per-tenant
+    limits, or the one group ``""``) and for at most ``seconds`` each; beyond either, a 503
+    problem (``overloaded``, reason ``warming_up``) with Retry-After. Once the kernels are
+    loaded it costs one attribute read."""
 
     def __init__(self, warm_up: KernelWarmUp | None = None, most: int | None = None,
                  seconds: float = KERNEL_WAIT_SECONDS) -> None:
         self.kernels = warm_up if warm_up is not None else kernels
         self.most, self.seconds = most, seconds
-        self._waiting = 0
+        self._waiting: Counter[str] = Counter()
         self._lock = threading.Lock()
 
-    def waiting(self) -> int:
-        """Requests waiting for the kernels now."""
-        return self._waiting
+    def waiting(self, group: str | None = None) -> int:
+        """Requests waiting for the kernels now (of ``group``, or of every group)."""
+        return self._waiting.total() if group is None else self._waiting[group]
 
-    async def wait(self) -> None:
-        """Return once the kernels are loaded (at once if no warm-up runs), or raise the 503."""
+    async def wait(self, group: str = "") -> None:
+        """Return once the kernels are loaded (at once if no warm-up runs), or raise the 503
+        (``group``: whose bound the wait counts against)."""
         if not self.kernels.loading():
             return
         loop = asyncio.get_running_loop()
@@ -76,10 +78,10 @@ class KernelGate:
                 pass
 
         with self._lock:
-            if self.most is not None and self._waiting >= self.most:
-                raise warming_up(f"{self._waiting} requests already wait for them, the most "
-                                 f"that may ({self.most})")
-            self._waiting += 1
+            if self.most is not None and self._waiting[group] >= self.most:
+                raise warming_up(f"{self._waiting[group]} requests already wait for them, "
+                                 f"the most that may ({self.most})")
+            self._waiting[group] += 1
         try:
             if not self.kernels.call_when_loaded(wake):
                 return  # loaded meanwhile
@@ -89,7 +91,9 @@ class KernelGate:
                 raise warming_up(f"they did not load within {self.seconds:g} s") from None
         finally:
             with self._lock:
-                self._waiting -= 1
+                self._waiting[group] -= 1
+                if not self._waiting[group]:
+                    del self._waiting[group]
 
 
 def warming_up(why: str) -> ServiceError:
@@ -234,10 +238,11 @@ class TenantSlots:
     tenant's work cannot take every thread of a pool that others share."""
 
     def __init__(self, running: int, waiting: int, what: str, setting: str,
-                 timeout: float, gate: KernelGate | None = None) -> None:
+                 timeout: float, warm_up: KernelWarmUp | None = None) -> None:
         self.running, self.waiting, self.what, self.setting = running, waiting, what, setting
         self.timeout = timeout
-        self.gate = gate if gate is not None else KernelGate()
+        # While the kernels load a tenant may hold as many waiting as it may run and queue.
+        self.gate = KernelGate(warm_up, most=running + waiting)
         self._tenants: dict[str, _Turns] = {}
         self._lock = threading.Lock()
 
@@ -248,7 +253,7 @@ class TenantSlots:
         the compiled kernels load, it first waits for them (:class:`KernelGate`): the
         tenant's earlier work waits for them too, and that must not count as its time."""
         if self.gate.kernels.loading():
-            await self.gate.wait()
+            await self.gate.wait(tenant)
         loop = asyncio.get_running_loop()
         waiter: asyncio.Future | None = None
         with self._lock:

@@ -6,7 +6,7 @@ import logging
 import threading
 import time
 from contextlib import asynccontextmanager
-from typing import Any
+from typing import Any, Callable
 
 from fastapi import FastAPI
 from pydantic import BaseModel
@@ -15,7 +15,7 @@ from starlette.exceptions import HTTPException
 from starlette.requests import ClientDisconnect
 from starlette.types import ASGIApp, Message, Receive, Scope, Send
 
-from core import warm_up
+from core import kernels, warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
@@ -190,15 +190,17 @@ _warm_up_lock = threading.Lock()
 _warm_up_started = False
 
 
-def _warm_up_once() -> None:
+def _warm_up_once(then: Callable[[], object] | None = None) -> None:
     """Load core's compiled kernels on a background thread, once per process, so that the
     first plans do not pay for it (a second or so from the disk cache; compiling them on a
-    fresh install takes tens of seconds). Requests meanwhile are served as usual."""
+    fresh install takes a minute or more). Meanwhile /readyz answers 503 and heavy work waits
+    for them (``kernels.loading()`` is true before this returns). ``then`` is called once
+    they are loaded (at once if they already are): the build workers start then, so that
+    they load the kernels from a warm cache in a second or two, instead of compiling them
+    again at their lower priority after the gate has begun to send them builds."""
     global _warm_up_started
     with _warm_up_lock:
-        if _warm_up_started:
-            return
-        _warm_up_started = True
+        first, _warm_up_started = not _warm_up_started, True
 
     def run() -> None:
         try:
@@ -206,7 +208,10 @@ def _warm_up_once() -> None:
         except Exception:  # never fatal: the first plans load the kernels themselves
             log.exception("crowdpath: warming up the compiled kernels failed")
 
-    threading.Thread(target=run, name="warm-up", daemon=True).start()
+    if first:
+        kernels.start(run)
+    if then is not None and not kernels.call_when_loaded(then):
+        then()
 
 
 def _log_to_stderr(level: str) -> None:
@@ -243,9 +248,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         "CROWDPATH_API_KEYS for anything but local use", OPEN_TENANT)
         if settings.demo:
             await run_in_threadpool(runtime.load_demo)
-        _warm_up_once()
-        if runtime.build_workers is not None:
-            runtime.build_workers.start()  # its imports and kernels load meanwhile
+        _warm_up_once(then=None if runtime.build_workers is None
+                      else runtime.build_workers.start)
         yield
         runtime.close()
 

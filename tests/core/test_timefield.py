@@ -136,22 +136,30 @@ def test_pickles_for_worker_processes():
     assert back.at(15.0).density[0, 0] == pytest.approx(2.0)
 
 
+def _stored_with_signed_zeros_digest(stacks, times) -> str:
+    """The v1 digest of a time-dependent field's values exactly as written (times and slices
+    with their -0.0), spelled out from its format."""
+    import hashlib
+
+    from tests.core.test_field import BOUNDS, written_digest
+
+    hasher = hashlib.sha256(b"crowdpath-timefield-v1")
+    hasher.update(np.asarray(times, dtype="<f8").tobytes())
+    hasher.update(np.asarray([-1.0], dtype="<f8").tobytes())
+    for k in range(len(times)):
+        hasher.update(written_digest(BOUNDS, [s[k] for s in stacks], []).encode())
+    return hasher.hexdigest()[:32]
+
+
 def test_a_time_field_stored_with_signed_zeros_is_restored_under_the_digest_it_was_stored_with():
     # As for static fields: the digest of the values as written (times and slices with
     # their -0.0) is the id such a field was stored under before -0.0 was kept as 0.0.
-    import hashlib
-
-    from tests.core.test_field import BOUNDS, signed_zero_grids, written_digest
+    from tests.core.test_field import BOUNDS, signed_zero_grids
 
     g = signed_zero_grids()
     stacks = [np.stack([grid, grid + 0.5 * (k == 0)]) for k, grid in enumerate(g)]
     times = np.array([-0.0, 60.0])
-    hasher = hashlib.sha256(b"crowdpath-timefield-v1")
-    hasher.update(times.astype("<f8").tobytes())
-    hasher.update(np.asarray([-1.0], dtype="<f8").tobytes())
-    for k in range(2):
-        hasher.update(written_digest(BOUNDS, [s[k] for s in stacks], []).encode())
-    stored_id = hasher.hexdigest()[:32]
+    stored_id = _stored_with_signed_zeros_digest(stacks, times)
     fresh = TimeDependentField.from_grids(BOUNDS, times, *stacks)
     assert fresh.digest != stored_id
     restored = TimeDependentField.restore(stored_id, BOUNDS, times, *stacks)
@@ -162,3 +170,18 @@ def test_a_time_field_stored_with_signed_zeros_is_restored_under_the_digest_it_w
     stacks[2][1, 0, 0] = 0.5  # changed since it was stored
     with pytest.raises(InvalidFieldError, match="does not match its digest"):
         TimeDependentField.restore(stored_id, BOUNDS, times, *stacks)
+
+
+def test_a_restored_time_field_keeps_its_stored_digest_through_pickling():
+    # A build worker receives fields pickled: a field restored under the digest it was
+    # stored with must arrive under that digest, as static fields do.
+    import pickle
+
+    from tests.core.test_field import BOUNDS, signed_zero_grids
+
+    stacks = [np.stack([grid, grid]) for grid in signed_zero_grids()]
+    fresh = TimeDependentField.from_grids(BOUNDS, [0.0, 60.0], *stacks)
+    stored_id = _stored_with_signed_zeros_digest(stacks, np.array([-0.0, 60.0]))
+    restored = TimeDependentField.restore(stored_id, BOUNDS, [-0.0, 60.0], *stacks)
+    assert pickle.loads(pickle.dumps(restored)).digest == stored_id != fresh.digest
+    assert pickle.loads(pickle.dumps(fresh)).digest == fresh.digest

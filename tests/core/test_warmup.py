@@ -131,7 +131,7 @@ def test_warm_up_state_loading_only_while_a_first_warm_up_runs():
 
     worker = threading.Thread(target=state.run, args=(slow,))
     worker.start()
-    entered.wait(10)
+    assert entered.wait(10)
     assert state.loading()
     assert state.call_when_loaded(lambda: called.append(2))
     gate.set()

@@ -151,7 +151,8 @@ def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry
 
     async def scenario():
         held = [asyncio.create_task(pool.run(lambda: 1)) for _ in range(2)]
-        await asyncio.sleep(0.05)
+        while pool.gate.waiting() < 2:  # both have reached the gate
+            await asyncio.sleep(0)
         with pytest.raises(ServiceError) as refused:
             await pool.run(lambda: 2)
         err = refused.value
@@ -166,6 +167,79 @@ def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry
         release.set()
         thread.join(10)
         pool.close()
+
+
+def test_pictures_waiting_for_the_kernels_are_bounded_per_tenant():
+    # A tenant may hold as many pictures waiting for the kernels as it may make and queue
+    # (1 + 1 here); the next is refused at once, and another tenant still waits its turn.
+    from service.admission import TenantSlots
+
+    state, release, thread = _loading_kernels()
+    slots = TenantSlots(1, 1, "pictures", "max_waiting_pictures_per_tenant", 5.0,
+                        warm_up=state)
+
+    async def held(tenant: str) -> str:
+        async with slots.hold(tenant):
+            return tenant
+
+    async def scenario():
+        alpha = [asyncio.create_task(held("alpha")) for _ in range(2)]
+        while slots.gate.waiting("alpha") < 2:
+            await asyncio.sleep(0)
+        with pytest.raises(ServiceError) as refused:
+            await held("alpha")
+        assert refused.value.status == 503 and refused.value.extra["reason"] == "warming_up"
+        beta = asyncio.create_task(held("beta"))
+        while slots.gate.waiting("beta") < 1:
+            await asyncio.sleep(0)
+        release.set()
+        assert await asyncio.gather(*alpha, beta) == ["alpha", "alpha", "beta"]
+
+    try:
+        asyncio.run(scenario())
+    finally:
+        release.set()
+        thread.join(10)
+
+
+def test_a_warm_up_started_on_a_thread_is_loading_before_start_returns():
+    # A request arriving while the warm-up's thread is still starting must wait like the
+    # others: loading() is true from the call on, not from when the thread first runs.
+    from core import KernelWarmUp
+
+    state, release, entered = KernelWarmUp(), threading.Event(), threading.Event()
+    began_loading = []
+
+    def warm() -> None:
+        entered.set()
+        assert release.wait(30)
+
+    thread = state.start(warm)
+    began_loading.append(state.loading())
+    assert entered.wait(10)
+    assert began_loading == [True] and state.loading()
+    release.set()
+    thread.join(10)
+    assert state.loaded and not state.loading()
+
+
+def test_the_build_workers_start_once_the_kernels_have_loaded(monkeypatch):
+    # Started before, a worker compiled the build kernels a second time at a lower
+    # priority while the gate already let builds through to it.
+    import service.app as app_module
+
+    state, release, thread = _loading_kernels()
+    monkeypatch.setattr(app_module, "kernels", state)
+    monkeypatch.setattr(app_module, "_warm_up_started", True)  # this process's one is state
+    started = threading.Event()
+    app_module._warm_up_once(then=started.set)
+    assert not started.is_set()
+    release.set()
+    assert started.wait(10)
+    thread.join(10)
+    again = threading.Event()
+    app_module._warm_up_once(then=again.set)  # loaded: at once
+    assert again.is_set()
 
 
 def test_a_wait_for_the_kernels_past_its_bound_is_503_not_504():

@@ -190,7 +190,7 @@ class TimePlanning:
             return np.full(4, np.nan)
         return passage_segments(self.field, a[None], b[None], model, when)[:, 0]
 
-    def snapshot_planner(self, roadmap, depart: float) -> Planner:
+    def snapshot_planner(self, depart: float) -> Planner:
         """A static planner over the snapshot at the current departure bucket's time, on
         this field's roadmaps (from this planner's source, cached once for every
         snapshot) and caches (what it derives keyed by the snapshot and this field)."""
@@ -248,7 +248,7 @@ class TimePlanning:
             # that snapshot is the one it was refined on: refining a refined path again
             # would only repeat the work (or, with coarse pieces, move it a little), and a
             # field constant in time must plan exactly as the static field.
-            middle = self.snapshot_planner(rm, depart + 0.5 * totals.duration)
+            middle = self.snapshot_planner(depart + 0.5 * totals.duration)
             if path is snap.path and middle.field.digest == snap.field.digest:
                 return None
             return quick_refine_scored(middle.field, rm.free, path, model, weighting,
@@ -258,7 +258,7 @@ class TimePlanning:
         # caches): a single-label search is not exact when costs change in time, so the
         # snapshot plan, re-scored, competes. Its baseline (the shortest of its refined paths)
         # is where this plan's baseline starts: length does not change in time.
-        snap = self.snapshot_planner(rm, depart).plan(
+        snap = self.snapshot_planner(depart).plan(
             start_p, goal_p, roadmap=params, model=model, objective=Objective.SOCIAL,
             refine=refine)
         baseline_totals = score(snap.baseline_path)

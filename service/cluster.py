@@ -105,6 +105,16 @@ class Claim:
         self._released.set()
         self.coordinator.release(self, error)
 
+    def abandon(self) -> bool:
+        """Release a build nobody here wants any more, unless another replica accepted an
+        explicit build of it meanwhile (:meth:`Coordinator.want`): True if released (stop
+        building), False if it is wanted (build it to the end, then release it as usual).
+        The two are decided at once, in the database, so no accepted build is dropped."""
+        if not self.coordinator.abandon(self):
+            return False
+        self._released.set()
+        return True
+
 
 class Coordinator(Protocol):
     """What the runtime needs from the cluster (see the module docstring)."""
@@ -115,6 +125,8 @@ class Coordinator(Protocol):
               params: dict[str, Any]) -> Claim | None: ...
     def renew(self, claim: Claim) -> None: ...
     def release(self, claim: Claim, error: dict[str, Any] | None) -> None: ...
+    def abandon(self, claim: Claim) -> bool: ...
+    def want(self, tenant: str, key: str) -> bool: ...
     def build(self, tenant: str, key: str) -> ClusterBuild | None: ...
     def builds_of_field(self, tenant: str, field_id: str) -> list[ClusterBuild]: ...
     def wait(self, tenant: str, key: str, seconds: float) -> None: ...
@@ -143,6 +155,12 @@ class LocalCoordinator:
     def release(self, claim: Claim, error: dict[str, Any] | None) -> None:
         pass
 
+    def abandon(self, claim: Claim) -> bool:
+        return True  # nobody else can want it: this process's own builds are its records
+
+    def want(self, tenant: str, key: str) -> bool:
+        return False  # no other replica builds anything
+
     def build(self, tenant: str, key: str) -> ClusterBuild | None:
         return None
 
@@ -168,7 +186,7 @@ VALUES (%(tenant)s, %(key)s, %(field_id)s, %(params)s, %(owner)s,
 ON CONFLICT (tenant, key) DO UPDATE SET
     field_id = EXCLUDED.field_id, params = EXCLUDED.params, owner = EXCLUDED.owner,
     lease_until = EXCLUDED.lease_until, status = 'building', progress = 0, stage = 'queued',
-    error = NULL, started = EXCLUDED.started
+    error = NULL, started = EXCLUDED.started, wanted = false
 WHERE builds.lease_until < clock_timestamp() OR builds.status = 'failed'
 RETURNING owner
 """
@@ -226,6 +244,33 @@ class PostgresCoordinator:
                              (json.dumps(error), claim.tenant, claim.key, self.replica))
             conn.execute("SELECT pg_notify(%s, %s)",
                          (BUILDS_CHANNEL, json.dumps([claim.tenant, claim.key])))
+
+    def abandon(self, claim: Claim) -> bool:
+        """Delete this replica's claim unless another replica marked it wanted; True if
+        deleted (announced like a release: waiters build it themselves)."""
+        with self._store.transaction() as conn:
+            row = conn.execute(
+                "DELETE FROM builds WHERE tenant = %s AND key = %s AND owner = %s "
+                "AND NOT wanted RETURNING key", (claim.tenant, claim.key, self.replica)
+            ).fetchone()
+            wanted = row is None and conn.execute(
+                "SELECT 1 FROM builds WHERE tenant = %s AND key = %s AND owner = %s",
+                (claim.tenant, claim.key, self.replica)).fetchone() is not None
+            if not wanted:
+                conn.execute("SELECT pg_notify(%s, %s)",
+                             (BUILDS_CHANNEL, json.dumps([claim.tenant, claim.key])))
+        return not wanted
+
+    def want(self, tenant: str, key: str) -> bool:
+        """Mark the live claim on a roadmap (another replica's build) wanted: its builder
+        then completes it even if the plan that began it gives up. False if there is no
+        live claim any more (it was released, stored or abandoned: look again)."""
+        with self._store.transaction() as conn:
+            row = conn.execute(
+                "UPDATE builds SET wanted = true WHERE tenant = %s AND key = %s AND "
+                "status <> 'failed' AND lease_until >= clock_timestamp() RETURNING owner",
+                (tenant, key)).fetchone()
+        return row is not None
 
     def build(self, tenant: str, key: str) -> ClusterBuild | None:
         """The live (or failed) claim on a roadmap, or None."""

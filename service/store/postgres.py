@@ -98,6 +98,11 @@ MIGRATIONS: list[str] = [
     CREATE TABLE crowdpath_probe (id INTEGER PRIMARY KEY, data BYTEA NOT NULL);
     ALTER TABLE crowdpath_probe ALTER COLUMN data SET STORAGE EXTERNAL;
     """,
+    # An explicit build accepted (202) on one replica for a build another replica runs:
+    # the builder completes it even if the plan that began it gives up.
+    """
+    ALTER TABLE builds ADD COLUMN wanted BOOLEAN NOT NULL DEFAULT false;
+    """,
 ]
 
 

@@ -304,3 +304,29 @@ def test_a_build_whose_replica_died_is_reported_failed_once_its_lease_lapses(
         assert time.monotonic() < deadline, b.get(href).json()
         time.sleep(0.1)
     assert a.get(href).json()["status"] == "ready"
+
+
+def test_a_claim_marked_wanted_is_not_abandoned_and_wanting_a_released_one_fails(postgres_url):
+    """Giving a claim up and another replica accepting its build are decided in one step:
+    once wanted, the builder keeps it (and releases it when stored); once given up, wanting
+    it fails, so the accepting replica builds it itself."""
+    from service.store.postgres import PostgresStore
+
+    store = PostgresStore(postgres_url)
+    builder, accepter = (PostgresCoordinator(store, postgres_url) for _ in range(2))
+    try:
+        claim = builder.claim("t", "k", "f", {"samples": 1})
+        assert claim is not None
+        assert accepter.want("t", "k")
+        assert not claim.abandon()  # wanted: built to the end
+        assert accepter.build("t", "k").status == "building"
+        claim.finish()
+        assert accepter.build("t", "k") is None
+        again = builder.claim("t", "k", "f", {"samples": 1})  # a new claim is not wanted
+        assert again.abandon()
+        assert accepter.build("t", "k") is None
+        assert not accepter.want("t", "k")
+    finally:
+        for cluster in (builder, accepter):
+            cluster.close()
+        store.close()

@@ -8,13 +8,17 @@ field, which plan on that field's roadmaps) restores it from the store or builds
 the cluster's claim, and stores what it built. What this replica knows of a build is one
 :class:`BuildJob` record, whatever the planners' cache holds: a build is reported ready
 only once it is built and, for an explicit build, stored (a roadmap still in memory after
-the store evicted it is written again), and a build another replica runs is reported from
-its claim.
+the store evicted it is written again, and one the store has no room for fails), and a
+build another replica runs is reported from its claim.
 
 A build runs for whoever wants it: the plan that asked for it, and any explicit build
-(POST .../roadmaps) accepted for it meanwhile. When the plan gives up (its request was
-answered 504) the build goes on if an explicit build was accepted for it, and otherwise
-stops at its next stage, its last included: a build nobody wants any more is not kept.
+(POST .../roadmaps) accepted for it meanwhile, on this replica (the job is explicit) or on
+another (the claim is marked wanted). When the plan gives up (its request was answered 504)
+the build goes on if an explicit build was accepted for it, and otherwise stops at its next
+stage, its last included: a build nobody wants any more is not kept. Whether it is wanted
+and giving its claim up are decided in one step, so a build accepted elsewhere is not lost.
+Built roadmaps are always written by the registry's writer thread, never by the thread that
+built them: a plan answers without waiting for the store.
 """
 
 from __future__ import annotations
@@ -72,6 +76,16 @@ RETRY_DIED_BUILD_SECONDS = 5
 BUILD_FAILED = {"type": "about:blank", "title": "Build failed", "status": 500,
                 "detail": "the roadmap build failed; the error was logged",
                 "code": "internal_error"}
+
+#: The error of an explicit build whose roadmap the store had no room for: it is not ready
+#: (a ready build is stored), but its roadmap is kept in memory and written once the store
+#: takes a write again, which its status then shows.
+NOT_STORED = problem_body(
+    507, "insufficient_storage", "Insufficient storage",
+    "the store has no room left to write, so this roadmap was built but not stored and the "
+    "build is not ready; it is kept in memory here and stored once the store has room (its "
+    "status is then ready), or ask for it again with POST .../roadmaps after the operator "
+    "freed space on the store's disk")
 
 
 @dataclass(eq=False)
@@ -169,6 +183,12 @@ class UnsavedRoadmaps:
         self.retry_queued = False
 
     def keep(self, item: UnsavedRoadmap) -> None:
+        """Keep a built roadmap whose write failed, to write it once the store takes a write
+        again (:meth:`RoadmapRegistry.store_written`). One kept again (its retry failed too,
+        or it was built again) replaces its older entry and becomes the newest; past
+        :data:`UNSAVED_ROADMAPS` the oldest are dropped, since a roadmap is derivable: one
+        dropped is built again where it is needed, and no explicit build waits on it (one
+        whose write failed was reported failed, not ready)."""
         with self.lock:
             self.items.pop((item.tenant, item.job.key), None)
             self.items[(item.tenant, item.job.key)] = item
@@ -211,7 +231,14 @@ class RoadmapRegistry:
         return not wait(pending, timeout).not_done
 
     def close(self) -> None:
-        self._writer.shutdown(wait=True)  # built roadmaps are stored before the store closes
+        """Stop taking store writes and wait for those handed to the writer (a plan's
+        roadmap, written after its answer, and an explicit build's, whose thread waits for
+        it), so that every built roadmap is written, or kept and counted as unsaved, before
+        the runtime closes the store. The build queue is closed first (by the runtime), so
+        no build hands over a write after this; roadmaps still kept in memory are dropped
+        with the process (they are derivable, and no explicit build was reported ready
+        without its write)."""
+        self._writer.shutdown(wait=True)
 
     def forget(self, tenant: str, field_id: str) -> None:
         """Drop the records of a deleted field's builds."""
@@ -312,12 +339,19 @@ class RoadmapRegistry:
         before its arc costs (the claim released once they are ready too)."""
         job = self._job(tenant, field_id, key, params)
         job.status, job.claim, job.began = "building", claim, time.perf_counter()
+        wanted_elsewhere = False  # another replica accepted an explicit build of it
 
         def wanted() -> None:
             """Stop (CancelledError) if nobody wants the build any more: its request gave
-            up and no explicit build was accepted for it."""
-            if cancellation is not None and cancellation.cancelled and not job.explicit:
+            up and no explicit build was accepted for it, here or (marked on the claim, and
+            decided with giving the claim up in one step) on another replica."""
+            nonlocal wanted_elsewhere
+            if (cancellation is None or not cancellation.cancelled or job.explicit
+                    or wanted_elsewhere):
+                return
+            if self._give_up(job):
                 cancellation.check()
+            wanted_elsewhere = True
 
         def report(stage: str, done: float) -> None:
             stage_ = CORE_STAGES.get(stage, "graph")
@@ -330,7 +364,8 @@ class RoadmapRegistry:
                 try:
                     progress(stage, done)
                 except CancelledError:  # the request gave up; an explicit build has not
-                    if not job.explicit:
+                    wanted()
+                    if not (job.explicit or wanted_elsewhere):
                         raise
 
         build = build_roadmap if self.build_workers is None else self.build_workers.build
@@ -355,16 +390,11 @@ class RoadmapRegistry:
         self.metrics.vertices.observe(rm.vertex_count)
         self.metrics.edges.observe(rm.edge_count)
         with self._lock:  # an explicit build accepted from now on finds it stored or ready
-            explicit = job.explicit
-            if not explicit:
+            if not job.explicit:
                 job.ready(rm, job.elapsed())  # the store write's seconds are added after
-        if explicit:
-            # Nobody waits for an explicit build's answer: store the roadmap first, so that
-            # from the "arc costs" stage on it survives a crash of this replica.
-            self._store_built(tenant, job, field_id, params, key, rm)
-            job.stage, job.progress = "arc_costs", ARC_COSTS_PROGRESS
-            claim.report(job.stage, job.progress)
-            return rm
+        # Stored on the writer, never on the thread that built it: a plan answers first,
+        # and an explicit build's thread waits for the write (job.write) before its arc
+        # costs, so that from then on its roadmap survives a crash of this replica.
         write = self._writer.submit(self._store_built, tenant, job, field_id, params, key, rm)
         job.write = write
         with self._lock:
@@ -372,17 +402,40 @@ class RoadmapRegistry:
         write.add_done_callback(self._written)
         return rm
 
+    def _give_up(self, job: BuildJob) -> bool:
+        """Give up the claim on a build whose request gave up, unless an explicit build was
+        accepted for it meanwhile (here: the job is explicit; on another replica: the claim
+        is marked wanted, which the claim's release checks in the same step). True if the
+        build is to stop."""
+        claim = job.claim
+        if job.explicit:
+            return False
+        if claim is not None:
+            try:
+                if not claim.abandon():
+                    log.info("roadmap %s: its plan gave up, but another replica accepted an "
+                             "explicit build of it: building it to the end", job.key)
+                    return False
+            except Exception:  # an outage: stop; the release below tries again
+                log.warning("could not give up the build claim of %s", job.key, exc_info=True)
+                return True
+        with self._lock:
+            if job.claim is claim:
+                job.claim = None  # released; an explicit build accepted just now claims anew
+        return True
+
     def _fail(self, job: BuildJob, error: dict[str, Any]) -> None:
         job.status, job.stage, job.error = "failed", "failed", error
         self._release(job)
 
     def _store_built(self, tenant: str, job: BuildJob, field_id: str, params: RoadmapParams,
-                     key: str, rm: Roadmap) -> None:
+                     key: str, rm: Roadmap) -> bool:
         """Store a roadmap this replica built, then (unless an explicit build still has arc
-        costs to integrate) give up the claim, so that waiting replicas restore it. A write
-        that fails never fails the plan or build that made it: it is logged and counted, and
-        the roadmap, serving from memory meanwhile, is written once the store takes a write
-        again."""
+        costs to integrate) give up the claim, so that waiting replicas restore it; True if
+        it was written. A write that fails never fails the plan that made it: it is logged
+        and counted, and the roadmap, serving from memory meanwhile, is written once the
+        store takes a write again (an explicit build waiting for it fails: it is not ready
+        unstored)."""
         if self.build_workers is None:  # a worker's temporaries were the worker's
             memory.trim()  # a build's temporaries are many times the roadmap's size
         stored = False
@@ -396,23 +449,29 @@ class RoadmapRegistry:
                 self._release(job)  # first: waiting replicas need only the roadmap
         if stored and not explicit:
             self._record_seconds(tenant, key, job.seconds)
+        return stored
 
     def _ensure_stored(self, tenant: str, job: BuildJob, field_id: str,
-                       params: RoadmapParams, rm: Roadmap) -> None:
-        """Before an explicit build is ready: its roadmap is in the store. It may have come
-        from memory (the planners' cache) rather than from a build or the store: still
-        there after the store evicted it, or built by a plan whose write is pending."""
+                       params: RoadmapParams, rm: Roadmap) -> bool:
+        """Before an explicit build is ready: its roadmap is in the store; True if it is
+        (False: the store had no room, and the roadmap is kept to be written later). It may
+        have come from memory (the planners' cache) rather than from a build or the store:
+        still there after the store evicted it, or built by a plan whose write is pending
+        (waited for) or failed (tried again)."""
         write = job.write
         if write is not None:
-            wait([write])
-        with self._unsaved.lock:
-            kept = (tenant, job.key) in self._unsaved.items  # written once there is room
-        if job.stored or kept:
-            return
+            try:
+                written = write.result()
+            except Exception:  # an unexpected error of the write itself: not stored
+                log.exception("the store write of roadmap %s failed", job.key)
+                written = False
+            return bool(written) or job.stored
+        if job.stored:
+            return True
         if any(rec.key == job.key for rec in self._store(tenant).list_roadmaps(field_id)):
             job.stored = True
-            return
-        self._put_roadmap(tenant, job, field_id, params, job.key, rm)
+            return True
+        return self._put_roadmap(tenant, job, field_id, params, job.key, rm)
 
     @staticmethod
     def _seconds_so_far(job: BuildJob, rm: Roadmap) -> float:
@@ -455,6 +514,9 @@ class RoadmapRegistry:
             self._settle_jobs(tenant, [])
             return False
         job.stored = True
+        with self._lock:  # an explicit build failed for want of room: stored now, so ready
+            if job.status == "failed" and self.records.get((tenant, key)) is job:
+                del self.records[(tenant, key)]  # its status is the store's from now on
         self._settle_jobs(tenant, evicted)
         return True
 
@@ -557,11 +619,14 @@ class RoadmapRegistry:
                       params: RoadmapParams, planner: Callable[[], Planner]) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built
         (here or on another replica): an identical request answers the existing job. A
-        build a plan of this replica is running is accepted too: it then completes even if
-        the plan gives up. The build is claimed before this returns, so every replica
-        reports it from the moment its 202 is sent. A new build over the queue's bounds is
-        refused (429 for the tenant's bound, 503 for the service's) before anything is
-        claimed. ``planner()`` makes the planner the build runs on."""
+        build a plan is running, here or on another replica, is accepted too: it then
+        completes even if the plan gives up. A roadmap a plan built but whose store write is
+        pending or failed is accepted as a build at its "storing" stage: it is ready once
+        stored. The build is claimed before this returns, so every replica reports it from
+        the moment its 202 is sent. A build this replica would start a thread for over the
+        queue's bounds is refused (429 for the tenant's bound, 503 for the service's)
+        before anything is claimed; one another replica runs costs nothing here and is
+        never refused. ``planner()`` makes the planner the build runs on."""
         key = roadmap_key(field_.digest, params)
         with self._build_requests:
             status = self.status(tenant, field_id, key)
@@ -569,9 +634,13 @@ class RoadmapRegistry:
                 joined = self._join_plan_build(tenant, status, field_id, params, planner)
                 if joined is not None:
                     return joined
-                # Accepted already, another replica's, or a plan's build given up just now
+                # Accepted already, or a plan's build given up (or released) just now
                 # (forgotten: then it is built anew, below).
                 status = self.status(tenant, field_id, key)
+            if status is not None and status.status == "ready":
+                storing = self._store_plan_build(tenant, status, field_id, params, planner)
+                if storing is not None:
+                    return storing
             if status is not None and status.status in ("ready", "building", "queued"):
                 return status
             try:
@@ -598,33 +667,84 @@ class RoadmapRegistry:
     def _join_plan_build(self, tenant: str, job: BuildJob, field_id: str,
                          params: RoadmapParams, planner: Callable[[], Planner]
                          ) -> BuildJob | None:
-        """Accept an explicit build of a roadmap a plan of this replica is building (its
-        record, with its claim): from now on the build goes on if the plan gives up, and
-        the explicit build's thread takes it to ready. None if ``job`` is no such build."""
-        if job.explicit:
-            return None
-        self.builds.check(tenant)
+        """Accept an explicit build of a roadmap a plan is building: from now on the build
+        goes on if the plan gives up. A plan of this replica's (its record, with its claim):
+        the explicit build's thread takes it to ready. Another replica's (``job`` is its
+        claim's status): its claim is marked wanted, which its builder checks before giving
+        it up, and every replica reports it ready once it is stored. None if ``job`` is no
+        such build (already accepted, or given up or finished just now)."""
+        def joinable() -> bool:
+            return (self.records.get((tenant, job.key)) is job and job.claim is not None
+                    and not job.explicit and job.status in ("queued", "building"))
+
         with self._lock:
-            if (self.records.get((tenant, job.key)) is not job or job.claim is None
-                    or job.status not in ("queued", "building")):
+            local = self.records.get((tenant, job.key)) is job
+            if local and not joinable():
+                return None
+        if not local:  # another replica's: nothing runs here, so nothing is refused
+            return job if self.cluster.want(tenant, job.key) else None
+        self.builds.check(tenant)  # a thread is submitted below
+        with self._lock:
+            if not joinable():
                 return None
             job.explicit = True
             accepted = copy.copy(job)
         self.builds.submit(tenant, lambda: self._build(tenant, field_id, params, job, planner))
         return accepted
 
+    def _store_plan_build(self, tenant: str, job: BuildJob, field_id: str,
+                          params: RoadmapParams, planner: Callable[[], Planner]
+                          ) -> BuildJob | None:
+        """Accept an explicit build of a roadmap a plan of this replica built (ready here)
+        but has not stored yet, its write pending or failed: the build goes on at its
+        "storing" stage, claimed, and is ready once stored (or fails if the store has no
+        room). None if ``job`` is no such record (stored, or another replica's)."""
+        with self._lock:
+            if (self.records.get((tenant, job.key)) is not job or job.status != "ready"
+                    or job.stored):
+                return None
+        self.builds.check(tenant)
+        claim = None
+        if job.claim is None:  # its write released it: claimed again while it is stored
+            claim = self._claim(tenant, field_id, job.key, params)
+            if claim is None:  # another replica builds it just now
+                return self.status(tenant, field_id, job.key)
+        with self._lock:
+            if job.write is not None and job.write.done():
+                job.write = None  # that write failed: the build's thread tries again
+            if claim is not None:
+                job.claim = claim
+            seconds = job.seconds  # the build's own; its store write adds its seconds
+            job.explicit = True
+            job.status, job.stage, job.progress = "building", "storing", STORING_PROGRESS
+            accepted = copy.copy(job)
+        self.builds.submit(tenant, lambda: self._build(tenant, field_id, params, job, planner,
+                                                       seconds))
+        return accepted
+
     def _build(self, tenant: str, field_id: str, params: RoadmapParams, job: BuildJob,
-               planner: Callable[[], Planner]) -> None:
+               planner: Callable[[], Planner], seconds: float | None = None) -> None:
+        """An explicit build's thread: the roadmap (built, joined, restored or from memory),
+        stored, its arc costs integrated, then ready; failed if the store had no room for it
+        (not ready unstored). ``seconds``: those of a plan's build it completes."""
         try:
             planner_ = planner()
             rm = planner_.roadmap(params)
-            self._ensure_stored(tenant, job, field_id, params, rm)
+            if not self._ensure_stored(tenant, job, field_id, params, rm):
+                # Nothing builds it any more, so the claim goes, without a failure for the
+                # other replicas: the roadmap kept in memory is stored once there is room.
+                self._release(job)
+                job.status, job.stage, job.error = "failed", "failed", NOT_STORED
+                return
+            job.stage, job.progress = "arc_costs", ARC_COSTS_PROGRESS
+            if job.claim is not None:
+                job.claim.report(job.stage, job.progress)
             planner_.arc_costs(params, CostModel(), rm)  # ready means plans are fast
             if job.began is None:  # restored, not built: its stored seconds stand
                 stored = self._store(tenant).get_roadmap(job.key)
                 seconds = stored.build_seconds if stored is not None else rm.build_seconds
             else:
-                seconds = job.elapsed()
+                seconds = seconds if seconds is not None else job.elapsed()
                 if job.stored:  # else the later write of the kept roadmap carries them
                     self._record_seconds(tenant, job.key, seconds)
             job.ready(rm, seconds)

@@ -124,7 +124,9 @@ def test_plans_and_builds_answer_on_a_full_store_and_their_roadmaps_are_stored_l
         if status["status"] != "building" and status["status"] != "queued":
             break
         time.sleep(0.05)
-    assert status["status"] == "ready", status
+    # Built, but not ready: a ready build is stored. Its roadmap is kept to be stored later.
+    assert status["status"] == "failed", status
+    assert status["error"]["code"] == "insufficient_storage", status
     assert runtime.flush(60)
     text = full_client.get("/metrics").text
     assert metric(text, "crowdpath_roadmaps_unsaved") == 2
@@ -142,6 +144,8 @@ def test_plans_and_builds_answer_on_a_full_store_and_their_roadmaps_are_stored_l
     assert runtime.flush(60)
     stored = {r.key for r in runtime.raw_store.list_roadmaps("public", fid)}
     assert stored == {planned_key(full_client, fid, 500), status["id"]}
+    later = full_client.get(built.headers["Location"]).json()  # stored now: ready
+    assert later["status"] == "ready", later
     text = full_client.get("/metrics").text
     assert metric(text, "crowdpath_roadmaps_unsaved") == 0
     assert metric(text, "crowdpath_store_full") == 0

@@ -767,13 +767,17 @@ class RoadmapRegistry:
             return job.params
         return None
 
-    def params_of(self, tenant: str, field_id: str, key: str) -> RoadmapParams:
+    def params_of(self, tenant: str, field_id: str, key: str,
+                  field_exists: Callable[[], Any] | None = None) -> RoadmapParams:
         """The parameters of the field's roadmap with id ``key`` (a ``roadmap_id``), ready
         here, on another replica, or in the store; a 404 if the field has no such roadmap,
-        a 409 if it is not ready (blocking)."""
+        a 409 if it is not ready (blocking). Unless this replica knows it ready,
+        ``field_exists()`` is called first (it raises the 404 of an unknown field)."""
         known = self.ready_params(tenant, field_id, key)
         if known is not None:
             return known
+        if field_exists is not None:
+            field_exists()
         job = self.status(tenant, field_id, key)
         if job is None:
             raise ServiceError(404, "not_found", "Roadmap not found",

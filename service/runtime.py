@@ -198,11 +198,8 @@ class Runtime:
     def roadmap_params_of(self, field_id: str, key: str) -> RoadmapParams:
         """The parameters of the field's roadmap with id ``key`` (a ``roadmap_id``): a 404
         if the field or its roadmap is unknown, a 409 if it is not ready (blocking)."""
-        known = self.ready_params(field_id, key)
-        if known is not None:
-            return known
-        self.field(field_id)  # an unknown field is a 404 about the field
-        return self.roadmaps.params_of(self.tenant, field_id, key)
+        return self.roadmaps.params_of(self.tenant, field_id, key,
+                                       lambda: self.field(field_id))  # 404 about the field
 
     def status(self, field_id: str, key: str) -> BuildJob | None:
         """The build status of a roadmap, the same on every replica, or None."""

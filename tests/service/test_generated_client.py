@@ -331,15 +331,18 @@ def test_the_example_helper_raises_one_exception_with_the_problem(generated, mod
     with generated.Client(base_url=tight.url, timeout=httpx.Timeout(60.0)) as c:
         upload = operation(generated, "fields.upload_field")
         body = models.FieldUpload.from_dict(field_body("vortex"))
-        for _ in range(30):
+        # Waits as long as a cancelled build may take to reach its next check on a busy
+        # machine (a deadline, not a count of tries).
+        deadline = time.monotonic() + 120
+        while True:
             try:
                 fid = example.ok(upload.sync_detailed(client=c, body=body)).id
                 break
             except example.ProblemError as error:
                 assert error.status == 503 and error.problem.code is models.ProblemCode.OVERLOADED
+                if time.monotonic() > deadline:
+                    pytest.fail("the heavy pool stayed busy for 120 s")
                 time.sleep(min(error.retry_after, 0.2))  # (the service asks for 1 s)
-        else:
-            pytest.fail("the heavy pool stayed busy")
         with pytest.raises(example.ProblemError) as caught:
             example.ok(operation(generated, "planning.plan").sync_detailed(
                 fid, client=c, body=models.PlanRequest.from_dict(

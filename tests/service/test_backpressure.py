@@ -108,8 +108,10 @@ def test_the_pool_cancels_the_work_it_answered_504_for():
 
 
 # -- while the compiled kernels load (issue 43, item 12) -------------------------------------
-def _loading_kernels():
-    """A warm-up that runs until the returned event is set: (state, event, thread)."""
+@pytest.fixture
+def loading():
+    """A warm-up that runs until the test sets the event: (state, event); ended after the
+    test whatever it did."""
     from core import KernelWarmUp
 
     state, release, entered = KernelWarmUp(), threading.Event(), threading.Event()
@@ -121,11 +123,13 @@ def _loading_kernels():
     thread = threading.Thread(target=state.run, args=(warm,), daemon=True)
     thread.start()
     assert entered.wait(10) and state.loading()
-    return state, release, thread
+    yield state, release
+    release.set()
+    thread.join(10)
 
 
-def test_work_waits_for_the_kernels_without_its_timeout_running():
-    state, release, thread = _loading_kernels()
+def test_work_waits_for_the_kernels_without_its_timeout_running(loading):
+    state, release = loading
     pool = HeavyPool(threads=1, queue=1, timeout=0.2, warm_up=state)
 
     async def scenario():
@@ -140,13 +144,11 @@ def test_work_waits_for_the_kernels_without_its_timeout_running():
     try:
         asyncio.run(scenario())
     finally:
-        release.set()
-        thread.join(10)
         pool.close()
 
 
-def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry_after():
-    state, release, thread = _loading_kernels()
+def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry_after(loading):
+    state, release = loading
     pool = HeavyPool(threads=1, queue=1, timeout=5.0, warm_up=state)
 
     async def scenario():
@@ -164,17 +166,15 @@ def test_more_requests_than_the_pool_holds_waiting_for_the_kernels_get_503_retry
     try:
         asyncio.run(scenario())
     finally:
-        release.set()
-        thread.join(10)
         pool.close()
 
 
-def test_pictures_waiting_for_the_kernels_are_bounded_per_tenant():
+def test_pictures_waiting_for_the_kernels_are_bounded_per_tenant(loading):
     # A tenant may hold as many pictures waiting for the kernels as it may make and queue
     # (1 + 1 here); the next is refused at once, and another tenant still waits its turn.
     from service.admission import TenantSlots
 
-    state, release, thread = _loading_kernels()
+    state, release = loading
     slots = TenantSlots(1, 1, "pictures", "max_waiting_pictures_per_tenant", 5.0,
                         warm_up=state)
 
@@ -195,11 +195,7 @@ def test_pictures_waiting_for_the_kernels_are_bounded_per_tenant():
         release.set()
         assert await asyncio.gather(*alpha, beta) == ["alpha", "alpha", "beta"]
 
-    try:
-        asyncio.run(scenario())
-    finally:
-        release.set()
-        thread.join(10)
+    asyncio.run(scenario())
 
 
 def test_a_warm_up_started_on_a_thread_is_loading_before_start_returns():
@@ -223,12 +219,12 @@ def test_a_warm_up_started_on_a_thread_is_loading_before_start_returns():
     assert state.loaded and not state.loading()
 
 
-def test_the_build_workers_start_once_the_kernels_have_loaded(monkeypatch):
+def test_the_build_workers_start_once_the_kernels_have_loaded(monkeypatch, loading):
     # Started before, a worker compiled the build kernels a second time at a lower
     # priority while the gate already let builds through to it.
     import service.app as app_module
 
-    state, release, thread = _loading_kernels()
+    state, release = loading
     monkeypatch.setattr(app_module, "kernels", state)
     monkeypatch.setattr(app_module, "_warm_up_started", True)  # this process's one is state
     started = threading.Event()
@@ -236,43 +232,34 @@ def test_the_build_workers_start_once_the_kernels_have_loaded(monkeypatch):
     assert not started.is_set()
     release.set()
     assert started.wait(10)
-    thread.join(10)
     again = threading.Event()
     app_module._warm_up_once(then=again.set)  # loaded: at once
     assert again.is_set()
 
 
-def test_a_wait_for_the_kernels_past_its_bound_is_503_not_504():
+def test_a_wait_for_the_kernels_past_its_bound_is_503_not_504(loading):
     from service.admission import KernelGate
 
-    state, release, thread = _loading_kernels()
-    gate = KernelGate(state, seconds=0.1)
-    try:
-        with pytest.raises(ServiceError) as refused:
-            asyncio.run(gate.wait())
-        assert refused.value.status == 503 and "Retry-After" in refused.value.headers
-    finally:
-        release.set()
-        thread.join(10)
+    gate = KernelGate(loading[0], seconds=0.1)
+    with pytest.raises(ServiceError) as refused:
+        asyncio.run(gate.wait())
+    assert refused.value.status == 503 and "Retry-After" in refused.value.headers
 
 
-def test_readyz_is_503_warming_up_while_the_kernels_load(client, monkeypatch, allow_5xx):
+def test_readyz_is_503_warming_up_while_the_kernels_load(client, monkeypatch, allow_5xx,
+                                                          loading):
     from core import KernelWarmUp
     from service.routes import ops
 
-    state, release, thread = _loading_kernels()
+    state, release = loading
     monkeypatch.setattr(ops, "kernels", state)
     monkeypatch.setattr(ops, "READY_GRACE_SECONDS", 0.1)
-    try:
-        r = client.get("/readyz")
-        p = assert_problem(r, 503, "not_ready")
-        assert p["reason"] == "warming_up" and int(r.headers["retry-after"]) > 0
-        # A load that ends within the grace is waited for: ready at the first check.
-        monkeypatch.setattr(ops, "READY_GRACE_SECONDS", 10.0)
-        threading.Timer(0.3, release.set).start()
-        assert client.get("/readyz").json() == {"status": "ready"}
-    finally:
-        release.set()
-        thread.join(10)
+    r = client.get("/readyz")
+    p = assert_problem(r, 503, "not_ready")
+    assert p["reason"] == "warming_up" and int(r.headers["retry-after"]) > 0
+    # A load that ends within the grace is waited for: ready at the first check.
+    monkeypatch.setattr(ops, "READY_GRACE_SECONDS", 10.0)
+    threading.Timer(0.3, release.set).start()
+    assert client.get("/readyz").json() == {"status": "ready"}
     monkeypatch.setattr(ops, "kernels", KernelWarmUp())  # nobody warming up: ready
     assert client.get("/readyz").json() == {"status": "ready"}

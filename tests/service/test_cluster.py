@@ -8,6 +8,7 @@ with HAProxy and SIGKILL is test_replicas.py.
 
 from __future__ import annotations
 
+import contextlib
 import threading
 import time
 
@@ -119,19 +120,18 @@ def test_tenants_stay_apart_across_replicas(postgres_url, tmp_path):
     from service.app import create_app
     from tests.service.test_auth import GRANTS, auth
 
-    clients = [TestClient(create_app(Settings(data_dir=tmp_path / f"r{k}",
-                                              database_url=postgres_url, api_keys=GRANTS,
-                                              **LIMITS))) for k in range(2)]
-    try:
+    # Entered as contexts, so that each app's lifespan closes its runtime: a client only
+    # closed left both replicas' cluster listeners running for the rest of the session.
+    with contextlib.ExitStack() as stack:
+        clients = [stack.enter_context(TestClient(create_app(Settings(
+            data_dir=tmp_path / f"r{k}", database_url=postgres_url, api_keys=GRANTS,
+            **LIMITS)))) for k in range(2)]
         field_id = clients[0].post("/v1/fields", json=field_body("blob"),
                                    headers=auth("alpha-rw")).json()["id"]
         assert clients[1].get(f"/v1/fields/{field_id}", headers=auth("alpha-ro")).status_code \
             == 200
         assert clients[1].get(f"/v1/fields/{field_id}", headers=auth("beta-rw")).status_code \
             == 404
-    finally:
-        for client in clients:
-            client.close()
 
 
 def test_every_replica_reports_the_same_build_status(replicas, monkeypatch):

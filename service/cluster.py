@@ -64,11 +64,14 @@ class ClusterBuild:
 
 
 def build_lost(owner: str) -> dict[str, Any]:
-    """The problem of a build whose replica stopped before finishing it."""
+    """The problem of a build whose replica stopped before finishing it. The replica
+    (``owner``: host, process id and a token) is never named to a tenant; operators find it
+    in the claim's row (the ``builds`` table's ``owner``) and the log at debug level."""
+    log.debug("a build's replica (%s) stopped before finishing it: its lease lapsed", owner)
     return problem_body(503, "build_lost", "Roadmap build lost",
-                        f"the replica building this roadmap ({owner}) stopped before it "
-                        "finished (its claim's lease lapsed); ask for it again with POST "
-                        ".../roadmaps (or plan on it), and another replica builds it")
+                        "the replica building this roadmap stopped before it finished (its "
+                        "claim's lease lapsed); ask for it again with POST .../roadmaps (or "
+                        "plan on it), and another replica builds it")
 
 
 class Claim:

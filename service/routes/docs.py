@@ -32,15 +32,28 @@ def install_docs(app: FastAPI) -> None:
     @app.get("/docs", include_in_schema=False)
     async def swagger_ui(request: Request) -> HTMLResponse:
         base = assets(request)
-        return get_swagger_ui_html(openapi_url=openapi_url(request),
+        return unframed(get_swagger_ui_html(openapi_url=openapi_url(request),
                                    title=f"{app.title} - Swagger UI",
                                    swagger_js_url=f"{base}/swagger-ui-bundle.js",
                                    swagger_css_url=f"{base}/swagger-ui.css",
-                                   swagger_favicon_url=f"{base}/favicon.png")
+                                   swagger_favicon_url=f"{base}/favicon.png"))
 
     @app.get("/redoc", include_in_schema=False)
     async def redoc(request: Request) -> HTMLResponse:
         base = assets(request)
-        return get_redoc_html(openapi_url=openapi_url(request), title=f"{app.title} - ReDoc",
-                              redoc_js_url=f"{base}/redoc.standalone.js",
-                              redoc_favicon_url=f"{base}/favicon.png", with_google_fonts=False)
+        return unframed(get_redoc_html(
+            openapi_url=openapi_url(request), title=f"{app.title} - ReDoc",
+            redoc_js_url=f"{base}/redoc.standalone.js", redoc_favicon_url=f"{base}/favicon.png",
+            with_google_fonts=False))
+
+
+#: No other site may frame a page of ours (clickjacking), as the viewer's policy says too;
+#: the pages' own inline scripts are left alone (the generated docs pages need them).
+UNFRAMED_HEADERS = {"Content-Security-Policy": "frame-ancestors 'none'",
+                    "X-Frame-Options": "DENY"}
+
+
+def unframed(page: HTMLResponse) -> HTMLResponse:
+    """``page`` with the headers that forbid framing it."""
+    page.headers.update(UNFRAMED_HEADERS)
+    return page

@@ -40,7 +40,7 @@ def asset(name: str) -> bytes:
 
 def asset_response(name: str) -> Response:
     return Response(asset(name), media_type=ASSETS[name], headers={
-        "Content-Security-Policy": CONTENT_SECURITY_POLICY,
+        "Content-Security-Policy": CONTENT_SECURITY_POLICY, "X-Frame-Options": "DENY",
         "Referrer-Policy": "no-referrer"})
 
 

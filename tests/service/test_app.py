@@ -86,3 +86,20 @@ def test_every_405_lists_every_method_its_path_serves(make_client, keyed) -> Non
             assert allow == served, (method, path, answer.headers.get("allow"))
             if method != "HEAD":  # (no body)
                 assert_problem(answer, 405, "method_not_allowed")
+
+
+def test_no_html_page_may_be_framed_by_another_site(client):
+    # Clickjacking: every page a browser renders refuses framing, by CSP frame-ancestors
+    # and, for browsers without it, X-Frame-Options. Pages are found from the routes, so a
+    # new one cannot be forgotten.
+    paths = sorted({r.path for r in route_list(client.app)
+                    if "GET" in (r.methods or ()) and "{" not in r.path})
+    pages = []
+    for path in paths:
+        r = client.get(path)
+        if r.status_code == 200 and r.headers["content-type"].startswith("text/html"):
+            pages.append(path)
+            policy = r.headers.get("content-security-policy", "")
+            assert "frame-ancestors 'none'" in policy, (path, policy)
+            assert r.headers.get("x-frame-options") == "DENY", path
+    assert {"/docs", "/redoc", "/viewer"} <= set(pages), pages

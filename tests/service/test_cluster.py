@@ -9,6 +9,7 @@ with HAProxy and SIGKILL is test_replicas.py.
 from __future__ import annotations
 
 import contextlib
+import json
 import threading
 import time
 
@@ -294,6 +295,7 @@ def test_a_build_whose_replica_died_is_reported_failed_once_its_lease_lapses(
         assert (status["status"], status["stage"]) == ("failed", "failed"), status
         assert status["error"]["code"] == "build_lost"
         assert "POST" in status["error"]["detail"]
+        assert "gone" not in json.dumps(status)  # the lost replica's host and pid: log only
         listed = {job["id"]: job for job in replica.get(f"/v1/fields/{field_id}/roadmaps").json()}
         assert listed[key]["status"] == "failed"
     # Asking again takes the lapsed claim over and builds it.

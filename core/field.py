@@ -87,6 +87,21 @@ def _digest_of(bounds: Sequence[float], grids: Sequence[np.ndarray],
     return hasher.hexdigest()[:32]
 
 
+#: Memory a shapely polygon holds beyond its coordinates' 16 bytes each, with its Python
+#: object (measured: about 530 B for a box, 250 B for a 40-gon; rounded up as a bound).
+POLYGON_OVERHEAD_BYTES = 600
+
+
+def obstacle_nbytes(obstacles: Sequence[BaseGeometry]) -> int:
+    """Approximate memory obstacles hold, in bytes: 16 a coordinate and
+    :data:`POLYGON_OVERHEAD_BYTES` a polygon (GEOS's allocations are not visible to Python,
+    so this is an estimate from measured resident memory, rounded up)."""
+    if not obstacles:
+        return 0
+    coordinates = int(shapely.get_num_coordinates(np.asarray(obstacles, dtype=object)).sum())
+    return 16 * coordinates + POLYGON_OVERHEAD_BYTES * len(obstacles)
+
+
 def _readonly(array: np.ndarray) -> np.ndarray:
     array.setflags(write=False)
     return array
@@ -352,6 +367,13 @@ class CrowdField:
 
     @property
     def nbytes(self) -> int:
+        """Memory the field holds, in bytes: its grids, their cell coefficients and its
+        obstacles (:func:`obstacle_nbytes`), so that a cache counts what it really keeps."""
+        return self.grid_nbytes + obstacle_nbytes(self.obstacles)
+
+    @property
+    def grid_nbytes(self) -> int:
+        """Memory of the grids and their cell coefficients alone, in bytes."""
         return int(self._cells.nbytes + 4 * self.density.nbytes)
 
     def sample(self, points: np.ndarray) -> FlowSample:

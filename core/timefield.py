@@ -36,6 +36,7 @@ from core.field import (
     _digest_of,
     _has_negative_zero,
     _readonly,
+    obstacle_nbytes,
 )
 
 #: Largest number of slices a field may have (each slice is a full CrowdField).
@@ -297,7 +298,11 @@ class TimeDependentField:
 
     @property
     def nbytes(self) -> int:
-        return int(sum(s.nbytes for s in self.slices) + self.times.nbytes)
+        """Memory the field holds, in bytes: every slice's grids, the times, and the
+        obstacles once for the slices that share them (as :meth:`from_grids` makes them)."""
+        shared = {id(s.obstacles): s.obstacles for s in self.slices}
+        return int(sum(s.grid_nbytes for s in self.slices) + self.times.nbytes
+                   + sum(obstacle_nbytes(o) for o in shared.values()))
 
     @property
     def stacked_cells(self) -> np.ndarray:

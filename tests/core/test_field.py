@@ -225,3 +225,17 @@ def test_a_stored_field_whose_values_match_neither_digest_is_refused():
     g[3][1, 1] = 0.25  # a value changed since it was stored
     with pytest.raises(InvalidFieldError, match="does not match its digest"):
         CrowdField.restore(stored_id, BOUNDS, *g)
+
+
+def test_a_fields_size_counts_its_obstacles():
+    # A cache keyed by size must see what a decoded field holds: 5,000 boxes are about 3 MB
+    # of GEOS memory against 2 kB of grids, and used to count as nothing.
+    from core.field import POLYGON_OVERHEAD_BYTES, obstacle_nbytes
+
+    boxes = [shapely.box(0.5 + 0.0005 * k, 0.5, 0.5002 + 0.0005 * k, 0.6) for k in range(5000)]
+    plain = CrowdField.from_grids(BOUNDS, *grids())
+    crowded = CrowdField.from_grids(BOUNDS, *grids(), obstacles=boxes)
+    assert crowded.grid_nbytes == plain.grid_nbytes == plain.nbytes
+    held = crowded.nbytes - crowded.grid_nbytes
+    assert held == obstacle_nbytes(crowded.obstacles) == 5000 * (5 * 16 + POLYGON_OVERHEAD_BYTES)
+    assert held > 1000 * plain.nbytes

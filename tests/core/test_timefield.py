@@ -185,3 +185,14 @@ def test_a_restored_time_field_keeps_its_stored_digest_through_pickling():
     restored = TimeDependentField.restore(stored_id, BOUNDS, [-0.0, 60.0], *stacks)
     assert pickle.loads(pickle.dumps(restored)).digest == stored_id != fresh.digest
     assert pickle.loads(pickle.dumps(fresh)).digest == fresh.digest
+
+
+def test_a_time_fields_size_counts_its_shared_obstacles_once():
+    from core.field import obstacle_nbytes
+
+    boxes = [shapely.box(1.0 + 0.01 * k, 0.5, 1.005 + 0.01 * k, 0.6) for k in range(100)]
+    stacks = [np.ones((3, 3, 5)) for _ in range(4)]
+    field_ = TimeDependentField.from_grids((0.0, 0.0, 4.0, 2.0), [0.0, 1.0, 2.0], *stacks,
+                                           obstacles=boxes)
+    grids_only = sum(s.grid_nbytes for s in field_.slices) + field_.times.nbytes
+    assert field_.nbytes == grids_only + obstacle_nbytes(field_.slices[0].obstacles)

@@ -85,7 +85,6 @@ class Runtime:
                               if settings.build_processes else None)
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
                                         self.builds, self.build_workers)
-        self._jobs = self.roadmaps.records  # this replica's build records, by (tenant, id)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
         self._views: dict[str, Runtime] = {}  # by tenant; shared by the views themselves
 

@@ -273,6 +273,14 @@ def make_client(make_settings, request) -> Iterator[Callable[..., TestClient]]:
         pytest.fail(f"the service answered 5xx (a bug): {errors}", pytrace=False)
 
 
+@pytest.fixture(params=["sqlite", "postgres"])
+def any_store(request, make_client):
+    """A client on the SQLite store, then on a fresh PostgreSQL database."""
+    if request.param == "sqlite":
+        return make_client()
+    return make_client(database_url=request.getfixturevalue("postgres_url"))
+
+
 @pytest.fixture
 def allow_5xx(request) -> None:
     """For tests that provoke a server error on purpose (e.g. by breaking the store)."""

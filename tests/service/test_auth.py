@@ -155,7 +155,7 @@ def test_read_keys_cannot_fill_the_store_with_roadmaps(make_client):
     listed = client.get(f"/v1/fields/{field_id}/roadmaps", headers=ro).json()
     assert len(listed) == 8 and all(rm["status"] == "ready" for rm in listed)
     assert {rm["params"]["seed"] for rm in listed} == set(range(12, 20))  # the latest used
-    assert len(client.app.state.runtime._jobs) <= 5
+    assert len(client.app.state.runtime.roadmaps.records) <= 5
     # The field itself (an acknowledged upload) is never evicted, and a plan with an
     # evicted roadmap's parameters just builds it again.
     assert client.get(f"/v1/fields/{field_id}", headers=ro).status_code == 200

@@ -8,19 +8,11 @@ be lost to that: it loads under its stored id, on both stores, and plans.
 from __future__ import annotations
 
 import numpy as np
-import pytest
 
 from core.field import GRID_NAMES
 from service.store import FieldRecord
 from tests.core.test_field import written_digest
 from tests.service.conftest import BOUNDS, field_body, plan_body
-
-
-@pytest.fixture(params=["sqlite", "postgres"])
-def any_store(request, make_client):
-    if request.param == "sqlite":
-        return make_client()
-    return make_client(database_url=request.getfixturevalue("postgres_url"))
 
 
 def stored_before_signed_zeros_were_kept_as_zero() -> FieldRecord:

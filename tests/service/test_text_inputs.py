@@ -28,14 +28,6 @@ CSV = "id,t,x,y\n" + "".join(f"{t['id']},{tt},{xx},{yy}\n" for t in TRACKS
                              for tt, xx, yy in zip(t["t"], t["x"], t["y"]))
 
 
-@pytest.fixture(params=["sqlite", "postgres"])
-def any_store(request, make_client):
-    """A client on the SQLite store, then on a fresh PostgreSQL database."""
-    if request.param == "sqlite":
-        return make_client()
-    return make_client(database_url=request.getfixturevalue("postgres_url"))
-
-
 def refused_naming(response, pointer: str) -> dict:
     problem = assert_problem(response, 422, "validation_error", pointer)
     assert "NUL" in problem["detail"], problem["detail"]

@@ -18,12 +18,13 @@ from starlette.types import ASGIApp, Message, Receive, Scope, Send
 from core import kernels, warm_up
 from service import memory, schemas
 from service.auth import OPEN_TENANT, AuthGate
+from service.bodies import BodyGate, UnreadBodyCloser
 from service.edge import CrossSiteWrites, EdgeHeaders, TrustedHosts
 from service.fastapi_internals import (RouteInfo, install_router_front, methods_on_path,
                                        openapi_extras, route_list)
 from service.metrics import CLIENT_CLOSED_REQUEST
 from service.openapi_problems import document_problems
-from service.problems import install_handlers, limit_exceeded, problem_body, problem_response
+from service.problems import install_handlers
 from service.routes import estimates, fields, ops, planning, render, viewer
 from service.routes.docs import install_docs
 from service.routes.direct import FastLane
@@ -39,57 +40,6 @@ DESCRIPTION = """Plans for robots that cross pedestrian crowds while disturbing 
 little as possible. Upload a crowd flow field (density, mean velocity, velocity variance on a
 grid, obstacles as GeoJSON), then ask for minimally invasive plans, batches, starts x goals
 matrices and trees. Units: metres, seconds. Errors are RFC 9457 problem details."""
-
-
-class BodyLimit:
-    """Refuse bodies over ``limit`` bytes with a 413 problem, declared or streamed.
-
-    A declared Content-Length over the limit is refused unread (the server delivers no more
-    than a declared length). A body without one (Transfer-Encoding: chunked) is read here,
-    at most ``limit`` bytes, and refused as soon as it passes the limit; the application
-    then gets it as one message. Every route reads its whole body anyway, so nothing is
-    lost, and the 413 never depends on who reads the body or how it maps read errors."""
-
-    def __init__(self, app: ASGIApp, limit: int) -> None:
-        self.app, self.limit = app, limit
-
-    async def __call__(self, scope: Scope, receive: Receive, send: Send) -> None:
-        if scope["type"] != "http":
-            return await self.app(scope, receive, send)
-        declared = dict(scope.get("headers", [])).get(b"content-length")
-        if declared is not None and declared.isdigit():
-            if int(declared) > self.limit:
-                return await self._refuse(scope, receive, send, int(declared))
-            return await self.app(scope, receive, send)
-        chunks: list[bytes] = []
-        size = 0
-        while True:
-            message = await receive()
-            if message["type"] != "http.request":
-                return  # the client left before its body ended: nobody to answer
-            chunk = message.get("body", b"")
-            size += len(chunk)
-            if size > self.limit:
-                return await self._refuse(scope, receive, send, size)
-            chunks.append(chunk)
-            if not message.get("more_body", False):
-                break
-        body_sent = False
-
-        async def replay() -> Message:
-            nonlocal body_sent
-            if body_sent:
-                return await receive()  # e.g. waiting for http.disconnect
-            body_sent = True
-            return {"type": "http.request", "body": b"".join(chunks), "more_body": False}
-
-        await self.app(scope, replay, send)
-
-    async def _refuse(self, scope: Scope, receive: Receive, send: Send, size: int) -> None:
-        err = limit_exceeded("request body bytes", self.limit, size)
-        body = problem_body(413, err.code, err.title, err.detail, None, scope.get("path"),
-                            **err.extra)
-        await problem_response(413, body)(scope, receive, send)
 
 
 #: The order Allow lists methods in (others after these, alphabetically).
@@ -272,14 +222,17 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(viewer.router)
     install_docs(app)
 
-    # Outermost first: time everything; label every answer (refusals too); refuse untrusted
+    # Outermost first: time everything; close connections answered before their body was
+    # all received; label every answer (refusals too); refuse untrusted
     # hosts; check the key before the body is touched (a client without a key cannot make
-    # us buffer its body); refuse cross-site writes in open mode; then bound the body.
-    app.add_middleware(BodyLimit, limit=settings.max_body_bytes)
+    # us read its body); refuse cross-site writes in open mode; then hold the body to its
+    # route's budget and a floor pace as the route reads it.
+    app.add_middleware(BodyGate, settings=settings)
     app.add_middleware(CrossSiteWrites, enabled=not settings.api_keys)
     app.add_middleware(AuthGate, routes=app.router.routes)
     app.add_middleware(TrustedHosts, patterns=settings.trusted_hosts)
     app.add_middleware(EdgeHeaders, authenticated=bool(settings.api_keys))
+    app.add_middleware(UnreadBodyCloser)
     app.add_middleware(RequestTimer, histogram=runtime.metrics.requests)
     # Innermost, inside the exception handlers: direct routes skip the router's walk, and
     # the walk's 405s name every method of their path.

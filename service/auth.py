@@ -188,8 +188,9 @@ class AuthGate:
     ``Host`` and none is given to a client without a valid key. The route is found as the
     router finds it (the first full match among the app's routes, through included
     routers, by :func:`service.fastapi_internals.route_list`); routes without a role dependency
-    (:func:`reader`, :func:`writer`, :func:`metrics_reader`; e.g. health and docs) and
-    requests that match no route (404, 405) pass untouched."""
+    (:func:`reader`, :func:`writer`, :func:`metrics_reader`; e.g. health and docs) pass
+    untouched, and requests that match no route (404, 405) need a valid key of any role when
+    keys are configured (401 before the 404)."""
 
     def __init__(self, app: ASGIApp, routes: list) -> None:
         self.app, self.routes = app, routes
@@ -209,11 +210,15 @@ class AuthGate:
                     redirect = None
         route = None if matched is None else matched.route
         needed = None if matched is None else matched.role
-        if needed is not None:
-            grants = scope["app"].state.settings.api_keys
+        grants = scope["app"].state.settings.api_keys
+        if needed is not None or (matched is None and grants):
             try:
-                principal = authorize(grants, Headers(scope=scope).get("authorization", ""),
-                                      needed)
+                authorization = Headers(scope=scope).get("authorization", "")
+                # A request no route takes (404, 405) still needs a key when keys are
+                # configured: no client without one learns which paths exist, and none
+                # may send a body anywhere before it has shown a key.
+                principal = (authorize(grants, authorization, needed) if needed is not None
+                             else authenticate(grants, authorization))
             except ServiceError as exc:
                 scope["route"] = route  # so that the request timer files it under its route
                 body = problem_body(exc.status, exc.code, exc.title, exc.detail, exc.pointer,

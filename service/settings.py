@@ -144,6 +144,14 @@ class Settings(BaseSettings):
         5.0, gt=0, le=600, description="Seconds a connection may take to send a request's "
         "line and headers, counted from when it opens or its previous answer ends (plus "
         "uvicorn's 5 s keep-alive); then it is answered 408 and closed (slowloris).")
+    body_idle_timeout: float = Field(
+        10.0, gt=0, le=600, description="Longest pause (s) within a request body, and the "
+        "grace before min_body_rate applies; a body that pauses longer or falls behind is "
+        "answered 408 and its connection closed.")
+    min_body_rate: int = Field(
+        128 << 10, ge=1, description="Slowest pace (bytes a second) a request body may "
+        "average after the first body_idle_timeout seconds: a 64 MiB upload must arrive "
+        "within about 8 minutes by default; slower is answered 408.")
     max_connections: int | None = Field(
         1000, ge=1, description="Open connections plus running requests per worker beyond "
         "which new requests are answered 503 (uvicorn's limit_concurrency); unset: no limit.")

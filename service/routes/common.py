@@ -15,7 +15,7 @@ from starlette.responses import JSONResponse as StarletteJSONResponse
 
 from service.auth import Principal, reader, writer
 from service.convert import parse_body
-from service.problems import ServiceError, limit_exceeded
+from service.problems import ServiceError
 from service.runtime import BuildJob, Runtime
 from service.schemas import storable_text_problem
 
@@ -25,7 +25,8 @@ JSON_OPTIONS = orjson.OPT_SERIALIZE_NUMPY
 #: millisecond, and a warm plan is answered there too); larger ones in the heavy pool, which
 #: bounds how many run at once and keeps pydantic validation off the loop. orjson holds the
 #: GIL while it parses one document, so the loop still pauses for that part: each route
-#: therefore also bounds its body by its list limits (:func:`body_budget`) before parsing.
+#: therefore also bounds its body by its list limits (:func:`body_budget`, declared with
+#: :func:`service.bodies.body_limit`).
 INLINE_BODY_BYTES = 64 << 10
 
 #: Bytes a planning body may spend besides its lists (options, roadmap, robot, names).
@@ -45,13 +46,12 @@ M = TypeVar("M", bound=BaseModel)
 
 
 async def read_json(request: Request, rt: Runtime, model: type[M],
-                    precheck: Callable[[Any], None] | None = None,
-                    max_bytes: int = BODY_OVERHEAD) -> M:
+                    precheck: Callable[[Any], None] | None = None) -> M:
     """The request's JSON body validated as ``model`` (400 / 413 / 415 / 422 problems otherwise),
     parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`.
 
-    A body over ``max_bytes`` (the route's :func:`body_budget`) is refused with 413 as soon
-    as it is seen to be, before any of it is parsed. Routes read their bodies through this
+    The route's :func:`service.bodies.body_limit` bounds the body as it streams in (the
+    gate answers 413 before any of it is parsed). Routes read their bodies through this
     rather than declaring a body parameter, because FastAPI parses and validates body
     parameters on the event loop. Document the body with
     ``openapi_extra=json_request_body(model)``. A body that is not declared JSON is refused
@@ -61,13 +61,7 @@ async def read_json(request: Request, rt: Runtime, model: type[M],
     if not is_json(kind):
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            f"send the body as application/json, not {kind!r}")
-    chunks, size = [], 0
-    async for chunk in request.stream():
-        size += len(chunk)
-        if size > max_bytes:
-            raise limit_exceeded("body bytes for this request", max_bytes, size)
-        chunks.append(chunk)
-    body = b"".join(chunks)
+    body = await request.body()
     if len(body) <= INLINE_BODY_BYTES:
         return parse_body(body, model, precheck)
     return await rt.heavy.run(parse_body, body, model, precheck)

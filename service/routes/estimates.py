@@ -23,6 +23,7 @@ from core.estimate import (
     tracks_from_records,
 )
 from core.estimate_time import TimeEstimate, estimate_over_time
+from service.bodies import body_limit
 from service.convert import check_length, field_record, parse_body
 from service.problems import ServiceError, limit_exceeded
 from service.routes.common import JSONResponse, is_json, media_type, writable_runtime
@@ -77,6 +78,7 @@ def summary(est: Estimate | TimeEstimate) -> dict[str, Any]:
             "text/csv": {"schema": {"type": "string", "format": "binary"}},
             "text/plain": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Estimate a field from pedestrian tracks")
+@body_limit(lambda settings: settings.max_body_bytes)
 async def estimate(
     request: Request,
     rt: Runtime = Depends(writable_runtime),

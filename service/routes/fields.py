@@ -10,7 +10,6 @@ import json
 import math
 import re
 import zipfile
-
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -20,6 +19,7 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core.obstacles import check_area
+from service.bodies import body_limit
 from service.convert import field_record, parse_json_field, parse_npz_field
 from service.problems import ServiceError, not_found
 from service.routes.common import (
@@ -89,6 +89,7 @@ def field_answer(s: FieldSummary, rt: Runtime) -> dict[str, Any]:
             "application/octet-stream": {"schema": {"type": "string", "format": "binary"}}}}},
     summary="Upload a crowd flow field",
 )
+@body_limit(lambda settings: settings.max_body_bytes)
 async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)) -> Response:
     """Store a field; its id is a digest of its content, so uploading it again is idempotent
     (201 the first time, 200 after). JSON or a compressed .npz archive."""

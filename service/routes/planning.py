@@ -14,6 +14,7 @@ from starlette.responses import Response
 from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
                   optimal_speed)
 from core.timefield import TimeDependentField
+from service.bodies import body_limit
 from service.convert import (
     check_length,
     cost_model,
@@ -34,6 +35,7 @@ from service.problems import (
     not_found,
 )
 from service.routes.common import (
+    BODY_OVERHEAD,
     GeoJSONResponse,
     JSONResponse,
     body_budget,
@@ -106,6 +108,7 @@ def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
 @router.post("/plan", response_model=PlanOut, responses=GEOJSON_REDIRECT,
              openapi_extra={**json_request_body(PlanRequest), "parameters": [FORMAT_QUERY]},
              summary="Plan a minimally invasive path")
+@body_limit(lambda settings: BODY_OVERHEAD)
 async def plan(field_id: str, http_request: Request,
                rt: Runtime = Depends(runtime)) -> Response:
     """Plan from start to goal: waypoints, speed profile, totals, and the naive plan's totals
@@ -128,6 +131,7 @@ async def plan(field_id: str, http_request: Request,
 @router.post("/plan.geojson", response_model=PlanFeatureOut, response_class=GeoJSONResponse,
              openapi_extra=json_request_body(PlanRequest),
              summary="Plan a minimally invasive path, as a GeoJSON Feature")
+@body_limit(lambda settings: BODY_OVERHEAD)
 async def plan_geojson(field_id: str, http_request: Request,
                        rt: Runtime = Depends(runtime)) -> Response:
     """The plan of ``POST .../plan`` as an ``application/geo+json`` Feature (RFC 7946): its
@@ -172,13 +176,13 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
 @router.post("/plans", response_model=BatchOut,
              openapi_extra=json_request_body(BatchRequest),
              summary="Plan many start/goal pairs")
+@body_limit(lambda settings: body_budget(2 * settings.max_batch))
 async def plan_batch(field_id: str, http_request: Request,
                      rt: Runtime = Depends(runtime)) -> Response:
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
     request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
-        data, "pairs", rt.settings.max_batch, "pairs per batch"),
-        body_budget(2 * rt.settings.max_batch))
+        data, "pairs", rt.settings.max_batch, "pairs per batch"))
     args = options_of(request, rt)
     profile = profile_request(request.profile or request.include_profile)
 
@@ -205,6 +209,8 @@ async def plan_batch(field_id: str, http_request: Request,
 @router.post("/matrix", response_model=MatrixOut,
              openapi_extra=json_request_body(MatrixRequest),
              summary="Invasiveness and duration matrices, starts x goals")
+# starts x goals <= cells bounds starts + goals by cells + 1.
+@body_limit(lambda settings: body_budget(settings.max_matrix_cells + 1))
 async def matrix(field_id: str, http_request: Request,
                  rt: Runtime = Depends(runtime)) -> Response:
     """Figures of the best path for every [start][goal], null where none exists, at the cost
@@ -217,9 +223,7 @@ async def matrix(field_id: str, http_request: Request,
             raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
                                  cells, "/starts")
 
-    # starts x goals <= cells bounds starts + goals by cells + 1.
-    request = await read_json(http_request, rt, MatrixRequest, check_cells,
-                              body_budget(rt.settings.max_matrix_cells + 1))
+    request = await read_json(http_request, rt, MatrixRequest, check_cells)
     args = options_of(request, rt)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
@@ -240,6 +244,7 @@ async def matrix(field_id: str, http_request: Request,
 @router.post("/tree", response_model=TreeOut,
              openapi_extra=json_request_body(TreeRequest),
              summary="The minimally invasive tree from (or to) a point")
+@body_limit(lambda settings: BODY_OVERHEAD)
 async def tree(field_id: str, http_request: Request,
                rt: Runtime = Depends(runtime)) -> Response:
     """Every roadmap vertex with its parent toward the root, its cost from the root
@@ -297,13 +302,13 @@ def _tree_answer(t, direction: TreeDirection, request: TreeRequest) -> Response:
 @router.post("/invasiveness", response_model=PointQueryOut,
              openapi_extra=json_request_body(PointQuery),
              summary="Field values, optimal speed and invasiveness at points")
+@body_limit(lambda settings: body_budget(2 * settings.max_points))  # points and velocities
 async def point_query(field_id: str, http_request: Request,
                       rt: Runtime = Depends(runtime)) -> Response:
     """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
     robot moving at the given velocities (standing still if none are given)."""
     request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
-        data, "points", rt.settings.max_points, "points"),
-        body_budget(2 * rt.settings.max_points))  # points and their velocities
+        data, "points", rt.settings.max_points, "points"))
     return await run_in_threadpool(_point_values, field_id, request, rt)
 
 
@@ -343,6 +348,7 @@ def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
              responses={200: {"model": RoadmapStatusOut, "description": "Already built"}},
              openapi_extra=json_request_body(RoadmapSpec),
              summary="Build a roadmap in the background")
+@body_limit(lambda settings: BODY_OVERHEAD)
 async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
     that it is ready (200). Requests for the same roadmap share one build: they answer the

@@ -75,8 +75,11 @@ def test_every_405_lists_every_method_its_path_serves(make_client, keyed) -> Non
     client = make_client(api_keys=grants)
     paths = concrete_paths(client.app)
     assert "/v1/fields/x" in paths and "/v1/fields/x/roadmaps" in paths  # a direct route
+    # With keys, a method no route of the path takes needs a key too (401 before the 405).
+    headers = {"Authorization": "Bearer k"} if keyed else {}
     for path in paths:
-        answers = {method: client.request(method, path, follow_redirects=False)
+        answers = {method: client.request(method, path, follow_redirects=False,
+                                          headers=headers)
                    for method in PROBED_METHODS}
         served = {m for m, r in answers.items() if r.status_code != 405}
         refused = {m: r for m, r in answers.items() if r.status_code == 405}

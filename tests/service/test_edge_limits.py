@@ -4,11 +4,9 @@ and the matching limits in deploy/haproxy.cfg."""
 
 from __future__ import annotations
 
-import os
 import re
 import select
 import shutil
-import socket
 import subprocess
 import sys
 import threading
@@ -20,7 +18,7 @@ import orjson
 import pytest
 
 from service.settings import Settings
-from tests.service.servers import ROOT, free_port, wait_for
+from tests.service.servers import ROOT, ServeProcess, problem_of, read_all, status_of, wait_for
 
 VENV_BIN = Path(sys.executable).parent
 DEFAULTS = Settings(_env_file=None)
@@ -31,52 +29,6 @@ SLOW_CONNECTIONS = 20
 SLOW_DEADLINE = 10.0
 
 
-class ServeProcess:
-    """``crowdpath serve`` on a free loopback port, as the Dockerfile runs it."""
-
-    def __init__(self, data_dir: Path, log_path: Path, env: dict[str, str] | None = None):
-        self.data_dir, self.log_path, self.extra_env = data_dir, log_path, dict(env or {})
-        self.proc: subprocess.Popen | None = None
-        self.port = 0
-
-    @property
-    def url(self) -> str:
-        return f"http://127.0.0.1:{self.port}"
-
-    def start(self) -> ServeProcess:
-        env = {k: v for k, v in os.environ.items() if not k.startswith("CROWDPATH_")}
-        env.update(CROWDPATH_DATA_DIR=str(self.data_dir), PYTHONUNBUFFERED="1",
-                   **self.extra_env)
-        self.port = free_port()
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [str(VENV_BIN / "crowdpath"), "serve", "--host", "127.0.0.1", "--port",
-                 str(self.port), "--log-level", "warning"],
-                cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        wait_for(self._healthy, 60.0, what=f"crowdpath serve on {self.url}")
-        return self
-
-    def _healthy(self) -> bool | None:
-        assert self.proc is not None and self.proc.poll() is None, self.log_path.read_text()
-        try:
-            return httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200 or None
-        except httpx.HTTPError:
-            return None
-
-    def stop(self) -> None:
-        if self.proc is not None and self.proc.poll() is None:
-            self.proc.terminate()
-            try:
-                self.proc.wait(timeout=20)
-            except subprocess.TimeoutExpired:
-                self.proc.kill()
-                self.proc.wait(timeout=20)
-        self.proc = None
-
-    def connect(self) -> socket.socket:
-        return socket.create_connection(("127.0.0.1", self.port), timeout=30)
-
-
 @pytest.fixture(scope="module")
 def server(tmp_path_factory):
     base = tmp_path_factory.mktemp("edge")
@@ -85,30 +37,6 @@ def server(tmp_path_factory):
         yield s.start()
     finally:
         s.stop()
-
-
-def read_all(sock: socket.socket) -> bytes:
-    """Everything the server sends until it closes the connection (a socket timeout, i.e.
-    a connection the server keeps open, raises)."""
-    out = b""
-    try:
-        while chunk := sock.recv(65536):
-            out += chunk
-    except ConnectionResetError:
-        pass
-    return out
-
-
-def status_of(answer: bytes) -> int:
-    match = re.match(rb"HTTP/1\.[01] (\d{3}) ", answer)
-    assert match, answer[:200]
-    return int(match.group(1))
-
-
-def problem_of(answer: bytes) -> dict:
-    head, _, body = answer.partition(b"\r\n\r\n")
-    assert b"content-type: application/problem+json" in head.lower(), head
-    return orjson.loads(body)
 
 
 def request_with_header(size: int) -> bytes:

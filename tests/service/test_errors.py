@@ -231,20 +231,27 @@ BODY_ROUTES = [("/v1/fields", "application/json"), ("/v1/fields", "application/x
 
 @pytest.mark.parametrize("path, kind", BODY_ROUTES)
 def test_streamed_body_over_the_limit_is_413_on_every_route(client, blob_id, path, kind):
-    """Chunked (no Content-Length): the limit applies as the bytes arrive, whoever reads the
-    body (FastAPI for the planning models, the route itself for uploads)."""
+    """Chunked (no Content-Length): the route's own budget applies as the bytes arrive,
+    whoever reads the body: the same limit a declared body of the same bytes meets, and
+    never above max_body_bytes."""
     def chunks():
         yield b'{"pairs": ['
         for _ in range(50):
             yield b"[1, 1], " * 1250  # 10 kB a chunk, 500 kB in all (the limit is 400 kB)
         yield b"[1, 1]]}"
 
-    r = client.post(path.replace("{id}", blob_id), content=chunks(),
-                    headers={"content-type": kind})
+    url = path.replace("{id}", blob_id)
+    r = client.post(url, content=chunks(), headers={"content-type": kind})
     assert "content-length" not in {k.lower() for k in r.request.headers}
-    p = assert_problem(r, 413, "limit_exceeded")
-    assert p["limit"] == "request body bytes" and p["maximum"] == 400_000
-    assert p["actual"] > 400_000 and "400000" in p["detail"]
+    streamed = assert_problem(r, 413, "limit_exceeded")
+    assert r.headers["connection"] == "close"
+    declared = assert_problem(client.post(url, content=b"".join(chunks()),
+                                          headers={"content-type": kind}), 413,
+                              "limit_exceeded")
+    assert streamed["limit"] == declared["limit"] == "request body bytes"
+    assert streamed["maximum"] == declared["maximum"] <= 400_000
+    assert streamed["actual"] > streamed["maximum"]
+    assert str(streamed["maximum"]) in streamed["detail"]
 
 
 def test_streamed_body_under_the_limit_is_accepted(client):

@@ -321,7 +321,7 @@ def test_five_megabyte_enum_value_is_422_without_echoing_it(hostile, field_id):
     assert_clear(r, 422, "validation_error", "/planner", "social", pointer="/planner")
     # Five megabytes are more than a plan's body can need: refused before parsing.
     r = hostile.post(f"/v1/fields/{field_id}/plan", json=plan_body(planner="x" * 5_000_000))
-    body = assert_limit(r, "body bytes for this request", BODY_OVERHEAD, pointer=None)
+    body = assert_limit(r, "request body bytes", BODY_OVERHEAD, pointer=None)
     assert "xxxx" not in r.text and body["actual"] > BODY_OVERHEAD
 
 
@@ -638,7 +638,7 @@ def test_batch_far_over_max_batch_is_413_quickly(hostile, field_id):
     started = time.perf_counter()
     r = hostile.post(f"/v1/fields/{field_id}/plans", json={"pairs": pairs})
     # 50,000 pairs need far more bytes than 8 pairs may: refused by size, before parsing.
-    assert_limit(r, "body bytes for this request", body_budget(2 * 8), pointer=None)
+    assert_limit(r, "request body bytes", body_budget(2 * 8), pointer=None)
     assert time.perf_counter() - started < 10
     pairs = [{"start": [1, 1], "goal": [9, 9]}] * 100  # within the bytes, over the count
     r = hostile.post(f"/v1/fields/{field_id}/plans", json={"pairs": pairs})

@@ -28,6 +28,7 @@ from service.build_workers import BuildWorkers
 from service.cluster import Coordinator, LocalCoordinator
 from service.convert import field_from_record
 from service.metrics import Metrics, PoolCollector
+from service.parsing import ParsePool
 from service.problems import not_found
 from service.roadmaps import (  # noqa: F401 - the routes' names for builds and statuses
     BUILD_FAILED,
@@ -81,6 +82,7 @@ class Runtime:
         self.heavy_pool = HeavyPool(settings.heavy_threads, settings.heavy_queue,
                                     settings.request_timeout)
         self.heavy = self.heavy_pool.lane(self.tenant)
+        self.parsing = ParsePool(settings.parse_processes)
         self.build_workers = (BuildWorkers(settings.build_processes)
                               if settings.build_processes else None)
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
@@ -132,6 +134,7 @@ class Runtime:
         self.roadmaps.close()  # built roadmaps are stored before the store closes
         self.cluster.close()
         self.heavy_pool.close()
+        self.parsing.close()
         if self.build_workers is not None:
             self.build_workers.close()
         self.raw_store.close()

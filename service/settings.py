@@ -46,6 +46,10 @@ class Settings(BaseSettings):
         "neighbours, collision checks), so that a build neither stalls requests nor, if it "
         "is killed for memory, the server; builds beyond it wait. 0 builds in the serving "
         "process.")
+    parse_processes: int = Field(
+        1, ge=0, le=16, description="Worker processes that parse and validate request bodies "
+        "over 1 MiB, so that a large JSON body does not stall the event loop (parsing holds "
+        "the GIL: about 36 ms a MiB). 0 parses them on the heavy threads.")
     log_level: str = Field("info", description="Log level of uvicorn and of the service's records.")
     opentelemetry: bool = Field(
         False, description="FastAPI's native OpenTelemetry traces, metrics and logs, sent "

@@ -48,7 +48,8 @@ M = TypeVar("M", bound=BaseModel)
 async def read_json(request: Request, rt: Runtime, model: type[M],
                     precheck: Callable[[Any], None] | None = None) -> M:
     """The request's JSON body validated as ``model`` (400 / 413 / 415 / 422 problems otherwise),
-    parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`.
+    parsed off the event loop when it is larger than :data:`INLINE_BODY_BYTES`, and in a
+    parse process (:class:`service.parsing.ParsePool`) when it is larger than a MiB.
 
     The route's :func:`service.bodies.body_limit` bounds the body as it streams in (the
     gate answers 413 before any of it is parsed). Routes read their bodies through this
@@ -64,7 +65,8 @@ async def read_json(request: Request, rt: Runtime, model: type[M],
     body = await request.body()
     if len(body) <= INLINE_BODY_BYTES:
         return parse_body(body, model, precheck)
-    return await rt.heavy.run(parse_body, body, model, precheck)
+    # (precheck goes to a parse process with the body: a partial of a module function)
+    return await rt.heavy.run(rt.parsing.run, parse_body, body, model, precheck)
 
 
 def media_type(request: Request) -> str:

@@ -17,6 +17,7 @@ from core.estimate import (
     MIN_CELL_SIZE,
     MIN_FRAME_INTERVAL,
     Estimate,
+    Tracks,
     estimate_field,
     read_csv,
     read_frames,
@@ -122,19 +123,16 @@ async def estimate(
     kind = media_type(request)
     body = await request.body()
     if is_json(kind):
-        options = await run_in_threadpool(_parse_json, body, rt)
+        options = await rt.heavy.run(rt.parsing.run, _parse_json, body, rt.settings.max_tracks)
     elif kind in TEXT_TYPES:
         layout = format.value if format else ("csv" if kind == "text/csv" else "frames")
         if layout == "frames" and frame_interval is None:
             raise ServiceError(422, "validation_error", "Invalid request",
                                "an ETH/UCY file needs frame_interval (s between frames, e.g. "
                                "0.4)", "/frame_interval")
-        def text() -> str:  # decoded with the rest of the estimate, off the event loop
-            return body.decode("utf-8", errors="replace")
-
-        read = ((lambda: read_frames(text(), frame_interval)) if layout == "frames"
-                else (lambda: read_csv(text(), header)))
-        options = {"read": read, "cell_size": cell_size, "bounds": None,
+        tracks = await rt.heavy.run(rt.parsing.run, _read_file, body, layout, frame_interval,
+                                    header)
+        options = {"tracks": tracks, "cell_size": cell_size, "bounds": None,
                    "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
                    "block_below": block_below, "observed": _observed_query(observed),
                    "max_gap": max_gap, "slice": slice, "period": period}
@@ -151,16 +149,26 @@ async def estimate(
                         headers={"ETag": tag, "Location": body_out["href"]})
 
 
-def _parse_json(body: bytes, rt: Runtime) -> dict[str, Any]:
+def _parse_json(body: bytes, max_tracks: int) -> dict[str, Any]:
+    """An estimate's JSON body as its options, the tracks as arrays (blocking; run in a
+    parse process for a large body, so everything here pickles)."""
     req = parse_body(body, EstimateRequest, lambda data: check_length(
-        data, "tracks", rt.settings.max_tracks, "tracks per estimate"))
-    records = [t.model_dump() for t in req.tracks]
-    return {"read": lambda: tracks_from_records(records), "cell_size": req.cell_size,
+        data, "tracks", max_tracks, "tracks per estimate"))
+    tracks = tracks_from_records(t.model_dump() for t in req.tracks)
+    return {"tracks": tracks, "cell_size": req.cell_size,
             "bounds": req.bounds, "bandwidth": req.bandwidth,
             "window": tuple(req.window) if req.window else (None, None), "name": req.name,
             "block_below": req.block_below,
             "observed": [i.root for i in req.observed] if req.observed else None,
             "max_gap": req.max_gap, "slice": req.slice, "period": req.period}
+
+
+def _read_file(body: bytes, layout: str, frame_interval: float | None,
+               header: bool) -> Tracks:
+    """The tracks of a text file body: ETH/UCY ``frames`` or ``csv`` (blocking; run in a
+    parse process for a large body). Bytes that are not UTF-8 are replaced."""
+    text = body.decode("utf-8", errors="replace")
+    return read_frames(text, frame_interval) if layout == "frames" else read_csv(text, header)
 
 
 def _observed_query(values: list[str] | None) -> list[list[float]] | None:
@@ -197,7 +205,7 @@ def _estimate(options: dict[str, Any], rt: Runtime,
         # A valid period on its own: the combination is refused, not the value's schema.
         raise InvalidParameterError("period applies to a time-dependent estimate: give "
                                     "slice (s) too, or drop period", parameter="period")
-    tracks = options["read"]()
+    tracks = options["tracks"]
     if len(tracks.ids) > rt.settings.max_tracks:
         raise limit_exceeded("tracks per estimate", rt.settings.max_tracks, len(tracks.ids))
     common = dict(cell_size=options["cell_size"] or 0.5, bounds=options["bounds"],

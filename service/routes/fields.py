@@ -103,14 +103,14 @@ async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            f"send the field as application/json or application/x-npz, not "
                            f"{kind!r}")
-    record = await rt.heavy.run(parse_record, parse, body, rt.settings)
+    record = await rt.heavy.run(rt.parsing.run, parse_record, body, parse, rt.settings)
     created, summary, tag = await run_in_threadpool(store_field, rt, record)
     headers = {"ETag": tag, "Location": f"/v1/fields/{record.id}"}
     return JSONResponse(summary_json(summary), status_code=201 if created else 200,
                         headers=headers)
 
 
-def parse_record(parse, body: bytes, settings) -> FieldRecord:
+def parse_record(body: bytes, parse, settings) -> FieldRecord:
     """The record to store of an upload body (blocking: parsing, validation, and the
     obstacles' GeoJSON, which takes ~0.5 s for 200 000 vertices)."""
     field, name = parse(body, settings)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from functools import partial
 from typing import Any
 from urllib.parse import urlencode
 
@@ -181,8 +182,8 @@ async def plan_batch(field_id: str, http_request: Request,
                      rt: Runtime = Depends(runtime)) -> Response:
     """Each pair gets its own status: a plan, or the problem detail of why not (one bad
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
-    request = await read_json(http_request, rt, BatchRequest, lambda data: check_length(
-        data, "pairs", rt.settings.max_batch, "pairs per batch"))
+    request = await read_json(http_request, rt, BatchRequest, partial(
+        check_length, key="pairs", limit=rt.settings.max_batch, name="pairs per batch"))
     args = options_of(request, rt)
     profile = profile_request(request.profile or request.include_profile)
 
@@ -217,13 +218,8 @@ async def matrix(field_id: str, http_request: Request,
     of one Dijkstra per distinct goal (or start, if fewer); a repeated or overlapping request
     reuses the trees, links and direct segments it has seen. ``annotations`` chooses which
     figures to return and ``precision`` rounds them, so large matrices stay small."""
-    def check_cells(data) -> None:
-        cells = list_length(data, "starts") * list_length(data, "goals")
-        if cells > rt.settings.max_matrix_cells:
-            raise limit_exceeded("matrix cells (starts x goals)", rt.settings.max_matrix_cells,
-                                 cells, "/starts")
-
-    request = await read_json(http_request, rt, MatrixRequest, check_cells)
+    request = await read_json(http_request, rt, MatrixRequest,
+                              partial(check_cells, limit=rt.settings.max_matrix_cells))
     args = options_of(request, rt)
 
     cancellation = Cancellation()  # cancelled by the pool if it answers 504
@@ -239,6 +235,13 @@ async def matrix(field_id: str, http_request: Request,
                              "roadmap": roadmap_info(rm)})
 
     return await rt.heavy.run(work, cancellation=cancellation)
+
+
+def check_cells(data: Any, limit: int) -> None:
+    """A 413 problem if a parsed matrix body asks for more than ``limit`` starts x goals."""
+    cells = list_length(data, "starts") * list_length(data, "goals")
+    if cells > limit:
+        raise limit_exceeded("matrix cells (starts x goals)", limit, cells, "/starts")
 
 
 @router.post("/tree", response_model=TreeOut,
@@ -307,8 +310,8 @@ async def point_query(field_id: str, http_request: Request,
                       rt: Runtime = Depends(runtime)) -> Response:
     """Density, mean velocity, variance, the optimal speed and the invasiveness rate of a
     robot moving at the given velocities (standing still if none are given)."""
-    request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
-        data, "points", rt.settings.max_points, "points"))
+    request = await read_json(http_request, rt, PointQuery, partial(
+        check_length, key="points", limit=rt.settings.max_points, name="points"))
     return await run_in_threadpool(_point_values, field_id, request, rt)
 
 

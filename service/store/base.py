@@ -30,6 +30,9 @@ class FieldRecord:
     bounds: tuple[float, float, float, float]
     grids: dict[str, np.ndarray]
     obstacles: list[dict[str, Any]]
+    #: Memory the field takes once decoded (``CrowdField.nbytes``), in bytes: known from its
+    #: metadata, before any grid is read (None: not known, see :func:`decoded_bytes_of`).
+    decoded_bytes: int | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -55,6 +58,9 @@ class FieldSummary:
     time_range: tuple[float, float] | None = None
     period: float | None = None
     slices: int | None = None
+    #: Memory the field takes once decoded, in bytes (``CrowdField.nbytes``; for a record
+    #: written before it was kept, estimated from its shape and obstacles the same way).
+    decoded_bytes: int = 0
 
 
 @dataclass(frozen=True)
@@ -82,6 +88,7 @@ class FieldStore(Protocol):
     def put_field(self, tenant: str, record: FieldRecord) -> bool: ...
     def get_field(self, tenant: str, field_id: str) -> FieldRecord | None: ...
     def get_summary(self, tenant: str, field_id: str) -> FieldSummary | None: ...
+    def has_field(self, tenant: str, field_id: str) -> bool: ...
     def get_field_archive(self, tenant: str,
                           field_id: str) -> tuple[FieldRecord, bytes] | None: ...
     def list_fields(self, tenant: str, limit: int,
@@ -129,6 +136,8 @@ def field_meta(record: FieldRecord) -> str:
     """The JSON metadata column of a field: bounds, shape, obstacles."""
     meta: dict[str, Any] = {"bounds": list(record.bounds), "shape": list(record.shape),
                             "obstacles": record.obstacles}
+    if record.decoded_bytes is not None:
+        meta["decoded_bytes"] = int(record.decoded_bytes)
     times = record.times
     if times is not None:  # a time-dependent field: its time axis, for summaries
         period = record.grids.get("period")
@@ -145,7 +154,7 @@ def summary_from_meta(ident: str, name: str | None, created: float, meta: str) -
     return FieldSummary(ident, name, created, tuple(parsed["bounds"]), tuple(parsed["shape"]),
                         len(parsed["obstacles"]),
                         None if time_range is None else tuple(time_range),
-                        parsed.get("period"), parsed.get("slices"))
+                        parsed.get("period"), parsed.get("slices"), decoded_bytes_of(parsed))
 
 
 def record_from_row(ident: str, name: str | None, created: float, meta: str,
@@ -153,7 +162,57 @@ def record_from_row(ident: str, name: str | None, created: float, meta: str,
     """A field record from its columns and decoded grids."""
     parsed = json.loads(meta)
     return FieldRecord(ident, name, created, tuple(parsed["bounds"]), grids,
-                       parsed["obstacles"])
+                       parsed["obstacles"], decoded_bytes_of(parsed))
+
+
+#: Bytes a decoded field holds per grid node (its four float64 grids) and per cell (its
+#: 16 float64 bilinear coefficients): ``CrowdField.grid_nbytes``.
+NODE_BYTES, CELL_BYTES = 32, 128
+#: Bytes an obstacle vertex and an obstacle polygon count (core.field.obstacle_nbytes).
+VERTEX_BYTES, POLYGON_BYTES = 16, 600
+
+
+def decoded_nbytes(shape: tuple[int, ...], vertices: int, polygons: int) -> int:
+    """Memory a field of grid ``shape`` ((ny, nx), or (K, ny, nx) for K time slices) with
+    ``polygons`` obstacles of ``vertices`` vertices in all takes once decoded, in bytes:
+    ``CrowdField.nbytes`` (or ``TimeDependentField.nbytes``: each slice's grids and cells,
+    the K times, the shared obstacles once), computed without decoding. 0 for a shape that
+    is no grid (validation refuses it later)."""
+    if len(shape) not in (2, 3) or min(shape) < 1:
+        return 0
+    slices = int(shape[0]) if len(shape) == 3 else 1
+    ny, nx = int(shape[-2]), int(shape[-1])
+    grid = NODE_BYTES * ny * nx + CELL_BYTES * max(ny - 1, 0) * max(nx - 1, 0)
+    times = 8 * slices if len(shape) == 3 else 0
+    return slices * grid + times + VERTEX_BYTES * vertices + POLYGON_BYTES * polygons
+
+
+def decoded_bytes_of(meta: dict[str, Any]) -> int:
+    """A stored field's decoded size from its parsed metadata column: as written at upload,
+    or (a record from before it was written) from its shape, slices and obstacles."""
+    known = meta.get("decoded_bytes")
+    if known is not None:
+        return int(known)
+    shape = tuple(meta["shape"])
+    if meta.get("slices") is not None:
+        shape = (int(meta["slices"]), *shape)
+    obstacles = meta["obstacles"]
+    return decoded_nbytes(shape, sum(_positions(o) for o in obstacles), len(obstacles))
+
+
+def _positions(value: Any) -> int:
+    """How many [x, y] positions a GeoJSON value holds (legacy records only)."""
+    count, stack = 0, [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            if item and all(isinstance(v, (int, float)) for v in item):
+                count += 1
+            else:
+                stack.extend(item)
+        elif isinstance(item, dict):
+            stack.extend(item.values())
+    return count
 
 
 #: The columns of a roadmap's metadata, in the order :func:`roadmap_from_row` reads them.

@@ -179,6 +179,11 @@ class PostgresStore:
                           "id = %s", (tenant, field_id))
         return summary_from_meta(*rows[0]) if rows else None
 
+    def has_field(self, tenant: str, field_id: str) -> bool:
+        """Whether the tenant has the field (reads no column: for a 404 alone)."""
+        return bool(self._rows("SELECT 1 FROM fields WHERE tenant = %s AND id = %s",
+                               (tenant, field_id)))
+
     def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]:
         """Fields in upload order, ``limit`` at most, after position (created, id)."""

@@ -206,6 +206,11 @@ class SqliteStore:
                           "id = ?", (tenant, field_id))
         return summary_from_meta(*rows[0]) if rows else None
 
+    def has_field(self, tenant: str, field_id: str) -> bool:
+        """Whether the tenant has the field (reads no column: for a 404 alone)."""
+        return bool(self._read("SELECT 1 FROM fields WHERE tenant = ? AND id = ?",
+                               (tenant, field_id)))
+
     def list_fields(self, tenant: str, limit: int,
                     after: tuple[float, str] | None) -> list[FieldSummary]:
         """Fields in upload order, ``limit`` at most, after position (created, id)."""

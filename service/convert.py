@@ -28,11 +28,13 @@ from core import (
 )
 from core.field import GRID_NAMES
 from core.timefield import TimeDependentField
+from service.decoding import check_decodable
 from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
 from service.schemas import (FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec,
                              RobotSpec)
 from service.settings import Settings
 from service.store import FieldRecord, now
+from service.store.base import decoded_nbytes
 
 
 OBSTACLES = TypeAdapter(Optional[Obstacles])
@@ -85,6 +87,10 @@ def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list,
     if vertices > settings.max_obstacle_vertices:
         raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, vertices,
                              "/obstacles")
+    # Before the field is built (which takes about what decoding it does): a field the
+    # field cache cannot hold would be decoded anew by every request.
+    polygons = sum(int(shapely.get_num_geometries(g)) for g in obstacles)
+    check_decodable(settings, decoded_nbytes(tuple(shape), vertices, polygons), grid_pointer)
 
 
 def field_from_upload(upload: FieldUpload, settings: Settings
@@ -395,7 +401,7 @@ def field_record(field: CrowdField | TimeDependentField, name: str | None) -> Fi
         grids = {n: np.asarray(getattr(field, n)) for n in GRID_NAMES}
     obstacles = [shapely.geometry.mapping(p) for p in field.obstacles]
     return FieldRecord(field.digest, name, now(), tuple(field.bounds), grids,
-                       json.loads(json.dumps(obstacles)))
+                       json.loads(json.dumps(obstacles)), field.nbytes)
 
 
 def field_from_record(record: FieldRecord) -> CrowdField | TimeDependentField:

@@ -1,6 +1,7 @@
 """The service's state: store, caches, roadmaps. Routes call into this, it calls core.
 
-It decodes stored fields (cached) and gives each request a :class:`core.Planner` whose
+It decodes stored fields (cached, through one bounded pool with a memory budget:
+:mod:`service.decoding`) and gives each request a :class:`core.Planner` whose
 roadmaps come from the :class:`service.roadmaps.RoadmapRegistry`, the one owner of every
 roadmap's builds, store records and claims (explicit builds run on a small thread pool).
 Through its :class:`service.cluster.Coordinator` a delete anywhere drops what this replica
@@ -27,6 +28,8 @@ from service.auth import OPEN_TENANT
 from service.build_workers import BuildWorkers
 from service.cluster import Coordinator, LocalCoordinator
 from service.convert import field_from_record
+from service.decoding import (DecodeCollector, DecodePool, decodable_bytes, decode_budget,
+                              too_large_stored)
 from service.metrics import Metrics, PoolCollector
 from service.problems import not_found
 from service.roadmaps import (  # noqa: F401 - the routes' names for builds and statuses
@@ -86,6 +89,11 @@ class Runtime:
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
                                         self.builds, self.build_workers)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
+        self.decoder: DecodePool[CrowdField] = DecodePool(
+            self.fields, settings.decode_threads, decode_budget(settings),
+            settings.decode_wait_seconds)
+        self.metrics.registry.register(DecodeCollector(self.decoder))
+        _check_sizes(settings)
         self._views: dict[str, Runtime] = {}  # by tenant; shared by the views themselves
 
     def view(self, tenant: str) -> "Runtime":
@@ -132,24 +140,55 @@ class Runtime:
         self.roadmaps.close()  # built roadmaps are stored before the store closes
         self.cluster.close()
         self.heavy_pool.close()
+        self.decoder.close()
         if self.build_workers is not None:
             self.build_workers.close()
         self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
-    def field(self, field_id: str) -> CrowdField:
-        """The decoded field, or a 404 problem."""
-        def load() -> CrowdField:
-            record = self.store.get_field(field_id)
-            if record is None:
-                raise not_found("field", field_id)
-            return field_from_record(record)
-        return self.fields.get_or_compute((self.tenant, field_id), load)
+    def field(self, field_id: str, patient: bool = False) -> CrowdField:
+        """The decoded field, or a 404 problem, or the 413 of a stored field too large to
+        decode (blocking: for worker threads; the decode itself runs in the decode pool,
+        which answers 503 when it has no memory for it within decode_wait_seconds, unless
+        ``patient``: a background build waits its turn however long it takes)."""
+        return self.decoder.get((self.tenant, field_id), lambda: self._decoded_bytes(field_id),
+                                lambda: self._decode(field_id),
+                                None if patient else self.settings.decode_wait_seconds)
 
+    async def field_async(self, field_id: str) -> CrowdField:
+        """:meth:`field` for a coroutine: waits for the decode pool without holding a
+        thread."""
+        return await self.decoder.get_async((self.tenant, field_id),
+                                            lambda: self._decoded_bytes(field_id),
+                                            lambda: self._decode(field_id))
+
+    def require_field(self, field_id: str) -> None:
+        """Raise the 404 of an unknown field (blocking: one indexed read of the store, no
+        grid and no metadata column)."""
+        if (self.tenant, field_id) not in self.fields and not self.store.has_field(field_id):
+            raise not_found("field", field_id)
+
+    def _decoded_bytes(self, field_id: str) -> int:
+        """The field's decoded size from its summary (no grid read): a 404 if it is
+        unknown, the 413 if it is over what the service decodes."""
+        summary = self.store.get_summary(field_id)
+        if summary is None:
+            raise not_found("field", field_id)
+        if summary.decoded_bytes > decodable_bytes(self.settings):
+            raise too_large_stored(self.settings, field_id, summary.decoded_bytes)
+        return summary.decoded_bytes
+
+    def _decode(self, field_id: str) -> CrowdField:
+        """Read and decode the field (on a decode thread)."""
+        record = self.store.get_field(field_id)
+        if record is None:  # deleted since its summary was read
+            raise not_found("field", field_id)
+        return field_from_record(record)
 
     def forget(self, field_id: str) -> None:
         """Drop a deleted field from every cache and from the build registry."""
         self.fields.discard((self.tenant, field_id))
+        self.decoder.discard_where(lambda key: key == (self.tenant, field_id))
         self.cache.forget_field(field_id, self.tenant)
         self.roadmaps.forget(self.tenant, field_id)
 
@@ -160,6 +199,7 @@ class Runtime:
         by content, which a field id names once and for all.)"""
         if tenant is None or field_id is None:
             self.fields.discard_where(lambda key: True)
+            self.decoder.discard_where(lambda key: True)
             return
         self.view(tenant).forget(field_id)
 
@@ -185,9 +225,14 @@ class Runtime:
     # -- roadmaps (the registry's, seen by this view's tenant) -----------------------------
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built
-        (:meth:`service.roadmaps.RoadmapRegistry.request_build`)."""
-        return self.roadmaps.request_build(self.tenant, field_id, self.field(field_id), params,
-                                           lambda: self.planner(field_id))
+        (:meth:`service.roadmaps.RoadmapRegistry.request_build`; blocking). Nothing is
+        decoded here: a roadmap's key needs only the field's digest, which is its id, and
+        the build's thread decodes the field through the decode pool."""
+        if (self.tenant, field_id) not in self.fields:
+            self._decoded_bytes(field_id)  # the 404, or the 413 of a field too large
+        return self.roadmaps.request_build(
+            self.tenant, field_id, _Digest(field_id), params,
+            lambda: self._planner(field_id, self.field(field_id, patient=True)))
 
     def ready_params(self, field_id: str, key: str) -> RoadmapParams | None:
         """The parameters of a roadmap this replica knows to be ready, or None (never reads
@@ -198,7 +243,7 @@ class Runtime:
         """The parameters of the field's roadmap with id ``key`` (a ``roadmap_id``): a 404
         if the field or its roadmap is unknown, a 409 if it is not ready (blocking)."""
         return self.roadmaps.params_of(self.tenant, field_id, key,
-                                       lambda: self.field(field_id))  # 404 about the field
+                                       lambda: self.require_field(field_id))
 
     def status(self, field_id: str, key: str) -> BuildJob | None:
         """The build status of a roadmap, the same on every replica, or None."""
@@ -228,3 +273,27 @@ class Runtime:
                     f"{time.time() - since:.0f} s: uploads answer 507; free space on the "
                     "store's disk")
         return None
+
+
+class _Digest:
+    """What :meth:`RoadmapRegistry.request_build` reads of a field, its digest, without the
+    field: a stored field's id is its digest."""
+
+    __slots__ = ("digest",)
+
+    def __init__(self, digest: str) -> None:
+        self.digest = digest
+
+
+def _check_sizes(settings: Settings) -> None:
+    """Warn at start when ``max_grid_cells`` allows uploads the field cache cannot hold: those
+    are refused (413) by their decoded size, so the effective grid limit is lower."""
+    cells = decodable_bytes(settings) // 160  # a static field's bytes a node, decoded
+    if settings.max_grid_cells > cells:
+        log.warning("crowdpath: CROWDPATH_MAX_GRID_CELLS is %d but fields over about %d nodes "
+                    "(%d bytes decoded, CROWDPATH_FIELD_CACHE_BYTES = %d) are refused at "
+                    "upload; raise CROWDPATH_FIELD_CACHE_BYTES (and any "
+                    "CROWDPATH_DECODE_BUDGET_BYTES to 2.3 times it) to about %d bytes to take "
+                    "the largest grids", settings.max_grid_cells, cells,
+                    decodable_bytes(settings), settings.field_cache_bytes,
+                    160 * settings.max_grid_cells)

@@ -35,7 +35,21 @@ class Settings(BaseSettings):
                                          "a database connection before answering 503.")
     cache_bytes: int = Field(1 << 30, ge=0,
                              description="Memory for roadmaps, arc costs, trees, cost tables.")
-    field_cache_bytes: int = Field(256 << 20, ge=0, description="Memory for decoded fields.")
+    field_cache_bytes: int = Field(
+        256 << 20, ge=0, description="Memory for decoded fields (about 160 bytes a grid "
+        "node, plus obstacles). It also bounds a field's size: an upload that would decode "
+        "to more is refused (413), so at 256 MiB a static field has at most about 1.6 M "
+        "nodes whatever max_grid_cells allows.")
+    decode_threads: int = Field(2, ge=1, le=64, description="Stored fields decoded at once "
+                                "(on threads of their own; more wait their turn).")
+    decode_budget_bytes: int | None = Field(
+        None, ge=0, description="Memory the decodes running together may take at their peak "
+        "(2.3 times the decoded size each); more wait. Unset: 2.3 x field_cache_bytes, one "
+        "decode of the largest field the cache holds. A field whose decode alone would pass "
+        "it is refused at upload (413).")
+    decode_wait_seconds: float = Field(
+        10.0, gt=0, le=3600, description="Longest wait of a request for its field's decode "
+        "to get memory; then 503 with Retry-After.")
     workers: int = Field(1, ge=1, le=64, description="uvicorn worker processes (each has "
                          "its own caches).")
     build_threads: int = Field(2, ge=1, le=64, description="Threads for background roadmap "

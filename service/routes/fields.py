@@ -21,6 +21,7 @@ from starlette.responses import Response
 
 from core.obstacles import check_area
 from service.convert import field_record, parse_json_field, parse_npz_field
+from service.decoding import check_decodable
 from service.problems import ServiceError, not_found
 from service.routes.common import (
     JSON_OPTIONS,
@@ -120,7 +121,10 @@ def parse_record(parse, body: bytes, settings) -> FieldRecord:
 
 def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, str]:
     """Store a field (blocking): whether it is new, its summary as stored (the first upload's
-    name and time), and the entity tag GET /v1/fields/{id} now answers with."""
+    name and time), and the entity tag GET /v1/fields/{id} now answers with. A field too
+    large to decode (over the field cache) is refused with a 413 saying what to change."""
+    if record.decoded_bytes is not None:  # (uploads are refused so before being built)
+        check_decodable(rt.settings, record.decoded_bytes, None)
     created = rt.store.put_field(record)
     summary = rt.store.get_summary(record.id)
     assert summary is not None

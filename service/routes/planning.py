@@ -13,6 +13,7 @@ from starlette.responses import Response
 
 from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
                   optimal_speed)
+from core.field import FlowSample
 from core.timefield import TimeDependentField
 from service.convert import (
     check_length,
@@ -304,14 +305,13 @@ async def point_query(field_id: str, http_request: Request,
     request = await read_json(http_request, rt, PointQuery, lambda data: check_length(
         data, "points", rt.settings.max_points, "points"),
         body_budget(2 * rt.settings.max_points))  # points and their velocities
-    return await run_in_threadpool(_point_values, field_id, request, rt)
+    # Decoded (if not cached) in the decode pool, waited for here without a thread.
+    field_ = await rt.field_async(field_id)
+    return await run_in_threadpool(_point_values, field_, request)
 
 
-def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
-    """The point query's answer (blocking: the field may be decoded from the store)."""
-    field_ = rt.field(field_id)
-    if isinstance(field_, TimeDependentField):  # the snapshot at the asked time
-        field_ = field_.at(field_.times[0] if request.at is None else request.at)
+def _point_values(field_: Any, request: PointQuery) -> Response:
+    """The point query's answer on the decoded field (blocking: sampling the points)."""
     points = np.asarray(request.points, dtype=float)
     b = field_.bounds
     outside = np.flatnonzero((points[:, 0] < b.xmin) | (points[:, 0] > b.xmax)
@@ -331,12 +331,31 @@ def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
                                f"{len(request.velocities)} velocities", "/velocities")
         velocity = np.asarray(request.velocities, dtype=float)
     model = cost_model(request.robot, request.time_weight)
-    s = field_.sample(points)
+    s = _sample(field_, points, request.at)
     speed = optimal_speed(s.density, np.sum(s.velocity**2, axis=1) + s.variance, model)
     return JSONResponse({"density": s.density, "velocity": s.velocity, "variance": s.variance,
                          "optimal_speed": speed,
                          "invasiveness_rate": invasiveness_rate(s.density, s.velocity,
                                                                 s.variance, velocity)})
+
+
+def _sample(field_: Any, points: np.ndarray, at: float | None) -> FlowSample:
+    """Field values at ``points``; on a time-dependent field those of its snapshot at ``at``
+    (default its first time), blended from the two slices around it as the snapshot's grids
+    are (values are linear in the grids), so that no snapshot grid is made for a few
+    points (a snapshot takes what a decoded slice does)."""
+    if not isinstance(field_, TimeDependentField):
+        return field_.sample(points)
+    k0, k1, w = field_.bracket(field_.times[0] if at is None else at)
+    a = field_.slices[k0].sample(points)
+    if w == 0.0 or k0 == k1:
+        return a
+    b = field_.slices[k1].sample(points)
+    if w == 1.0:
+        return b
+    return FlowSample(np.maximum(a.density + w * (b.density - a.density), 0.0),
+                      a.velocity + w * (b.velocity - a.velocity),
+                      np.maximum(a.variance + w * (b.variance - a.variance), 0.0))
 
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,
@@ -361,7 +380,7 @@ async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runt
             summary="Roadmaps of a field")
 def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """Stored roadmaps and builds in progress."""
-    rt.field(field_id)
+    rt.require_field(field_id)  # the 404 only: nothing is decoded
     return JSONResponse([job_json(j) for j in rt.statuses(field_id)])
 
 
@@ -369,7 +388,7 @@ def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
             summary="Status of a roadmap build")
 def roadmap_status(field_id: str, roadmap_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """queued, building (with progress), ready or failed (with the problem)."""
-    rt.field(field_id)
+    rt.require_field(field_id)  # the 404 only: nothing is decoded
     job = rt.status(field_id, roadmap_id)
     if job is None:
         raise not_found("roadmap", roadmap_id)

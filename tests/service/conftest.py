@@ -281,6 +281,16 @@ def any_store(request, make_client):
     return make_client(database_url=request.getfixturevalue("postgres_url"))
 
 
+@pytest.fixture(params=["sqlite", "postgres"])
+def store_apps(request, make_client) -> Callable[..., TestClient]:
+    """``make(**setting_overrides)``: apps that all use one store (this test's SQLite file,
+    then one fresh PostgreSQL database), as replicas or a restarted server do: a field one
+    uploaded is in the store but in no other's caches."""
+    shared = ({} if request.param == "sqlite"
+              else {"database_url": request.getfixturevalue("postgres_url")})
+    return lambda **overrides: make_client(**(shared | overrides))
+
+
 @pytest.fixture
 def allow_5xx(request) -> None:
     """For tests that provoke a server error on purpose (e.g. by breaking the store)."""

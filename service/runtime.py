@@ -286,10 +286,11 @@ class _Digest:
 
 
 def _check_sizes(settings: Settings) -> None:
-    """Warn at start when ``max_grid_cells`` allows uploads the field cache cannot hold: those
-    are refused (413) by their decoded size, so the effective grid limit is lower."""
+    """Warn at start when a configured ``max_grid_cells`` allows uploads the field cache
+    cannot hold: those are refused (413) by their decoded size, so the effective grid limit
+    is lower. (At the defaults the cache binds, as documented: no warning for that.)"""
     cells = decodable_bytes(settings) // 160  # a static field's bytes a node, decoded
-    if settings.max_grid_cells > cells:
+    if "max_grid_cells" in settings.model_fields_set and settings.max_grid_cells > cells:
         log.warning("crowdpath: CROWDPATH_MAX_GRID_CELLS is %d but fields over about %d nodes "
                     "(%d bytes decoded, CROWDPATH_FIELD_CACHE_BYTES = %d) are refused at "
                     "upload; raise CROWDPATH_FIELD_CACHE_BYTES (and any "

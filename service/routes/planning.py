@@ -97,6 +97,15 @@ def options_of(request, rt: Runtime,
 
 
 
+async def warm_field(rt: Runtime, field_id: str) -> None:
+    """Have the field decoded (if not cached) before the request takes a heavy thread: a
+    decode waiting for memory then waits here, holding no thread, and an unknown or too
+    large field is answered before any thread is taken. The field is not held: a queued
+    request must not keep one alive that the cache evicts (the work finds it cached, or
+    has it decoded again through the pool)."""
+    await rt.field_async(field_id)
+
+
 def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
     """The request's core arguments with its ``roadmap_id`` looked up: 404 for an unknown
     roadmap, 409 for one being built or whose build failed (blocking)."""
@@ -167,6 +176,7 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
                               request)
         return formatted(planner.plan(request.start, request.goal, **plan_args))
 
+    await warm_field(rt, field_id)
     return await rt.heavy.run(answer, cancellation=cancellation)
 
 
@@ -200,6 +210,7 @@ async def plan_batch(field_id: str, http_request: Request,
                               "plan": plan_json(result, profile)})
         return JSONResponse({"results": items})
 
+    await warm_field(rt, field_id)
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
@@ -235,6 +246,7 @@ async def matrix(field_id: str, http_request: Request,
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
 
+    await warm_field(rt, field_id)
     return await rt.heavy.run(work, cancellation=cancellation)
 
 
@@ -259,6 +271,7 @@ async def tree(field_id: str, http_request: Request,
                                                     depart_at=args_["depart_at"])
         return _tree_answer(t, direction, request)
 
+    await warm_field(rt, field_id)
     return await rt.heavy.run(work, cancellation=cancellation)
 
 

@@ -253,3 +253,18 @@ def test_an_unreachable_database_is_a_retryable_error_and_the_store_recovers():
         store.close()
     finally:
         own.destroy()
+
+
+def test_existence_and_decoded_size_are_read_without_the_grids(store, reopen):
+    """``has_field`` answers per tenant and forgets a deleted field; a field's summary and
+    its record carry its decoded size (``nbytes``), also after a reopen."""
+    field = blob_field()
+    record = field_record(field, "b")
+    assert not store.has_field(TENANT, record.id)
+    store.put_field(TENANT, record)
+    assert store.has_field(TENANT, record.id) and not store.has_field("beta", record.id)
+    again = reopen()
+    assert again.get_summary(TENANT, record.id).decoded_bytes == field.nbytes
+    assert again.get_field(TENANT, record.id).decoded_bytes == field.nbytes
+    assert again.delete_field(TENANT, record.id)
+    assert not again.has_field(TENANT, record.id)

@@ -329,3 +329,30 @@ def test_the_default_settings_refuse_what_the_cache_cannot_hold():
     limit = decodable_bytes(settings)
     assert limit == settings.field_cache_bytes
     assert 1_600_000 < limit / 160 < settings.max_grid_cells
+
+
+def test_time_field_point_queries_make_no_snapshot_grid(client):
+    """Law: a point query on a time-dependent field at any instant (between slices, on one,
+    past the end, wrapped by the period) answers the values of the field's snapshot at that
+    instant, to rounding, and makes no snapshot: a snapshot grid takes what a decoded slice
+    does, for a handful of points."""
+    rng = np.random.default_rng(7)
+    body = {"bounds": [0, 0, 10, 10], "times": [0.0, 40.0, 100.0], "period": 150.0}
+    for name, scale in (("density", 2.0), ("velocity_x", 1.0), ("velocity_y", 1.0),
+                        ("variance", 0.5)):
+        values = rng.random((3, 9, 11)) * scale
+        body[name] = (values - 0.5 if name.startswith("velocity") else values).tolist()
+    field_id = upload(client, body)
+    field_ = client.app.state.runtime.field(field_id)
+    points = rng.random((20, 2)) * 10
+    for at in (None, 0.0, 13.7, 40.0, 77.0, 100.0, 120.0, 301.3):
+        r = client.post(f"/v1/fields/{field_id}/invasiveness",
+                        json={"points": points.tolist()} | ({} if at is None else {"at": at}))
+        assert r.status_code == 200, r.text
+        got = r.json()
+        assert not field_._snapshots, at
+        expected = field_.at(0.0 if at is None else at).sample(points)
+        field_._snapshots.clear()  # (made by the expectation, not by the service)
+        np.testing.assert_allclose(got["density"], expected.density, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got["velocity"], expected.velocity, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(got["variance"], expected.variance, rtol=0, atol=1e-12)

@@ -155,14 +155,12 @@ class DecodePool(Generic[V]):
 
     # -- asking for a field -------------------------------------------------------------------
     def get(self, key: Hashable, decoded_bytes: Callable[[], int],
-            load: Callable[[], V], wait_seconds: float | None = -1.0) -> V:
+            load: Callable[[], V], wait_seconds: float | None) -> V:
         """The value of ``key``: cached, or decoded by ``load()`` in the pool (blocking: for
         worker threads). ``decoded_bytes()`` says what the decode will hold (a metadata
         read, called only on a cache miss); it may raise (e.g. a 404). ``wait_seconds``:
-        how long to wait for the decode to start before the 503 (default the pool's; None:
-        no limit)."""
-        wait = self.wait_seconds if wait_seconds is not None and wait_seconds < 0 \
-            else wait_seconds
+        how long to wait for the decode to start before the 503 (None: no limit)."""
+        wait = wait_seconds
         joined = self._join(key, decoded_bytes, load)
         if not isinstance(joined, _Decode):
             return joined
@@ -186,7 +184,7 @@ class DecodePool(Generic[V]):
         waited = asyncio.wrap_future(joined.future)
         try:
             return await asyncio.wait_for(asyncio.shield(waited), self.wait_seconds)
-        except asyncio.TimeoutError:
+        except TimeoutError:
             self._gave_up(joined)
         except asyncio.CancelledError:  # the client left: nobody waits for it here
             self._left(joined)
@@ -276,7 +274,7 @@ class DecodePool(Generic[V]):
             # Through the cache's own single flight: a discard while it runs keeps a
             # deleted field from being stored.
             value = self.cache.get_or_compute(flight.key, counted)
-        except BaseException as exc:
+        except BaseException as exc:  # noqa: BLE001 - every waiter gets the decode's error
             flight.future.set_exception(exc)
         else:
             flight.future.set_result(value)

@@ -23,13 +23,19 @@ from core import (
     PlannerCache,
     RoadmapParams,
 )
+from core.timefield import TimeDependentField
 from service.admission import BuildQueue, HeavyPool, TenantSlots
 from service.auth import OPEN_TENANT
 from service.build_workers import BuildWorkers
 from service.cluster import Coordinator, LocalCoordinator
 from service.convert import field_from_record
-from service.decoding import (DecodeCollector, DecodePool, decodable_bytes, decode_budget,
-                              too_large_stored)
+from service.decoding import (
+    DecodeCollector,
+    DecodePool,
+    decodable_bytes,
+    decode_budget,
+    too_large_stored,
+)
 from service.metrics import Metrics, PoolCollector
 from service.problems import not_found
 from service.roadmaps import (  # noqa: F401 - the routes' names for builds and statuses
@@ -89,7 +95,7 @@ class Runtime:
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
                                         self.builds, self.build_workers)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
-        self.decoder: DecodePool[CrowdField] = DecodePool(
+        self.decoder: DecodePool[Any] = DecodePool(  # static and time-dependent fields
             self.fields, settings.decode_threads, decode_budget(settings),
             settings.decode_wait_seconds)
         self.metrics.registry.register(DecodeCollector(self.decoder))
@@ -178,7 +184,7 @@ class Runtime:
             raise too_large_stored(self.settings, field_id, summary.decoded_bytes)
         return summary.decoded_bytes
 
-    def _decode(self, field_id: str) -> CrowdField:
+    def _decode(self, field_id: str) -> CrowdField | TimeDependentField:
         """Read and decode the field (on a decode thread)."""
         record = self.store.get_field(field_id)
         if record is None:  # deleted since its summary was read
@@ -231,7 +237,7 @@ class Runtime:
         if (self.tenant, field_id) not in self.fields:
             self._decoded_bytes(field_id)  # the 404, or the 413 of a field too large
         return self.roadmaps.request_build(
-            self.tenant, field_id, _Digest(field_id), params,
+            self.tenant, field_id, _Digest(field_id), params,  # type: ignore[arg-type]
             lambda: self._planner(field_id, self.field(field_id, patient=True)))
 
     def ready_params(self, field_id: str, key: str) -> RoadmapParams | None:

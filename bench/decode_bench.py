@@ -50,7 +50,7 @@ import httpx
 import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from procfs import HOST, free_port, proc_status  # noqa: E402
+from procfs import HOST, free_port, proc_status
 
 ROOT = Path(__file__).resolve().parents[1]
 RESULTS = ROOT / "bench" / "results"
@@ -91,7 +91,7 @@ class Server:
     def __init__(self, source: Path, data_dir: Path, env: dict[str, str]) -> None:
         self.port = free_port()
         self.base = f"http://{HOST}:{self.port}"
-        self.log = open(data_dir / "server.log", "wb")
+        self.log = open(data_dir / "server.log", "wb")  # noqa: SIM115 - the server's life
         environment = dict(os.environ, PYTHONPATH=str(source), CROWDPATH_DATA_DIR=str(data_dir),
                            **env)
         self.proc = subprocess.Popen(
@@ -190,6 +190,7 @@ def scenario(name: str, source: Path, side: int, args) -> dict[str, Any]:
                 "Authorization": f"Bearer {METRICS_KEY}"}).text
         finally:
             server.stop()
+    peak = metric_value(text, "crowdpath_field_decode_bytes_peak")
     return {"scenario": name, "side": side, "nodes": side * side,
             "decoded_mib_each": NODE_BYTES * side * side / MIB,
             "npz_kib_each": sum(sizes) / len(sizes) / 1024, "uploads": dict(uploads),
@@ -198,16 +199,16 @@ def scenario(name: str, source: Path, side: int, args) -> dict[str, Any]:
             "hwm_after_mib": after.get("VmHWM", 0) / 1024, "hwm_reset_before_gets": reset,
             "field_cache_misses": metric_value(text, "crowdpath_cache_misses", cache="fields"),
             "decodes": metric_value(text, "crowdpath_field_decodes"),
-            "decode_peak_charge_mib": (lambda v: None if v is None else v / MIB)(
-                metric_value(text, "crowdpath_field_decode_bytes_peak"))}
+            "decode_peak_charge_mib": None if peak is None else peak / MIB}
 
 
 def table(rows: list[dict[str, Any]], label: str, args) -> str:
-    out = [f"decode bench ({label}): field cache {args.cache_mib} MiB, {args.concurrency} "
-           f"client threads x {args.rounds} rounds over each field (GET .../roadmaps + POST "
-           ".../invasiveness, read key)", "",
-           "| scenario | nodes | decoded MiB each | .npz KiB | uploads | answers | GET phase s "
-           "| RSS before MiB | VmHWM after MiB | cache misses | decodes | peak decode charge MiB |",
+    out = [(f"decode bench ({label}): field cache {args.cache_mib} MiB, {args.concurrency} "
+            f"client threads x {args.rounds} rounds over each field (GET .../roadmaps + POST "
+            ".../invasiveness, read key)"), "",
+           ("| scenario | nodes | decoded MiB each | .npz KiB | uploads | answers | GET phase s "
+            "| RSS before MiB | VmHWM after MiB | cache misses | decodes | peak decode charge "
+            "MiB |"),
            "|---|---:|---:|---:|---|---|---:|---:|---:|---:|---:|---:|"]
     for r in rows:
         def num(v, fmt="{:.0f}"):

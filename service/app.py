@@ -248,8 +248,8 @@ def create_app(settings: Settings | None = None) -> FastAPI:
                         "CROWDPATH_API_KEYS for anything but local use", OPEN_TENANT)
         if settings.demo:
             await run_in_threadpool(runtime.load_demo)
-        _warm_up_once(then=None if runtime.build_workers is None
-                      else runtime.build_workers.start)
+        _warm_up_once(then=runtime.build_workers.start if runtime.build_workers.processes
+                      else None)
         yield
         runtime.close()
 

@@ -49,7 +49,7 @@ from core import (
 )
 from service import memory
 from service.admission import BuildQueue
-from service.build_workers import BuildProcessDied, BuildWorkers
+from service.build_workers import BuildProcessDied, BuildTooSlow, BuildWorkers, KeepBuilding
 from service.cluster import POLL_SECONDS, Claim, ClusterBuild, Coordinator, LocalCoordinator
 from service.convert import params_json
 from service.metrics import Metrics
@@ -110,6 +110,9 @@ class BuildJob:
     began: float | None = None  # time.perf_counter() when this replica began building
     stored: bool = False  # whether the roadmap is known to be in the store
     write: Future | None = field(default=None, repr=False)  # a plan's pending store write
+    # Stops the explicit build's own thread (DELETE .../roadmaps/{roadmap_id}).
+    cancellation: Cancellation = field(default_factory=Cancellation, repr=False)
+    cancelled: bool = False  # cancelled by DELETE: failed with CANCELLED, kept so
 
     @classmethod
     def of_cluster(cls, build: ClusterBuild) -> "BuildJob":
@@ -143,6 +146,13 @@ OLDER_STAGES = {"collision checks": "collision_checks", "arc costs": "arc_costs"
 STORING_PROGRESS, ARC_COSTS_PROGRESS = 0.7, 0.8
 
 
+def in_process_build(field_: CrowdField, params: RoadmapParams,
+                     progress: Progress | None = None) -> Roadmap:
+    """A build in this process (build_processes 0): :func:`core.build_roadmap`, looked up
+    at each call so that tests can hold a build (tests.service.conftest.HeldBuild)."""
+    return build_roadmap(field_, params, progress)
+
+
 def spec_problem(exc: PlanningError) -> dict[str, Any]:
     """The problem body of a core error about a roadmap, with pointers relative to the
     roadmap spec (the body of an explicit build) rather than to a plan request."""
@@ -160,6 +170,30 @@ def died_problem(exc: BuildProcessDied) -> dict[str, Any]:
               "in Retry-After")
     return problem_body(503, "build_died", "Roadmap build died", detail,
                         exit_code=exc.exit_code)
+
+
+def too_slow_problem(exc: BuildTooSlow) -> dict[str, Any]:
+    """The problem body of a build stopped for running longer than max_build_seconds."""
+    return problem_body(
+        422, "build_too_slow", "Roadmap build too slow",
+        f"{exc} (max_build_seconds = {exc.seconds:g}) and was stopped; ask for fewer samples "
+        "or a larger connection radius' worth of fewer points, or upload a simpler obstacle "
+        "set (fewer polygons and vertices), or ask the operator to raise "
+        "CROWDPATH_MAX_BUILD_SECONDS", seconds=exc.seconds)
+
+
+#: The error of an explicit build cancelled by DELETE .../roadmaps/{roadmap_id}.
+CANCELLED = problem_body(
+    409, "build_cancelled", "Roadmap build cancelled",
+    "the build was cancelled (DELETE .../roadmaps/{roadmap_id}) before it was ready; ask for "
+    "it again with POST .../roadmaps")
+
+
+def handed_over() -> KeepBuilding:
+    """What a plan that gave up raises to stop waiting for a build an explicit build of
+    this replica wants: its thread is free, and the explicit build's waits for it."""
+    return KeepBuilding("the request gave up; an explicit build of the same roadmap goes on "
+                        "and waits for it")
 
 
 @dataclass(eq=False)
@@ -205,7 +239,7 @@ class RoadmapRegistry:
 
     def __init__(self, settings: Settings, store: Any, cluster: Coordinator,
                  metrics: Metrics, builds: BuildQueue,
-                 build_workers: BuildWorkers | None) -> None:
+                 build_workers: BuildWorkers) -> None:
         """``store`` is the runtime's (watched) store of every tenant."""
         self.settings, self.store, self.cluster = settings, store, cluster
         self.metrics, self.builds, self.build_workers = metrics, builds, build_workers
@@ -359,18 +393,30 @@ class RoadmapRegistry:
                 stage_ = "graph"  # a plan's build is ready next, stored after its answer
             job.stage, job.progress = stage_, STORING_PROGRESS * done
             claim.report(stage_, job.progress)
-            wanted()
+            still_wanted()
             if progress is not None:
                 try:
                     progress(stage, done)
                 except CancelledError:  # the request gave up; an explicit build has not
                     wanted()
-                    if not (job.explicit or wanted_elsewhere):
+                    if job.explicit:
+                        raise handed_over() from None
+                    if not wanted_elsewhere:
                         raise
 
-        build = build_roadmap if self.build_workers is None else self.build_workers.build
+        def still_wanted() -> None:
+            """Every beat of the wait: a request that gave up stops the build if nobody
+            else wants it, and stops waiting (its thread is free) if an explicit build of
+            this replica wants it: that build's own thread waits for it from then on."""
+            if cancellation is None or not cancellation.cancelled:
+                return
+            wanted()
+            if job.explicit:
+                raise handed_over()
+
         try:
-            rm = build(field_, params, report)
+            rm = self.build_workers.build(field_, params, report, tenant=tenant,
+                                          key=(tenant, key), check=still_wanted)
             wanted()  # its last stage too: a roadmap nobody wants is not kept
         except CancelledError:
             self._abandon_build(tenant, job)
@@ -380,6 +426,18 @@ class RoadmapRegistry:
             self._fail(job, died_problem(exc))
             raise ServiceError(503, "build_died", "Roadmap build died", job.error["detail"],
                                headers={"Retry-After": str(RETRY_DIED_BUILD_SECONDS)}) from exc
+        except BuildTooSlow as exc:
+            log.warning("roadmap %s of field %s: %s", key, field_id, exc)
+            self._fail(job, too_slow_problem(exc))
+            raise ServiceError(422, "build_too_slow", "Roadmap build too slow",
+                               job.error["detail"], seconds=exc.seconds) from exc
+        except ServiceError as exc:  # refused before it began (too many builds waiting)
+            if job.explicit:
+                self._fail(job, problem_body(exc.status, exc.code, exc.title, exc.detail,
+                                             **exc.extra))
+            else:
+                self._abandon_build(tenant, job)
+            raise
         except PlanningError as exc:
             self._fail(job, spec_problem(exc))
             raise
@@ -436,7 +494,7 @@ class RoadmapRegistry:
         and counted, and the roadmap, serving from memory meanwhile, is written once the
         store takes a write again (an explicit build waiting for it fails: it is not ready
         unstored)."""
-        if self.build_workers is None:  # a worker's temporaries were the worker's
+        if not self.build_workers.processes:  # a worker's temporaries were the worker's
             memory.trim()  # a build's temporaries are many times the roadmap's size
         stored = False
         explicit = job.explicit
@@ -560,12 +618,12 @@ class RoadmapRegistry:
         504): nothing failed, so nothing is reported as failed. It is forgotten and its
         claim given up, so that the next request builds it afresh, unless an explicit build
         was accepted for it meanwhile: that one keeps the job and claim and builds it
-        itself."""
+        itself (its thread waits for the same build), or it was cancelled by DELETE."""
         with self._lock:
-            if job.explicit:
-                job.status, job.stage, job.progress = "queued", "queued", 0.0
+            if job.explicit:  # handed over (KeepBuilding): the build goes on as it was
                 return
-            if self.records.get((tenant, job.key)) is job:
+            # A build cancelled by DELETE keeps its record: its failure is what polls see.
+            if not job.cancelled and self.records.get((tenant, job.key)) is job:
                 del self.records[(tenant, job.key)]
         self._release(job)
 
@@ -728,8 +786,12 @@ class RoadmapRegistry:
         stored, its arc costs integrated, then ready; failed if the store had no room for it
         (not ready unstored). ``seconds``: those of a plan's build it completes."""
         try:
-            planner_ = planner()
+            if job.cancelled:  # cancelled while it waited for a thread
+                return
+            planner_ = planner(job.cancellation)
             rm = planner_.roadmap(params)
+            if job.cancelled:  # a plan's build it joined ended after the cancel
+                return
             if not self._ensure_stored(tenant, job, field_id, params, rm):
                 # Nothing builds it any more, so the claim goes, without a failure for the
                 # other replicas: the roadmap kept in memory is stored once there is room.
@@ -756,6 +818,50 @@ class RoadmapRegistry:
                 job.error = BUILD_FAILED
         finally:
             self._release(job)
+
+    def cancel_build(self, tenant: str, field_id: str, key: str) -> None:
+        """DELETE .../roadmaps/{key}: cancel this replica's explicit build of the roadmap,
+        queued or building (its status becomes failed, code ``build_cancelled``; its build
+        stops within a beat unless a plan still waits for it). A build already cancelled or
+        failed: nothing to do. A 404 if the field has no such roadmap; a 409 if the roadmap
+        is ready (stored roadmaps go with their field), is being built for a plan request
+        only (it stops when the plan does), or is built by another replica."""
+        with self._build_requests:
+            status = self.status(tenant, field_id, key)
+            if status is None:
+                raise ServiceError(404, "not_found", "Roadmap not found",
+                                   f"field {field_id!r} has no roadmap with id {key!r}",
+                                   id=key)
+            if status.status == "failed":
+                return  # cancelled already, or failed: its failure is its status
+            href = f"/v1/fields/{field_id}/roadmaps/{key}"
+            if status.status == "ready":
+                raise ServiceError(
+                    409, "roadmap_ready", "Roadmap already built",
+                    f"roadmap {key!r} is built and stored, so there is no build to cancel; "
+                    "stored roadmaps are derived data and are deleted with their field "
+                    "(DELETE /v1/fields/{field_id}) or evicted by the store to make room",
+                    id=key, href=href)
+            with self._lock:
+                job = self.records.get((tenant, key))
+                local = job is status
+                if local and job.explicit:
+                    job.explicit, job.cancelled = False, True
+                    job.status, job.stage, job.error = "failed", "failed", CANCELLED
+                    job.cancellation.cancel()
+                    return
+            if not local:
+                raise ServiceError(
+                    409, "build_elsewhere", "Build runs on another replica",
+                    f"roadmap {key!r} is being built by another replica of the service, and "
+                    "builds can be cancelled only on the replica that runs them; poll its "
+                    "status at href, or retry the DELETE (a load balancer may send it there)",
+                    id=key, href=href)
+            raise ServiceError(
+                409, "build_not_cancellable", "Build not cancellable",
+                f"roadmap {key!r} is being built for a plan request, not by POST "
+                ".../roadmaps; it stops by itself if that request gives up", id=key,
+                href=href)
 
     # -- statuses -------------------------------------------------------------------------------
     def ready_params(self, tenant: str, field_id: str, key: str) -> RoadmapParams | None:

@@ -35,6 +35,7 @@ from service.roadmaps import (  # noqa: F401 - the routes' names for builds and 
     NOT_READY_RETRY_AFTER,
     BuildJob,
     RoadmapRegistry,
+    in_process_build,
     roadmap_unusable,
     stored_job,
 )
@@ -81,8 +82,14 @@ class Runtime:
         self.heavy_pool = HeavyPool(settings.heavy_threads, settings.heavy_queue,
                                     settings.request_timeout)
         self.heavy = self.heavy_pool.lane(self.tenant)
-        self.build_workers = (BuildWorkers(settings.build_processes)
-                              if settings.build_processes else None)
+        # Every build, in worker processes or (build_processes 0) in this one, goes through
+        # one fair queue of builds, bounded per tenant and in time.
+        self.build_workers = BuildWorkers(
+            settings.build_processes, in_process=in_process_build,
+            in_process_slots=settings.build_threads + settings.heavy_threads,
+            running_per_tenant=settings.max_running_builds_per_tenant,
+            waiting_per_tenant=settings.max_waiting_builds_per_tenant,
+            max_seconds=settings.max_build_seconds)
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
                                         self.builds, self.build_workers)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
@@ -132,8 +139,7 @@ class Runtime:
         self.roadmaps.close()  # built roadmaps are stored before the store closes
         self.cluster.close()
         self.heavy_pool.close()
-        if self.build_workers is not None:
-            self.build_workers.close()
+        self.build_workers.close()
         self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
@@ -186,8 +192,15 @@ class Runtime:
     def request_build(self, field_id: str, params: RoadmapParams) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built
         (:meth:`service.roadmaps.RoadmapRegistry.request_build`)."""
-        return self.roadmaps.request_build(self.tenant, field_id, self.field(field_id), params,
-                                           lambda: self.planner(field_id))
+        return self.roadmaps.request_build(
+            self.tenant, field_id, self.field(field_id), params,
+            lambda cancellation=None: self.planner(field_id, cancellation))
+
+    def cancel_build(self, field_id: str, key: str) -> None:
+        """Cancel an explicit build in progress
+        (:meth:`service.roadmaps.RoadmapRegistry.cancel_build`)."""
+        self.field(field_id)  # the 404 of an unknown field first
+        self.roadmaps.cancel_build(self.tenant, field_id, key)
 
     def ready_params(self, field_id: str, key: str) -> RoadmapParams | None:
         """The parameters of a roadmap this replica knows to be ready, or None (never reads

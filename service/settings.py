@@ -46,6 +46,20 @@ class Settings(BaseSettings):
         "neighbours, collision checks), so that a build neither stalls requests nor, if it "
         "is killed for memory, the server; builds beyond it wait. 0 builds in the serving "
         "process.")
+    max_build_seconds: float = Field(
+        600.0, gt=0, le=86_400, description="Longest a roadmap build (explicit or a cold "
+        "plan's) may run in a build worker; a build running longer is stopped and fails with "
+        "the problem build_too_slow (fewer samples or a simpler obstacle set build faster). "
+        "In-process builds (build_processes 0) are stopped at their next stage.")
+    max_running_builds_per_tenant: int | None = Field(
+        None, ge=1, le=64, description="Builds one tenant may have running in build "
+        "workers at once; unset: any free worker (the next free worker always goes to the "
+        "tenant with the fewest builds running, so another tenant's first build waits for "
+        "at most the builds already running).")
+    max_waiting_builds_per_tenant: int = Field(
+        8, ge=1, le=10_000, description="Builds (explicit or cold plans') one tenant may "
+        "have waiting for a build worker; beyond: 429 with Retry-After. Identical requests "
+        "share one build and count once.")
     log_level: str = Field("info", description="Log level of uvicorn and of the service's records.")
     opentelemetry: bool = Field(
         False, description="FastAPI's native OpenTelemetry traces, metrics and logs, sent "

@@ -317,7 +317,9 @@ class BuildWorkers:
             self._run(handle)
 
     def _run(self, handle: _Handle) -> None:
-        deadline = (time.monotonic() + self.max_seconds if self.max_seconds else None)
+        # The time limit counts from the build's first report, so that a new worker's
+        # start (and its loading of the kernels) is not counted against the build.
+        deadline: float | None = None
 
         def check() -> None:
             if handle.stop:
@@ -326,6 +328,9 @@ class BuildWorkers:
                 raise BuildTooSlow(self.max_seconds)
 
         def progress(stage: str, done: float) -> None:
+            nonlocal deadline
+            if deadline is None and self.max_seconds:
+                deadline = time.monotonic() + self.max_seconds
             with handle.changed:
                 if not handle.events or handle.events[-1] != (stage, done):
                     handle.events.append((stage, done))

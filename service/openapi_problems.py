@@ -82,6 +82,15 @@ CODES: dict[C, tuple[int, str, bool]] = {
                 False),
     C.cancelled: (504, "the request took longer than request_timeout (its work is "
                   "cancelled)", False),
+    C.build_cancelled: (409, "the build was cancelled by DELETE (a cancelled build's error)",
+                        False),
+    C.build_too_slow: (422, "the roadmap build ran longer than max_build_seconds and was "
+                       "stopped: fewer samples or a simpler obstacle set", False),
+    C.roadmap_ready: (409, "the roadmap is built and stored: there is no build to cancel",
+                      False),
+    C.build_not_cancellable: (409, "the roadmap is being built for a plan request only, "
+                              "not by POST .../roadmaps", False),
+    C.build_elsewhere: (409, "another replica runs the build: cancel it there", False),
     C.insufficient_storage: (507, "the store has no room left; nothing was stored", True),
 }
 
@@ -95,7 +104,7 @@ HEAVY = [C.overloaded, C.timeout]
 POINTS = [C.out_of_bounds, C.blocked_point, C.no_connection]
 PLANNING = [*WRITE, *JSON_BODY, *HEAVY, *POINTS, C.not_found, C.invalid_parameter, C.no_path,
             C.planning_error, C.building_elsewhere, C.build_died, C.roadmap_not_ready,
-            C.roadmap_failed]
+            C.roadmap_failed, C.build_too_slow, C.too_many_builds]
 
 #: operationId -> the problem codes the operation can answer.
 OPERATIONS: dict[str, list[C]] = {
@@ -115,6 +124,8 @@ OPERATIONS: dict[str, list[C]] = {
     "point_query": [*WRITE, *JSON_BODY, *HEAVY, C.not_found, C.out_of_bounds],
     "build": [*WRITE, *JSON_BODY, *HEAVY, C.not_found, C.invalid_parameter,
               C.too_many_builds, C.build_queue_full],
+    "cancel_build": [*WRITE, C.not_found, C.roadmap_ready, C.build_not_cancellable,
+                     C.build_elsewhere],
     "list_roadmaps": [*READ, C.not_found],
     "roadmap_status": [*READ, C.not_found],
     "render": [*READ, *HEAVY, *POINTS, C.not_found, C.validation_error, C.limit_exceeded,

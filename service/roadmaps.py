@@ -812,6 +812,8 @@ class RoadmapRegistry:
             job.ready(rm, seconds)
             self._settle_jobs(tenant, [])
         except Exception:  # recorded on the job; logged for operators
+            if job.status == "failed":  # a known failure, recorded and logged already
+                return
             log.exception("roadmap build failed for field %s", field_id)
             if job.status != "failed":
                 job.status, job.stage = "failed", "failed"

@@ -500,6 +500,11 @@ class ProblemCode(str, Enum):
     build_lost = "build_lost"  # 503, in a failed build's status
     roadmap_not_ready = "roadmap_not_ready"  # 409
     roadmap_failed = "roadmap_failed"  # 409
+    build_cancelled = "build_cancelled"  # 409, in a cancelled build's status
+    build_too_slow = "build_too_slow"  # 422 (and in a failed build's status)
+    roadmap_ready = "roadmap_ready"  # 409
+    build_not_cancellable = "build_not_cancellable"  # 409
+    build_elsewhere = "build_elsewhere"  # 409
     store_unavailable = "store_unavailable"  # 503
     not_ready = "not_ready"  # 503
     timeout = "timeout"  # 504

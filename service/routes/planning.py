@@ -41,6 +41,7 @@ from service.routes.common import (
     json_request_body,
     read_json,
     runtime,
+    writable_runtime,
 )
 from service.routes.direct import DirectRoute
 from service.runtime import Runtime
@@ -343,12 +344,16 @@ def _point_values(field_id: str, request: PointQuery, rt: Runtime) -> Response:
              responses={200: {"model": RoadmapStatusOut, "description": "Already built"}},
              openapi_extra=json_request_body(RoadmapSpec),
              summary="Build a roadmap in the background")
-async def build(field_id: str, http_request: Request, rt: Runtime = Depends(runtime)) -> Response:
+async def build(field_id: str, http_request: Request,
+                rt: Runtime = Depends(writable_runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
-    that it is ready (200). Requests for the same roadmap share one build: they answer the
-    existing job and take no more room in the queue. Each tenant may have
-    ``max_builds_per_tenant`` builds queued or running (429 beyond) and all together
-    ``max_builds`` (503 beyond), both with Retry-After; tenants' builds take turns."""
+    that it is ready (200). Needs a read-write key: the roadmap is stored in the shared
+    store (read keys may still plan, which builds a missing roadmap within the request's
+    time). Requests for the same roadmap share one build: they answer the existing job and
+    take no more room in the queue. Each tenant may have ``max_builds_per_tenant`` builds
+    queued or running (429 beyond) and all together ``max_builds`` (503 beyond), both with
+    Retry-After; tenants' builds take turns. A build runs at most ``max_build_seconds``
+    (then it fails, ``build_too_slow``); DELETE on its href cancels it."""
     spec = await read_json(http_request, rt, RoadmapSpec)
     params = roadmap_params(spec, rt.settings, pointer_prefix="")
     job = await run_in_threadpool(rt.request_build, field_id, params)
@@ -363,6 +368,21 @@ def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
     """Stored roadmaps and builds in progress."""
     rt.field(field_id)
     return JSONResponse([job_json(j) for j in rt.statuses(field_id)])
+
+
+@router.delete("/roadmaps/{roadmap_id}", status_code=204,
+               summary="Cancel a roadmap build")
+def cancel_build(field_id: str, roadmap_id: str,
+                 rt: Runtime = Depends(writable_runtime)) -> Response:
+    """Cancel a build started by POST .../roadmaps that is queued or building: 204, and its
+    status becomes failed with the problem ``build_cancelled`` (its work stops within a
+    fraction of a second, unless a plan request waits for the same roadmap). A build
+    already cancelled or failed: 204, nothing changes. 409 for a roadmap that is ready
+    (``roadmap_ready``: stored roadmaps go with their field), one built only for a plan
+    request (``build_not_cancellable``) or by another replica (``build_elsewhere``); 404
+    for an unknown field or roadmap. Needs a read-write key."""
+    rt.cancel_build(field_id, roadmap_id)
+    return Response(status_code=204)
 
 
 @router.get("/roadmaps/{roadmap_id}", response_model=RoadmapStatusOut,

@@ -274,6 +274,11 @@ class RoadmapRegistry:
         without its write)."""
         self._writer.shutdown(wait=True)
 
+    def evicted(self, tenant: str, key: str) -> None:
+        """A stored roadmap was evicted to make room: its finished build is forgotten (a
+        listing must not show it ready); it is built again where it is needed."""
+        self._settle_jobs(tenant, [key])
+
     def forget(self, tenant: str, field_id: str) -> None:
         """Drop the records of a deleted field's builds."""
         with self._lock:

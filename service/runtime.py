@@ -50,6 +50,11 @@ log = logging.getLogger("crowdpath")
 CACHED_VIEWS = 1024
 
 
+#: Stored roadmaps evicted at a time to make room for an upload, and the most rounds of it
+#: (an upload is at most max_body_bytes; a roadmap is typically 0.1-50 MB).
+ROADMAPS_PER_EVICTION, EVICTION_ROUNDS = 4, 16
+
+
 class Runtime:
     """Everything a request needs besides its body.
 
@@ -152,6 +157,26 @@ class Runtime:
             return field_from_record(record)
         return self.fields.get_or_compute((self.tenant, field_id), load)
 
+
+    def put_field(self, record: Any) -> bool:
+        """Store an upload of this view's tenant (True if it was new). When the store has
+        no room, stored roadmaps make room first, a few at a time
+        (:meth:`FieldStore.evict_roadmaps`: the least recently used of the tenant whose
+        roadmaps take the most bytes): they are derived data, built again where needed,
+        so a tenant's builds cannot fill the store until every tenant's uploads answer
+        507. StoreFull (507) once no roadmap is left to evict."""
+        for _ in range(EVICTION_ROUNDS):
+            try:
+                return self.store.put_field(record)
+            except StoreFull:
+                evicted = self.raw_store.evict_roadmaps(ROADMAPS_PER_EVICTION)
+                if not evicted:
+                    raise
+                log.warning("the store had no room for an upload: evicted %d stored roadmaps "
+                            "of tenant %r to make room", len(evicted), evicted[0][0])
+                for tenant, key in evicted:
+                    self.roadmaps.evicted(tenant, key)
+        return self.store.put_field(record)
 
     def forget(self, field_id: str) -> None:
         """Drop a deleted field from every cache and from the build registry."""

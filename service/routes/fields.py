@@ -121,7 +121,7 @@ def parse_record(parse, body: bytes, settings) -> FieldRecord:
 def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, str]:
     """Store a field (blocking): whether it is new, its summary as stored (the first upload's
     name and time), and the entity tag GET /v1/fields/{id} now answers with."""
-    created = rt.store.put_field(record)
+    created = rt.put_field(record)
     summary = rt.store.get_summary(record.id)
     assert summary is not None
     return created, summary, field_etag(field_answer(summary, rt))

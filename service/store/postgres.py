@@ -237,6 +237,20 @@ class PostgresStore:
                  keep - 1)).fetchall()
             return [key for key, _ in sorted(rows, key=lambda row: (row[1], row[0]))]
 
+    def evict_roadmaps(self, count: int) -> list[tuple[str, str]]:
+        """Delete up to ``count`` of the least recently used roadmaps of the tenant whose
+        stored roadmaps take the most bytes, to make room for a write that found none:
+        roadmaps are derived data (built again where they are needed), uploads are not, and
+        the tenant that filled the store with them is the one that loses them first.
+        Returns the (tenant, key) of those deleted, least recently used first."""
+        with self.transaction() as conn:
+            rows = conn.execute(
+                "DELETE FROM roadmaps WHERE (tenant, key) IN (SELECT tenant, key FROM "
+                "roadmaps WHERE tenant = (SELECT tenant FROM roadmaps GROUP BY tenant ORDER BY "
+                "SUM(octet_length(arrays)) DESC, tenant LIMIT 1) ORDER BY last_used, key "
+                "LIMIT %s) RETURNING tenant, key, last_used", (count,)).fetchall()
+        return [(tenant, key) for tenant, key, _ in sorted(rows, key=lambda r: (r[2], r[1]))]
+
     def touch_roadmap(self, tenant: str, key: str) -> None:
         """Record that a stored roadmap was just used: its field's others go before it."""
         with self.transaction() as conn:

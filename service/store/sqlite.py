@@ -253,6 +253,20 @@ class SqliteStore:
                  keep - 1)).fetchall()
             return [key for (key,) in rows]
 
+    def evict_roadmaps(self, count: int) -> list[tuple[str, str]]:
+        """Delete up to ``count`` of the least recently used roadmaps of the tenant whose
+        stored roadmaps take the most bytes, to make room for a write that found none:
+        roadmaps are derived data (built again where they are needed), uploads are not, and
+        the tenant that filled the store with them is the one that loses them first.
+        Returns the (tenant, key) of those deleted, least recently used first."""
+        with self._transaction() as db:
+            rows = db.execute(
+                "DELETE FROM roadmaps WHERE rowid IN (SELECT rowid FROM roadmaps WHERE "
+                "tenant = (SELECT tenant FROM roadmaps GROUP BY tenant ORDER BY "
+                "SUM(length(arrays)) DESC, tenant LIMIT 1) ORDER BY last_used, rowid LIMIT ?) "
+                "RETURNING tenant, key, last_used", (count,)).fetchall()
+        return [(tenant, key) for tenant, key, _ in sorted(rows, key=lambda r: (r[2], r[1]))]
+
     def touch_roadmap(self, tenant: str, key: str) -> None:
         """Record that a stored roadmap was just used: its field's others go before it."""
         self._write([("UPDATE roadmaps SET last_used = ? WHERE tenant = ? AND key = ?",

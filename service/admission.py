@@ -174,6 +174,23 @@ class BuildQueue:
             self._queues[tenant].append(work)
             self._changed.notify()
 
+    def drop(self, tenant: str, work: Callable[[], None]) -> bool:
+        """Take ``work`` out of ``tenant``'s queue if no thread has taken it yet (a build
+        cancelled while it waited), freeing its place at once; True if it was there."""
+        with self._changed:
+            queue = self._queues.get(tenant)
+            if queue is None or work not in queue:
+                return False
+            queue.remove(work)
+            if not queue:
+                del self._queues[tenant]
+                self._turns.remove(tenant)
+            self._counts[tenant] -= 1
+            if not self._counts[tenant]:
+                del self._counts[tenant]
+                self._served.pop(tenant, None)
+            return True
+
     def _next(self) -> tuple[str, Callable[[], None]] | None:
         with self._changed:
             while not self._closed and not self._turns:

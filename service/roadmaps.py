@@ -113,6 +113,7 @@ class BuildJob:
     # Stops the explicit build's own thread (DELETE .../roadmaps/{roadmap_id}).
     cancellation: Cancellation = field(default_factory=Cancellation, repr=False)
     cancelled: bool = False  # cancelled by DELETE: failed with CANCELLED, kept so
+    work: Callable[[], None] | None = field(default=None, repr=False)  # its queued thread
 
     @classmethod
     def of_cluster(cls, build: ClusterBuild) -> "BuildJob":
@@ -723,8 +724,8 @@ class RoadmapRegistry:
             # Answered as accepted (202, queued) even if a small build is done before the
             # answer is: a new build is never "already built".
             accepted = copy.copy(job)
-            self.builds.submit(tenant, lambda: self._build(tenant, field_id, params, job,
-                                                           planner))
+            job.work = lambda: self._build(tenant, field_id, params, job, planner)
+            self.builds.submit(tenant, job.work)
             return accepted
 
     def _join_plan_build(self, tenant: str, job: BuildJob, field_id: str,
@@ -752,7 +753,8 @@ class RoadmapRegistry:
                 return None
             job.explicit = True
             accepted = copy.copy(job)
-        self.builds.submit(tenant, lambda: self._build(tenant, field_id, params, job, planner))
+        job.work = lambda: self._build(tenant, field_id, params, job, planner)
+        self.builds.submit(tenant, job.work)
         return accepted
 
     def _store_plan_build(self, tenant: str, job: BuildJob, field_id: str,
@@ -781,8 +783,8 @@ class RoadmapRegistry:
             job.explicit = True
             job.status, job.stage, job.progress = "building", "storing", STORING_PROGRESS
             accepted = copy.copy(job)
-        self.builds.submit(tenant, lambda: self._build(tenant, field_id, params, job, planner,
-                                                       seconds))
+        job.work = lambda: self._build(tenant, field_id, params, job, planner, seconds)
+        self.builds.submit(tenant, job.work)
         return accepted
 
     def _build(self, tenant: str, field_id: str, params: RoadmapParams, job: BuildJob,
@@ -856,7 +858,17 @@ class RoadmapRegistry:
                     job.explicit, job.cancelled = False, True
                     job.status, job.stage, job.error = "failed", "failed", CANCELLED
                     job.cancellation.cancel()
-                    return
+                    work = job.work
+                else:
+                    work = None
+            if local and job.cancelled:
+                # Still waiting for a thread: its place in the queue is freed now.
+                if work is not None:
+                    self.builds.drop(tenant, work)
+                # The claim records the failure now, for every replica: the build's thread,
+                # stopping, would only give the claim up (as for a plan nobody waits for).
+                self._release(job)
+                return
             if not local:
                 raise ServiceError(
                     409, "build_elsewhere", "Build runs on another replica",

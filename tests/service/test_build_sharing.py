@@ -77,8 +77,8 @@ def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_clie
     second = status(client, "alpha-rw", hrefs[1])
     assert second["status"] in ("queued", "building") and second["progress"] < 0.7, second
     for href in hrefs:
-        wait_for(lambda: True if status(client, "alpha-rw", href)["status"] == "ready"
-                 else None, 120, 0.1, "alpha's builds to finish")
+        wait_for(lambda href=href: True if status(client, "alpha-rw", href)["status"]
+                 == "ready" else None, 120, 0.1, "alpha's builds to finish")
 
 
 def test_an_abandoned_queued_cold_plan_costs_no_worker_restart(make_client, allow_5xx):
@@ -290,3 +290,25 @@ def test_an_upload_to_a_store_full_of_roadmaps_evicts_roadmaps_not_the_upload(ma
     listed = {j["id"] for j in client.get(f"/v1/fields/{alpha}/roadmaps",
                                           headers=auth("alpha-rw")).json()}
     assert listed == set(left)  # evicted ones are not listed as ready
+
+
+def test_a_build_cancelled_while_it_waits_for_a_thread_frees_its_place(make_client,
+                                                                        monkeypatch):
+    client = make_client(api_keys=GRANTS, build_threads=1, max_builds_per_tenant=2)
+    field_id = upload_as(client, "alpha-rw")
+    held = HeldBuild(monkeypatch, "neighbours")
+
+    def post(seed: int):
+        return client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-rw"),
+                           json={"samples": 200, "seed": seed})
+
+    running = post(1).json()["href"]
+    held.wait_entered()  # the one build thread is busy with it
+    waiting = post(2).json()["href"]
+    assert_problem(post(3), 429, "too_many_builds")
+    assert client.delete(waiting, headers=auth("alpha-rw")).status_code == 204
+    assert status(client, "alpha-rw", waiting)["error"]["code"] == "build_cancelled"
+    assert post(3).status_code == 202  # its place was freed at once, not when a thread came
+    held.release()
+    wait_for(lambda: True if status(client, "alpha-rw", running)["status"] == "ready"
+             else None, 60, 0.05, "the running build")

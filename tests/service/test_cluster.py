@@ -20,7 +20,8 @@ from fastapi.testclient import TestClient
 import service.roadmaps as roadmaps_module
 from service.cluster import PostgresCoordinator
 from service.settings import Settings
-from tests.service.conftest import LIMITS, SAMPLES, assert_problem, field_body, metric, plan_body
+from tests.service.conftest import (LIMITS, SAMPLES, HeldBuild, assert_problem, field_body,
+                                    metric, plan_body)
 
 PLAN = plan_body()
 
@@ -332,3 +333,23 @@ def test_a_claim_marked_wanted_is_not_abandoned_and_wanting_a_released_one_fails
         for cluster in (builder, accepter):
             cluster.close()
         store.close()
+
+
+def test_a_build_is_cancelled_on_its_replica_and_another_replica_says_where(replicas,
+                                                                            monkeypatch):
+    a, b = replicas(2)
+    field_id = upload(a)
+    held = HeldBuild(monkeypatch, "neighbours")
+    started = a.post(f"/v1/fields/{field_id}/roadmaps", json={"samples": SAMPLES, "seed": 9})
+    assert started.status_code == 202, started.text
+    href = started.json()["href"]
+    held.wait_entered()
+    assert_problem(b.delete(href), 409, "build_elsewhere")  # B runs nothing of it
+    assert a.delete(href).status_code == 204
+    held.release()
+    deadline = time.monotonic() + 30
+    while (seen := b.get(href).json())["status"] != "failed":  # the claim carries it
+        assert time.monotonic() < deadline, seen
+        time.sleep(0.05)
+    assert seen["error"]["code"] == "build_cancelled", seen
+    assert a.get(href).json()["error"]["code"] == "build_cancelled"

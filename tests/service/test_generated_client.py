@@ -256,6 +256,15 @@ def test_roadmap_builds_and_their_status(generated, models, client, field_id):
     assert over.status == 413 and over.code is models.ProblemCode.LIMIT_EXCEEDED
     assert over.maximum == 5000 and over.actual == 6000 and over.pointer == "/samples"
 
+    # A ready roadmap has no build to cancel: a typed 409; an unknown one a typed 404.
+    cancel = operation(generated, "planning.cancel_build")
+    ready_one = cancel.sync_detailed(field_id, started.parsed.id, client=client)
+    assert ready_one.status_code == 409, ready_one.content
+    assert ready_one.parsed.code is models.ProblemCode.ROADMAP_READY
+    missing = cancel.sync(field_id, "nope", client=client)
+    assert isinstance(missing, models.ProblemOut)
+    assert missing.code is models.ProblemCode.NOT_FOUND
+
 
 def test_render_answers_png_bytes(generated, models, client, field_id):
     File = types_module(generated).File

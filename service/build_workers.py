@@ -13,6 +13,13 @@ build waits for the requests rather than the other way round. A worker that dies
 the kernel for memory, or by anyone) fails only the build it was running (:class:`BuildProcessDied`); the next build gets a new worker. A worker asks the
 kernel to kill it before the server when memory runs out. A build whose request gave up
 (its progress callback raises) has its worker killed at once rather than waited for.
+
+Builds wait for a worker in one queue shared fairly by the tenants (:class:`BuildWorkers`):
+each build is a handle that every request for the same roadmap waits on, polling its own
+cancellation, so a tenant's queued builds never stand before another tenant's first, a
+request that gives up frees its thread at once, and a build nobody waits for any more is
+dropped (queued) or stopped (running). With ``processes`` 0 the same queue runs builds on
+threads of the server.
 """
 
 from __future__ import annotations

@@ -178,9 +178,9 @@ def too_slow_problem(exc: BuildTooSlow) -> dict[str, Any]:
     return problem_body(
         422, "build_too_slow", "Roadmap build too slow",
         f"{exc} (max_build_seconds = {exc.seconds:g}) and was stopped; ask for fewer samples "
-        "or a larger connection radius' worth of fewer points, or upload a simpler obstacle "
-        "set (fewer polygons and vertices), or ask the operator to raise "
-        "CROWDPATH_MAX_BUILD_SECONDS", seconds=exc.seconds)
+        "or a smaller radius_factor, or upload a simpler obstacle set (fewer polygons and "
+        "vertices), or ask the operator to raise CROWDPATH_MAX_BUILD_SECONDS",
+        seconds=exc.seconds)
 
 
 #: The error of an explicit build cancelled by DELETE .../roadmaps/{roadmap_id}.

@@ -45,6 +45,7 @@ from service.roadmaps import (  # noqa: F401 - the routes' names for builds and 
     NOT_READY_RETRY_AFTER,
     BuildJob,
     RoadmapRegistry,
+    in_process_build,
     roadmap_unusable,
     stored_job,
 )
@@ -57,6 +58,11 @@ log = logging.getLogger("crowdpath")
 #: Tenants whose views of the runtime are kept for reuse (tenants are the configured keys'
 #: few; past this many, a view is made per request).
 CACHED_VIEWS = 1024
+
+
+#: Stored roadmaps evicted at a time to make room for an upload, and the most rounds of it
+#: (an upload is at most max_body_bytes; a roadmap is typically 0.1-50 MB).
+ROADMAPS_PER_EVICTION, EVICTION_ROUNDS = 4, 16
 
 
 class Runtime:
@@ -92,8 +98,14 @@ class Runtime:
                                     settings.request_timeout)
         self.heavy = self.heavy_pool.lane(self.tenant)
         self.parsing = ParsePool(settings.parse_processes)
-        self.build_workers = (BuildWorkers(settings.build_processes)
-                              if settings.build_processes else None)
+        # Every build, in worker processes or (build_processes 0) in this one, goes through
+        # one fair queue of builds, bounded per tenant and in time.
+        self.build_workers = BuildWorkers(
+            settings.build_processes, in_process=in_process_build,
+            in_process_slots=settings.build_threads + settings.heavy_threads,
+            running_per_tenant=settings.max_running_builds_per_tenant,
+            waiting_per_tenant=settings.max_waiting_builds_per_tenant,
+            max_seconds=settings.max_build_seconds)
         self.roadmaps = RoadmapRegistry(settings, self.raw_store, self.cluster, self.metrics,
                                         self.builds, self.build_workers)
         self.metrics.registry.register(PoolCollector(self.heavy_pool.load))
@@ -150,8 +162,7 @@ class Runtime:
         self.heavy_pool.close()
         self.parsing.close()
         self.decoder.close()
-        if self.build_workers is not None:
-            self.build_workers.close()
+        self.build_workers.close()
         self.raw_store.close()
 
     # -- fields ------------------------------------------------------------------------------
@@ -193,6 +204,26 @@ class Runtime:
         if record is None:  # deleted since its summary was read
             raise not_found("field", field_id)
         return field_from_record(record)
+
+    def put_field(self, record: Any) -> bool:
+        """Store an upload of this view's tenant (True if it was new). When the store has
+        no room, stored roadmaps make room first, a few at a time
+        (:meth:`FieldStore.evict_roadmaps`: the least recently used of the tenant whose
+        roadmaps take the most bytes): they are derived data, built again where needed,
+        so a tenant's builds cannot fill the store until every tenant's uploads answer
+        507. StoreFull (507) once no roadmap is left to evict."""
+        for _ in range(EVICTION_ROUNDS):
+            try:
+                return self.store.put_field(record)
+            except StoreFull:
+                evicted = self.raw_store.evict_roadmaps(ROADMAPS_PER_EVICTION)
+                if not evicted:
+                    raise
+                log.warning("the store had no room for an upload: evicted %d stored roadmaps "
+                            "of tenant %r to make room", len(evicted), evicted[0][0])
+                for tenant, key in evicted:
+                    self.roadmaps.evicted(tenant, key)
+        return self.store.put_field(record)
 
     def forget(self, field_id: str) -> None:
         """Drop a deleted field from every cache and from the build registry."""
@@ -241,7 +272,14 @@ class Runtime:
             self._decoded_bytes(field_id)  # the 404, or the 413 of a field too large
         return self.roadmaps.request_build(
             self.tenant, field_id, _Digest(field_id), params,  # type: ignore[arg-type]
-            lambda: self._planner(field_id, self.field(field_id, patient=True)))
+            lambda cancellation=None: self._planner(
+                field_id, self.field(field_id, patient=True), cancellation))
+
+    def cancel_build(self, field_id: str, key: str) -> None:
+        """Cancel an explicit build in progress
+        (:meth:`service.roadmaps.RoadmapRegistry.cancel_build`)."""
+        self.require_field(field_id)  # the 404 of an unknown field first, decoding nothing
+        self.roadmaps.cancel_build(self.tenant, field_id, key)
 
     def ready_params(self, field_id: str, key: str) -> RoadmapParams | None:
         """The parameters of a roadmap this replica knows to be ready, or None (never reads

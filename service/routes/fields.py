@@ -126,7 +126,7 @@ def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, s
     large to decode (over the field cache) is refused with a 413 saying what to change."""
     if record.decoded_bytes is not None:  # (uploads are refused so before being built)
         check_decodable(rt.settings, record.decoded_bytes, None)
-    created = rt.store.put_field(record)
+    created = rt.put_field(record)
     summary = rt.store.get_summary(record.id)
     assert summary is not None
     return created, summary, field_etag(field_answer(summary, rt))

@@ -24,11 +24,9 @@ threads of the server.
 
 from __future__ import annotations
 
-import importlib
 import logging
 import mmap
 import os
-import pickle
 import socket
 import subprocess
 import sys
@@ -49,6 +47,7 @@ from core import CancelledError, CrowdField, Roadmap, RoadmapParams, build_roadm
 from core.roadmap import roadmap_from_parts, roadmap_parts
 from service import memory
 from service.problems import ServiceError
+from service.process_errors import exception_parts, rebuilt_exception
 
 log = logging.getLogger("crowdpath")
 
@@ -460,7 +459,7 @@ class _Worker:
                 progress(message[1], message[2])
             elif kind == "error":
                 self.clean = True
-                raise _rebuilt_exception(*message[1:])
+                raise rebuilt_exception(*message[1:])
             elif kind == "built":
                 _, scalars, layout, size = message
                 arrays = self._receive_arrays(layout, size)
@@ -533,23 +532,6 @@ class _Worker:
         self.sock.close()
 
 
-def _rebuilt_exception(module: str, name: str, message: str,
-                       attributes: dict[str, Any]) -> BaseException:
-    """The worker's exception as an instance of its own class, made without calling its
-    ``__init__`` (whose signature pickling cannot know), with the same message and
-    attributes; a class that cannot be found becomes a RuntimeError with the message."""
-    try:
-        cls = getattr(importlib.import_module(module), name)
-    except (ImportError, AttributeError):
-        return RuntimeError(f"{name}: {message}")
-    if not (isinstance(cls, type) and issubclass(cls, BaseException)):
-        return RuntimeError(f"{name}: {message}")
-    exc = cls.__new__(cls)
-    BaseException.__init__(exc, message)
-    exc.__dict__.update(attributes)
-    return exc
-
-
 # -- the worker's side -----------------------------------------------------------------------
 
 def serve(fd: int) -> None:
@@ -589,8 +571,7 @@ def _serve(sock: socket.socket, conn: Connection) -> None:
             rm = build_roadmap(fields[digest], params,
                                lambda stage, done: conn.send(("progress", stage, done)))
         except Exception as exc:  # noqa: BLE001 - every error goes back to the server
-            conn.send(("error", type(exc).__module__, type(exc).__qualname__, str(exc),
-                       _plain_attributes(exc)))
+            conn.send(("error", *exception_parts(exc)))
             continue
         arrays, scalars = roadmap_parts(rm)
         del rm
@@ -602,18 +583,6 @@ def _serve(sock: socket.socket, conn: Connection) -> None:
             os.close(fd)  # the server holds its own descriptor from here on
         del arrays
         memory.trim()  # a build's temporaries are several times the roadmap
-
-
-def _plain_attributes(exc: BaseException) -> dict[str, Any]:
-    """The exception's attributes that survive pickling (core errors keep plain data)."""
-    kept = {}
-    for key, value in vars(exc).items():
-        try:
-            pickle.dumps(value)
-        except Exception:  # noqa: BLE001
-            continue
-        kept[key] = value
-    return kept
 
 
 def _warm_up() -> None:

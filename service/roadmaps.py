@@ -679,7 +679,7 @@ class RoadmapRegistry:
             self._prune_jobs()
 
     # -- explicit builds ------------------------------------------------------------------------
-    def request_build(self, tenant: str, field_id: str, field_: CrowdField,
+    def request_build(self, tenant: str, field_id: str, digest: str,
                       params: RoadmapParams, planner: Callable[[], Planner]) -> BuildJob:
         """Start building a roadmap in the background unless it exists or is being built
         (here or on another replica): an identical request answers the existing job. A
@@ -691,7 +691,7 @@ class RoadmapRegistry:
         queue's bounds is refused (429 for the tenant's bound, 503 for the service's)
         before anything is claimed; one another replica runs costs nothing here and is
         never refused. ``planner()`` makes the planner the build runs on."""
-        key = roadmap_key(field_.digest, params)
+        key = roadmap_key(digest, params)
         with self._build_requests:
             status = self.status(tenant, field_id, key)
             if status is not None and status.status in ("building", "queued"):

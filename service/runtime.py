@@ -271,7 +271,7 @@ class Runtime:
         if (self.tenant, field_id) not in self.fields:
             self._decoded_bytes(field_id)  # the 404, or the 413 of a field too large
         return self.roadmaps.request_build(
-            self.tenant, field_id, _Digest(field_id), params,  # type: ignore[arg-type]
+            self.tenant, field_id, field_id, params,  # a stored field's id is its digest
             lambda cancellation=None: self._planner(
                 field_id, self.field(field_id, patient=True), cancellation))
 
@@ -320,16 +320,6 @@ class Runtime:
                     f"{time.time() - since:.0f} s: uploads answer 507; free space on the "
                     "store's disk")
         return None
-
-
-class _Digest:
-    """What :meth:`RoadmapRegistry.request_build` reads of a field, its digest, without the
-    field: a stored field's id is its digest."""
-
-    __slots__ = ("digest",)
-
-    def __init__(self, digest: str) -> None:
-        self.digest = digest
 
 
 def _check_sizes(settings: Settings) -> None:

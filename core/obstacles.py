@@ -15,6 +15,8 @@ from functools import cached_property, partial
 import numpy as np
 import shapely
 from numba import njit
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from core.errors import (
     BlockedPointError,
@@ -50,6 +52,21 @@ COMPILED_EDGES = 4096
 CLEARANCE_MARGIN = 1e-9
 
 
+#: Obstacle coordinates above which point distances and containment go through a spatial
+#: index of the obstacles' parts and boundary pieces (:class:`ObstacleIndex`) instead of one
+#: GEOS call against the whole union, whose cost per point grows with every vertex.
+INDEX_COORDINATES = 4096
+
+#: Most boundary edges in one piece of the index: a point's exact distance costs the few
+#: pieces near it, each at most this many edges, however many vertices an obstacle has.
+PIECE_EDGES = 16
+
+#: Obstacles above which the union is formed per cluster of overlapping obstacles (found
+#: with a tree) rather than by one union of all, whose overlay took 6.7 s for 39,000
+#: pentagons (13.5 s buffered) where the clusters' unions take well under a second.
+CLUSTER_UNION_OBSTACLES = 256
+
+
 #: Least area (m^2) of a field's bounds. Far below any venue (bounds 1e-9 m a side enclose
 #: 1e-18 m^2, and plan as well as any), far above where floating point loses an area: the
 #: product of two sides 1e-160 m long is subnormal and 1e-300 m ones give 0.0, so the free
@@ -71,6 +88,139 @@ def check_area(bounds: Bounds) -> None:
             parameter="bounds", bounds=list(bounds))
 
 
+def inflated_union(obstacles, clearance: float, box: shapely.Polygon) -> shapely.Geometry:
+    """The obstacles (polygons, m) grown by ``clearance`` (m) and united, clipped to ``box``.
+
+    Up to :data:`CLUSTER_UNION_OBSTACLES` obstacles it is one GEOS union of all. Above, a
+    tree finds which grown obstacles touch; each cluster of touching ones is united on its
+    own (most obstacles of a scattered field touch none and are kept as they are) and only
+    the parts that reach past ``box`` are clipped. Same point set either way; the vertices
+    differ at most by where GEOS rounds the crossing of two edges.
+    """
+    if not len(obstacles):
+        return shapely.Polygon()
+    grown = np.asarray(obstacles, dtype=object)
+    if clearance > 0:
+        # 16 segments a quarter circle: what Polygon.buffer makes (shapely.buffer's own
+        # default is 8), so the inflated obstacles are the ones they always were.
+        grown = shapely.buffer(grown, clearance, quad_segs=16)
+    if len(grown) <= CLUSTER_UNION_OBSTACLES:
+        return shapely.union_all(grown).intersection(box)
+    parts = _flat_parts(_cluster_unions(grown))
+    lo, hi = shapely.bounds(parts)[:, :2], shapely.bounds(parts)[:, 2:]
+    b = np.asarray(box.bounds)
+    within = (lo >= b[:2]).all(axis=1) & (hi <= b[2:]).all(axis=1)
+    clipped = _flat_parts(shapely.intersection(parts[~within], box))
+    parts = np.concatenate([parts[within], clipped])
+    parts = parts[~shapely.is_empty(parts)]
+    if len(parts) == 0:
+        return shapely.Polygon()
+    if len(parts) == 1:
+        return parts[0]
+    if (shapely.get_type_id(parts) == 3).all():
+        return shapely.multipolygons(parts)
+    return shapely.geometrycollections(parts)
+
+
+def _cluster_unions(grown: np.ndarray) -> np.ndarray:
+    """One geometry per cluster of touching polygons ``grown`` (the transitive closure of
+    GEOS's intersects): a cluster of one is its polygon, a larger one their union. Clusters
+    are united in batches of similar size (one padded GEOS call a batch), not one by one."""
+    first, second = shapely.STRtree(grown).query(grown, predicate="intersects")
+    count = len(grown)
+    touching = coo_matrix((np.ones(len(first), dtype=np.int8), (first, second)),
+                          shape=(count, count))
+    _, label = connected_components(touching, directed=False)
+    order = np.argsort(label, kind="stable")
+    sizes = np.bincount(label)
+    starts = np.cumsum(sizes) - sizes
+    out = np.empty(len(sizes), dtype=object)
+    single = sizes == 1
+    out[single] = grown[order[starts[single]]]
+    # Batches by the power of two just above the cluster's size: padding stays under half.
+    width = np.where(single, 0, 2 ** np.ceil(np.log2(np.maximum(sizes, 1)))).astype(np.int64)
+    for w in np.unique(width[width > 0]):  # a few dozen batches at most, not per cluster
+        clusters = np.flatnonzero(width == w)
+        slot = np.arange(w)[None, :]
+        member = starts[clusters][:, None] + slot
+        present = slot < sizes[clusters][:, None]
+        table = np.full((len(clusters), w), None, dtype=object)
+        table[present] = grown[order[member[present]]]
+        out[clusters] = shapely.union_all(table, axis=1)
+    return out
+
+
+def _flat_parts(geometries) -> np.ndarray:
+    """The single polygons, lines and points of ``geometries``, multi-part ones split."""
+    parts = shapely.get_parts(geometries)
+    while len(parts) and (shapely.get_type_id(parts) >= 4).any():
+        parts = shapely.get_parts(parts)
+    return parts
+
+
+class ObstacleIndex:
+    """Trees over the inflated obstacles, so a point's distance or containment costs the few
+    obstacles near it rather than every vertex: an STRtree over the obstacles' parts
+    (prepared, for point-in-polygon tests) and one over their boundaries cut into pieces of
+    at most :data:`PIECE_EDGES` edges (for distances, so a single obstacle with many
+    vertices costs no more). Built from one geometry; not shared between threads (GEOS
+    prepares lazily)."""
+
+    def __init__(self, blocked: shapely.Geometry) -> None:
+        self.parts = _flat_parts(blocked)
+        shapely.prepare(self.parts)
+        self.part_tree = shapely.STRtree(self.parts)
+        self.pieces = _boundary_pieces(self.parts)
+        self.piece_tree = shapely.STRtree(self.pieces)
+
+    def touching(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether each point (x, y) m touches an obstacle (inside or on its
+        boundary): GEOS's intersects on the candidate parts whose box holds the point."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        out = np.zeros(len(x), dtype=bool)
+        which, part = self.part_tree.query(shapely.points(x, y))
+        hit = shapely.intersects_xy(self.parts[part], x[which], y[which])
+        out[which[hit]] = True
+        return out
+
+    def distance(self, points: np.ndarray, limit: float = math.inf) -> np.ndarray:
+        """(N,) min(distance to the nearest obstacle, ``limit``) in metres of each point
+        (N, 2) m: 0 inside an obstacle, else the distance to the nearest boundary piece
+        (the same point-to-edge distances GEOS takes the least of for the whole union)."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = np.full(len(points), float(limit))
+        if len(points) == 0:
+            return out
+        (which, _), found = self.piece_tree.query_nearest(
+            shapely.points(points), max_distance=limit if np.isfinite(limit) else None,
+            return_distance=True, all_matches=False)
+        out[which] = np.minimum(found, limit)
+        out[self.touching(points[:, 0], points[:, 1])] = 0.0
+        return out
+
+
+def _boundary_pieces(parts: np.ndarray) -> np.ndarray:
+    """The parts' boundaries as linestrings of at most :data:`PIECE_EDGES` consecutive edges
+    each, in ring order (each edge keeps its direction); parts that are not polygons (the
+    clip to the bounds may leave a line or a point) as they are."""
+    polygon = shapely.get_type_id(parts) == 3
+    rings = shapely.get_rings(parts[polygon])
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    vertices = np.bincount(ring, minlength=len(rings))  # closed: the first one repeated
+    start = np.cumsum(vertices) - vertices
+    edges = vertices - 1
+    per_ring = -(-edges // PIECE_EDGES)
+    piece_ring = np.repeat(np.arange(len(rings)), per_ring)
+    rank = np.arange(per_ring.sum()) - np.repeat(np.cumsum(per_ring) - per_ring, per_ring)
+    first = start[piece_ring] + rank * PIECE_EDGES
+    length = np.minimum(PIECE_EDGES, edges[piece_ring] - rank * PIECE_EDGES) + 1
+    piece = np.repeat(np.arange(len(first)), length)
+    step = np.arange(length.sum()) - np.repeat(np.cumsum(length) - length, length)
+    lines = shapely.linestrings(coords[first[piece] + step], indices=piece)
+    return np.concatenate([np.asarray(lines, dtype=object).reshape(-1), parts[~polygon]])
+
+
 class FreeSpace:
     """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
 
@@ -83,15 +233,12 @@ class FreeSpace:
         self.bounds: Bounds = field.bounds
         self.clearance = float(clearance)
         box = shapely.box(*field.bounds)
-        if field.obstacles:
-            grown = [p.buffer(clearance) if clearance > 0 else p for p in field.obstacles]
-            blocked = shapely.union_all(grown).intersection(box)
-        else:
-            blocked = shapely.Polygon()
+        blocked = inflated_union(field.obstacles, self.clearance, box)
         self._shape = blocked
         self._wkb = shapely.to_wkb(blocked)
         self._local = threading.local()
         self.has_obstacles = not blocked.is_empty
+        self.indexed = bool(shapely.get_num_coordinates(blocked) > INDEX_COORDINATES)
         self.area = float(box.area - blocked.area)
 
     @property
@@ -118,6 +265,16 @@ class FreeSpace:
             self._local.geometry = geometry
         return geometry
 
+    @property
+    def index(self) -> ObstacleIndex:
+        """This thread's :class:`ObstacleIndex` of the inflated obstacles, built on first use
+        from its own copy of them (what :attr:`blocked` says of prepared geometries holds
+        for the index's prepared parts)."""
+        index = getattr(self._local, "index", None)
+        if index is None:
+            index = self._local.index = ObstacleIndex(self.blocked)
+        return index
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each point (N, 2) in metres is free (bounds inclusive)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -133,6 +290,8 @@ class FreeSpace:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if not self.has_obstacles:
             return np.full(len(points), np.inf)
+        if self.indexed:
+            return self.index.distance(points)
         return shapely.distance(self.blocked, shapely.points(points))
 
     def distance_up_to(self, points: np.ndarray, limit: float) -> np.ndarray:
@@ -151,6 +310,8 @@ class FreeSpace:
         out = np.full(len(points), limit)
         if not self.has_obstacles or len(points) == 0:
             return out
+        if self.indexed:
+            return self.index.distance(points, limit)
         if shapely.get_num_coordinates(self._shape) > len(points) or not np.isfinite(limit):
             return np.minimum(self.distance_to_obstacles(points), limit)
         zone = shapely.buffer(self.blocked, ZONE_MARGIN * limit)

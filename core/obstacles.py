@@ -55,7 +55,7 @@ CLEARANCE_MARGIN = 1e-9
 #: Obstacle coordinates above which point distances and containment go through a spatial
 #: index of the obstacles' parts and boundary pieces (:class:`ObstacleIndex`) instead of one
 #: GEOS call against the whole union, whose cost per point grows with every vertex.
-INDEX_COORDINATES = 4096
+INDEX_COORDINATES = 1024
 
 #: Most boundary edges in one piece of the index: a point's exact distance costs the few
 #: pieces near it, each at most this many edges, however many vertices an obstacle has.
@@ -64,7 +64,7 @@ PIECE_EDGES = 16
 #: Obstacles above which the union is formed per cluster of overlapping obstacles (found
 #: with a tree) rather than by one union of all, whose overlay took 6.7 s for 39,000
 #: pentagons (13.5 s buffered) where the clusters' unions take well under a second.
-CLUSTER_UNION_OBSTACLES = 256
+CLUSTER_UNION_OBSTACLES = 64
 
 
 #: Least area (m^2) of a field's bounds. Far below any venue (bounds 1e-9 m a side enclose
@@ -170,8 +170,11 @@ class ObstacleIndex:
         self.parts = _flat_parts(blocked)
         shapely.prepare(self.parts)
         self.part_tree = shapely.STRtree(self.parts)
-        self.pieces = _boundary_pieces(self.parts)
+        self.pieces, self.edges, self.piece_edges = _boundary_pieces(self.parts)
         self.piece_tree = shapely.STRtree(self.pieces)
+        #: Whether every piece is a run of polygon edges (what the compiled segment test
+        #: reads); a clip that left a line or a point sends segments to GEOS.
+        self.polygonal = len(self.piece_edges) == len(self.pieces)
 
     def touching(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each point (x, y) m touches an obstacle (inside or on its
@@ -199,11 +202,28 @@ class ObstacleIndex:
         out[self.touching(points[:, 0], points[:, 1])] = 0.0
         return out
 
+    def crossing(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(E,) int8 for segments starts[k] -> ends[k] (E, 2) m: 1 where the segment
+        touches an obstacle's boundary, 0 where it certainly does not, -1 where rounding
+        could decide (an orientation too close to 0 to certify: a segment through a vertex
+        or along an edge), left to GEOS. Only the boundary pieces whose box meets the
+        segment's are tested, in compiled code with exact-sign orientations; a segment
+        inside an obstacle touches no boundary (the caller tests an end for that)."""
+        out = np.zeros(len(starts), dtype=np.int8)
+        if len(starts) == 0:
+            return out
+        lines = shapely.linestrings(np.stack([starts, ends], axis=1))
+        which, piece = self.piece_tree.query(lines)
+        _cross_pieces(np.ascontiguousarray(starts), np.ascontiguousarray(ends),
+                      which, piece, self.piece_edges, self.edges, out)
+        return out
 
-def _boundary_pieces(parts: np.ndarray) -> np.ndarray:
+
+def _boundary_pieces(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """The parts' boundaries as linestrings of at most :data:`PIECE_EDGES` consecutive edges
-    each, in ring order (each edge keeps its direction); parts that are not polygons (the
-    clip to the bounds may leave a line or a point) as they are."""
+    each, in ring order (each edge keeps its direction), then the parts that are not
+    polygons (the clip to the bounds may leave a line or a point) as they are; with the
+    polygon pieces' edges (E, 4) [x0, y0, x1, y1] m and each one's edge range (P, 2)."""
     polygon = shapely.get_type_id(parts) == 3
     rings = shapely.get_rings(parts[polygon])
     coords, ring = shapely.get_coordinates(rings, return_index=True)
@@ -218,7 +238,15 @@ def _boundary_pieces(parts: np.ndarray) -> np.ndarray:
     piece = np.repeat(np.arange(len(first)), length)
     step = np.arange(length.sum()) - np.repeat(np.cumsum(length) - length, length)
     lines = shapely.linestrings(coords[first[piece] + step], indices=piece)
-    return np.concatenate([np.asarray(lines, dtype=object).reshape(-1), parts[~polygon]])
+    pieces = np.concatenate([np.asarray(lines, dtype=object).reshape(-1), parts[~polygon]])
+    # Each polygon piece's edges as the compiled segment test reads them.
+    count = length - 1
+    edge_piece = np.repeat(np.arange(len(first)), count)
+    at = first[edge_piece] + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
+    edges = np.ascontiguousarray(np.column_stack([coords[at], coords[at + 1]]))
+    stop = np.cumsum(count)
+    ranges = np.column_stack([stop - count, stop]).astype(np.int64)
+    return pieces, edges, ranges
 
 
 class FreeSpace:
@@ -282,7 +310,11 @@ class FreeSpace:
         b = self.bounds
         inside = (x >= b.xmin) & (x <= b.xmax) & (y >= b.ymin) & (y <= b.ymax)
         if self.has_obstacles and inside.any():
-            inside[inside] = ~shapely.intersects_xy(self.blocked, x[inside], y[inside])
+            # Indexed, a point costs the parts near it (2 us on 39,000 obstacles, against 14
+            # for the whole prepared union, whose point locator grows with its edges).
+            touching = self.index.touching if self.indexed else partial(
+                shapely.intersects_xy, self.blocked)
+            inside[inside] = ~touching(x[inside], y[inside])
         return inside
 
     def distance_to_obstacles(self, points: np.ndarray) -> np.ndarray:
@@ -344,9 +376,33 @@ class FreeSpace:
         length = np.hypot(*(b - a).T)
         unsure = clear_a + clear_b <= length
         if unsure.any():
-            lines = shapely.linestrings(np.stack([a[unsure], b[unsure]], axis=1))
-            free[unsure] = ~shapely.intersects(self.blocked, lines)
+            free[unsure] = ~self._segments_blocked(a[unsure], b[unsure], clear_a[unsure])
         return free
+
+    def _segments_blocked(self, starts: np.ndarray, ends: np.ndarray,
+                          start_clear: np.ndarray) -> np.ndarray:
+        """(E,) bool: whether each segment starts[k] -> ends[k] (E, 2) m touches an inflated
+        obstacle, GEOS's intersects with the union. Indexed, only the boundary pieces near a
+        segment are tested (:meth:`ObstacleIndex.crossing`, 14 against 2 us a segment on
+        39,000 obstacles), GEOS deciding where rounding could; a segment touching no
+        boundary is blocked only if it lies inside an obstacle, which its start tells
+        unless its distance ``start_clear`` (m, a lower bound) is already positive."""
+        starts = np.ascontiguousarray(starts, dtype=np.float64).reshape(-1, 2)
+        ends = np.ascontiguousarray(ends, dtype=np.float64).reshape(-1, 2)
+        if not (self.indexed and self.index.polygonal):
+            return shapely.intersects(self.blocked,
+                                      shapely.linestrings(np.stack([starts, ends], axis=1)))
+        state = self.index.crossing(starts, ends)
+        blocked = state == 1
+        unsure = np.flatnonzero(state == -1)
+        if len(unsure):
+            blocked[unsure] = shapely.intersects(self.blocked, shapely.linestrings(
+                np.stack([starts[unsure], ends[unsure]], axis=1)))
+        maybe_inside = np.flatnonzero((state == 0) & ~(np.asarray(start_clear) > 0))
+        if len(maybe_inside):
+            blocked[maybe_inside] = self.index.touching(starts[maybe_inside, 0],
+                                                        starts[maybe_inside, 1])
+        return blocked
 
     @cached_property
     def boundary(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -378,6 +434,9 @@ class FreeSpace:
         if len(edges) <= COMPILED_EDGES:
             return segment_clearance(float(a[0]), float(a[1]), float(b[0]), float(b[1]), edges,
                                      rings, boxes, 2.0 * CLEARANCE_MARGIN) > CLEARANCE_MARGIN
+        if self.indexed:
+            return not self._segments_blocked(np.asarray(a)[None], np.asarray(b)[None],
+                                              np.zeros(1))[0]
         return not shapely.intersects(self.blocked, shapely.linestrings(np.stack([a, b])))
 
     def pairs_free(
@@ -401,7 +460,8 @@ class FreeSpace:
         unsure = np.flatnonzero(_discs_leave_uncovered(points, pairs, clearance))
         if len(unsure):
             ends = np.take(points, np.take(pairs, unsure, axis=0), axis=0)  # (U, 2, 2)
-            free[unsure] = ~shapely.intersects(self.blocked, shapely.linestrings(ends))
+            free[unsure] = ~self._segments_blocked(
+                ends[:, 0], ends[:, 1], np.take(clearance, np.take(pairs[:, 0], unsure)))
         return free
 
     def star_free(self, point: np.ndarray, clear_point: float, points: np.ndarray,
@@ -423,8 +483,8 @@ class FreeSpace:
         if len(unsure):
             ends = np.take(points, np.take(indices, unsure), axis=0)
             starts = np.broadcast_to(np.array([px, py]), ends.shape)
-            free[unsure] = ~shapely.intersects(
-                self.blocked, shapely.linestrings(np.stack([starts, ends], axis=1)))
+            free[unsure] = ~self._segments_blocked(starts, ends,
+                                                   np.full(len(ends), float(clear_point)))
         return free
 
     def point_clearance(self, point: np.ndarray) -> float:
@@ -484,6 +544,8 @@ class FreeSpace:
             side = point_side(x, y, edges, rings, boxes, CLEARANCE_MARGIN)
             if side >= 0:
                 return side == 1
+        if self.indexed:
+            return bool(self.index.touching(np.array([x]), np.array([y]))[0])
         return bool(shapely.intersects_xy(self.blocked, x, y))
 
 
@@ -507,6 +569,55 @@ def point_side(px, py, edges, rings, ring_boxes, margin):  # pragma: no cover - 
             if (cy > py) != (ey > py) and px < cx + (py - cy) * (ex - cx) / (ey - cy):
                 inside = not inside
     return 1 if inside else 0
+
+
+#: Relative error bound of a 2-D orientation determinant computed in doubles (Shewchuk's
+#: ccwerrboundA, (3 + 16 eps) eps, rounded up): beyond it the computed sign is the true one.
+ORIENTATION_BOUND = 3.3306690738754716e-16 * (1 + 1e-6)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _orientation(ax, ay, bx, by, cx, cy):
+    """+1 / -1 if c is certainly left / right of a -> b, 0 if rounding could decide."""
+    left = (bx - ax) * (cy - ay)
+    right = (by - ay) * (cx - ax)
+    det = left - right
+    # The absolute floor covers products that lose relative precision near underflow.
+    bound = ORIENTATION_BOUND * (abs(left) + abs(right)) + 1e-300
+    if det > bound:
+        return 1
+    if det < -bound:
+        return -1
+    return 0
+
+
+@njit(nogil=True, cache=True)
+def _cross_pieces(starts, ends, which, piece, piece_edges, edges,
+                  out):  # pragma: no cover - compiled
+    """:meth:`ObstacleIndex.crossing` for the candidate pairs (segment which[k], boundary
+    piece piece[k]), into ``out`` (zeros on entry): closed segments meet iff their boxes
+    overlap (an exact comparison) and, all four orientations being certain and non-zero,
+    each segment's ends lie on opposite sides of the other."""
+    for k in range(which.shape[0]):
+        s = which[k]
+        if out[s] == 1:
+            continue
+        ax, ay, bx, by = starts[s, 0], starts[s, 1], ends[s, 0], ends[s, 1]
+        lox, hix, loy, hiy = min(ax, bx), max(ax, bx), min(ay, by), max(ay, by)
+        for e in range(piece_edges[piece[k], 0], piece_edges[piece[k], 1]):
+            cx, cy, dx, dy = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            if (max(cx, dx) < lox or min(cx, dx) > hix or max(cy, dy) < loy
+                    or min(cy, dy) > hiy):
+                continue
+            o1 = _orientation(ax, ay, bx, by, cx, cy)
+            o2 = _orientation(ax, ay, bx, by, dx, dy)
+            o3 = _orientation(cx, cy, dx, dy, ax, ay)
+            o4 = _orientation(cx, cy, dx, dy, bx, by)
+            if o1 == 0 or o2 == 0 or o3 == 0 or o4 == 0:
+                out[s] = -1
+            elif o1 != o2 and o3 != o4:
+                out[s] = 1
+                break
 
 
 def _discs_leave_uncovered(points: np.ndarray, pairs: np.ndarray,

@@ -30,7 +30,10 @@ def plain_union(obstacles, clearance):
 
 
 def plain_distance(blocked, points):
-    """The scan: GEOS's exact distance from each point to the whole union."""
+    """The scan: GEOS's exact distance from each point to the whole union (inf, as a free
+    space says, when the obstacles all lie past the bounds)."""
+    if blocked.is_empty:
+        return np.full(len(points), np.inf)
     return shapely.distance(blocked, shapely.points(points))
 
 
@@ -61,6 +64,25 @@ def probe_points(blocked, rng):
     hair = rng.choice([-1e-9, 1e-12, 1e-6], (len(on_edges), 1))
     return np.vstack([rng.uniform(-2, 12, (400, 2)), rng.uniform(-1e4, 1e4, (20, 2)),
                       coords, on_edges, on_edges + hair, on_edges - hair])
+
+
+def probe_segments(blocked, rng):
+    """Segments where a crossing test could go wrong: random ones, ones from vertex to
+    vertex (through corners), along edges and past their ends, from a point on an edge,
+    from inside an obstacle, of zero length."""
+    coords = shapely.get_coordinates(shapely.get_rings(shapely.get_parts(blocked)))
+    pick = rng.integers(0, len(coords), (300, 2))
+    corner, other = coords[pick[:, 0]], coords[pick[:, 1]]
+    edge = rng.integers(0, len(coords) - 1, 200)
+    c, d = coords[edge], coords[edge + 1]
+    t = rng.uniform(0, 1, (200, 1))
+    a = rng.uniform(0, 10, (400, 2))
+    starts = np.vstack([a, corner, corner - 0.5 * (other - corner), c, c + t * (d - c),
+                        c - t * (d - c), c + t * (d - c), a[:50]])
+    ends = np.vstack([np.clip(a + rng.normal(scale=2.0, size=a.shape), -1, 11), other,
+                      corner + 1.5 * (other - corner), d, d, d + t * (d - c),
+                      rng.uniform(0, 10, (200, 2)), a[:50]])
+    return starts, ends
 
 
 @contextmanager
@@ -102,7 +124,7 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(core.obstacles, "INDEX_COORDINATES", 0)
         free = FreeSpace(field, clearance)
-        assert free.indexed
+        assert free.indexed or not free.has_obstacles
         points = probe_points(free.blocked, np.random.default_rng(seed))
         got = free.distance_to_obstacles(points)
         capped = free.distance_up_to(points, limit)
@@ -113,6 +135,43 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
     in_bounds = ((points >= BOUNDS[:2]) & (points <= BOUNDS[2:])).all(axis=1)
     np.testing.assert_array_equal(
         inside, in_bounds & ~shapely.intersects_xy(free.blocked, *points.T))
+
+
+@settings(max_examples=40, deadline=None)
+@given(seed=st.integers(0, 2**31), count=st.integers(1, 60),
+       clearance=st.sampled_from([0.0, 0.05, 0.4]))
+def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance):
+    """On the same union the indexed crossing test blocks exactly the segments GEOS's
+    intersects says touch an obstacle, through corners, along edges and from inside too;
+    and the public checks (batch, pairs, star, single) answer what they answer unindexed."""
+    obstacles = random_obstacles(seed, count)
+    field = uniform_field(BOUNDS, 1.0, obstacles=obstacles)
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(core.obstacles, "CLUSTER_UNION_OBSTACLES", 0)
+        patch.setattr(core.obstacles, "INDEX_COORDINATES", 0)
+        free = FreeSpace(field, clearance)
+        patch.setattr(core.obstacles, "INDEX_COORDINATES", 10**12)
+        plain = FreeSpace(field, clearance)  # the same union, no index
+    if not free.has_obstacles:
+        return
+    assert free.indexed and not plain.indexed
+    rng = np.random.default_rng(seed)
+    a, b = probe_segments(free.blocked, rng)
+    lines = shapely.linestrings(np.stack([a, b], axis=1))
+    for start_clear in (np.zeros(len(a)), plain.distance_to_obstacles(a)):
+        np.testing.assert_array_equal(free._segments_blocked(a, b, start_clear),
+                                      shapely.intersects(free.blocked, lines))
+    np.testing.assert_array_equal(free.segments_free(a, b), plain.segments_free(a, b))
+    points = np.vstack([a, b])
+    pairs = np.column_stack([np.arange(len(a)), len(a) + np.arange(len(a))]).astype(np.int32)
+    np.testing.assert_array_equal(free.pairs_free(points, pairs), plain.pairs_free(points, pairs))
+    star = (a[0], float(plain.distance_to_obstacles(a[:1])[0]), b, np.arange(len(b)),
+            plain.distance_to_obstacles(b))
+    np.testing.assert_array_equal(free.star_free(*star), plain.star_free(*star))
+    ends_free = free.contains(a) & free.contains(b)
+    np.testing.assert_array_equal(ends_free, plain.contains(a) & plain.contains(b))
+    assert [free.segment_free(a[k], b[k]) for k in np.flatnonzero(ends_free)[:50]] == [
+        plain.segment_free(a[k], b[k]) for k in np.flatnonzero(ends_free)[:50]]
 
 
 @settings(max_examples=25, deadline=None)

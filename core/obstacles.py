@@ -33,6 +33,10 @@ from core.threads import in_parallel
 PREPARED_BYTES_PER_COORDINATE = 40
 BUDGETED_COPIES = 4
 
+#: Memory of one thread's :class:`ObstacleIndex`, a coordinate (measured: 115 B for the
+#: 228,000 coordinates of 39,000 scattered pentagons, its pieces, edges and tree).
+INDEX_BYTES_PER_COORDINATE = 120
+
 #: How much further than a clearance limit :meth:`FreeSpace.distance_up_to` grows the
 #: obstacles: a buffer's arcs are chords, 8 per quarter circle (shapely's default), inside
 #: the true offset by r (1 - cos(pi / 32)) < 0.5 % of r, and GEOS may simplify the input by
@@ -58,7 +62,8 @@ CLEARANCE_MARGIN = 1e-9
 INDEX_COORDINATES = 1024
 
 #: Most boundary edges in one piece of the index: a point's exact distance costs the few
-#: pieces near it, each at most this many edges, however many vertices an obstacle has.
+#: pieces near it, each at most this many edges, however many vertices an obstacle has;
+#: an obstacle with no more is its own piece.
 PIECE_EDGES = 16
 
 #: Obstacles above which the union is formed per cluster of overlapping obstacles (found
@@ -159,56 +164,85 @@ def _flat_parts(geometries) -> np.ndarray:
 
 
 class ObstacleIndex:
-    """Trees over the inflated obstacles, so a point's distance or containment costs the few
-    obstacles near it rather than every vertex: an STRtree over the obstacles' parts
-    (prepared, for point-in-polygon tests) and one over their boundaries cut into pieces of
-    at most :data:`PIECE_EDGES` edges (for distances, so a single obstacle with many
-    vertices costs no more). Built from one geometry; not shared between threads (GEOS
-    prepares lazily)."""
+    """An STRtree over the inflated obstacles cut into pieces of at most :data:`PIECE_EDGES`
+    boundary edges, so that a point's distance or containment, or a segment's crossing,
+    costs the few pieces near it rather than every vertex. An obstacle that small is its
+    own piece (the scattered many-obstacle case: one tree entry an obstacle, about 1.4 KB
+    of memory); a larger one is cut into boundary runs and also kept whole, prepared, in a
+    second tree for point-in-polygon tests. Built from one geometry; not shared between
+    threads (GEOS prepares lazily)."""
 
     def __init__(self, blocked: shapely.Geometry) -> None:
-        self.parts = _flat_parts(blocked)
-        shapely.prepare(self.parts)
-        self.part_tree = shapely.STRtree(self.parts)
-        self.pieces, self.edges, self.piece_edges = _boundary_pieces(self.parts)
+        parts = _flat_parts(blocked)
+        self.pieces, self.whole, self.edges, self.piece_edges, large = _boundary_pieces(parts)
         self.piece_tree = shapely.STRtree(self.pieces)
-        #: Whether every piece is a run of polygon edges (what the compiled segment test
+        self.large = parts[large]
+        shapely.prepare(self.large)
+        self.large_tree = shapely.STRtree(self.large) if len(self.large) else None
+        #: Whether every piece is made of polygon edges (what the compiled segment test
         #: reads); a clip that left a line or a point sends segments to GEOS.
         self.polygonal = len(self.piece_edges) == len(self.pieces)
 
     def touching(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each point (x, y) m touches an obstacle (inside or on its
-        boundary): GEOS's intersects on the candidate parts whose box holds the point."""
+        boundary): GEOS's intersects on the candidates whose box holds the point, the
+        small obstacles themselves and the large ones prepared."""
         x = np.asarray(x, dtype=np.float64)
         y = np.asarray(y, dtype=np.float64)
         out = np.zeros(len(x), dtype=bool)
-        which, part = self.part_tree.query(shapely.points(x, y))
-        hit = shapely.intersects_xy(self.parts[part], x[which], y[which])
-        out[which[hit]] = True
+        if len(x) == 0:
+            return out
+        points = shapely.points(x, y)
+        which, piece = self.piece_tree.query(points)
+        keep = self.whole[piece]
+        which, piece = which[keep], piece[keep]
+        out[which[shapely.intersects_xy(self.pieces[piece], x[which], y[which])]] = True
+        out |= self._in_large(points, x, y)
+        return out
+
+    def _in_large(self, points, x, y) -> np.ndarray:
+        out = np.zeros(len(x), dtype=bool)
+        if self.large_tree is not None:
+            which, part = self.large_tree.query(points)
+            out[which[shapely.intersects_xy(self.large[part], x[which], y[which])]] = True
         return out
 
     def distance(self, points: np.ndarray, limit: float = math.inf) -> np.ndarray:
         """(N,) min(distance to the nearest obstacle, ``limit``) in metres of each point
-        (N, 2) m: 0 inside an obstacle, else the distance to the nearest boundary piece
-        (the same point-to-edge distances GEOS takes the least of for the whole union)."""
+        (N, 2) m: the least distance to the pieces near it (GEOS's own point-to-edge
+        distances, 0 inside a small obstacle), and 0 inside a large one."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         out = np.full(len(points), float(limit))
         if len(points) == 0:
             return out
+        geometries = shapely.points(points)
         (which, _), found = self.piece_tree.query_nearest(
-            shapely.points(points), max_distance=limit if np.isfinite(limit) else None,
+            geometries, max_distance=limit if np.isfinite(limit) else None,
             return_distance=True, all_matches=False)
         out[which] = np.minimum(found, limit)
-        out[self.touching(points[:, 0], points[:, 1])] = 0.0
+        out[self._in_large(geometries, points[:, 0], points[:, 1])] = 0.0
+        return out
+
+    def segment_distance(self, lines: np.ndarray) -> np.ndarray:
+        """(E,) distance in metres from each two-point linestring to the nearest obstacle:
+        the least distance to the pieces near it (0 where it meets one), and 0 for a line
+        inside a large obstacle, which its first point tells."""
+        (which, _), found = self.piece_tree.query_nearest(lines, return_distance=True,
+                                                          all_matches=False)
+        out = np.full(len(lines), np.inf)
+        out[which] = found
+        if self.large_tree is not None:
+            x, y = shapely.get_coordinates(shapely.get_point(lines, 0)).T
+            out[self._in_large(shapely.points(x, y), x, y)] = 0.0
         return out
 
     def crossing(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """(E,) int8 for segments starts[k] -> ends[k] (E, 2) m: 1 where the segment
         touches an obstacle's boundary, 0 where it certainly does not, -1 where rounding
         could decide (an orientation too close to 0 to certify: a segment through a vertex
-        or along an edge), left to GEOS. Only the boundary pieces whose box meets the
-        segment's are tested, in compiled code with exact-sign orientations; a segment
-        inside an obstacle touches no boundary (the caller tests an end for that)."""
+        or along an edge), left to GEOS. Only the pieces whose box meets the segment's are
+        tested, in compiled code with exact-sign orientations; a segment inside an
+        obstacle touches no boundary (the caller tests an end for that)."""
         out = np.zeros(len(starts), dtype=np.int8)
         if len(starts) == 0:
             return out
@@ -219,34 +253,54 @@ class ObstacleIndex:
         return out
 
 
-def _boundary_pieces(parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """The parts' boundaries as linestrings of at most :data:`PIECE_EDGES` consecutive edges
-    each, in ring order (each edge keeps its direction), then the parts that are not
-    polygons (the clip to the bounds may leave a line or a point) as they are; with the
-    polygon pieces' edges (E, 4) [x0, y0, x1, y1] m and each one's edge range (P, 2)."""
-    polygon = shapely.get_type_id(parts) == 3
-    rings = shapely.get_rings(parts[polygon])
+def _boundary_pieces(parts: np.ndarray):
+    """The index's pieces of the single parts (polygons, lines, points): a polygon of at
+    most :data:`PIECE_EDGES` edges (holes' included) is one piece, itself; a larger one's
+    rings are cut into linestrings of at most that many consecutive edges (each keeping
+    its direction); a line or a point (what a clip to the bounds may leave) is itself.
+    Returns the pieces, which of them are whole parts (bool), the polygon pieces' edges
+    (E, 4) [x0, y0, x1, y1] m with each one's edge range (P, 2), and which parts are
+    large (bool), in the order of ``parts``."""
+    polygon = np.flatnonzero(shapely.get_type_id(parts) == 3)
+    rings, ring_part = shapely.get_rings(parts[polygon], return_index=True)
     coords, ring = shapely.get_coordinates(rings, return_index=True)
-    vertices = np.bincount(ring, minlength=len(rings))  # closed: the first one repeated
-    start = np.cumsum(vertices) - vertices
-    edges = vertices - 1
-    per_ring = -(-edges // PIECE_EDGES)
-    piece_ring = np.repeat(np.arange(len(rings)), per_ring)
-    rank = np.arange(per_ring.sum()) - np.repeat(np.cumsum(per_ring) - per_ring, per_ring)
-    first = start[piece_ring] + rank * PIECE_EDGES
-    length = np.minimum(PIECE_EDGES, edges[piece_ring] - rank * PIECE_EDGES) + 1
-    piece = np.repeat(np.arange(len(first)), length)
-    step = np.arange(length.sum()) - np.repeat(np.cumsum(length) - length, length)
-    lines = shapely.linestrings(coords[first[piece] + step], indices=piece)
-    pieces = np.concatenate([np.asarray(lines, dtype=object).reshape(-1), parts[~polygon]])
-    # Each polygon piece's edges as the compiled segment test reads them.
-    count = length - 1
-    edge_piece = np.repeat(np.arange(len(first)), count)
-    at = first[edge_piece] + np.arange(count.sum()) - np.repeat(np.cumsum(count) - count, count)
-    edges = np.ascontiguousarray(np.column_stack([coords[at], coords[at + 1]]))
-    stop = np.cumsum(count)
-    ranges = np.column_stack([stop - count, stop]).astype(np.int64)
-    return pieces, edges, ranges
+    same = ring[1:] == ring[:-1]  # consecutive vertices of one ring make an edge
+    edges = np.ascontiguousarray(np.column_stack([coords[:-1][same], coords[1:][same]]))
+    edge_ring = ring[:-1][same]
+    edge_part = ring_part[edge_ring]
+    per_part = np.bincount(edge_part, minlength=len(polygon))
+    large = per_part > PIECE_EDGES
+    ring_edges = np.bincount(edge_ring, minlength=len(rings))
+    rank = np.arange(len(edges)) - (np.cumsum(ring_edges) - ring_edges)[edge_ring]
+    # A piece starts at a new part, and within a large part at each ring's every
+    # PIECE_EDGES-th edge.
+    starts = np.ones(len(edges), dtype=bool)
+    starts[1:] = edge_part[1:] != edge_part[:-1]
+    starts |= large[edge_part] & (rank % PIECE_EDGES == 0)
+    first = np.flatnonzero(starts)
+    stop = np.append(first[1:], len(edges))
+    ranges = np.column_stack([first, stop]).astype(np.int64)
+    piece_part = edge_part[first]
+    pieces = np.empty(len(first), dtype=object)
+    whole = ~large[piece_part]
+    pieces[whole] = parts[polygon[piece_part[whole]]]
+    runs = np.flatnonzero(~whole)
+    if len(runs):
+        # Each run's vertices: its edges' starts, then its last edge's end.
+        count = stop[runs] - first[runs]
+        at = np.repeat(first[runs], count) + np.arange(count.sum()) - np.repeat(
+            np.cumsum(count) - count, count)
+        xy = np.concatenate([edges[at, :2], edges[stop[runs] - 1, 2:]])
+        which = np.concatenate([np.repeat(np.arange(len(runs)), count),
+                                np.arange(len(runs))])
+        order = np.argsort(which, kind="stable")  # the end after the starts, run by run
+        pieces[runs] = shapely.linestrings(xy[order], indices=which[order])
+    others = np.setdiff1d(np.arange(len(parts)), polygon)
+    large_parts = np.zeros(len(parts), dtype=bool)
+    large_parts[polygon[large]] = True
+    return (np.concatenate([pieces, parts[others]]),
+            np.concatenate([whole, np.ones(len(others), dtype=bool)]), edges, ranges,
+            large_parts)
 
 
 class FreeSpace:
@@ -272,10 +326,12 @@ class FreeSpace:
     @property
     def nbytes(self) -> int:
         """Estimated memory (bytes) of the obstacle geometry: its WKB, the shared copy and
-        up to :data:`BUDGETED_COPIES` per-thread prepared copies."""
+        up to :data:`BUDGETED_COPIES` per-thread prepared copies, and as many indexes if
+        the obstacles are indexed."""
         coordinates = int(shapely.get_num_coordinates(self._shape))
+        index = INDEX_BYTES_PER_COORDINATE * BUDGETED_COPIES * coordinates if self.indexed else 0
         return len(self._wkb) + PREPARED_BYTES_PER_COORDINATE * coordinates * (
-            1 + BUDGETED_COPIES)
+            1 + BUDGETED_COPIES) + index
 
     @property
     def blocked(self) -> shapely.Geometry:
@@ -325,6 +381,19 @@ class FreeSpace:
         if self.indexed:
             return self.index.distance(points)
         return shapely.distance(self.blocked, shapely.points(points))
+
+    def distance_to_segments(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(E,) distance in metres from each segment a[k] -> b[k] (E, 2) m to the nearest
+        inflated obstacle (0 if it meets one, inf if there are none): GEOS's distance to
+        the union, through the index when the obstacles are indexed."""
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        if not self.has_obstacles:
+            return np.full(len(a), np.inf)
+        lines = shapely.linestrings(np.stack([a, b], axis=1))
+        if self.indexed:
+            return self.index.segment_distance(lines)
+        return shapely.distance(self.blocked, lines)
 
     def distance_up_to(self, points: np.ndarray, limit: float) -> np.ndarray:
         """(N,) min(distance to the nearest inflated obstacle, ``limit``) in metres, for

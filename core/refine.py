@@ -29,7 +29,6 @@ from typing import Callable
 
 import numba
 import numpy as np
-import shapely
 
 from core.cost import CostModel, default_step, integrate_segments, model_arguments, speed_at
 from core.field import CrowdField
@@ -129,8 +128,7 @@ def _quasi_newton_round(
     count = len(inner)
     limit = np.full(count, 0.5 * max_segment)
     if free.has_obstacles:
-        lines = shapely.linestrings(np.stack([points[:-1], points[1:]], axis=1))
-        clearance = shapely.distance(free.blocked, lines)
+        clearance = free.distance_to_segments(points[:-1], points[1:])
         # Moving each end by less than the segment's clearance keeps the segment free.
         limit = np.minimum(limit, 0.99 * np.minimum(clearance[:-1], clearance[1:]) / np.sqrt(2))
     b = free.bounds

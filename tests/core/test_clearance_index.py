@@ -142,8 +142,9 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
        clearance=st.sampled_from([0.0, 0.05, 0.4]))
 def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance):
     """On the same union the indexed crossing test blocks exactly the segments GEOS's
-    intersects says touch an obstacle, through corners, along edges and from inside too;
-    and the public checks (batch, pairs, star, single) answer what they answer unindexed."""
+    intersects says touch an obstacle, through corners, along edges and from inside too,
+    and segment distances are GEOS's; the public checks (batch, pairs, star, single)
+    answer what they answer unindexed."""
     obstacles = random_obstacles(seed, count)
     field = uniform_field(BOUNDS, 1.0, obstacles=obstacles)
     with pytest.MonkeyPatch.context() as patch:
@@ -161,6 +162,10 @@ def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance):
     for start_clear in (np.zeros(len(a)), plain.distance_to_obstacles(a)):
         np.testing.assert_array_equal(free._segments_blocked(a, b, start_clear),
                                       shapely.intersects(free.blocked, lines))
+    np.testing.assert_array_equal(free.distance_to_segments(a, b),
+                                  shapely.distance(free.blocked, lines))
+    np.testing.assert_array_equal(plain.distance_to_segments(a, b),
+                                  shapely.distance(free.blocked, lines))
     np.testing.assert_array_equal(free.segments_free(a, b), plain.segments_free(a, b))
     points = np.vstack([a, b])
     pairs = np.column_stack([np.arange(len(a)), len(a) + np.arange(len(a))]).astype(np.int32)

@@ -64,7 +64,7 @@ INDEX_COORDINATES = 1024
 #: Most boundary edges in one piece of the index: a point's exact distance costs the few
 #: pieces near it, each at most this many edges, however many vertices an obstacle has;
 #: an obstacle with no more is its own piece.
-PIECE_EDGES = 16
+PIECE_EDGES = 96
 
 #: Obstacles above which the union is formed per cluster of overlapping obstacles (found
 #: with a tree) rather than by one union of all, whose overlay took 6.7 s for 39,000

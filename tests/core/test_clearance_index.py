@@ -114,8 +114,9 @@ def test_clustered_union_is_the_plain_union(seed, count, clearance):
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31), count=st.integers(1, 60),
-       clearance=st.sampled_from([0.0, 0.05, 0.4]), limit=st.sampled_from([0.01, 0.3, 2.0]))
-def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
+       clearance=st.sampled_from([0.0, 0.05, 0.4]), limit=st.sampled_from([0.01, 0.3, 2.0]),
+       piece=st.sampled_from([3, 16, 96]))
+def test_indexed_distances_are_the_scans(seed, count, clearance, limit, piece):
     """On the same union the index answers exactly what the scan answers: distances
     (0 inside and on the boundary), capped distances, and containment, for points inside,
     on and a hair off the boundary, between obstacles and far away."""
@@ -123,6 +124,7 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
     field = uniform_field(BOUNDS, 1.0, obstacles=obstacles)
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(core.obstacles, "INDEX_COORDINATES", 0)
+        patch.setattr(core.obstacles, "PIECE_EDGES", piece)  # obstacles whole and cut up
         free = FreeSpace(field, clearance)
         assert free.indexed or not free.has_obstacles
         points = probe_points(free.blocked, np.random.default_rng(seed))
@@ -139,8 +141,8 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit):
 
 @settings(max_examples=40, deadline=None)
 @given(seed=st.integers(0, 2**31), count=st.integers(1, 60),
-       clearance=st.sampled_from([0.0, 0.05, 0.4]))
-def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance):
+       clearance=st.sampled_from([0.0, 0.05, 0.4]), piece=st.sampled_from([3, 16, 96]))
+def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance, piece):
     """On the same union the indexed crossing test blocks exactly the segments GEOS's
     intersects says touch an obstacle, through corners, along edges and from inside too,
     and segment distances are GEOS's; the public checks (batch, pairs, star, single)
@@ -150,7 +152,10 @@ def test_indexed_segment_checks_are_geos_intersects(seed, count, clearance):
     with pytest.MonkeyPatch.context() as patch:
         patch.setattr(core.obstacles, "CLUSTER_UNION_OBSTACLES", 0)
         patch.setattr(core.obstacles, "INDEX_COORDINATES", 0)
+        patch.setattr(core.obstacles, "PIECE_EDGES", piece)  # obstacles whole and cut up
         free = FreeSpace(field, clearance)
+        if free.has_obstacles:
+            assert free.index.piece_tree is not None  # built now, with these pieces
         patch.setattr(core.obstacles, "INDEX_COORDINATES", 10**12)
         plain = FreeSpace(field, clearance)  # the same union, no index
     if not free.has_obstacles:

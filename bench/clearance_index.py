@@ -36,10 +36,10 @@ import shapely
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import core.obstacles  # noqa: E402
-from core import FreeSpace, RoadmapParams, build_roadmap  # noqa: E402
-from core.field import CrowdField, uniform_field  # noqa: E402
-from core.scenarios import scenario  # noqa: E402
+import core.obstacles
+from core import FreeSpace, RoadmapParams, build_roadmap
+from core.field import CrowdField, uniform_field
+from core.scenarios import scenario
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -94,7 +94,7 @@ def measure(field: CrowdField, clearance: float, samples: int | None, probes: in
         rm = build_roadmap(field, RoadmapParams(samples=samples, clearance=clearance))
         out["build_s"] = time.perf_counter() - began
         out["samples"] = samples
-        out["edges"] = int(len(rm.edges))
+        out["edges"] = len(rm.edges)
     return out
 
 
@@ -143,8 +143,9 @@ def main() -> None:
 
 def table(rows: list[dict[str, Any]]) -> str:
     """Markdown: one line a scene, clearance and mode."""
-    lines = ["| scene | clearance m | mode | coords | indexed | free space s | "
-             "clearance us/pt | build s (samples) |", "|---|---|---|---|---|---|---|---|"]
+    header = ("| scene | clearance m | mode | coords | indexed | free space s | "
+              "clearance us/pt | build s (samples) |")
+    lines = [header, "|---|---|---|---|---|---|---|---|"]
     for r in rows:
         for mode in ("old", "new", "forced_index", "new_100k"):
             m = r.get(mode)

@@ -4,12 +4,18 @@ Point membership and segment validity are vectorised. Segment checks first use a
 filter (the two discs of obstacle-free radius around the endpoints cover the segment when
 their radii add up to more than its length) and fall back to shapely's predicates on a
 prepared geometry only for the few segments near an obstacle.
+
+Fields with many obstacle vertices (above :data:`INDEX_COORDINATES`) answer distances,
+containment and segment crossings through an :class:`ObstacleIndex`, an STRtree of small
+pieces of the obstacles, so a sample or an edge costs the obstacles near it whatever their
+number; the answers are GEOS's own, the same as against the whole union.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Sequence
 from functools import cached_property, partial
 
 import numpy as np
@@ -27,14 +33,14 @@ from core.errors import (
 from core.field import Bounds, CrowdField
 from core.threads import in_parallel
 
-
 #: Memory of one GEOS copy of the obstacles, prepared (measured: 36 B per coordinate for a
 #: 200,000-vertex obstacle set), and the number of per-thread copies a budget counts.
 PREPARED_BYTES_PER_COORDINATE = 40
 BUDGETED_COPIES = 4
 
-#: Memory of one thread's :class:`ObstacleIndex`, a coordinate (measured: 115 B for the
-#: 228,000 coordinates of 39,000 scattered pentagons, its pieces, edges and tree).
+#: Memory of one thread's :class:`ObstacleIndex`, a coordinate (measured from RSS over
+#: repeated builds: 110-115 B for the 228,000 coordinates of 39,000 scattered pentagons,
+#: 76-100 B for the 2.35M of the same grown by 0.1 m).
 INDEX_BYTES_PER_COORDINATE = 120
 
 #: How much further than a clearance limit :meth:`FreeSpace.distance_up_to` grows the
@@ -93,7 +99,8 @@ def check_area(bounds: Bounds) -> None:
             parameter="bounds", bounds=list(bounds))
 
 
-def inflated_union(obstacles, clearance: float, box: shapely.Polygon) -> shapely.Geometry:
+def inflated_union(obstacles: Sequence[shapely.Geometry], clearance: float,
+                   box: shapely.Polygon) -> shapely.Geometry:
     """The obstacles (polygons, m) grown by ``clearance`` (m) and united, clipped to ``box``.
 
     Up to :data:`CLUSTER_UNION_OBSTACLES` obstacles it is one GEOS union of all. Above, a
@@ -167,7 +174,7 @@ class ObstacleIndex:
     """An STRtree over the inflated obstacles cut into pieces of at most :data:`PIECE_EDGES`
     boundary edges, so that a point's distance or containment, or a segment's crossing,
     costs the few pieces near it rather than every vertex. An obstacle that small is its
-    own piece (the scattered many-obstacle case: one tree entry an obstacle, about 1.4 KB
+    own piece (the scattered many-obstacle case: one tree entry an obstacle, about 0.7 KB
     of memory); a larger one is cut into boundary runs and also kept whole, prepared, in a
     second tree for point-in-polygon tests. Built from one geometry; not shared between
     threads (GEOS prepares lazily)."""
@@ -253,7 +260,8 @@ class ObstacleIndex:
         return out
 
 
-def _boundary_pieces(parts: np.ndarray):
+def _boundary_pieces(
+        parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
     """The index's pieces of the single parts (polygons, lines, points): a polygon of at
     most :data:`PIECE_EDGES` edges (holes' included) is one piece, itself; a larger one's
     rings are cut into linestrings of at most that many consecutive edges (each keeping
@@ -452,8 +460,8 @@ class FreeSpace:
                           start_clear: np.ndarray) -> np.ndarray:
         """(E,) bool: whether each segment starts[k] -> ends[k] (E, 2) m touches an inflated
         obstacle, GEOS's intersects with the union. Indexed, only the boundary pieces near a
-        segment are tested (:meth:`ObstacleIndex.crossing`, 14 against 2 us a segment on
-        39,000 obstacles), GEOS deciding where rounding could; a segment touching no
+        segment are tested (:meth:`ObstacleIndex.crossing`: about 1 us a segment on 39,000
+        obstacles, where GEOS's prepared union took 14-22 us), GEOS deciding where rounding could; a segment touching no
         boundary is blocked only if it lies inside an obstacle, which its start tells
         unless its distance ``start_clear`` (m, a lower bound) is already positive."""
         starts = np.ascontiguousarray(starts, dtype=np.float64).reshape(-1, 2)

@@ -220,7 +220,7 @@ class ObstacleIndex:
         distances, 0 inside a small obstacle), and 0 inside a large one."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         out = np.full(len(points), float(limit))
-        if len(points) == 0:
+        if len(points) == 0 or limit <= 0:  # distances are >= 0: all of them capped
             return out
         geometries = shapely.points(points)
         (which, _), found = self.piece_tree.query_nearest(

@@ -134,6 +134,8 @@ def test_indexed_distances_are_the_scans(seed, count, clearance, limit, piece):
     expected = plain_distance(free.blocked, points)
     np.testing.assert_array_equal(got, expected)
     np.testing.assert_array_equal(capped, np.minimum(expected, limit))
+    if free.has_obstacles:  # a cap of 0 caps everything (STRtree refuses a 0 search radius)
+        np.testing.assert_array_equal(free.index.distance(points, 0.0), np.zeros(len(points)))
     in_bounds = ((points >= BOUNDS[:2]) & (points <= BOUNDS[2:])).all(axis=1)
     np.testing.assert_array_equal(
         inside, in_bounds & ~shapely.intersects_xy(free.blocked, *points.T))

@@ -4,17 +4,25 @@ Point membership and segment validity are vectorised. Segment checks first use a
 filter (the two discs of obstacle-free radius around the endpoints cover the segment when
 their radii add up to more than its length) and fall back to shapely's predicates on a
 prepared geometry only for the few segments near an obstacle.
+
+Fields with many obstacle vertices (above :data:`INDEX_COORDINATES`) answer distances,
+containment and segment crossings through an :class:`ObstacleIndex`, an STRtree of small
+pieces of the obstacles, so a sample or an edge costs the obstacles near it whatever their
+number; the answers are GEOS's own, the same as against the whole union.
 """
 
 from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Sequence
 from functools import cached_property, partial
 
 import numpy as np
 import shapely
 from numba import njit
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components
 
 from core.errors import (
     BlockedPointError,
@@ -25,11 +33,15 @@ from core.errors import (
 from core.field import Bounds, CrowdField
 from core.threads import in_parallel
 
-
 #: Memory of one GEOS copy of the obstacles, prepared (measured: 36 B per coordinate for a
 #: 200,000-vertex obstacle set), and the number of per-thread copies a budget counts.
 PREPARED_BYTES_PER_COORDINATE = 40
 BUDGETED_COPIES = 4
+
+#: Memory of one thread's :class:`ObstacleIndex`, a coordinate (measured from RSS over
+#: repeated builds: 110-115 B for the 228,000 coordinates of 39,000 scattered pentagons,
+#: 76-100 B for the 2.35M of the same grown by 0.1 m).
+INDEX_BYTES_PER_COORDINATE = 120
 
 #: How much further than a clearance limit :meth:`FreeSpace.distance_up_to` grows the
 #: obstacles: a buffer's arcs are chords, 8 per quarter circle (shapely's default), inside
@@ -48,6 +60,22 @@ COMPILED_EDGES = 4096
 #: corners computes a distance of about 1e-17, not 0), far below anything a robot could
 #: measure.
 CLEARANCE_MARGIN = 1e-9
+
+
+#: Obstacle coordinates above which point distances and containment go through a spatial
+#: index of the obstacles' parts and boundary pieces (:class:`ObstacleIndex`) instead of one
+#: GEOS call against the whole union, whose cost per point grows with every vertex.
+INDEX_COORDINATES = 1024
+
+#: Most boundary edges in one piece of the index: a point's exact distance costs the few
+#: pieces near it, each at most this many edges, however many vertices an obstacle has;
+#: an obstacle with no more is its own piece.
+PIECE_EDGES = 96
+
+#: Obstacles above which the union is formed per cluster of overlapping obstacles (found
+#: with a tree) rather than by one union of all, whose overlay took 6.7 s for 39,000
+#: pentagons (13.5 s buffered) where the clusters' unions take well under a second.
+CLUSTER_UNION_OBSTACLES = 64
 
 
 #: Least area (m^2) of a field's bounds. Far below any venue (bounds 1e-9 m a side enclose
@@ -71,6 +99,218 @@ def check_area(bounds: Bounds) -> None:
             parameter="bounds", bounds=list(bounds))
 
 
+def inflated_union(obstacles: Sequence[shapely.Geometry], clearance: float,
+                   box: shapely.Polygon) -> shapely.Geometry:
+    """The obstacles (polygons, m) grown by ``clearance`` (m) and united, clipped to ``box``.
+
+    Up to :data:`CLUSTER_UNION_OBSTACLES` obstacles it is one GEOS union of all. Above, a
+    tree finds which grown obstacles touch; each cluster of touching ones is united on its
+    own (most obstacles of a scattered field touch none and are kept as they are) and only
+    the parts that reach past ``box`` are clipped. Same point set either way; the vertices
+    differ at most by where GEOS rounds the crossing of two edges.
+    """
+    if not len(obstacles):
+        return shapely.Polygon()
+    grown = np.asarray(obstacles, dtype=object)
+    if clearance > 0:
+        # 16 segments a quarter circle: what Polygon.buffer makes (shapely.buffer's own
+        # default is 8), so the inflated obstacles are the ones they always were.
+        grown = shapely.buffer(grown, clearance, quad_segs=16)
+    if len(grown) <= CLUSTER_UNION_OBSTACLES:
+        return shapely.union_all(grown).intersection(box)
+    parts = _flat_parts(_cluster_unions(grown))
+    lo, hi = shapely.bounds(parts)[:, :2], shapely.bounds(parts)[:, 2:]
+    b = np.asarray(box.bounds)
+    within = (lo >= b[:2]).all(axis=1) & (hi <= b[2:]).all(axis=1)
+    clipped = _flat_parts(shapely.intersection(parts[~within], box))
+    parts = np.concatenate([parts[within], clipped])
+    parts = parts[~shapely.is_empty(parts)]
+    if len(parts) == 0:
+        return shapely.Polygon()
+    if len(parts) == 1:
+        return parts[0]
+    if (shapely.get_type_id(parts) == 3).all():
+        return shapely.multipolygons(parts)
+    return shapely.geometrycollections(parts)
+
+
+def _cluster_unions(grown: np.ndarray) -> np.ndarray:
+    """One geometry per cluster of touching polygons ``grown`` (the transitive closure of
+    GEOS's intersects): a cluster of one is its polygon, a larger one their union. Clusters
+    are united in batches of similar size (one padded GEOS call a batch), not one by one."""
+    first, second = shapely.STRtree(grown).query(grown, predicate="intersects")
+    count = len(grown)
+    touching = coo_matrix((np.ones(len(first), dtype=np.int8), (first, second)),
+                          shape=(count, count))
+    _, label = connected_components(touching, directed=False)
+    order = np.argsort(label, kind="stable")
+    sizes = np.bincount(label)
+    starts = np.cumsum(sizes) - sizes
+    out = np.empty(len(sizes), dtype=object)
+    single = sizes == 1
+    out[single] = grown[order[starts[single]]]
+    # Batches by the power of two just above the cluster's size: padding stays under half.
+    width = np.where(single, 0, 2 ** np.ceil(np.log2(np.maximum(sizes, 1)))).astype(np.int64)
+    for w in np.unique(width[width > 0]):  # a few dozen batches at most, not per cluster
+        clusters = np.flatnonzero(width == w)
+        slot = np.arange(w)[None, :]
+        member = starts[clusters][:, None] + slot
+        present = slot < sizes[clusters][:, None]
+        table = np.full((len(clusters), w), None, dtype=object)
+        table[present] = grown[order[member[present]]]
+        out[clusters] = shapely.union_all(table, axis=1)
+    return out
+
+
+def _flat_parts(geometries) -> np.ndarray:
+    """The single polygons, lines and points of ``geometries``, multi-part ones split."""
+    parts = shapely.get_parts(geometries)
+    while len(parts) and (shapely.get_type_id(parts) >= 4).any():
+        parts = shapely.get_parts(parts)
+    return parts
+
+
+class ObstacleIndex:
+    """An STRtree over the inflated obstacles cut into pieces of at most :data:`PIECE_EDGES`
+    boundary edges, so that a point's distance or containment, or a segment's crossing,
+    costs the few pieces near it rather than every vertex. An obstacle that small is its
+    own piece (the scattered many-obstacle case: one tree entry an obstacle, about 0.7 KB
+    of memory); a larger one is cut into boundary runs and also kept whole, prepared, in a
+    second tree for point-in-polygon tests. Built from one geometry; not shared between
+    threads (GEOS prepares lazily)."""
+
+    def __init__(self, blocked: shapely.Geometry) -> None:
+        parts = _flat_parts(blocked)
+        self.pieces, self.whole, self.edges, self.piece_edges, large = _boundary_pieces(parts)
+        self.piece_tree = shapely.STRtree(self.pieces)
+        self.large = parts[large]
+        shapely.prepare(self.large)
+        self.large_tree = shapely.STRtree(self.large) if len(self.large) else None
+        #: Whether every piece is made of polygon edges (what the compiled segment test
+        #: reads); a clip that left a line or a point sends segments to GEOS.
+        self.polygonal = len(self.piece_edges) == len(self.pieces)
+
+    def touching(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """(N,) bool: whether each point (x, y) m touches an obstacle (inside or on its
+        boundary): GEOS's intersects on the candidates whose box holds the point, the
+        small obstacles themselves and the large ones prepared."""
+        x = np.asarray(x, dtype=np.float64)
+        y = np.asarray(y, dtype=np.float64)
+        out = np.zeros(len(x), dtype=bool)
+        if len(x) == 0:
+            return out
+        points = shapely.points(x, y)
+        which, piece = self.piece_tree.query(points)
+        keep = self.whole[piece]
+        which, piece = which[keep], piece[keep]
+        out[which[shapely.intersects_xy(self.pieces[piece], x[which], y[which])]] = True
+        out |= self._in_large(points, x, y)
+        return out
+
+    def _in_large(self, points, x, y) -> np.ndarray:
+        out = np.zeros(len(x), dtype=bool)
+        if self.large_tree is not None:
+            which, part = self.large_tree.query(points)
+            out[which[shapely.intersects_xy(self.large[part], x[which], y[which])]] = True
+        return out
+
+    def distance(self, points: np.ndarray, limit: float = math.inf) -> np.ndarray:
+        """(N,) min(distance to the nearest obstacle, ``limit``) in metres of each point
+        (N, 2) m: the least distance to the pieces near it (GEOS's own point-to-edge
+        distances, 0 inside a small obstacle), and 0 inside a large one."""
+        points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+        out = np.full(len(points), float(limit))
+        if len(points) == 0 or limit <= 0:  # distances are >= 0: all of them capped
+            return out
+        geometries = shapely.points(points)
+        (which, _), found = self.piece_tree.query_nearest(
+            geometries, max_distance=limit if np.isfinite(limit) else None,
+            return_distance=True, all_matches=False)
+        out[which] = np.minimum(found, limit)
+        out[self._in_large(geometries, points[:, 0], points[:, 1])] = 0.0
+        return out
+
+    def segment_distance(self, lines: np.ndarray) -> np.ndarray:
+        """(E,) distance in metres from each two-point linestring to the nearest obstacle:
+        the least distance to the pieces near it (0 where it meets one), and 0 for a line
+        inside a large obstacle, which its first point tells."""
+        (which, _), found = self.piece_tree.query_nearest(lines, return_distance=True,
+                                                          all_matches=False)
+        out = np.full(len(lines), np.inf)
+        out[which] = found
+        if self.large_tree is not None:
+            x, y = shapely.get_coordinates(shapely.get_point(lines, 0)).T
+            out[self._in_large(shapely.points(x, y), x, y)] = 0.0
+        return out
+
+    def crossing(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(E,) int8 for segments starts[k] -> ends[k] (E, 2) m: 1 where the segment
+        touches an obstacle's boundary, 0 where it certainly does not, -1 where rounding
+        could decide (an orientation too close to 0 to certify: a segment through a vertex
+        or along an edge), left to GEOS. Only the pieces whose box meets the segment's are
+        tested, in compiled code with exact-sign orientations; a segment inside an
+        obstacle touches no boundary (the caller tests an end for that)."""
+        out = np.zeros(len(starts), dtype=np.int8)
+        if len(starts) == 0:
+            return out
+        lines = shapely.linestrings(np.stack([starts, ends], axis=1))
+        which, piece = self.piece_tree.query(lines)
+        _cross_pieces(np.ascontiguousarray(starts), np.ascontiguousarray(ends),
+                      which, piece, self.piece_edges, self.edges, out)
+        return out
+
+
+def _boundary_pieces(
+        parts: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The index's pieces of the single parts (polygons, lines, points): a polygon of at
+    most :data:`PIECE_EDGES` edges (holes' included) is one piece, itself; a larger one's
+    rings are cut into linestrings of at most that many consecutive edges (each keeping
+    its direction); a line or a point (what a clip to the bounds may leave) is itself.
+    Returns the pieces, which of them are whole parts (bool), the polygon pieces' edges
+    (E, 4) [x0, y0, x1, y1] m with each one's edge range (P, 2), and which parts are
+    large (bool), in the order of ``parts``."""
+    polygon = np.flatnonzero(shapely.get_type_id(parts) == 3)
+    rings, ring_part = shapely.get_rings(parts[polygon], return_index=True)
+    coords, ring = shapely.get_coordinates(rings, return_index=True)
+    same = ring[1:] == ring[:-1]  # consecutive vertices of one ring make an edge
+    edges = np.ascontiguousarray(np.column_stack([coords[:-1][same], coords[1:][same]]))
+    edge_ring = ring[:-1][same]
+    edge_part = ring_part[edge_ring]
+    per_part = np.bincount(edge_part, minlength=len(polygon))
+    large = per_part > PIECE_EDGES
+    ring_edges = np.bincount(edge_ring, minlength=len(rings))
+    rank = np.arange(len(edges)) - (np.cumsum(ring_edges) - ring_edges)[edge_ring]
+    # A piece starts at a new part, and within a large part at each ring's every
+    # PIECE_EDGES-th edge.
+    starts = np.ones(len(edges), dtype=bool)
+    starts[1:] = edge_part[1:] != edge_part[:-1]
+    starts |= large[edge_part] & (rank % PIECE_EDGES == 0)
+    first = np.flatnonzero(starts)
+    stop = np.append(first[1:], len(edges))
+    ranges = np.column_stack([first, stop]).astype(np.int64)
+    piece_part = edge_part[first]
+    pieces = np.empty(len(first), dtype=object)
+    whole = ~large[piece_part]
+    pieces[whole] = parts[polygon[piece_part[whole]]]
+    runs = np.flatnonzero(~whole)
+    if len(runs):
+        # Each run's vertices: its edges' starts, then its last edge's end.
+        count = stop[runs] - first[runs]
+        at = np.repeat(first[runs], count) + np.arange(count.sum()) - np.repeat(
+            np.cumsum(count) - count, count)
+        xy = np.concatenate([edges[at, :2], edges[stop[runs] - 1, 2:]])
+        which = np.concatenate([np.repeat(np.arange(len(runs)), count),
+                                np.arange(len(runs))])
+        order = np.argsort(which, kind="stable")  # the end after the starts, run by run
+        pieces[runs] = shapely.linestrings(xy[order], indices=which[order])
+    others = np.setdiff1d(np.arange(len(parts)), polygon)
+    large_parts = np.zeros(len(parts), dtype=bool)
+    large_parts[polygon[large]] = True
+    return (np.concatenate([pieces, parts[others]]),
+            np.concatenate([whole, np.ones(len(others), dtype=bool)]), edges, ranges,
+            large_parts)
+
+
 class FreeSpace:
     """Where the robot's centre may be: inside the bounds and off every inflated obstacle."""
 
@@ -83,24 +323,23 @@ class FreeSpace:
         self.bounds: Bounds = field.bounds
         self.clearance = float(clearance)
         box = shapely.box(*field.bounds)
-        if field.obstacles:
-            grown = [p.buffer(clearance) if clearance > 0 else p for p in field.obstacles]
-            blocked = shapely.union_all(grown).intersection(box)
-        else:
-            blocked = shapely.Polygon()
+        blocked = inflated_union(field.obstacles, self.clearance, box)
         self._shape = blocked
         self._wkb = shapely.to_wkb(blocked)
         self._local = threading.local()
         self.has_obstacles = not blocked.is_empty
+        self.indexed = bool(shapely.get_num_coordinates(blocked) > INDEX_COORDINATES)
         self.area = float(box.area - blocked.area)
 
     @property
     def nbytes(self) -> int:
         """Estimated memory (bytes) of the obstacle geometry: its WKB, the shared copy and
-        up to :data:`BUDGETED_COPIES` per-thread prepared copies."""
+        up to :data:`BUDGETED_COPIES` per-thread prepared copies, and as many indexes if
+        the obstacles are indexed."""
         coordinates = int(shapely.get_num_coordinates(self._shape))
+        index = INDEX_BYTES_PER_COORDINATE * BUDGETED_COPIES * coordinates if self.indexed else 0
         return len(self._wkb) + PREPARED_BYTES_PER_COORDINATE * coordinates * (
-            1 + BUDGETED_COPIES)
+            1 + BUDGETED_COPIES) + index
 
     @property
     def blocked(self) -> shapely.Geometry:
@@ -118,6 +357,16 @@ class FreeSpace:
             self._local.geometry = geometry
         return geometry
 
+    @property
+    def index(self) -> ObstacleIndex:
+        """This thread's :class:`ObstacleIndex` of the inflated obstacles, built on first use
+        from its own copy of them (what :attr:`blocked` says of prepared geometries holds
+        for the index's prepared parts)."""
+        index = getattr(self._local, "index", None)
+        if index is None:
+            index = self._local.index = ObstacleIndex(self.blocked)
+        return index
+
     def contains(self, points: np.ndarray) -> np.ndarray:
         """(N,) bool: whether each point (N, 2) in metres is free (bounds inclusive)."""
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
@@ -125,7 +374,11 @@ class FreeSpace:
         b = self.bounds
         inside = (x >= b.xmin) & (x <= b.xmax) & (y >= b.ymin) & (y <= b.ymax)
         if self.has_obstacles and inside.any():
-            inside[inside] = ~shapely.intersects_xy(self.blocked, x[inside], y[inside])
+            # Indexed, a point costs the parts near it (2 us on 39,000 obstacles, against 14
+            # for the whole prepared union, whose point locator grows with its edges).
+            touching = self.index.touching if self.indexed else partial(
+                shapely.intersects_xy, self.blocked)
+            inside[inside] = ~touching(x[inside], y[inside])
         return inside
 
     def distance_to_obstacles(self, points: np.ndarray) -> np.ndarray:
@@ -133,7 +386,22 @@ class FreeSpace:
         points = np.asarray(points, dtype=np.float64).reshape(-1, 2)
         if not self.has_obstacles:
             return np.full(len(points), np.inf)
+        if self.indexed:
+            return self.index.distance(points)
         return shapely.distance(self.blocked, shapely.points(points))
+
+    def distance_to_segments(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """(E,) distance in metres from each segment a[k] -> b[k] (E, 2) m to the nearest
+        inflated obstacle (0 if it meets one, inf if there are none): GEOS's distance to
+        the union, through the index when the obstacles are indexed."""
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 2)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 2)
+        if not self.has_obstacles:
+            return np.full(len(a), np.inf)
+        lines = shapely.linestrings(np.stack([a, b], axis=1))
+        if self.indexed:
+            return self.index.segment_distance(lines)
+        return shapely.distance(self.blocked, lines)
 
     def distance_up_to(self, points: np.ndarray, limit: float) -> np.ndarray:
         """(N,) min(distance to the nearest inflated obstacle, ``limit``) in metres, for
@@ -151,6 +419,8 @@ class FreeSpace:
         out = np.full(len(points), limit)
         if not self.has_obstacles or len(points) == 0:
             return out
+        if self.indexed:
+            return self.index.distance(points, limit)
         if shapely.get_num_coordinates(self._shape) > len(points) or not np.isfinite(limit):
             return np.minimum(self.distance_to_obstacles(points), limit)
         zone = shapely.buffer(self.blocked, ZONE_MARGIN * limit)
@@ -183,9 +453,33 @@ class FreeSpace:
         length = np.hypot(*(b - a).T)
         unsure = clear_a + clear_b <= length
         if unsure.any():
-            lines = shapely.linestrings(np.stack([a[unsure], b[unsure]], axis=1))
-            free[unsure] = ~shapely.intersects(self.blocked, lines)
+            free[unsure] = ~self._segments_blocked(a[unsure], b[unsure], clear_a[unsure])
         return free
+
+    def _segments_blocked(self, starts: np.ndarray, ends: np.ndarray,
+                          start_clear: np.ndarray) -> np.ndarray:
+        """(E,) bool: whether each segment starts[k] -> ends[k] (E, 2) m touches an inflated
+        obstacle, GEOS's intersects with the union. Indexed, only the boundary pieces near a
+        segment are tested (:meth:`ObstacleIndex.crossing`: about 1 us a segment on 39,000
+        obstacles, where GEOS's prepared union took 14-22 us), GEOS deciding where rounding could; a segment touching no
+        boundary is blocked only if it lies inside an obstacle, which its start tells
+        unless its distance ``start_clear`` (m, a lower bound) is already positive."""
+        starts = np.ascontiguousarray(starts, dtype=np.float64).reshape(-1, 2)
+        ends = np.ascontiguousarray(ends, dtype=np.float64).reshape(-1, 2)
+        if not (self.indexed and self.index.polygonal):
+            return shapely.intersects(self.blocked,
+                                      shapely.linestrings(np.stack([starts, ends], axis=1)))
+        state = self.index.crossing(starts, ends)
+        blocked = state == 1
+        unsure = np.flatnonzero(state == -1)
+        if len(unsure):
+            blocked[unsure] = shapely.intersects(self.blocked, shapely.linestrings(
+                np.stack([starts[unsure], ends[unsure]], axis=1)))
+        maybe_inside = np.flatnonzero((state == 0) & ~(np.asarray(start_clear) > 0))
+        if len(maybe_inside):
+            blocked[maybe_inside] = self.index.touching(starts[maybe_inside, 0],
+                                                        starts[maybe_inside, 1])
+        return blocked
 
     @cached_property
     def boundary(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -217,6 +511,9 @@ class FreeSpace:
         if len(edges) <= COMPILED_EDGES:
             return segment_clearance(float(a[0]), float(a[1]), float(b[0]), float(b[1]), edges,
                                      rings, boxes, 2.0 * CLEARANCE_MARGIN) > CLEARANCE_MARGIN
+        if self.indexed:
+            return not self._segments_blocked(np.asarray(a)[None], np.asarray(b)[None],
+                                              np.zeros(1))[0]
         return not shapely.intersects(self.blocked, shapely.linestrings(np.stack([a, b])))
 
     def pairs_free(
@@ -240,7 +537,8 @@ class FreeSpace:
         unsure = np.flatnonzero(_discs_leave_uncovered(points, pairs, clearance))
         if len(unsure):
             ends = np.take(points, np.take(pairs, unsure, axis=0), axis=0)  # (U, 2, 2)
-            free[unsure] = ~shapely.intersects(self.blocked, shapely.linestrings(ends))
+            free[unsure] = ~self._segments_blocked(
+                ends[:, 0], ends[:, 1], np.take(clearance, np.take(pairs[:, 0], unsure)))
         return free
 
     def star_free(self, point: np.ndarray, clear_point: float, points: np.ndarray,
@@ -262,8 +560,8 @@ class FreeSpace:
         if len(unsure):
             ends = np.take(points, np.take(indices, unsure), axis=0)
             starts = np.broadcast_to(np.array([px, py]), ends.shape)
-            free[unsure] = ~shapely.intersects(
-                self.blocked, shapely.linestrings(np.stack([starts, ends], axis=1)))
+            free[unsure] = ~self._segments_blocked(starts, ends,
+                                                   np.full(len(ends), float(clear_point)))
         return free
 
     def point_clearance(self, point: np.ndarray) -> float:
@@ -323,6 +621,8 @@ class FreeSpace:
             side = point_side(x, y, edges, rings, boxes, CLEARANCE_MARGIN)
             if side >= 0:
                 return side == 1
+        if self.indexed:
+            return bool(self.index.touching(np.array([x]), np.array([y]))[0])
         return bool(shapely.intersects_xy(self.blocked, x, y))
 
 
@@ -346,6 +646,55 @@ def point_side(px, py, edges, rings, ring_boxes, margin):  # pragma: no cover - 
             if (cy > py) != (ey > py) and px < cx + (py - cy) * (ex - cx) / (ey - cy):
                 inside = not inside
     return 1 if inside else 0
+
+
+#: Relative error bound of a 2-D orientation determinant computed in doubles (Shewchuk's
+#: ccwerrboundA, (3 + 16 eps) eps, rounded up): beyond it the computed sign is the true one.
+ORIENTATION_BOUND = 3.3306690738754716e-16 * (1 + 1e-6)
+
+
+@njit(nogil=True, cache=True, inline="always")
+def _orientation(ax, ay, bx, by, cx, cy):
+    """+1 / -1 if c is certainly left / right of a -> b, 0 if rounding could decide."""
+    left = (bx - ax) * (cy - ay)
+    right = (by - ay) * (cx - ax)
+    det = left - right
+    # The absolute floor covers products that lose relative precision near underflow.
+    bound = ORIENTATION_BOUND * (abs(left) + abs(right)) + 1e-300
+    if det > bound:
+        return 1
+    if det < -bound:
+        return -1
+    return 0
+
+
+@njit(nogil=True, cache=True)
+def _cross_pieces(starts, ends, which, piece, piece_edges, edges,
+                  out):  # pragma: no cover - compiled
+    """:meth:`ObstacleIndex.crossing` for the candidate pairs (segment which[k], boundary
+    piece piece[k]), into ``out`` (zeros on entry): closed segments meet iff their boxes
+    overlap (an exact comparison) and, all four orientations being certain and non-zero,
+    each segment's ends lie on opposite sides of the other."""
+    for k in range(which.shape[0]):
+        s = which[k]
+        if out[s] == 1:
+            continue
+        ax, ay, bx, by = starts[s, 0], starts[s, 1], ends[s, 0], ends[s, 1]
+        lox, hix, loy, hiy = min(ax, bx), max(ax, bx), min(ay, by), max(ay, by)
+        for e in range(piece_edges[piece[k], 0], piece_edges[piece[k], 1]):
+            cx, cy, dx, dy = edges[e, 0], edges[e, 1], edges[e, 2], edges[e, 3]
+            if (max(cx, dx) < lox or min(cx, dx) > hix or max(cy, dy) < loy
+                    or min(cy, dy) > hiy):
+                continue
+            o1 = _orientation(ax, ay, bx, by, cx, cy)
+            o2 = _orientation(ax, ay, bx, by, dx, dy)
+            o3 = _orientation(cx, cy, dx, dy, ax, ay)
+            o4 = _orientation(cx, cy, dx, dy, bx, by)
+            if o1 == 0 or o2 == 0 or o3 == 0 or o4 == 0:
+                out[s] = -1
+            elif o1 != o2 and o3 != o4:
+                out[s] = 1
+                break
 
 
 def _discs_leave_uncovered(points: np.ndarray, pairs: np.ndarray,

@@ -91,6 +91,8 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.build_not_cancellable: (409, "the roadmap is being built for a plan request only, "
                               "not by POST .../roadmaps", False),
     C.build_elsewhere: (409, "another replica runs the build: cancel it there", False),
+    C.request_timeout: (408, "the request body paused longer than body_idle_timeout or "
+                        "arrived slower than min_body_rate; send it at once", False),
     C.insufficient_storage: (507, "the store has no room left; nothing was stored", True),
 }
 
@@ -99,7 +101,8 @@ EDGE = [C.untrusted_host, C.internal_error]
 KEYED = [*EDGE, C.unauthorized, C.forbidden]
 READ = [*KEYED, C.store_unavailable]
 WRITE = [*READ, C.cross_site_request]
-JSON_BODY = [C.malformed_json, C.unsupported_media_type, C.validation_error, C.limit_exceeded]
+JSON_BODY = [C.malformed_json, C.unsupported_media_type, C.validation_error, C.limit_exceeded,
+             C.request_timeout]
 HEAVY = [C.overloaded, C.timeout]
 POINTS = [C.out_of_bounds, C.blocked_point, C.no_connection]
 PLANNING = [*WRITE, *JSON_BODY, *HEAVY, *POINTS, C.not_found, C.invalid_parameter, C.no_path,

@@ -180,7 +180,7 @@ def too_slow_problem(exc: BuildTooSlow) -> dict[str, Any]:
         f"{exc} (max_build_seconds = {exc.seconds:g}) and was stopped; ask for fewer samples "
         "or a smaller radius_factor, or upload a simpler obstacle set (fewer polygons and "
         "vertices), or ask the operator to raise CROWDPATH_MAX_BUILD_SECONDS",
-        seconds=exc.seconds)
+        limit="build seconds", maximum=exc.seconds)
 
 
 #: The error of an explicit build cancelled by DELETE .../roadmaps/{roadmap_id}.
@@ -436,7 +436,8 @@ class RoadmapRegistry:
             log.warning("roadmap %s of field %s: %s", key, field_id, exc)
             self._fail(job, too_slow_problem(exc))
             raise ServiceError(422, "build_too_slow", "Roadmap build too slow",
-                               job.error["detail"], seconds=exc.seconds) from exc
+                               job.error["detail"], limit="build seconds",
+                               maximum=exc.seconds) from exc
         except ServiceError as exc:  # refused before it began (too many builds waiting)
             if job.explicit:
                 self._fail(job, problem_body(exc.status, exc.code, exc.title, exc.detail,

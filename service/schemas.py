@@ -508,6 +508,7 @@ class ProblemCode(str, Enum):
     store_unavailable = "store_unavailable"  # 503
     not_ready = "not_ready"  # 503
     timeout = "timeout"  # 504
+    request_timeout = "request_timeout"  # 408: a body that paused or trickled
     insufficient_storage = "insufficient_storage"  # 507
     http_error = "http_error"  # any other HTTP error of the framework
 

@@ -45,7 +45,6 @@ from service.routes.common import (
     json_request_body,
     read_json,
     runtime,
-    writable_runtime,
 )
 from service.routes.direct import DirectRoute
 from service.runtime import Runtime
@@ -386,11 +385,10 @@ def _sample(field_: Any, points: np.ndarray, at: float | None) -> FlowSample:
              summary="Build a roadmap in the background")
 @body_limit(lambda settings: BODY_OVERHEAD)
 async def build(field_id: str, http_request: Request,
-                rt: Runtime = Depends(writable_runtime)) -> Response:
+                rt: Runtime = Depends(runtime)) -> Response:
     """Start building the roadmap for these parameters (202 and a status to poll), or say
-    that it is ready (200). Needs a read-write key: the roadmap is stored in the shared
-    store (read keys may still plan, which builds a missing roadmap within the request's
-    time). Requests for the same roadmap share one build: they answer the existing job and
+    that it is ready (200). Any key of the tenant may: a read key's cold plan builds the
+    same roadmap anyway, and both are bounded alike. Requests for the same roadmap share one build: they answer the existing job and
     take no more room in the queue. Each tenant may have ``max_builds_per_tenant`` builds
     queued or running (429 beyond) and all together ``max_builds`` (503 beyond), both with
     Retry-After; tenants' builds take turns. A build runs at most ``max_build_seconds``
@@ -414,14 +412,14 @@ def list_roadmaps(field_id: str, rt: Runtime = Depends(runtime)) -> Response:
 @router.delete("/roadmaps/{roadmap_id}", status_code=204,
                summary="Cancel a roadmap build")
 def cancel_build(field_id: str, roadmap_id: str,
-                 rt: Runtime = Depends(writable_runtime)) -> Response:
+                 rt: Runtime = Depends(runtime)) -> Response:
     """Cancel a build started by POST .../roadmaps that is queued or building: 204, and its
     status becomes failed with the problem ``build_cancelled`` (its work stops within a
     fraction of a second, unless a plan request waits for the same roadmap). A build
     already cancelled or failed: 204, nothing changes. 409 for a roadmap that is ready
     (``roadmap_ready``: stored roadmaps go with their field), one built only for a plan
     request (``build_not_cancellable``) or by another replica (``build_elsewhere``); 404
-    for an unknown field or roadmap. Needs a read-write key."""
+    for an unknown field or roadmap. Any key of the tenant may (it deletes nothing stored)."""
     rt.cancel_build(field_id, roadmap_id)
     return Response(status_code=204)
 

@@ -205,7 +205,7 @@ def test_delete_cancels_an_explicit_build_in_progress(keyed_store, monkeypatch):
     assert r.status_code == 202, r.text
     href = r.json()["href"]
     held.wait_entered()
-    assert_problem(client.delete(href, headers=auth("alpha-ro")), 403)  # a read key may not
+    assert_problem(client.delete(href, headers=auth("beta-rw")), 404)  # another tenant's
     assert client.delete(href, headers=auth("alpha-rw")).status_code == 204
     cancelled = status(client, "alpha-rw", href)
     assert cancelled["status"] == "failed" and cancelled["error"]["code"] == "build_cancelled"
@@ -244,12 +244,18 @@ def test_delete_of_a_build_in_a_worker_stops_the_worker(make_client):
 
 
 # -- read keys --------------------------------------------------------------------------------
-def test_a_read_key_may_plan_but_not_start_an_explicit_build(make_client):
+def test_a_read_key_may_plan_build_and_cancel_but_not_store_a_field(make_client):
+    # The decision: a read key's cold plan builds a roadmap anyway, so explicit builds (what
+    # the viewer shows progress of) are open to it on the same bounds; deleting or
+    # uploading stored data is not.
     client = make_client(api_keys=GRANTS)
     field_id = upload_as(client, "alpha-rw")
-    assert_problem(client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-ro"),
-                               json={"samples": 200}), 403)
+    r = client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-ro"),
+                    json={"samples": 200})
+    assert r.status_code in (200, 202), r.text
+    assert client.delete(r.json()["href"], headers=auth("alpha-ro")).status_code in (204, 409)
     assert plan(client, "alpha-ro", field_id).status_code == 200
+    assert_problem(client.delete(f"/v1/fields/{field_id}", headers=auth("alpha-ro")), 403)
 
 
 # -- roadmaps make room for uploads -----------------------------------------------------------

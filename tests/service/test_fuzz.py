@@ -103,6 +103,7 @@ OPERATIONS = [
     ("POST", "/v1/fields/{field_id}/roadmaps"),
     ("GET", "/v1/fields/{field_id}/roadmaps"),
     ("GET", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),
+    ("DELETE", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),
     ("GET", "/v1/fields/{field_id}/render.png"),
     ("GET", "/v1/fields/{field_id}/grids.npz"),
     ("GET", "/healthz"),
@@ -413,19 +414,33 @@ CLI_ENV = {f"CROWDPATH_{name.upper()}": str(value) for name, value in FUZZ_LIMIT
            if not name.endswith("cache_bytes")} | {"CROWDPATH_BUILD_PROCESSES": "0"}
 
 
+def cancelled_build(client: httpx.Client, field_id: str) -> str:
+    """The id of a build cancelled while in progress (a DELETE of it is a 204 that changes
+    nothing, the one 2xx a DELETE of a roadmap can answer again and again): the largest
+    roadmap the limits allow, cancelled at once (another seed if it was done first)."""
+    for seed in range(1, 20):
+        job = client.post(f"/v1/fields/{field_id}/roadmaps",
+                          json={"samples": FUZZ_LIMITS["max_samples"], "seed": seed}).json()
+        if client.delete(job["href"]).status_code == 204:
+            return job["id"]
+    raise AssertionError("every build was done before it could be cancelled")
+
+
 def cli_config(field_id: str, roadmap_id: str, victim_id: str,
-               headers: dict[str, str]) -> str:
+               headers: dict[str, str], cancelled_id: str) -> str:
     """schemathesis.toml: every ``field_id`` and ``roadmap_id`` is the real field's and
     roadmap's, except DELETE's, which gets a field of its own to delete (so that the others
-    keep theirs); ``headers`` on every request, but /metrics gets the metrics key when keys
-    are configured."""
+    keep theirs) and a cancelled build (so that the roadmap stays); ``headers`` on every
+    request, but /metrics gets the metrics key when keys are configured."""
     def table(values: dict[str, str]) -> str:
         return "{ " + ", ".join(f'{k} = "{v}"' for k, v in values.items()) + " }"
 
     text = f"headers = {table(headers)}\n\n" if headers else ""
     text += (f'[parameters]\nfield_id = "{field_id}"\nroadmap_id = "{roadmap_id}"\n\n'
              '[[operations]]\ninclude-name = "DELETE /v1/fields/{field_id}"\n'
-             f'parameters = {{ field_id = "{victim_id}" }}\n')
+             f'parameters = {{ field_id = "{victim_id}" }}\n\n'
+             '[[operations]]\ninclude-name = "DELETE /v1/fields/{field_id}/roadmaps/{roadmap_id}"\n'
+             f'parameters = {{ roadmap_id = "{cancelled_id}" }}\n')
     if headers:
         text += ('\n[[operations]]\ninclude-name = "GET /metrics"\n'
                  f'headers = {table({"Authorization": f"Bearer {METRICS_KEY}"})}\n')
@@ -471,8 +486,10 @@ def test_every_phase_reaches_every_operation_with_real_data(tmp_path, access_nam
                 time.sleep(0.05)
                 roadmap = client.get(roadmap["href"]).json()
             assert roadmap["status"] == "ready", roadmap
+            cancelled_id = cancelled_build(client, field_id)
         config = tmp_path / "schemathesis.toml"
-        config.write_text(cli_config(field_id, roadmap["id"], victim_id, access.headers))
+        config.write_text(cli_config(field_id, roadmap["id"], victim_id, access.headers,
+                                     cancelled_id))
         cassette = tmp_path / "cassette.yaml"
         command = [str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(config),
                    "run", server.url + "/openapi.json", "--seed", str(cli_seed),

@@ -53,6 +53,7 @@ def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]
             "headers": {"content-type": "application/json"}}),
         "list_roadmaps": ("GET", f"{base}/roadmaps", {}),
         "roadmap_status": ("GET", f"{base}/roadmaps/unknown", {}),
+        "cancel_build": ("DELETE", f"{base}/roadmaps/unknown", {}),
         "render": ("GET", f"{base}/render.png?start=1,1&goal=9,9&width=200", {}),
         "healthz": ("GET", "/healthz", {}),
         "readyz": ("GET", "/readyz", {}),

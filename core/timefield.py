@@ -27,6 +27,7 @@ from core.field import (
     GRID_NAMES,
     Bounds,
     CrowdField,
+    FlowSample,
     FlowComponent,
     _as_grid,
     _check_bounds,
@@ -362,6 +363,22 @@ class TimeDependentField:
             while len(self._snapshots) > SNAPSHOT_CACHE_SIZE:
                 self._snapshots.popitem(last=False)
         return snapshot
+
+    def sample_at(self, points: np.ndarray, t: float) -> FlowSample:
+        """Field values at ``points`` (N, 2) m of the snapshot at instant ``t`` (s, field
+        clock), blended from the two slices around ``t`` as the snapshot's grids are
+        (interpolation is linear in the grids), so that a few points make no snapshot grid
+        (a snapshot takes the memory of a decoded slice)."""
+        k0, k1, w = self.bracket(t)
+        a = self.slices[k0].sample(points)
+        if w == 0.0 or k0 == k1:
+            return a
+        b = self.slices[k1].sample(points)
+        if w == 1.0:
+            return b
+        return FlowSample(np.maximum(a.density + w * (b.density - a.density), 0.0),
+                          a.velocity + w * (b.velocity - a.velocity),
+                          np.maximum(a.variance + w * (b.variance - a.variance), 0.0))
 
     def _compute_digest(self) -> str:
         return _time_digest_of(self.times, self.period, [piece.digest for piece in self.slices])

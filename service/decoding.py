@@ -111,6 +111,13 @@ def too_large_stored(settings, field_id: str, decoded_bytes: int) -> ServiceErro
         maximum=limit, actual=int(decoded_bytes))
 
 
+def shutting_down() -> ServiceError:
+    """The 503 of a decode still queued when the service stops."""
+    return ServiceError(503, "overloaded", "Shutting down",
+                        "the service is shutting down; retry after the time in Retry-After",
+                        headers={"Retry-After": str(DECODE_RETRY_AFTER)}, reason="shutting_down")
+
+
 def no_memory(wait_seconds: float, cost: int, budget: int, in_flight: int) -> ServiceError:
     """The 503 of a request whose decode got no memory within ``wait_seconds``."""
     return ServiceError(
@@ -189,7 +196,8 @@ class DecodePool(Generic[V]):
         except asyncio.CancelledError:  # the client left: nobody waits for it here
             self._left(joined)
             raise
-        return await waited
+        # Shielded: cancelling this waiter must not cancel the decode others wait for.
+        return await asyncio.shield(waited)
 
     def _join(self, key: Hashable, decoded_bytes: Callable[[], int],
               load: Callable[[], V]) -> V | _Decode[V]:
@@ -258,6 +266,13 @@ class DecodePool(Generic[V]):
             if self._running and self._in_flight + head.cost > self.budget:
                 return  # (alone, a decode always runs: the upload bound keeps it in budget)
             self._queue.popleft()
+            # From here its future cannot be cancelled: a waiter that leaves, or is
+            # cancelled, leaves the decode to the others who wait for it.
+            if not head.future.set_running_or_notify_cancel():
+                head.state = "dropped"  # cancelled while queued: nobody wants it
+                if self._flights.get(head.key) is head:
+                    del self._flights[head.key]
+                continue
             head.state = "running"
             self._running += 1
             self._in_flight += head.cost
@@ -307,8 +322,9 @@ class DecodePool(Generic[V]):
             self._queue.clear()
             self._flights.clear()
             self._running = self.threads  # nothing more is dispatched
-        for flight in queued:
-            flight.future.cancel()
+        for flight in queued:  # a 503 for whoever waits, not a cancellation (a 500)
+            flight.future.set_running_or_notify_cancel()
+            flight.future.set_exception(shutting_down())
         self._executor.shutdown(wait=False, cancel_futures=True)
 
 

@@ -29,10 +29,6 @@ log = logging.getLogger("crowdpath")
 #: milliseconds at most); larger ones in the parse processes.
 PROCESS_BODY_BYTES = 1 << 20
 
-#: Parses a worker process does before it is replaced (the memory a large document leaves
-#: fragmented goes with it).
-PARSES_PER_PROCESS = 64
-
 #: Seconds a client is told to wait after the parse process died under a body.
 PARSE_RETRY_AFTER = 5
 
@@ -90,9 +86,11 @@ class ParsePool:
                                    headers={"Retry-After": str(PARSE_RETRY_AFTER)})
             if self._executor is None:
                 # spawn: the server has threads, and a forked child would inherit their locks.
+                # (No max_tasks_per_child: on CPython 3.11 a worker retiring at its limit
+                # while parses are queued leaves them waiting for ever, gh-115634.)
                 self._executor = ProcessPoolExecutor(
                     self.processes, mp_context=multiprocessing.get_context("spawn"),
-                    initializer=_lower_priority, max_tasks_per_child=PARSES_PER_PROCESS)
+                    initializer=_lower_priority)
             return self._executor
 
     def _replace(self, broken: ProcessPoolExecutor) -> None:
@@ -113,8 +111,14 @@ def _parse_in_worker(parse: Callable[..., Any], body: bytes,
 
 
 def _lower_priority() -> None:
-    """Parse behind the server's own work (a large body must not slow every warm plan)."""
+    """Parse behind the server's own work (a large body must not slow every warm plan), and
+    be the kernel's first choice when memory runs out (a parse dies, not the server)."""
     try:
         os.nice(5)
+    except OSError:
+        pass
+    try:
+        with open("/proc/self/oom_score_adj", "w") as adj:
+            adj.write("1000")
     except OSError:
         pass

@@ -21,12 +21,19 @@ def exception_parts(exc: BaseException) -> ExceptionParts:
     plain data)."""
     kept = {}
     for key, value in vars(exc).items():
-        try:
-            pickle.dumps(value)
-        except Exception:  # noqa: BLE001 - whatever does not pickle stays behind
-            continue
-        kept[key] = value
+        if isinstance(value, dict):  # keep what pickles of a dict (a problem's extras)
+            value = {k: v for k, v in value.items() if _pickles(v)}
+        if _pickles(value):
+            kept[key] = value
     return type(exc).__module__, type(exc).__qualname__, str(exc), kept
+
+
+def _pickles(value: Any) -> bool:
+    try:
+        pickle.dumps(value)
+    except Exception:  # noqa: BLE001 - whatever does not pickle stays behind
+        return False
+    return True
 
 
 def rebuilt_exception(module: str, name: str, message: str,
@@ -40,7 +47,10 @@ def rebuilt_exception(module: str, name: str, message: str,
         return RuntimeError(f"{name}: {message}")
     if not (isinstance(cls, type) and issubclass(cls, BaseException)):
         return RuntimeError(f"{name}: {message}")
-    exc = cls.__new__(cls)
-    BaseException.__init__(exc, message)
-    exc.__dict__.update(attributes)
+    try:
+        exc = cls.__new__(cls)
+        BaseException.__init__(exc, message)
+        exc.__dict__.update(attributes)
+    except Exception:  # noqa: BLE001 - a class made only through its own constructor
+        return RuntimeError(f"{name}: {message}")
     return exc

@@ -146,6 +146,10 @@ OLDER_STAGES = {"collision checks": "collision_checks", "arc costs": "arc_costs"
 #: Progress of a build status at each stage (core's fraction is scaled into the build's).
 STORING_PROGRESS, ARC_COSTS_PROGRESS = 0.7, 0.8
 
+#: Stages of an explicit build past its building: storing and the arc costs take no
+#: cancellation, so a DELETE then is a 409 (the build is ready in a moment).
+FINISHING_STAGES = ("storing", "arc_costs")
+
 
 def in_process_build(field_: CrowdField, params: RoadmapParams,
                      progress: Progress | None = None) -> Roadmap:
@@ -641,7 +645,8 @@ class RoadmapRegistry:
     def _release(self, job: BuildJob) -> None:
         """Give up this replica's claim on the job's build (keeping a failure's error for
         the other replicas); an outage here only delays others until the lease expires."""
-        claim, job.claim = job.claim, None
+        with self._lock:  # a DELETE and the build's thread may both release it: once
+            claim, job.claim = job.claim, None
         if claim is None:
             return
         try:
@@ -798,8 +803,10 @@ class RoadmapRegistry:
                 return
             planner_ = planner(job.cancellation)
             rm = planner_.roadmap(params)
-            if job.cancelled:  # a plan's build it joined ended after the cancel
-                return
+            with self._lock:  # checked with the stage: from "storing" on, DELETE is a 409
+                if job.cancelled:  # a plan's build it joined ended after the cancel
+                    return
+                job.stage, job.progress = "storing", STORING_PROGRESS
             if not self._ensure_stored(tenant, job, field_id, params, rm):
                 # Nothing builds it any more, so the claim goes, without a failure for the
                 # other replicas: the roadmap kept in memory is stored once there is room.
@@ -855,6 +862,14 @@ class RoadmapRegistry:
             with self._lock:
                 job = self.records.get((tenant, key))
                 local = job is status
+                if local and job.stage in FINISHING_STAGES:
+                    # Past its build: it is being stored or its arc costs integrated, which
+                    # take no cancellation, and it is ready in a moment.
+                    raise ServiceError(
+                        409, "build_not_cancellable", "Build finishing",
+                        f"roadmap {key!r} is built and now at its {job.stage!r} stage, which "
+                        "cannot be stopped; it is ready in a moment (poll its status)",
+                        id=key, href=href)
                 if local and job.explicit:
                     job.explicit, job.cancelled = False, True
                     job.status, job.stage, job.error = "failed", "failed", CANCELLED

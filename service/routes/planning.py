@@ -14,7 +14,6 @@ from starlette.responses import Response
 
 from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
                   optimal_speed)
-from core.field import FlowSample
 from core.timefield import TimeDependentField
 from service.bodies import body_limit
 from service.convert import (
@@ -352,31 +351,13 @@ def _point_values(field_: Any, request: PointQuery) -> Response:
                                f"{len(request.velocities)} velocities", "/velocities")
         velocity = np.asarray(request.velocities, dtype=float)
     model = cost_model(request.robot, request.time_weight)
-    s = _sample(field_, points, request.at)
+    s = (field_.sample_at(points, field_.times[0] if request.at is None else request.at)
+         if isinstance(field_, TimeDependentField) else field_.sample(points))
     speed = optimal_speed(s.density, np.sum(s.velocity**2, axis=1) + s.variance, model)
     return JSONResponse({"density": s.density, "velocity": s.velocity, "variance": s.variance,
                          "optimal_speed": speed,
                          "invasiveness_rate": invasiveness_rate(s.density, s.velocity,
                                                                 s.variance, velocity)})
-
-
-def _sample(field_: Any, points: np.ndarray, at: float | None) -> FlowSample:
-    """Field values at ``points``; on a time-dependent field those of its snapshot at ``at``
-    (default its first time), blended from the two slices around it as the snapshot's grids
-    are (values are linear in the grids), so that no snapshot grid is made for a few
-    points (a snapshot takes what a decoded slice does)."""
-    if not isinstance(field_, TimeDependentField):
-        return field_.sample(points)
-    k0, k1, w = field_.bracket(field_.times[0] if at is None else at)
-    a = field_.slices[k0].sample(points)
-    if w == 0.0 or k0 == k1:
-        return a
-    b = field_.slices[k1].sample(points)
-    if w == 1.0:
-        return b
-    return FlowSample(np.maximum(a.density + w * (b.density - a.density), 0.0),
-                      a.velocity + w * (b.velocity - a.velocity),
-                      np.maximum(a.variance + w * (b.variance - a.variance), 0.0))
 
 
 @router.post("/roadmaps", status_code=202, response_model=RoadmapStatusOut,

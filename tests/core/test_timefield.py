@@ -196,3 +196,21 @@ def test_a_time_fields_size_counts_its_shared_obstacles_once():
                                            obstacles=boxes)
     grids_only = sum(s.grid_nbytes for s in field_.slices) + field_.times.nbytes
     assert field_.nbytes == grids_only + obstacle_nbytes(field_.slices[0].obstacles)
+
+
+@settings(max_examples=60, deadline=None)
+@given(t=st.floats(-100.0, 200.0), seed=st.integers(0, 2**16))
+def test_sampling_at_an_instant_is_sampling_its_snapshot(t, seed):
+    # The law behind point queries on time fields: blending two slices' samples is
+    # sampling the blended snapshot (interpolation is linear in the grids), across the
+    # ends held and the period's wrap.
+    rng = np.random.default_rng(seed)
+    shape = (5, 6)
+    slices = [CrowdField(BOUNDS, rng.uniform(0, 2, shape), rng.normal(size=shape),
+                         rng.normal(size=shape), rng.uniform(0, 1, shape)) for _ in range(3)]
+    f = TimeDependentField.from_slices([0.0, 30.0, 70.0], slices, period=100.0)
+    points = rng.uniform(0, 10, (40, 2))
+    got, want = f.sample_at(points, t), f.at(t).sample(points)
+    for name in ("density", "velocity", "variance"):
+        np.testing.assert_allclose(getattr(got, name), getattr(want, name), rtol=0,
+                                   atol=1e-12)

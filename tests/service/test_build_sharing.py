@@ -229,6 +229,37 @@ def test_delete_cancels_an_explicit_build_in_progress(keyed_store, monkeypatch):
     assert_problem(client.delete(href, headers=auth("beta-rw")), 404)
 
 
+def test_a_build_being_stored_is_not_cancelled_behind_its_back(make_client, monkeypatch):
+    # Storing and the arc costs take no cancellation: a DELETE then answered 204 and said
+    # "cancelled" while the build went on to ready. Now it is a 409, and the build ends ready.
+    from service.roadmaps import RoadmapRegistry
+
+    client = make_client(api_keys=GRANTS)
+    field_id = upload_as(client, "alpha-rw")
+    storing, release = threading.Event(), threading.Event()
+    store_it = RoadmapRegistry._ensure_stored
+
+    def held_store(self, *args, **kwargs):
+        storing.set()
+        release.wait(30)
+        return store_it(self, *args, **kwargs)
+
+    monkeypatch.setattr(RoadmapRegistry, "_ensure_stored", held_store)
+    r = client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-rw"),
+                    json={"samples": 200})
+    assert r.status_code == 202, r.text
+    href = r.json()["href"]
+    assert storing.wait(30)
+    try:
+        p = assert_problem(client.delete(href, headers=auth("alpha-rw")), 409,
+                           "build_not_cancellable")
+        assert "storing" in p["detail"]
+    finally:
+        release.set()
+    wait_for(lambda: True if status(client, "alpha-rw", href)["status"] == "ready" else None,
+             60, 0.05, "the build to be ready")
+
+
 def test_delete_of_a_build_in_a_worker_stops_the_worker(make_client):
     client = make_client(**worker_settings())
     field_id = upload_as(client, "alpha-rw")

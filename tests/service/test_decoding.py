@@ -356,3 +356,49 @@ def test_time_field_point_queries_make_no_snapshot_grid(client):
         np.testing.assert_allclose(got["density"], expected.density, rtol=0, atol=1e-12)
         np.testing.assert_allclose(got["velocity"], expected.velocity, rtol=0, atol=1e-12)
         np.testing.assert_allclose(got["variance"], expected.variance, rtol=0, atol=1e-12)
+
+
+def test_a_cancelled_waiter_leaves_a_shared_decode_to_the_others():
+    # One request for a field is cancelled (its client left) while the decode it shares
+    # runs: the others waiting for the same decode still get the field, and it is cached.
+    import asyncio
+
+    from core import ByteLRUCache
+    from service.decoding import DecodePool
+
+    cache = ByteLRUCache(1 << 30)
+    pool = DecodePool(cache, threads=2, budget=1 << 40, wait_seconds=0.05)
+    started, release = threading.Event(), threading.Event()
+
+    def load():
+        started.set()
+        release.wait(10)
+        return [1, 2, 3]
+
+    other: dict[str, object] = {}
+
+    def second_request() -> None:
+        try:
+            other["value"] = pool.get("k", lambda: 10, load, None)
+        except BaseException as exc:  # noqa: BLE001 - what it got is the assertion
+            other["value"] = exc
+
+    async def first_request_cancelled() -> None:
+        task = asyncio.create_task(pool.get_async("k", lambda: 10, load))
+        while not started.is_set():
+            await asyncio.sleep(0.01)
+        await asyncio.sleep(0.2)  # past its wait: it now waits for the running decode
+        thread = threading.Thread(target=second_request)
+        thread.start()
+        while pool._flights.get("k") is None or pool._flights["k"].waiters < 2:
+            await asyncio.sleep(0.01)
+        task.cancel()
+        with pytest.raises(asyncio.CancelledError):
+            await task
+        release.set()
+        await asyncio.to_thread(thread.join, 10)
+
+    asyncio.run(first_request_cancelled())
+    assert other["value"] == [1, 2, 3]
+    assert cache.get("k") == [1, 2, 3]
+    pool.close()

@@ -133,3 +133,17 @@ def test_a_large_estimate_body_is_estimated_as_a_small_one(make_client):
     assert client.app.state.runtime.parsing.offloaded == 1
     assert a.status_code == 201 and b.status_code == 200, (a.text, b.text)
     assert a.json()["id"] == b.json()["id"]
+
+
+def test_many_concurrent_large_bodies_are_all_parsed(pool):
+    # More parses at once than there are processes, and more than any per-process limit
+    # would allow (a worker retiring at its limit while parses wait left them waiting for
+    # ever on CPython 3.11): every one is answered.
+    from concurrent.futures import ThreadPoolExecutor, wait
+
+    threads = ThreadPoolExecutor(8)
+    parses = [threads.submit(pool.run, parsing_pid, LARGE) for _ in range(80)]
+    done, waiting = wait(parses, timeout=120)
+    threads.shutdown(wait=False, cancel_futures=True)
+    assert not waiting, f"{len(waiting)} of 80 parses never answered"
+    assert os.getpid() not in {p.result() for p in done}

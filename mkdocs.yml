@@ -1,0 +1,43 @@
+# The documentation site: `make docs` builds it into site/ with --strict (a broken link fails).
+site_name: crowdpath
+site_description: Robot paths through pedestrian crowds described as flow fields
+docs_dir: docs
+site_dir: site
+theme:
+  name: material
+  features:
+    - navigation.sections
+    - content.code.copy
+markdown_extensions:
+  - tables
+  - admonition
+  - toc:
+      permalink: true
+  - pymdownx.highlight
+  - pymdownx.superfences
+validation:
+  links:
+    not_found: warn
+    absolute_links: warn
+    unrecognized_links: warn
+    anchors: warn
+nav:
+  - Home: index.md
+  - Using the service:
+      - API and options: api.md
+      - Errors: errors.md
+      - Uploads: uploads.md
+      - Viewer: viewer.md
+      - Generated clients: clients.md
+  - Crowds:
+      - Estimation from pedestrians: estimation.md
+      - Time-dependent flows: time.md
+  - Operating:
+      - Deployment: deployment.md
+      - Reliability: reliability.md
+      - Performance: performance.md
+  - Research:
+      - The paper's scenarios: scenarios.md
+      - Experiments: experiments.md
+      - Experiments, unrefined: experiments_unrefined.md
+  - The library: library.md

@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install system-packages warm-up run test test-lowest bench experiments figures openapi constraints clean
+.PHONY: install docs-install system-packages warm-up run test test-lowest docs bench experiments figures openapi constraints clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -14,6 +14,14 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 install: $(STAMP)
+
+# The documentation's packages (pyproject.toml's `docs` extra), on top of the venv above.
+DOCS_STAMP := $(VENV)/.installed-docs
+$(DOCS_STAMP): $(STAMP)
+	$(BIN)/pip install --quiet --disable-pip-version-check -c constraints.txt -e '.[test,docs]'
+	touch $@
+
+docs-install: $(DOCS_STAMP)
 
 # Compiles the kernels first (warm-up, below), so that the first plans are not held while
 # the server compiles them (tens of seconds on a fresh checkout, a second after).
@@ -51,6 +59,10 @@ test-lowest: $(LOWEST)/.installed system-packages
 	$(LOWEST_ENV) $(LOWEST)/bin/python -c "from core import warm_up; warm_up()"
 	$(LOWEST_ENV) $(LOWEST)/bin/python -m pytest -n 2 --dist loadfile -q
 
+# The documentation site from docs/ and mkdocs.yml into site/; --strict: a broken link fails.
+docs: docs-install
+	NO_MKDOCS_2_WARNING=1 $(BIN)/mkdocs build --strict
+
 bench: install
 	$(BIN)/python bench/core_bench.py
 
@@ -64,9 +76,9 @@ openapi: install
 	$(BIN)/crowdpath openapi
 
 # Pin what pyproject.toml resolves to today (run after changing dependencies).
-constraints: install
+constraints: install docs-install
 	{ sed -n '1,3p' constraints.txt; $(BIN)/pip freeze --exclude-editable | grep -v '^crowdpath'; } > constraints.new
 	mv constraints.new constraints.txt
 
 clean:
-	rm -rf $(VENV) .pytest_cache .hypothesis build *.egg-info
+	rm -rf $(VENV) .pytest_cache .hypothesis build site *.egg-info

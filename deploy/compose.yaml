@@ -5,7 +5,8 @@
 #
 # Every replica answers for every field (the store and the build claims are shared); HAProxy
 # sends each field's requests to one replica so that its trees stay warm (deploy/haproxy.cfg).
-# Set CROWDPATH_API_KEYS (see the README) before exposing port 8080 beyond this machine.
+# Set CROWDPATH_API_KEYS (see docs/deployment.md, "Keys, tenants and limits") before exposing
+# port 8080 beyond this machine.
 name: crowdpath
 
 x-replica: &replica

@@ -1,4 +1,4 @@
-# openapi-python-client configuration for openapi.json (see the README, "Generated client").
+# openapi-python-client configuration for openapi.json (see docs/clients.md, "Generated clients").
 # The generator knows JSON and application/octet-stream only; these lines make it treat the
 # other media types of the spec as one of those. Each of them has a string/binary schema in
 # the spec, so the generated code reads and sends them as bytes (a types.File):

@@ -1,4 +1,4 @@
-"""The README's client example: a plan through the client that openapi-python-client
+"""The client example of docs/clients.md: a plan through the client that openapi-python-client
 generates from openapi.json (with client-config.yaml) as ``crowdpath_client``, and ``ok``, a
 small helper for callers who prefer an exception to checking every answer's type.
 

@@ -384,7 +384,7 @@ VENV_BIN = Path(sys.executable).parent
 @pytest.fixture(scope="session")
 def generated(tmp_path_factory):
     """The package openapi-python-client generates from the committed spec with the committed
-    config (as the README says), imported as ``crowdpath_client``; its folder is on
+    config (as docs/clients.md says), imported as ``crowdpath_client``; its folder is on
     ``sys.path`` (``Path(generated.__file__).parents[1]``)."""
     tool = shutil.which("openapi-python-client", path=f"{VENV_BIN}{os.pathsep}"
                         f"{os.environ.get('PATH', '')}")

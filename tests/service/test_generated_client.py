@@ -363,7 +363,7 @@ def test_the_example_helper_raises_one_exception_with_the_problem(generated, mod
         assert "504 timeout: " in str(caught.value)
 
 
-# -- the README example -----------------------------------------------------------------------
+# -- the docs' client example (docs/clients.md) -----------------------------------------------
 def test_the_readme_example_runs_against_a_live_server(generated, server):
     base = Path(generated.__file__).parents[1]
     env = dict(os.environ, PYTHONPATH=str(base))

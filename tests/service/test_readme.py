@@ -37,7 +37,7 @@ def worked_example(text: str) -> list[tuple[str, str | None]]:
     start = text.index(SECTION) + len(SECTION)
     end = text.find("\n## ", start)
     section = text[start:end if end >= 0 else len(text)]
-    blocks = re.findall(r"^```(\w*)\n(.*?)^```", section, flags=re.S | re.M)
+    blocks = re.findall(r"^```(\w*)\n(.*?)^```", section, flags=re.DOTALL | re.MULTILINE)
     pairs: list[tuple[str, str | None]] = []
     for language, body in blocks:
         if language == "sh":
@@ -83,7 +83,7 @@ def run(command: str, address: str) -> tuple[int, object]:
     assert README_ADDRESS in command, f"the README's command no longer goes to {README_ADDRESS}"
     command = command.replace(README_ADDRESS, address)
     command = command.replace("curl -s", "curl -s -w '\\n%{http_code}'", 1)
-    done = subprocess.run(["bash", "-c", command], capture_output=True, text=True,
+    done = subprocess.run(["bash", "-c", command], capture_output=True, text=True, check=False,
                           timeout=COMMAND_SECONDS)
     assert done.returncode == 0, (command, done.stderr)
     body, _, status = done.stdout.rpartition("\n")

@@ -6,8 +6,10 @@ run one after the other with bash, as a reader would paste them, against a real
 made to them is the address (``localhost:8000`` becomes the test server's port) and a
 ``-w`` that has curl print the status code after the body. Each answer is checked against
 the ```json block that follows its command in the README: the status (a ``"status"`` member
-there, else 2xx), every member name the README shows (anywhere in the answer), and every id
-it shows. A wrong path, id or body in the README fails here.
+there, else 2xx), every member name the README shows (anywhere in the answer), every id it
+shows, and the values of the members it shows (numbers to the digits shown, strings exactly;
+elided lists and objects are not compared). A wrong path, id, body or figure in the README
+fails here.
 """
 
 from __future__ import annotations
@@ -16,6 +18,7 @@ import json
 import re
 import shutil
 import subprocess
+from decimal import Decimal
 
 import httpx
 import pytest
@@ -67,6 +70,34 @@ def shown_ids(expected: str) -> set[str]:
 def shown_status(expected: str | None) -> int | None:
     match = re.search(r'"status"\s*:\s*(\d{3})', expected or "")
     return int(match.group(1)) if match else None
+
+
+def shown_answer(expected: str) -> object:
+    """The README's answer as JSON: its elisions (``, ...`` and ``{...}``) left out."""
+    text = re.sub(r",\s*\.\.\.", "", expected)
+    # Decimal keeps the digits shown (18.80 has two).
+    return json.loads(re.sub(r"\{\s*\.\.\.\s*\}", "{}", text), parse_float=Decimal)
+
+
+def disagreements(shown: object, answer: object, where: str = "") -> list[str]:
+    """Where the answer differs from a member the README shows: numbers to the digits shown
+    (the README rounds), other scalars exactly; lists are not compared member by member
+    (they are elided), except that the ids they show are checked apart."""
+    if isinstance(shown, dict):
+        if not isinstance(answer, dict):
+            return [f"{where or '/'}: {answer!r} is not an object"]
+        return [d for key, value in shown.items() if key in answer
+                for d in disagreements(value, answer[key], f"{where}/{key}")]
+    if isinstance(shown, bool) or shown is None or isinstance(shown, str):
+        elided = isinstance(shown, str) and "..." in shown
+        return [] if elided or shown == answer else [f"{where}: {answer!r}, shown {shown!r}"]
+    if isinstance(shown, (int, Decimal)):
+        exponent = shown.as_tuple().exponent if isinstance(shown, Decimal) else 0
+        decimals = -exponent if isinstance(exponent, int) else 0
+        close = isinstance(answer, (int, float)) and not isinstance(answer, bool) and (
+            abs(answer - float(shown)) <= 0.5 * 10.0 ** -decimals + 1e-9)
+        return [] if close else [f"{where}: {answer!r}, shown {shown}"]
+    return []
 
 
 def ids(value: object) -> set[str]:
@@ -141,6 +172,8 @@ def test_the_readme_worked_example_answers_as_it_says(demo_server):
         assert not missing, (command, f"the README shows {sorted(missing)}", answer)
         unknown = shown_ids(expected) - ids(answer)
         assert not unknown, (command, f"the README shows ids {sorted(unknown)}", answer)
+        wrong = disagreements(shown_answer(expected), answer)
+        assert not wrong, (command, "the README shows other values", wrong)
 
 
 def test_a_broken_example_fails_the_checks():
@@ -150,3 +183,8 @@ def test_a_broken_example_fails_the_checks():
         == {"bounds"}
     assert shown_ids('{"id": "%s"}' % ("1" * 32)) - ids(answer) == {"1" * 32}
     assert shown_status('{"status":422}') == 422
+    shown = shown_answer('{"a": 1.20, "p": [[1, 2], ...], "q": {...}, "r": {"s": 2, ...}}')
+    assert shown == {"a": Decimal("1.20"), "p": [[1, 2]], "q": {}, "r": {"s": 2}}
+    assert disagreements(shown, {"a": 1.2049, "r": {"s": 2}}) == []
+    assert disagreements(shown, {"a": 1.21, "r": {"s": 3}}) == [
+        "/a: 1.21, shown 1.20", "/r/s: 3, shown 2"]

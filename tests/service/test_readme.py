@@ -156,7 +156,8 @@ def demo_server(tmp_path_factory):
         server.stop()
 
 
-@pytest.mark.skipif(shutil.which("curl") is None, reason="the README's example needs curl")
+@pytest.mark.skipif(shutil.which("curl") is None,
+                    reason="the README's example needs curl (.ci/system-packages installs it)")
 def test_the_readme_worked_example_answers_as_it_says(demo_server):
     address = demo_server.url.removeprefix("http://")
     for command, expected in worked_example(README.read_text()):

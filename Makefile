@@ -6,7 +6,7 @@ STAMP := $(VENV)/.installed
 HOST ?= 127.0.0.1
 PORT ?= 8000
 
-.PHONY: install system-packages warm-up run test test-lowest bench experiments figures openapi constraints clean
+.PHONY: install system-packages typescript-client warm-up run test test-lowest bench experiments figures openapi constraints clean
 
 $(STAMP): pyproject.toml constraints.txt
 	$(PYTHON) -m venv $(VENV)
@@ -30,7 +30,12 @@ system-packages:
 warm-up: install
 	$(BIN)/python -c "import core; print(f'crowdpath: compiled kernels ready in {core.warm_up():.1f} s, cached: {core.kernel_cache().describe()}')"
 
-test: install system-packages warm-up
+# The TypeScript client's packages (npm ci in clients/typescript, from the npm registry),
+# for tests/service/test_typescript_client.py; again only when its package-lock.json changes.
+typescript-client: system-packages
+	clients/typescript/install
+
+test: install system-packages typescript-client warm-up
 	$(BIN)/python -m pytest -n 2 --dist loadfile -q
 
 # The same tests on the lowest versions pyproject.toml's bounds allow (uv's lowest-direct:
@@ -47,7 +52,7 @@ $(LOWEST)/.installed: pyproject.toml
 		--resolution lowest-direct -e '.[test]'
 	touch $@
 
-test-lowest: $(LOWEST)/.installed system-packages
+test-lowest: $(LOWEST)/.installed system-packages typescript-client
 	$(LOWEST_ENV) $(LOWEST)/bin/python -c "from core import warm_up; warm_up()"
 	$(LOWEST_ENV) $(LOWEST)/bin/python -m pytest -n 2 --dist loadfile -q
 

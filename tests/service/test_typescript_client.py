@@ -3,14 +3,13 @@
 committed spec), ``npm run check`` (``tsc --noEmit`` on the example) and ``npm run example``
 against a live ``crowdpath serve`` that asks for an API key.
 
-``npm ci`` runs once and is kept (``clients/typescript/node_modules``, ignored by git): it is
-run again only when ``package-lock.json`` changes (a stamp holds the lock's digest).
+``npm ci`` runs once and is kept (``clients/typescript/node_modules``, ignored by git):
+``clients/typescript/install`` runs it again only when ``package-lock.json`` changes.
 Skipped only where node or npm is not installed (CI has both: ``.ci/system-packages``).
 """
 
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import shutil
@@ -25,8 +24,6 @@ from tests.service.servers import ServeProcess
 
 ROOT = Path(__file__).resolve().parents[2]
 PROJECT = ROOT / "clients" / "typescript"
-LOCK = PROJECT / "package-lock.json"
-STAMP = PROJECT / "node_modules" / ".crowdpath-npm-ci"
 SPEC = ROOT / "openapi" / "openapi.json"
 KEY = "ts-example-key"
 
@@ -49,7 +46,8 @@ def run(args: list[str], *, env: dict[str, str] | None = None, timeout: float = 
 
 
 def must(done: subprocess.CompletedProcess[str]) -> str:
-    assert done.returncode == 0, f"{done.args} exited {done.returncode}:\n{done.stdout}\n{done.stderr}"
+    assert done.returncode == 0, (f"{done.args} exited {done.returncode}:\n"
+                                  f"{done.stdout}\n{done.stderr}")
     return done.stdout
 
 
@@ -59,10 +57,7 @@ def npm() -> str:
     node, npm = shutil.which("node"), shutil.which("npm")
     if node is None or npm is None:
         pytest.skip("node and npm are not installed (apt-get install nodejs npm)")
-    digest = hashlib.sha256(LOCK.read_bytes()).hexdigest()
-    if not STAMP.exists() or STAMP.read_text() != digest:
-        must(run([npm, "ci", "--no-audit", "--no-fund"], timeout=600))
-        STAMP.write_text(digest)
+    must(run([str(PROJECT / "install")], timeout=600))
     return npm
 
 

@@ -28,7 +28,8 @@ nav:
       - Errors: errors.md
       - Uploads: uploads.md
       - Viewer: viewer.md
-      - Generated clients: clients.md
+      - Generated clients (Python): clients.md
+      - Generated clients (TypeScript): typescript-client.md
   - Crowds:
       - Estimation from pedestrians: estimation.md
       - Time-dependent flows: time.md

@@ -170,7 +170,9 @@ def test_a_field_another_tenant_sent_to_the_worker_is_sent_again(make_client, mo
 
 # -- builds are bounded in time ---------------------------------------------------------------
 def test_a_build_longer_than_max_build_seconds_fails_with_what_to_change(make_client):
-    client = make_client(**worker_settings(max_build_seconds=0.5))
+    # A 120k-sample build of this field takes 0.3 s and more from its first report on a
+    # quiet machine (and 0.5 s was not always too long): 0.02 s always is.
+    client = make_client(**worker_settings(max_build_seconds=0.02))
     field_id = upload_as(client, "alpha-rw")
     href = client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-rw"),
                        json={"samples": BIG}).json()["href"]
@@ -183,6 +185,7 @@ def test_a_build_longer_than_max_build_seconds_fails_with_what_to_change(make_cl
     problem = assert_problem(plan(client, "alpha-rw", field_id, samples=BIG, seed=3), 422,
                              "build_too_slow")
     assert "CROWDPATH_MAX_BUILD_SECONDS" in problem["detail"]
+    client.app.state.runtime.build_workers.max_seconds = None  # (a small build may take 0.02 s)
     assert plan(client, "alpha-rw", field_id).status_code == 200
 
 

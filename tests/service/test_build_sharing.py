@@ -54,14 +54,55 @@ def building(client, key: str, href: str) -> bool | None:
     return True if status(client, key, href)["status"] == "building" else None
 
 
+class HeldWorkerBuild:
+    """Holds the first build sent to a build worker, in the server before it is sent,
+    until :meth:`release`: a test then does not depend on how long a build takes (a
+    120k-sample build of these fields takes 0.3 s on a quiet machine)."""
+
+    def __init__(self, monkeypatch) -> None:
+        self.taken, self.gate = threading.Event(), threading.Event()
+        real = build_workers._Worker.build
+
+        def held(worker, *args, **kwargs):
+            if not self.taken.is_set():
+                self.taken.set()
+                assert self.gate.wait(60)
+            return real(worker, *args, **kwargs)
+
+        monkeypatch.setattr(build_workers._Worker, "build", held)
+
+    def wait_taken(self) -> None:
+        assert self.taken.wait(60), "no build reached a worker"
+
+    def release(self) -> None:
+        self.gate.set()
+
+
 def worker_settings(**overrides):
     return {"api_keys": GRANTS, "build_processes": 1, "max_samples": BIG,
             "request_timeout": 60} | overrides
 
 
 # -- fairness: another tenant's first build goes first --------------------------------------
-def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_client):
+def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_client,
+                                                                      monkeypatch):
+    # Alpha's first build holds the worker (held here, in the server, before it is sent)
+    # while alpha's second and then beta's cold plan queue: the worker takes beta's next.
+    # (Timing cannot show it: a 120k build of these fields takes 0.3 s on a quiet machine.)
+    taken: list[tuple[str, int]] = []
+    first_taken, release = threading.Event(), threading.Event()
+    real = build_workers._Worker.build
+
+    def spied(self, field_, params, progress, check, cache_key):
+        taken.append((cache_key.split("/")[0], params.seed))
+        if len(taken) == 1:
+            first_taken.set()
+            assert release.wait(60)
+        return real(self, field_, params, progress, check, cache_key)
+
+    monkeypatch.setattr(build_workers._Worker, "build", spied)
     client = make_client(**worker_settings())
+    workers = client.app.state.runtime.build_workers
     alpha, beta = upload_as(client, "alpha-rw"), upload_as(client, "beta-rw", (12, 12))
     hrefs = []
     for seed in (1, 2):
@@ -69,48 +110,66 @@ def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_clie
                         json={"samples": BIG, "seed": seed})
         assert r.status_code == 202, r.text
         hrefs.append(r.json()["href"])
-    wait_for(lambda: building(client, "alpha-rw", hrefs[0]), 120, 0.05, "alpha's first build")
-    answer = plan(client, "beta-rw", beta)
-    assert answer.status_code == 200, answer.text
-    # Beta's build took the worker after alpha's first build, not after alpha's second:
-    # that one is queued or still in the worker (before storing, at 70 %), not past it.
-    second = status(client, "alpha-rw", hrefs[1])
-    assert second["status"] in ("queued", "building") and second["progress"] < 0.7, second
+    assert first_taken.wait(60)
+    wait_for(lambda: True if workers.pending("alpha") == (1, 1) else None, 60, 0.02,
+             "alpha's second build to queue")
+    answers: list = []
+    beta_plan = threading.Thread(target=lambda: answers.append(plan(client, "beta-rw", beta)))
+    beta_plan.start()
+    try:
+        wait_for(lambda: True if workers.pending("beta")[1] == 1 else None, 60, 0.02,
+                 "beta's build to queue")
+    finally:
+        release.set()
+    beta_plan.join(120)
+    assert answers and answers[0].status_code == 200, answers
+    assert [tenant for tenant, _ in taken] == ["alpha", "beta", "alpha"], taken
+    assert taken[2][1] == 2  # alpha's second build, after beta's
     for href in hrefs:
         wait_for(lambda href=href: True if status(client, "alpha-rw", href)["status"]
                  == "ready" else None, 120, 0.1, "alpha's builds to finish")
 
 
-def test_an_abandoned_queued_cold_plan_costs_no_worker_restart(make_client, allow_5xx):
+def test_an_abandoned_queued_cold_plan_costs_no_worker_restart(make_client, allow_5xx,
+                                                                monkeypatch):
+    # Alpha's build holds the worker while beta's cold plan waits and is answered 504.
+    held = HeldWorkerBuild(monkeypatch)
     client = make_client(**worker_settings(request_timeout=1.5))
     alpha, beta = upload_as(client, "alpha-rw"), upload_as(client, "beta-rw", (12, 12))
     r = client.post(f"/v1/fields/{alpha}/roadmaps", headers=auth("alpha-rw"),
                     json={"samples": BIG})
     assert r.status_code == 202, r.text
     href = r.json()["href"]
-    wait_for(lambda: building(client, "alpha-rw", href), 120, 0.05, "alpha's build")
+    held.wait_taken()
     workers = client.app.state.runtime.build_workers
     before = workers.worker_pids()
-    assert_problem(plan(client, "beta-rw", beta), 504, "timeout")  # queued behind alpha's
+    try:
+        assert_problem(plan(client, "beta-rw", beta), 504, "timeout")  # queued behind alpha's
+    finally:
+        held.release()
     wait_for(lambda: True if status(client, "alpha-rw", href)["status"] == "ready" else None,
              120, 0.1, "alpha's build to finish")
     assert plan(client, "beta-rw", beta).status_code == 200
     assert workers.worker_pids() == before  # nobody killed the worker
 
 
-def test_a_tenant_may_queue_only_so_many_builds_for_the_workers(make_client):
+def test_a_tenant_may_queue_only_so_many_builds_for_the_workers(make_client, monkeypatch):
+    held = HeldWorkerBuild(monkeypatch)
     client = make_client(**worker_settings(max_waiting_builds_per_tenant=1))
     alpha = upload_as(client, "alpha-rw")
     first = client.post(f"/v1/fields/{alpha}/roadmaps", headers=auth("alpha-rw"),
                         json={"samples": BIG}).json()["href"]
-    wait_for(lambda: building(client, "alpha-rw", first), 120, 0.05, "alpha's build")
-    second = client.post(f"/v1/fields/{alpha}/roadmaps", headers=auth("alpha-rw"),
-                         json={"samples": BIG, "seed": 1}).json()["href"]
-    wait_for(lambda: True if client.app.state.runtime.build_workers.pending("alpha") == (1, 1)
-             else None, 60, 0.05, "alpha's second build to queue")
-    assert_problem(plan(client, "alpha-rw", alpha), 429, "too_many_builds")
-    client.delete(second, headers=auth("alpha-rw"))
-    client.delete(first, headers=auth("alpha-rw"))
+    held.wait_taken()
+    try:
+        second = client.post(f"/v1/fields/{alpha}/roadmaps", headers=auth("alpha-rw"),
+                             json={"samples": BIG, "seed": 1}).json()["href"]
+        wait_for(lambda: True if client.app.state.runtime.build_workers.pending("alpha")
+                 == (1, 1) else None, 60, 0.05, "alpha's second build to queue")
+        assert_problem(plan(client, "alpha-rw", alpha), 429, "too_many_builds")
+        client.delete(second, headers=auth("alpha-rw"))
+        client.delete(first, headers=auth("alpha-rw"))
+    finally:
+        held.release()
 
 
 # -- a 504 frees its heavy thread -------------------------------------------------------------
@@ -263,15 +322,19 @@ def test_a_build_being_stored_is_not_cancelled_behind_its_back(make_client, monk
              60, 0.05, "the build to be ready")
 
 
-def test_delete_of_a_build_in_a_worker_stops_the_worker(make_client):
+def test_delete_of_a_build_in_a_worker_stops_the_worker(make_client, monkeypatch):
+    held = HeldWorkerBuild(monkeypatch)
     client = make_client(**worker_settings())
     field_id = upload_as(client, "alpha-rw")
     href = client.post(f"/v1/fields/{field_id}/roadmaps", headers=auth("alpha-rw"),
                        json={"samples": BIG}).json()["href"]
-    wait_for(lambda: building(client, "alpha-rw", href), 120, 0.05, "the build")
+    held.wait_taken()
     workers = client.app.state.runtime.build_workers
     (pid,) = workers.worker_pids()
-    assert client.delete(href, headers=auth("alpha-rw")).status_code == 204
+    try:
+        assert client.delete(href, headers=auth("alpha-rw")).status_code == 204
+    finally:
+        held.release()  # sent to the worker now, its first report stops it
     wait_for(lambda: True if pid not in workers.worker_pids() else None, 10, 0.05,
              "the worker to be stopped")
     assert status(client, "alpha-rw", href)["error"]["code"] == "build_cancelled"

@@ -50,10 +50,6 @@ def status(client, key: str, href: str) -> dict:
     return client.get(href, headers=auth(key)).json()
 
 
-def building(client, key: str, href: str) -> bool | None:
-    return True if status(client, key, href)["status"] == "building" else None
-
-
 class HeldWorkerBuild:
     """Holds the first build sent to a build worker, in the server before it is sent,
     until :meth:`release`: a test then does not depend on how long a build takes (a

@@ -302,7 +302,9 @@ def test_sigkill_during_roadmap_build_leaves_nothing_half_written(make_server, t
 
 
 # -- liveness during a build -----------------------------------------------------------------
-HEALTH_INTERVAL = 0.02
+#: Seconds between health checks: a 100k build takes 2 s on a quiet machine now (90 checks
+#: at 0.02 s were fewer than HEALTH_MIN_SAMPLES in a clean-clone CI run).
+HEALTH_INTERVAL = 0.01
 #: The p99 of /healthz during the build may be this much above that of the idle server,
 #: measured just before in the same run (the machine is shared: absolute times say little),
 #: and always up to HEALTH_P99_SECONDS.

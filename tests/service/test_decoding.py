@@ -173,7 +173,9 @@ def test_every_route_decodes_in_the_decode_pool(store_apps, monkeypatch):
             seen = len(threads)
             r = client.request(method, f"/v1/fields/{field_id}/{path}", json=body)
             assert r.status_code == 200, (path, r.text)
-            assert len(threads) == seen + 1, path
+            # At least its own decode (a previous request's background work, such as a
+            # roadmap's store write, may decode too once the cache was emptied).
+            assert len(threads) >= seen + 1, path
     assert all(name.startswith("decode") for name in threads), threads
 
 

@@ -169,6 +169,11 @@ def test_every_route_decodes_in_the_decode_pool(store_apps, monkeypatch):
     ]
     for field_id in (static, timed):
         for method, path, body in calls:
+            # Quiet first: no earlier request's background work (a roadmap's store write)
+            # may decode, or fill the cache, once it is emptied.
+            assert rt.flush(30)
+            wait_for(lambda: True if rt.decoder.load() == (0, 0, 0)
+                     and rt.heavy_pool.load() == (0, 0) else None, 30, 0.02, "a quiet service")
             rt.fields.discard_where(lambda key: True)  # each route decodes anew
             seen = len(threads)
             r = client.request(method, f"/v1/fields/{field_id}/{path}", json=body)

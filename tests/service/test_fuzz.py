@@ -113,8 +113,10 @@ OPERATIONS = [
 
 #: Operations whose 2xx needs a state the phases cannot hold steady: DELETE of a roadmap
 #: answers 2xx only for a build in progress or failed. The test hands it a cancelled build,
-#: and it answered 204 in most runs, but in one clean-clone run every DELETE of it was a 404
-#: (the cancelled build's record was gone): under investigation, so not required here.
+#: and it answered 204 in most runs, but in one clean-clone run every DELETE of it was a 404.
+#: The likely reason (not verified): the fuzzer may POST the same roadmap parameters again,
+#: which builds and stores that roadmap anew, and the store evicts it once the field has
+#: more than max_roadmaps_per_field, after which its id is unknown (404, as documented).
 UNSTEADY_2XX = {("DELETE", "/v1/fields/{field_id}/roadmaps/{roadmap_id}")}
 
 #: Known bugs, by operation: {(method, path): reason}. Each makes that parametrisation an

@@ -119,11 +119,11 @@ def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_clie
         release.set()
     beta_plan.join(120)
     assert answers and answers[0].status_code == 200, answers
-    assert [tenant for tenant, _ in taken] == ["alpha", "beta", "alpha"], taken
-    assert taken[2][1] == 2  # alpha's second build, after beta's
     for href in hrefs:
         wait_for(lambda href=href: True if status(client, "alpha-rw", href)["status"]
                  == "ready" else None, 120, 0.1, "alpha's builds to finish")
+    assert [tenant for tenant, _ in taken] == ["alpha", "beta", "alpha"], taken
+    assert taken[2][1] == 2  # alpha's second build, after beta's
 
 
 def test_an_abandoned_queued_cold_plan_costs_no_worker_restart(make_client, allow_5xx,

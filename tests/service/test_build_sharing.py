@@ -123,7 +123,9 @@ def test_another_tenants_cold_plan_goes_before_a_tenants_queued_builds(make_clie
         wait_for(lambda href=href: True if status(client, "alpha-rw", href)["status"]
                  == "ready" else None, 120, 0.1, "alpha's builds to finish")
     assert [tenant for tenant, _ in taken] == ["alpha", "beta", "alpha"], taken
-    assert taken[2][1] == 2  # alpha's second build, after beta's
+    # Alpha's two builds start on their own threads, so either may reach the worker first;
+    # whichever queued second goes after beta's.
+    assert {taken[0][1], taken[2][1]} == {1, 2}, taken
 
 
 def test_an_abandoned_queued_cold_plan_costs_no_worker_restart(make_client, allow_5xx,

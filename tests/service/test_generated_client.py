@@ -12,6 +12,7 @@ import importlib.util
 import io
 import json
 import os
+import re
 import subprocess
 import sys
 import threading
@@ -301,14 +302,18 @@ def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, t
         npz = operation(generated, "fields.get_field_npz")
         answers: list[Any] = []
         refused = None
-        # The window is the slow plan's hold on the thread (its 0.5 s and the cancellation
-        # after): on a busy machine the first read may land after it, so try a few seeds.
-        for seed in range(5):
+        # The window is the slow plan's hold on the thread (its 0.5 s). A read sent before
+        # the plan takes the thread would take it instead (and the plan be the one refused),
+        # so the reads start once the metrics show the plan running; on a busy machine the
+        # window may still close first, so try a few seeds.
+        for seed in range(8):
             slow = threading.Thread(target=lambda seed=seed: answers.append(plan.sync_detailed(
                 fid, client=c, body=models.PlanRequest.from_dict(
                     {"start": [1, 1], "goal": [9, 9],
                      "roadmap": {"samples": SLOW_SAMPLES, "seed": 100 + seed}}))))
             slow.start()
+            while slow.is_alive() and heavy_running(c) == 0:
+                time.sleep(0.01)
             while slow.is_alive() and refused is None:
                 r = npz.sync_detailed(fid, client=c)
                 refused = r if r.status_code == 503 else None
@@ -324,6 +329,12 @@ def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, t
         assert timed_out.status_code == 504, timed_out.content
         assert isinstance(timed_out.parsed, models.ProblemOut)
         assert timed_out.parsed.code is models.ProblemCode.TIMEOUT
+
+
+def heavy_running(client) -> float:
+    """The service's count of heavy requests running, from its metrics."""
+    text = client.get_httpx_client().get("/metrics").text
+    return float(re.search(r"^crowdpath_heavy_running (\S+)$", text, re.M).group(1))
 
 
 def load_example(generated) -> ModuleType:

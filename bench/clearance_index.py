@@ -36,10 +36,10 @@ import shapely
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-import core.obstacles
+import core.roadmap.free_space
 from core import FreeSpace, RoadmapParams, build_roadmap
-from core.field import CrowdField, uniform_field
-from core.scenarios import scenario
+from core.field.crowd import CrowdField, uniform_field
+from core.paper.scenarios import scenario
 
 RESULTS = ROOT / "bench" / "results"
 
@@ -58,13 +58,13 @@ def many_obstacles(count: int = 39_000, size: float = 200.0, seed: int = 1) -> C
 def thresholds(value: int | None):
     """Both thresholds set to ``value`` (10**15: the plain scan, the code before the index;
     0: the index and the clustered union whatever the field; None: as shipped)."""
-    saved = core.obstacles.INDEX_COORDINATES, core.obstacles.CLUSTER_UNION_OBSTACLES
+    saved = core.roadmap.free_space.INDEX_COORDINATES, core.roadmap.free_space.CLUSTER_UNION_OBSTACLES
     if value is not None:
-        core.obstacles.INDEX_COORDINATES = core.obstacles.CLUSTER_UNION_OBSTACLES = value
+        core.roadmap.free_space.INDEX_COORDINATES = core.roadmap.free_space.CLUSTER_UNION_OBSTACLES = value
     try:
         yield
     finally:
-        core.obstacles.INDEX_COORDINATES, core.obstacles.CLUSTER_UNION_OBSTACLES = saved
+        core.roadmap.free_space.INDEX_COORDINATES, core.roadmap.free_space.CLUSTER_UNION_OBSTACLES = saved
 
 
 #: The three ways a scene is measured.
@@ -132,9 +132,9 @@ def main() -> None:
     result = {"when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
               "machine": {"python": platform.python_version(), "cpu": platform.processor(),
                           "shapely": shapely.__version__, "geos": shapely.geos_version_string},
-              "thresholds": {"INDEX_COORDINATES": core.obstacles.INDEX_COORDINATES,
-                             "CLUSTER_UNION_OBSTACLES": core.obstacles.CLUSTER_UNION_OBSTACLES,
-                             "PIECE_EDGES": core.obstacles.PIECE_EDGES},
+              "thresholds": {"INDEX_COORDINATES": core.roadmap.free_space.INDEX_COORDINATES,
+                             "CLUSTER_UNION_OBSTACLES": core.roadmap.free_space.CLUSTER_UNION_OBSTACLES,
+                             "PIECE_EDGES": core.roadmap.free_space.PIECE_EDGES},
               "rows": rows}
     RESULTS.mkdir(parents=True, exist_ok=True)
     (RESULTS / "clearance_index.json").write_text(json.dumps(result, indent=2) + "\n")

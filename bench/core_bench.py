@@ -22,7 +22,7 @@ peak RSS (``ru_maxrss``) of a fresh subprocess per size, absolute and above the 
 imports. Plan quality is the invasiveness of plans relative to a near-optimal reference: the
 better of a dense lattice roadmap with a wide neighbourhood and an independent dense PRM*,
 each planned by the same Planner and refined continuously with
-:func:`core.refine.refine_path` under the social cost. OMPL runs in child processes with
+:func:`core.plan.refine.refine_path` under the social cost. OMPL runs in child processes with
 timeouts, since its own ``solve`` can deadlock with a Python objective (see ``ompl_prm``).
 """
 
@@ -63,8 +63,14 @@ from core import (
     integrate_arcs,
     prm_radius,
 )
-from core.objective import Objective
-from core.refine import length_cost, quick_refine, quick_refine_scored, refine_path, social_cost
+from core.cost.objective import Objective
+from core.plan.refine import (
+    length_cost,
+    quick_refine,
+    quick_refine_scored,
+    refine_path,
+    social_cost,
+)
 
 T = TypeVar("T")
 Point = tuple[float, float]

@@ -7,7 +7,7 @@ Run from the repository root::
 
 Scene: Zara 2 (UCY, a real street, ``zara2/crowds_zara02.txt`` read from ``--data``, default
 ``/work/shared/data/pedestrians``, nothing copied into the repository), its whole span
-estimated by :func:`core.estimate.estimate_field` (0.5 m cells, 1 m bandwidth). Roadmap:
+estimated by :func:`core.estimate.tracks.estimate_field` (0.5 m cells, 1 m bandwidth). Roadmap:
 20,000 samples, built and integrated once (cached) before timing.
 
 1. **Latency.** For random start/goal pairs (seeded, >= 6 m apart) with cap 1.15: the capped
@@ -33,7 +33,7 @@ REPO_DIR = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(REPO_DIR))
 
 from core import CostModel, Planner, RoadmapParams  # noqa: E402
-from core.estimate import estimate_field, read_frames  # noqa: E402
+from core.estimate.tracks import estimate_field, read_frames  # noqa: E402
 
 CAPS = [1.0, 1.02, 1.05, 1.1, 1.15, 1.2, 1.3, 1.5, 2.0, 3.0]
 TIME_WEIGHTS = [0.005, 0.02, 0.05, 0.1, 0.3, 1.0]

@@ -10,18 +10,18 @@ Zara 1-3 (0.4 s). The data are read from ``--data`` (default
 ``/work/shared/data/pedestrians``); nothing of them is copied into the repository.
 
 1. **Validation.** Each scene is split by time: the first 70 % of its span estimates a
-   field (:func:`core.estimate.estimate_field`, 0.5 m cells, bounds = the whole scene's
+   field (:func:`core.estimate.tracks.estimate_field`, 0.5 m cells, bounds = the whole scene's
    extent + 1 m, bandwidth by track-wise cross-validation), the last 30 % tests it. The
-   test velocities (:func:`core.estimate.motion` on the test window) are scored by their
+   test velocities (:func:`core.estimate.tracks.motion` on the test window) are scored by their
    mean log-likelihood under the isotropic Gaussian N(mu(x), s2(x)/2 I)
-   (:func:`core.estimate.log_likelihood`) and by the mean error ||v - mu(x)||, against two
+   (:func:`core.estimate.tracks.log_likelihood`) and by the mean error ||v - mu(x)||, against two
    baselines fitted on the training part: one global mean and variance, and zero velocity
    with variance mean ||v||^2.
 2. **Replay.** On each scene's estimated field (no obstacles: free space = bounds), random
    start/goal pairs (seeded; >= 4 m apart; both where the estimate's support is at least
    ``SUPPORT_MIN`` kernel-weighted velocity samples) are planned with the social planner;
    the naive plan is the same PlanResult's shortest path (``baseline_path``, profiled with
-   :func:`core.trajectory.evaluate_path`). The robot then follows each plan with its speed
+   :func:`core.cost.trajectory.evaluate_path`). The robot then follows each plan with its speed
    profile through the held-out recorded pedestrians, from a random start time in the test
    window that fits both plans of the pair (the same for both). Pedestrian positions are
    linear in time between consecutive samples of one track (not across gaps of more than
@@ -66,7 +66,7 @@ from core import (
     RoadmapParams,
     evaluate_path,
 )
-from core.estimate import (
+from core.estimate.tracks import (
     MAX_GAP_STEPS,
     Tracks,
     estimate_field,
@@ -75,7 +75,7 @@ from core.estimate import (
     motion,
     read_frames,
 )
-from core.figures import plan_figure, png_bytes
+from core.paper.figures import plan_figure, png_bytes
 
 DATA_DIR = Path("/work/shared/data/pedestrians")
 RESULTS_DIR = REPO_DIR / "bench" / "results"

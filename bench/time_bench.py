@@ -25,9 +25,9 @@ from pathlib import Path
 import numpy as np
 
 from core import CostModel, Planner, RoadmapParams, integrate_segments
-from core.scenarios import swapping_lanes_scenario
-from core.timefield import TimeDependentField
-from core.timesearch import evaluate_path_at, passage_segments, slice_arc_costs
+from core.field.timed import TimeDependentField
+from core.paper.scenarios import swapping_lanes_scenario
+from core.search.timed import evaluate_path_at, passage_segments, slice_arc_costs
 
 
 def smooth_field() -> TimeDependentField:
@@ -63,7 +63,7 @@ def arc_errors(field: TimeDependentField, samples: int, arcs: int, seed: int = 1
     # interpolated: the slice integrals at the entry time
     per = slice_arc_costs(rm, field, model, workers=2)
     pos = rm.arc_positions(rm.edges[pick, 0], rm.edges[pick, 1])
-    from core.timesearch import bracket_many
+    from core.search.timed import bracket_many
     k0, k1, w = bracket_many(field.times, field.period or 0.0, t)
     interp_inv = per.invasiveness[k0, pos] + w * (per.invasiveness[k1, pos]
                                                    - per.invasiveness[k0, pos])

@@ -13,10 +13,10 @@ publishers); times are Unix seconds, positions metres in the ATC map frame.
 For each hour, on one grid (0.5 m cells over the extent of train and test + 1 m):
 
 1. **Fields from the train persons only**: the static hour field
-   (:func:`core.estimate.estimate_field`, bandwidth by track-wise cross-validation), the
+   (:func:`core.estimate.tracks.estimate_field`, bandwidth by track-wise cross-validation), the
    same static estimator at the time model's bandwidth (to separate the bandwidth from the
    time axis), and time-dependent fields with 10 and 5 minute slices
-   (:func:`core.estimate_time.estimate_over_time`, one bandwidth cross-validated on the
+   (:func:`core.estimate.timed.estimate_over_time`, one bandwidth cross-validated on the
    time model, sparse windows shrunk toward the static field).
 2. **Held-out log-likelihood** of the test persons' velocities (finite differences of
    consecutive samples, not across gaps of more than 2.5 nominal steps, at the segment's
@@ -66,7 +66,9 @@ sys.path.insert(0, str(REPO_DIR / "bench"))
 import pedestrian_bench as pb  # noqa: E402  (the replay machinery, shared)
 
 from core import CostModel, CrowdField, Planner, PlanningError, RoadmapParams  # noqa: E402
-from core.estimate import (  # noqa: E402
+from core.cost.trajectory import evaluate_path  # noqa: E402
+from core.estimate.timed import TimeEstimate, estimate_over_time  # noqa: E402
+from core.estimate.tracks import (  # noqa: E402
     MAX_GAP_STEPS,
     Tracks,
     estimate_field,
@@ -75,10 +77,8 @@ from core.estimate import (  # noqa: E402
     make_tracks,
     read_csv,
 )
-from core.estimate_time import TimeEstimate, estimate_over_time  # noqa: E402
-from core.timefield import TimeDependentField  # noqa: E402
-from core.timesearch import evaluate_path_at  # noqa: E402
-from core.trajectory import evaluate_path  # noqa: E402
+from core.field.timed import TimeDependentField  # noqa: E402
+from core.search.timed import evaluate_path_at  # noqa: E402
 
 DATA_DIR = Path("/work/shared/data/pedestrians")
 RESULTS_DIR = REPO_DIR / "bench" / "results"
@@ -109,7 +109,7 @@ def load(data_dir: Path, hour: str, part: str) -> Tracks:
 
 
 def velocities(tracks: Tracks) -> dict[str, np.ndarray]:
-    """Finite differences of consecutive samples of a track (as core.estimate.motion: not
+    """Finite differences of consecutive samples of a track (as core.estimate.tracks.motion: not
     across gaps of more than MAX_GAP_STEPS nominal steps), at midpoints and mid-times."""
     same = np.diff(tracks.track) == 0
     dt = np.diff(tracks.t)

@@ -12,12 +12,15 @@ True
 
 # First: where numba caches the kernels the next imports define (a read-only install with no
 # writable cache anywhere would otherwise fail to define them).
-from core.numba_cache import KernelCache, kernel_cache
-from core.cache import ByteLRUCache, CacheStats
-from core.cancel import Cancellation
+from core.compute import ByteLRUCache, CacheStats, Cancellation, KernelCache, kernel_cache
 from core.cost import (
     CostModel,
+    Objective,
+    Profile,
     SegmentCosts,
+    Totals,
+    Weighting,
+    evaluate_path,
     integrate_segments,
     invasiveness_rate,
     optimal_speed,
@@ -35,14 +38,15 @@ from core.errors import (
     PlanningError,
 )
 from core.field import Bounds, CrowdField, FlowComponent, FlowSample, uniform_field
-from core.obstacles import FreeSpace
-from core.planner import CostMatrix, Planner, PlannerCache, PlanResult, RoadmapSource
+from core.plan import CostMatrix, Planner, PlannerCache, PlanResult, RoadmapSource
 from core.roadmap import (
     ArcCosts,
     Connection,
+    FreeSpace,
     Progress,
     Roadmap,
     RoadmapParams,
+    Sampler,
     build_roadmap,
     check_edge_budget,
     expected_edges,
@@ -52,10 +56,7 @@ from core.roadmap import (
     restore_roadmap,
     roadmap_key,
 )
-from core.sampling import Sampler
-from core.objective import Objective, Weighting
 from core.search import PointLink, ShortestPathTree, TreeDirection
-from core.trajectory import Profile, Totals, evaluate_path
 from core.warmup import KernelWarmUp, kernels, warm_up
 
 __all__ = [

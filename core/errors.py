@@ -72,6 +72,6 @@ class LimitExceededError(PlanningError):
 
 
 class CancelledError(PlanningError):
-    """A computation stopped because its caller cancelled it (see :mod:`core.cancel`)."""
+    """A computation stopped because its caller cancelled it (see :mod:`core.compute.cancel`)."""
 
     code = "cancelled"

@@ -20,13 +20,13 @@ from typing import Callable
 
 import shapely
 
-from core.cost import CostModel
-from core.field import uniform_field
-from core.objective import Objective
-from core.planner import Planner
-from core.roadmap import RoadmapParams, warm_up_kernels
-from core.search import TreeDirection
-from core.timefield import TimeDependentField
+from core.cost.model import CostModel
+from core.cost.objective import Objective
+from core.field.crowd import uniform_field
+from core.field.timed import TimeDependentField
+from core.plan.planner import Planner
+from core.roadmap.prm import RoadmapParams, warm_up_kernels
+from core.search.trees import TreeDirection
 
 __all__ = ["KernelWarmUp", "kernels", "warm_up"]
 

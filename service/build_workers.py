@@ -44,7 +44,7 @@ from typing import Any, Callable
 import numpy as np
 
 from core import CancelledError, CrowdField, Roadmap, RoadmapParams, build_roadmap
-from core.roadmap import roadmap_from_parts, roadmap_parts
+from core.roadmap.prm import roadmap_from_parts, roadmap_parts
 from service import memory
 from service.problems import ServiceError
 from service.process_errors import exception_parts, rebuilt_exception

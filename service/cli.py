@@ -79,11 +79,10 @@ def cmd_serve(args: argparse.Namespace) -> int:
 
 
 def cmd_plan(args: argparse.Namespace) -> int:
-    from core import PlanningError
+    from core import Planner, PlanningError
     from service.convert import parse_json_field, plan_arguments, plan_json, profile_request
     from service.schemas import PlanRequest
     from service.settings import Settings
-    from core import Planner
 
     settings = Settings()
     try:
@@ -116,7 +115,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
 
 def cmd_experiments(args: argparse.Namespace) -> int:
-    from core.experiments import markdown_table, run_experiments
+    from core.paper.experiments import markdown_table, run_experiments
 
     def report(name: str, seed: int) -> None:
         print(f"  {name}: seed {seed + 1}/{args.seeds}", file=sys.stderr)
@@ -140,8 +139,8 @@ def cmd_experiments(args: argparse.Namespace) -> int:
 
 def cmd_figures(args: argparse.Namespace) -> int:
     from core import Planner, RoadmapParams, TreeDirection
-    from core.figures import plan_figure, png_bytes, tree_figure
-    from core.scenarios import SCENARIOS
+    from core.paper.figures import plan_figure, png_bytes, tree_figure
+    from core.paper.scenarios import SCENARIOS
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -167,8 +166,8 @@ def cmd_estimate(args: argparse.Namespace) -> int:
     import shapely.geometry
 
     from core import PlanningError
-    from core.estimate import estimate_field, read_csv, read_frames, tracks_from_records
-    from core.estimate_time import estimate_over_time
+    from core.estimate.timed import estimate_over_time
+    from core.estimate.tracks import estimate_field, read_csv, read_frames, tracks_from_records
 
     path = Path(args.tracks)
     layout = args.format or {".csv": "csv", ".json": "json"}.get(path.suffix.lower(), "frames")
@@ -281,7 +280,7 @@ def build_parser() -> argparse.ArgumentParser:
                            "default its first time")
     plan.set_defaults(run=cmd_plan)
 
-    from core.scenarios import SCENARIOS
+    from core.paper.scenarios import SCENARIOS
 
     experiments = sub.add_parser("experiments", help="reproduce the paper's Table I")
     experiments.add_argument("--seeds", type=int, default=5)

@@ -26,16 +26,14 @@ from core import (
     Roadmap,
     RoadmapParams,
 )
-from core.field import GRID_NAMES
-from core.timefield import TimeDependentField
+from core.field.crowd import GRID_NAMES
+from core.field.timed import TimeDependentField
 from service.decoding import check_decodable
 from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
-from service.schemas import (FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec,
-                             RobotSpec)
+from service.schemas import FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec, RobotSpec
 from service.settings import Settings
 from service.store import FieldRecord, now
 from service.store.base import decoded_nbytes
-
 
 OBSTACLES = TypeAdapter(Optional[Obstacles])
 

@@ -23,7 +23,7 @@ from core import (
     PlannerCache,
     RoadmapParams,
 )
-from core.timefield import TimeDependentField
+from core.field.timed import TimeDependentField
 from service.admission import BuildQueue, HeavyPool, TenantSlots
 from service.auth import OPEN_TENANT
 from service.build_workers import BuildWorkers
@@ -139,7 +139,7 @@ class Runtime:
     def load_demo(self) -> list[str]:
         """Store the paper's four scenarios and the time-dependent demo (two lanes that swap
         direction) as fields of every tenant (idempotent)."""
-        from core.scenarios import SCENARIOS, TIME_SCENARIOS
+        from core.paper.scenarios import SCENARIOS, TIME_SCENARIOS
         from service.convert import field_record
 
         ids = []

@@ -20,10 +20,10 @@ from pydantic import (
     model_validator,
 )
 
-from core.estimate import MAX_COORDINATE as MAX_TRACK_COORDINATE
-from core.estimate import MAX_GAP, MAX_OBSERVED_INTERVALS, MAX_TIME, MIN_CELL_SIZE
-from core.field import MAX_COORDINATE, MAX_MAGNITUDE
-from core.trajectory import DEFAULT_PROFILE_POINTS
+from core.cost.trajectory import DEFAULT_PROFILE_POINTS
+from core.estimate.tracks import MAX_COORDINATE as MAX_TRACK_COORDINATE
+from core.estimate.tracks import MAX_GAP, MAX_OBSERVED_INTERVALS, MAX_TIME, MIN_CELL_SIZE
+from core.field.crowd import MAX_COORDINATE, MAX_MAGNITUDE
 
 #: Bounds on request lists: part of the API contract (``maxItems`` in the OpenAPI document),
 #: so that no body makes the service validate an unbounded list. The configurable limits of
@@ -91,11 +91,11 @@ def core_range(limit: float) -> Any:
     return Field(allow_inf_nan=False, json_schema_extra={"minimum": -limit, "maximum": limit})
 
 
-#: Bounds and obstacle vertices, m (core.field checks them: invalid_field / invalid_obstacle).
+#: Bounds and obstacle vertices, m (core.field.crowd checks them: invalid_field / invalid_obstacle).
 Coordinate = Annotated[float, core_range(MAX_COORDINATE)]
-#: Grid values: people/m^2, m/s, m^2/s^2 (core.field checks their magnitude: invalid_field).
+#: Grid values: people/m^2, m/s, m^2/s^2 (core.field.crowd checks their magnitude: invalid_field).
 GridValue = Annotated[float, core_range(MAX_MAGNITUDE)]
-#: Track sample times, s, and positions, m (core.estimate checks them: invalid_tracks).
+#: Track sample times, s, and positions, m (core.estimate.tracks checks them: invalid_tracks).
 TrackTime = Annotated[float, core_range(MAX_TIME)]
 TrackCoordinate = Annotated[float, core_range(MAX_TRACK_COORDINATE)]
 Point = Annotated[list[FiniteFloat], Field(min_length=2, max_length=2,

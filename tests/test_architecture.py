@@ -80,3 +80,97 @@ def test_the_declared_fastapi_bound_is_the_one_the_internals_support():
 
 def release(text: str) -> tuple[int, ...]:
     return tuple(int(part) for part in re.findall(r"\d+", text)[:3])
+
+
+# -- no import cycles ------------------------------------------------------------------------
+def module_name(path: Path) -> str:
+    parts = list(path.relative_to(ROOT).with_suffix("").parts)
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _type_checking_block(node: ast.AST) -> bool:
+    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+
+
+def imports_of(path: Path, modules: set[str]) -> set[str]:
+    """The modules of ``modules`` that ``path`` imports anywhere (inside functions too),
+    each import resolved to the deepest module it names. Imports under ``if TYPE_CHECKING``
+    are left out: they never run, and a module's type hints may name the class that calls
+    it (the planner and the parts it delegates to)."""
+    name = module_name(path)
+    package = name if path.name == "__init__.py" else name.rpartition(".")[0]
+    tree = ast.parse(path.read_text())
+    skipped = {id(n) for block in ast.walk(tree) if _type_checking_block(block)
+               for n in ast.walk(block)}
+    found: set[str] = set()
+    for node in ast.walk(tree):
+        if id(node) in skipped:
+            continue
+        if isinstance(node, ast.Import):
+            targets = [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parent = package.split(".")[: len(package.split(".")) - node.level + 1]
+                base = ".".join([*parent, base] if base else parent)
+            targets = [base] + [f"{base}.{alias.name}" for alias in node.names]
+        else:
+            continue
+        for target in targets:
+            while target and target not in modules:
+                target = target.rpartition(".")[0]
+            if target and target != name:
+                found.add(target)
+    return found
+
+
+def import_cycles() -> list[list[str]]:
+    """Every set of modules of core/ and service/ that import each other in a ring (the
+    strongly connected components of the import graph with more than one module)."""
+    import numpy as np
+    from scipy.sparse import coo_array
+    from scipy.sparse.csgraph import connected_components
+
+    paths = {module_name(p): p for top in ("core", "service") for p in (ROOT / top).rglob("*.py")}
+    names = sorted(paths)
+    index = {n: i for i, n in enumerate(names)}
+    pairs = [(index[a], index[b]) for a in names for b in imports_of(paths[a], set(paths))]
+    rows, cols = np.array(pairs, dtype=np.int64).reshape(-1, 2).T
+    graph = coo_array((np.ones(len(rows)), (rows, cols)), shape=(len(names), len(names)))
+    _, label = connected_components(graph, directed=True, connection="strong")
+    rings = [np.flatnonzero(label == c) for c in np.unique(label)]
+    return [[names[i] for i in ring] for ring in rings if len(ring) > 1]
+
+
+def test_no_module_of_core_or_the_service_imports_itself_through_others():
+    assert import_cycles() == []
+
+
+def test_the_cycle_finder_finds_a_ring(tmp_path, monkeypatch):
+    """The finder itself, on a made-up tree: a -> b -> c -> a is one ring, d outside it."""
+    for name, body in {"a": "from core import b", "b": "import core.c",
+                       "c": "def f():\n    from core.a import x", "d": "from core import a"}.items():
+        (tmp_path / "core").mkdir(exist_ok=True)
+        (tmp_path / "core" / f"{name}.py").write_text(body + "\n")
+    (tmp_path / "service").mkdir()
+    monkeypatch.setattr(__import__(__name__, fromlist=["ROOT"]), "ROOT", tmp_path)
+    assert import_cycles() == [["core.a", "core.b", "core.c"]]
+
+
+def test_core_modules_import_core_packages_only_downward():
+    """The packages of core stand in layers: a module imports only from its own package and
+    the packages below it (compute < field < cost < roadmap < search < plan < estimate <
+    paper; errors at the bottom, warmup and the curated core/__init__ at the top)."""
+    layers = ["errors", "compute", "field", "cost", "roadmap", "search", "plan", "estimate",
+              "paper", "warmup"]
+    modules = {module_name(p) for p in (ROOT / "core").rglob("*.py")}
+    for path in (ROOT / "core").rglob("*.py"):
+        name = module_name(path)
+        if name == "core":
+            continue
+        own = layers.index(name.split(".")[1])
+        for target in imports_of(path, modules):
+            if target == "core":
+                continue
+            assert layers.index(target.split(".")[1]) <= own, f"{name} imports {target}"
+

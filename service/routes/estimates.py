@@ -11,7 +11,8 @@ from starlette.responses import Response
 
 from core import Cancellation
 from core.errors import InvalidParameterError
-from core.estimate import (
+from core.estimate.timed import TimeEstimate, estimate_over_time
+from core.estimate.tracks import (
     MAX_FRAME_INTERVAL,
     MAX_GAP,
     MIN_CELL_SIZE,
@@ -23,7 +24,6 @@ from core.estimate import (
     read_frames,
     tracks_from_records,
 )
-from core.estimate_time import TimeEstimate, estimate_over_time
 from service.bodies import body_limit
 from service.convert import check_length, field_record, parse_body
 from service.problems import ServiceError, limit_exceeded

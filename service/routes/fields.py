@@ -18,7 +18,7 @@ from fastapi import APIRouter, Depends, Header, Query, Request
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from core.obstacles import check_area
+from core.roadmap.free_space import check_area
 from service.bodies import body_limit
 from service.convert import field_record, parse_json_field, parse_npz_field
 from service.decoding import check_decodable

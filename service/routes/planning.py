@@ -12,9 +12,15 @@ from fastapi.exceptions import RequestValidationError
 from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
-from core import (Cancellation, PlanningError, RoadmapParams, TreeDirection, invasiveness_rate,
-                  optimal_speed)
-from core.timefield import TimeDependentField
+from core import (
+    Cancellation,
+    PlanningError,
+    RoadmapParams,
+    TreeDirection,
+    invasiveness_rate,
+    optimal_speed,
+)
+from core.field.timed import TimeDependentField
 from service.bodies import body_limit
 from service.convert import (
     check_length,

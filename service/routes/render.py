@@ -8,8 +8,8 @@ from fastapi import APIRouter, Depends, Query
 from starlette.responses import Response
 
 from core import Cancellation, CostModel, Planner, PlanningError, RoadmapParams, TreeDirection
-from core.timefield import TimeDependentField
-from core.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
+from core.field.timed import TimeDependentField
+from core.paper.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
 from service.problems import ServiceError, core_problem
 from service.routes.common import runtime

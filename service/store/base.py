@@ -20,6 +20,7 @@ import numpy as np
 
 from service.codec import unpack_arrays
 
+
 @dataclass(frozen=True)
 class FieldRecord:
     """Stored field: id (content digest), metadata, grids (ny, nx) and obstacle GeoJSON."""
@@ -169,7 +170,7 @@ def record_from_row(ident: str, name: str | None, created: float, meta: str,
 #: Bytes a decoded field holds per grid node (its four float64 grids) and per cell (its
 #: 16 float64 bilinear coefficients): ``CrowdField.grid_nbytes``.
 NODE_BYTES, CELL_BYTES = 32, 128
-#: Bytes an obstacle vertex and an obstacle polygon count (core.field.obstacle_nbytes).
+#: Bytes an obstacle vertex and an obstacle polygon count (core.field.crowd.obstacle_nbytes).
 VERTEX_BYTES, POLYGON_BYTES = 16, 600
 
 

@@ -27,7 +27,7 @@ logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(messag
 sys.path.insert(0, {site!r})
 import numpy as np
 import core
-from core.cells import point_cells
+from core.field.cells import point_cells
 assert core.__file__.startswith({site!r}), core.__file__
 cells = point_cells(np.array([[0.0, 0.0], [1.0, 1.0], [5.0, 5.0]]), 1.0)
 print("within", cells.within(np.array([0.5, 0.5]), 1.0).tolist())
@@ -102,12 +102,12 @@ def test_an_unwritable_numba_cache_dir_is_named_in_a_warning():
          "format='%(levelname)s %(name)s: %(message)s'); import core"],
         capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "WARNING core.numba_cache: NUMBA_CACHE_DIR /proc/crowdpath-no-such-cache is not " \
+    assert "WARNING core.compute.kernel_cache: NUMBA_CACHE_DIR /proc/crowdpath-no-such-cache is not " \
            "writable" in done.stderr, done.stderr[-3000:]
 
 
 def test_the_cache_in_use_is_described():
-    from core.numba_cache import kernel_cache
+    from core.compute.kernel_cache import kernel_cache
 
     cache = kernel_cache()
     assert cache.kind in ("NUMBA_CACHE_DIR", "beside the sources", "user's cache directory",
@@ -160,7 +160,9 @@ def test_a_failed_warm_up_ends_the_wait():
 def test_warm_up_loads_the_kernels_of_static_and_time_dependent_plans():
     """Every kernel a plan answer runs, static or with a time axis (depart_at), is loaded by
     the warm-up, so none compiles on a request's time."""
-    from core import timesearch, trajectory, warm_up
+    from core import warm_up
+    from core.cost import trajectory
+    from core.search import timed as timesearch
 
     assert warm_up() >= 0.0
     for kernel in (timesearch._search_passage, timesearch._sample_path_td,

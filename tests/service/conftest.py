@@ -336,7 +336,7 @@ class HeldBuild:
     def __init__(self, monkeypatch, stage: str) -> None:
         import service.roadmaps as roadmaps_module
         from core import RoadmapParams
-        from core import roadmap as core_roadmap
+        from core.roadmap import prm as core_roadmap
 
         self.stage, self.entered, self.gate = stage, threading.Event(), threading.Event()
         self.held = False

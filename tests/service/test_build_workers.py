@@ -10,7 +10,6 @@ import threading
 import httpx
 import numpy as np
 import pytest
-
 from shapely.geometry import box
 
 from core import (
@@ -20,7 +19,7 @@ from core import (
     RoadmapParams,
     build_roadmap,
 )
-from core.roadmap import BUILT_ARRAYS
+from core.roadmap.prm import BUILT_ARRAYS
 from service.build_workers import BuildProcessDied, BuildWorkers
 from tests.service.conftest import field_body
 from tests.service.servers import CrashServer, wait_for

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 
 import service.runtime as runtime_module
-from core.field import CrowdField
-from core.timefield import TimeDependentField
+from core.field.crowd import CrowdField
+from core.field.timed import TimeDependentField
 from service.convert import field_from_record, field_record
 from service.settings import Settings
 from tests.service.conftest import (

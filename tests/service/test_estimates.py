@@ -270,13 +270,13 @@ def test_a_wide_kernel_is_413_naming_the_limit_and_what_to_change(make_client):
 def test_an_estimate_answered_504_stops_its_thread(make_client, monkeypatch, allow_5xx):
     """Python cannot kill a thread: the pool cancels the estimate's token when it answers
     504, and the estimate stops at its next smoothing instead of running on for nobody."""
-    import core.estimate
+    import core.estimate.tracks
     from core import CancelledError
 
     client = make_client(request_timeout=0.3)
     smoothing, answered, stopped = threading.Event(), threading.Event(), threading.Event()
     calls, outcome = [], []
-    real_moments = core.estimate._moments
+    real_moments = core.estimate.tracks._moments
 
     def moments(*args, **kwargs):
         calls.append(1)
@@ -291,7 +291,7 @@ def test_an_estimate_answered_504_stops_its_thread(make_client, monkeypatch, all
             raise
         return result
 
-    monkeypatch.setattr(core.estimate, "_moments", moments)
+    monkeypatch.setattr(core.estimate.tracks, "_moments", moments)
     body = {"tracks": lane_tracks(), "cell_size": 0.5, "bounds": [0, 0, 10, 5]}  # CV: 41 runs
     r = client.post("/v1/fields:estimate", json=body)
     assert smoothing.is_set()

@@ -334,16 +334,16 @@ FINDINGS: dict[str, Finding] = {
     "tree-subnormal-speed": Finding(
         "POST", "/v1/fields/{field_id}/tree",
         "bug: robot speeds accept subnormal values (gt=0); 1/speed overflows in "
-        "core/cost.py (RuntimeWarning, an error in this suite) -> 500",
+        "core/cost/model.py (RuntimeWarning, an error in this suite) -> 500",
         body={"root": [1, 1], "robot": SUBNORMAL_ROBOT}),
     "plan-subnormal-speed": Finding(
         "POST", "/v1/fields/{field_id}/plan",
         "bug: robot speeds accept subnormal values (gt=0); 1/speed overflows in "
-        "core/cost.py point_rates -> 500 here, a misleading no_path 422 in production",
+        "core/cost/model.py point_rates -> 500 here, a misleading no_path 422 in production",
         body={"start": [1, 1], "goal": [9, 9], "robot": SUBNORMAL_ROBOT}),
     "invasiveness-velocity-overflow": Finding(
         "POST", "/v1/fields/{field_id}/invasiveness",
-        "bug (probe): a finite velocity like 1e200 overflows ||mu - v||^2 (core/cost.py "
+        "bug (probe): a finite velocity like 1e200 overflows ||mu - v||^2 (core/cost/model.py "
         "invasiveness_rate): 500 here, null for a float in production",
         body={"points": [[5, 5]], "velocities": [[1e200, 0]]}),
     "upload-bounds-whose-extent-overflows": Finding(
@@ -354,13 +354,13 @@ FINDINGS: dict[str, Finding] = {
         media_type="application/json"),
     "estimate-bounds-whose-extent-overflows": Finding(
         "POST", "/v1/fields:estimate",
-        "bug (probe): bounds whose extent overflows raise OverflowError in core/estimate.py "
+        "bug (probe): bounds whose extent overflows raise OverflowError in core/estimate/tracks.py "
         "_Grid.__init__ (int(round(inf))) -> 500",
         body={"tracks": TRACKS, "bounds": [-1e308, 0, 1e308, 10], "cell_size": 100},
         media_type="application/json"),
     "estimate-csv-with-a-lone-carriage-return": Finding(
         "POST", "/v1/fields:estimate",
-        "bug: csv.Error ('new-line character seen in unquoted field') from core/estimate.py "
+        "bug: csv.Error ('new-line character seen in unquoted field') from core/estimate/tracks.py "
         "read_csv (io.StringIO without newline='') is not caught -> 500",
         body="C\rx", media_type="text/csv"),
 }

@@ -10,7 +10,7 @@ import threading
 import pytest
 from pydantic import BaseModel, ValidationError
 
-from core.estimate import TrackError
+from core.estimate.tracks import TrackError
 from service.problems import ServiceError
 from service.process_errors import exception_parts, rebuilt_exception
 

@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 from matplotlib.image import imread
 
-from core.scenarios import SCENARIOS
+from core.paper.scenarios import SCENARIOS
 from tests.service.conftest import assert_problem
 
 SAMPLES = 800

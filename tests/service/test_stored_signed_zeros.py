@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.field import GRID_NAMES
+from core.field.crowd import GRID_NAMES
 from service.store import FieldRecord
-from tests.core.test_field import written_digest
+from tests.core.field.test_crowd import written_digest
 from tests.service.conftest import BOUNDS, field_body, plan_body
 
 

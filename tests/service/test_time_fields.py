@@ -228,7 +228,7 @@ def test_render_at_draws_the_slice_of_that_time(client):
 
 def test_demo_serves_the_swapping_lanes(make_client):
     client = make_client(demo=True)
-    from core.scenarios import swapping_lanes_scenario
+    from core.paper.scenarios import swapping_lanes_scenario
 
     lanes = client.get(f"/v1/fields/{swapping_lanes_scenario().field.digest}").json()
     assert lanes["name"] == "swapping_lanes"

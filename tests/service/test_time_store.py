@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from core.scenarios import swapping_lanes_scenario
+from core.paper.scenarios import swapping_lanes_scenario
 from service.convert import field_from_record, field_record
 from tests.service.test_store import TENANT, backend, reopen, store  # noqa: F401 - fixtures
 

@@ -45,7 +45,7 @@ ENV = {"CROWDPATH_DEMO": "true", "CROWDPATH_DEFAULT_SAMPLES": "2500",
        # Fewer than the concert hall's 28,341 nodes: the page asks for its derived layers in
        # pieces of at most this many points, as the 413 it gets says.
        "CROWDPATH_MAX_POINTS": "12000"}
-#: The concert hall's start and goal (core.scenarios) and a point inside the wall of the
+#: The concert hall's start and goal (core.paper.scenarios) and a point inside the wall of the
 #: inner room (y 7..7.2 m at x = 10 m).
 START, GOAL, IN_WALL = (18.0, 1.5), (10.0, 11.0), (10.0, 7.1)
 #: The README's picture: refreshed only when asked (CROWDPATH_UPDATE_SCREENSHOT=1), so that a

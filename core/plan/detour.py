@@ -132,7 +132,10 @@ def search_multiplier(
         found = solve(mu)
         searches += 1
         relaxed = found.weight + mu * found.length
-        lower = max(lower, relaxed - mu * budget)
+        # The dual bound w + mu (l - budget), not relaxed - mu budget: mu can be ~1e16 when
+        # two paths' lengths differ by an ulp, and the difference of two such products
+        # loses whole units. A fitting path bounds the optimum from above.
+        lower = min(max(lower, found.weight + mu * (found.length - budget)), best.weight)
         if relaxed >= line - WEIGHT_TOLERANCE * abs(line):
             break  # no path lies below the line: it is an edge of the hull
         if found.length <= budget:

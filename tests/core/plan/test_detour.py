@@ -128,6 +128,8 @@ paths = st.lists(st.tuples(st.floats(0.0, 100.0), st.floats(1.0, 10.0)), min_siz
 
 @settings(max_examples=200, suppress_health_check=[HealthCheck.too_slow], deadline=None)
 @given(paths, st.floats(1.0, 12.0))
+# Lengths an ulp apart make the multiplier ~1e16: the bound must not lose units to rounding.
+@example([(0.0, 1.0000000000000002), (3.0, 1.0)], 1.0)
 def test_the_search_answers_a_path_within_the_budget(points, budget):
     """On any finite set of (weight, length) paths, with the shortest and the lightest as
     the ends, the answer fits the budget, no fitting path met is lighter, and the lower

@@ -301,6 +301,25 @@ def speed_at(rho, mean_square, min_speed, speed_cap, time_weight):  # pragma: no
 
 
 @njit(nogil=True, cache=True, inline="always", error_model="numpy")
+def speed_and_base(rho, mu_x, mu_y, s2, min_speed, speed_cap, time_weight):  # pragma: no cover
+    """Compiled code's optimal speed v (m/s) at one point and the part of the invasiveness
+    per metre there that does not depend on the direction, rho (||mu||^2 + s2) / v + rho v
+    (per m): the one arithmetic of every kernel that costs a path (arc integrals, profiles,
+    time-dependent passages), :func:`point_rates` its array form."""
+    mean_square = mu_x * mu_x + mu_y * mu_y + s2
+    speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
+    inverse = 1.0 / speed
+    return speed, rho * (mean_square * inverse + speed)
+
+
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
+def per_metre_along(base, rho, mu_x, mu_y, ux, uy):  # pragma: no cover - compiled
+    """Invasiveness per metre (per m) moving along the unit vector (ux, uy): the point's
+    :func:`speed_and_base` base less twice the crowd's flux rho mu along the motion."""
+    return base - 2.0 * (rho * mu_x * ux + rho * mu_y * uy)
+
+
+@njit(nogil=True, cache=True, inline="always", error_model="numpy")
 def segment_pieces(delta_x, delta_y, length, dx, dy, step):  # pragma: no cover
     """:func:`piece_counts` of one segment (delta m, its length m) in compiled code: pieces
     of at most ``step`` m if it is > 0, else of half a (dx, dy) cell along each axis."""
@@ -337,11 +356,10 @@ def _segment_integral(cells, nx, ny, xmin, ymin, dx, dy, step, ax, ay, bx, by, m
     for p in range(m):
         t = (p + 0.5) / m
         rho, mu_x, mu_y, s2 = field_values(cells, nx, ny, ox + sx * t, oy + sy * t)
-        mean_square = mu_x * mu_x + mu_y * mu_y + s2
-        speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
-        inverse = 1.0 / speed
-        base += rho * (mean_square * inverse + speed)
-        pace += inverse
+        speed, point_base = speed_and_base(rho, mu_x, mu_y, s2, min_speed, speed_cap,
+                                           time_weight)
+        base += point_base
+        pace += 1.0 / speed
         flux_x += rho * mu_x
         flux_y += rho * mu_y
     width = length / m

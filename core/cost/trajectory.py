@@ -22,8 +22,9 @@ from core.cost.model import (
     field_values,
     grid_arguments,
     model_arguments,
+    per_metre_along,
     segment_pieces,
-    speed_at,
+    speed_and_base,
 )
 from core.errors import InvalidParameterError
 from core.field.crowd import CrowdField
@@ -245,12 +246,9 @@ def _profile_rows(cells, nx, ny, xmin, ymin, dx, dy, step, path, min_speed, spee
             x = ax + f * delta_x
             y = ay + f * delta_y
             rho, mu_x, mu_y, s2 = field_values(cells, nx, ny, (x - xmin) / dx, (y - ymin) / dy)
-            mean_square = mu_x * mu_x + mu_y * mu_y + s2
-            speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
-            inverse = 1.0 / speed
-            per_metre = (rho * (mean_square * inverse + speed)
-                         - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
-            rate = max(speed * per_metre, 0.0)
+            speed, base = speed_and_base(rho, mu_x, mu_y, s2, min_speed, speed_cap,
+                                         time_weight)
+            rate = max(speed * per_metre_along(base, rho, mu_x, mu_y, ux, uy), 0.0)
             if p % 2 == 1:  # the piece's figures accrue on the sample that ends it
                 t += ds / speed
                 cumulative += ds / speed * rate

@@ -39,8 +39,9 @@ from core.cost.model import (
     field_values,
     integrate_segments,
     model_arguments,
+    per_metre_along,
     piece_counts,
-    speed_at,
+    speed_and_base,
 )
 from core.cost.objective import Objective, Weighting
 from core.cost.trajectory import Profile, Totals
@@ -424,12 +425,8 @@ def _speed_and_rate(cells, times, period, nx, ny, xmin, ymin, dx, dy, x, y, t, u
                                      (y - ymin) / dy, t)
     rho = max(rho, 0.0)
     s2 = max(s2, 0.0)
-    mean_square = mu_x * mu_x + mu_y * mu_y + s2
-    speed = speed_at(rho, mean_square, min_speed, speed_cap, time_weight)
-    inverse = 1.0 / speed
-    per_metre = (rho * (mean_square * inverse + speed)
-                 - 2.0 * (rho * mu_x * ux + rho * mu_y * uy))
-    return speed, max(speed * per_metre, 0.0)
+    speed, base = speed_and_base(rho, mu_x, mu_y, s2, min_speed, speed_cap, time_weight)
+    return speed, max(speed * per_metre_along(base, rho, mu_x, mu_y, ux, uy), 0.0)
 
 
 @njit(nogil=True, cache=True)

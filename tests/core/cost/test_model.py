@@ -252,3 +252,27 @@ def test_pieces_follow_each_axis_so_thin_cells_do_not_explode_the_work():
     v = math.sqrt(2.0)
     assert costs.invasiveness_forward[0] == pytest.approx(1e6 * 2 * (v - 1.0), rel=1e-9)
 
+
+# -- one arithmetic: the array form and the compiled form of the cost per metre agree exactly
+@settings(max_examples=200, deadline=None)
+@given(st.floats(0.0, 8.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(0.0, 2.0),
+       st.floats(-math.pi, math.pi), st.sampled_from([(0.05, None, 0.0), (0.1, 1.5, 0.0),
+                                                      (0.2, 1.2, 0.3)]))
+def test_the_compiled_cost_per_metre_is_the_array_forms_bit_for_bit(rho, mx, my, s2, heading,
+                                                                     options):
+    """Every kernel that costs a path goes through speed_and_base and per_metre_along; the
+    array form (point_rates, used by the exact checks) must give the same bits, and the
+    rate must be rho (||mu - v u||^2 + s2) at the optimal speed v."""
+    from core.cost.model import per_metre_along, point_rates, speed_and_base
+
+    min_speed, max_speed, time_weight = options
+    model = CostModel(min_speed=min_speed, max_speed=max_speed, time_weight=time_weight)
+    ux, uy = math.cos(heading), math.sin(heading)
+    rates = point_rates(np.array([[rho], [mx], [my], [s2]]), model)
+    speed, base = speed_and_base(rho, mx, my, s2, model.min_speed, model.speed_cap,
+                                 model.time_weight)
+    assert speed == rates.speed[0] and base == rates.base[0]
+    rate = max(speed * per_metre_along(base, rho, mx, my, ux, uy), 0.0)
+    assert rate == rates.rate_along(np.array([ux]), np.array([uy]))[0]
+    direct = rho * ((mx - speed * ux) ** 2 + (my - speed * uy) ** 2 + s2)
+    assert rate == pytest.approx(direct, rel=1e-9, abs=1e-9)

@@ -38,6 +38,7 @@ from service.decoding import (
 )
 from service.metrics import Metrics, PoolCollector
 from service.parsing import ParsePool
+from service.planning_query import PlanningQuery
 from service.problems import not_found
 from service.roadmaps import (  # noqa: F401 - the routes' names for builds and statuses
     BUILD_FAILED,
@@ -49,6 +50,7 @@ from service.roadmaps import (  # noqa: F401 - the routes' names for builds and 
     roadmap_unusable,
     stored_job,
 )
+from service.schemas import PlanOptions
 from service.settings import Settings
 from service.store import FieldStore, StoreFull, TenantStore
 from service.store.watch import WatchedStore, WriteHealth
@@ -242,6 +244,12 @@ class Runtime:
             self.decoder.discard_where(lambda key: True)
             return
         self.view(tenant).forget(field_id)
+
+    def planning(self, field_id: str, options: PlanOptions) -> PlanningQuery:
+        """What a planning route asks for a request with these options on the field: its
+        plan, batch, matrix or tree, each in one call (:class:`PlanningQuery`). A bad option
+        is refused here, before any work."""
+        return PlanningQuery(self, field_id, options)
 
     def planner(self, field_id: str, cancellation: Cancellation | None = None) -> Planner:
         """A planner over the field (decoding it from the store if it is not cached) whose

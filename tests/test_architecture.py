@@ -174,3 +174,15 @@ def test_core_modules_import_core_packages_only_downward():
                 continue
             assert layers.index(target.split(".")[1]) <= own, f"{name} imports {target}"
 
+
+def test_planning_routes_ask_the_runtimes_planning_query_and_format():
+    """A planning route is parse, one call, format: it reaches planners only through
+    ``rt.planning(...)`` (service/planning_query.py), which resolves options, roadmaps and
+    where the work runs. Only the picture route, a GET of query parameters, plans itself."""
+    reaching = ("planner", "cached_planner", "ready_params", "roadmap_params_of")
+    for path in (ROOT / "service" / "routes").glob("*.py"):
+        if path.name == "render.py":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Attribute) and node.attr in reaching:
+                raise AssertionError(f"{path.name}:{node.lineno} calls .{node.attr} itself")

@@ -13,9 +13,10 @@ from starlette.concurrency import run_in_threadpool
 from starlette.responses import Response
 
 from core import (
-    Cancellation,
+    CostMatrix,
     PlanningError,
-    RoadmapParams,
+    PlanResult,
+    Roadmap,
     TreeDirection,
     invasiveness_rate,
     optimal_speed,
@@ -25,10 +26,8 @@ from service.bodies import body_limit
 from service.convert import (
     check_length,
     cost_model,
-    for_field,
     list_length,
     matrix_json,
-    plan_arguments,
     plan_feature_json,
     plan_json,
     profile_request,
@@ -92,35 +91,6 @@ FORMAT_QUERY = {"in": "query", "name": "format", "required": False, "deprecated"
                            "title": "Format", "deprecated": True, "description": _FORMAT_HELP}}
 
 
-def options_of(request, rt: Runtime,
-               known: RoadmapParams | None = None) -> dict[str, Any] | None:
-    """The request's core arguments, or None when its ``roadmap_id`` is to be looked up
-    (in the store: :func:`resolved_options`, off the event loop). ``known``: the roadmap's
-    parameters if this replica knows it to be ready."""
-    if request.roadmap_id is not None and known is None:
-        plan_arguments(request, rt.settings, RoadmapParams())  # only to check the options
-        return None
-    return plan_arguments(request, rt.settings, known)
-
-
-
-
-async def warm_field(rt: Runtime, field_id: str) -> None:
-    """Have the field decoded (if not cached) before the request takes a heavy thread: a
-    decode waiting for memory then waits here, holding no thread, and an unknown or too
-    large field is answered before any thread is taken. The field is not held: a queued
-    request must not keep one alive that the cache evicts (the work finds it cached, or
-    has it decoded again through the pool)."""
-    await rt.field_async(field_id)
-
-
-def resolved_options(request, rt: Runtime, field_id: str) -> dict[str, Any]:
-    """The request's core arguments with its ``roadmap_id`` looked up: 404 for an unknown
-    roadmap, 409 for one being built or whose build failed (blocking)."""
-    params = rt.roadmap_params_of(field_id, request.roadmap_id)
-    return plan_arguments(request, rt.settings, params)
-
-
 @router.post("/plan", response_model=PlanOut, responses=GEOJSON_REDIRECT,
              openapi_extra={**json_request_body(PlanRequest), "parameters": [FORMAT_QUERY]},
              summary="Plan a minimally invasive path")
@@ -160,34 +130,9 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
                        response_class: type[JSONResponse]) -> Response:
     """Read a PlanRequest, plan it and answer ``formatter(result, profile)``."""
     request = await read_json(http_request, rt, PlanRequest)
-    known = None if request.roadmap_id is None else rt.ready_params(field_id,
-                                                                    request.roadmap_id)
-    args = options_of(request, rt, known)
     profile = profile_request(request.profile)
-
-    def formatted(result) -> Response:
-        return response_class(formatter(result, profile))
-
-    # A plan whose trees are cached takes about a millisecond: answering it on the event loop
-    # spares a thread hop and GIL contention. warm_plan holds what it finds in the caches and
-    # answers None rather than compute, so anything that may search or build goes to the
-    # thread pool, formatting included, and the loop (and health checks) never wait on it.
-    warm = rt.cached_planner(field_id) if args is not None else None
-    result = None if warm is None else warm.warm_plan(request.start, request.goal,
-                                                      **for_field(args, warm.field, request))
-    if result is not None:
-        return formatted(result)
-
-    cancellation = Cancellation()  # cancelled by the pool if it answers 504
-
-    def answer() -> Response:
-        planner = rt.planner(field_id, cancellation)
-        plan_args = for_field(args or resolved_options(request, rt, field_id), planner.field,
-                              request)
-        return formatted(planner.plan(request.start, request.goal, **plan_args))
-
-    await warm_field(rt, field_id)
-    return await rt.heavy.run(answer, cancellation=cancellation)
+    return await rt.planning(field_id, request).plan(
+        request.start, request.goal, lambda result: response_class(formatter(result, profile)))
 
 
 @router.post("/plans", response_model=BatchOut,
@@ -200,28 +145,20 @@ async def plan_batch(field_id: str, http_request: Request,
     pair does not fail the batch). Trees are shared: one Dijkstra per distinct goal."""
     request = await read_json(http_request, rt, BatchRequest, partial(
         check_length, key="pairs", limit=rt.settings.max_batch, name="pairs per batch"))
-    args = options_of(request, rt)
     profile = profile_request(request.profile or request.include_profile)
 
-    cancellation = Cancellation()  # cancelled by the pool if it answers 504
-
-    def work() -> Response:
-        planner = rt.planner(field_id, cancellation)
-        args_ = for_field(args or resolved_options(request, rt, field_id), planner.field, request)
-        planner.roadmap(args_["roadmap"])  # a bad roadmap fails the whole request, once
-        results = planner.plan_many([(p.start, p.goal) for p in request.pairs], **args_)
+    def answer(results: list[PlanResult | PlanningError]) -> Response:
         items = []
         for index, result in enumerate(results):
             if isinstance(result, PlanningError):
                 status, problem = core_problem(result, f"/pairs/{index}")
                 items.append({"status": status, "problem": problem})
             else:
-                items.append({"status": 200,
-                              "plan": plan_json(result, profile)})
+                items.append({"status": 200, "plan": plan_json(result, profile)})
         return JSONResponse({"results": items})
 
-    await warm_field(rt, field_id)
-    return await rt.heavy.run(work, cancellation=cancellation)
+    return await rt.planning(field_id, request).plan_many(
+        [(p.start, p.goal) for p in request.pairs], answer)
 
 
 @router.post("/matrix", response_model=MatrixOut,
@@ -237,22 +174,12 @@ async def matrix(field_id: str, http_request: Request,
     figures to return and ``precision`` rounds them, so large matrices stay small."""
     request = await read_json(http_request, rt, MatrixRequest,
                               partial(check_cells, limit=rt.settings.max_matrix_cells))
-    args = options_of(request, rt)
 
-    cancellation = Cancellation()  # cancelled by the pool if it answers 504
-
-    def work() -> Response:
-        args_ = args or resolved_options(request, rt, field_id)
-        planner = rt.planner(field_id, cancellation)
-        m = planner.matrix(request.starts, request.goals, roadmap=args_["roadmap"],
-                           model=args_["model"], objective=args_["objective"],
-                           depart_at=args_["depart_at"])
-        rm = planner.roadmap(args_["roadmap"])
+    def answer(m: CostMatrix, rm: Roadmap) -> Response:
         return JSONResponse({**matrix_json(m, request.annotations, request.precision),
                              "roadmap": roadmap_info(rm)})
 
-    await warm_field(rt, field_id)
-    return await rt.heavy.run(work, cancellation=cancellation)
+    return await rt.planning(field_id, request).matrix(request.starts, request.goals, answer)
 
 
 def check_cells(data: Any, limit: int) -> None:
@@ -272,20 +199,9 @@ async def tree(field_id: str, http_request: Request,
     (``from_root``, the paper's minimally invasive tree) or to it (``to_root``), and the
     cost per metre of the arc to its parent, for drawing."""
     request = await read_json(http_request, rt, TreeRequest)
-    args = options_of(request, rt)
     direction = TreeDirection(request.direction.value)
-
-    cancellation = Cancellation()  # cancelled by the pool if it answers 504
-
-    def work() -> Response:
-        args_ = args or resolved_options(request, rt, field_id)
-        t = rt.planner(field_id, cancellation).tree(request.root, direction, args_["roadmap"],
-                                                    args_["model"], args_["objective"], "root",
-                                                    depart_at=args_["depart_at"])
-        return _tree_answer(t, direction, request)
-
-    await warm_field(rt, field_id)
-    return await rt.heavy.run(work, cancellation=cancellation)
+    return await rt.planning(field_id, request).tree(
+        request.root, direction, lambda t: _tree_answer(t, direction, request))
 
 
 def _tree_answer(t, direction: TreeDirection, request: TreeRequest) -> Response:

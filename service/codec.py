@@ -16,6 +16,7 @@ from __future__ import annotations
 import io
 import json
 import struct
+from typing import Any
 
 import numpy as np
 
@@ -72,3 +73,19 @@ def unpack_arrays(blob: bytes | memoryview) -> dict[str, np.ndarray]:
             raise CorruptBlobError(f"stored array {entry['name']!r} is cut short")
         out[entry["name"]] = np.frombuffer(view, dtype, count, begin).reshape(entry["shape"])
     return out
+
+
+def geojson_positions(value: Any) -> int:
+    """How many [x, y] positions a raw (parsed, unvalidated) GeoJSON value holds: what a
+    field's obstacles cost to decode, counted before any geometry is made."""
+    count, stack = 0, [value]
+    while stack:
+        item = stack.pop()
+        if isinstance(item, list):
+            if item and all(isinstance(v, (int, float)) for v in item):
+                count += 1
+            else:
+                stack.extend(item)
+        elif isinstance(item, dict):
+            stack.extend(item.values())
+    return count

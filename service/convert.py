@@ -28,6 +28,7 @@ from core import (
 )
 from core.field.crowd import GRID_NAMES
 from core.field.timed import TimeDependentField
+from service.codec import geojson_positions
 from service.decoding import check_decodable
 from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
 from service.schemas import FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec, RobotSpec
@@ -217,19 +218,6 @@ def check_length(data: Any, key: str, limit: int, name: str) -> None:
         raise limit_exceeded(name, limit, count, f"/{key}")
 
 
-def _positions(value: Any) -> int:
-    """How many [x, y] positions a raw GeoJSON value holds."""
-    count, stack = 0, [value]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, list):
-            if item and all(isinstance(v, (int, float)) for v in item):
-                count += 1
-            else:
-                stack.extend(item)
-        elif isinstance(item, dict):
-            stack.extend(item.values())
-    return count
 
 
 def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
@@ -238,7 +226,7 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
     if isinstance(data, dict) and data.get("obstacles") is not None:
         # Count vertices on the raw JSON: validating a huge polygon first costs too much.
         limit = settings.max_obstacle_vertices
-        count = _positions(data["obstacles"])
+        count = geojson_positions(data["obstacles"])
         if count > limit:
             raise limit_exceeded("obstacle vertices", limit, count, "/obstacles")
     upload = validated(FieldUpload.model_validate, data)
@@ -379,7 +367,7 @@ def _obstacle_json(array: np.ndarray, settings: Settings) -> Any:
     except orjson.JSONDecodeError as exc:
         raise ServiceError(422, "invalid_obstacle", "Invalid obstacle",
                            f"obstacles must be GeoJSON text: {exc}", "/obstacles") from None
-    count = _positions(data)
+    count = geojson_positions(data)
     if count > settings.max_obstacle_vertices:
         raise limit_exceeded("obstacle vertices", settings.max_obstacle_vertices, count,
                              "/obstacles")

@@ -18,7 +18,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
-from service.codec import unpack_arrays
+from service.codec import geojson_positions, unpack_arrays
 
 
 @dataclass(frozen=True)
@@ -199,22 +199,9 @@ def decoded_bytes_of(meta: dict[str, Any]) -> int:
     if meta.get("slices") is not None:
         shape = (int(meta["slices"]), *shape)
     obstacles = meta["obstacles"]
-    return decoded_nbytes(shape, sum(_positions(o) for o in obstacles), len(obstacles))
+    return decoded_nbytes(shape, sum(geojson_positions(o) for o in obstacles), len(obstacles))
 
 
-def _positions(value: Any) -> int:
-    """How many [x, y] positions a GeoJSON value holds (legacy records only)."""
-    count, stack = 0, [value]
-    while stack:
-        item = stack.pop()
-        if isinstance(item, list):
-            if item and all(isinstance(v, (int, float)) for v in item):
-                count += 1
-            else:
-                stack.extend(item)
-        elif isinstance(item, dict):
-            stack.extend(item.values())
-    return count
 
 
 #: The columns of a roadmap's metadata, in the order :func:`roadmap_from_row` reads them.

@@ -65,6 +65,15 @@ class NoPathError(PlanningError):
     code = "no_path"
 
 
+class InvalidGraphError(PlanningError):
+    """A route graph (a Nav2 route-server GeoJSON document) cannot be read: not a
+    FeatureCollection, a node or edge without a usable id, an edge naming no node, two
+    nodes with one id. ``parameter`` is the path of the member at fault (e.g.
+    ``features[3].properties.endid``); ``feature`` (context) its feature's index."""
+
+    code = "invalid_graph"
+
+
 class LimitExceededError(PlanningError):
     """A request exceeds a configured size limit (samples, grid cells, batch size...)."""
 

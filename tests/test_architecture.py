@@ -162,7 +162,7 @@ def test_core_modules_import_core_packages_only_downward():
     the packages below it (compute < field < cost < roadmap < search < plan < estimate <
     paper; errors at the bottom, warmup and the curated core/__init__ at the top)."""
     layers = ["errors", "compute", "field", "cost", "roadmap", "search", "plan", "estimate",
-              "paper", "warmup"]
+              "site", "paper", "warmup"]
     modules = {module_name(p) for p in (ROOT / "core").rglob("*.py")}
     for path in (ROOT / "core").rglob("*.py"):
         name = module_name(path)

@@ -25,7 +25,7 @@ from service.fastapi_internals import (RouteInfo, install_router_front, methods_
 from service.metrics import CLIENT_CLOSED_REQUEST
 from service.openapi_problems import document_problems
 from service.problems import install_handlers
-from service.routes import estimates, fields, ops, planning, render, viewer
+from service.routes import estimates, fields, ops, planning, render, route_graphs, viewer
 from service.routes.docs import install_docs
 from service.routes.direct import FastLane
 from service.runtime import Runtime
@@ -215,6 +215,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     # The router tries routes in this order and no two of them match one path. Planning
     # requests go past it (FastLane, below), but its 404s and 405s do not: planning first.
     app.include_router(planning.router)
+    app.include_router(route_graphs.router)
     app.include_router(estimates.router)
     app.include_router(fields.router)
     app.include_router(render.router)

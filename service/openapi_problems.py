@@ -61,6 +61,8 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.invalid_obstacle: (422, "an obstacle is not a usable polygon", False),
     C.invalid_parameter: (422, "a parameter is out of its range for this field", False),
     C.invalid_tracks: (422, "the tracks cannot be read or used", False),
+    C.invalid_graph: (422, "the route graph cannot be read as Nav2 reads it (pointer: the "
+                      "feature and property at fault)", False),
     C.out_of_bounds: (422, "a point is outside the field", False),
     C.blocked_point: (422, "a point is inside an obstacle", False),
     C.no_connection: (422, "a point cannot reach the roadmap", False),
@@ -125,6 +127,8 @@ OPERATIONS: dict[str, list[C]] = {
     "matrix": PLANNING,
     "tree": PLANNING,
     "point_query": [*WRITE, *JSON_BODY, *HEAVY, C.not_found, C.out_of_bounds],
+    "score_route_graph": [*WRITE, *JSON_BODY, *HEAVY, C.not_found, C.invalid_graph,
+                          C.invalid_parameter],
     "build": [*WRITE, *JSON_BODY, *HEAVY, C.not_found, C.invalid_parameter,
               C.too_many_builds, C.build_queue_full],
     "cancel_build": [*WRITE, C.not_found, C.roadmap_ready, C.build_not_cancellable,

@@ -51,6 +51,8 @@ MAX_RING_POSITIONS = 1_000_000
 #: Tracks of one estimate (``max_tracks``, default 100 000, may not exceed it), and samples
 #: of one track.
 MAX_TRACKS = 1_000_000
+#: Features of one route graph (the contract's bound; max_route_graph_features sits below).
+MAX_ROUTE_GRAPH_FEATURES = 1_000_000
 MAX_TRACK_SAMPLES = 1_000_000
 #: Observed [from, to] intervals of one estimate: core's MAX_OBSERVED_INTERVALS (imported).
 
@@ -475,6 +477,7 @@ class ProblemCode(str, Enum):
     no_connection = "no_connection"
     no_path = "no_path"
     invalid_tracks = "invalid_tracks"
+    invalid_graph = "invalid_graph"
     planning_error = "planning_error"
     limit_exceeded = "limit_exceeded"  # 413
     cancelled = "cancelled"  # 504
@@ -567,6 +570,10 @@ class ProblemOut(BaseModel):
     span: float | None = Field(None, description="invalid_field: times[-1] - times[0], s "
                                "(a period must exceed it)")
     column: int | None = Field(None, description="invalid_field: grid column at fault")
+    feature: int | None = Field(None, description="invalid_graph: index of the feature at "
+                                "fault in the route graph's features")
+    property: str | None = Field(None, description="invalid_graph: the property at fault "
+                                 "(id, startid, endid, metadata, coordinates)")
     line: int | None = Field(None, description="invalid_tracks: line of the file at fault")
     sample: int | None = Field(None, description="invalid_tracks: sample index at fault")
     reason: str | None = Field(None, description="invalid_obstacle: why the geometry is "
@@ -922,6 +929,57 @@ class EstimatedFieldOut(FieldSummaryOut):
     """The stored field, with how it was estimated."""
 
     estimate: EstimateSummaryOut
+
+
+#: A small route graph within a 10 m x 10 m field: three nodes and the corridors between
+#: them both ways (edge ids apart from node ids, as in Nav2's graphs).
+ROUTE_GRAPH_EXAMPLE: dict[str, Any] = {
+    "type": "FeatureCollection", "name": "example_graph",
+    "features": [
+        {"type": "Feature", "properties": {"id": 0},
+         "geometry": {"type": "Point", "coordinates": [1.0, 1.0]}},
+        {"type": "Feature", "properties": {"id": 1},
+         "geometry": {"type": "Point", "coordinates": [9.0, 1.0]}},
+        {"type": "Feature", "properties": {"id": 2, "frame": "map"},
+         "geometry": {"type": "Point", "coordinates": [9.0, 9.0]}},
+        {"type": "Feature", "properties": {"id": 10, "startid": 0, "endid": 1},
+         "geometry": {"type": "LineString", "coordinates": [[1.0, 1.0], [9.0, 1.0]]}},
+        {"type": "Feature", "properties": {"id": 11, "startid": 1, "endid": 0},
+         "geometry": {"type": "LineString", "coordinates": [[9.0, 1.0], [1.0, 1.0]]}},
+        {"type": "Feature", "properties": {"id": 12, "startid": 1, "endid": 2,
+                                           "metadata": {"speed_limit": 0.8}},
+         "geometry": {"type": "MultiLineString",
+                      "coordinates": [[[9.0, 1.0], [9.0, 9.0]]]}},
+    ]}
+
+
+class RouteGraphIn(BaseModel):
+    """A Nav2 route-server graph, as its GeoJSON graph file loader reads it: Point features
+    are nodes (``properties.id``; ``geometry.coordinates`` [x, y] in metres, the field's
+    frame), LineString and MultiLineString features are directed edges
+    (``properties.id``, ``startid``, ``endid``; their geometry is not read); other features
+    are kept and ignored. Ids are integers in [0, 2^32) or strings of digits. Every member
+    is kept in the answer."""
+
+    model_config = ConfigDict(extra="allow",
+                              json_schema_extra={"examples": [ROUTE_GRAPH_EXAMPLE]})
+
+    type: Literal["FeatureCollection"] = Field(description="FeatureCollection")
+    features: list[dict[str, Any]] = Field(
+        max_length=MAX_ROUTE_GRAPH_FEATURES, description="Nodes, edges and any other "
+        "features (at most max_route_graph_features)")
+
+
+class RouteGraphOut(BaseModel):
+    """The route graph as sent, every member kept in order, with each edge's
+    ``properties.cost`` (cost_scale x the objective of crossing it start -> end, or
+    1e30 if it is blocked) and ``properties.metadata`` gaining ``invasiveness``,
+    ``duration`` (s), ``length`` (m), ``mean_speed`` (m/s) and ``blocked``."""
+
+    model_config = ConfigDict(extra="allow")
+
+    type: Literal["FeatureCollection"]
+    features: list[dict[str, Any]]
 
 
 FieldOut.model_rebuild()

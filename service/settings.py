@@ -9,7 +9,7 @@ from typing import Annotated, Any, Literal
 from pydantic import BaseModel, Field, field_validator, model_validator
 from pydantic_settings import BaseSettings, NoDecode, SettingsConfigDict
 
-from service.schemas import MAX_PAIRS, MAX_QUERY_POINTS, MAX_TRACKS
+from service.schemas import MAX_PAIRS, MAX_QUERY_POINTS, MAX_ROUTE_GRAPH_FEATURES, MAX_TRACKS
 
 
 class KeyGrant(BaseModel):
@@ -121,6 +121,12 @@ class Settings(BaseSettings):
         100_000_000, ge=1, description="Most grid cells x kernel radius (cells; 4 bandwidths "
         "over the cell size) in one estimate: the cost of one smoothing (about 0.1-0.2 s). "
         "Over it: 413 naming bandwidth, cell_size and bounds as what to change.")
+    max_route_graph_bytes: int = Field(
+        8 << 20, ge=1024, description="Largest route graph body (POST .../route_graph, a Nav2 "
+        "route-server GeoJSON file); Nav2's own graphs are tens of KiB.")
+    max_route_graph_features: int = Field(
+        100_000, ge=1, le=MAX_ROUTE_GRAPH_FEATURES, description="Most features (nodes, edges "
+        f"and others) in one route graph (at most {MAX_ROUTE_GRAPH_FEATURES}, the API's bound).")
     max_page: int = Field(200, ge=1, description="Largest page of a listing.")
     max_json_grid_cells: int = Field(
         1_000_000, ge=4, description="Largest field (nx * ny) whose grids GET "

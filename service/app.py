@@ -277,7 +277,8 @@ def _document_body_schemas(app: FastAPI) -> None:
 
 #: Operations that use a new field's id (the ``id`` of an upload's or estimate's answer).
 FIELD_USERS = ("get_field", "plan", "plan_geojson", "plan_batch", "matrix", "tree",
-               "point_query", "build", "list_roadmaps", "render", "delete_field")
+               "point_query", "build", "list_roadmaps", "render", "delete_field",
+               "score_route_graph")
 
 #: OpenAPI links (3.0 ``links``): {operationId: ({status: {link name: link}})}. They tell
 #: clients and stateful fuzzers what an answer's ids lead to: upload -> plan, build ->

@@ -16,6 +16,7 @@ from service.bodies import body_limit
 from service.problems import ServiceError, core_problem
 from service.routes.common import GeoJSONResponse, is_json, media_type, runtime
 from service.runtime import Runtime
+from service.schemas import RouteGraphOut
 
 router = APIRouter(prefix="/v1/fields/{field_id}", tags=["planning"])
 
@@ -29,12 +30,9 @@ QUERY_PARAMETERS = ("min_speed", "max_speed", "time_weight", "clearance", "cost_
 
 _BODY = {"requestBody": {"required": True, "content": {
     kind: {"schema": {"$ref": "#/components/schemas/RouteGraphIn"}} for kind in BODY_TYPES}}}
-_ANSWER = {200: {"description": "The route graph as sent, each edge scored",
-                 "content": {"application/geo+json": {"schema": {
-                     "$ref": "#/components/schemas/RouteGraphOut"}}}}}
 
 
-@router.post("/route_graph", response_class=GeoJSONResponse, responses=_ANSWER,
+@router.post("/route_graph", response_class=GeoJSONResponse, response_model=RouteGraphOut,
              openapi_extra=_BODY, summary="Score a Nav2 route graph's edges with the crowd")
 @body_limit(lambda settings: settings.max_route_graph_bytes)
 async def score_route_graph(

@@ -100,6 +100,7 @@ OPERATIONS = [
     ("POST", "/v1/fields/{field_id}/matrix"),
     ("POST", "/v1/fields/{field_id}/tree"),
     ("POST", "/v1/fields/{field_id}/invasiveness"),
+    ("POST", "/v1/fields/{field_id}/route_graph"),
     ("POST", "/v1/fields/{field_id}/roadmaps"),
     ("GET", "/v1/fields/{field_id}/roadmaps"),
     ("GET", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),

@@ -232,6 +232,26 @@ def test_plans_batches_matrices_trees_and_point_queries(generated, models, clien
     assert outside.point == [20, 8] and outside.bounds == [0, 0, 10, 10]
 
 
+def test_a_route_graph_comes_back_scored(generated, models, client, field_id):
+    from service.schemas import ROUTE_GRAPH_EXAMPLE
+    scored = operation(generated, "planning.score_route_graph").sync(
+        field_id, client=client, body=models.RouteGraphIn.from_dict(ROUTE_GRAPH_EXAMPLE),
+        cost_scale=2.0, clearance=0.1)
+    assert isinstance(scored, models.RouteGraphOut), scored
+    edges = [f for f in scored.to_dict()["features"] if f["geometry"]["type"] != "Point"]
+    assert len(edges) == 3
+    assert all(set(e["properties"]["metadata"]) >= {"invasiveness", "duration", "length",
+                                                    "mean_speed", "blocked"} for e in edges)
+    bad = dict(ROUTE_GRAPH_EXAMPLE, features=ROUTE_GRAPH_EXAMPLE["features"][:3] + [
+        {"type": "Feature", "properties": {"id": 9, "startid": 0},
+         "geometry": {"type": "LineString", "coordinates": []}}])
+    problem = operation(generated, "planning.score_route_graph").sync(
+        field_id, client=client, body=models.RouteGraphIn.from_dict(bad))
+    assert isinstance(problem, models.ProblemOut), problem
+    assert problem.code is models.ProblemCode.INVALID_GRAPH
+    assert problem.pointer == "/features/3/properties/endid" and problem.feature == 3
+
+
 def test_roadmap_builds_and_their_status(generated, models, client, field_id):
     spec = models.RoadmapSpec.from_dict({"samples": 700, "seed": 3})
     started = operation(generated, "planning.build").sync_detailed(field_id, client=client,

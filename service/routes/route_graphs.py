@@ -9,7 +9,8 @@ import orjson
 from fastapi import APIRouter, Depends, Query, Request
 from starlette.responses import Response
 
-from core import CostModel, PlanningError
+from core import ByteLRUCache, CostModel, FreeSpace, PlanningError
+from core.field.timed import is_time_dependent
 from core.site import annotate_route_graph, parse_route_graph
 from core.site import route_graph as site
 from service.bodies import body_limit
@@ -27,6 +28,16 @@ BODY_TYPES = ("application/geo+json", "application/json")
 #: under /robot, so core's own pointers for them would be wrong here).
 QUERY_PARAMETERS = ("min_speed", "max_speed", "time_weight", "clearance", "cost_scale",
                     "depart_at")
+
+#: Bytes of free spaces kept between requests. A field's free space (its obstacles inflated by
+#: the clearance, and their index) took 8-11 ms to make on the warehouse bench's 40 pillars,
+#: and its index built anew on each request another 100 ms with a clearance: a warm request
+#: reuses both. Keyed by the field's content digest and the clearance, so a snapshot of a
+#: time-dependent field shares its field's free space, and so does any tenant with the same
+#: field (a free space is geometry only).
+FREE_SPACE_BYTES = 64 << 20
+
+_free_spaces: ByteLRUCache[FreeSpace] = ByteLRUCache(FREE_SPACE_BYTES)
 
 _BODY = {"requestBody": {"required": True, "content": {
     kind: {"schema": {"$ref": "#/components/schemas/RouteGraphIn"}} for kind in BODY_TYPES}}}
@@ -84,7 +95,9 @@ async def score_route_graph(
     def work() -> bytes:
         document = _load(body)
         graph = parse_route_graph(document, max_features=limit)
-        scores = site.score_route_graph(field_, model, graph, clearance, depart_at)
+        free = _free_spaces.get_or_compute((field_.digest, float(clearance)),
+                                           lambda: FreeSpace(_static(field_), clearance))
+        scores = site.score_route_graph(field_, model, graph, clearance, depart_at, free)
         return orjson.dumps(annotate_route_graph(document, graph, scores, cost_scale))
 
     try:
@@ -94,6 +107,12 @@ async def score_route_graph(
             raise _as_query_problem(exc) from None
         raise
     return Response(content, media_type="application/geo+json")
+
+
+def _static(field_: Any) -> Any:
+    """A static field with ``field_``'s bounds and obstacles (a time-dependent field's first
+    slice: its slices share them)."""
+    return field_.slices[0] if is_time_dependent(field_) else field_
 
 
 def _load(body: bytes) -> Any:

@@ -28,6 +28,7 @@ nav:
       - Errors: errors.md
       - Uploads: uploads.md
       - Viewer: viewer.md
+      - Route graphs (Nav2): route-graphs.md
       - Generated clients (Python): clients.md
       - Generated clients (TypeScript): typescript-client.md
   - Crowds:

@@ -13,7 +13,8 @@ the answer read and parsed), on a fresh app per option set:
 
 * cold: the first request after the upload (the field decoded, its free space made);
 * warm: the same request repeated ``--repeats`` times (median, p90, max);
-* core: parse, score and annotate alone (``core.site``), without HTTP, for the split.
+* core: parse, score and annotate alone (``core.site``), without HTTP and without the
+  service's free-space cache (each call makes the field's free space anew), for the split.
 
 Option sets: the defaults; ``time_weight=0.5&max_speed=1.5``; ``clearance=0.3``.
 
@@ -133,7 +134,7 @@ def main() -> None:
         edges = [f for f in out["features"] if f["geometry"]["type"] != "Point"]
         rows.append({"options": options, "edges": len(edges),
                      "blocked": sum(e["properties"]["metadata"]["blocked"] for e in edges),
-                     "cold_ms": round(cold, 2), "warm": summary(warm), "core": summary(core)})
+                     "cold_ms": round(cold, 2), "warm": summary(warm), "core_uncached": summary(core)})
     result = {"bench": "route_graph", "graph": "warehouse_graph.geojson",
               "graph_bytes": len(graph_bytes), "bounds": list(BOUNDS), "spacing_m": SPACING,
               "obstacles": args.obstacles, "repeats": args.repeats,
@@ -144,12 +145,14 @@ def main() -> None:
     print(f"warehouse route graph ({len(graph_bytes)} bytes), field {BOUNDS} at {SPACING} m, "
           f"{args.obstacles} pillars, {args.repeats} repeats")
     print(f"{'options':<34} {'edges':>5} {'blocked':>7} {'cold ms':>8} {'warm med':>8} "
-          f"{'warm p90':>8} {'warm max':>8} {'core med':>8}")
+          f"{'warm p90':>8} {'warm max':>8} {'core*':>8}")
     for row in rows:
         name = "&".join(f"{k}={v}" for k, v in row["options"].items()) or "(defaults)"
         print(f"{name:<34} {row['edges']:>5} {row['blocked']:>7} {row['cold_ms']:>8.1f} "
               f"{row['warm']['median_ms']:>8.1f} {row['warm']['p90_ms']:>8.1f} "
-              f"{row['warm']['max_ms']:>8.1f} {row['core']['median_ms']:>8.1f}")
+              f"{row['warm']['max_ms']:>8.1f} {row['core_uncached']['median_ms']:>8.1f}")
+    print("core*: median of parse + score + annotate in-process, making the free space each "
+          "time (the service keeps it)")
     print(f"wrote {out_path.relative_to(ROOT)}")
 
 

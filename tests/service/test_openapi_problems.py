@@ -15,7 +15,7 @@ from service.admission import HeavyPool, overloaded
 from service.auth import key_digest
 from service.openapi_problems import CODES, OPERATIONS
 from service.problems import ServiceError
-from service.schemas import ProblemCode
+from service.schemas import ROUTE_GRAPH_EXAMPLE, ProblemCode
 from tests.service.conftest import BLOCK, field_body, plan_body, upload
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -55,6 +55,9 @@ def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]
         "roadmap_status": ("GET", f"{base}/roadmaps/unknown", {}),
         "cancel_build": ("DELETE", f"{base}/roadmaps/unknown", {}),
         "render": ("GET", f"{base}/render.png?start=1,1&goal=9,9&width=200", {}),
+        "score_route_graph": ("POST", f"{base}/route_graph", {
+            "content": json.dumps(ROUTE_GRAPH_EXAMPLE),
+            "headers": {"content-type": "application/geo+json"}}),
         "healthz": ("GET", "/healthz", {}),
         "readyz": ("GET", "/readyz", {}),
         "metrics": ("GET", "/metrics", {}),

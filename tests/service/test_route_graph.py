@@ -105,8 +105,8 @@ def test_edges_through_obstacles_or_out_of_bounds_are_blocked_at_a_large_finite_
     assert blocked == [True, True, False, True]
     assert [e["properties"]["cost"] for e in out if e["properties"]["metadata"]["blocked"]] \
         == [1e30] * 3
-    # A robot of radius 0.6 m also clips the obstacle from the north edge? No: x = 9 is 4 m
-    # away. It does block the east-west corridor at y = 1, as before.
+    # A robot of radius 0.6 m blocks the same edges (the north edge, at x = 9, is 4 m from
+    # the obstacle); one of 4.5 m reaches it too.
     wide = edges_of(score(client, field_id, graph, clearance=0.6).json())
     assert [e["properties"]["metadata"]["blocked"] for e in wide] == blocked
     wider = edges_of(score(client, field_id, graph, clearance=4.5).json())

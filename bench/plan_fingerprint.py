@@ -3,8 +3,10 @@ change that must not change behaviour (a refactor) and compare the two files bit
 
 Each scene (the paper's four static ones and the swapping lanes) is planned for a fixed set
 of start/goal pairs (social, naive, capped at 1.2 x the naive length, unrefined), a 6 x 6
-cost matrix and a shortest-path tree; every float array of the answers is hashed exactly
-(its bytes) and a few figures are kept readable. Writes ``bench/results/plan_fingerprint.json``
+cost matrix and a shortest-path tree; every float array of the answers (paths, profiles,
+matrices, trees) is hashed exactly (its bytes), and the totals, the detour outcome (its
+lower bound aside: a bound, not an answer) and the matrix's problems are kept readable. It
+runs on trees from before core's packages too. Writes ``bench/results/plan_fingerprint.json``
 (or the path given) and prints one line per scene.
 
     .venv/bin/python bench/plan_fingerprint.py [out.json]
@@ -21,7 +23,10 @@ from pathlib import Path
 import numpy as np
 
 from core import FreeSpace, Objective, Planner, RoadmapParams, TreeDirection
-from core.paper import SCENARIOS, TIME_SCENARIOS
+try:
+    from core.paper import SCENARIOS, TIME_SCENARIOS
+except ImportError:  # a tree from before core's packages (to compare against)
+    from core.scenarios import SCENARIOS, TIME_SCENARIOS
 
 SAMPLES = 3000
 OUT = Path(__file__).parent / "results" / "plan_fingerprint.json"
@@ -77,12 +82,20 @@ def fingerprint(name: str, scene) -> dict:
                                  "totals": totals_row(r.totals),
                                  "baseline_totals": totals_row(r.baseline),
                                  "roadmap_objective": r.roadmap_objective,
-                                 "profile": digest(r.profile.t, r.profile.speed)})
+                                 "refined": r.refined,
+                                 "profile": digest(r.profile.s, r.profile.t, r.profile.x,
+                                                   r.profile.y, r.profile.speed,
+                                                   r.profile.invasiveness_rate,
+                                                   r.profile.invasiveness),
+                                 "detour": None if r.detour is None else [
+                                     r.detour.detour, r.detour.multiplier, r.detour.binding,
+                                     r.detour.naive_only, r.detour.searches]})
                 answers[key] = rows
     for depart in departures:
         m = planner.matrix(extra, extra[::-1], roadmap=params, depart_at=depart)
-        answers[f"matrix/depart_at={depart}"] = digest(m.objective, m.invasiveness,
-                                                       m.duration, m.length)
+        answers[f"matrix/depart_at={depart}"] = [
+            digest(m.objective, m.invasiveness, m.duration, m.length), m.trees_grown,
+            [(p.side, p.index, type(p.error).__name__) for p in m.problems]]
     if not planner.time_dependent:
         tree = planner.tree(scene.goal, TreeDirection.TO_ROOT, params)
         answers["tree"] = digest(tree.weight, tree.parent, tree.criteria)

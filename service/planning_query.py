@@ -41,14 +41,14 @@ class PlanningQuery:
 
     def __init__(self, rt: Runtime, field_id: str, options: PlanOptions) -> None:
         self.rt, self.field_id, self.options = rt, field_id, options
-        known = (None if options.roadmap_id is None
-                 else rt.ready_params(field_id, options.roadmap_id))
-        # Checked now (a bad option is a 422 before any work); a roadmap_id this replica does
-        # not know ready is looked up in the store on the heavy thread.
-        self._args = (self._arguments(known) if options.roadmap_id is None or known is not None
-                      else None)
-        if self._args is None:
+        # Checked now (a bad option is a 422 before any work); a roadmap_id is looked up in
+        # the store on the heavy thread (a plan's warm path first asks what this replica
+        # knows to be ready).
+        if options.roadmap_id is None:
+            self._args: dict[str, Any] | None = self._arguments(None)
+        else:
             plan_arguments(options, rt.settings, RoadmapParams())  # only to check the options
+            self._args = None
 
     # -- the requests -------------------------------------------------------------------------
     async def plan(self, start: Sequence[float], goal: Sequence[float],
@@ -56,14 +56,17 @@ class PlanningQuery:
         """The best path from start to goal (:meth:`core.Planner.plan`). A plan whose trees
         are cached (about a millisecond) is answered on the event loop: warm_plan holds what
         it finds and answers None rather than compute."""
-        warm = self.rt.cached_planner(self.field_id) if self._args is not None else None
+        args = self._args
+        if args is None:  # a roadmap_id: warm only if this replica knows it ready
+            known = self.rt.ready_params(self.field_id, self.options.roadmap_id)
+            args = None if known is None else self._arguments(known)
+        warm = self.rt.cached_planner(self.field_id) if args is not None else None
         if warm is not None:
-            result = warm.warm_plan(start, goal, **for_field(self._args, warm.field,
-                                                             self.options))
+            result = warm.warm_plan(start, goal, **for_field(args, warm.field, self.options))
             if result is not None:
                 return format(result)
         return await self._heavy(lambda planner, args: format(
-            planner.plan(start, goal, **args)))
+            planner.plan(start, goal, **args)), args)
 
     async def plan_many(self, pairs: Sequence[tuple[Sequence[float], Sequence[float]]],
                         format: Callable[[list[PlanResult | PlanningError]], T]) -> T:
@@ -94,18 +97,21 @@ class PlanningQuery:
             depart_at=args["depart_at"])))
 
     # -- where the work runs --------------------------------------------------------------------
-    async def _heavy(self, work: Callable[[Planner, dict[str, Any]], T]) -> T:
+    async def _heavy(self, work: Callable[[Planner, dict[str, Any]], T],
+                     args: dict[str, Any] | None = None) -> T:
         """``work(planner, args)`` on a heavy thread, once the field is decoded (a decode
         waiting for memory waits here, holding no thread; an unknown or too large field is
         answered before one is taken). The field is not held meanwhile: a queued request
-        must not keep alive one that the cache evicts."""
+        must not keep alive one that the cache evicts. A ``roadmap_id`` not resolved yet is
+        looked up first (its 404 or 409 before the planner decodes anything)."""
         cancellation = Cancellation()  # cancelled by the pool if it answers 504
+        args = args or self._args
 
         def run() -> T:
-            planner = self.rt.planner(self.field_id, cancellation)
-            args = self._args or self._arguments(
+            resolved = args or self._arguments(
                 self.rt.roadmap_params_of(self.field_id, self.options.roadmap_id))
-            return work(planner, for_field(args, planner.field, self.options))
+            planner = self.rt.planner(self.field_id, cancellation)
+            return work(planner, for_field(resolved, planner.field, self.options))
 
         await self.rt.field_async(self.field_id)
         return await self.rt.heavy.run(run, cancellation=cancellation)

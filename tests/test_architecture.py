@@ -88,20 +88,26 @@ def module_name(path: Path) -> str:
     return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
 
 
-def _type_checking_block(node: ast.AST) -> bool:
-    return isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test)
+def _type_checking_only(node: ast.AST) -> list[ast.stmt]:
+    """The statements of ``if TYPE_CHECKING:`` (or ``typing.TYPE_CHECKING``) that never run:
+    its body only (an ``else`` runs)."""
+    if isinstance(node, ast.If) and ast.unparse(node.test) in ("TYPE_CHECKING",
+                                                              "typing.TYPE_CHECKING"):
+        return node.body
+    return []
 
 
 def imports_of(path: Path, modules: set[str]) -> set[str]:
     """The modules of ``modules`` that ``path`` imports anywhere (inside functions too),
-    each import resolved to the deepest module it names. Imports under ``if TYPE_CHECKING``
-    are left out: they never run, and a module's type hints may name the class that calls
-    it (the planner and the parts it delegates to)."""
+    each import resolved to the deepest module it names, with the packages above it that
+    importing it runs (``import a.b.c`` runs ``a/b/__init__``) unless they hold ``path``.
+    The body of ``if TYPE_CHECKING:`` is left out: it never runs, and a module's type hints
+    may name the class that calls it (the planner and the parts it delegates to)."""
     name = module_name(path)
     package = name if path.name == "__init__.py" else name.rpartition(".")[0]
     tree = ast.parse(path.read_text())
-    skipped = {id(n) for block in ast.walk(tree) if _type_checking_block(block)
-               for n in ast.walk(block)}
+    skipped = {id(n) for block in ast.walk(tree) for statement in _type_checking_only(block)
+               for n in ast.walk(statement)}
     found: set[str] = set()
     for node in ast.walk(tree):
         if id(node) in skipped:
@@ -119,8 +125,10 @@ def imports_of(path: Path, modules: set[str]) -> set[str]:
         for target in targets:
             while target and target not in modules:
                 target = target.rpartition(".")[0]
-            if target and target != name:
-                found.add(target)
+            while target in modules:  # the module, then each package above it
+                if target != name and not (name + ".").startswith(target + "."):
+                    found.add(target)
+                target = target.rpartition(".")[0]
     return found
 
 
@@ -146,14 +154,38 @@ def test_no_module_of_core_or_the_service_imports_itself_through_others():
     assert import_cycles() == []
 
 
+def write_tree(root: Path, files: dict[str, str]) -> None:
+    for relative, body in files.items():
+        path = root / relative
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(body + "\n")
+
+
 def test_the_cycle_finder_finds_a_ring(tmp_path, monkeypatch):
-    """The finder itself, on a made-up tree: a -> b -> c -> a is one ring, d outside it."""
-    for name, body in {"a": "from core import b", "b": "import core.c",
-                       "c": "def f():\n    from core.a import x", "d": "from core import a"}.items():
-        (tmp_path / "core").mkdir(exist_ok=True)
-        (tmp_path / "core" / f"{name}.py").write_text(body + "\n")
-    (tmp_path / "service").mkdir()
+    """The finder itself, on made-up trees: a -> b -> c -> a is one ring (d outside it); a
+    package's __init__ runs when a module below it is imported; an ``else`` beside
+    ``if TYPE_CHECKING`` runs, its body does not."""
+    write_tree(tmp_path, {"core/a.py": "from core import b", "core/b.py": "import core.c",
+                          "core/c.py": "def f():\n    from core.a import x",
+                          "core/d.py": "from core import a", "service/__init__.py": ""})
     monkeypatch.setattr(__import__(__name__, fromlist=["ROOT"]), "ROOT", tmp_path)
+    assert import_cycles() == [["core.a", "core.b", "core.c"]]
+
+    parents = tmp_path / "parents"
+    write_tree(parents, {"core/__init__.py": "", "service/__init__.py": "",
+                         "service/a.py": "from service.store.base import x",
+                         "service/store/__init__.py": "import service.b",
+                         "service/store/base.py": "", "service/b.py": "import service.a"})
+    monkeypatch.setattr(__import__(__name__, fromlist=["ROOT"]), "ROOT", parents)
+    assert import_cycles() == [["service.a", "service.b", "service.store"]]
+
+    typed = tmp_path / "typed"
+    write_tree(typed, {"core/__init__.py": "", "service/__init__.py": "",
+                       "core/a.py": "import core.b",
+                       "core/b.py": "from typing import TYPE_CHECKING\nif TYPE_CHECKING:\n"
+                                    "    import core.a\nelse:\n    import core.c",
+                       "core/c.py": "if not TYPE_CHECKING:\n    import core.a"})
+    monkeypatch.setattr(__import__(__name__, fromlist=["ROOT"]), "ROOT", typed)
     assert import_cycles() == [["core.a", "core.b", "core.c"]]
 
 

@@ -7,7 +7,7 @@ that numba knows where to cache them.
 
 from core.compute.cache import ByteLRUCache, CacheStats
 from core.compute.cancel import Cancellation
-from core.compute.kernel_cache import KernelCache, kernel_cache
+from core.compute.numba_cache import KernelCache, kernel_cache
 from core.compute.threads import in_parallel
 
 __all__ = ["ByteLRUCache", "CacheStats", "Cancellation", "KernelCache", "in_parallel",

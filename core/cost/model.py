@@ -97,7 +97,7 @@ def optimal_speed(density: np.ndarray, mean_square_speed: np.ndarray, model: Cos
     density = np.asarray(density, dtype=np.float64)
     lam = model.time_weight
     if lam > 0:
-        with np.errstate(divide="ignore"):
+        with np.errstate(divide="ignore", over="ignore"):  # a subnormal density: inf, the limit
             extra = np.where(density > 0, lam / np.where(density > 0, density, 1.0), np.inf)
         squared = mean_square_speed + extra
     else:

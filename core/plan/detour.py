@@ -16,8 +16,9 @@ the two) or proves the line an edge of the lower convex hull of (length, weight)
 paths, and the search stops. It takes a handful of Dijkstras (each cached as a tree).
 
 The duality gap is closed by keeping the best path within the cap met during the whole
-search, not only the last one; every search also gives a lower bound (relaxed weight - mu *
-budget) on the best capped weight, reported so a caller can see how far from optimal the
+search, not only the last one; every search also gives a lower bound (weight + mu * (length -
+budget) of the path it found, at most the best capped weight met) on the best capped weight,
+reported so a caller can see how far from optimal the
 answer can be (zero when the optimum is a hull vertex, usually small otherwise).
 """
 

@@ -102,12 +102,12 @@ def test_an_unwritable_numba_cache_dir_is_named_in_a_warning():
          "format='%(levelname)s %(name)s: %(message)s'); import core"],
         capture_output=True, text=True, env=env, cwd=ROOT, timeout=120)
     assert done.returncode == 0, done.stderr[-3000:]
-    assert "WARNING core.compute.kernel_cache: NUMBA_CACHE_DIR /proc/crowdpath-no-such-cache is not " \
+    assert "WARNING core.compute.numba_cache: NUMBA_CACHE_DIR /proc/crowdpath-no-such-cache is not " \
            "writable" in done.stderr, done.stderr[-3000:]
 
 
 def test_the_cache_in_use_is_described():
-    from core.compute.kernel_cache import kernel_cache
+    from core.compute.numba_cache import kernel_cache
 
     cache = kernel_cache()
     assert cache.kind in ("NUMBA_CACHE_DIR", "beside the sources", "user's cache directory",

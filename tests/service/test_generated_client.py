@@ -327,12 +327,17 @@ def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, t
         # so the reads start once the metrics show the plan running; on a busy machine the
         # window may still close first, so try a few seeds.
         for seed in range(8):
+            # The previous seed's cancelled work may still hold the thread: start from a quiet
+            # pool, so the 503 seen below is this seed's plan holding it.
+            wait_for(lambda: heavy_load(c) == (0.0, 0.0) or None, 120, 0.05,
+                     "the heavy pool to go quiet")
+            answers.clear()
             slow = threading.Thread(target=lambda seed=seed: answers.append(plan.sync_detailed(
                 fid, client=c, body=models.PlanRequest.from_dict(
                     {"start": [1, 1], "goal": [9, 9],
                      "roadmap": {"samples": SLOW_SAMPLES, "seed": 100 + seed}}))))
             slow.start()
-            while slow.is_alive() and heavy_running(c) == 0:
+            while slow.is_alive() and heavy_load(c)[0] == 0:
                 time.sleep(0.01)
             while slow.is_alive() and refused is None:
                 r = npz.sync_detailed(fid, client=c)
@@ -351,10 +356,11 @@ def test_a_504_and_a_503_reach_the_caller_as_typed_problems(generated, models, t
         assert timed_out.parsed.code is models.ProblemCode.TIMEOUT
 
 
-def heavy_running(client) -> float:
-    """The service's count of heavy requests running, from its metrics."""
+def heavy_load(client) -> tuple[float, float]:
+    """The service's heavy requests (running, queued), from its metrics."""
     text = client.get_httpx_client().get("/metrics").text
-    return float(re.search(r"^crowdpath_heavy_running (\S+)$", text, re.M).group(1))
+    return tuple(float(re.search(rf"^crowdpath_heavy_{name} (\S+)$", text, re.M).group(1))
+                 for name in ("running", "queued"))
 
 
 def load_example(generated) -> ModuleType:

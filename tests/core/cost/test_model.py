@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from core import CostModel, InvalidParameterError, integrate_segments, optimal_speed
@@ -255,6 +255,8 @@ def test_pieces_follow_each_axis_so_thin_cells_do_not_explode_the_work():
 
 # -- one arithmetic: the array form and the compiled form of the cost per metre agree exactly
 @settings(max_examples=200, deadline=None)
+# A subnormal density makes lambda / rho overflow to inf: the limit, max_speed, in both forms.
+@example(5e-324, 0.0, 0.0, 0.0, 0.0, (0.2, 1.2, 0.3))
 @given(st.floats(0.0, 8.0), st.floats(-3.0, 3.0), st.floats(-3.0, 3.0), st.floats(0.0, 2.0),
        st.floats(-math.pi, math.pi), st.sampled_from([(0.05, None, 0.0), (0.1, 1.5, 0.0),
                                                       (0.2, 1.2, 0.3)]))

@@ -10,7 +10,7 @@ The kernels then work but are compiled in every process (about a minute on two c
 a warning says, with the fix.
 
 Imported by ``core/__init__.py`` before any kernel module. The choice is logged through
-:mod:`logging` (logger ``core.compute.kernel_cache``) and described by :func:`kernel_cache`.
+:mod:`logging` (logger ``core.compute.numba_cache``) and described by :func:`kernel_cache`.
 """
 
 from __future__ import annotations
@@ -47,7 +47,8 @@ class KernelCache:
     ``kind``: ``NUMBA_CACHE_DIR``, ``beside the sources``, ``user's cache directory``,
     ``not cached`` (a temporary directory of this process, removed at exit) or
     ``numba's locators`` (``NUMBA_CACHE_LOCATOR_CLASSES`` chooses; nothing checked).
-    ``path``: the directory of core's kernels, if known."""
+    ``path``: the cache directory of ``core.cost``'s kernels, if known (each package of
+    core has its own, of the same kind: beside its sources, or under the same root)."""
 
     kind: str
     path: str | None
@@ -87,7 +88,9 @@ def _choose() -> KernelCache:
     if config.CACHE_LOCATOR_CLASSES:
         log.info("compiled kernels cached where NUMBA_CACHE_LOCATOR_CLASSES says")
         return KernelCache("numba's locators", None)
-    source = str(Path(__file__).resolve())
+    # A module with kernels stands for all of them: each package of core caches its kernels
+    # beside its own sources, all in one install, so one is writable where any is.
+    source = str(_CORE / "cost" / "model.py")
     tried = []
     for locator_class in caching.CacheImpl._locator_classes:
         if locator_class is _ProcessCacheLocator:

@@ -75,3 +75,11 @@ class CancelledError(PlanningError):
     """A computation stopped because its caller cancelled it (see :mod:`core.compute.cancel`)."""
 
     code = "cancelled"
+
+
+class InvalidMapError(PlanningError):
+    """A robot site's occupancy map (a Nav2 map_server YAML and its image) cannot be read:
+    a YAML key is missing or out of range, the mode is unknown, the origin is rotated or the
+    image is unreadable. ``parameter`` names the key (``"yaml.resolution"``) or ``"image"``."""
+
+    code = "invalid_map"

@@ -43,6 +43,7 @@ CORE_ERRORS: dict[str, tuple[int, str]] = {
     "no_path": (422, "No path between start and goal"),
     "limit_exceeded": (413, "Request exceeds a limit"),
     "invalid_tracks": (422, "Invalid pedestrian tracks"),
+    "invalid_map": (422, "Invalid occupancy map"),
     "planning_error": (422, "Planning failed"),
     # Only raised after the request was answered 504 (the pool cancels work it gave up on).
     "cancelled": (504, "Request took too long"),

@@ -86,7 +86,7 @@ def cmd_plan(args: argparse.Namespace) -> int:
 
     settings = Settings()
     try:
-        field, _ = parse_json_field(Path(args.field).read_bytes(), settings)
+        field, _, _ = parse_json_field(Path(args.field).read_bytes(), settings)
         request = PlanRequest(start=args.start, goal=args.goal,
                               planner=args.planner, refine=args.refine,
                               roadmap={"samples": args.samples, "seed": args.seed},

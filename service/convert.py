@@ -32,6 +32,7 @@ from service.decoding import check_decodable
 from service.problems import ServiceError, core_problem, limit_exceeded, validation_problem
 from service.schemas import FieldUpload, Obstacles, PlanOptions, ProfileSpec, RoadmapSpec, RobotSpec
 from service.settings import Settings
+from service.sites import Site, require_site
 from service.store import FieldRecord, now
 from service.store.base import decoded_nbytes
 
@@ -91,11 +92,12 @@ def check_size(settings: Settings, shape: tuple[int, ...], obstacles: list,
     check_decodable(settings, decoded_nbytes(tuple(shape), vertices, polygons), grid_pointer)
 
 
-def field_from_upload(upload: FieldUpload, settings: Settings
+def field_from_upload(upload: FieldUpload, settings: Settings, site: Site | None = None
                       ) -> CrowdField | TimeDependentField:
-    """Build (and so validate) the core field of a JSON upload."""
+    """Build (and so validate) the core field of a JSON upload; on a map's ``site`` (the
+    upload's map_id), over the map's bounds with its walls among the obstacles."""
     try:
-        return _field_from_upload(upload, settings)
+        return _field_from_upload(upload, settings, site)
     except InvalidObstacleError as exc:
         if upload.obstacles is not None and not isinstance(upload.obstacles, list):
             exc.parameter = "obstacles"  # one geometry, not a list: no index in the pointer
@@ -110,9 +112,33 @@ def _grid_shape(grid: list, timed: bool) -> tuple[int, ...]:
     return (len(grid), max((len(r) if isinstance(r, list) else 1) for r in grid))
 
 
-def _field_from_upload(upload: FieldUpload, settings: Settings
+def upload_site(upload: Any, sites: dict[str, Site] | None) -> Site | None:
+    """The map an upload (of fields or an estimate) is made on, or None; 422 naming
+    /map_id when it gives bounds too, naming /bounds when it gives neither, 404 for a map
+    the tenant does not have."""
+    if upload.map_id is None:
+        return None
+    if upload.bounds is not None:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "/map_id: give map_id or bounds, not both (a field on a map "
+                           "spans the map's bounds)", "/map_id",
+                           errors=[{"pointer": "/map_id", "detail": "map_id and bounds "
+                                    "both given"}])
+    return require_site(sites, upload.map_id)
+
+
+def _field_from_upload(upload: FieldUpload, settings: Settings, site: Site | None
                        ) -> CrowdField | TimeDependentField:
     obstacles = geometries_to_polygons(upload.obstacles)
+    bounds = upload.bounds
+    if site is not None:
+        bounds = list(site.bounds)
+        obstacles = obstacles + site.polygons()  # the given ones first: errors keep indices
+    elif bounds is None:
+        raise ServiceError(422, "validation_error", "Invalid request",
+                           "/bounds: give bounds ([xmin, ymin, xmax, ymax] m) or map_id",
+                           "/bounds", errors=[{"pointer": "/bounds",
+                                               "detail": "bounds or map_id is required"}])
     grids = [getattr(upload, name) for name in GRID_NAMES]
     timed = upload.times is not None
     if upload.period is not None and not timed:
@@ -129,9 +155,9 @@ def _field_from_upload(upload: FieldUpload, settings: Settings
         components = [FlowComponent(c.density, c.velocity_x, c.velocity_y, c.variance)
                       for c in upload.components]
         if timed:
-            return TimeDependentField.superpose(upload.bounds, upload.times, components,
+            return TimeDependentField.superpose(bounds, upload.times, components,
                                                 obstacles, upload.period)
-        return CrowdField.superpose(upload.bounds, components, obstacles)
+        return CrowdField.superpose(bounds, components, obstacles)
     missing = [n for n, g in zip(GRID_NAMES, grids) if g is None]
     if missing:
         raise ServiceError(422, "validation_error", "Invalid request",
@@ -139,9 +165,9 @@ def _field_from_upload(upload: FieldUpload, settings: Settings
                            "velocity_y and variance (or components)", f"/{missing[0]}")
     check_size(settings, _grid_shape(grids[0], timed), obstacles)
     if timed:
-        return TimeDependentField.from_grids(upload.bounds, upload.times, *grids,
+        return TimeDependentField.from_grids(bounds, upload.times, *grids,
                                              obstacles=obstacles, period=upload.period)
-    return CrowdField.from_grids(upload.bounds, *grids, obstacles=obstacles)
+    return CrowdField.from_grids(bounds, *grids, obstacles=obstacles)
 
 
 def load_json(body: bytes) -> Any:
@@ -232,8 +258,10 @@ def _positions(value: Any) -> int:
     return count
 
 
-def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
-    """A field from a JSON upload body (see :class:`FieldUpload`)."""
+def parse_json_field(body: bytes, settings: Settings, sites: dict[str, Site] | None = None
+                     ) -> tuple[CrowdField, str | None, Site | None]:
+    """A field from a JSON upload body (see :class:`FieldUpload`), its name and the map it
+    is on (one of ``sites``, the maps its map_id may name, looked up beforehand)."""
     data = load_json(body)
     if isinstance(data, dict) and data.get("obstacles") is not None:
         # Count vertices on the raw JSON: validating a huge polygon first costs too much.
@@ -242,7 +270,8 @@ def parse_json_field(body: bytes, settings: Settings) -> tuple[CrowdField, str |
         if count > limit:
             raise limit_exceeded("obstacle vertices", limit, count, "/obstacles")
     upload = validated(FieldUpload.model_validate, data)
-    return field_from_upload(upload, settings), upload.name
+    site = upload_site(upload, sites)
+    return field_from_upload(upload, settings, site), upload.name, site
 
 
 #: Characters of GeoJSON text an obstacle vertex may take in a .npz upload: ``[-1234.5678901,
@@ -257,7 +286,8 @@ def obstacle_text_limit(settings: Settings) -> int:
     return OBSTACLE_TEXT_CHARS_PER_VERTEX * settings.max_obstacle_vertices + OBSTACLE_TEXT_SLACK
 
 
-def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | None]:
+def parse_npz_field(body: bytes, settings: Settings, sites: dict[str, Site] | None = None
+                    ) -> tuple[CrowdField, str | None, None]:
     """A field as a .npz archive: arrays ``bounds`` (4,), ``density``, ``velocity_x``,
     ``velocity_y``, ``variance`` (ny, nx), optional 0-d string arrays ``name`` and
     ``obstacles`` (GeoJSON geometry or list, as JSON text)."""
@@ -322,7 +352,7 @@ def parse_npz_field(body: bytes, settings: Settings) -> tuple[CrowdField, str | 
     name = str(arrays["name"][()]) if "name" in arrays else None
     bounds = arrays["bounds"].reshape(-1).tolist()
     field = _npz_field(arrays, bounds, obstacles)
-    return field, name
+    return field, name, None  # (an archive names no map)
 
 
 def _npz_field(arrays: dict[str, np.ndarray], bounds: list,
@@ -386,10 +416,12 @@ def _obstacle_json(array: np.ndarray, settings: Settings) -> Any:
     return data
 
 
-def field_record(field: CrowdField | TimeDependentField, name: str | None) -> FieldRecord:
-    """The record to store of a field. A time-dependent field's grids are stacked (K, ny,
-    nx), with its ``times`` (K,) and ``period`` (one number, if any) as two more arrays, so
-    both stores keep it with no schema of their own."""
+def field_record(field: CrowdField | TimeDependentField, name: str | None,
+                 site: Site | None = None) -> FieldRecord:
+    """The record to store of a field (made on the map of ``site``, if given). A
+    time-dependent field's grids are stacked (K, ny, nx), with its ``times`` (K,) and
+    ``period`` (one number, if any) as two more arrays, so both stores keep it with no
+    schema of their own."""
     if isinstance(field, TimeDependentField):
         grids = {n: np.stack([getattr(s, n) for s in field.slices]) for n in GRID_NAMES}
         grids["times"] = np.asarray(field.times)
@@ -399,7 +431,24 @@ def field_record(field: CrowdField | TimeDependentField, name: str | None) -> Fi
         grids = {n: np.asarray(getattr(field, n)) for n in GRID_NAMES}
     obstacles = [shapely.geometry.mapping(p) for p in field.obstacles]
     return FieldRecord(field.digest, name, now(), tuple(field.bounds), grids,
-                       json.loads(json.dumps(obstacles)), field.nbytes)
+                       json.loads(json.dumps(obstacles)), field.nbytes,
+                       None if site is None else site.map_id,
+                       None if site is None else site.frame_id)
+
+
+def with_obstacles(field: CrowdField | TimeDependentField, extra: list
+                   ) -> CrowdField | TimeDependentField:
+    """The field with ``extra`` polygons (a map's walls) after its own obstacles (an
+    estimate's unsupported cells), validated again."""
+    if not extra:
+        return field
+    if isinstance(field, TimeDependentField):
+        grids = [np.stack([getattr(s, n) for s in field.slices]) for n in GRID_NAMES]
+        return TimeDependentField.from_grids(field.bounds, field.times, *grids,
+                                             obstacles=[*field.obstacles, *extra],
+                                             period=field.period)
+    return CrowdField.from_grids(field.bounds, *(getattr(field, n) for n in GRID_NAMES),
+                                 obstacles=[*field.obstacles, *extra])
 
 
 def field_from_record(record: FieldRecord) -> CrowdField | TimeDependentField:

@@ -39,12 +39,13 @@ from service.schemas import ProblemCode as C
 CODES: dict[C, tuple[int, str, bool]] = {
     C.malformed_json: (400, "the body is not valid JSON", False),
     C.malformed_npz: (400, "the body is not a readable .npz archive", False),
+    C.malformed_multipart: (400, "the body is not readable multipart/form-data", False),
     C.untrusted_host: (400, "the Host header is not one the service answers for", False),
     C.unauthorized: (401, "no API key, or an unknown one (when keys are configured)", False),
     C.forbidden: (403, "the key's role may not do this", False),
     C.cross_site_request: (403, "a write sent by a page of another site to an open service",
                            False),
-    C.not_found: (404, "no field (or roadmap) with this id", False),
+    C.not_found: (404, "no field (or roadmap, or map) with this id", False),
     C.build_lost: (503, "the replica building the roadmap stopped before it finished (a "
                    "failed build's error; POST the build again)", True),
     C.roadmap_not_ready: (409, "roadmap_id names a roadmap still queued or being built "
@@ -61,6 +62,8 @@ CODES: dict[C, tuple[int, str, bool]] = {
     C.invalid_obstacle: (422, "an obstacle is not a usable polygon", False),
     C.invalid_parameter: (422, "a parameter is out of its range for this field", False),
     C.invalid_tracks: (422, "the tracks cannot be read or used", False),
+    C.invalid_map: (422, "the map's YAML (pointer: /yaml/<key>) or image (/image) cannot "
+                    "be read by map_server's rules", False),
     C.out_of_bounds: (422, "a point is outside the field", False),
     C.blocked_point: (422, "a point is inside an obstacle", False),
     C.no_connection: (422, "a point cannot reach the roadmap", False),
@@ -113,9 +116,17 @@ PLANNING = [*WRITE, *JSON_BODY, *HEAVY, *POINTS, C.not_found, C.invalid_paramete
 OPERATIONS: dict[str, list[C]] = {
     "list_fields": [*READ, C.validation_error],
     "upload_field": [*WRITE, *JSON_BODY, *HEAVY, C.malformed_npz, C.invalid_field,
-                     C.invalid_obstacle, C.insufficient_storage],
+                     C.invalid_obstacle, C.not_found, C.insufficient_storage],
     "estimate": [*WRITE, *JSON_BODY, *HEAVY, C.invalid_tracks, C.invalid_parameter,
-                 C.invalid_field, C.insufficient_storage],
+                 C.invalid_field, C.not_found, C.insufficient_storage],
+    "upload_map": [*WRITE, C.malformed_multipart, C.unsupported_media_type,
+                   C.validation_error, C.limit_exceeded, C.request_timeout, *HEAVY,
+                   C.invalid_map, C.insufficient_storage],
+    "list_maps": [*READ, C.validation_error],
+    "get_map": [*READ, C.not_found],
+    "get_map_obstacles": [*READ, C.not_found],
+    "render_map": [*READ, *HEAVY, C.not_found],
+    "delete_map": [*WRITE, C.not_found, C.insufficient_storage],
     "get_field": [*READ, *HEAVY, C.not_found, C.validation_error, C.limit_exceeded],
     "get_field_npz": [*READ, *HEAVY, C.not_found],
     "delete_field": [*WRITE, C.not_found, C.insufficient_storage],

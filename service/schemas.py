@@ -155,6 +155,11 @@ class FlowComponentIn(Strict):
                                        "(m^2/s^2)")
 
 
+#: What a map id looks like: lower-case hex (32 digits today).
+MAP_ID_PATTERN = r"^[0-9a-f]{1,64}$"
+MapId = Annotated[str, Field(pattern=MAP_ID_PATTERN, max_length=64)]
+
+
 class FieldUpload(Strict):
     """A crowd flow field: grids on nodes spanning the bounds inclusively, row 0 at ymin and
     column 0 at xmin (node (i, j) at x = xmin + j (xmax - xmin) / (nx - 1), y = ymin + i
@@ -162,8 +167,12 @@ class FieldUpload(Strict):
 
     name: Label | None = Field(None, description="Label for people; not part of the id",
                                examples=["atrium, Monday rush"])
-    bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] = Field(
-        description="[xmin, ymin, xmax, ymax] in metres", examples=[[0, 0, 10, 10]])
+    bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] | None = Field(
+        None, description="[xmin, ymin, xmax, ymax] in metres; required unless map_id is "
+        "given", examples=[[0, 0, 10, 10]])
+    map_id: MapId | None = Field(
+        None, description="A stored occupancy map (POST /v1/maps) to put the field on, "
+        "instead of bounds: the bounds are the map's and its walls join the obstacles")
     density: Grid | GridStack | None = Field(
         None, description="people/m^2, ny rows of nx values; with times, K such grids "
         "(K, ny, nx)", examples=[[[1, 1], [1, 1]]])
@@ -206,6 +215,9 @@ class FieldSummaryOut(BaseModel):
     period: float | None = Field(None, description="A time-dependent field's period (s), "
                                  "or null")
     slices: int | None = Field(None, description="A time-dependent field's K slices, or null")
+    map_id: str | None = Field(None, description="The occupancy map the field was made on, "
+                               "or null")
+    frame_id: str | None = Field(None, description="That map's frame (e.g. map), or null")
 
 
 class FieldOut(FieldSummaryOut):
@@ -475,6 +487,7 @@ class ProblemCode(str, Enum):
     no_connection = "no_connection"
     no_path = "no_path"
     invalid_tracks = "invalid_tracks"
+    invalid_map = "invalid_map"
     planning_error = "planning_error"
     limit_exceeded = "limit_exceeded"  # 413
     cancelled = "cancelled"  # 504
@@ -482,6 +495,7 @@ class ProblemCode(str, Enum):
     validation_error = "validation_error"  # 422
     malformed_json = "malformed_json"  # 400
     malformed_npz = "malformed_npz"  # 400
+    malformed_multipart = "malformed_multipart"  # 400
     untrusted_host = "untrusted_host"  # 400
     unauthorized = "unauthorized"  # 401
     forbidden = "forbidden"  # 403
@@ -838,6 +852,10 @@ class EstimateRequest(Strict):
                                     description="Grid spacing, m (0.5)")
     bounds: Annotated[list[Coordinate], Field(min_length=4, max_length=4)] | None = Field(
         None, description="[xmin, ymin, xmax, ymax] m; default: the data's extent + 1 m")
+    map_id: MapId | None = Field(
+        None, description="A stored occupancy map (POST /v1/maps) to estimate on, instead of "
+        "bounds: the grid spans the map's bounds and the map's walls are the field's "
+        "obstacles")
     bandwidth: float | None = Field(None, gt=0, le=100, description="Kernel bandwidth, m; "
                                     "chosen by cross-validation if omitted")
     window: Annotated[list[FiniteFloat | None], Field(min_length=2, max_length=2)] | None = \
@@ -922,6 +940,55 @@ class EstimatedFieldOut(FieldSummaryOut):
     """The stored field, with how it was estimated."""
 
     estimate: EstimateSummaryOut
+
+
+class MapUpload(BaseModel):
+    """A Nav2 map_server map as multipart/form-data parts: the YAML file and the image it
+    names (PGM, PNG or BMP), and options."""
+
+    yaml: bytes = Field(json_schema_extra={"format": "binary"},
+                        description="The map's YAML file (image, resolution, origin, negate, "
+                        "occupied_thresh, free_thresh, optional mode)")
+    image: bytes = Field(json_schema_extra={"format": "binary"},
+                         description="The image file the YAML names (its path is not "
+                         "followed): PGM, PNG or BMP")
+    frame_id: str = Field("map", min_length=1, max_length=MAX_NAME_LENGTH,
+                          description="The map's TF frame, for people and robots (part of "
+                          "the id)")
+    unknown: Literal["obstacle", "free"] = Field(
+        "obstacle", description="What unknown pixels (-1) are to the robot (part of the id)")
+    name: str | None = Field(None, max_length=MAX_NAME_LENGTH, description="Label; not part "
+                             "of the id")
+    simplify: float | None = Field(None, gt=0, le=10, description="Smooth the obstacles' "
+                                   "pixel staircases by up to this many metres; obstacles "
+                                   "never lose a pixel (part of the id when given)")
+
+
+class MapOut(BaseModel):
+    """A stored occupancy map's metadata."""
+
+    id: str = Field(description="Content digest of the YAML, image, frame_id, unknown and "
+                    "simplify: the same upload always gets the same id")
+    name: str | None
+    frame_id: str
+    resolution: float = Field(description="Metres per pixel")
+    origin: list[float] = Field(description="[x, y] m: the lower-left corner of the image")
+    width: int = Field(description="Pixels per row")
+    height: int = Field(description="Rows of pixels")
+    bounds: list[float] = Field(description="[xmin, ymin, xmax, ymax] in metres")
+    free_area: float = Field(description="Area of the pixels the robot may cross, m^2")
+    obstacles: int = Field(description="Obstacle polygons (GET .../obstacles.geojson)")
+    mode: Literal["trinary", "scale", "raw"]
+    unknown: Literal["obstacle", "free"]
+    created: str = Field(description="Upload time, ISO 8601 UTC")
+    href: str
+
+
+class MapPage(BaseModel):
+    """One page of maps in upload order; pass ``next`` as ``after`` for the next page."""
+
+    items: list[MapOut]
+    next: str | None
 
 
 FieldOut.model_rebuild()

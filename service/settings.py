@@ -86,6 +86,10 @@ class Settings(BaseSettings):
         "Prometheus, GET /metrics).")
     max_body_bytes: int = Field(64 << 20, ge=1024, description="Largest request body.")
     max_grid_cells: int = Field(4_000_000, ge=4, description="Largest grid (nx * ny).")
+    max_map_pixels: int = Field(
+        25_000_000, ge=1, description="Largest occupancy map image (width x height "
+        "pixels, read from its header before any pixel is decoded); over it: 413. An upload's "
+        "body may take 4 bytes a pixel and a MiB more (within max_body_bytes).")
     max_obstacle_vertices: int = Field(200_000, ge=3, description="Most obstacle vertices.")
     max_samples: int = Field(200_000, ge=2, description="Largest roadmap (samples).")
     max_roadmap_edges: int = Field(

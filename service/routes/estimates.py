@@ -25,16 +25,18 @@ from core.estimate.tracks import (
     tracks_from_records,
 )
 from service.bodies import body_limit
-from service.convert import check_length, field_record, parse_body
-from service.problems import ServiceError, limit_exceeded
+from service.convert import check_length, field_record, parse_body, upload_site, with_obstacles
+from service.problems import ServiceError, limit_exceeded, not_found
 from service.routes.common import JSONResponse, is_json, media_type, writable_runtime
 from service.routes.fields import store_field, summary_json
 from service.runtime import Runtime
 from service.schemas import (
     EstimatedFieldOut,
     EstimateRequest,
+    MAP_ID_PATTERN,
     TrackFileFormat,
 )
+from service.sites import Site, site_of, sites_named_in
 from service.store import FieldRecord
 
 router = APIRouter(prefix="/v1", tags=["fields"])
@@ -114,6 +116,9 @@ async def estimate(
         "EstimateRequest.slice)"))] = None,
     period: Annotated[float | None, Query(gt=0, le=1e9, allow_inf_nan=False, description=(
         "files, with slice: times wrap around this period, s"))] = None,
+    map_id: Annotated[str | None, Query(pattern=MAP_ID_PATTERN, max_length=64, description=(
+        "files: a stored occupancy map to estimate on (its bounds, its walls as "
+        "obstacles)"))] = None,
 ) -> Response:
     """Estimate density, mean velocity and variance on a grid (kernel smoothing, bandwidth
     by cross-validation unless given) and store the field like an upload (201, or 200 if
@@ -123,7 +128,9 @@ async def estimate(
     kind = media_type(request)
     body = await request.body()
     if is_json(kind):
-        options = await rt.heavy.run(rt.parsing.run, _parse_json, body, rt.settings.max_tracks)
+        sites = await run_in_threadpool(sites_named_in, rt.store, body)
+        options = await rt.heavy.run(rt.parsing.run, _parse_json, body, rt.settings.max_tracks,
+                                     sites)
     elif kind in TEXT_TYPES:
         layout = format.value if format else ("csv" if kind == "text/csv" else "frames")
         if layout == "frames" and frame_interval is None:
@@ -132,7 +139,14 @@ async def estimate(
                                "0.4)", "/frame_interval")
         tracks = await rt.heavy.run(rt.parsing.run, _read_file, body, layout, frame_interval,
                                     header)
-        options = {"tracks": tracks, "cell_size": cell_size, "bounds": None,
+        site = None
+        if map_id is not None:
+            record = await run_in_threadpool(rt.store.get_map, map_id)
+            if record is None:
+                raise not_found("map", map_id)
+            site = site_of(record)
+        options = {"tracks": tracks, "cell_size": cell_size,
+                   "bounds": None if site is None else list(site.bounds), "site": site,
                    "bandwidth": bandwidth, "window": (window_from, window_to), "name": name,
                    "block_below": block_below, "observed": _observed_query(observed),
                    "max_gap": max_gap, "slice": slice, "period": period}
@@ -149,14 +163,18 @@ async def estimate(
                         headers={"ETag": tag, "Location": body_out["href"]})
 
 
-def _parse_json(body: bytes, max_tracks: int) -> dict[str, Any]:
+def _parse_json(body: bytes, max_tracks: int,
+                sites: dict[str, Site] | None = None) -> dict[str, Any]:
     """An estimate's JSON body as its options, the tracks as arrays (blocking; run in a
-    parse process for a large body, so everything here pickles)."""
+    parse process for a large body, so everything here pickles). ``sites``: the maps its
+    map_id may name, looked up beforehand."""
     req = parse_body(body, EstimateRequest, lambda data: check_length(
         data, "tracks", max_tracks, "tracks per estimate"))
+    site = upload_site(req, sites)
     tracks = tracks_from_records(t.model_dump() for t in req.tracks)
-    return {"tracks": tracks, "cell_size": req.cell_size,
-            "bounds": req.bounds, "bandwidth": req.bandwidth,
+    return {"tracks": tracks, "cell_size": req.cell_size, "site": site,
+            "bounds": req.bounds if site is None else list(site.bounds),
+            "bandwidth": req.bandwidth,
             "window": tuple(req.window) if req.window else (None, None), "name": req.name,
             "block_below": req.block_below,
             "observed": [i.root for i in req.observed] if req.observed else None,
@@ -194,7 +212,9 @@ def _estimate_record(options: dict[str, Any], rt: Runtime, cancellation: Cancell
                      ) -> tuple[Estimate | TimeEstimate, FieldRecord]:
     """The estimate and the record to store (blocking)."""
     est = _estimate(options, rt, cancellation)
-    record = field_record(est.field, options["name"])
+    site = options.get("site")
+    field = est.field if site is None else with_obstacles(est.field, site.polygons())
+    record = field_record(field, options["name"], site)
     record.grids["support"] = np.asarray(est.support)
     return est, record
 

@@ -36,6 +36,7 @@ from service.routes.common import (
 )
 from service.runtime import Runtime
 from service.schemas import FieldOut, FieldPage, FieldSummaryOut
+from service.sites import Site, sites_named_in
 from service.store import FieldRecord, FieldSummary
 
 router = APIRouter(prefix="/v1/fields", tags=["fields"])
@@ -52,7 +53,7 @@ def summary_json(s: FieldSummary) -> dict[str, Any]:
             "obstacle_count": s.obstacle_count, "created": iso(s.created),
             "href": f"/v1/fields/{s.id}",
             "time_range": None if s.time_range is None else list(s.time_range),
-            "period": s.period, "slices": s.slices}
+            "period": s.period, "slices": s.slices, "map_id": s.map_id, "frame_id": s.frame_id}
 
 
 def field_etag(body: dict[str, Any], include: str | None = None) -> str:
@@ -104,20 +105,28 @@ async def upload_field(request: Request, rt: Runtime = Depends(writable_runtime)
         raise ServiceError(415, "unsupported_media_type", "Unsupported content type",
                            f"send the field as application/json or application/x-npz, not "
                            f"{kind!r}")
-    record = await rt.heavy.run(rt.parsing.run, parse_record, body, parse, rt.settings)
+    record = await rt.heavy.run(parse_upload, rt, body, parse)
     created, summary, tag = await run_in_threadpool(store_field, rt, record)
     headers = {"ETag": tag, "Location": f"/v1/fields/{record.id}"}
     return JSONResponse(summary_json(summary), status_code=201 if created else 200,
                         headers=headers)
 
 
-def parse_record(body: bytes, parse, settings) -> FieldRecord:
+def parse_upload(rt: Runtime, body: bytes, parse) -> FieldRecord:
+    """The record to store of an upload body (blocking): the maps its map_id may name are
+    read from the store first, then the body is parsed, in a parse process if it is large."""
+    sites = sites_named_in(rt.store, body) if parse is parse_json_field else {}
+    return rt.parsing.run(parse_record, body, parse, rt.settings, sites)
+
+
+def parse_record(body: bytes, parse, settings, sites: dict[str, Site] | None = None
+                 ) -> FieldRecord:
     """The record to store of an upload body (blocking: parsing, validation, and the
     obstacles' GeoJSON, which takes ~0.5 s for 200 000 vertices)."""
-    field, name = parse(body, settings)
+    field, name, site = parse(body, settings, sites)
     refuse_unstorable(name, "/name", "name")  # (a JSON name is checked by its schema)
     check_area(field.bounds)  # else accepted, and every plan would blame the clearance
-    return field_record(field, name)
+    return field_record(field, name, site)
 
 
 def store_field(rt: Runtime, record: FieldRecord) -> tuple[bool, FieldSummary, str]:

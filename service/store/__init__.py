@@ -8,6 +8,8 @@ from service.store.base import (
     FieldRecord,
     FieldStore,
     FieldSummary,
+    MapRecord,
+    MapSummary,
     RoadmapRecord,
     StoreFull,
     StoreUnavailable,
@@ -16,7 +18,8 @@ from service.store.base import (
 )
 from service.store.sqlite import SqliteStore
 
-__all__ = ["FieldRecord", "FieldStore", "FieldSummary", "RoadmapRecord", "SqliteStore",
+__all__ = ["FieldRecord", "FieldStore", "FieldSummary", "MapRecord", "MapSummary",
+           "RoadmapRecord", "SqliteStore",
            "StoreFull", "StoreUnavailable", "TenantStore", "now", "open_store"]
 
 

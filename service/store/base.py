@@ -34,6 +34,10 @@ class FieldRecord:
     #: Memory the field takes once decoded (``CrowdField.nbytes``), in bytes: known from its
     #: metadata, before any grid is read (None: not known, see :func:`decoded_bytes_of`).
     decoded_bytes: int | None = None
+    #: The stored occupancy map the field was made on (its bounds, its walls among the
+    #: obstacles) and that map's frame, or None (records from before maps too).
+    map_id: str | None = None
+    frame_id: str | None = None
 
     @property
     def shape(self) -> tuple[int, int]:
@@ -62,6 +66,40 @@ class FieldSummary:
     #: Memory the field takes once decoded, in bytes (``CrowdField.nbytes``; for a record
     #: written before it was kept, estimated from its shape and obstacles the same way).
     decoded_bytes: int = 0
+    map_id: str | None = None
+    frame_id: str | None = None
+
+
+@dataclass(frozen=True)
+class MapSummary:
+    """A stored occupancy map's metadata: ``meta`` holds resolution (m/pixel), origin [x, y]
+    (m), width and height (pixels), bounds [xmin, ymin, xmax, ymax] (m), free_area (m^2),
+    obstacle_count, mode, unknown and simplify (m or None), as computed at upload."""
+
+    id: str
+    name: str | None
+    created: float
+    frame_id: str
+    meta: dict[str, Any]
+
+
+@dataclass(frozen=True)
+class MapRecord:
+    """A stored occupancy map: its summary's columns, the map_server YAML text and image
+    bytes as uploaded, and its obstacle polygons (GeoJSON geometries, m) as computed."""
+
+    id: str
+    name: str | None
+    created: float
+    frame_id: str
+    meta: dict[str, Any]
+    yaml_text: str
+    image: bytes
+    obstacles: list[dict[str, Any]]
+
+    @property
+    def summary(self) -> MapSummary:
+        return MapSummary(self.id, self.name, self.created, self.frame_id, self.meta)
 
 
 @dataclass(frozen=True)
@@ -102,6 +140,12 @@ class FieldStore(Protocol):
     def set_build_seconds(self, tenant: str, key: str, seconds: float) -> None: ...
     def get_roadmap(self, tenant: str, key: str) -> RoadmapRecord | None: ...
     def list_roadmaps(self, tenant: str, field_id: str) -> list[RoadmapRecord]: ...
+    def put_map(self, tenant: str, record: MapRecord) -> bool: ...
+    def get_map(self, tenant: str, map_id: str) -> MapRecord | None: ...
+    def get_map_summary(self, tenant: str, map_id: str) -> MapSummary | None: ...
+    def list_maps(self, tenant: str, limit: int,
+                  after: tuple[float, str] | None) -> list[MapSummary]: ...
+    def delete_map(self, tenant: str, map_id: str) -> bool: ...
     def ping(self) -> None: ...
     def probe_write(self) -> None: ...
     def close(self) -> None: ...
@@ -140,6 +184,8 @@ def field_meta(record: FieldRecord) -> str:
                             "obstacles": record.obstacles}
     if record.decoded_bytes is not None:
         meta["decoded_bytes"] = int(record.decoded_bytes)
+    if record.map_id is not None:
+        meta["map_id"], meta["frame_id"] = record.map_id, record.frame_id
     times = record.times
     if times is not None:  # a time-dependent field: its time axis, for summaries
         period = record.grids.get("period")
@@ -156,7 +202,8 @@ def summary_from_meta(ident: str, name: str | None, created: float, meta: str) -
     return FieldSummary(ident, name, created, tuple(parsed["bounds"]), tuple(parsed["shape"]),
                         len(parsed["obstacles"]),
                         None if time_range is None else tuple(time_range),
-                        parsed.get("period"), parsed.get("slices"), decoded_bytes_of(parsed))
+                        parsed.get("period"), parsed.get("slices"), decoded_bytes_of(parsed),
+                        parsed.get("map_id"), parsed.get("frame_id"))
 
 
 def record_from_row(ident: str, name: str | None, created: float, meta: str,
@@ -164,7 +211,26 @@ def record_from_row(ident: str, name: str | None, created: float, meta: str,
     """A field record from its columns and decoded grids."""
     parsed = json.loads(meta)
     return FieldRecord(ident, name, created, tuple(parsed["bounds"]), grids,
-                       parsed["obstacles"], decoded_bytes_of(parsed))
+                       parsed["obstacles"], decoded_bytes_of(parsed), parsed.get("map_id"),
+                       parsed.get("frame_id"))
+
+
+#: The columns of a map's summary, in the order :class:`MapSummary` takes them.
+MAP_COLUMNS = "id, name, created, frame_id, meta"
+
+
+def map_summary_from_row(row: tuple) -> MapSummary:
+    """A map's summary from its :data:`MAP_COLUMNS`."""
+    ident, name, created, frame_id, meta = row
+    return MapSummary(ident, name, created, frame_id, json.loads(meta))
+
+
+def map_record_from_row(row: tuple) -> MapRecord:
+    """A map's record from its :data:`MAP_COLUMNS`, YAML text, image and obstacles columns."""
+    *columns, yaml_text, image, obstacles = row
+    summary = map_summary_from_row(tuple(columns))
+    return MapRecord(summary.id, summary.name, summary.created, summary.frame_id,
+                     summary.meta, yaml_text, bytes(image), json.loads(obstacles))
 
 
 #: Bytes a decoded field holds per grid node (its four float64 grids) and per cell (its

@@ -26,11 +26,16 @@ from service.store.base import (
     PROBE_BYTES,
     FieldRecord,
     FieldSummary,
+    MAP_COLUMNS,
+    MapRecord,
+    MapSummary,
     ROADMAP_COLUMNS,
     RoadmapRecord,
     StoreFull,
     StoreUnavailable,
     field_meta,
+    map_record_from_row,
+    map_summary_from_row,
     now,
     pack_grids,
     record_from_row,
@@ -102,6 +107,22 @@ MIGRATIONS: list[str] = [
     # the builder completes it even if the plan that began it gives up.
     """
     ALTER TABLE builds ADD COLUMN wanted BOOLEAN NOT NULL DEFAULT false;
+    """,
+    # Occupancy maps (Nav2 map_server YAML and image) that fields are made on.
+    """
+    CREATE TABLE maps (
+        tenant TEXT NOT NULL,
+        id TEXT NOT NULL,
+        name TEXT,
+        frame_id TEXT NOT NULL,
+        created DOUBLE PRECISION NOT NULL,
+        meta TEXT NOT NULL,
+        yaml TEXT NOT NULL,
+        image BYTEA NOT NULL,
+        obstacles TEXT NOT NULL,
+        PRIMARY KEY (tenant, id)
+    );
+    CREATE INDEX maps_by_created ON maps (tenant, created, id);
     """,
 ]
 
@@ -279,6 +300,47 @@ class PostgresStore:
                           "WHERE tenant = %s AND field_id = %s ORDER BY created",
                           (tenant, field_id))
         return [roadmap_from_row(row) for row in rows]
+
+    # -- maps -------------------------------------------------------------------------------
+    def put_map(self, tenant: str, record: MapRecord) -> bool:
+        """Store an occupancy map unless the tenant has one with its id; True if it was new."""
+        with self.transaction() as conn:
+            cursor = conn.execute(
+                "INSERT INTO maps (tenant, id, name, frame_id, created, meta, yaml, image, "
+                "obstacles) VALUES (%s, %s, %s, %s, %s, %s, %s, %s, %s) ON CONFLICT DO NOTHING",
+                (tenant, record.id, record.name, record.frame_id, record.created,
+                 json.dumps(record.meta), record.yaml_text, record.image,
+                 json.dumps(record.obstacles)))
+            return cursor.rowcount == 1
+
+    def get_map(self, tenant: str, map_id: str) -> MapRecord | None:
+        rows = self._rows(f"SELECT {MAP_COLUMNS}, yaml, image, obstacles FROM maps "
+                          "WHERE tenant = %s AND id = %s", (tenant, map_id), binary=True)
+        return map_record_from_row(rows[0]) if rows else None
+
+    def get_map_summary(self, tenant: str, map_id: str) -> MapSummary | None:
+        rows = self._rows(f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = %s AND id = %s",
+                          (tenant, map_id))
+        return map_summary_from_row(rows[0]) if rows else None
+
+    def list_maps(self, tenant: str, limit: int,
+                  after: tuple[float, str] | None) -> list[MapSummary]:
+        """Maps in upload order, ``limit`` at most, after position (created, id)."""
+        if after is None:
+            rows = self._rows(f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = %s "
+                              "ORDER BY created, id LIMIT %s", (tenant, limit))
+        else:
+            rows = self._rows(
+                f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = %s AND "
+                "(created, id) > (%s, %s) ORDER BY created, id LIMIT %s",
+                (tenant, after[0], after[1], limit))
+        return [map_summary_from_row(row) for row in rows]
+
+    def delete_map(self, tenant: str, map_id: str) -> bool:
+        """Delete a map (fields made on it keep their copy of its bounds and walls)."""
+        with self.transaction() as conn:
+            return conn.execute("DELETE FROM maps WHERE tenant = %s AND id = %s",
+                                (tenant, map_id)).rowcount == 1
 
     def ping(self) -> None:
         self._rows("SELECT 1")

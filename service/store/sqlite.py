@@ -27,10 +27,15 @@ from service.store.base import (
     PROBE_BYTES,
     FieldRecord,
     FieldSummary,
+    MAP_COLUMNS,
+    MapRecord,
+    MapSummary,
     ROADMAP_COLUMNS,
     RoadmapRecord,
     StoreFull,
     field_meta,
+    map_record_from_row,
+    map_summary_from_row,
     now,
     pack_grids,
     record_from_row,
@@ -65,6 +70,19 @@ CREATE TABLE IF NOT EXISTS roadmaps (
 );
 CREATE INDEX IF NOT EXISTS roadmaps_by_field ON roadmaps (tenant, field_id);
 CREATE TABLE IF NOT EXISTS crowdpath_probe (id INTEGER PRIMARY KEY, data BLOB NOT NULL);
+CREATE TABLE IF NOT EXISTS maps (
+    tenant TEXT NOT NULL,
+    id TEXT NOT NULL,
+    name TEXT,
+    frame_id TEXT NOT NULL,
+    created REAL NOT NULL,
+    meta TEXT NOT NULL,
+    yaml TEXT NOT NULL,
+    image BLOB NOT NULL,
+    obstacles TEXT NOT NULL,
+    PRIMARY KEY (tenant, id)
+);
+CREATE INDEX IF NOT EXISTS maps_by_created ON maps (tenant, created, id);
 """
 
 log = logging.getLogger("crowdpath")
@@ -292,6 +310,46 @@ class SqliteStore:
         rows = self._read(f"SELECT {ROADMAP_COLUMNS} FROM roadmaps "
                           "WHERE tenant = ? AND field_id = ? ORDER BY created", (tenant, field_id))
         return [roadmap_from_row(row) for row in rows]
+
+    # -- maps -------------------------------------------------------------------------------
+    def put_map(self, tenant: str, record: MapRecord) -> bool:
+        """Store an occupancy map unless the tenant has one with its id; True if it was new."""
+        (count,) = self._write([(
+            "INSERT OR IGNORE INTO maps (tenant, id, name, frame_id, created, meta, yaml, "
+            "image, obstacles) VALUES (?, ?, ?, ?, ?, ?, ?, ?, ?)",
+            (tenant, record.id, record.name, record.frame_id, record.created,
+             json.dumps(record.meta), record.yaml_text, record.image,
+             json.dumps(record.obstacles)))])
+        return count == 1
+
+    def get_map(self, tenant: str, map_id: str) -> MapRecord | None:
+        rows = self._read(f"SELECT {MAP_COLUMNS}, yaml, image, obstacles FROM maps "
+                          "WHERE tenant = ? AND id = ?", (tenant, map_id))
+        return map_record_from_row(rows[0]) if rows else None
+
+    def get_map_summary(self, tenant: str, map_id: str) -> MapSummary | None:
+        rows = self._read(f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = ? AND id = ?",
+                          (tenant, map_id))
+        return map_summary_from_row(rows[0]) if rows else None
+
+    def list_maps(self, tenant: str, limit: int,
+                  after: tuple[float, str] | None) -> list[MapSummary]:
+        """Maps in upload order, ``limit`` at most, after position (created, id)."""
+        if after is None:
+            rows = self._read(f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = ? "
+                              "ORDER BY created, id LIMIT ?", (tenant, limit))
+        else:
+            rows = self._read(
+                f"SELECT {MAP_COLUMNS} FROM maps WHERE tenant = ? AND (created > ? "
+                "OR (created = ? AND id > ?)) ORDER BY created, id LIMIT ?",
+                (tenant, after[0], after[0], after[1], limit))
+        return [map_summary_from_row(r) for r in rows]
+
+    def delete_map(self, tenant: str, map_id: str) -> bool:
+        """Delete a map (fields made on it keep their copy of its bounds and walls)."""
+        (count,) = self._write([("DELETE FROM maps WHERE tenant = ? AND id = ?",
+                                 (tenant, map_id))])
+        return count == 1
 
     def ping(self) -> None:
         self._read("SELECT 1")

@@ -19,7 +19,7 @@ log = logging.getLogger("crowdpath")
 
 #: The store calls that write; every other call passes through unwatched.
 WRITES = frozenset(("put_field", "delete_field", "put_roadmap", "touch_roadmap",
-                    "set_build_seconds", "probe_write"))
+                    "set_build_seconds", "probe_write", "put_map", "delete_map"))
 
 
 class WriteHealth:

@@ -21,6 +21,10 @@ import yaml
 from PIL import Image, UnidentifiedImageError
 
 from core.errors import InvalidMapError, LimitExceededError
+from core.field.crowd import MAX_COORDINATE
+
+#: Largest pixel (m): a map's bounds must stay within the fields' coordinates.
+MAX_RESOLUTION = 1000.0
 
 #: The ROS OccupancyGrid values.
 FREE, OCCUPIED, UNKNOWN = 0, 100, -1
@@ -124,29 +128,32 @@ def read_parameters(yaml_text: bytes | str) -> MapParameters:
     if not isinstance(image, str) or not image:
         raise _bad("image", "must be the image's file name (a string)")
     resolution = _number(data, "resolution")
-    if not resolution > 0:
-        raise _bad("resolution", f"must be > 0 (metres per pixel), got {resolution}")
+    if not 0 < resolution <= MAX_RESOLUTION:
+        raise _bad("resolution", f"must be > 0 and at most {MAX_RESOLUTION:g} (metres per "
+                   f"pixel), got {resolution}")
     origin = _required(data, "origin")
     if (not isinstance(origin, list) or len(origin) != 3
-            or not all(_is_number(v) and math.isfinite(v) for v in origin)):
+            or not all(_finite(v) is not None for v in origin)):
         raise _bad("origin", "must be [x, y, yaw]: three finite numbers (m, m, rad)")
-    if float(origin[2]) != 0.0:
+    if max(abs(_finite(origin[0])), abs(_finite(origin[1]))) > MAX_COORDINATE:
+        raise _bad("origin", f"x and y must be within +-{MAX_COORDINATE:g} m")
+    if _finite(origin[2]) != 0.0:
         raise _bad("origin", f"yaw must be 0: rotated maps are not supported (got "
                    f"{origin[2]} rad); rotate the image instead")
     negate = _required(data, "negate")
     if isinstance(negate, bool):
         negated = negate
-    elif _is_number(negate) and negate in (0, 1):
+    elif isinstance(negate, int) and negate in (0, 1):
         negated = bool(negate)
     else:
-        raise _bad("negate", f"must be 0 or 1 (or a boolean), got {negate!r}")
+        raise _bad("negate", f"must be 0 or 1 (or a boolean), got {str(negate)[:40]!r}")
     occupied, free = _number(data, "occupied_thresh"), _number(data, "free_thresh")
     for key, value in (("occupied_thresh", occupied), ("free_thresh", free)):
         if not 0.0 <= value <= 1.0:
             raise _bad(key, f"must be within [0, 1], got {value}")
     mode = data.get("mode", "trinary")
     if mode not in MODES:
-        raise _bad("mode", f"must be one of {', '.join(MODES)}, got {mode!r}")
+        raise _bad("mode", f"must be one of {', '.join(MODES)}, got {str(mode)[:40]!r}")
     return MapParameters(image, resolution, (float(origin[0]), float(origin[1])), negated,
                          occupied, free, mode)
 
@@ -162,11 +169,24 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
+def _finite(value: Any) -> float | None:
+    """A YAML number as a finite float, or None (not a number, infinite, NaN, or an integer
+    too large for a float)."""
+    if not _is_number(value):
+        return None
+    try:
+        number = float(value)
+    except OverflowError:
+        return None
+    return number if math.isfinite(number) else None
+
+
 def _number(data: dict[str, Any], key: str) -> float:
     value = _required(data, key)
-    if not _is_number(value) or not math.isfinite(value):
-        raise _bad(key, f"must be a finite number, got {value!r}")
-    return float(value)
+    number = _finite(value)
+    if number is None:
+        raise _bad(key, f"must be a finite number, got {str(value)[:40]!r}")
+    return number
 
 
 def _bad(key: str, problem: str) -> InvalidMapError:

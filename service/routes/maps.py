@@ -45,6 +45,16 @@ MAP_BYTES_PER_PIXEL = 4
 MAX_YAML_BYTES = 64 << 10
 
 
+#: A whole map as the spec's example: a 6 x 4 plain (ASCII) PGM with a wall, 0.5 m pixels.
+MAP_EXAMPLE = {
+    "yaml": "image: example.pgm\nresolution: 0.5\norigin: [0.0, 0.0, 0]\nnegate: 0\n"
+            "occupied_thresh: 0.65\nfree_thresh: 0.196\n",
+    "image": "P2\n6 4\n255\n255 255 0 255 255 255\n255 255 0 255 255 255\n"
+             "255 255 0 255 255 255\n255 255 255 255 255 255\n",
+    "frame_id": "map",
+}
+
+
 def map_body_budget(settings: Settings) -> int:
     """The largest map upload body (bytes): the largest image allowed uncompressed, and
     room for the rest (within max_body_bytes, which bounds every route)."""
@@ -60,7 +70,7 @@ def invalid_part(pointer: str, detail: str) -> ServiceError:
     "", status_code=201, response_model=MapOut,
     responses={200: {"model": MapOut, "description": "Already stored (same id)"}},
     openapi_extra={"requestBody": {"required": True, "content": {"multipart/form-data": {
-        "schema": {"$ref": "#/components/schemas/MapUpload"}}}}},
+        "schema": {"$ref": "#/components/schemas/MapUpload"}, "example": MAP_EXAMPLE}}}},
     summary="Upload a Nav2 occupancy map",
 )
 @body_limit(map_body_budget)
@@ -94,9 +104,7 @@ async def read_parts(form: FormData) -> tuple[bytes, bytes, str, str, str | None
     """(yaml bytes, image bytes, frame_id, unknown, name, simplify) of an upload's form, or
     the 422 naming the part that is missing or wrong."""
     yaml_bytes = await _file_or_text(form, "yaml", MAX_YAML_BYTES)
-    image = await _file_or_text(form, "image", None)
-    if isinstance(form.get("image"), str):
-        raise invalid_part("/image", "image must be a file part (the image's bytes)")
+    image = await _file_or_text(form, "image", None)  # (a text part: a plain PGM, say)
     frame_id = _text(form, "frame_id", "map")
     if not frame_id:
         raise invalid_part("/frame_id", "frame_id must not be empty")

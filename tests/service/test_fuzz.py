@@ -106,6 +106,12 @@ OPERATIONS = [
     ("DELETE", "/v1/fields/{field_id}/roadmaps/{roadmap_id}"),
     ("GET", "/v1/fields/{field_id}/render.png"),
     ("GET", "/v1/fields/{field_id}/grids.npz"),
+    ("POST", "/v1/maps"),
+    ("GET", "/v1/maps"),
+    ("GET", "/v1/maps/{map_id}"),
+    ("DELETE", "/v1/maps/{map_id}"),
+    ("GET", "/v1/maps/{map_id}/obstacles.geojson"),
+    ("GET", "/v1/maps/{map_id}/render.png"),
     ("GET", "/healthz"),
     ("GET", "/readyz"),
     ("GET", "/metrics"),
@@ -176,12 +182,14 @@ class Seeded:
     bodies: list[dict[str, Any]]
     field_ids: list[str]
     roadmap_ids: list[str]
+    map_ids: list[str] = field(default_factory=list)
 
     def reseed(self) -> None:
-        """Upload the seed fields again (a fuzzed DELETE may have removed them)."""
+        """Upload the seed fields and map again (a fuzzed DELETE may have removed them)."""
         for body in self.bodies:
             r = self.client.post("/v1/fields", json=body, headers=self.headers)
             assert r.status_code in (200, 201), r.text
+        self.map_ids = [seed_map(self.client, self.headers)]
 
     def reset(self) -> None:
         """Back to the seeded store: every field deleted, the seeds uploaded again and their
@@ -203,7 +211,17 @@ def target(make_client, access) -> Seeded:
         assert r.status_code == 201, r.text
         ids.append(r.json()["id"])
     return Seeded(client, access.headers, bodies, ids,
-                  [build_roadmap(client, ids[0], access.headers)])
+                  [build_roadmap(client, ids[0], access.headers)],
+                  [seed_map(client, access.headers)])
+
+
+def seed_map(client: Any, headers: dict[str, str], column: int = 3) -> str:
+    """Upload a small occupancy map (a wall at ``column``); its id."""
+    from tests.service.test_openapi_problems import map_files
+
+    r = client.post("/v1/maps", files=map_files(column), headers=headers)
+    assert r.status_code in (200, 201), r.text
+    return r.json()["id"]
 
 
 def build_roadmap(client: TestClient, field_id: str, headers: dict[str, str]) -> str:
@@ -268,6 +286,8 @@ def test_operation_conforms_to_its_document(openapi, target, method, path):
     def run(data) -> None:
         known: dict[str, Any] = {}
         # Half the time, name a seeded field (and roadmap), else let schemathesis make one up.
+        if "map_id" in names and data.draw(st.booleans(), label="known map"):
+            known["map_id"] = data.draw(st.sampled_from(target.map_ids), label="map_id")
         if "field_id" in names and data.draw(st.booleans(), label="known field"):
             known["field_id"] = data.draw(st.sampled_from(target.field_ids), label="field_id")
             if "roadmap_id" in names and data.draw(st.booleans(), label="known roadmap"):
@@ -435,7 +455,8 @@ def cancelled_build(client: httpx.Client, field_id: str) -> str:
 
 
 def cli_config(field_id: str, roadmap_id: str, victim_id: str,
-               headers: dict[str, str], cancelled_id: str) -> str:
+               headers: dict[str, str], cancelled_id: str, map_id: str = "0" * 32,
+               victim_map_id: str = "1" * 32) -> str:
     """schemathesis.toml: every ``field_id`` and ``roadmap_id`` is the real field's and
     roadmap's, except DELETE's, which gets a field of its own to delete (so that the others
     keep theirs) and a cancelled build (so that the roadmap stays); ``headers`` on every
@@ -444,9 +465,12 @@ def cli_config(field_id: str, roadmap_id: str, victim_id: str,
         return "{ " + ", ".join(f'{k} = "{v}"' for k, v in values.items()) + " }"
 
     text = f"headers = {table(headers)}\n\n" if headers else ""
-    text += (f'[parameters]\nfield_id = "{field_id}"\nroadmap_id = "{roadmap_id}"\n\n'
+    text += (f'[parameters]\nfield_id = "{field_id}"\nroadmap_id = "{roadmap_id}"\n'
+             f'map_id = "{map_id}"\n\n'
              '[[operations]]\ninclude-name = "DELETE /v1/fields/{field_id}"\n'
              f'parameters = {{ field_id = "{victim_id}" }}\n\n'
+             '[[operations]]\ninclude-name = "DELETE /v1/maps/{map_id}"\n'
+             f'parameters = {{ map_id = "{victim_map_id}" }}\n\n'
              '[[operations]]\ninclude-name = "DELETE /v1/fields/{field_id}/roadmaps/{roadmap_id}"\n'
              f'parameters = {{ roadmap_id = "{cancelled_id}" }}\n')
     if headers:
@@ -495,9 +519,10 @@ def test_every_phase_reaches_every_operation_with_real_data(tmp_path, access_nam
                 roadmap = client.get(roadmap["href"]).json()
             assert roadmap["status"] == "ready", roadmap
             cancelled_id = cancelled_build(client, field_id)
+            map_id, victim_map_id = seed_map(client, {}, 3), seed_map(client, {}, 4)
         config = tmp_path / "schemathesis.toml"
         config.write_text(cli_config(field_id, roadmap["id"], victim_id, access.headers,
-                                     cancelled_id))
+                                     cancelled_id, map_id, victim_map_id))
         cassette = tmp_path / "cassette.yaml"
         command = [str(Path(sys.executable).with_name("schemathesis")), "--config-file", str(config),
                    "run", server.url + "/openapi.json", "--seed", str(cli_seed),

@@ -280,6 +280,46 @@ def test_render_answers_png_bytes(generated, models, client, field_id):
     assert half.code is models.ProblemCode.VALIDATION_ERROR and half.pointer == "/goal"
 
 
+# -- maps -------------------------------------------------------------------------------------
+def test_maps_upload_read_list_obstacles_render_and_delete(generated, models, client):
+    """A map as a multipart body (MapUpload of two Files), then every map operation."""
+    from tests.service.test_openapi_problems import map_files
+
+    File = types_module(generated).File
+    parts = map_files(4)
+    body = models.MapUpload(
+        yaml=File(payload=io.BytesIO(parts["yaml"][1]), file_name="m.yaml"),
+        image=File(payload=io.BytesIO(parts["image"][1]), file_name="m.png"),
+        frame_id="site", name="generated")
+    upload = operation(generated, "maps.upload_map").sync_detailed(client=client, body=body)
+    assert upload.status_code in (200, 201), upload.content
+    site = upload.parsed
+    assert isinstance(site, models.MapOut) and site.frame_id == "site"
+    assert site.bounds == [0.0, 0.0, 6.0, 4.0] and site.obstacles == 1
+
+    got = operation(generated, "maps.get_map").sync(site.id, client=client)
+    assert isinstance(got, models.MapOut) and got.id == site.id
+    page = operation(generated, "maps.list_maps").sync(client=client, limit=100)
+    assert isinstance(page, models.MapPage) and site.id in [m.id for m in page.items]
+    geojson = operation(generated, "maps.get_map_obstacles").sync_detailed(site.id,
+                                                                          client=client)
+    assert geojson.status_code == 200
+    assert json.loads(geojson.content)["type"] == "FeatureCollection"
+    picture = operation(generated, "maps.render_map").sync(site.id, client=client)
+    assert isinstance(picture, File) and picture.payload.read()[:8] == PNG_MAGIC
+
+    bad = operation(generated, "maps.upload_map").sync(client=client, body=models.MapUpload(
+        yaml=File(payload=io.BytesIO(b"image: m.png\n"), file_name="m.yaml"),
+        image=File(payload=io.BytesIO(parts["image"][1]), file_name="m.png")))
+    assert isinstance(bad, models.ProblemOut), bad
+    assert bad.code is models.ProblemCode.INVALID_MAP and bad.pointer == "/yaml/resolution"
+
+    delete = operation(generated, "maps.delete_map")
+    assert delete.sync_detailed(site.id, client=client).status_code == 204
+    gone = delete.sync(site.id, client=client)
+    assert isinstance(gone, models.ProblemOut) and gone.code is models.ProblemCode.NOT_FOUND
+
+
 # -- operations -------------------------------------------------------------------------------
 def test_probes_and_metrics(generated, client):
     assert operation(generated, "operations.healthz").sync_detailed(

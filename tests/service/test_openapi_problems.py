@@ -24,7 +24,30 @@ ROOT = Path(__file__).resolve().parents[2]
 PADDING = " " * (70 << 10)
 
 
-def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]]:
+def map_files(column: int = 3) -> dict[str, tuple[str, bytes]]:
+    """The multipart parts of a small occupancy map upload (a wall at ``column``)."""
+    import io
+
+    import numpy as np
+    from PIL import Image
+
+    pixels = np.full((8, 12), 255, dtype=np.uint8)
+    pixels[:, column] = 0
+    image = io.BytesIO()
+    Image.fromarray(pixels).save(image, format="PNG")
+    yaml_text = (b"image: m.png\nresolution: 0.5\norigin: [0, 0, 0]\nnegate: 0\n"
+                 b"occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    return {"yaml": ("m.yaml", yaml_text), "image": ("m.png", image.getvalue())}
+
+
+def upload_map(client, column: int = 3) -> str:
+    r = client.post("/v1/maps", files=map_files(column))
+    assert r.status_code in (200, 201), r.text
+    return r.json()["id"]
+
+
+def requests_of(field_id: str, spare_id: str, map_id: str = "0" * 32,
+                spare_map_id: str = "1" * 32) -> dict[str, tuple[str, str, dict]]:
     """A valid request of every operation: (method, path, httpx keyword arguments)."""
     base = f"/v1/fields/{field_id}"
     plan = {"json": plan_body(start=[1, 1], goal=[9, 9])}
@@ -55,6 +78,12 @@ def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]
         "roadmap_status": ("GET", f"{base}/roadmaps/unknown", {}),
         "cancel_build": ("DELETE", f"{base}/roadmaps/unknown", {}),
         "render": ("GET", f"{base}/render.png?start=1,1&goal=9,9&width=200", {}),
+        "upload_map": ("POST", "/v1/maps", {"files": map_files(5)}),
+        "list_maps": ("GET", "/v1/maps", {}),
+        "get_map": ("GET", f"/v1/maps/{map_id}", {}),
+        "get_map_obstacles": ("GET", f"/v1/maps/{map_id}/obstacles.geojson", {}),
+        "render_map": ("GET", f"/v1/maps/{map_id}/render.png", {}),
+        "delete_map": ("DELETE", f"/v1/maps/{spare_map_id}", {}),
         "healthz": ("GET", "/healthz", {}),
         "readyz": ("GET", "/readyz", {}),
         "metrics": ("GET", "/metrics", {}),
@@ -85,6 +114,7 @@ def test_operations_reaching_the_heavy_pool_answer_and_declare_its_refusals(
     client = make_client()
     field_id = upload(client, field_body("blob", obstacles=[BLOCK]))
     spare_id = upload(client, field_body("uniform"))
+    map_id, spare_map_id = upload_map(client, 1), upload_map(client, 2)
     operations = spec_operations(client)
 
     async def refuse(self, *args, **kwargs):
@@ -92,7 +122,8 @@ def test_operations_reaching_the_heavy_pool_answer_and_declare_its_refusals(
 
     monkeypatch.setattr(HeavyPool, "run", refuse)
     wrong = []
-    for name, (method, path, kwargs) in requests_of(field_id, spare_id).items():
+    for name, (method, path, kwargs) in requests_of(field_id, spare_id, map_id,
+                                                    spare_map_id).items():
         r = client.request(method, path, **kwargs)
         declared = operations[name]["responses"]
         if str(r.status_code) not in declared:

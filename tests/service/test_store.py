@@ -268,3 +268,61 @@ def test_existence_and_decoded_size_are_read_without_the_grids(store, reopen):
     assert again.get_field(TENANT, record.id).decoded_bytes == field.nbytes
     assert again.delete_field(TENANT, record.id)
     assert not again.has_field(TENANT, record.id)
+
+
+# -- maps ------------------------------------------------------------------------------------
+def small_map_record(seed: int = 0, frame_id: str = "map"):
+    import io
+
+    from PIL import Image
+
+    from service.sites import map_record
+
+    pixels = np.full((12, 16), 255, dtype=np.uint8)
+    pixels[:, seed % 16] = 0
+    buffer = io.BytesIO()
+    Image.fromarray(pixels).save(buffer, format="PNG")
+    yaml_text = (b"image: m.png\nresolution: 0.1\norigin: [0, 0, 0]\nnegate: 0\n"
+                 b"occupied_thresh: 0.65\nfree_thresh: 0.196\n")
+    return map_record(yaml_text, buffer.getvalue(), frame_id, "obstacle", f"m{seed}", None,
+                      10_000)
+
+
+def test_a_map_round_trips_and_survives_a_reopen(reopen):
+    store = reopen()
+    record = small_map_record()
+    assert store.put_map(TENANT, record) is True
+    assert store.put_map(TENANT, record) is False  # content-addressed: stored once
+    again = reopen()
+    stored = again.get_map(TENANT, record.id)
+    assert stored == record
+    assert again.get_map_summary(TENANT, record.id) == record.summary
+    assert again.get_map_summary("beta", record.id) is None  # another tenant's is not ours
+    assert again.get_map("beta", record.id) is None
+    assert again.delete_map("beta", record.id) is False
+    assert again.delete_map(TENANT, record.id) is True
+    assert again.get_map(TENANT, record.id) is None
+
+
+def test_maps_list_in_upload_order_after_a_position(store):
+    records = [small_map_record(seed) for seed in range(5)]
+    for record in records:
+        store.put_map(TENANT, record)
+    store.put_map("beta", small_map_record(9))
+    listed = store.list_maps(TENANT, 3, None)
+    assert [m.id for m in listed] == [r.id for r in records[:3]]
+    rest = store.list_maps(TENANT, 10, (listed[-1].created, listed[-1].id))
+    assert [m.id for m in rest] == [r.id for r in records[3:]]
+
+
+def test_a_field_record_keeps_its_map_and_old_records_read_as_on_none(store):
+    from dataclasses import replace
+
+    blob = field_record(blob_field(), "blob")
+    on_map = replace(field_record(vortex_field(), "vortex"), map_id="ab" * 16, frame_id="site")
+    store.put_field(TENANT, blob)
+    store.put_field(TENANT, on_map)
+    assert store.get_summary(TENANT, blob.id).map_id is None
+    summary = store.get_summary(TENANT, on_map.id)
+    assert (summary.map_id, summary.frame_id) == ("ab" * 16, "site")
+    assert store.get_field(TENANT, on_map.id).map_id == "ab" * 16

@@ -27,6 +27,7 @@ nav:
       - API and options: api.md
       - Errors: errors.md
       - Uploads: uploads.md
+      - Occupancy maps: maps.md
       - Viewer: viewer.md
       - Generated clients (Python): clients.md
       - Generated clients (TypeScript): typescript-client.md

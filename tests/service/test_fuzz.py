@@ -253,7 +253,7 @@ def send(target: Seeded, case) -> Any:
         else:
             request["data"] = data
     if kwargs.get("files"):
-        request["files"] = kwargs["files"]
+        request["files"] = sendable_files(kwargs["files"])
     if kwargs.get("cookies"):
         target.client.cookies.clear()
         for name, value in kwargs["cookies"].items():
@@ -262,6 +262,25 @@ def send(target: Seeded, case) -> Any:
         return target.client.request(**request, follow_redirects=False)
     finally:
         target.client.cookies.clear()
+
+
+def sendable_files(files: Any) -> Any:
+    """Multipart parts as httpx sends them: a negative case may make a part's content a
+    number or a list, which httpx cannot encode (it failed inside the test client, a 500
+    of the harness): such content goes as its JSON text, which is what a client sends."""
+    def content(value: Any) -> Any:
+        if isinstance(value, (bytes, str)) or hasattr(value, "read"):
+            return value
+        return json.dumps(value).encode()
+
+    def part(value: Any) -> Any:
+        if isinstance(value, tuple):  # (filename, content[, content type])
+            return (value[0], content(value[1]), *value[2:])
+        return content(value)
+
+    if isinstance(files, dict):
+        return {name: part(value) for name, value in files.items()}
+    return [(name, part(value)) for name, value in files]
 
 
 def has_inputs(operation) -> bool:

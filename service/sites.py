@@ -17,6 +17,7 @@ from typing import Any
 import shapely
 import shapely.geometry
 
+from core.errors import InvalidMapError
 from core.site import blocked_polygons, read_map
 from service.problems import not_found
 from service.store import MapRecord, MapSummary, now
@@ -43,6 +44,11 @@ def map_record(yaml_bytes: bytes, image: bytes, frame_id: str, unknown: str,
     polygonising its blocked pixels; the warehouse map takes ~0.4 s). core's errors
     (invalid_map naming the key or the image, limit_exceeded over ``max_pixels``) pass."""
     occupancy = read_map(yaml_bytes, image, unknown, max_pixels=max_pixels)
+    try:  # (kept as text: a YAML in UTF-16, which PyYAML reads too, would not be)
+        yaml_text = yaml_bytes.decode("utf-8")
+    except UnicodeDecodeError:
+        raise InvalidMapError("the map YAML must be UTF-8 text (map_saver writes it so)",
+                              parameter="yaml") from None
     polygons = blocked_polygons(occupancy.blocked, occupancy.resolution, occupancy.origin,
                                 simplify)
     meta = {"resolution": occupancy.resolution, "origin": list(occupancy.origin),
@@ -52,7 +58,7 @@ def map_record(yaml_bytes: bytes, image: bytes, frame_id: str, unknown: str,
             "simplify": simplify}
     obstacles = [shapely.geometry.mapping(p) for p in polygons]
     return MapRecord(map_digest(yaml_bytes, image, frame_id, unknown, simplify), name, now(),
-                     frame_id, meta, yaml_bytes.decode("utf-8", errors="replace"), image,
+                     frame_id, meta, yaml_text, image,
                      _plain(obstacles))
 
 

@@ -363,3 +363,9 @@ def test_an_estimate_on_a_map_spans_it_and_takes_its_walls(map_client):
     unknown = map_client.post("/v1/fields:estimate", json={
         "map_id": "cd" * 16, "tracks": tracks_across(xmin, ymin)})
     assert_problem(unknown, 404, "not_found")
+
+
+def test_a_yaml_that_is_not_utf8_is_422_naming_it(map_client):
+    yaml_bytes, image = small_map()
+    utf16 = yaml_bytes.decode().encode("utf-16")  # PyYAML reads it; no store keeps it as text
+    assert_problem(post_map(map_client, utf16, image), 422, "invalid_map", "/yaml")

@@ -27,6 +27,7 @@ nav:
       - API and options: api.md
       - Errors: errors.md
       - Uploads: uploads.md
+      - Occupancy maps: maps.md
       - Viewer: viewer.md
       - Route graphs (Nav2): route-graphs.md
       - Generated clients (Python): clients.md

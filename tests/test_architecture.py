@@ -160,9 +160,9 @@ def test_the_cycle_finder_finds_a_ring(tmp_path, monkeypatch):
 def test_core_modules_import_core_packages_only_downward():
     """The packages of core stand in layers: a module imports only from its own package and
     the packages below it (compute < field < cost < roadmap < search < plan < estimate <
-    paper; errors at the bottom, warmup and the curated core/__init__ at the top)."""
+    site < paper; errors at the bottom, warmup and the curated core/__init__ at the top)."""
     layers = ["errors", "compute", "field", "cost", "roadmap", "search", "plan", "estimate",
-              "paper", "warmup"]
+              "site", "paper", "warmup"]
     modules = {module_name(p) for p in (ROOT / "core").rglob("*.py")}
     for path in (ROOT / "core").rglob("*.py"):
         name = module_name(path)

@@ -25,7 +25,7 @@ from service.fastapi_internals import (RouteInfo, install_router_front, methods_
 from service.metrics import CLIENT_CLOSED_REQUEST
 from service.openapi_problems import document_problems
 from service.problems import install_handlers
-from service.routes import estimates, fields, ops, planning, render, viewer
+from service.routes import estimates, fields, nav2, ops, planning, render, viewer
 from service.routes.docs import install_docs
 from service.routes.direct import FastLane
 from service.runtime import Runtime
@@ -218,6 +218,7 @@ def create_app(settings: Settings | None = None) -> FastAPI:
     app.include_router(estimates.router)
     app.include_router(fields.router)
     app.include_router(render.router)
+    app.include_router(nav2.router)
     app.include_router(ops.router)
     app.include_router(viewer.router)
     install_docs(app)

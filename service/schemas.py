@@ -342,6 +342,28 @@ class PlanRequest(CappedPlanOptions):
                     "totals are the same either way)")
 
 
+#: ROS names (frame ids): letters, digits, underscores, slashes, dots and dashes.
+FRAME_ID_PATTERN = r"^[A-Za-z0-9_/.\-]{1,256}$"
+
+
+class NavPathRequest(PlanRequest):
+    """A plan (the body of ``POST .../plan``) as poses for Nav2: poses every
+    ``path_density`` metres along its path in the frame ``frame_id``. Its ``profile``
+    option is accepted and changes nothing: the timing follows the plan's full profile."""
+
+    model_config = ConfigDict(extra="forbid", json_schema_extra={"examples": [
+        {"start": [1, 5], "goal": [9, 5]},
+        {"start": [1, 5], "goal": [9, 5], "path_density": 0.1, "frame_id": "map",
+         "robot": {"min_speed": 0.1, "max_speed": 1.5}}]})
+
+    path_density: float = Field(
+        0.05, gt=0.0, le=1e6, description="Metres of arc length between consecutive poses "
+        "(0.05); the last gap, before the goal, may be shorter. A path needing more than "
+        "max_nav_poses poses is a 413 naming /path_density")
+    frame_id: str = Field("map", pattern=FRAME_ID_PATTERN, description="The frame of the "
+                          "path's header and of every pose's (map)")
+
+
 class ProfileOut(BaseModel):
     """Samples along the path (equal-length arrays); a waypoint appears twice (heading
     changes there)."""
@@ -439,6 +461,72 @@ class PlanFeatureOut(BaseModel):
     type: Literal["Feature"]
     geometry: LineStringOut
     properties: PlanPropertiesOut
+
+
+class RosTimeOut(BaseModel):
+    """builtin_interfaces/Time: seconds on the field's clock as whole seconds and
+    nanoseconds (0 <= nanosec < 10^9)."""
+
+    sec: int
+    nanosec: int
+
+
+class RosHeaderOut(BaseModel):
+    """std_msgs/Header."""
+
+    frame_id: str
+    stamp: RosTimeOut
+
+
+class RosPointOut(BaseModel):
+    """geometry_msgs/Point, m (z is 0)."""
+
+    x: float
+    y: float
+    z: float
+
+
+class RosQuaternionOut(BaseModel):
+    """geometry_msgs/Quaternion: the heading yaw as a rotation about z, (0, 0, sin(yaw / 2),
+    cos(yaw / 2))."""
+
+    x: float
+    y: float
+    z: float
+    w: float
+
+
+class RosPoseOut(BaseModel):
+    """geometry_msgs/Pose."""
+
+    position: RosPointOut
+    orientation: RosQuaternionOut
+
+
+class RosPoseStampedOut(BaseModel):
+    """geometry_msgs/PoseStamped: a pose and when the robot is there (departure + t)."""
+
+    header: RosHeaderOut
+    pose: RosPoseOut
+
+
+class NavTimingOut(BaseModel):
+    """When the robot is at a pose and how fast it goes there."""
+
+    t: float = Field(description="s since departure")
+    speed: float = Field(description="m/s")
+
+
+class NavPathOut(BaseModel):
+    """A plan as nav_msgs/Path (``header`` and ``poses``), with each pose's ``timing`` (same
+    order), the plan's ``totals`` and the ``roadmap`` it ran on."""
+
+    header: RosHeaderOut = Field(description="frame_id, and the departure as the stamp")
+    poses: list[RosPoseStampedOut] = Field(description="Every path_density m along the path, "
+                                           "the first at the start, the last at the goal")
+    timing: list[NavTimingOut] = Field(description="One per pose")
+    totals: TotalsOut
+    roadmap: RoadmapInfoOut
 
 
 class PairIn(Strict):

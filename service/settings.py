@@ -150,6 +150,15 @@ class Settings(BaseSettings):
         "Measured peaks: 113 MB at 4 M px, 261 MB at 4 M px over a 4 M-cell grid (a "
         "grid is thinned to one or two nodes per pixel); heavy_threads pictures at most are "
         "drawn at once.")
+    max_nav_poses: int = Field(
+        50_000, ge=2, le=10_000_000, description="Most poses in a nav_path answer (path "
+        "length / path_density + 1); more: 413 naming /path_density. About 270 bytes of "
+        "JSON a pose, built at 10-25 us a pose: 50 000 poses (2.5 km at 5 cm) is about "
+        "14 MB and a second of a heavy thread.")
+    max_mask_pixels: int = Field(
+        4_000_000, ge=1, le=100_000_000, description="Most cells in a speed mask (width x "
+        "height at its resolution); more: 413 naming resolution. A cell costs about 200 "
+        "bytes while it is sampled (in bands of 262 144) and one byte in the answer.")
     max_pictures_per_tenant: int = Field(
         1, ge=1, le=64, description="Pictures one tenant has drawn at once; its others wait "
         "their turn without holding a thread, so one tenant's pictures cannot take every "

@@ -22,6 +22,7 @@ from core import (
     optimal_speed,
 )
 from core.field.timed import TimeDependentField
+from core.site import pose_count
 from service.bodies import body_limit
 from service.convert import (
     check_length,
@@ -51,12 +52,15 @@ from service.routes.common import (
     runtime,
 )
 from service.routes.direct import DirectRoute
+from service.nav2 import nav_path_json
 from service.runtime import Runtime
 from service.schemas import (
     BatchOut,
     BatchRequest,
     MatrixOut,
     MatrixRequest,
+    NavPathOut,
+    NavPathRequest,
     PlanFeatureOut,
     PlanOut,
     PlanRequest,
@@ -133,6 +137,37 @@ async def _answer_plan(field_id: str, http_request: Request, rt: Runtime, format
     profile = profile_request(request.profile)
     return await rt.planning(field_id, request).plan(
         request.start, request.goal, lambda result: response_class(formatter(result, profile)))
+
+
+#: Poses of a nav_path answer built on the event loop (more: on a heavy thread).
+INLINE_NAV_POSES = 1000
+
+
+@router.post("/plan.nav_path", response_model=NavPathOut,
+             openapi_extra=json_request_body(NavPathRequest),
+             summary="Plan a minimally invasive path, as a Nav2 nav_msgs/Path")
+@body_limit(lambda settings: BODY_OVERHEAD)
+async def plan_nav_path(field_id: str, http_request: Request,
+                        rt: Runtime = Depends(runtime)) -> Response:
+    """The plan of ``POST .../plan`` as nav_msgs/Path JSON for Nav2: ``header`` (frame_id,
+    the departure as stamp) and ``poses`` every ``path_density`` m along the path, each
+    headed along it and stamped departure + its time on the plan's profile; ``timing`` holds
+    each pose's time since departure and speed (for Open-RMF's timed paths), ``totals`` and
+    ``roadmap`` are the plan's. At most ``max_nav_poses`` poses (413 beyond)."""
+    request = await read_json(http_request, rt, NavPathRequest)
+    max_poses = rt.settings.max_nav_poses
+
+    def answer(result: PlanResult) -> Response:
+        return JSONResponse(nav_path_json(result, request.path_density, request.frame_id,
+                                          max_poses))
+
+    result = await rt.planning(field_id, request).plan(request.start, request.goal,
+                                                       lambda result: result)
+    # A pose's JSON takes ~10 us to build: a warm plan's few hundred poses are answered on
+    # the event loop like its plan, a long or dense path's on a heavy thread.
+    if pose_count(result.totals.length, request.path_density) <= INLINE_NAV_POSES:
+        return answer(result)
+    return await rt.heavy.run(answer, result)
 
 
 @router.post("/plans", response_model=BatchOut,

@@ -13,3 +13,5 @@ content_type_overrides:
   application/geo+json: application/json
   # GET /v1/fields/{id}/grids.npz answers a File (bytes)
   application/x-npz: application/octet-stream
+  # GET .../speed_mask.zip answers a File (bytes)
+  application/zip: application/octet-stream

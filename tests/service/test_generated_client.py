@@ -232,6 +232,31 @@ def test_plans_batches_matrices_trees_and_point_queries(generated, models, clien
     assert outside.point == [20, 8] and outside.bounds == [0, 0, 10, 10]
 
 
+def test_nav_paths_and_speed_masks_for_nav2(generated, models, client, field_id):
+    File = types_module(generated).File
+    nav = operation(generated, "planning.plan_nav_path").sync(
+        field_id, client=client, body=models.NavPathRequest.from_dict(
+            {"start": [1, 2], "goal": [9, 8], "roadmap": {"samples": SAMPLES},
+             "path_density": 0.25, "frame_id": "map"}))
+    assert isinstance(nav, models.NavPathOut), nav
+    assert nav.header.frame_id == "map" and (nav.header.stamp.sec, nav.header.stamp.nanosec) == (0, 0)
+    first, last = nav.poses[0].pose.position, nav.poses[-1].pose.position
+    assert [first.x, first.y] == [1, 2] and [last.x, last.y] == [9, 8]
+    assert len(nav.timing) == len(nav.poses) and nav.timing[-1].t == nav.totals.duration
+
+    mask = operation(generated, "nav2.get_speed_mask").sync(field_id, client=client,
+                                                            max_speed=1.5, resolution=0.5)
+    assert isinstance(mask, File), mask
+    data = mask.payload.read()
+    assert data[:4] == ZIP_MAGIC
+    assert sorted(zipfile.ZipFile(io.BytesIO(data)).namelist()) == [
+        "filter_info.yaml", "speed_mask.pgm", "speed_mask.yaml"]
+    bad = operation(generated, "nav2.get_speed_mask").sync(field_id, client=client,
+                                                           max_speed=1.0, min_speed=2.0)
+    assert isinstance(bad, models.ProblemOut), bad
+    assert bad.code is models.ProblemCode.INVALID_PARAMETER and bad.pointer == "/max_speed"
+
+
 def test_roadmap_builds_and_their_status(generated, models, client, field_id):
     spec = models.RoadmapSpec.from_dict({"samples": 700, "seed": 3})
     started = operation(generated, "planning.build").sync_detailed(field_id, client=client,

@@ -39,6 +39,7 @@ def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]
         "delete_field": ("DELETE", f"/v1/fields/{spare_id}", {}),
         "plan": ("POST", f"{base}/plan", plan),
         "plan_geojson": ("POST", f"{base}/plan.geojson", plan),
+        "plan_nav_path": ("POST", f"{base}/plan.nav_path", plan),
         "plan_batch": ("POST", f"{base}/plans", {"json": {
             "pairs": [{"start": [1, 1], "goal": [9, 9]}], "roadmap": {"samples": 500}}}),
         "matrix": ("POST", f"{base}/matrix", {"json": {
@@ -55,6 +56,7 @@ def requests_of(field_id: str, spare_id: str) -> dict[str, tuple[str, str, dict]
         "roadmap_status": ("GET", f"{base}/roadmaps/unknown", {}),
         "cancel_build": ("DELETE", f"{base}/roadmaps/unknown", {}),
         "render": ("GET", f"{base}/render.png?start=1,1&goal=9,9&width=200", {}),
+        "get_speed_mask": ("GET", f"{base}/speed_mask.zip?max_speed=1.5", {}),
         "healthz": ("GET", "/healthz", {}),
         "readyz": ("GET", "/readyz", {}),
         "metrics": ("GET", "/metrics", {}),

@@ -60,6 +60,9 @@ def mask_shape(width: float, height: float, resolution: float) -> tuple[int, int
     """(ny, nx) cells of ``resolution`` m covering a ``width`` x ``height`` m rectangle from
     its lower-left corner (the last row and column may reach past it when the resolution
     does not divide it)."""
+    if not math.isfinite(max(width, height) / resolution):
+        raise InvalidParameterError(f"resolution {resolution} m is too fine to count the "
+                                    "cells of the bounds", parameter="resolution")
     # 1e-9 of a cell: a side that is a multiple of the resolution up to rounding gets no
     # sliver column.
     nx = max(1, math.ceil(width / resolution - 1e-9))

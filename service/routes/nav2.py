@@ -32,14 +32,15 @@ ZIP_MEDIA_TYPE = "application/zip"
                                "type 1, base 0, multiplier 1)"}})
 async def get_speed_mask(
     field_id: str,
-    max_speed: Annotated[float, Query(gt=0.0, le=100.0, allow_inf_nan=False, description=(
-        "The robot's maximum speed, m/s: the 100 % of the mask"))],
+    max_speed: Annotated[float, Query(ge=0.001, le=100.0, allow_inf_nan=False, examples=[1.5],
+                                      description=(
+        "The robot's maximum speed, m/s: the 100 % of the mask (at least min_speed)"))],
     rt: Runtime = Depends(runtime),
     min_speed: Annotated[float, Query(ge=0.001, le=100.0, allow_inf_nan=False, description=(
         "The robot's minimum speed, m/s (0.05): v* is clamped to [min_speed, max_speed]"))]
         = 0.05,
     resolution: Annotated[float | None, Query(gt=0.0, le=1e6, allow_inf_nan=False,
-                                              description=(
+                                              examples=[0.5], description=(
         "Cell side, m (default: the field's grid spacing, the smaller of dx and dy); at most "
         "max_mask_pixels cells (413 beyond)"))] = None,
     depart_at: Annotated[float | None, Query(ge=-1e12, le=1e12, allow_inf_nan=False,
@@ -61,14 +62,22 @@ async def get_speed_mask(
     field_ = await rt.field_async(field_id)
     if resolution is None:
         resolution = min(field_.spacing)
-    ny, nx = mask_shape(field_.bounds.width, field_.bounds.height, resolution)
+    width, height = field_.bounds.width, field_.bounds.height
     limit = rt.settings.max_mask_pixels
-    if ny * nx > limit:
+    # Each side has at least one cell, so a side over the limit is over it in all; checked
+    # in floats first, since a tiny resolution (5e-324) makes the sides infinite.
+    if max(width, height) / resolution <= limit:
+        ny, nx = mask_shape(width, height, resolution)
+        cells = nx * ny
+    else:
+        estimate = width / resolution * (height / resolution)  # may be inf
+        cells = int(estimate) if estimate < 2.0**63 else 2**63 - 1
+    if cells > limit:
         raise ServiceError(413, "limit_exceeded", "Request exceeds a limit",
                            f"a speed mask is limited to {limit} cells (max_mask_pixels), "
-                           f"this one would have {nx} x {ny} = {nx * ny} at resolution "
-                           f"{resolution:g} m; ask for a coarser resolution", "/resolution",
-                           limit="max_mask_pixels", maximum=limit, actual=nx * ny)
+                           f"this one would have about {cells} at resolution {resolution:g} "
+                           "m; ask for a coarser resolution", "/resolution",
+                           limit="max_mask_pixels", maximum=limit, actual=cells)
     del field_  # not held while queued: the cache may evict it meanwhile
     content = await rt.heavy.run(_mask_zip, rt, field_id, model, resolution, depart_at)
     return Response(content, media_type=ZIP_MEDIA_TYPE, headers={

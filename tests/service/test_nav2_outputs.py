@@ -220,6 +220,10 @@ def test_a_mask_over_max_mask_pixels_is_a_413_naming_resolution(make_client):
                        "limit_exceeded", "/resolution")
     assert p["maximum"] == 400 and p["actual"] == 10_000
     mask_files(client.get(url, params={"max_speed": 1, "resolution": 0.5}))  # 400 cells
+    # A resolution so fine the sides overflow (found by the fuzzer: once a 500).
+    p = assert_problem(client.get(url, params={"max_speed": 1, "resolution": 5e-324}), 413,
+                       "limit_exceeded", "/resolution")
+    assert p["actual"] == 2**63 - 1
 
 
 @pytest.mark.parametrize("query, pointer", [

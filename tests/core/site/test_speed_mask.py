@@ -98,7 +98,7 @@ def test_a_mask_needs_a_maximum_speed_and_a_positive_resolution():
     field = blob_field()
     with pytest.raises(InvalidParameterError):
         speed_mask(field, CostModel(), 0.1)
-    for resolution in (0.0, -1.0, float("nan"), float("inf")):
+    for resolution in (0.0, -1.0, float("nan"), float("inf"), 5e-324):
         with pytest.raises(InvalidParameterError):
             speed_mask(field, CostModel(max_speed=1.0), resolution)
 

@@ -28,6 +28,7 @@ nav:
       - Errors: errors.md
       - Uploads: uploads.md
       - Viewer: viewer.md
+      - Nav2 and Open-RMF: nav2.md
       - Generated clients (Python): clients.md
       - Generated clients (TypeScript): typescript-client.md
   - Crowds:

@@ -433,7 +433,8 @@ def valid_request(client, label: str) -> tuple[str, str, dict[str, Any] | None, 
     """(method, url, query, JSON body) of a valid request of ``label``."""
     method, path = label.split(" ", 1)
     path = path.replace("{field_id}", client.field_id)
-    op = {"/plan": "plan", "/plan.geojson": "plan", "/plans": "plans", "/matrix": "matrix",
+    op = {"/plan": "plan", "/plan.geojson": "plan", "/plan.nav_path": "plan", "/plans": "plans",
+          "/matrix": "matrix",
           "/tree": "tree", "/invasiveness": "invasiveness", "/roadmaps": "roadmaps"}
     for suffix, name in op.items():
         if path.endswith(suffix) and method == "POST":

@@ -30,6 +30,7 @@ nav:
       - Occupancy maps: maps.md
       - Viewer: viewer.md
       - Route graphs (Nav2): route-graphs.md
+      - Nav2 and Open-RMF: nav2.md
       - Generated clients (Python): clients.md
       - Generated clients (TypeScript): typescript-client.md
   - Crowds:

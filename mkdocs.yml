@@ -31,6 +31,7 @@ nav:
       - Viewer: viewer.md
       - Route graphs (Nav2): route-graphs.md
       - Nav2 and Open-RMF: nav2.md
+      - A Nav2 site, end to end: nav2-integration.md
       - Generated clients (Python): clients.md
       - Generated clients (TypeScript): typescript-client.md
   - Crowds:

@@ -34,10 +34,10 @@ READY_SECONDS = 300.0
 COMMAND_SECONDS = 180.0
 
 
-def worked_example(text: str) -> list[tuple[str, str | None]]:
+def worked_example(text: str, section: str = SECTION) -> list[tuple[str, str | None]]:
     """The section's ```sh blocks in order, each with the ```json block that follows it
     (None when another command or the section's end comes first)."""
-    start = text.index(SECTION) + len(SECTION)
+    start = text.index(section) + len(section)
     end = text.find("\n## ", start)
     section = text[start:end if end >= 0 else len(text)]
     blocks = re.findall(r"^```(\w*)\n(.*?)^```", section, flags=re.DOTALL | re.MULTILINE)

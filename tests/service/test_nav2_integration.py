@@ -20,7 +20,10 @@ import shutil
 import subprocess
 import zipfile
 
+import httpx
 import pytest
+import shapely
+import shapely.geometry
 import yaml
 
 from tests.service.servers import ROOT, ServeProcess, wait_for
@@ -82,6 +85,7 @@ def test_the_worked_integration_runs_as_the_page_says(server, tmp_path):
     address = server.url.removeprefix("http://")
     env = {"PATH": "/usr/bin:/bin:/usr/local/bin", "MAPS": str(NAV2), "GRAPHS": str(NAV2),
            "HOME": str(tmp_path)}
+    answers: list = []
     for command, expected in page_blocks(PAGE.read_text()):
         is_curl = command.lstrip().startswith("curl ")
         if is_curl:
@@ -95,6 +99,7 @@ def test_the_worked_integration_runs_as_the_page_says(server, tmp_path):
             continue
         body, _, status = done.stdout.rpartition("\n")
         assert 200 <= int(status) < 300, (command, status, body[:500])
+        answers.append(json.loads(body) if body.startswith("{") else None)
         if expected is None:
             continue
         answer = json.loads(body)
@@ -104,6 +109,16 @@ def test_the_worked_integration_runs_as_the_page_says(server, tmp_path):
         assert not unknown, (command, f"the page shows ids {sorted(unknown)}", answer)
         wrong = disagreements(shown_answer(expected), answer)
         assert not wrong, (command, "the page shows other values", wrong)
+
+    # Every pose of the plan keeps the clearance it asked for from the map's walls.
+    site_map, nav_path = answers[0], next(a for a in answers if a and "poses" in a)
+    walls = shapely.union_all([shapely.geometry.shape(f["geometry"]) for f in httpx.get(
+        server.url + site_map["href"] + "/obstacles.geojson", timeout=60).json()["features"]])
+    poses = shapely.points([[p["pose"]["position"]["x"], p["pose"]["position"]["y"]]
+                            for p in nav_path["poses"]])
+    assert shapely.distance(walls, poses).min() >= 0.3 - 1e-9
+    assert all(abs(math.hypot(p["pose"]["orientation"]["z"], p["pose"]["orientation"]["w"])
+                   - 1.0) < 1e-12 for p in nav_path["poses"])
 
     # The files the commands wrote, by their formats' laws.
     graph = json.loads((tmp_path / "depot_graph_scored.geojson").read_text())

@@ -35,6 +35,42 @@ def free_port() -> int:
         return s.getsockname()[1]
 
 
+def listens_on(pid: int, port: int) -> bool:
+    """Whether process ``pid`` or one of its descendants holds the socket listening on
+    loopback ``port`` (Linux /proc). A server's /healthz answering is not enough: when two
+    tests' servers probe the same free port, the one that loses the bind exits slowly while
+    the winner answers for it, and the test then talks to another test's server."""
+    try:
+        table = Path("/proc/net/tcp").read_text().splitlines()[1:]
+    except OSError:  # not Linux: trust /healthz
+        return True
+    wanted = f"0100007F:{port:04X}"
+    inodes = {f"socket:[{row.split()[9]}]" for row in table
+              if row.split()[1] == wanted and row.split()[3] == "0A"}  # 0A: LISTEN
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit():
+            continue
+        try:
+            held = {os.readlink(fd) for fd in (entry / "fd").iterdir()}
+        except OSError:  # gone, or not ours to read
+            continue
+        if held & inodes and _descends_from(int(entry.name), pid):
+            return True
+    return False
+
+
+def _descends_from(child: int, ancestor: int) -> bool:
+    while child > 1:
+        if child == ancestor:
+            return True
+        try:
+            stat = Path(f"/proc/{child}/stat").read_text()
+        except OSError:
+            return False
+        child = int(stat.rsplit(")", 1)[1].split()[1])  # the parent's pid
+    return False
+
+
 class CrashServer:
     """``python -m uvicorn service.main:app`` on a free local port over ``data_dir``."""
 
@@ -80,7 +116,8 @@ class CrashServer:
             if self.proc is None or self.proc.poll() is not None:
                 return False
             try:
-                if httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200:
+                if (httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200
+                        and listens_on(self.proc.pid, self.port)):
                     return True
             except httpx.HTTPError:
                 pass
@@ -125,6 +162,10 @@ def wait_for(probe: Callable[[], T | None], seconds: float, interval: float = 0.
         time.sleep(interval)
 
 
+class PortTaken(Exception):
+    """The free port probed for a server was taken by another before it could bind."""
+
+
 class ServeProcess:
     """``crowdpath serve`` on a free loopback port, as the Dockerfile runs it."""
 
@@ -141,21 +182,37 @@ class ServeProcess:
         env = {k: v for k, v in os.environ.items() if not k.startswith("CROWDPATH_")}
         env.update(CROWDPATH_DATA_DIR=str(self.data_dir), PYTHONUNBUFFERED="1",
                    **self.extra_env)
-        self.port = free_port()
-        with self.log_path.open("ab") as log:
-            self.proc = subprocess.Popen(
-                [str(VENV_BIN / "crowdpath"), "serve", "--host", "127.0.0.1", "--port",
-                 str(self.port), "--log-level", "warning"],
-                cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
-        wait_for(self._healthy, 60.0, what=f"crowdpath serve on {self.url}")
-        return self
+        for _ in range(3):  # the free port can be taken between probe and bind
+            self.port = free_port()
+            with self.log_path.open("ab") as log:
+                self.proc = subprocess.Popen(
+                    [str(VENV_BIN / "crowdpath"), "serve", "--host", "127.0.0.1", "--port",
+                     str(self.port), "--log-level", "warning"],
+                    cwd=ROOT, env=env, stdout=log, stderr=subprocess.STDOUT)
+            try:
+                wait_for(self._healthy, 60.0, what=f"crowdpath serve on {self.url}")
+                return self
+            except PortTaken:
+                continue
+        raise AssertionError(f"crowdpath serve found no free port:\n{self.log_path.read_text()}")
 
     def _healthy(self) -> bool | None:
-        assert self.proc is not None and self.proc.poll() is None, self.log_path.read_text()
+        assert self.proc is not None
+        if self.proc.poll() is not None:
+            log = self.log_path.read_text(errors="replace")
+            if "address already in use" in log.lower():
+                self.proc = None
+                raise PortTaken(self.port)
+            raise AssertionError(log)
         try:
-            return httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200 or None
+            answered = httpx.get(self.url + "/healthz", timeout=2.0).status_code == 200
         except httpx.HTTPError:
             return None
+        if answered and not listens_on(self.proc.pid, self.port):
+            # Another test's server holds the port: this one cannot bind; start it again.
+            self.stop()
+            raise PortTaken(self.port)
+        return answered or None
 
     def stop(self) -> None:
         if self.proc is not None and self.proc.poll() is None:

@@ -41,7 +41,7 @@ from core.field.crowd import uniform_field
 from core.site import blocked_polygons, read_map
 
 RESULTS = ROOT / "bench" / "results"
-DATA = Path("/work/shared/data/maps/nav2")
+DATA = Path(__file__).resolve().parents[2] / "shared" / "data" / "maps" / "nav2"  # ../shared
 
 
 def timed(call, rounds: int) -> tuple[float, Any]:

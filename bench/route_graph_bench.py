@@ -97,7 +97,7 @@ def summary(values: list[float]) -> dict[str, float]:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--data", default="/work/shared/data/maps/nav2")
+    parser.add_argument("--data", default=str(DATA))
     parser.add_argument("--repeats", type=int, default=30)
     parser.add_argument("--obstacles", type=int, default=40)
     parser.add_argument("--seed", type=int, default=7)

@@ -5,7 +5,7 @@ Run from the repository root::
     .venv/bin/python bench/map_bench.py                 # the warehouse map, 5 rounds
     .venv/bin/python bench/map_bench.py --map depot --samples 20000
 
-For the chosen Nav2 map (from /work/shared/data/maps/nav2, or --data), it times what an
+For the chosen Nav2 map (from ../shared/data/maps/nav2 beside the project, or --data), it times what an
 upload does (``read_map``: decoding the image by map_server's rules; ``blocked_polygons``:
 the blocked pixels as merged polygons; and the same with ``simplify``), the median of
 ``--rounds`` runs; then a uniform crowd field on the map (its bounds, its walls as

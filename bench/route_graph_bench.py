@@ -2,7 +2,7 @@
 item 4: at most 100 ms warm).
 
 Scene: the route graph of Nav2's warehouse map (``warehouse_graph.geojson`` read from
-``--data``, default ``/work/shared/data/maps/nav2``, nothing copied into the repository:
+``--data``, default ``../shared/data/maps/nav2`` beside the project, nothing copied into the repository:
 96 nodes, 172 directed edges) over a field covering the map's bounds (origin (-15.1, -25),
 30 m x 50 m) on a 0.25 m grid (121 x 201 nodes): a crowd circling the middle at up to
 1.2 m/s with a denser band across it, and ``--obstacles`` small pillars at seeded random
@@ -42,6 +42,7 @@ import orjson
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
+DATA = ROOT.parent / "shared" / "data" / "maps" / "nav2"  # ../shared beside the project
 
 from fastapi.testclient import TestClient  # noqa: E402
 

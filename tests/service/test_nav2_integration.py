@@ -15,7 +15,6 @@ from __future__ import annotations
 import io
 import json
 import math
-import re
 import shutil
 import subprocess
 import zipfile
@@ -37,6 +36,7 @@ from tests.service.test_readme import (
     shown_answer,
     shown_ids,
     shown_names,
+    worked_example,
 )
 
 PAGE = ROOT / "docs" / "nav2-integration.md"
@@ -48,19 +48,6 @@ pytestmark = [
                        reason=f"Nav2's example files not found at {NAV2}"),
     pytest.mark.skipif(shutil.which("curl") is None, reason="the page's commands use curl"),
 ]
-
-
-def page_blocks(text: str) -> list[tuple[str, str | None]]:
-    """The page's ```sh blocks in order, each with the ```json block that follows it (None
-    when another block or the end comes first)."""
-    blocks = re.findall(r"^```(\w*)\n(.*?)^```", text, flags=re.DOTALL | re.MULTILINE)
-    pairs: list[tuple[str, str | None]] = []
-    for language, body in blocks:
-        if language == "sh":
-            pairs.append((body, None))
-        elif language == "json" and pairs and pairs[-1][1] is None:
-            pairs[-1] = (pairs[-1][0], body)
-    return pairs
 
 
 @pytest.fixture(scope="module")
@@ -76,7 +63,7 @@ def server(tmp_path_factory):
 
 
 def test_the_page_has_its_five_steps():
-    pairs = page_blocks(PAGE.read_text())
+    pairs = worked_example(PAGE.read_text(), None)
     assert len(pairs) >= 6, pairs
     assert sum(expected is not None for _, expected in pairs) >= 3
 
@@ -86,7 +73,7 @@ def test_the_worked_integration_runs_as_the_page_says(server, tmp_path):
     env = {"PATH": "/usr/bin:/bin:/usr/local/bin", "MAPS": str(NAV2), "GRAPHS": str(NAV2),
            "HOME": str(tmp_path)}
     answers: list = []
-    for command, expected in page_blocks(PAGE.read_text()):
+    for command, expected in worked_example(PAGE.read_text(), None):
         is_curl = command.lstrip().startswith("curl ")
         if is_curl:
             assert README_ADDRESS in command, command

@@ -34,13 +34,15 @@ READY_SECONDS = 300.0
 COMMAND_SECONDS = 180.0
 
 
-def worked_example(text: str, section: str = SECTION) -> list[tuple[str, str | None]]:
-    """The section's ```sh blocks in order, each with the ```json block that follows it
-    (None when another command or the section's end comes first)."""
-    start = text.index(section) + len(section)
-    end = text.find("\n## ", start)
-    section = text[start:end if end >= 0 else len(text)]
-    blocks = re.findall(r"^```(\w*)\n(.*?)^```", section, flags=re.DOTALL | re.MULTILINE)
+def worked_example(text: str, section: str | None = SECTION) -> list[tuple[str, str | None]]:
+    """The section's ```sh blocks in order (the whole text's if ``section`` is None), each
+    with the ```json block that follows it (None when another command or the section's end
+    comes first)."""
+    if section is not None:
+        start = text.index(section) + len(section)
+        end = text.find("\n## ", start)
+        text = text[start:end if end >= 0 else len(text)]
+    blocks = re.findall(r"^```(\w*)\n(.*?)^```", text, flags=re.DOTALL | re.MULTILINE)
     pairs: list[tuple[str, str | None]] = []
     for language, body in blocks:
         if language == "sh":

@@ -59,7 +59,8 @@ def probe_points(blocked, rng):
     """Points everywhere a distance could go wrong: random ones in and past the bounds, far
     away, the boundary's vertices, points on its edges and a hair either side of them."""
     coords = shapely.get_coordinates(shapely.get_rings(shapely.get_parts(blocked)))
-    along = rng.uniform(0, 1, (len(coords) - 1, 1))
+    # (No coordinates when every obstacle lies outside the bounds: random points only.)
+    along = rng.uniform(0, 1, (max(len(coords) - 1, 0), 1))
     on_edges = coords[:-1] + along * (coords[1:] - coords[:-1])
     hair = rng.choice([-1e-9, 1e-12, 1e-6], (len(on_edges), 1))
     return np.vstack([rng.uniform(-2, 12, (400, 2)), rng.uniform(-1e4, 1e4, (20, 2)),

@@ -121,6 +121,16 @@ def core_problem(exc: PlanningError, pointer_prefix: str = "") -> tuple[int, dic
                                 to_pointer(exc.parameter, pointer_prefix), **context)
 
 
+def query_problem(exc: PlanningError) -> ServiceError:
+    """A core error blaming an option that a route takes as a query parameter, pointing at
+    that parameter (``/samples``, ``/max_speed``) rather than into a body."""
+    status, body = core_problem(exc)
+    extra = {k: v for k, v in body.items()
+             if k not in ("type", "title", "status", "detail", "code", "pointer")}
+    return ServiceError(status, body["code"], body["title"], body["detail"],
+                        f"/{exc.parameter}", **extra)
+
+
 def _jsonable(value: Any) -> bool:
     return isinstance(value, (str, int, float, bool, list, tuple, type(None)))
 

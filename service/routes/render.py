@@ -11,7 +11,7 @@ from core import Cancellation, CostModel, Planner, PlanningError, RoadmapParams,
 from core.field.timed import TimeDependentField
 from core.paper.figures import draw_field, draw_plans, draw_tree, new_figure, render_png
 from service.convert import roadmap_params
-from service.problems import ServiceError, core_problem
+from service.problems import ServiceError, query_problem
 from service.routes.common import runtime
 from service.runtime import Runtime
 from service.schemas import RoadmapSpec
@@ -89,23 +89,13 @@ async def render(
         except PlanningError as exc:
             if exc.parameter not in QUERY_PARAMETERS:
                 raise
-            raise _as_query_problem(exc) from None
+            raise query_problem(exc) from None
     return Response(picture, media_type="image/png")
 
 
 #: Roadmap parameters this route takes as query parameters (a plan's body has them under
 #: ``/roadmap``).
 QUERY_PARAMETERS = ("samples", "seed")
-
-
-def _as_query_problem(exc: PlanningError) -> ServiceError:
-    """A core error blaming a roadmap parameter, pointing at the query parameter that
-    gave it (e.g. a roadmap without edges: ``/samples``)."""
-    status, body = core_problem(exc)
-    extra = {k: v for k, v in body.items()
-             if k not in ("type", "title", "status", "detail", "code", "pointer")}
-    return ServiceError(status, body["code"], body["title"], body["detail"],
-                        f"/{exc.parameter}", **extra)
 
 
 def _draw(rt: Runtime, field_id: str, params: RoadmapParams, start_p, goal_p, overlay: str,

@@ -14,7 +14,7 @@ from core.field.timed import is_time_dependent
 from core.site import annotate_route_graph, parse_route_graph
 from core.site import route_graph as site
 from service.bodies import body_limit
-from service.problems import ServiceError, core_problem
+from service.problems import ServiceError, query_problem
 from service.routes.common import GeoJSONResponse, is_json, media_type, runtime
 from service.runtime import Runtime
 from service.schemas import RouteGraphOut
@@ -87,7 +87,7 @@ async def score_route_graph(
     try:  # checked before the body is read or the field decoded
         model = CostModel(min_speed=min_speed, max_speed=max_speed, time_weight=time_weight)
     except PlanningError as exc:
-        raise _as_query_problem(exc) from None
+        raise query_problem(exc) from None
     body = await request.body()
     field_ = await rt.field_async(field_id)  # decoded off the event loop
     limit = rt.settings.max_route_graph_features
@@ -104,7 +104,7 @@ async def score_route_graph(
         content = await rt.heavy.run(work)
     except PlanningError as exc:
         if exc.parameter in QUERY_PARAMETERS:
-            raise _as_query_problem(exc) from None
+            raise query_problem(exc) from None
         raise
     return Response(content, media_type="application/geo+json")
 
@@ -122,12 +122,3 @@ def _load(body: bytes) -> Any:
     except orjson.JSONDecodeError as exc:
         raise ServiceError(400, "malformed_json", "Malformed JSON",
                            f"the body is not valid JSON: {exc}", "/") from None
-
-
-def _as_query_problem(exc: PlanningError) -> ServiceError:
-    """A core error blaming an option, pointing at the query parameter that gave it."""
-    status, body = core_problem(exc)
-    extra = {k: v for k, v in body.items()
-             if k not in ("type", "title", "status", "detail", "code", "pointer")}
-    return ServiceError(status, body["code"], body["title"], body["detail"],
-                        f"/{exc.parameter}", **extra)
